@@ -1,0 +1,1 @@
+"""Robot models (Pinocchio), demonstrations and the simulated robot process."""

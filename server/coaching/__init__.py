@@ -1,0 +1,1 @@
+"""The coaching engine: pure numerics, no I/O (paper eq. 1-21)."""

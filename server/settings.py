@@ -1,0 +1,49 @@
+"""Every setting of dmp-coach in one place (environment prefix ``DMP_COACH_``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import platformdirs
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+def default_data_dir() -> Path:
+    return Path(platformdirs.user_data_dir("dmp-coach", appauthor=False))
+
+
+class Settings(BaseSettings):
+    """Settings shared by all processes; command-line flags override them."""
+
+    model_config = SettingsConfigDict(env_prefix="DMP_COACH_", extra="ignore")
+
+    # Zenoh fabric
+    zenoh_listen: str = Field("tcp/127.0.0.1:7447", description="router listen endpoint")
+    zenoh_connect: str = Field("tcp/127.0.0.1:7447", description="endpoint(s) clients connect to, comma-separated")
+    zenoh_user: str | None = Field(None, description="zenoh user (usrpwd authentication)")
+    zenoh_password: str | None = Field(None, description="zenoh password (usrpwd authentication)")
+    service_id: str = "main"
+
+    # Control loop
+    control_period_s: float = 0.002
+    telemetry_period_s: float = 0.02
+    gesture_timeout_s: float = 0.2
+
+    # Storage
+    data_dir: Path = Field(default_factory=default_data_dir)
+
+    # API and viewer
+    api_host: str = "127.0.0.1"
+    api_port: int = 8000
+    meshcat_host: str = "127.0.0.1"
+    meshcat_port: int = 7000
+    meshcat_enabled: bool = True
+
+    # Embedded default (`dmp-coach up`)
+    default_robots: str = Field("planar3,talos_left_arm", description="robot models to simulate, comma-separated")
+
+
+def get_settings(**overrides) -> Settings:
+    """Settings from the environment, with explicit (non-None) overrides applied."""
+    return Settings(**{k: v for k, v in overrides.items() if v is not None})
