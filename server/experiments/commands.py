@@ -1,9 +1,224 @@
-"""Command-line commands of this subsystem (registered by ``server.cli``)."""
+"""``dmp-coach simulate``, ``dmp-coach paper`` and ``dmp-coach bench``."""
 
 from __future__ import annotations
 
+import json
+import math
+import sys
+from dataclasses import replace
+from pathlib import Path
+from typing import Annotated, Optional
+
 import typer
+
+LEARNERS = ("per_kernel", "global")
+
+
+class CommandError(Exception):
+    """A problem with the user's input: printed as one line, exit code 2."""
+
+
+def fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(2)
+
+
+def parse_vector(text: str | None, name: str) -> tuple[float, ...] | None:
+    """``"1.8,-0.6"`` -> (1.8, -0.6); finite numbers only."""
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.replace(" ", "").split(","))
+    except ValueError:
+        raise CommandError(f"--{name} must be comma-separated numbers like 1.8,-0.6, got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise CommandError(f"--{name} must be finite numbers, got {text!r}")
+    return values
+
+
+def finite(value: float | None, name: str) -> float | None:
+    if value is not None and not math.isfinite(value):
+        raise CommandError(f"--{name} must be a finite number, got {value!r}")
+    return value
+
+
+def write_json(figures: dict, target: str) -> None:
+    text = json.dumps(figures, indent=2)
+    if target == "-":
+        typer.echo(text)
+    else:
+        Path(target).write_text(text + "\n")
+
+
+def simulate(
+    robot: Annotated[str, typer.Option(help="planar3, talos_left_arm, or urdf:PATH#FRAME")] = "planar3",
+    scenario: Annotated[Optional[str], typer.Option(help="a named case: push-in, push-out, follow (planar3); xy-push, xy-pull, yz-push, yz-pull, timeline (talos_left_arm)")] = None,
+    o: Annotated[Optional[str], typer.Option("--o", help="coaching point o, e.g. 1.8,-0.6")] = None,
+    d: Annotated[Optional[str], typer.Option("--d", help="coaching direction d, e.g. 0,1")] = None,
+    follow: Annotated[bool, typer.Option("--follow", help="Fig. 4: o follows the end-effector, d towards the path centre")] = False,
+    follow_distance: Annotated[float, typer.Option(help="distance of o from the end-effector with --follow [m]")] = 0.1,
+    gamma: Annotated[Optional[float], typer.Option(help="field strength gamma (eq. 14)")] = None,
+    eta: Annotated[Optional[float], typer.Option(help="gate steepness eta (eq. 16)")] = None,
+    r_m: Annotated[Optional[float], typer.Option("--r-m", help="field radius r_m (eq. 16) [m]")] = None,
+    beta: Annotated[Optional[float], typer.Option(help="angular factor beta (A = exp(-|beta| phi_x))")] = None,
+    coach_from: Annotated[Optional[float], typer.Option(help="coaching on at [s]")] = None,
+    coach_until: Annotated[Optional[float], typer.Option(help="coaching off at [s] (default: the end)")] = None,
+    switch_back_at: Annotated[Optional[float], typer.Option(help="switch back to the original pattern at [s]")] = None,
+    duration: Annotated[Optional[float], typer.Option(help="length of the run [s]")] = None,
+    learner: Annotated[str, typer.Option(help="per_kernel (the paper's) or global")] = "per_kernel",
+    demo: Annotated[Optional[Path], typer.Option(help="recorded demonstration (CSV or NPZ: time, one column per joint)")] = None,
+    frequency: Annotated[Optional[float], typer.Option(help="frequency of --demo [Hz]; omitted: the oscillator extracts it")] = None,
+    json_out: Annotated[Optional[str], typer.Option("--json", help="write the figures as JSON to FILE, or - for stdout")] = None,
+    plot: Annotated[Optional[Path], typer.Option(help="draw the paper-style figure to FILE.png")] = None,
+) -> None:
+    """Run one coaching case in simulated time and report its figures (DESIGN section 2)."""
+    try:
+        figures = _simulate(**locals())
+    except CommandError as error:
+        fail(str(error))
+    if json_out is not None:
+        write_json(figures, json_out)
+    else:
+        for key, value in figures.items():
+            typer.echo(f"{key:>30}: {value}")
+
+
+def _simulate(robot, scenario, o, d, follow, follow_distance, gamma, eta, r_m, beta, coach_from, coach_until,
+              switch_back_at, duration, learner, demo, frequency, json_out, plot) -> dict:  # fmt: skip
+    from robot_sim.demos import DemonstrationError, load_demonstration
+    from robot_sim.robots import RobotError, load_robot
+    from server.coaching.gestures import GestureError
+    from server.coaching.parameters import EngineParameters, LearningParameters, paper_coupling
+    from server.experiments.metrics import figures
+    from server.experiments.plots import run_figure
+    from server.experiments.scenarios import CoachingCase, named_cases, run_case
+
+    if learner not in LEARNERS:
+        raise CommandError(f"--learner must be one of {', '.join(LEARNERS)}, got {learner!r}")
+    for name, value in (("gamma", gamma), ("eta", eta), ("r-m", r_m), ("beta", beta), ("coach-from", coach_from),
+                        ("coach-until", coach_until), ("duration", duration), ("follow-distance", follow_distance),
+                        ("frequency", frequency), ("switch-back-at", switch_back_at)):  # fmt: skip
+        finite(value, name)
+    try:
+        model = load_robot(robot)
+    except RobotError as error:
+        raise CommandError(str(error)) from None
+    try:
+        demonstration = None
+        if demo is not None:
+            demonstration = load_demonstration(demo, model.n_joints)
+            if frequency is not None:
+                if frequency <= 0:
+                    raise CommandError("--frequency must be positive")
+                demonstration = replace(demonstration, frequency_hz=frequency)
+        cases = named_cases(model) if demonstration is None else {}
+    except (DemonstrationError, RobotError) as error:
+        raise CommandError(str(error)) from None
+    if scenario is not None:
+        if scenario not in cases:
+            known = ", ".join(cases) or "none (named cases need the robot's default demonstration)"
+            raise CommandError(f"unknown scenario {scenario!r} for {model.name}; known: {known}")
+        case = cases[scenario]
+    else:
+        case = CoachingCase()
+    origin, direction = parse_vector(o, "o"), parse_vector(d, "d")
+    changes = {k: v for k, v in dict(origin=origin, direction=direction, coach_from=coach_from, coach_until=coach_until,
+                                     switch_back_at=switch_back_at, duration=duration).items() if v is not None}  # fmt: skip
+    if follow:
+        changes.update(follow=follow_distance, origin=None, direction=None, skeleton=None)
+    elif origin is not None or direction is not None:
+        changes["skeleton"] = None
+    case = replace(case, **changes)
+    if case.follow is None and (case.origin is None or case.direction is None):
+        raise CommandError("give --scenario, or --o and --d, or --follow")
+    if case.origin is not None and (len(case.origin) != model.task_dim or len(case.direction) != model.task_dim):
+        raise CommandError(f"--o and --d need {model.task_dim} numbers for {model.name}")
+    if case.origin is not None and math.hypot(*case.direction) == 0:
+        raise CommandError("--d must not be zero")
+    if not case.duration > 0 or case.coach_from < 0:
+        raise CommandError("--duration must be positive and --coach-from not negative")
+    if case.duration < case.coach_from + 2 * (1 / (frequency or 0.5)):
+        raise CommandError("--duration must leave at least two periods of coaching after --coach-from")
+    coupling = paper_coupling(model.name)
+    coupling = replace(coupling, **{k: v for k, v in dict(gamma=gamma, eta=eta, r_m=r_m, beta=beta).items() if v is not None})
+    if coupling.eta < 0 or coupling.r_m < 0:
+        raise CommandError("--eta and --r-m must not be negative")
+    parameters = EngineParameters(coupling=coupling, learning=LearningParameters(learner=learner))
+    try:
+        record = run_case(model, case, parameters, demonstration)
+    except (GestureError, ValueError) as error:
+        raise CommandError(str(error)) from None
+    result = figures(record)
+    if plot is not None:
+        run_figure(record, plot)
+        result["plot"] = str(plot)
+    return result
+
+
+def paper(
+    outdir: Annotated[Path, typer.Argument(help="folder for the PNG files and figures.json")],
+    learner: Annotated[str, typer.Option(help="per_kernel (the paper's) or global")] = "per_kernel",
+) -> None:
+    """Regenerate the paper's figures: Fig. 1-4 on planar3, Fig. 7 and 9 on talos_left_arm."""
+    if learner not in LEARNERS:
+        fail(f"--learner must be one of {', '.join(LEARNERS)}, got {learner!r}")
+    from server.experiments.paper import regenerate
+
+    try:
+        outdir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        fail(f"cannot create {outdir}: {error.strerror}")
+    result = regenerate(outdir, learner)
+    typer.echo(f"wrote {len(result['files'])} figures and figures.json to {outdir}")
+
+
+bench_app = typer.Typer(help="Benchmarks; each prints JSON (medians).", no_args_is_help=True)
+
+
+@bench_app.command("tick")
+def bench_tick(
+    robot: Annotated[str, typer.Option(help="robot model")] = "talos_left_arm",
+    learner: Annotated[str, typer.Option(help="per_kernel or global")] = "per_kernel",
+    json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
+) -> None:
+    """Median microseconds per coached and uncoached control tick."""
+    from robot_sim.robots import RobotError
+    from server.experiments.bench import tick_benchmark
+
+    if learner not in LEARNERS:
+        fail(f"--learner must be one of {', '.join(LEARNERS)}, got {learner!r}")
+    try:
+        result = tick_benchmark(robot, learner)
+    except (RobotError, ValueError) as error:
+        fail(str(error))
+    write_json(result, json_out)
+
+
+@bench_app.command("latency")
+def bench_latency(
+    gestures: Annotated[int, typer.Option(min=100, help="number of gestures")] = 2000,
+    json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
+) -> None:
+    """Gesture on Zenoh -> first joint command reflecting it, p50/p99, beside zenoh's raw round trip."""
+    from server.service.benchmarks import latency_benchmark
+
+    write_json(latency_benchmark(gestures), json_out)
+
+
+@bench_app.command("late-ticks")
+def bench_late_ticks(
+    duration: Annotated[float, typer.Option(min=1.0, help="seconds")] = 60.0,
+    robots: Annotated[int, typer.Option(min=1, help="simulated robots (sessions)")] = 2,
+    json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
+) -> None:
+    """Share of late control ticks of the service over a run."""
+    from server.service.benchmarks import late_ticks_benchmark
+
+    write_json(late_ticks_benchmark(duration, robots), json_out)
 
 
 def register(app: typer.Typer) -> None:
-    """Add this subsystem's commands to the ``dmp-coach`` application."""
+    """Add ``simulate``, ``paper`` and ``bench`` to the ``dmp-coach`` application."""
+    app.command()(simulate)
+    app.command()(paper)
+    app.add_typer(bench_app, name="bench")

@@ -1,0 +1,310 @@
+"""One robot's coaching loop: phase source, periodic DMP, gesture field, J#, RLS.
+
+A :class:`CoachingLoop` is stepped once per control period by :meth:`CoachingLoop.tick`.
+It holds no I/O: the service feeds it gestures and the robot's state and publishes what it
+returns; the experiments drive it in simulated time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from numba import njit
+
+from server.coaching.coupling import GestureCouplingTerm, coupling_term
+from server.coaching.dmp import PeriodicDMP, imitation_target, periodic_derivatives
+from server.coaching.gestures import GestureError, PointGesture
+from server.coaching.learning import make_learner
+from server.coaching.mapping import DampedJacobianMapping, map_coupling_to_joints
+from server.coaching.parameters import EngineParameters
+from server.coaching.phase import TWO_PI, AdaptiveFrequencyOscillator, FixedFrequency
+
+
+@njit(cache=True)
+def field_to_joints(jacobian, x, y_dot, origin, direction, gamma, eta, r_m, beta, threshold, max_damping,
+                    x_dot, c_y, c_q, map_to_joints):  # fmt: skip
+    """``x' = J y'``, ``C_y`` (eq. 14-16) and, if ``map_to_joints``, ``C_q = J# C_y`` (eq. 17).
+
+    The coupling and mapping kernels of one control tick in one call (the loop's hot path;
+    :class:`GestureCouplingTerm` and :class:`DampedJacobianMapping` wrap the same kernels).
+    Returns the field gate s.
+    """
+    for a in range(jacobian.shape[0]):
+        acc = 0.0
+        for j in range(jacobian.shape[1]):
+            acc += jacobian[a, j] * y_dot[j]
+        x_dot[a] = acc
+    gate = coupling_term(x, x_dot, origin, direction, gamma, eta, r_m, beta, c_y)
+    if map_to_joints:
+        map_coupling_to_joints(jacobian, c_y, threshold, max_damping, c_q)
+    return gate
+
+
+@dataclass(eq=False)
+class LoopState:
+    """What one tick produced. The loop reuses this object and its arrays: copy what you keep.
+
+    Attributes
+    ----------
+    t : float
+        Loop time in seconds (advanced by dt per tick).
+    q, qd : ndarray, shape (k,)
+        Commanded joint positions and velocities (the DMP's y and y').
+    phase, omega : float
+        Phase (rad) and frequency (rad/s) the tick's forcing term was evaluated at.
+    x : ndarray, shape (task_dim,)
+        End-effector position of q (updated while a gesture is active).
+    coupling : ndarray, shape (task_dim,)
+        Task-space coupling term C_y (eq. 14); zero without a gesture.
+    gate : float
+        Field gate s(|o - x|) (eq. 16); 0 without a gesture.
+    coupling_joints : ndarray, shape (k,)
+        C_q = J# C_y (eq. 17), the RLS error while coaching (eq. 13).
+    learned : bool
+        Whether this tick changed the weights.
+    """
+
+    t: float
+    q: np.ndarray
+    qd: np.ndarray
+    phase: float
+    omega: float
+    x: np.ndarray
+    coupling: np.ndarray
+    gate: float
+    coupling_joints: np.ndarray
+    learned: bool = False
+
+
+class CoachingLoop:
+    """The coaching loop of one robot (paper Sec. II, DESIGN section 1).
+
+    Parameters
+    ----------
+    robot : robot_sim.robots.Robot
+        Kinematics: ``kinematics(q) -> (x, J)`` in task space, ``ee_position(q)``.
+    dmp : PeriodicDMP
+        The movement, with its learned weights.
+    phase_source : FixedFrequency or AdaptiveFrequencyOscillator
+    parameters : EngineParameters
+    learner : PerKernelRLS or GlobalRLS, optional
+        Defaults to the learner named by ``parameters.learning``.
+    """
+
+    def __init__(self, robot, dmp: PeriodicDMP, phase_source, parameters: EngineParameters | None = None,
+                 learner=None) -> None:  # fmt: skip
+        self.parameters = parameters or EngineParameters()
+        p = self.parameters
+        self.robot = robot
+        self.dmp = dmp
+        self.phase_source = phase_source
+        self.learner = learner or make_learner(p.dmp.n_kernels, p.learning)
+        self.coupling_term = GestureCouplingTerm(p.coupling)
+        self.mapping = DampedJacobianMapping(p.mapping)
+        self.dt = float(p.control_period)
+        self.amplitude = float(p.dmp.amplitude)
+        self.coaching = False
+        self.gesture: PointGesture | None = None
+        self.original_weights = dmp.weights.copy()
+        self.weights_version = 0
+        self._blend: tuple[np.ndarray, np.ndarray, int, int] | None = None  # from, to, done, total
+        k, m = robot.n_joints, robot.task_dim
+        c, mp = p.coupling, p.mapping
+        self._field_parameters = (float(c.gamma), float(c.eta), float(c.r_m), float(c.beta),
+                                  float(mp.singular_value_threshold), float(mp.max_damping))  # fmt: skip
+        self._x_dot = np.zeros(m)
+        self.state = LoopState(0.0, dmp.y, dmp.y_dot, phase_source.phase, phase_source.omega,
+                               np.zeros(m), np.zeros(m), 0.0, np.zeros(k))  # fmt: skip
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_demonstration(cls, robot, demonstration, parameters: EngineParameters | None = None) -> CoachingLoop:
+        """Learn ``demonstration`` by imitation (eq. 8-11) and return a loop ready to run.
+
+        With ``demonstration.frequency_hz`` the phase is a fixed frequency; without it the
+        adaptive frequency oscillator (eq. 1-3) extracts it from the joint that moves most,
+        starting from the strongest Fourier peak of that joint, and keeps running. The loop
+        learns at least ``parameters.imitation_periods`` periods and is then settled onto
+        the learned pattern at phase 0 (the run's t = 0).
+        """
+        parameters = parameters or EngineParameters()
+        positions = np.asarray(demonstration.positions, dtype=float)
+        time = np.asarray(demonstration.time, dtype=float)
+        if positions.ndim != 2 or positions.shape[1] != robot.n_joints:
+            raise ValueError(
+                f"demonstration has {positions.shape[-1] if positions.ndim == 2 else '?'} joints, "
+                f"robot {robot.name} has {robot.n_joints}"
+            )
+        if not np.all(np.isfinite(positions)):
+            raise ValueError("demonstration contains non-finite joint positions")
+        dmp = PeriodicDMP(robot.n_joints, parameters.dmp, goal=positions.mean(axis=0))
+        dt_demo = float(np.median(np.diff(time))) if time.shape[0] > 1 else parameters.control_period
+        if demonstration.frequency_hz is not None:
+            phase_source = FixedFrequency(TWO_PI * float(demonstration.frequency_hz))
+        else:
+            phase_source = _oscillator_for(positions, dt_demo, parameters)
+        loop = cls(robot, dmp, phase_source, parameters)
+        loop._imitate(positions, dt_demo, periodic=bool(demonstration.periodic))
+        loop.original_weights = dmp.weights.copy()
+        loop._settle(positions, dt_demo)
+        return loop
+
+    def _imitate(self, positions: np.ndarray, dt_demo: float, periodic: bool) -> None:
+        """Imitation learning (eq. 8-11) over repeated passes of the demonstration."""
+        p = self.parameters
+        if periodic:
+            velocities, accelerations = periodic_derivatives(positions, dt_demo)
+        else:
+            velocities = np.gradient(positions, dt_demo, axis=0)
+            accelerations = np.gradient(velocities, dt_demo, axis=0)
+        ps, dmp = self.phase_source, self.dmp
+        signal = _oscillator_signal(positions) if isinstance(ps, AdaptiveFrequencyOscillator) else None
+        if signal is not None:  # a locking pass before anything is learned
+            for passes in range(max(1, math.ceil(30.0 / (positions.shape[0] * dt_demo)))):
+                for value in signal:
+                    ps.step(dt_demo, value)
+        learned_periods = 0.0
+        while learned_periods < p.imitation_periods:
+            for n in range(positions.shape[0]):
+                omega = ps.omega
+                dmp.psi[:] = dmp.kernels(ps.phase)
+                target = imitation_target(positions[n], velocities[n], accelerations[n], dmp.goal, omega,
+                                          p.dmp.alpha_z, p.dmp.beta_z)  # fmt: skip
+                self.learner.imitate(dmp.weights, dmp.psi, target, self.amplitude)
+                ps.step(dt_demo, None if signal is None else signal[n])
+                learned_periods += omega * dt_demo / TWO_PI
+
+    def _settle(self, positions: np.ndarray, dt_demo: float, periods: int = 3) -> None:
+        """Run the learned pattern until it is on its limit cycle and the phase is back at 0."""
+        omega = self.phase_source.omega
+        self.dmp.reset(positions[0], (positions[1] - positions[0]) / dt_demo, omega)
+        self.phase_source.phase = 0.0
+        steps = int(round(periods * TWO_PI / (omega * self.dt)))
+        for _ in range(steps):
+            self.dmp.step(self.phase_source.phase, self.phase_source.omega, self.dt)
+            self.phase_source.step(self.dt)
+        self.phase_source.phase = 0.0
+        self.state.t = 0.0
+
+    # ------------------------------------------------------------------ commands
+    def reset_state(self, q, qd=None) -> None:
+        """Start from the robot's current joint state: the next command continues from ``q``.
+
+        The DMP then converges from there onto the pattern (its attractor), without a jump.
+        """
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.robot.n_joints,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"joint state must be {self.robot.n_joints} finite numbers")
+        self.dmp.reset(q, None if qd is None else np.asarray(qd, dtype=float), self.phase_source.omega)
+
+    def set_gesture(self, gesture: PointGesture | None) -> None:
+        """Set (or clear, with None) the coaching point: origin o and unit direction d, task frame."""
+        if gesture is not None and gesture.dim != self.robot.task_dim:
+            raise GestureError(f"gesture has {gesture.dim} dimensions, the robot's task space has {self.robot.task_dim}")
+        self.gesture = gesture
+        if gesture is None:
+            self.state.coupling[:] = 0.0
+            self.state.coupling_joints[:] = 0.0
+            self.state.gate = 0.0
+
+    @property
+    def weights(self) -> np.ndarray:
+        """The DMP weights (k, N); assign to replace them (validated, never a jump in q)."""
+        return self.dmp.weights
+
+    @weights.setter
+    def weights(self, value) -> None:
+        value = np.asarray(value, dtype=float)
+        if value.shape != self.dmp.weights.shape:
+            raise ValueError(f"weights must have shape {self.dmp.weights.shape}, got {value.shape}")
+        if not np.all(np.isfinite(value)):
+            raise ValueError("weights must be finite")
+        self._blend = None
+        self.dmp.weights[:] = value  # in place: the kernels keep using the same array
+        self.weights_version += 1
+
+    def blend_weights(self, value, duration: float = 0.5) -> None:
+        """Move to new weights over ``duration`` seconds (smoothstep), as a real arm needs.
+
+        Assigning :attr:`weights` changes the forcing term at once: q stays continuous, but
+        its acceleration jumps. Switching patterns, undoing and loading behaviours blend
+        instead; coaching does not learn while a blend runs.
+        """
+        value = np.asarray(value, dtype=float)
+        if value.shape != self.dmp.weights.shape or not np.all(np.isfinite(value)):
+            raise ValueError(f"weights must be finite with shape {self.dmp.weights.shape}")
+        total = max(1, int(round(duration / self.dt)))
+        self._blend = (self.dmp.weights.copy(), value.copy(), 0, total)
+        self.weights_version += 1
+
+    @property
+    def blending(self) -> bool:
+        """Whether a :meth:`blend_weights` is still running."""
+        return self._blend is not None
+
+    def _blend_step(self) -> None:
+        start, target, done, total = self._blend
+        done += 1
+        u = done / total
+        self.dmp.weights[:] = start + (target - start) * (u * u * (3.0 - 2.0 * u))
+        self._blend = None if done >= total else (start, target, done, total)
+
+    # ------------------------------------------------------------------ the control tick
+    def tick(self, signal: float | None = None) -> LoopState:
+        """Advance one control period: phase, DMP step, and with a gesture C_y, C_q and RLS.
+
+        Parameters
+        ----------
+        signal : float, optional
+            External periodic input for the adaptive oscillator to follow.
+        """
+        ps, dmp, st = self.phase_source, self.dmp, self.state
+        if self._blend is not None:
+            self._blend_step()
+        st.phase, st.omega = ps.phase, ps.omega
+        dmp.step(st.phase, st.omega, self.dt)
+        ps.step(self.dt, signal)
+        st.t += self.dt
+        st.learned = False
+        gesture = self.gesture
+        if gesture is not None:
+            x, jacobian = self.robot.kinematics(dmp.y)
+            st.x[:] = x
+            learn = self.coaching and self._blend is None
+            gamma, eta, r_m, beta, threshold, max_damping = self._field_parameters
+            st.gate = field_to_joints(jacobian, x, dmp.y_dot, gesture.origin, gesture.direction, gamma, eta, r_m,
+                                      beta, threshold, max_damping, self._x_dot, st.coupling, st.coupling_joints,
+                                      learn)  # fmt: skip
+            if learn:
+                st.learned = self.learner.coach(dmp.weights, dmp.psi, st.coupling_joints, self.amplitude)
+        return st
+
+    # ------------------------------------------------------------------ the pattern
+    def joint_cycle(self, n_samples: int = 200, weights=None) -> np.ndarray:
+        """Joint positions of one steady period of the current (or given) weights, (n, k)."""
+        return self.dmp.limit_cycle(self.phase_source.omega, self.dt, n_samples, weights)
+
+    def path(self, n_samples: int = 200, weights=None) -> np.ndarray:
+        """End-effector positions (n, 3) of one steady period of the current (or given) weights."""
+        return np.array([self.robot.ee_position(q) for q in self.joint_cycle(n_samples, weights)])
+
+
+def _oscillator_signal(positions: np.ndarray) -> np.ndarray:
+    """The joint that moves most: the oscillator's input."""
+    return positions[:, int(np.argmax(positions.std(axis=0)))]
+
+
+def _oscillator_for(positions: np.ndarray, dt: float, parameters: EngineParameters) -> AdaptiveFrequencyOscillator:
+    """An oscillator normalised to the demonstration, started at its strongest Fourier peak."""
+    signal = _oscillator_signal(positions)
+    spectrum = np.abs(np.fft.rfft(signal - signal.mean()))
+    frequencies = np.fft.rfftfreq(signal.shape[0], dt)
+    spectrum[0] = 0.0
+    peak_hz = float(frequencies[int(np.argmax(spectrum))])
+    if not peak_hz > 0.0:
+        raise ValueError("demonstration does not move: no frequency to extract")
+    scale = math.sqrt(2.0) * float(signal.std())
+    return AdaptiveFrequencyOscillator(TWO_PI * peak_hz, parameters.oscillator, 0.0, float(signal.mean()), scale)

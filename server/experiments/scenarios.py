@@ -1,0 +1,260 @@
+"""The paper's coaching experiments as runnable cases (DESIGN section 2).
+
+A :class:`CoachingCase` says where, when and how the coach points; :func:`run_case` learns
+the robot's demonstration, runs the coaching loop in simulated time at the control period
+and records every tick in a :class:`RunRecord`, from which ``metrics.figures`` computes the
+figures the project is judged by.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+import numpy as np
+
+from robot_sim.demos import Demonstration, default_demonstration
+from robot_sim.robots import Robot
+from server.coaching.calibration import Calibration, fit_rigid_transform
+from server.coaching.gestures import Hand, SkeletonGesture, interpret_skeleton, point_gesture
+from server.coaching.parameters import EngineParameters, paper_coupling
+from server.coaching.session import CoachingLoop
+
+
+@dataclass(frozen=True)
+class SkeletonCoach:
+    """A coach seen by a body tracker: one hand holds a push or pull gesture.
+
+    The hand is placed so that eq. 18-21 give back ``origin`` and ``direction`` (robot frame);
+    its wrist and elbow are observed in the sensor frame, with noise, and mapped back through a
+    calibration fitted from noisy point pairs, as in the paper's Sec. IV.
+    """
+
+    hand: str  # "right" pushes, "left" pulls
+    sensor_to_robot: Calibration
+    calibration: Calibration
+    noise_m: float = 0.002
+    rate_hz: float = 30.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class CoachingCase:
+    """Where, when and how a coach points during one run.
+
+    Attributes
+    ----------
+    origin, direction : tuple of float, optional
+        The coaching point o and direction d in the robot's task frame.
+    follow : float, optional
+        Fig. 4: o kept at this distance from the end-effector, on the side away from the path's
+        centre, and d pointing at the centre.
+    coach_from, coach_until : float
+        Coaching switched on and off (s); ``coach_until=None`` means until the end.
+    switch_back_at : float, optional
+        Fig. 7: switch back to the original pattern at this time (s).
+    duration : float
+        Length of the run (s).
+    skeleton : SkeletonCoach, optional
+        Give the gesture as a tracked skeleton through a calibration instead of as (o, d).
+    """
+
+    name: str = "custom"
+    origin: tuple[float, ...] | None = None
+    direction: tuple[float, ...] | None = None
+    follow: float | None = None
+    coach_from: float = 5.0
+    coach_until: float | None = None
+    switch_back_at: float | None = None
+    duration: float = 40.0
+    skeleton: SkeletonCoach | None = None
+    description: str = ""
+
+
+@dataclass
+class RunRecord:
+    """Every tick of a run (arrays over ticks) plus what the figures need to know."""
+
+    robot: Robot
+    case: CoachingCase
+    parameters: EngineParameters
+    dt: float
+    omega: float
+    t: np.ndarray
+    phase: np.ndarray  # unwrapped
+    q: np.ndarray
+    x: np.ndarray  # end-effector, full 3-D
+    coupling: np.ndarray  # |C_y|
+    gate: np.ndarray
+    origin: np.ndarray  # o per tick (task frame), NaN without a gesture
+    direction: np.ndarray
+    demonstration_path: np.ndarray  # (n, 3), one period at phases 2 pi k / n
+    learned_path: np.ndarray  # the learned pattern, same phases
+    active_hand: list[str] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------- named cases
+def _talos_center(robot: Robot, demonstration: Demonstration) -> np.ndarray:
+    return robot.ee_path(demonstration.positions).mean(axis=0)
+
+
+def sensor_setup(robot: Robot, demonstration: Demonstration, seed: int = 0) -> tuple[Calibration, Calibration]:
+    """A body tracker 2.5 m in front of the robot, facing it, and its calibration.
+
+    Returns the true sensor-to-robot transform and the one fitted, as in the paper, from six
+    point pairs (the coach's hand on the robot's end-effector) measured with 5 mm noise.
+    """
+    yaw = math.pi + 0.2  # looking back at the robot, slightly turned
+    c, s = math.cos(yaw), math.sin(yaw)
+    rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.array(
+        [[1.0, 0.0, 0.0], [0.0, math.cos(0.1), -math.sin(0.1)], [0.0, math.sin(0.1), math.cos(0.1)]]
+    )
+    truth = Calibration(rotation, np.array([2.5, 0.3, 0.2]), 0.0, 0.0, 0)
+    path = robot.ee_path(demonstration.positions)
+    robot_points = path[:: max(1, path.shape[0] // 6)][:6] + np.array([[0.0, 0.0, 0.0]])
+    robot_points = np.vstack([robot_points, robot_points[:2] + [0.2, 0.1, -0.15]])  # not coplanar
+    rng = np.random.default_rng(seed)
+    sensor_points = (robot_points - truth.translation) @ rotation  # robot -> sensor: R^T (p - t)
+    sensor_points = sensor_points + rng.normal(0.0, 0.005, sensor_points.shape)
+    return truth, fit_rigid_transform(sensor_points, robot_points)
+
+
+def named_cases(robot: Robot, demonstration: Demonstration | None = None) -> dict[str, CoachingCase]:
+    """The paper's cases for ``robot``: Fig. 2-4 on planar3, Fig. 7 and 9 on talos_left_arm."""
+    if robot.task_dim == 2:
+        return {
+            "push-in": CoachingCase("push-in", (1.8, -0.6), (0.0, 1.0), description="Fig. 2: circle pushed in"),
+            "push-out": CoachingCase("push-out", (1.8, 0.8), (0.0, 1.0), description="Fig. 3: circle pushed out"),
+            "follow": CoachingCase("follow", follow=0.1, description="Fig. 4: o follows the end-effector, d to the centre"),
+        }
+    demonstration = demonstration or default_demonstration(robot)
+    center = _talos_center(robot, demonstration)
+    truth, fitted = sensor_setup(robot, demonstration)
+    push, pull = SkeletonCoach("right", truth, fitted), SkeletonCoach("left", truth, fitted, seed=1)
+    radius = 0.1
+    side = center + np.array([0.0, radius, 0.0])
+    top, bottom = center + np.array([0.0, 0.0, radius]), center - np.array([0.0, 0.0, radius])
+
+    def case(name, o, d, coach, text):
+        return CoachingCase(name, tuple(o), tuple(d), duration=40.0, skeleton=coach, description=text)
+
+    return {
+        "xy-push": case("xy-push", side + [0.04, 0.0, 0.0], (-1.0, 0.0, 0.0), push, "Fig. 9: pushed away from the coach (x-y)"),
+        "xy-pull": case("xy-pull", side + [-0.04, 0.0, 0.0], (1.0, 0.0, 0.0), pull, "Fig. 9: pulled towards the coach (x-y)"),
+        "yz-push": case("yz-push", top + [0.0, 0.0, 0.04], (0.0, 0.0, -1.0), push, "Fig. 9: pushed down (y-z)"),
+        "yz-pull": case("yz-pull", bottom + [0.0, 0.0, 0.04], (0.0, 0.0, -1.0), pull, "Fig. 9: pulled down (y-z)"),
+        "timeline": case("timeline", side + [-0.04, 0.0, 0.0], (1.0, 0.0, 0.0), pull,
+                         "Fig. 7: coached from 5 s, stopped at 50 s, original back at 55 s"),  # fmt: skip
+    } | {"timeline": replace(case("timeline", side + [-0.04, 0.0, 0.0], (1.0, 0.0, 0.0), pull, ""),
+                             coach_until=50.0, switch_back_at=55.0, duration=65.0,
+                             description="Fig. 7: coached from 5 s, stopped at 50 s, original back at 55 s")}  # fmt: skip
+
+
+def skeleton_for(coach: SkeletonCoach, origin: np.ndarray, direction: np.ndarray, xi: float,
+                 rng: np.random.Generator) -> SkeletonGesture:  # fmt: skip
+    """The tracked skeleton (sensor frame) of a hand that means (origin, direction) by eq. 18-21.
+
+    The other hand hangs by the coach's side, farther from the robot's end-effector.
+    """
+    direction = direction / np.linalg.norm(direction)
+    forearm = 0.25
+    if coach.hand == "right":  # pushes: d = unit(wrist - elbow), o = wrist + xi d
+        wrist = origin - xi * direction
+        elbow = wrist - forearm * direction
+    else:  # pulls: d = unit(elbow - wrist), o = wrist - xi d
+        wrist = origin + xi * direction
+        elbow = wrist + forearm * direction
+    resting = coach.sensor_to_robot.apply(np.array([0.0, -0.3 if coach.hand == "right" else 0.3, -0.6]))
+    hands = {coach.hand: (wrist, elbow), ("left" if coach.hand == "right" else "right"): (resting, resting + [0, 0, 0.25])}
+
+    def observed(point):  # robot frame -> sensor frame, with tracker noise
+        rot, trans = coach.sensor_to_robot.rotation, coach.sensor_to_robot.translation
+        return (np.asarray(point) - trans) @ rot + rng.normal(0.0, coach.noise_m, 3)
+
+    return SkeletonGesture(
+        left=Hand(observed(hands["left"][0]), observed(hands["left"][1])),
+        right=Hand(observed(hands["right"][0]), observed(hands["right"][1])),
+    )
+
+
+# --------------------------------------------------------------------------- running
+def case_parameters(robot: Robot, case: CoachingCase, base: EngineParameters | None = None) -> EngineParameters:
+    """Engine parameters for a run: the paper's coupling for the robot unless given."""
+    base = base or EngineParameters(coupling=paper_coupling(robot.name))
+    return base
+
+
+def run_case(robot: Robot, case: CoachingCase, parameters: EngineParameters | None = None,
+             demonstration: Demonstration | None = None,
+             progress: Callable[[float], None] | None = None) -> RunRecord:  # fmt: skip
+    """Learn the demonstration, then run ``case`` for ``case.duration`` seconds of loop time."""
+    parameters = case_parameters(robot, case, parameters)
+    demonstration = demonstration or default_demonstration(robot)
+    loop = CoachingLoop.from_demonstration(robot, demonstration, parameters)
+    learned_path = loop.path(360)
+    demo_path = _demonstration_path(robot, demonstration, 360)
+    dt = loop.dt
+    n = int(round(case.duration / dt))
+    m = robot.task_dim
+    rec = {k: np.empty(n) for k in ("t", "phase", "coupling", "gate")}
+    q = np.empty((n, robot.n_joints))
+    x = np.empty((n, 3))
+    origins = np.full((n, m), np.nan)
+    directions = np.full((n, m), np.nan)
+    hands: list[str] = []
+    rng = np.random.default_rng(case.skeleton.seed if case.skeleton else 0)
+    center = learned_path.mean(axis=0)[:m]
+    coach_until = case.duration if case.coach_until is None else case.coach_until
+    frame_ticks = max(1, int(round(1.0 / (case.skeleton.rate_hz * dt)))) if case.skeleton else 1
+    unwrapped, previous = 0.0, loop.phase_source.phase
+    gesture = None
+    for k in range(n):
+        t = k * dt
+        coaching = case.coach_from <= t < coach_until
+        if case.switch_back_at is not None and abs(t - case.switch_back_at) < dt / 2:
+            loop.blend_weights(loop.original_weights)
+        if coaching:
+            if case.follow is not None:
+                here = robot.kinematics(loop.dmp.y)[0]
+                outward = (here - center) / max(np.linalg.norm(here - center), 1e-9)
+                gesture = point_gesture(here + case.follow * outward, -outward)
+            elif case.skeleton is not None:
+                if k % frame_ticks == 0 or gesture is None:
+                    skeleton = skeleton_for(case.skeleton, np.array(case.origin), np.array(case.direction),
+                                            parameters.gesture.xi_push if case.skeleton.hand == "right"
+                                            else parameters.gesture.xi_pull, rng)  # fmt: skip
+                    gesture = interpret_skeleton(skeleton, robot.ee_position(loop.dmp.y), parameters.gesture,
+                                                 case.skeleton.calibration)  # fmt: skip
+                    hands.append(gesture.active_hand)
+            elif gesture is None:
+                gesture = point_gesture(case.origin, case.direction)
+            loop.set_gesture(gesture)
+            loop.coaching = True
+        elif loop.gesture is not None:
+            loop.set_gesture(None)
+            loop.coaching = False
+        st = loop.tick()
+        phase = st.phase
+        unwrapped += (phase - previous) % (2 * math.pi) if k else 0.0
+        previous = phase
+        rec["t"][k], rec["phase"][k] = t, unwrapped
+        rec["coupling"][k], rec["gate"][k] = float(np.linalg.norm(st.coupling)), st.gate
+        q[k] = st.q
+        x[k] = robot.ee_position(st.q)
+        if loop.gesture is not None:
+            origins[k], directions[k] = loop.gesture.origin, loop.gesture.direction
+        if progress is not None and k % 500 == 0:
+            progress(t / case.duration)
+    return RunRecord(robot, case, parameters, dt, loop.phase_source.omega, rec["t"], rec["phase"], q, x,
+                     rec["coupling"], rec["gate"], origins, directions, demo_path, learned_path, hands)  # fmt: skip
+
+
+def _demonstration_path(robot: Robot, demonstration: Demonstration, n_samples: int) -> np.ndarray:
+    """The demonstration's end-effector path at phases 2 pi k / n (periodic demonstrations)."""
+    positions = np.asarray(demonstration.positions)
+    index = np.linspace(0.0, positions.shape[0], n_samples, endpoint=False)
+    lower = np.floor(index).astype(int) % positions.shape[0]
+    upper = (lower + 1) % positions.shape[0]
+    frac = (index - np.floor(index))[:, None]
+    return robot.ee_path(positions[lower] * (1.0 - frac) + positions[upper] * frac)
