@@ -86,17 +86,15 @@ def coupling_figure(path: str | Path, parameters: CouplingParameters | None = No
     parameters = parameters or CouplingParameters(gamma=1.0, eta=30.0, r_m=0.2, beta=-20.0 / math.pi)
     distances = np.linspace(0.0, 0.5, 201)
     angles = np.linspace(0.0, math.pi, 181)
-    values = coupling_profile(distances, angles, parameters)
+    values = coupling_profile(distances[:, None], angles[None, :], parameters)  # (distance, angle)
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
-    mesh = ax1.pcolormesh(distances, np.degrees(angles), values.T if values.shape[0] == distances.size else values,
-                          shading="auto", cmap="viridis")  # fmt: skip
+    mesh = ax1.pcolormesh(distances, np.degrees(angles), values.T, shading="auto", cmap="viridis")
     fig.colorbar(mesh, ax=ax1, label="C_y")
     ax1.set_xlabel("|o - x| [m]")
     ax1.set_ylabel("phi_x [deg]")
-    by_distance = values if values.shape[0] == distances.size else values.T
-    for angle_deg in (0, 30, 60, 90):
+    for angle_deg in (0, 5, 10, 20, 45):
         column = int(round(angle_deg / 180 * (angles.size - 1)))
-        ax2.plot(distances, by_distance[:, column], label=f"phi_x = {angle_deg} deg")
+        ax2.plot(distances, values[:, column], label=f"phi_x = {angle_deg} deg")
     ax2.set_xlabel("|o - x| [m]")
     ax2.set_ylabel("C_y")
     ax2.legend(fontsize=8)
