@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test bench paper lock clean
+.PHONY: run test bench paper lock clean web browser
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -12,10 +12,28 @@ $(STAMP): pyproject.toml requirements.lock
 	$(BIN)/python -m pip install --quiet -c requirements.lock -e '.[test]'
 	touch $(STAMP)
 
-run: $(STAMP)
+# The browser dashboard (client_web/): npm packages from the lock file, then the Vite build
+# that the API serves at /. Neither node_modules nor dist/ is committed.
+WEB_DEPS := client_web/node_modules/.package-lock.json
+WEB_DIST := client_web/dist/index.html
+
+$(WEB_DEPS): client_web/package.json client_web/package-lock.json
+	cd client_web && npm ci --no-audit --no-fund
+	touch $(WEB_DEPS)
+
+$(WEB_DIST): $(WEB_DEPS) client_web/index.html client_web/vite.config.js $(wildcard client_web/src/*)
+	cd client_web && npm run build
+
+web: $(WEB_DIST)
+
+run: $(STAMP) $(WEB_DIST)
 	$(BIN)/dmp-coach up
 
-test: $(STAMP)
+# Debian's Chromium for the browser tests (Playwright's own browser download is not used).
+browser:
+	@command -v chromium >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq chromium fonts-liberation; }
+
+test: $(STAMP) $(WEB_DIST) browser
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)

@@ -1,9 +1,106 @@
-"""Command-line commands of this subsystem (registered by ``server.cli``)."""
+"""Command-line commands of this subsystem (registered by ``server.cli``): ``dmp-coach sim``."""
 
 from __future__ import annotations
+
+import logging
+import re
+import signal
+import sys
+import threading
+from typing import Optional
 
 import typer
 
 
+def _parse_q0(text: str | None, n: int):
+    if text is None:
+        return None
+    import numpy as np
+
+    parts = [p for p in re.split(r"[,\s]+", text.strip()) if p]
+    try:
+        q = np.array([float(p) for p in parts])
+    except ValueError:
+        raise ValueError(f"--q0 must be {n} numbers separated by commas, got {text!r}") from None
+    if q.shape != (n,) or not np.all(np.isfinite(q)):
+        raise ValueError(f"--q0 must be {n} finite numbers separated by commas, got {text!r}")
+    return q
+
+
+def _fail(message: str, code: int) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def sim(
+    robot: str = typer.Option("planar3", "--robot", help="robot model: planar3, talos_left_arm, or urdf:<path>#<frame>"),
+    robot_id: Optional[str] = typer.Option(None, "--id", help="robot id on the fabric ([A-Za-z0-9_-], default: the model name)"),
+    connect: Optional[str] = typer.Option(None, "--connect", help="zenoh endpoint(s), comma-separated [DMP_COACH_ZENOH_CONNECT, tcp/127.0.0.1:7447]"),
+    urdf: Optional[str] = typer.Option(None, "--urdf", help="URDF file (any fixed-base robot; --robot is then a label)"),
+    ee_frame: Optional[str] = typer.Option(None, "--ee-frame", help="end-effector frame (default: the model's)"),
+    rate: float = typer.Option(500.0, "--rate", help="state rate and simulation frequency, Hz"),
+    q0: Optional[str] = typer.Option(None, "--q0", help="initial joint positions, comma-separated (default: first sample of the default demonstration)"),
+    zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help="zenoh usrpwd user [DMP_COACH_ZENOH_USER]"),
+    zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help="zenoh usrpwd password [DMP_COACH_ZENOH_PASSWORD]"),
+    log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING, ERROR"),
+) -> None:
+    """Run a simulated robot: follows joint commands within its limits, publishes joint states."""
+    logging.basicConfig(level=getattr(logging, log_level.upper(), logging.INFO),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    from robot_sim.robots import RobotError, load_robot
+    from server.service import keys
+    from server.settings import get_settings
+
+    settings = get_settings(zenoh_connect=connect, zenoh_user=zenoh_user, zenoh_password=zenoh_password)
+    try:
+        model = load_robot(robot, urdf=urdf, ee_frame=ee_frame)
+    except RobotError as exc:
+        _fail(str(exc), 2)
+    rid = robot_id if robot_id is not None else re.sub(r"[^A-Za-z0-9_-]", "_", robot)[:64]
+    if not keys.valid_id(rid):
+        _fail(f"invalid robot id {rid!r}: expected 1-64 characters of [A-Za-z0-9_-]", 2)
+    try:
+        q_init = _parse_q0(q0, model.n_joints)
+    except ValueError as exc:
+        _fail(str(exc), 2)
+    if not (1.0 <= rate <= 10_000.0):
+        _fail(f"--rate must be within [1, 10000] Hz, got {rate}", 2)
+
+    from robot_sim.sim import RobotSimulator
+    from server.service.fabric import open_session
+
+    try:
+        session = open_session(settings.zenoh_connect, user=settings.zenoh_user,
+                               password=settings.zenoh_password)
+    except Exception as exc:
+        _fail(f"cannot open a zenoh session to {settings.zenoh_connect}: {str(exc).splitlines()[0] if str(exc) else exc}", 1)
+
+    simulator = RobotSimulator(model, rid, session, rate=rate, q0=q_init)
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: simulator.stop())
+    typer.echo(f"robot {rid} ({model.name}, {model.n_joints} joints) on {settings.zenoh_connect} at {rate:g} Hz",
+               err=True)
+    try:
+        simulator.run()
+    finally:
+        try:
+            session.close()
+        except Exception:
+            pass
+
+
 def register(app: typer.Typer) -> None:
     """Add this subsystem's commands to the ``dmp-coach`` application."""
+    app.command("sim")(sim)
+
+
+if __name__ == "__main__":  # pragma: no cover - `python -m robot_sim.commands sim ...`
+    _app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+
+    @_app.callback()
+    def _group() -> None:
+        """The robot simulator alone (same command as ``dmp-coach sim``)."""
+
+    register(_app)
+    _app()

@@ -245,12 +245,21 @@ class CoachingLoop:
         """Whether a :meth:`blend_weights` is still running."""
         return self._blend is not None
 
+    @property
+    def target_weights(self) -> np.ndarray:
+        """The weights the loop is on or blending to: what to report, save and draw."""
+        return self.dmp.weights if self._blend is None else self._blend[1]
+
     def _blend_step(self) -> None:
         start, target, done, total = self._blend
         done += 1
         u = done / total
-        self.dmp.weights[:] = start + (target - start) * (u * u * (3.0 - 2.0 * u))
-        self._blend = None if done >= total else (start, target, done, total)
+        if done >= total:
+            self.dmp.weights[:] = target  # exactly the target, not start + (target - start)
+            self._blend = None
+        else:
+            self.dmp.weights[:] = start + (target - start) * (u * u * (3.0 - 2.0 * u))
+            self._blend = (start, target, done, total)
 
     # ------------------------------------------------------------------ the control tick
     def tick(self, signal: float | None = None) -> LoopState:

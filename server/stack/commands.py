@@ -1,9 +1,141 @@
-"""Command-line commands of this subsystem (registered by ``server.cli``)."""
+"""Command-line commands of this subsystem (registered by ``server.cli``): ``dmp-coach up``.
+
+The embedded default: a zenoh router, the coaching service, one simulated robot per model
+(robot id = model name) and the API, each a child process with explicit endpoints on
+127.0.0.1, supervised by ``server.stack.supervisor.Supervisor``.
+"""
 
 from __future__ import annotations
 
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Optional
+
 import typer
+
+HOST = "127.0.0.1"
+
+
+def _dmp_coach(*args: str) -> list[str]:
+    """argv running a dmp-coach subcommand with this interpreter (no PATH lookup)."""
+    return [sys.executable, "-m", "server.cli", *args]
+
+
+def build_plan(*, data_dir: Path, api_port: int, zenoh_port: int, robots: list[str], meshcat: bool,
+               meshcat_port: int, service_id: str = "main"):
+    """The children of ``up``, in start order (a list of ``ChildSpec``)."""
+    from server.stack.supervisor import ChildSpec, http_ok, port_open
+
+    endpoint = f"tcp/{HOST}:{zenoh_port}"
+    service = ["service", "--connect", endpoint, "--data-dir", str(data_dir), "--service-id", service_id]
+    if meshcat:
+        service += ["--meshcat", "--meshcat-host", HOST, "--meshcat-port", str(meshcat_port)]
+    else:
+        service.append("--no-meshcat")
+    plan = [
+        ChildSpec("router", _dmp_coach("router", "--listen", endpoint),
+                  ready=lambda: port_open(HOST, zenoh_port), ready_timeout=30),
+        ChildSpec("service", _dmp_coach(*service)),
+    ]
+    for name in robots:
+        plan.append(ChildSpec(f"sim {name}", _dmp_coach("sim", "--robot", name, "--id", name,
+                                                         "--connect", endpoint)))
+    plan.append(ChildSpec("api", _dmp_coach("api", "--connect", endpoint, "--host", HOST,
+                                            "--port", str(api_port), "--service-id", service_id),
+                          ready=lambda: http_ok(f"http://{HOST}:{api_port}/api/health"),
+                          ready_timeout=90))
+    return plan
+
+
+def up(
+    data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="behaviours database folder [DMP_COACH_DATA_DIR]"),
+    api_port: Optional[int] = typer.Option(None, "--api-port", help="API and dashboard port [8000]"),
+    zenoh_port: Optional[int] = typer.Option(None, "--zenoh-port", help="zenoh router port [7447]"),
+    robots: Optional[str] = typer.Option(None, "--robots", help="robot models to simulate, comma-separated [planar3,talos_left_arm]"),
+    no_meshcat: bool = typer.Option(False, "--no-meshcat", help="do not start Meshcat viewers"),
+    meshcat_port: Optional[int] = typer.Option(None, "--meshcat-port", help="first Meshcat port (one per session) [7000]"),
+) -> None:
+    """Start the embedded default (router, service, simulated robots, API) until Ctrl-C."""
+    from robot_sim.robots import ROBOT_NAMES
+    from server.service import keys
+    from server.settings import get_settings
+    from server.stack.supervisor import ChildDied, Supervisor, port_free
+
+    settings = get_settings(data_dir=data_dir, api_port=api_port, meshcat_port=meshcat_port,
+                            default_robots=robots)
+    zport = zenoh_port if zenoh_port is not None else int(settings.zenoh_listen.rsplit(":", 1)[-1])
+    names = [r.strip() for r in settings.default_robots.split(",") if r.strip()]
+    bad = [r for r in names if r.partition("#")[0] not in ROBOT_NAMES or not keys.valid_id(r)]
+    if bad or not names:
+        typer.echo(f"error: unknown robot(s) {', '.join(bad) or '(none given)'}; known: {', '.join(ROBOT_NAMES)}",
+                   err=True)
+        raise typer.Exit(2)
+    if len(set(names)) != len(names):
+        typer.echo("error: --robots lists a robot twice", err=True)
+        raise typer.Exit(2)
+    for what, port in (("zenoh", zport), ("API", settings.api_port)):
+        if not (1 <= port <= 65535):
+            typer.echo(f"error: invalid {what} port {port}", err=True)
+            raise typer.Exit(2)
+        if not port_free(HOST, port):
+            typer.echo(f"error: {HOST}:{port} ({what}) is in use - is dmp-coach already running? "
+                       f"(choose another with --{what.lower()}-port)", err=True)
+            raise typer.Exit(1)
+    data = Path(settings.data_dir).expanduser()
+    data.mkdir(parents=True, exist_ok=True)
+    meshcat = settings.meshcat_enabled and not no_meshcat
+
+    sup = Supervisor(name_width=max(len(f"sim {n}") for n in names + ["service"]))
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: sup.request_stop())
+    plan = build_plan(data_dir=data, api_port=settings.api_port, zenoh_port=zport, robots=names,
+                      meshcat=meshcat, meshcat_port=settings.meshcat_port, service_id=settings.service_id)
+    code = 0
+    try:
+        for spec in plan:
+            if sup.stopping:
+                break
+            sup.start(spec)
+        if not sup.stopping:
+            base = f"http://{HOST}:{settings.api_port}"
+            lines = [
+                "",
+                "dmp-coach is up:",
+                f"  dashboard  {base}/",
+                f"  API docs   {base}/docs",
+                f"  zenoh      tcp/{HOST}:{zport}",
+                f"  robots     {', '.join(names)}",
+                f"  data       {data}",
+            ]
+            if meshcat:
+                lines.append(f"  Meshcat    http://{HOST}:{settings.meshcat_port}/static/ "
+                             f"(one viewer per session, ports from {settings.meshcat_port}; "
+                             "the session's URL is in GET /api/sessions/<id>)")
+            lines += ["Press Ctrl-C to stop.", ""]
+            sup.say("\n".join(lines))
+            sup.watch()
+    except ChildDied as exc:
+        sup.say(f"error: {exc}; stopping the others")
+        code = 1
+    except TimeoutError as exc:
+        sup.say(f"error: {exc}; stopping")
+        code = 1
+    except Exception as exc:  # e.g. a command that cannot be started
+        sup.say(f"error: {type(exc).__name__}: {exc}; stopping")
+        code = 1
+    finally:
+        codes = sup.stop_all()
+        bad_exit = {n: c for n, c in codes.items() if c not in (0, None, -signal.SIGINT, -signal.SIGTERM)}
+        if code == 0 and bad_exit:
+            sup.say("stopped; exit codes: " + ", ".join(f"{n}={c}" for n, c in bad_exit.items()))
+        else:
+            sup.say("stopped.")
+    raise typer.Exit(code)
 
 
 def register(app: typer.Typer) -> None:
     """Add this subsystem's commands to the ``dmp-coach`` application."""
+    app.command("up")(up)

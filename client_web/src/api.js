@@ -1,0 +1,81 @@
+// REST client for /api: JSON in and out, the coach token as a bearer header, and the API's
+// own error text ({"detail": "..."}) surfaced as the Error message.
+
+export class ApiError extends Error {
+  constructor(status, detail) {
+    super(detail);
+    this.status = status;
+    this.detail = detail;
+  }
+}
+
+function detailText(body, status) {
+  if (body && typeof body === 'object' && 'detail' in body) {
+    const d = body.detail;
+    if (typeof d === 'string') return d;
+    if (Array.isArray(d)) {
+      // FastAPI validation errors: [{loc, msg, type}, ...]
+      return d
+        .map((e) => (e && e.msg ? `${(e.loc || []).slice(1).join('.') || 'body'}: ${e.msg}` : JSON.stringify(e)))
+        .join('; ');
+    }
+    return JSON.stringify(d);
+  }
+  return `HTTP ${status}`;
+}
+
+export async function request(method, path, { body, token, timeoutMs = 8000 } = {}) {
+  const headers = { Accept: 'application/json' };
+  if (body !== undefined) headers['Content-Type'] = 'application/json';
+  if (token) headers.Authorization = `Bearer ${token}`;
+  const ctrl = new AbortController();
+  const timer = setTimeout(() => ctrl.abort(), timeoutMs);
+  let res;
+  try {
+    res = await fetch(path, {
+      method,
+      headers,
+      body: body === undefined ? undefined : JSON.stringify(body),
+      signal: ctrl.signal,
+      cache: 'no-store',
+    });
+  } catch (err) {
+    throw new ApiError(0, err && err.name === 'AbortError' ? 'the API did not answer in time' : 'the API is unreachable');
+  } finally {
+    clearTimeout(timer);
+  }
+  const text = await res.text();
+  let data = null;
+  if (text) {
+    try {
+      data = JSON.parse(text);
+    } catch {
+      data = text;
+    }
+  }
+  if (!res.ok) throw new ApiError(res.status, detailText(data, res.status));
+  return data;
+}
+
+export const api = {
+  health: () => request('GET', '/api/health', { timeoutMs: 3000 }),
+  robots: () => request('GET', '/api/robots', { timeoutMs: 4000 }),
+  sessions: () => request('GET', '/api/sessions', { timeoutMs: 4000 }),
+  session: (sid) => request('GET', `/api/sessions/${encodeURIComponent(sid)}`),
+  createSession: (body) => request('POST', '/api/sessions', { body }),
+  deleteSession: (sid, token) => request('DELETE', `/api/sessions/${encodeURIComponent(sid)}`, { token }),
+  coaching: (sid, action, token) =>
+    request('POST', `/api/sessions/${encodeURIComponent(sid)}/coaching/${action}`, { token }),
+  gestures: (sid, gestures, token) =>
+    request('POST', `/api/sessions/${encodeURIComponent(sid)}/gestures`, { body: { gestures }, token }),
+  pattern: (sid, pattern, token) =>
+    request('POST', `/api/sessions/${encodeURIComponent(sid)}/pattern`, { body: { pattern }, token }),
+  undo: (sid, token) => request('POST', `/api/sessions/${encodeURIComponent(sid)}/undo`, { token }),
+  path: (sid) => request('GET', `/api/sessions/${encodeURIComponent(sid)}/path`, { timeoutMs: 4000 }),
+  saveBehaviour: (sid, name, token) =>
+    request('POST', `/api/sessions/${encodeURIComponent(sid)}/behaviours`, { body: { name }, token }),
+  loadBehaviour: (sid, bid, token) =>
+    request('POST', `/api/sessions/${encodeURIComponent(sid)}/behaviours/${encodeURIComponent(bid)}/load`, { token }),
+  behaviours: () => request('GET', '/api/behaviours', { timeoutMs: 4000 }),
+  exportBehaviour: (bid) => request('GET', `/api/behaviours/${encodeURIComponent(bid)}/export`),
+};

@@ -1,0 +1,230 @@
+// Live plots of the session's telemetry, drawn with uPlot. Each chart reads its data from a
+// fixed-size ring buffer (ring.js) as zero-copy typed-array views, so the page's memory stays
+// flat however long the stream runs. Redraws are throttled to the display (at most ~25 fps);
+// samples arrive at ~50 Hz.
+
+import uPlot from 'uplot';
+import 'uplot/dist/uPlot.min.css';
+import { RingSeries } from './ring.js';
+
+export const WINDOW_S = 10;
+// 50 Hz x 10 s = 500 samples; room for a faster stream or jitter without growing.
+export const CAPACITY = 1024;
+
+// A pause in the stream longer than this is drawn as a gap, not a straight line across it.
+const GAP_S = 0.5;
+
+/** uPlot gap refiner: break the line where consecutive samples are more than GAP_S apart. */
+function timeGaps(u, sidx, idx0, idx1, nullGaps) {
+  const t = u.data[0];
+  const out = nullGaps ? nullGaps.slice() : [];
+  for (let i = idx0 + 1; i <= idx1; i++) {
+    if (t[i] - t[i - 1] > GAP_S) {
+      out.push([Math.round(u.valToPos(t[i - 1], 'x', true)) + 1, Math.round(u.valToPos(t[i], 'x', true)) - 1]);
+    }
+  }
+  out.sort((a, b) => a[0] - b[0]);
+  return out;
+}
+
+const JOINT_COLOURS = ['#2563eb', '#dc2626', '#16a34a', '#9333ea', '#ea580c', '#0891b2', '#ca8a04', '#db2777'];
+
+function baseOptions(el, title, series, extra = {}) {
+  const width = Math.max(200, el.clientWidth || 400);
+  return {
+    title,
+    width,
+    height: 170,
+    legend: { show: true, live: false },
+    cursor: { drag: { x: false, y: false }, points: { show: false } },
+    scales: {
+      x: {
+        time: false,
+        // Always the last WINDOW_S seconds, ending at the newest sample.
+        range: (u, min, max) =>
+          min == null || max == null || !(max > min)
+            ? [Math.max(0, (max ?? 0) - WINDOW_S), Math.max(0, (max ?? 0) - WINDOW_S) + WINDOW_S]
+            : [Math.max(min, max - WINDOW_S), max],
+      },
+      ...(extra.scales || {}),
+    },
+    axes: [
+      { label: 't (s)', size: 36, labelSize: 14, grid: { stroke: '#e5e7eb' }, ticks: { stroke: '#e5e7eb' } },
+      ...(extra.axes || [{ grid: { stroke: '#e5e7eb' }, ticks: { stroke: '#e5e7eb' }, size: 52 }]),
+    ],
+    series: [{ label: 't' }, ...series.map((x) => ({ gaps: timeGaps, ...x }))],
+  };
+}
+
+class LiveChart {
+  constructor(el, makeOptions, columns) {
+    this.el = el;
+    this.makeOptions = makeOptions;
+    this.ring = new RingSeries(CAPACITY, columns);
+    this.dirty = false;
+    this.plot = new uPlot(makeOptions(el), this.ring.views(), el);
+  }
+
+  /** uPlot's data (what the chart holds), for tests: [t[], series1[], ...] */
+  get data() {
+    return this.plot.data;
+  }
+
+  get samples() {
+    return this.ring.length;
+  }
+
+  push(values) {
+    this.ring.push(values);
+    this.dirty = true;
+  }
+
+  clear() {
+    this.ring.clear();
+    this.dirty = true;
+  }
+
+  draw() {
+    if (!this.dirty) return;
+    this.dirty = false;
+    this.plot.setData(this.ring.views());
+  }
+
+  resize() {
+    const w = Math.max(200, this.el.clientWidth);
+    if (w !== this.plot.width) this.plot.setSize({ width: w, height: this.plot.height });
+  }
+
+  destroy() {
+    this.plot.destroy();
+  }
+}
+
+export class Charts {
+  /** @param {{joints: HTMLElement, coupling: HTMLElement, omega: HTMLElement}} els */
+  constructor(els) {
+    this.els = els;
+    this.jointNames = [];
+    this.lastT = -Infinity;
+    this.joints = this.makeJoints(['q1']);
+    this.coupling = new LiveChart(
+      els.coupling,
+      (el) =>
+        baseOptions(
+          el,
+          'Coupling |C| and gate s',
+          [
+            { label: '|C|', stroke: '#dc2626', width: 1.5, scale: 'c' },
+            { label: 's', stroke: '#16a34a', width: 1.5, scale: 's' },
+          ],
+          {
+            scales: { c: { range: (u, min, max) => [0, Math.max(1, max * 1.1)] }, s: { range: [0, 1.05] } },
+            axes: [
+              { scale: 'c', label: '|C|', labelSize: 14, size: 52, stroke: '#dc2626', grid: { stroke: '#e5e7eb' } },
+              { scale: 's', side: 1, label: 's', labelSize: 14, size: 40, stroke: '#16a34a', grid: { show: false } },
+            ],
+          },
+        ),
+      3,
+    );
+    this.omega = new LiveChart(
+      els.omega,
+      (el) =>
+        baseOptions(el, 'Oscillator frequency Ω', [{ label: 'Ω (rad/s)', stroke: '#9333ea', width: 1.5 }], {
+          scales: {
+            y: {
+              range: (u, min, max) => {
+                const pad = Math.max(0.05, (max - min) * 0.2);
+                return [min - pad, max + pad];
+              },
+            },
+          },
+        }),
+      2,
+    );
+    this.ro = new ResizeObserver(() => this.resize());
+    for (const el of Object.values(els)) this.ro.observe(el);
+    this.raf = 0;
+    this.lastDraw = 0;
+    const loop = (now) => {
+      this.raf = requestAnimationFrame(loop);
+      if (now - this.lastDraw < 40) return;
+      this.lastDraw = now;
+      this.draw();
+    };
+    this.raf = requestAnimationFrame(loop);
+    // Background tabs get no animation frames: keep the buffers drawn at a low rate anyway.
+    this.fallback = setInterval(() => {
+      if (document.hidden) this.draw();
+    }, 1000);
+  }
+
+  makeJoints(names) {
+    const series = names.map((n, i) => ({ label: n, stroke: JOINT_COLOURS[i % JOINT_COLOURS.length], width: 1.5 }));
+    return new LiveChart(
+      this.els.joints,
+      (el) =>
+        baseOptions(el, 'Joint positions q (rad)', series, {
+          scales: {
+            y: {
+              range: (u, min, max) => {
+                const pad = Math.max(0.05, (max - min) * 0.08);
+                return [min - pad, max + pad];
+              },
+            },
+          },
+        }),
+      1 + names.length,
+    );
+  }
+
+  /** Configure for a robot's joints (rebuilds the joint chart when the joint set changes). */
+  setJoints(names) {
+    const list = names && names.length ? names : ['q1'];
+    if (list.length === this.jointNames.length && list.every((n, i) => n === this.jointNames[i])) return;
+    this.jointNames = list.slice();
+    this.joints.destroy();
+    this.joints = this.makeJoints(list);
+  }
+
+  clear() {
+    this.joints.clear();
+    this.coupling.clear();
+    this.omega.clear();
+    this.lastT = -Infinity;
+  }
+
+  /** One telemetry message: {t, q, c_y, s, omega, ...}. */
+  push(msg) {
+    const t = Number(msg.t);
+    if (!Number.isFinite(t)) return;
+    if (t < this.lastT - 1e-9) this.clear(); // the session restarted: its clock began again
+    if (t === this.lastT) return;
+    this.lastT = t;
+    const q = Array.isArray(msg.q) ? msg.q : [];
+    if (q.length && q.length !== this.jointNames.length) {
+      this.setJoints(q.map((_, i) => `q${i + 1}`));
+    }
+    const row = new Array(1 + this.jointNames.length);
+    row[0] = t;
+    for (let i = 0; i < this.jointNames.length; i++) row[i + 1] = q[i];
+    this.joints.push(row);
+    const c = Array.isArray(msg.c_y) ? msg.c_y : [];
+    let c2 = 0;
+    for (const v of c) c2 += v * v;
+    this.coupling.push([t, Math.sqrt(c2), Number(msg.s)]);
+    this.omega.push([t, Number(msg.omega)]);
+  }
+
+  draw() {
+    this.joints.draw();
+    this.coupling.draw();
+    this.omega.draw();
+  }
+
+  resize() {
+    this.joints.resize();
+    this.coupling.resize();
+    this.omega.resize();
+  }
+}

@@ -1,0 +1,214 @@
+"""The FastAPI application: a thin, stateless gateway to the coaching service.
+
+``create_app(settings)`` builds the app; its lifespan opens one zenoh client session. Every
+REST call becomes one RPC on ``coach/service/<sid>/rpc`` and the reply's status becomes the
+HTTP status. Errors are always ``{"detail": "<message>"}`` with a 4xx status (a 500 only as a
+logged last resort). Bodies over 1 MiB are refused with 413 before they are parsed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import HTMLResponse, JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from server.api.gateway import Gateway
+from server.api.routers import behaviours, robots, sessions, websocket
+from server.api.schemas import Config, Health
+from server.service.protocol import (
+    MAX_CALIBRATION_POINTS,
+    MAX_GESTURES,
+    MAX_JOINTS,
+    MAX_PAYLOAD_BYTES,
+    ProtocolError,
+    parse_json,
+)
+from server.settings import Settings, get_settings
+
+log = logging.getLogger(__name__)
+
+ROOT = Path(__file__).resolve().parents[2]
+DASHBOARD_DIST = ROOT / "client_web" / "dist"
+
+_NO_DASHBOARD = """<!doctype html>
+<html><head><meta charset="utf-8"><title>dmp-coach</title></head>
+<body style="font-family: sans-serif; max-width: 40em; margin: 3em auto">
+<h1>dmp-coach API</h1>
+<p>The dashboard is not built. Build it with</p>
+<pre>cd client_web &amp;&amp; npm ci &amp;&amp; npm run build</pre>
+<p>and restart the API. The REST API is at <a href="/docs">/docs</a>.</p>
+</body></html>
+"""
+
+
+class BodyLimitMiddleware:
+    """Every HTTP request body: at most ``limit`` bytes (413), and strict JSON (400 / 422).
+
+    The body is read here (declared or streamed size capped), checked with the protocol's
+    strict parser (no ``NaN`` / ``Infinity`` literals, which Python's ``json`` would accept;
+    malformed JSON is a 400 with the parser's message) and handed on as ``application/json``.
+    """
+
+    def __init__(self, app, limit: int = MAX_PAYLOAD_BYTES):
+        self.app = app
+        self.limit = limit
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope.get("method") in ("GET", "HEAD", "OPTIONS", "DELETE"):
+            return await self.app(scope, receive, send)
+        for name, value in scope.get("headers", []):
+            if name == b"content-length":
+                try:
+                    declared = int(value)
+                except ValueError:
+                    declared = -1
+                if declared < 0:
+                    return await self._reply(send, 400, "invalid Content-Length")
+                if declared > self.limit:
+                    return await self._reply(send, 413, f"request body too large: the limit is {self.limit} bytes")
+        chunks, size = [], 0
+        while True:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > self.limit:
+                return await self._reply(send, 413, f"request body too large: the limit is {self.limit} bytes")
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        headers = [(k, v) for k, v in scope.get("headers", []) if k not in (b"content-type", b"content-length")]
+        if body:
+            try:
+                parse_json(body)
+            except ProtocolError as exc:
+                status = 422 if "not a valid JSON number" in str(exc) else 400
+                return await self._reply(send, status, str(exc))
+            headers.append((b"content-type", b"application/json"))
+        headers.append((b"content-length", str(len(body)).encode()))
+        scope = {**scope, "headers": headers}
+        sent = False
+
+        async def replay():
+            nonlocal sent
+            if not sent:
+                sent = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
+
+    @staticmethod
+    async def _reply(send, status: int, detail: str) -> None:
+        body = json.dumps({"detail": detail}).encode()
+        await send({"type": "http.response.start", "status": status,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})
+
+
+def _validation_detail(exc: RequestValidationError) -> tuple[str, list]:
+    errors = []
+    parts = []
+    for err in exc.errors()[:20]:
+        loc = [str(p) for p in err.get("loc", ())]
+        msg = str(err.get("msg", "invalid"))
+        errors.append({"loc": loc, "msg": msg, "type": str(err.get("type", ""))})
+        if len(parts) < 5:
+            parts.append(f"{'.'.join(loc) or 'body'}: {msg}")
+    if len(exc.errors()) > 5:
+        parts.append(f"... and {len(exc.errors()) - 5} more")
+    return "; ".join(parts) or "invalid request", errors
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The API app for ``settings`` (zenoh endpoints, service id)."""
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        from server.service.fabric import open_session
+
+        zsession = open_session(settings.zenoh_connect, user=settings.zenoh_user, password=settings.zenoh_password)
+        app.state.gateway = Gateway(zsession, settings.service_id)
+        try:
+            yield
+        finally:
+            try:
+                zsession.close()
+            except Exception:
+                pass
+
+    app = FastAPI(
+        title="dmp-coach",
+        version="0.1.0",
+        description="Coach a robot's rhythmic movement online by pointing. Changing calls need the "
+                    "session's coach token: `Authorization: Bearer <coach_token>`.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.add_middleware(BodyLimitMiddleware, limit=MAX_PAYLOAD_BYTES)
+
+    @app.exception_handler(RequestValidationError)
+    async def on_validation(request: Request, exc: RequestValidationError):
+        detail, errors = _validation_detail(exc)
+        return JSONResponse({"detail": detail, "errors": errors}, status_code=422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def on_http(request: Request, exc: StarletteHTTPException):
+        detail = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail, default=str)
+        return JSONResponse({"detail": detail}, status_code=exc.status_code, headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def on_error(request: Request, exc: Exception):  # last resort: logged, never a traceback out
+        log.exception("unexpected error on %s %s", request.method, request.url.path)
+        return JSONResponse({"detail": f"internal error: {type(exc).__name__}"}, status_code=500)
+
+    @app.get("/api/health", response_model=Health, tags=["service"])
+    async def health(request: Request):
+        """The API is up; ``service`` is the coaching service's health (null if unreachable)."""
+        reply = await request.app.state.gateway.call("health", timeout=2.0)
+        return {"status": "ok", "service": reply.result if reply.ok else None,
+                "service_error": None if reply.ok else reply.error}
+
+    @app.get("/api/config", response_model=Config, tags=["service"])
+    async def config(request: Request):
+        """What a client needs to know: service id, Meshcat, input limits."""
+        reply = await request.app.state.gateway.call("health", timeout=2.0)
+        meshcat = reply.result.get("meshcat") if reply.ok else None
+        return {
+            "service_id": settings.service_id,
+            "service_reachable": reply.ok,
+            "meshcat": meshcat,
+            "limits": {
+                "max_body_bytes": MAX_PAYLOAD_BYTES,
+                "max_gestures": MAX_GESTURES,
+                "max_joints": MAX_JOINTS,
+                "max_calibration_points": MAX_CALIBRATION_POINTS,
+            },
+            "gesture_timeout_s": settings.gesture_timeout_s,
+        }
+
+    app.include_router(robots.router)
+    app.include_router(sessions.router)
+    app.include_router(behaviours.router)
+    app.include_router(websocket.router)
+
+    if (DASHBOARD_DIST / "index.html").exists():
+        from fastapi.staticfiles import StaticFiles
+
+        app.mount("/", StaticFiles(directory=str(DASHBOARD_DIST), html=True), name="dashboard")
+    else:
+
+        @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+        async def no_dashboard():
+            return _NO_DASHBOARD
+
+    return app

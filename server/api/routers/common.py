@@ -1,0 +1,33 @@
+"""Shared dependencies of the routers."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Path, Request
+
+from server.api.auth import bearer_token
+from server.api.gateway import Gateway
+from server.service.keys import ID_PATTERN
+
+SessionId = Annotated[str, Path(pattern=ID_PATTERN, description="session id")]
+BehaviourId = Annotated[str, Path(pattern=ID_PATTERN, description="behaviour id")]
+
+
+def gateway(request: Request) -> Gateway:
+    return request.app.state.gateway
+
+
+GatewayDep = Annotated[Gateway, Depends(gateway)]
+TokenDep = Annotated[str | None, Depends(bearer_token)]
+
+ERRORS = {
+    400: {"description": "bad request"},
+    401: {"description": "coach token missing"},
+    403: {"description": "wrong coach token"},
+    404: {"description": "unknown session, robot or behaviour"},
+    409: {"description": "not possible in the session's current state"},
+    413: {"description": "request body too large"},
+    422: {"description": "invalid input (schema, dimensions, non-finite numbers)"},
+    503: {"description": "coaching service not reachable"},
+}

@@ -1,0 +1,117 @@
+"""The Zenoh key space of dmp-coach (docs/protocol.md, docs/architecture.md).
+
+Every key expression used on the fabric is built here, so the layout lives in one place.
+Identifiers (robot ids, service ids) are restricted to ``[A-Za-z0-9_-]{1,64}`` so they can
+never contain key-expression syntax (``/``, ``*``, ``$``, ``?``, ``#``).
+"""
+
+from __future__ import annotations
+
+import re
+
+PREFIX = "coach"
+
+#: Allowed robot / service identifiers (no key-expression syntax characters).
+ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
+_ID_RE = re.compile(ID_PATTERN)
+
+
+def valid_id(ident: str) -> bool:
+    """True when ``ident`` is a usable robot or service id."""
+    return isinstance(ident, str) and bool(_ID_RE.match(ident))
+
+
+def check_id(ident: str) -> str:
+    """Return ``ident`` or raise ``ValueError`` when it is not a valid id."""
+    if not valid_id(ident):
+        raise ValueError(f"invalid id {ident!r}: expected 1-64 characters of [A-Za-z0-9_-]")
+    return ident
+
+
+# --- robots ---------------------------------------------------------------------------------
+
+def robot_state(rid: str) -> str:
+    """Joint state published by the robot (sim), 500 Hz: ``StatePayload``."""
+    return f"{PREFIX}/robot/{check_id(rid)}/state"
+
+
+def robot_command(rid: str) -> str:
+    """Joint command published by the service, 500 Hz: ``CommandPayload``."""
+    return f"{PREFIX}/robot/{check_id(rid)}/command"
+
+
+def robot_gesture(rid: str) -> str:
+    """Gestures from any coach client: ``GesturePayload`` (point / skeleton / release)."""
+    return f"{PREFIX}/robot/{check_id(rid)}/gesture"
+
+
+def robot_telemetry(rid: str) -> str:
+    """Telemetry published by the service, ~50 Hz: ``TelemetryPayload``."""
+    return f"{PREFIX}/robot/{check_id(rid)}/telemetry"
+
+
+def robot_session(rid: str) -> str:
+    """Queryable of the service: the robot's session state (``SessionState``)."""
+    return f"{PREFIX}/robot/{check_id(rid)}/session"
+
+
+def robot_info(rid: str) -> str:
+    """Queryable of the robot (sim): ``RobotInfo``."""
+    return f"{PREFIX}/robot/{check_id(rid)}/info"
+
+
+# --- service --------------------------------------------------------------------------------
+
+def service_rpc(sid: str) -> str:
+    """Queryable of the service: ``RpcRequest`` in, ``RpcReply`` out."""
+    return f"{PREFIX}/service/{check_id(sid)}/rpc"
+
+
+# --- liveliness -----------------------------------------------------------------------------
+
+ALIVE_PREFIX = f"{PREFIX}/alive"
+ALIVE_ROBOTS = f"{ALIVE_PREFIX}/robot/*"
+ALIVE_SERVICES = f"{ALIVE_PREFIX}/service/*"
+
+
+def alive_robot(rid: str) -> str:
+    """Liveliness token a robot declares while it is up."""
+    return f"{ALIVE_PREFIX}/robot/{check_id(rid)}"
+
+
+def alive_service(sid: str) -> str:
+    """Liveliness token a service declares while it is up."""
+    return f"{ALIVE_PREFIX}/service/{check_id(sid)}"
+
+
+# --- wildcards and parsing ------------------------------------------------------------------
+
+ALL_STATES = f"{PREFIX}/robot/*/state"
+ALL_GESTURES = f"{PREFIX}/robot/*/gesture"
+ALL_COMMANDS = f"{PREFIX}/robot/*/command"
+ALL_TELEMETRY = f"{PREFIX}/robot/*/telemetry"
+ALL_SESSIONS = f"{PREFIX}/robot/*/session"
+
+
+def robot_id_of(key: str) -> str | None:
+    """The robot id in ``coach/robot/<rid>/...`` or ``coach/alive/robot/<rid>``, else None."""
+    parts = str(key).split("/")
+    if len(parts) >= 3 and parts[0] == PREFIX and parts[1] == "robot":
+        rid = parts[2]
+    elif len(parts) == 4 and parts[0] == PREFIX and parts[1] == "alive" and parts[2] == "robot":
+        rid = parts[3]
+    else:
+        return None
+    return rid if valid_id(rid) else None
+
+
+def service_id_of(key: str) -> str | None:
+    """The service id in ``coach/service/<sid>/...`` or ``coach/alive/service/<sid>``, else None."""
+    parts = str(key).split("/")
+    if len(parts) >= 3 and parts[0] == PREFIX and parts[1] == "service":
+        sid = parts[2]
+    elif len(parts) == 4 and parts[0] == PREFIX and parts[1] == "alive" and parts[2] == "service":
+        sid = parts[3]
+    else:
+        return None
+    return sid if valid_id(sid) else None

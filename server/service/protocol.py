@@ -1,0 +1,530 @@
+"""Every payload on the Zenoh fabric, the RPC envelope and the RPC / REST request models.
+
+One module, versioned pydantic v2 schemas (field ``v`` = schema version, currently 1), so the
+robot sim, the service, the API and any other client share a single definition of each thing
+(documented with examples in ``docs/protocol.md``).
+
+Validation lives here, not in the callers:
+
+* every float is finite (``allow_inf_nan=False``; JSON ``NaN`` / ``Infinity`` literals, which
+  Python's ``json`` module accepts, are refused as well) and bounded in magnitude;
+* every list has bounded length (and the right one where the schema knows it: points are 2-D or
+  3-D, ``RobotInfo`` arrays are ``n_joints`` long, ``q`` and ``qd`` have equal length);
+* raw payloads larger than ``MAX_PAYLOAD_BYTES`` are refused before parsing.
+
+Dimension checks that need a robot model (``len(q) == n_joints`` of a given robot, the task
+dimension of a point gesture) are done by the receiver with ``check_joint_vector`` /
+``check_task_vector``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    TypeAdapter,
+    ValidationError,
+    model_validator,
+)
+
+from server.service.keys import ID_PATTERN
+
+VERSION = 1
+
+#: Largest raw payload accepted on any door (Zenoh sample, RPC query, REST body, WS message).
+MAX_PAYLOAD_BYTES = 1 << 20  # 1 MiB
+#: Largest number of joints of any robot.
+MAX_JOINTS = 64
+#: Largest number of gestures in one batch (REST / RPC).
+MAX_GESTURES = 1000
+#: Largest number of calibration point pairs.
+MAX_CALIBRATION_POINTS = 1000
+#: Largest magnitude of a coordinate, joint value, or time stamp accepted.
+MAX_ABS = 1.0e6
+
+Finite = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_ABS, le=MAX_ABS)]
+Positive = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=MAX_ABS)]
+Identifier = Annotated[str, StringConstraints(pattern=ID_PATTERN)]
+Name = Annotated[str, StringConstraints(min_length=1, max_length=200, strip_whitespace=True)]
+Token = Annotated[str, StringConstraints(max_length=512)]
+JointVector = Annotated[list[Finite], Field(min_length=1, max_length=MAX_JOINTS)]
+Point = Annotated[list[Finite], Field(min_length=2, max_length=3)]  # x-y or x-y-z, metres
+Point3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+SeqNo = Annotated[int, Field(ge=0, le=2**63 - 1)]
+
+
+class ProtocolError(ValueError):
+    """A payload that cannot be accepted (too large, not JSON, NaN, invalid schema, ...)."""
+
+
+class _Model(BaseModel):
+    """Base of every schema: finite floats, no silent coercion of strings to numbers."""
+
+    model_config = ConfigDict(allow_inf_nan=False, extra="ignore", strict=False, frozen=False)
+
+
+class _Request(_Model):
+    """Base of request models: unknown fields are an error (catches typos)."""
+
+    model_config = ConfigDict(allow_inf_nan=False, extra="forbid")
+
+
+def _version_field():
+    return Field(VERSION, description="schema version")
+
+
+# =============================================================================================
+# Robot <-> service (robot sim publishes state and answers info; the service commands)
+# =============================================================================================
+
+
+class StatePayload(_Model):
+    """``coach/robot/<rid>/state``: the robot's measured joint state, 500 Hz."""
+
+    v: Literal[1] = _version_field()
+    seq: SeqNo
+    t: Finite = Field(description="robot clock, seconds")
+    q: JointVector = Field(description="joint positions, rad")
+    qd: JointVector = Field(description="joint velocities, rad/s")
+    x: Point3 = Field(description="end-effector position in the base frame, m")
+
+    @model_validator(mode="after")
+    def _same_length(self):
+        if len(self.q) != len(self.qd):
+            raise ValueError(f"q has {len(self.q)} entries but qd has {len(self.qd)}")
+        return self
+
+
+class CommandPayload(_Model):
+    """``coach/robot/<rid>/command``: the commanded joint state, 500 Hz.
+
+    ``gesture_seq`` is the sequence number of the latest gesture the command reflects (the
+    ``seq`` of the last gesture applied to the loop before this tick), or None; it lets a
+    client measure gesture-to-command latency.
+    """
+
+    v: Literal[1] = _version_field()
+    seq: SeqNo
+    t: Finite = Field(description="service clock (monotonic), seconds")
+    q: JointVector
+    qd: JointVector
+    gesture_seq: SeqNo | None = None
+
+    @model_validator(mode="after")
+    def _same_length(self):
+        if len(self.q) != len(self.qd):
+            raise ValueError(f"q has {len(self.q)} entries but qd has {len(self.qd)}")
+        return self
+
+
+class RobotInfo(_Model):
+    """``coach/robot/<rid>/info`` (queryable of the robot): its model and limits."""
+
+    v: Literal[1] = _version_field()
+    robot_id: Identifier
+    model: Name = Field(description='robot model name, e.g. "planar3"')
+    n_joints: int = Field(ge=1, le=MAX_JOINTS)
+    joint_names: list[Name] = Field(max_length=MAX_JOINTS)
+    lower: JointVector
+    upper: JointVector
+    velocity_limit: JointVector
+
+    @model_validator(mode="after")
+    def _dimensions(self):
+        for name in ("joint_names", "lower", "upper", "velocity_limit"):
+            if len(getattr(self, name)) != self.n_joints:
+                raise ValueError(f"{name} has {len(getattr(self, name))} entries, expected n_joints={self.n_joints}")
+        return self
+
+
+# =============================================================================================
+# Gestures (Zenoh ``coach/robot/<rid>/gesture``, REST batches, WebSocket)
+# =============================================================================================
+
+
+class PointGesture(_Model):
+    """A gesture already given as a field origin ``o`` and direction ``d`` in the robot base frame.
+
+    ``o`` and ``d`` have 2 (x-y, planar robots) or 3 entries; ``d`` must not be zero and is
+    normalised by the service (the field strength is gamma).
+    """
+
+    v: Literal[1] = _version_field()
+    kind: Literal["point"] = "point"
+    o: Point
+    d: Point
+    seq: SeqNo | None = Field(None, description="client sequence number, echoed in commands / telemetry")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if len(self.o) != len(self.d):
+            raise ValueError(f"o has {len(self.o)} entries but d has {len(self.d)}")
+        if math.sqrt(sum(c * c for c in self.d)) < 1e-9:
+            raise ValueError("d must not be the zero vector")
+        return self
+
+
+class Hand(_Model):
+    """Wrist and elbow of one hand in the sensor frame, metres."""
+
+    wrist: Point3
+    elbow: Point3
+
+
+class SkeletonGesture(_Model):
+    """Wrist and elbow of the left and/or right hand, in the sensor frame (mapped through the
+    session's calibration; the hand whose wrist is nearer the end-effector is active:
+    right pushes, left pulls)."""
+
+    v: Literal[1] = _version_field()
+    kind: Literal["skeleton"] = "skeleton"
+    left: Hand | None = None
+    right: Hand | None = None
+    seq: SeqNo | None = None
+
+    @model_validator(mode="after")
+    def _one_hand(self):
+        if self.left is None and self.right is None:
+            raise ValueError("a skeleton gesture needs at least one hand (left or right)")
+        return self
+
+
+class ReleaseGesture(_Model):
+    """The coach lets go: the field is switched off at once."""
+
+    v: Literal[1] = _version_field()
+    kind: Literal["release"] = "release"
+    seq: SeqNo | None = None
+
+
+Gesture = Annotated[Union[PointGesture, SkeletonGesture, ReleaseGesture], Field(discriminator="kind")]
+GestureAdapter: TypeAdapter = TypeAdapter(Gesture)
+
+
+# =============================================================================================
+# Telemetry and session state (published / answered by the service)
+# =============================================================================================
+
+CoachingStatus = Literal["off", "on", "paused"]
+PatternName = Literal["original", "coached"]
+RobotStatus = Literal["waiting", "alive", "gone"]
+
+
+class TelemetryPayload(_Model):
+    """``coach/robot/<rid>/telemetry``: ~50 Hz summary of one session's loop."""
+
+    v: Literal[1] = _version_field()
+    session_id: str
+    t: Finite = Field(description="session time, seconds since the session started")
+    tick: int
+    phase: Finite
+    omega: Finite = Field(description="Omega, rad/s")
+    c_y: list[Finite] = Field(max_length=3, description="coupling term C_y in the task frame")
+    s: Finite = Field(description="gate s(|o - x|) of the field, 0 when no gesture")
+    active_hand: Literal["left", "right", "point"] | None = None
+    gesture_active: bool = False
+    gesture_o: list[Finite] | None = None
+    gesture_d: list[Finite] | None = None
+    gesture_seq: SeqNo | None = None
+    behaviour_version: int = Field(description="increments on every weight change not made by the RLS (undo, pattern, load)")
+    q: JointVector
+    x: Point3
+    coaching: CoachingStatus
+    pattern: PatternName
+    robot: RobotStatus
+    late_ticks: int
+
+
+class SessionState(_Model):
+    """``coach/robot/<rid>/session`` (queryable) and the result of the session RPCs."""
+
+    v: Literal[1] = _version_field()
+    session_id: str
+    robot_id: str
+    model: str
+    n_joints: int
+    joint_names: list[str]
+    task_dim: int
+    created_at: float
+    robot: RobotStatus
+    commanding: bool
+    coaching: CoachingStatus
+    pattern: PatternName
+    behaviour_version: int
+    behaviour_id: str | None
+    steps: int = Field(description="finished coaching steps kept (undo stack depth)")
+    can_undo: bool
+    ticks: int
+    late_ticks: int
+    late_tick_share: float
+    max_lateness_ms: float
+    omega: float
+    phase: float
+    gesture_active: bool
+    active_hand: str | None
+    gesture_seq: int | None
+    gesture_o: list[float] | None
+    gesture_d: list[float] | None
+    gestures_received: int
+    drops: dict[str, int] = Field(description="dropped inputs per door/reason (zenoh gestures, states, rpc)")
+    calibration: dict[str, Any] | None
+    parameters: dict[str, Any]
+    meshcat_url: str | None
+
+
+# =============================================================================================
+# RPC (queryable ``coach/service/<sid>/rpc``)
+# =============================================================================================
+
+RpcOp = Literal[
+    "health",
+    "robots.list",
+    "session.create",
+    "session.list",
+    "session.get",
+    "session.delete",
+    "coaching.start",
+    "coaching.pause",
+    "coaching.stop",
+    "gestures",
+    "pattern",
+    "undo",
+    "path",
+    "calibration",
+    "behaviour.save",
+    "behaviour.load",
+    "behaviour.list",
+    "behaviour.get",
+    "behaviour.export",
+    "weights",
+    "auth",
+]
+
+
+class RpcRequest(_Request):
+    """One RPC: ``op`` with ``args``; ``token`` is the session's coach token for changing ops."""
+
+    v: Literal[1] = _version_field()
+    op: RpcOp
+    token: Token | None = None
+    args: dict[str, Any] = Field(default_factory=dict)
+
+
+class RpcReply(_Model):
+    """The answer to one RPC; ``status`` is an HTTP status the API passes on."""
+
+    v: Literal[1] = _version_field()
+    ok: bool
+    status: int
+    result: Any = None
+    error: str | None = None
+
+
+# =============================================================================================
+# Request models (REST bodies == RPC args)
+# =============================================================================================
+
+
+class CouplingSettings(_Request):
+    """Gesture field parameters (eq. 14-16); omitted fields take the paper's value for the robot."""
+
+    gamma: Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=1.0e4)] | None = None
+    eta: Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=1.0e4)] | None = None
+    r_m: Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=100.0)] | None = None
+    beta: Annotated[float, Field(allow_inf_nan=False, ge=-100.0, le=100.0)] | None = None
+
+
+class GestureSettings(_Request):
+    """Hand-to-origin distances xi (eq. 20-21), metres."""
+
+    xi_push: Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=10.0)] | None = None
+    xi_pull: Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=10.0)] | None = None
+
+
+class SessionCreate(_Request):
+    """Create the session of a live robot (one session per robot)."""
+
+    robot_id: Identifier
+    learner: Literal["per_kernel", "global"] | None = None
+    behaviour_id: Identifier | None = Field(None, description="start from a saved behaviour's weights")
+    coupling: CouplingSettings | None = None
+    gesture: GestureSettings | None = None
+
+
+class GestureBatch(_Request):
+    """Gestures applied in order (the last one stays active until it goes stale or is released)."""
+
+    gestures: list[Gesture] = Field(min_length=1, max_length=MAX_GESTURES)
+
+
+class PatternSwitch(_Request):
+    pattern: PatternName
+
+
+class CalibrationRequest(_Request):
+    """Point pairs: the same physical points in the sensor frame and in the robot base frame."""
+
+    sensor_points: list[Point3] = Field(min_length=4, max_length=MAX_CALIBRATION_POINTS)
+    robot_points: list[Point3] = Field(min_length=4, max_length=MAX_CALIBRATION_POINTS)
+
+    @model_validator(mode="after")
+    def _pairs(self):
+        if len(self.sensor_points) != len(self.robot_points):
+            raise ValueError(
+                f"sensor_points has {len(self.sensor_points)} points but robot_points has {len(self.robot_points)}"
+            )
+        return self
+
+
+class BehaviourSave(_Request):
+    name: Name
+
+
+# WebSocket messages (client -> API)
+
+
+class WsHello(_Request):
+    """First WebSocket message: the coach token, or null to only watch."""
+
+    token: Token | None = None
+
+
+class WsGestureMessage(_Request):
+    type: Literal["gesture"]
+    gesture: Gesture
+
+
+# =============================================================================================
+# Encoding helpers
+# =============================================================================================
+
+
+def _reject_constant(name: str):
+    raise ProtocolError(f"{name} is not a valid JSON number")
+
+
+def parse_json(data: bytes | bytearray | memoryview | str) -> Any:
+    """Strict JSON: size-capped, UTF-8, no ``NaN`` / ``Infinity`` literals."""
+    if isinstance(data, str):
+        if len(data) > MAX_PAYLOAD_BYTES:  # a str has at least as many bytes as characters
+            raise ProtocolError(f"payload of {len(data)} characters exceeds the limit of {MAX_PAYLOAD_BYTES} bytes")
+        text = data
+        size = len(data.encode("utf-8", errors="surrogatepass"))
+    else:
+        size = len(data)
+        if size > MAX_PAYLOAD_BYTES:
+            raise ProtocolError(f"payload of {size} bytes exceeds the limit of {MAX_PAYLOAD_BYTES} bytes")
+        try:
+            text = bytes(data).decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ProtocolError(f"payload is not UTF-8: {exc}") from None
+    if size > MAX_PAYLOAD_BYTES:
+        raise ProtocolError(f"payload of {size} bytes exceeds the limit of {MAX_PAYLOAD_BYTES} bytes")
+    try:
+        return json.loads(text, parse_constant=_reject_constant)
+    except ProtocolError:
+        raise
+    except (ValueError, RecursionError) as exc:
+        raise ProtocolError(f"malformed JSON: {exc}") from None
+
+
+def validation_message(exc: ValidationError) -> str:
+    """A short human-readable summary of a pydantic validation error."""
+    parts = []
+    for err in exc.errors()[:5]:
+        loc = ".".join(str(p) for p in err.get("loc", ())) or "(body)"
+        parts.append(f"{loc}: {err.get('msg')}")
+    more = len(exc.errors()) - 5
+    if more > 0:
+        parts.append(f"... and {more} more")
+    return "; ".join(parts)
+
+
+def decode(model: type[BaseModel] | TypeAdapter, data: bytes | bytearray | memoryview | str | dict):
+    """Parse ``data`` (raw JSON or an already-parsed object) into ``model``; raise ``ProtocolError``."""
+    obj = data if isinstance(data, (dict, list)) else parse_json(data)
+    try:
+        if isinstance(model, TypeAdapter):
+            return model.validate_python(obj)
+        return model.model_validate(obj)
+    except ValidationError as exc:
+        raise ProtocolError(validation_message(exc)) from None
+
+
+def decode_gesture(data) -> PointGesture | SkeletonGesture | ReleaseGesture:
+    """Parse one gesture (any kind)."""
+    return decode(GestureAdapter, data)
+
+
+def encode(payload: BaseModel) -> bytes:
+    """Compact JSON bytes of a schema instance."""
+    return payload.model_dump_json().encode("utf-8")
+
+
+def dumps(obj: Any) -> bytes:
+    """Compact strict JSON bytes of a plain object (raises on NaN)."""
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode("utf-8")
+
+
+# =============================================================================================
+# Receiver-side dimension checks
+# =============================================================================================
+
+
+def check_joint_vector(name: str, values, n_joints: int) -> None:
+    """Raise ``ProtocolError`` when ``values`` does not have ``n_joints`` entries."""
+    if len(values) != n_joints:
+        raise ProtocolError(f"{name} has {len(values)} entries, the robot has {n_joints} joints")
+
+
+def check_task_vector(name: str, values, task_dim: int) -> None:
+    """Accept a task-frame point of the robot's task dimension (or 3-D for a 2-D robot, z ignored)."""
+    if len(values) == task_dim or (task_dim == 2 and len(values) == 3):
+        return
+    raise ProtocolError(f"{name} has {len(values)} entries, this robot's task space has {task_dim}")
+
+
+__all__ = [
+    "VERSION",
+    "MAX_PAYLOAD_BYTES",
+    "MAX_JOINTS",
+    "MAX_GESTURES",
+    "ProtocolError",
+    "StatePayload",
+    "CommandPayload",
+    "RobotInfo",
+    "PointGesture",
+    "SkeletonGesture",
+    "ReleaseGesture",
+    "Hand",
+    "Gesture",
+    "GestureAdapter",
+    "TelemetryPayload",
+    "SessionState",
+    "RpcRequest",
+    "RpcReply",
+    "RpcOp",
+    "CouplingSettings",
+    "GestureSettings",
+    "SessionCreate",
+    "GestureBatch",
+    "PatternSwitch",
+    "CalibrationRequest",
+    "BehaviourSave",
+    "WsHello",
+    "WsGestureMessage",
+    "parse_json",
+    "decode",
+    "decode_gesture",
+    "encode",
+    "dumps",
+    "validation_message",
+    "check_joint_vector",
+    "check_task_vector",
+]

@@ -1,0 +1,115 @@
+"""Browser tests of the dashboard: Python Playwright driving Debian's Chromium, headless,
+against a real stack (router, service, sim, API as separate processes on free ports, from
+``tests/support/stack.py``).
+
+Playwright's own browser download does not work here: the tests launch ``/usr/bin/chromium``
+(Debian's package, installed by ``.ci/run``). Without it, or without the built dashboard, the
+tests are skipped locally and FAIL under ``CI=true``.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from tests.support.stack import ROOT, Stack
+
+CHROMIUM = os.environ.get("DMP_COACH_CHROMIUM", "/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
+]
+WEB_DIR = ROOT / "client_web"
+SCREENSHOTS = ROOT / "artifacts" / "screenshots"
+VIEWPORT = {"width": 1440, "height": 1000}
+IN_CI = os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
+
+
+def _unavailable(message: str):
+    """A missing prerequisite: skip locally, fail in CI (the suite must not pass vacuously)."""
+    if IN_CI:
+        pytest.fail(f"{message} (CI=true: a missing browser test prerequisite is a failure)", pytrace=False)
+    pytest.skip(message)
+
+
+def pytest_collection_modifyitems(config, items):
+    here = Path(__file__).parent
+    for item in items:
+        if Path(str(item.fspath)).is_relative_to(here):
+            item.add_marker(pytest.mark.browser)
+            item.add_marker(pytest.mark.integration)
+
+
+@pytest.fixture(scope="session")
+def dashboard_dist() -> Path:
+    """The built dashboard (``make test`` builds it; built here if it is missing)."""
+    index = WEB_DIR / "dist" / "index.html"
+    if not index.exists():
+        npm = shutil.which("npm")
+        if npm is None:
+            _unavailable("client_web/dist is not built and npm is not installed")
+        install = "ci" if (WEB_DIR / "package-lock.json").exists() else "install"
+        subprocess.run([npm, install, "--no-audit", "--no-fund"], cwd=WEB_DIR, check=True)
+        subprocess.run([npm, "run", "build"], cwd=WEB_DIR, check=True)
+    return index.parent
+
+
+@pytest.fixture(scope="session")
+def browser():
+    if not Path(CHROMIUM).exists():
+        _unavailable(f"Chromium not found at {CHROMIUM} (apt-get install chromium)")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:  # pragma: no cover - playwright is a test dependency
+        _unavailable("the playwright Python package is not installed")
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory, dashboard_dist):
+    """Router, service, API and one simulated planar3 robot ``r1``."""
+    with Stack(tmp_path_factory.mktemp("browser-stack")) as s:
+        s.start_sim("planar3", "r1")
+        yield s
+
+
+@pytest.fixture(scope="session")
+def screenshot():
+    """``screenshot(page, name)`` saves artifacts/screenshots/<name>.png (not committed)."""
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+
+    def take(page, name: str, full_page: bool = False) -> Path:
+        path = SCREENSHOTS / f"{name}.png"
+        page.screenshot(path=str(path), full_page=full_page)
+        return path
+
+    return take
+
+
+class ConsoleLog:
+    """Console messages and uncaught page errors of one page."""
+
+    def __init__(self, page):
+        self.messages: list[tuple[str, str]] = []
+        page.on("console", lambda m: self.messages.append((m.type, m.text)))
+        page.on("pageerror", lambda e: self.messages.append(("pageerror", str(e))))
+
+    def errors(self) -> list[str]:
+        return [f"{t}: {text}" for t, text in self.messages if t in ("error", "pageerror")]
+
+    def clear(self) -> None:
+        self.messages.clear()

@@ -1,0 +1,428 @@
+"""The dashboard in real Chromium against a real stack (issue 4, "Tests").
+
+The tests of this module share one stack and one coach page and build on one another, in
+order: load -> session -> plots -> coaching by pointer (mouse, then touch) -> switch back /
+undo -> save, export, load -> a watcher is refused -> the sim is killed and restarted -> the
+API is killed and restarted (the page reconnects by itself).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import httpx
+import pytest
+from playwright.sync_api import expect
+
+from tests.browser.conftest import VIEWPORT, ConsoleLog
+from tests.support.stack import wait_until
+
+RID = "r1"
+# The paper's push-in (Fig. 2): o just below the circle centred (1.8, 0.1), radius 0.6; d up.
+PUSH_O = (1.8, -0.6, 0.0)
+PUSH_D = (0.0, 1.0, 0.0)
+DRAG_PX = 60
+HOLD_S = 8.0
+
+
+# ----------------------------------------------------------------------------- helpers
+
+def get_json(stack, path: str):
+    r = httpx.get(f"{stack.api_url}{path}", timeout=10)
+    r.raise_for_status()
+    return r.json()
+
+
+def as_list(data, key):
+    return data if isinstance(data, list) else data.get(key, [])
+
+
+def session_of(stack, rid=RID):
+    for s in as_list(get_json(stack, "/api/sessions"), "sessions"):
+        if s["robot_id"] == rid:
+            return s
+    return None
+
+
+def nearest_index(points, o):
+    return min(range(len(points)), key=lambda i: (points[i][0] - o[0]) ** 2 + (points[i][1] - o[1]) ** 2)
+
+
+def displacement_along(path, o, d):
+    """Change of the path where it passes nearest o (equal phase), projected on d."""
+    i = nearest_index(path["original"], o)
+    a, b = path["original"][i], path["current"][i]
+    return sum((b[k] - a[k]) * d[k] for k in range(min(len(a), len(b), len(d))))
+
+
+def max_difference(path):
+    return max(math.dist(a, b) for a, b in zip(path["original"], path["current"]))
+
+
+def toast(page):
+    return page.get_by_test_id("toast")
+
+
+def expect_feedback(page, kind: str, text: str | None = None, timeout=10_000):
+    """The newest activity line has the kind (ok / error) and contains text."""
+    line = page.locator("#activity li").first
+    expect(line).to_have_attribute("data-kind", kind, timeout=timeout)
+    if text:
+        expect(line).to_contain_text(text, timeout=timeout)
+    return line.inner_text()
+
+
+def chart_data(page, name):
+    return page.evaluate(f"window.dmpCoach.charts.{name}.data.map((a) => Array.from(a))")
+
+
+def telemetry(page):
+    return page.evaluate("window.dmpCoach.state.telemetry")
+
+
+# ----------------------------------------------------------------------------- fixtures
+
+@pytest.fixture(scope="module")
+def context(browser):
+    ctx = browser.new_context(viewport=VIEWPORT, accept_downloads=True)
+    yield ctx
+    ctx.close()
+
+
+@pytest.fixture(scope="module")
+def coach(context, stack):
+    """The coach's page (its console is recorded)."""
+    page = context.new_page()
+    page.console_log = ConsoleLog(page)
+    page.set_default_timeout(15_000)
+    page.goto(f"{stack.api_url}/")
+    yield page
+    page.close()
+
+
+# ----------------------------------------------------------------------------- tests
+
+def test_page_loads_without_console_errors_and_lists_the_live_robot(coach, stack, screenshot):
+    page = coach
+    expect(page).to_have_title("dmp-coach · dashboard")
+    expect(page.get_by_test_id("robot-list").locator(f'[data-robot="{RID}"]')).to_be_visible()
+    expect(page.get_by_test_id("api-status")).to_have_attribute("data-state", "ok")
+    # The form is pre-filled with the paper's coaching parameters for the robot.
+    robots = as_list(get_json(stack, "/api/robots"), "robots")
+    assert [r["robot_id"] for r in robots] == [RID]
+    expect(page.locator("#f-robot")).to_have_value(RID)
+    expect(page.locator("#f-gamma")).to_have_value("100")
+    expect(page.locator("#f-eta")).to_have_value("20")
+    expect(page.locator("#f-rm")).to_have_value("0.35")
+    assert float(page.locator("#f-beta").input_value()) == pytest.approx(-8 / math.pi, rel=1e-5)
+    page.wait_for_timeout(2500)  # a few polling rounds
+    assert page.console_log.errors() == []
+    screenshot(page, "01-loaded")
+
+
+def test_a_session_starts_and_the_plots_receive_data(coach, stack, screenshot):
+    page = coach
+    page.get_by_test_id("start-session").click()
+    expect_feedback(page, "ok", "Session started")
+    expect(page.get_by_test_id("role")).to_have_attribute("data-role", "coach")
+    sess = session_of(stack)
+    assert sess is not None, "the API lists no session for r1"
+    sid = sess["session_id"]
+    # The coach token is kept for the session (survives a reload of the page).
+    tokens = json.loads(page.evaluate("localStorage.getItem('dmpCoach.tokens')"))
+    assert tokens.get(sid)
+    expect(page.locator(f'#session-list li[data-sid="{sid}"]')).to_have_class("session selected")
+
+    # Plots: what the charts hold, not that a canvas exists.
+    page.wait_for_function("window.dmpCoach.charts.joints.data[0].length >= 150", timeout=20_000)
+    joints = chart_data(page, "joints")
+    assert len(joints) == 1 + sess["n_joints"]
+    t = joints[0]
+    assert all(b > a for a, b in zip(t, t[1:])), "time must increase"
+    rate = (len(t) - 1) / (t[-1] - t[0])
+    assert 35 <= rate <= 65, f"telemetry at {rate:.1f} Hz, expected ~50"
+    for q in joints[1:]:
+        assert all(math.isfinite(v) for v in q)
+        assert max(q) - min(q) > 1e-3, "a joint of the periodic movement does not move"
+    coupling = chart_data(page, "coupling")
+    assert len(coupling) == 3 and len(coupling[0]) >= 150
+    assert all(v >= 0 for v in coupling[1]) and all(0 <= v <= 1 for v in coupling[2])
+    omega = chart_data(page, "omega")[1]
+    assert all(math.isfinite(v) and v > 0 for v in omega)
+    # The planar robot's demonstration is at 0.5 Hz: Omega near pi rad/s.
+    assert omega[-1] == pytest.approx(math.pi, rel=0.2)
+    expect(page.get_by_test_id("ws-status")).to_have_attribute("data-state", "ok")
+    expect(page.get_by_test_id("robot-status")).to_have_attribute("data-state", "ok")
+    # The path view got both paths.
+    page.wait_for_function("window.dmpCoach.pathView.current.length > 10 && window.dmpCoach.pathView.original.length > 10")
+    screenshot(page, "02-session")
+
+
+def test_pointer_drag_streams_gestures_and_moves_the_path_along_the_drag(coach, stack, screenshot):
+    page = coach
+    sess = session_of(stack)
+    before = get_json(stack, f"/api/sessions/{sess['session_id']}/path")
+    assert max_difference(before) < 1e-6, "current path should start as the original"
+
+    page.get_by_test_id("btn-start").click()
+    expect_feedback(page, "ok", "Coaching on")
+    expect(page.get_by_test_id("chip-coaching")).to_have_attribute("data-value", "on")
+
+    start = page.evaluate(f"window.dmpCoach.pathView.clientPoint({list(PUSH_O)})")
+    sent0 = page.evaluate("window.dmpCoach.stats.gesturesSent")
+    page.mouse.move(start["x"], start["y"])
+    page.mouse.down()
+    page.mouse.move(start["x"], start["y"] - DRAG_PX, steps=8)  # drag up: d = +y
+    t0 = time.monotonic()
+    page.wait_for_timeout(2000)
+    # While held, the gesture streams at the stream rate (50 Hz: a 20 ms median interval;
+    # the mean rate can dip on a loaded 2-core machine, the watchdog allows 200 ms) ...
+    n = page.evaluate("window.dmpCoach.stats.gesturesSent") - sent0
+    rate = n / (time.monotonic() - t0)
+    interval = page.evaluate("window.dmpCoach.pathView.medianInterval()")
+    assert 15 <= interval <= 30, f"median gesture interval {interval:.1f} ms (mean rate {rate:.1f} Hz)"
+    assert rate >= 20, f"gestures streamed at only {rate:.1f} Hz"
+    # ... and reaches the service: the field is on, at o, along d.
+    wait_until(lambda: (telemetry(page) or {}).get("gesture_active"), 5, message="the field to switch on")
+    tel = telemetry(page)
+    assert tel["gesture_o"][:2] == pytest.approx(PUSH_O[:2], abs=0.02)
+    assert tel["gesture_d"][:2] == pytest.approx(PUSH_D[:2], abs=0.05)
+    screenshot(page, "03-dragging")
+    page.wait_for_timeout(int(HOLD_S * 1000) - 2000)
+    page.mouse.up()
+    # Released: a release is sent and the field switches off.
+    wait_until(lambda: not telemetry(page)["gesture_active"], 3, message="the field to switch off")
+    expect(page.get_by_test_id("gesture-status")).to_contain_text("Released")
+    page.get_by_test_id("btn-stop").click()
+    expect_feedback(page, "ok", "Coaching stopped")
+
+    # After some seconds the current path has moved along the dragged direction (API).
+    path = get_json(stack, f"/api/sessions/{sess['session_id']}/path")
+    moved = displacement_along(path, PUSH_O, PUSH_D)
+    assert moved > 0.01, f"the path moved {moved:.4f} m along d at o"
+    # ... and the page shows that path (it re-fetches /path).
+    wait_until(lambda: abs(page.evaluate(
+        "window.dmpCoach.pathView.current.length && window.dmpCoach.pathView.current"
+        f"[{nearest_index(path['original'], PUSH_O)}][1]") - path["current"][nearest_index(path['original'], PUSH_O)][1]) < 1e-3,
+        5, message="the page to show the moved path")
+    screenshot(page, "04-coached")
+
+
+def test_touch_drag_works_like_the_mouse_and_pull_reverses_d(browser, coach, stack):
+    """A touch on a touch-enabled page (the coach's token in storage): pull mode, coaching off."""
+    sid = session_of(stack)["session_id"]
+    token = json.loads(coach.evaluate("localStorage.getItem('dmpCoach.tokens')"))[sid]
+    ctx = browser.new_context(viewport=VIEWPORT, has_touch=True, is_mobile=False)
+    try:
+        ctx.add_init_script(
+            f"localStorage.setItem('dmpCoach.tokens', JSON.stringify({json.dumps({sid: token})}));"
+            f"sessionStorage.setItem('dmpCoach.view', JSON.stringify({json.dumps({'sessionId': sid, 'mode': 'pull'})}));"
+        )
+        page = ctx.new_page()
+        page.goto(f"{stack.api_url}/")
+        expect(page.get_by_test_id("role")).to_have_attribute("data-role", "coach")
+        expect(page.get_by_test_id("mode-pull")).to_have_class("active")
+        page.wait_for_function("window.dmpCoach.pathView.current.length > 10")
+        page.wait_for_function("window.dmpCoach.stats.ws === 'open'")
+        p = page.evaluate(f"window.dmpCoach.pathView.clientPoint({[1.8, 0.8, 0.0]})")
+        cdp = ctx.new_cdp_session(page)
+        touch = lambda kind, pts: cdp.send("Input.dispatchTouchEvent", {"type": kind, "touchPoints": pts})
+        touch("touchStart", [{"x": p["x"], "y": p["y"]}])
+        for k in range(1, 9):  # drag down towards the circle: pull gives d = up (+y)
+            touch("touchMove", [{"x": p["x"], "y": p["y"] + 6 * k}])
+            page.wait_for_timeout(20)
+        wait_until(lambda: (telemetry(page) or {}).get("gesture_active"), 5, message="the touch gesture at the service")
+        tel = telemetry(page)
+        assert tel["gesture_o"][:2] == pytest.approx([1.8, 0.8], abs=0.02)
+        assert tel["gesture_d"][:2] == pytest.approx([0.0, 1.0], abs=0.05)
+        assert page.evaluate("window.dmpCoach.pathView.sent") > 5
+        touch("touchEnd", [])
+        wait_until(lambda: not telemetry(page)["gesture_active"], 3, message="the touch release")
+    finally:
+        ctx.close()
+
+
+def test_switch_back_and_undo_change_the_path_back(coach, stack, screenshot):
+    page = coach
+    sid = session_of(stack)["session_id"]
+    url = f"/api/sessions/{sid}/path"
+    coached = get_json(stack, url)
+    assert displacement_along(coached, PUSH_O, PUSH_D) > 0.01
+
+    page.get_by_test_id("btn-original").click()
+    expect_feedback(page, "ok", "original pattern")
+    expect(page.get_by_test_id("chip-pattern")).to_have_attribute("data-value", "original")
+    wait_until(lambda: max_difference(get_json(stack, url)) < 1e-3, 5, message="the original path back")
+    screenshot(page, "05-original")
+
+    page.get_by_test_id("btn-coached").click()
+    expect_feedback(page, "ok", "coached pattern")
+    wait_until(lambda: displacement_along(get_json(stack, url), PUSH_O, PUSH_D) > 0.01, 5,
+               message="the coached path again")
+
+    # Save it before undoing (the save must appear in the behaviour list).
+    page.get_by_test_id("save-name").fill("pushed in")
+    page.get_by_test_id("btn-save").click()
+    expect_feedback(page, "ok", "Saved")
+    expect(page.locator('#behaviour-list li[data-name="pushed in"]')).to_be_visible()
+    assert any(b["name"] == "pushed in" for b in as_list(get_json(stack, "/api/behaviours"), "behaviours"))
+
+    page.get_by_test_id("btn-undo").click()
+    expect_feedback(page, "ok", "undone")
+    wait_until(lambda: max_difference(get_json(stack, url)) < 1e-3, 5, message="undo to restore the path")
+    # The page follows.
+    wait_until(lambda: page.evaluate(
+        "(() => { const v = window.dmpCoach.pathView; return Math.max(...v.current.map((p, i) =>"
+        " Math.hypot(p[0] - v.original[i][0], p[1] - v.original[i][1]))); })()") < 1e-3, 5,
+        message="the page to show the restored path")
+    screenshot(page, "06-undone")
+
+
+def test_saved_behaviour_exports_and_loads(coach, stack, screenshot):
+    page = coach
+    item = page.locator('#behaviour-list li[data-name="pushed in"]')
+    with page.expect_download() as dl:
+        item.get_by_role("button", name="Export").click()
+    exported = json.loads(open(dl.value.path()).read())
+    assert exported, "empty export"
+    assert "pushed in" in json.dumps(exported)
+    expect_feedback(page, "ok", "Exported")
+
+    sid = session_of(stack)["session_id"]
+    item.get_by_role("button", name="Load").click()
+    expect_feedback(page, "ok", "Loaded")
+    wait_until(lambda: displacement_along(get_json(stack, f"/api/sessions/{sid}/path"), PUSH_O, PUSH_D) > 0.01, 5,
+               message="the loaded behaviour's path")
+    screenshot(page, "07-loaded")
+
+
+def test_a_watcher_sees_the_session_but_its_controls_are_refused(browser, coach, stack, screenshot):
+    sess = session_of(stack)
+    sid = sess["session_id"]
+    path_before = get_json(stack, f"/api/sessions/{sid}/path")
+    ctx = browser.new_context(viewport=VIEWPORT)  # fresh storage: no token
+    try:
+        page = ctx.new_page()
+        page.goto(f"{stack.api_url}/")
+        item = page.locator(f'#session-list li[data-sid="{sid}"]')
+        expect(item).to_contain_text("watch")
+        item.click()
+        expect(page.get_by_test_id("role")).to_have_attribute("data-role", "watcher")
+        page.wait_for_function("window.dmpCoach.charts.joints.data[0].length >= 50", timeout=20_000)
+
+        for testid in ("btn-start", "btn-undo", "btn-original"):
+            page.get_by_test_id(testid).click()
+            text = expect_feedback(page, "error", "refused")
+            assert "HTTP 401" in text or "HTTP 403" in text, text
+        page.get_by_test_id("save-name").fill("not mine")
+        page.get_by_test_id("btn-save").click()
+        expect_feedback(page, "error", "refused")
+
+        # A gesture by the watcher is refused too and never reaches the field.
+        p = page.evaluate(f"window.dmpCoach.pathView.clientPoint({list(PUSH_O)})")
+        page.mouse.move(p["x"], p["y"])
+        page.mouse.down()
+        page.mouse.move(p["x"], p["y"] - DRAG_PX, steps=5)
+        page.wait_for_timeout(800)
+        assert not telemetry(page)["gesture_active"]
+        page.mouse.up()
+        expect(page.locator("#activity")).to_contain_text("Stream refused: watchers cannot send gestures")
+        screenshot(page, "08-watcher-refused")
+    finally:
+        ctx.close()
+    after = session_of(stack)
+    assert after["coaching"] == sess["coaching"] and after["pattern"] == sess["pattern"]
+    assert after["behaviour_version"] == sess["behaviour_version"]
+    path_after = get_json(stack, f"/api/sessions/{sid}/path")
+    assert max(math.dist(a, b) for a, b in zip(path_before["current"], path_after["current"])) < 1e-9
+    assert not any(b["name"] == "not mine" for b in as_list(get_json(stack, "/api/behaviours"), "behaviours"))
+
+
+def test_killing_the_sim_shows_disconnected_and_restarting_recovers(coach, stack, screenshot):
+    page = coach
+    robot = page.get_by_test_id("robot-status")
+    expect(robot).to_have_attribute("data-state", "ok")
+    stack.kill_sim(RID)
+    expect(robot).to_have_attribute("data-state", "down", timeout=15_000)
+    expect(robot).to_contain_text("disconnected")
+    expect(page.locator(f'#robot-list [data-robot="{RID}"]')).to_have_count(0, timeout=10_000)
+    screenshot(page, "09-robot-gone")
+
+    stack.start_sim("planar3", RID)
+    expect(robot).to_have_attribute("data-state", "ok", timeout=30_000)
+    expect(page.locator(f'#robot-list [data-robot="{RID}"]')).to_be_visible()
+    n = page.evaluate("window.dmpCoach.stats.telemetry")
+    page.wait_for_function(f"window.dmpCoach.stats.telemetry > {n + 50}")
+    expect(page.get_by_test_id("role")).to_have_attribute("data-role", "coach")
+    screenshot(page, "10-robot-back")
+
+
+def test_the_stream_reconnects_by_itself_and_keeps_the_coach_in_control(coach, stack, screenshot):
+    page = coach
+    ws = page.get_by_test_id("ws-status")
+    expect(ws).to_have_attribute("data-state", "ok")
+    sid = session_of(stack)["session_id"]
+    stack.kill_api()
+    expect(ws).to_have_attribute("data-state", "down", timeout=10_000)
+    expect(page.get_by_test_id("api-status")).to_have_attribute("data-state", "down", timeout=10_000)
+    screenshot(page, "11-api-down")
+    stack.start_api()  # same port
+    expect(ws).to_have_attribute("data-state", "ok", timeout=30_000)
+    expect(page.get_by_test_id("api-status")).to_have_attribute("data-state", "ok", timeout=10_000)
+    # Nothing lost: same session open, still the coach, the controls work.
+    assert page.evaluate("window.dmpCoach.state.sid") == sid
+    expect(page.get_by_test_id("role")).to_have_attribute("data-role", "coach")
+    page.get_by_test_id("btn-start").click()
+    expect_feedback(page, "ok", "Coaching on")
+    page.get_by_test_id("btn-pause").click()
+    expect_feedback(page, "ok", "paused")
+    expect(page.get_by_test_id("chip-coaching")).to_have_attribute("data-value", "paused")
+    n = page.evaluate("window.dmpCoach.stats.telemetry")
+    page.wait_for_function(f"window.dmpCoach.stats.telemetry > {n + 25}")
+    # The plots kept their buffers and never hold more than their fixed capacity.
+    assert page.evaluate("window.dmpCoach.charts.joints.data[0].length") <= 1024
+    span = page.evaluate("(() => { const s = window.dmpCoach.charts.joints.plot.scales.x; return s.max - s.min; })()")
+    assert span == pytest.approx(10.0, abs=0.05)
+    screenshot(page, "12-reconnected")
+
+
+def test_an_hour_of_telemetry_keeps_the_plots_memory_flat(browser, stack):
+    """180 000 samples (an hour at 50 Hz) through the charts of an idle page: fixed buffers,
+    no heap growth, the charts hold exactly their capacity."""
+    ctx = browser.new_context(viewport=VIEWPORT)
+    try:
+        page = ctx.new_page()
+        page.goto(f"{stack.api_url}/")
+        page.wait_for_function("window.dmpCoach && window.dmpCoach.chartsHub")
+        cdp = ctx.new_cdp_session(page)
+        feed = """(n) => {
+            const c = window.dmpCoach.chartsHub;
+            c.setJoints(['a', 'b', 'c']);
+            const t0 = (c.lastT > -Infinity ? c.lastT : 0) + 0.02;
+            for (let i = 0; i < n; i++) {
+                const t = t0 + 0.02 * i;
+                c.push({t, q: [Math.sin(t), Math.cos(t), 0.1 * t % 1], c_y: [Math.sin(3 * t), 0],
+                        s: 0.5 + 0.5 * Math.sin(t), omega: Math.PI});
+                if (i % 500 === 0) c.draw();
+            }
+            c.draw();
+            return c.joints.ring.total;
+        }"""
+
+        def heap():
+            cdp.send("HeapProfiler.collectGarbage")
+            return cdp.send("Runtime.getHeapUsage")["usedSize"]
+
+        page.evaluate(feed, 3000)  # warm up: buffers full, code compiled
+        before = heap()
+        total = page.evaluate(feed, 180_000)
+        after = heap()
+        assert total == 183_000
+        sizes = page.evaluate("""(() => { const c = window.dmpCoach.chartsHub;
+            return [c.joints, c.coupling, c.omega].map((ch) => [ch.data[0].length, ch.ring.buffers[0].length]); })()""")
+        assert sizes == [[1024, 2048]] * 3
+        assert after - before < 2_000_000, f"heap grew by {(after - before) / 1e6:.1f} MB over an hour of samples"
+    finally:
+        ctx.close()

@@ -1,0 +1,57 @@
+"""Kill the sim: the session reports the robot gone (liveliness) and stops commanding;
+restart it: the session resumes from the robot's current state, without a jump."""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.support.stack import Stack, StateRecorder, create_session, wait_until
+
+pytestmark = pytest.mark.integration
+
+
+def test_robot_gone_and_back(tmp_path):
+    with Stack(tmp_path) as st:
+        st.start_sim("planar3", "r1")
+        sid, token = create_session(st, "r1")
+        api = st.api_url
+
+        def state():
+            return httpx.get(f"{api}/api/sessions/{sid}", timeout=10).json()
+
+        wait_until(lambda: state()["commanding"], 20, message="commanding")
+        cmds = StateRecorder(st, "r1", key="coach/robot/r1/command")
+        try:
+            time.sleep(1.0)
+            st.kill_sim("r1", signal.SIGKILL)
+            s = wait_until(lambda: (s := state())["robot"] == "gone" and s, 15, message="robot reported gone")
+            assert not s["commanding"]
+            robots = httpx.get(f"{api}/api/robots").json()
+            assert "r1" not in [r["robot_id"] for r in robots]
+            time.sleep(0.5)
+            n = len(cmds.samples)
+            time.sleep(1.0)
+            assert len(cmds.samples) == n, "the service kept commanding a robot that is gone"
+
+            # back: a fresh sim starts at its default pose; the session continues from there
+            t_back = time.monotonic()
+            states = StateRecorder(st, "r1")
+            st.start_sim("planar3", "r1")
+            s = wait_until(lambda: (s := state())["commanding"] and s, 20, message="commanding again")
+            assert s["robot"] == "alive"
+            wait_until(lambda: len(cmds.since(t_back)) > 200, 10, message="commands after the restart")
+            resumed = cmds.since(t_back)
+            first_q = np.array(resumed[0][1])
+            before = [x for x in states.samples if x[0] <= resumed[0][0]]
+            assert before, "no state of the restarted robot before its first command"
+            np.testing.assert_allclose(first_q, before[-1][1], atol=1e-9)
+            q = np.array([x[1] for x in resumed[:200]])
+            assert np.abs(np.diff(q, axis=0)).max() < 0.03
+            states.close()
+        finally:
+            cmds.close()

@@ -1,0 +1,218 @@
+"""End to end over separate processes: router, sim, service and API on loopback.
+
+A session is created over REST, the push-in gesture (paper Fig. 2: o = (1.8, -0.6), d = (0, 1),
+the paper's planar coupling defaults) is posted over REST at 20 Hz for 16 s of coaching, and
+the robot's *published joint states* (the sim's end-effector x) show the lower part of the
+circle pushed in along d while the far side barely moves. Undo restores the previous weights;
+switching to the original pattern gives the original path back.
+"""
+
+from __future__ import annotations
+
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.support.stack import Stack, StateRecorder, auth, create_session, wait_until
+
+pytestmark = pytest.mark.integration
+
+O = np.array([1.8, -0.6])
+D = np.array([0.0, 1.0])
+PERIOD_S = 2.0  # the planar demonstration is 0.5 Hz
+COACH_S = 12.0
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    with Stack(tmp_path_factory.mktemp("e2e")) as st:
+        st.start_sim("planar3", "r1")
+        yield st
+
+
+def _observed_period(rec: StateRecorder) -> np.ndarray:
+    """x-y of the robot's published end-effector positions over the last period."""
+    xs = np.array([s[2] for s in rec.window(PERIOD_S)], dtype=float)
+    assert xs.shape[0] > 100, "too few robot states received"
+    return xs[:, :2]
+
+
+def _displacement_near_o(before: np.ndarray, after: np.ndarray) -> tuple[float, float]:
+    """From two observed periods (compared as curves: the observation windows differ in phase):
+    how far the path moved along d where it passed nearest to o, and the largest change of the
+    far side (points of `before` farther than 2 r_m from o)."""
+    near = before[int(np.argmin(np.linalg.norm(before - O, axis=1)))]
+    column = after[np.abs(after[:, 0] - near[0]) < 0.05]  # the part of `after` above / below it
+    assert column.size, "the observed path no longer passes near o's x"
+    shift = float((column @ D).min() - near @ D)
+    far = before[np.linalg.norm(before - O, axis=1) > 2 * 0.35]
+    far_change = max(float(np.linalg.norm(after - p, axis=1).min()) for p in far)
+    return shift, far_change
+
+
+def test_push_in_over_rest_moves_the_robot_then_undo_and_switch_back(stack):
+    api = stack.api_url
+    rec = StateRecorder(stack, "r1")
+    cmd = StateRecorder(stack, "r1", key="coach/robot/r1/command")
+    try:
+        sid, token = create_session(stack, "r1")
+        c = httpx.Client(base_url=api, headers=auth(token), timeout=30)
+
+        # the first command equals the robot's state it started from; no jump afterwards
+        wait_until(lambda: len(cmd.samples) > 500, 30, message="commands")
+        first = cmd.samples[0][3]
+        states_before = [s for s in rec.samples if s[0] <= cmd.samples[0][0]]
+        assert states_before, "no robot state before the first command"
+        np.testing.assert_allclose(first["q"], states_before[-1][1], atol=1e-9)
+        q = np.array([s[1] for s in cmd.samples[:500]])
+        assert np.abs(np.diff(q, axis=0)).max() < 0.03  # < 15 rad/s: never a jump
+
+        # let the robot settle on the pattern (several periods)
+        wait_until(lambda: c.get(f"/api/sessions/{sid}").json()["commanding"], 10, message="commanding")
+        time.sleep(2 * PERIOD_S)
+        before = _observed_period(rec)
+        w0 = np.array(c.get(f"/api/sessions/{sid}/weights").json()["weights"])
+        path0 = c.get(f"/api/sessions/{sid}/path").json()
+
+        assert c.post(f"/api/sessions/{sid}/coaching/start").status_code == 200
+        end = time.monotonic() + COACH_S
+        gesture = {"gestures": [{"kind": "point", "o": O.tolist(), "d": D.tolist()}]}
+        while time.monotonic() < end:
+            r = c.post(f"/api/sessions/{sid}/gestures", json=gesture)
+            assert r.status_code == 200, r.text
+            time.sleep(0.05)
+        # stale-gesture watchdog: 200 ms after the last gesture the field is off
+        time.sleep(0.4)
+        s = c.get(f"/api/sessions/{sid}").json()
+        assert not s["gesture_active"], "the field stayed on without fresh gestures"
+        stop = c.post(f"/api/sessions/{sid}/coaching/stop")
+        assert stop.status_code == 200, stop.text
+        step = stop.json()["step"]
+        assert step["kind"] == "coaching" and step["summary"]["gesture_count"] > 100
+
+        time.sleep(2 * PERIOD_S)  # the robot follows the new pattern
+        after = _observed_period(rec)
+        shift, far_change = _displacement_near_o(before, after)
+        print(f"observed: moved {shift:.3f} m along d near o, far side {far_change:.3f} m")
+        assert shift > 0.15, f"the path near o moved only {shift:.3f} m along d\n{stack.logs()}"
+        assert far_change < 0.5 * shift, f"far side moved {far_change:.3f} m vs {shift:.3f} m near o"
+
+        # the service's own path answer agrees: current differs from the original near o
+        path1 = c.get(f"/api/sessions/{sid}/path").json()
+        orig, cur = np.array(path1["original"])[:, :2], np.array(path1["current"])[:, :2]
+        np.testing.assert_allclose(orig, np.array(path0["original"])[:, :2])
+        k = int(np.argmin(np.linalg.norm(orig - O, axis=1)))
+        assert (cur[k] - orig[k]) @ D > 0.15
+
+        w1 = np.array(c.get(f"/api/sessions/{sid}/weights").json()["weights"])
+        assert np.abs(w1 - w0).max() > 1.0
+
+        # undo: the weights before the step are back
+        r = c.post(f"/api/sessions/{sid}/undo")
+        assert r.status_code == 200, r.text
+        w2 = np.array(c.get(f"/api/sessions/{sid}/weights").json()["weights"])
+        np.testing.assert_array_equal(w2, w0)
+        assert c.post(f"/api/sessions/{sid}/undo").status_code == 409  # nothing left to undo
+
+        # coach again briefly, then switch to the original pattern: the original path
+        c.post(f"/api/sessions/{sid}/coaching/start")
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end:
+            c.post(f"/api/sessions/{sid}/gestures", json=gesture)
+            time.sleep(0.05)
+        c.post(f"/api/sessions/{sid}/coaching/stop")
+        coached = np.array(c.get(f"/api/sessions/{sid}/weights").json()["weights"])
+        r = c.post(f"/api/sessions/{sid}/pattern", json={"pattern": "original"})
+        assert r.status_code == 200 and r.json()["pattern"] == "original"
+        data = c.get(f"/api/sessions/{sid}/weights").json()
+        np.testing.assert_array_equal(np.array(data["weights"]), np.array(data["original"]))
+        p = c.get(f"/api/sessions/{sid}/path").json()
+        np.testing.assert_allclose(np.array(p["current"]), np.array(p["original"]), atol=1e-12)
+        time.sleep(2 * PERIOD_S)
+        back = _observed_period(rec)
+        dist = max(float(np.linalg.norm(back - q_, axis=1).min()) for q_ in orig[::10])
+        assert dist < 0.03, f"the robot's path is {dist:.3f} m off the original"
+        # coaching needs the coached pattern; forward again restores the coached weights
+        assert c.post(f"/api/sessions/{sid}/coaching/start").status_code == 409
+        r = c.post(f"/api/sessions/{sid}/pattern", json={"pattern": "coached"})
+        assert r.status_code == 200
+        np.testing.assert_array_equal(np.array(c.get(f"/api/sessions/{sid}/weights").json()["weights"]), coached)
+
+        state = c.get(f"/api/sessions/{sid}").json()
+        assert state["robot"] == "alive" and state["ticks"] > 0
+        assert "late_ticks" in state and "late_tick_share" in state
+    finally:
+        rec.close()
+        cmd.close()
+
+
+def test_watchers_read_but_cannot_change(stack):
+    api = stack.api_url
+    sessions = httpx.get(f"{api}/api/sessions").json()
+    assert sessions, "the first test creates the session"
+    sid = sessions[0]["session_id"]
+    assert httpx.get(f"{api}/api/sessions/{sid}").status_code == 200
+    assert httpx.get(f"{api}/api/sessions/{sid}/path").status_code == 200
+    for path in ("coaching/start", "undo", "behaviours"):
+        body = {"name": "x"} if path == "behaviours" else None
+        r = httpx.post(f"{api}/api/sessions/{sid}/{path}", json=body)
+        assert r.status_code == 401, r.text
+        r = httpx.post(f"{api}/api/sessions/{sid}/{path}", json=body, headers=auth("not-the-token"))
+        assert r.status_code == 403, r.text
+    robots = httpx.get(f"{api}/api/robots").json()
+    assert [r["robot_id"] for r in robots] == ["r1"]
+    assert robots[0]["model"] == "planar3" and robots[0]["paper_coupling"]["gamma"] == 100.0
+    assert robots[0]["session_id"] == sid
+    # one session per robot
+    r = httpx.post(f"{api}/api/sessions", json={"robot_id": "r1"}, timeout=30)
+    assert r.status_code == 409
+    # the session state is also a queryable on the fabric
+    import json
+
+    from server.service import keys
+
+    replies = [r for r in stack.zenoh().get(keys.robot_session("r1"), timeout=5) if r.ok is not None]
+    reply = json.loads(replies[0].ok.payload.to_bytes())
+    assert reply["ok"] and reply["result"]["session_id"] == sid and reply["result"]["v"] == 1
+
+
+def test_pause_suspends_learning_within_one_step(stack):
+    api = stack.api_url
+    # a session of its own, on a second robot
+    stack.start_sim("planar3", "r2")
+    sid, token = create_session(stack, "r2")
+    c = httpx.Client(base_url=api, headers=auth(token), timeout=30)
+    wait_until(lambda: c.get(f"/api/sessions/{sid}").json()["commanding"], 20, message="commanding")
+    gesture = {"gestures": [{"kind": "point", "o": O.tolist(), "d": D.tolist()}]}
+
+    def coach_for(seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            assert c.post(f"/api/sessions/{sid}/gestures", json=gesture).status_code == 200
+            time.sleep(0.05)
+
+    def weights():
+        return np.array(c.get(f"/api/sessions/{sid}/weights").json()["weights"])
+
+    w0 = weights()
+    assert c.post(f"/api/sessions/{sid}/coaching/pause").status_code == 409  # not running
+    assert c.post(f"/api/sessions/{sid}/coaching/start").status_code == 200
+    coach_for(1.0)
+    r = c.post(f"/api/sessions/{sid}/coaching/pause")
+    assert r.status_code == 200 and r.json()["session"]["coaching"] == "paused"
+    w_paused = weights()
+    assert not np.array_equal(w_paused, w0)
+    coach_for(1.0)  # the field is on, but nothing is learned
+    s = c.get(f"/api/sessions/{sid}").json()
+    assert s["gesture_active"] and s["coaching"] == "paused"
+    np.testing.assert_array_equal(weights(), w_paused)
+    assert c.post(f"/api/sessions/{sid}/coaching/start").status_code == 200  # resume, same step
+    coach_for(1.0)
+    step = c.post(f"/api/sessions/{sid}/coaching/stop").json()["step"]
+    assert c.get(f"/api/sessions/{sid}").json()["steps"] == 1
+    assert step["summary"]["gesture_count"] > 20
+    # one undo takes the whole step (both coached parts) back
+    assert c.post(f"/api/sessions/{sid}/undo").status_code == 200
+    np.testing.assert_array_equal(weights(), w0)

@@ -1,0 +1,217 @@
+"""The robot simulator as a separate process on a real zenoh router on loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from server.service import keys
+from server.service.fabric import open_router, open_session
+from server.service.protocol import RobotInfo, StatePayload
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def endpoint():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(ep)
+    yield ep
+    router.close()
+
+
+@pytest.fixture(scope="module")
+def client(endpoint):
+    session = open_session(endpoint)
+    yield session
+    session.close()
+
+
+def sim_cmd(*args: str) -> list[str]:
+    # The sim's own entry point (the same command as `dmp-coach sim`).
+    return [sys.executable, "-m", "robot_sim.commands", "sim", *args]
+
+
+def start_sim(endpoint: str, robot: str, rid: str, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen(sim_cmd("--robot", robot, "--id", rid, "--connect", endpoint, *extra),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def stop(proc: subprocess.Popen, sig=signal.SIGTERM) -> int:
+    if proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            return proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            pytest.fail("the sim did not stop on a signal")
+    return proc.returncode
+
+
+class States:
+    def __init__(self, session, rid):
+        self.lock = threading.Lock()
+        self.items: list[bytes] = []
+        self.sub = session.declare_subscriber(keys.robot_state(rid), self._cb)
+
+    def _cb(self, sample):  # no zenoh API in callbacks
+        data = sample.payload.to_bytes()
+        with self.lock:
+            self.items.append(data)
+
+    def count(self):
+        with self.lock:
+            return len(self.items)
+
+    def last(self):
+        with self.lock:
+            return StatePayload.model_validate_json(self.items[-1]) if self.items else None
+
+    def all(self):
+        with self.lock:
+            return [StatePayload.model_validate_json(d) for d in self.items]
+
+    def close(self):
+        self.sub.undeclare()
+
+
+def wait_for(pred, timeout=20.0, step=0.05):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(step)
+    return pred()
+
+
+def alive_robots(session) -> set[str]:
+    return {str(r.ok.key_expr) for r in session.liveliness().get(keys.ALIVE_ROBOTS, timeout=2.0) if r.ok}
+
+
+def test_sim_publishes_answers_and_goes_away(endpoint, client):
+    rid = "simtest1"
+    states = States(client, rid)
+    proc = start_sim(endpoint, "planar3", rid)
+    try:
+        assert wait_for(lambda: states.count() > 50), proc.stderr.read() if proc.poll() is not None else "no states"
+        # ~500 Hz, loosely.
+        n0, t0 = states.count(), time.monotonic()
+        time.sleep(2.0)
+        rate = (states.count() - n0) / (time.monotonic() - t0)
+        assert rate > 200, rate
+        s = states.last()
+        assert len(s.q) == 3 and np.all(np.isfinite(s.q))
+
+        # Info queryable.
+        replies = [r.ok for r in client.get(keys.robot_info(rid), timeout=5.0) if r.ok]
+        assert replies
+        info = RobotInfo.model_validate_json(replies[0].payload.to_bytes())
+        assert info.robot_id == rid and info.model == "planar3" and info.n_joints == 3
+
+        # Liveliness token.
+        assert keys.alive_robot(rid) in wait_for(lambda: keys.alive_robot(rid) in alive_robots(client) and alive_robots(client))
+
+        # Hostile publishers: far targets, garbage, NaN, wrong size, huge payloads.
+        pub = client.declare_publisher(keys.robot_command(rid))
+        for i in range(400):
+            pub.put(json.dumps({"v": 1, "seq": i, "t": 0.0, "q": [100.0, -100.0, 100.0], "qd": [1e5, -1e5, 1e5]}))
+            pub.put(b"{not json")
+            pub.put(b'{"v":1,"seq":1,"t":0,"q":[NaN,0,0],"qd":[0,0,0]}')
+            pub.put(json.dumps({"v": 1, "seq": i, "t": 0.0, "q": [0.0] * 4, "qd": [0.0] * 4}))
+            if i % 50 == 0:
+                pub.put(b"[" * 200_000)
+            time.sleep(0.002)
+        pub.undeclare()
+        time.sleep(0.3)
+        seen = states.all()
+        q = np.array([x.q for x in seen])
+        qd = np.array([x.qd for x in seen])
+        assert np.all(np.isfinite(q)) and np.all(np.isfinite(qd))
+        assert np.all(np.abs(q) <= np.pi + 1e-9)
+        assert np.all(np.abs(qd) <= 10.0 + 1e-9)
+        # It went to the (clamped) limits and holds there now that commands stopped.
+        np.testing.assert_allclose(seen[-1].q, [np.pi, -np.pi, np.pi], atol=1e-6)
+        np.testing.assert_allclose(seen[-1].qd, 0.0, atol=1e-9)
+        assert proc.poll() is None, "the sim crashed"
+    finally:
+        rc = stop(proc, signal.SIGTERM)
+        states.close()
+    assert rc == 0
+    err = proc.stderr.read()
+    assert "dropped a command" in err and "Traceback" not in err
+    # The token disappears with the process.
+    assert wait_for(lambda: keys.alive_robot(rid) not in alive_robots(client), timeout=10)
+
+
+def test_token_disappears_when_sim_is_killed(endpoint, client):
+    rid = "simtest2"
+    proc = start_sim(endpoint, "talos_left_arm", rid)
+    try:
+        assert wait_for(lambda: keys.alive_robot(rid) in alive_robots(client), timeout=30)
+        replies = [r.ok for r in client.get(keys.robot_info(rid), timeout=5.0) if r.ok]
+        info = RobotInfo.model_validate_json(replies[0].payload.to_bytes())
+        assert info.model == "talos_left_arm" and info.n_joints == 7
+    finally:
+        proc.kill()
+        proc.wait()
+    # The router notices the closed transport and drops the token.
+    assert wait_for(lambda: keys.alive_robot(rid) not in alive_robots(client), timeout=20)
+
+
+def test_sigint_is_a_clean_exit(endpoint, client):
+    rid = "simtest3"
+    states = States(client, rid)
+    proc = start_sim(endpoint, "planar3", rid, "--q0", "0.1,0.2,0.3", "--rate", "250")
+    try:
+        assert wait_for(lambda: states.count() > 10)
+        np.testing.assert_allclose(states.last().q, [0.1, 0.2, 0.3])
+    finally:
+        rc = stop(proc, signal.SIGINT)
+        states.close()
+    assert rc == 0
+    assert "Traceback" not in proc.stderr.read()
+
+
+@pytest.mark.parametrize("args, message", [
+    (("--robot", "nope"), "unknown robot"),
+    (("--robot", "planar3", "--q0", "1,2"), "--q0"),
+    (("--robot", "planar3", "--id", "bad/id"), "invalid robot id"),
+])
+def test_bad_arguments_are_one_line_errors(args, message):
+    proc = subprocess.run(sim_cmd(*args, "--connect", "tcp/127.0.0.1:1"), cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert message in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_dmp_coach_sim_is_the_same_command():
+    exe = Path(sys.executable).with_name("dmp-coach")
+    exe = str(exe) if exe.exists() else shutil.which("dmp-coach")
+    if exe is None:
+        pytest.skip("dmp-coach is not installed")
+    proc = subprocess.run([exe, "sim", "--robot", "nope"], capture_output=True, text=True, timeout=60,
+                          env={**os.environ})
+    assert proc.returncode == 2
+    assert "unknown robot" in proc.stderr and "Traceback" not in proc.stderr

@@ -1,0 +1,1 @@
+"""Shared test helpers (``tests.support.stack.Stack``: the processes of a test on loopback)."""

@@ -1,0 +1,353 @@
+"""Start the dmp-coach processes for a test, on free loopback ports, and tear them down.
+
+Every part runs as a SEPARATE subprocess (``.venv/bin/dmp-coach <command> ...``) with an
+explicit zenoh endpoint (multicast scouting is off in every process); logs go to files in
+``log_dir`` (``Stack.logs()`` returns their tails for failure messages).
+
+Typical use::
+
+    from tests.support.stack import Stack
+
+    with Stack(tmp_path) as stack:               # router + service + API
+        stack.start_sim("planar3", "r1")          # waits until the robot is live
+        r = httpx.post(f"{stack.api_url}/api/sessions", json={"robot_id": "r1"})
+        ...
+        stack.kill_service()                      # SIGKILL
+        stack.start_service()                     # same data dir
+        stack.kill_sim("r1")
+
+API
+---
+``Stack(base_dir, *, api=True, service=True, meshcat=False, service_id="main", env=None)``
+    ``base_dir`` holds ``data/`` (the service's SQLite) and ``logs/``.
+``.zenoh_endpoint``  ``"tcp/127.0.0.1:<port>"`` of the router
+``.api_url``         ``"http://127.0.0.1:<port>"`` (None without the API)
+``.data_dir``, ``.log_dir``, ``.service_id``
+``start_router()``, ``start_service()``, ``start_api()``, ``start_sim(robot, rid)``
+``kill_service(sig=SIGKILL)``, ``kill_sim(rid, sig=SIGKILL)``, ``kill_api(sig)``, ``stop(name)``
+``zenoh()``          a client zenoh session of the test (opened once, closed with the stack)
+``rpc(op, args=None, token=None, timeout=10)`` -> reply dict (the service's RPC, directly)
+``wait_until(predicate, timeout, interval, message)``
+``free_port()``      module function: a free TCP port on 127.0.0.1
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+ROOT = Path(__file__).resolve().parents[2]
+DMP_COACH = str(Path(sys.executable).with_name("dmp-coach"))
+if not Path(DMP_COACH).exists():  # pragma: no cover - fall back to the project venv
+    DMP_COACH = str(ROOT / ".venv" / "bin" / "dmp-coach")
+
+START_TIMEOUT_S = 60.0
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_until(predicate: Callable[[], object], timeout: float = 30.0, interval: float = 0.05,
+               message: str = "condition") -> object:
+    """Call ``predicate`` until it returns a truthy value (returned) or ``timeout`` passes."""
+    end = time.monotonic() + timeout
+    last_exc = None
+    while True:
+        try:
+            value = predicate()
+            if value:
+                return value
+        except Exception as exc:  # keep polling; report the last error on timeout
+            last_exc = exc
+        if time.monotonic() > end:
+            extra = f" (last error: {last_exc!r})" if last_exc else ""
+            raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {message}{extra}")
+        time.sleep(interval)
+
+
+def _port_open(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.settimeout(0.2)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+class Proc:
+    """One child process and its log file."""
+
+    def __init__(self, name: str, args: list[str], log_path: Path, env: dict):
+        self.name = name
+        self.args = args
+        self.log_path = log_path
+        self._log = open(log_path, "ab")
+        self._log.write(f"\n=== {' '.join(args)}\n".encode())
+        self._log.flush()
+        self.popen = subprocess.Popen(
+            args, stdout=self._log, stderr=subprocess.STDOUT, env=env, cwd=str(ROOT), start_new_session=True
+        )
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def send_signal(self, sig: int) -> None:
+        if self.alive():
+            try:
+                os.kill(self.popen.pid, sig)
+            except ProcessLookupError:
+                pass
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 10.0) -> int | None:
+        """Send ``sig``, wait, SIGKILL if it does not exit; returns the exit code."""
+        self.send_signal(sig)
+        try:
+            self.popen.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.send_signal(signal.SIGKILL)
+            self.popen.wait(timeout=10)
+        self._log.close()
+        return self.popen.returncode
+
+    def tail(self, n: int = 40) -> str:
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n:])
+
+
+class Stack:
+    """Router, service, API and sims as separate processes (see the module docstring)."""
+
+    def __init__(self, base_dir, *, api: bool = True, service: bool = True, meshcat: bool = False,
+                 service_id: str = "main", env: dict | None = None):
+        self.base_dir = Path(base_dir)
+        self.data_dir = self.base_dir / "data"
+        self.log_dir = self.base_dir / "logs"
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.service_id = service_id
+        self.meshcat = meshcat
+        self._want_api = api
+        self._want_service = service
+        self.zenoh_port = free_port()
+        self.zenoh_endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
+        self.api_port: int | None = None
+        self.api_url: str | None = None
+        self.procs: dict[str, Proc] = {}
+        self._zenoh = None
+        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        # Settings come from flags; keep the environment from pointing anywhere else.
+        for k in list(self.env):
+            if k.startswith("DMP_COACH_"):
+                del self.env[k]
+        self.env["DMP_COACH_DATA_DIR"] = str(self.data_dir)
+        self.env["DMP_COACH_ZENOH_CONNECT"] = self.zenoh_endpoint
+
+    # ------------------------------------------------------------------ context manager
+    def __enter__(self) -> "Stack":
+        try:
+            self.start_router()
+            if self._want_service:
+                self.start_service()
+            if self._want_api:
+                self.start_api()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._zenoh is not None:
+            try:
+                self._zenoh.close()
+            except Exception:
+                pass
+            self._zenoh = None
+        # stop clients first, the router last
+        for name in sorted(self.procs, key=lambda n: (n == "router", n)):
+            proc = self.procs[name]
+            if proc.alive():
+                proc.stop(signal.SIGTERM, timeout=10)
+        self.procs.clear()
+
+    # ------------------------------------------------------------------ processes
+    def _spawn(self, name: str, args: list[str]) -> Proc:
+        old = self.procs.get(name)
+        if old is not None and old.alive():
+            raise RuntimeError(f"{name} is already running")
+        proc = Proc(name, [DMP_COACH, *args], self.log_dir / f"{name}.log", self.env)
+        self.procs[name] = proc
+        return proc
+
+    def _check_alive(self, proc: Proc) -> bool:
+        if not proc.alive():
+            raise RuntimeError(f"{proc.name} exited with {proc.popen.returncode}:\n{proc.tail()}")
+        return True
+
+    def start_router(self) -> Proc:
+        proc = self._spawn("router", ["router", "--listen", self.zenoh_endpoint])
+        wait_until(lambda: self._check_alive(proc) and _port_open(self.zenoh_port), START_TIMEOUT_S,
+                   message="the zenoh router")
+        return proc
+
+    def start_service(self, extra_args: list[str] | None = None) -> Proc:
+        args = ["service", "--connect", self.zenoh_endpoint, "--data-dir", str(self.data_dir),
+                "--service-id", self.service_id]
+        args.append("--meshcat" if self.meshcat else "--no-meshcat")
+        proc = self._spawn("service", args + list(extra_args or []))
+
+        def ready():
+            self._check_alive(proc)
+            return self.rpc("health", timeout=1.0).get("ok")
+
+        wait_until(ready, START_TIMEOUT_S, 0.2, message="the coaching service")
+        return proc
+
+    def start_api(self) -> Proc:
+        if self.api_port is None:
+            self.api_port = free_port()
+            self.api_url = f"http://127.0.0.1:{self.api_port}"
+        proc = self._spawn("api", ["api", "--connect", self.zenoh_endpoint, "--host", "127.0.0.1",
+                                   "--port", str(self.api_port), "--service-id", self.service_id])
+        import httpx
+
+        def ready():
+            self._check_alive(proc)
+            return httpx.get(f"{self.api_url}/api/health", timeout=1.0).status_code == 200
+
+        wait_until(ready, START_TIMEOUT_S, 0.2, message="the API")
+        return proc
+
+    def start_sim(self, robot: str = "planar3", rid: str = "r1", extra_args: list[str] | None = None) -> Proc:
+        """Start a simulated robot and wait until the service sees it live."""
+        proc = self._spawn(f"sim-{rid}", ["sim", "--robot", robot, "--id", rid, "--connect", self.zenoh_endpoint,
+                                          *(extra_args or [])])
+
+        def live():
+            self._check_alive(proc)
+            return self.robot_alive(rid)
+
+        wait_until(live, START_TIMEOUT_S, 0.1, message=f"robot {rid} on the fabric")
+        if "service" in self.procs and self.procs["service"].alive():
+            wait_until(lambda: rid in (self.rpc("health", timeout=1.0).get("result") or {}).get("robots_alive", []),
+                       START_TIMEOUT_S, 0.1, message=f"the service to see robot {rid}")
+        return proc
+
+    def kill_sim(self, rid: str, sig: int = signal.SIGKILL) -> None:
+        self.stop(f"sim-{rid}", sig)
+
+    def kill_service(self, sig: int = signal.SIGKILL) -> None:
+        self.stop("service", sig)
+
+    def kill_api(self, sig: int = signal.SIGKILL) -> None:
+        self.stop("api", sig)
+
+    def stop(self, name: str, sig: int = signal.SIGTERM) -> int | None:
+        proc = self.procs.pop(name, None)
+        if proc is None:
+            return None
+        return proc.stop(sig)
+
+    def logs(self, n: int = 40) -> str:
+        """Tails of every process log (for assertion messages)."""
+        return "\n".join(f"--- {name}\n{p.tail(n)}" for name, p in self.procs.items())
+
+    # ------------------------------------------------------------------ fabric access
+    def zenoh(self):
+        """The test's own client zenoh session (multicast off, this stack's router)."""
+        if self._zenoh is None:
+            from server.service.fabric import open_session
+
+            self._zenoh = open_session(self.zenoh_endpoint)
+        return self._zenoh
+
+    def robot_alive(self, rid: str) -> bool:
+        from server.service import keys
+
+        replies = self.zenoh().liveliness().get(keys.alive_robot(rid), timeout=1.0)
+        return any(r.ok is not None for r in replies)
+
+    def rpc(self, op: str, args: dict | None = None, token: str | None = None, timeout: float = 10.0) -> dict:
+        """One RPC to the service; returns the reply as a dict ({"ok": False, "status": 503} if none)."""
+        from server.service import keys
+
+        payload = json.dumps({"v": 1, "op": op, "token": token, "args": args or {}})
+        for reply in self.zenoh().get(keys.service_rpc(self.service_id), payload=payload, timeout=timeout):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+        return {"ok": False, "status": 503, "error": "no reply"}
+
+
+# ------------------------------------------------------------------ small REST helpers
+
+
+def create_session(stack: Stack, robot_id: str, **body) -> tuple[str, str]:
+    """Create a session over REST; returns (session_id, coach_token)."""
+    import httpx
+
+    r = httpx.post(f"{stack.api_url}/api/sessions", json={"robot_id": robot_id, **body}, timeout=90)
+    if r.status_code != 201:
+        raise AssertionError(f"session create failed: {r.status_code} {r.text}\n{stack.logs()}")
+    data = r.json()
+    return data["session"]["session_id"], data["coach_token"]
+
+
+def auth(token: str | None) -> dict:
+    """The Authorization header of a coach token."""
+    return {} if token is None else {"Authorization": f"Bearer {token}"}
+
+
+class StateRecorder:
+    """Records a robot's published states (``(monotonic time, q, x)``) from a zenoh subscriber."""
+
+    def __init__(self, stack: Stack, robot_id: str, key: str | None = None):
+        import threading
+
+        from server.service import keys
+
+        self._lock = threading.Lock()
+        self.samples: list[tuple[float, list, list | None, dict]] = []
+        key = key or keys.robot_state(robot_id)
+
+        def on_sample(sample) -> None:  # zenoh thread: parse and store only
+            try:
+                msg = json.loads(sample.payload.to_bytes())
+            except Exception:
+                return
+            with self._lock:
+                self.samples.append((time.monotonic(), msg.get("q"), msg.get("x"), msg))
+
+        self._sub = stack.zenoh().declare_subscriber(key, on_sample)
+
+    def window(self, seconds: float) -> list[tuple[float, list, list | None, dict]]:
+        """The samples of the last ``seconds``."""
+        now = time.monotonic()
+        with self._lock:
+            return [s for s in self.samples if s[0] >= now - seconds]
+
+    def since(self, t: float) -> list:
+        with self._lock:
+            return [s for s in self.samples if s[0] >= t]
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:
+            pass
