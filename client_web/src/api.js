@@ -62,7 +62,8 @@ export const api = {
   robots: () => request('GET', '/api/robots', { timeoutMs: 4000 }),
   sessions: () => request('GET', '/api/sessions', { timeoutMs: 4000 }),
   session: (sid) => request('GET', `/api/sessions/${encodeURIComponent(sid)}`),
-  createSession: (body) => request('POST', '/api/sessions', { body }),
+  // creating a session learns its demonstration first: as long as the service may take (gateway: 60 s)
+  createSession: (body) => request('POST', '/api/sessions', { body, timeoutMs: 60000 }),
   deleteSession: (sid, token) => request('DELETE', `/api/sessions/${encodeURIComponent(sid)}`, { token }),
   coaching: (sid, action, token) =>
     request('POST', `/api/sessions/${encodeURIComponent(sid)}/coaching/${action}`, { token }),
@@ -75,7 +76,7 @@ export const api = {
   saveBehaviour: (sid, name, token) =>
     request('POST', `/api/sessions/${encodeURIComponent(sid)}/behaviours`, { body: { name }, token }),
   loadBehaviour: (sid, bid, token) =>
-    request('POST', `/api/sessions/${encodeURIComponent(sid)}/behaviours/${encodeURIComponent(bid)}/load`, { token }),
+    request('POST', `/api/sessions/${encodeURIComponent(sid)}/behaviours/${encodeURIComponent(bid)}/load`, { token, timeoutMs: 20000 }),
   behaviours: () => request('GET', '/api/behaviours', { timeoutMs: 4000 }),
   exportBehaviour: (bid) => request('GET', `/api/behaviours/${encodeURIComponent(bid)}/export`),
 };

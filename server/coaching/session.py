@@ -317,3 +317,27 @@ def _oscillator_for(positions: np.ndarray, dt: float, parameters: EngineParamete
         raise ValueError("demonstration does not move: no frequency to extract")
     scale = math.sqrt(2.0) * float(signal.std())
     return AdaptiveFrequencyOscillator(TWO_PI * peak_hz, parameters.oscillator, 0.0, float(signal.mean()), scale)
+
+
+def compile_kernels() -> None:
+    """Compile (or load from numba's cache) every kernel a coaching loop runs.
+
+    A fresh install has no compiled kernels; without this, the first session of a service
+    would spend its first seconds compiling instead of answering. Services call it at start.
+    """
+    from server.coaching.dmp import periodic_limit_cycle
+    from server.coaching.learning import GlobalRLS, PerKernelRLS
+    from server.coaching.phase import AdaptiveFrequencyOscillator
+
+    dmp = PeriodicDMP(2)
+    dmp.step(0.0, 1.0, 0.002)
+    periodic_limit_cycle(dmp.weights, dmp.centers, dmp.width, 1.0, dmp.goal, 8.0, 2.0, 1.0, 0.5, dmp.goal.copy(),
+                         np.zeros(2), 1, 4)  # fmt: skip
+    AdaptiveFrequencyOscillator(1.0).step(0.002, 0.5)
+    for learner in (PerKernelRLS(dmp.centers.shape[0]), GlobalRLS(dmp.centers.shape[0])):
+        learner.imitate(dmp.weights, dmp.psi, np.zeros(2))
+        learner.coach(dmp.weights, dmp.psi, np.zeros(2))
+    for m in (2, 3):
+        jacobian = np.ascontiguousarray(np.eye(m, 4))
+        field_to_joints(jacobian, np.zeros(m), np.ones(4), np.ones(m), np.ones(m) / math.sqrt(m), 1.0, 1.0, 0.1,
+                        -1.0, 0.05, 0.05, np.zeros(m), np.zeros(m), np.zeros(4), True)  # fmt: skip

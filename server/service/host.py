@@ -41,6 +41,7 @@ from typing import Callable
 import numpy as np
 from pydantic import ValidationError
 
+from server.coaching.session import compile_kernels
 from server.service import keys
 from server.service.protocol import (
     MAX_PAYLOAD_BYTES,
@@ -833,6 +834,7 @@ class SessionsHost:
         # a finer GIL switch interval keeps the control threads on time while another thread
         # computes (paths, JSON)
         sys.setswitchinterval(0.0005)
+        compile_kernels()  # before anything is announced: the first session must not wait for numba
         z = self.zsession
         import zenoh
 
