@@ -112,7 +112,7 @@ def sensor_setup(robot: Robot, demonstration: Demonstration, seed: int = 0) -> t
     )
     truth = Calibration(rotation, np.array([2.5, 0.3, 0.2]), 0.0, 0.0, 0)
     path = robot.ee_path(demonstration.positions)
-    robot_points = path[:: max(1, path.shape[0] // 6)][:6] + np.array([[0.0, 0.0, 0.0]])
+    robot_points = path[:: max(1, path.shape[0] // 6)][:6]
     robot_points = np.vstack([robot_points, robot_points[:2] + [0.2, 0.1, -0.15]])  # not coplanar
     rng = np.random.default_rng(seed)
     sensor_points = (robot_points - truth.translation) @ rotation  # robot -> sensor: R^T (p - t)
@@ -144,11 +144,12 @@ def named_cases(robot: Robot, demonstration: Demonstration | None = None) -> dic
         "xy-pull": case("xy-pull", side + [-0.04, 0.0, 0.0], (1.0, 0.0, 0.0), pull, "Fig. 9: pulled towards the coach (x-y)"),
         "yz-push": case("yz-push", top + [0.0, 0.0, 0.04], (0.0, 0.0, -1.0), push, "Fig. 9: pushed down (y-z)"),
         "yz-pull": case("yz-pull", bottom + [0.0, 0.0, 0.04], (0.0, 0.0, -1.0), pull, "Fig. 9: pulled down (y-z)"),
-        "timeline": case("timeline", side + [-0.04, 0.0, 0.0], (1.0, 0.0, 0.0), pull,
-                         "Fig. 7: coached from 5 s, stopped at 50 s, original back at 55 s"),  # fmt: skip
-    } | {"timeline": replace(case("timeline", side + [-0.04, 0.0, 0.0], (1.0, 0.0, 0.0), pull, ""),
-                             coach_until=50.0, switch_back_at=55.0, duration=65.0,
-                             description="Fig. 7: coached from 5 s, stopped at 50 s, original back at 55 s")}  # fmt: skip
+        "timeline": replace(
+            case("timeline", side + [-0.04, 0.0, 0.0], (1.0, 0.0, 0.0), pull,
+                 "Fig. 7: coached from 5 s, stopped at 50 s, original back at 55 s"),
+            coach_until=50.0, switch_back_at=55.0, duration=65.0,
+        ),
+    }  # fmt: skip
 
 
 def skeleton_for(coach: SkeletonCoach, origin: np.ndarray, direction: np.ndarray, xi: float,
@@ -179,17 +180,14 @@ def skeleton_for(coach: SkeletonCoach, origin: np.ndarray, direction: np.ndarray
 
 
 # --------------------------------------------------------------------------- running
-def case_parameters(robot: Robot, case: CoachingCase, base: EngineParameters | None = None) -> EngineParameters:
-    """Engine parameters for a run: the paper's coupling for the robot unless given."""
-    base = base or EngineParameters(coupling=paper_coupling(robot.name))
-    return base
-
-
 def run_case(robot: Robot, case: CoachingCase, parameters: EngineParameters | None = None,
              demonstration: Demonstration | None = None,
              progress: Callable[[float], None] | None = None) -> RunRecord:  # fmt: skip
-    """Learn the demonstration, then run ``case`` for ``case.duration`` seconds of loop time."""
-    parameters = case_parameters(robot, case, parameters)
+    """Learn the demonstration, then run ``case`` for ``case.duration`` seconds of loop time.
+
+    ``parameters`` default to the paper's coupling parameters for the robot.
+    """
+    parameters = parameters or EngineParameters(coupling=paper_coupling(robot.name))
     demonstration = demonstration or default_demonstration(robot)
     loop = CoachingLoop.from_demonstration(robot, demonstration, parameters)
     learned_path = loop.path(360)

@@ -41,7 +41,12 @@ from typing import Callable
 import numpy as np
 from pydantic import ValidationError
 
-from server.coaching.session import compile_kernels
+from robot_sim.demos import default_demonstration
+from robot_sim.robots import load_robot
+from server.coaching.calibration import Calibration
+from server.coaching.gestures import GestureError, Hand, interpret_skeleton, point_gesture, to_task_space
+from server.coaching.gestures import SkeletonGesture as SG
+from server.coaching.session import CoachingLoop, compile_kernels
 from server.service import keys
 from server.service.protocol import (
     MAX_PAYLOAD_BYTES,
@@ -63,7 +68,6 @@ from server.service.protocol import (
     TelemetryPayload,
     decode,
     decode_gesture,
-    dumps,
     encode,
     validation_message,
 )
@@ -149,10 +153,6 @@ class Session:
     """One robot's coaching session (created by the host; thread-safe public methods)."""
 
     def __init__(self, host: "SessionsHost", row: SessionRow, steps: list, *, restored: bool = False):
-        from robot_sim.demos import default_demonstration
-        from robot_sim.robots import load_robot
-        from server.coaching.calibration import Calibration
-        from server.coaching.session import CoachingLoop
 
         self.host = host
         self.id = row.id
@@ -293,7 +293,6 @@ class Session:
     # ------------------------------------------------------------------ gestures (one path)
     def validate_gesture(self, g) -> None:
         """Raise ``ProtocolError`` when ``g`` cannot be applied to this robot."""
-        from server.coaching.gestures import GestureError, Hand, SkeletonGesture as SG, interpret_skeleton, point_gesture, to_task_space
 
         try:
             if isinstance(g, PointGesture):
@@ -345,7 +344,6 @@ class Session:
 
     def _apply_gesture(self, g, received: float, source: str) -> None:
         """Control thread, under the lock."""
-        from server.coaching.gestures import Hand, SkeletonGesture as SG, interpret_skeleton, point_gesture, to_task_space
 
         if isinstance(g, ReleaseGesture):
             self.loop.set_gesture(None)
@@ -577,7 +575,6 @@ class Session:
                 host.log_drop(f"session {self.id}: viewer update failed: {exc}")
 
     def path_robot_viz(self):
-        from robot_sim.robots import load_robot
 
         return load_robot(self.model)
 

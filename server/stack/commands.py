@@ -26,7 +26,13 @@ def _dmp_coach(*args: str) -> list[str]:
 def build_plan(*, data_dir: Path, api_port: int, zenoh_port: int, robots: list[str], meshcat: bool,
                meshcat_port: int, service_id: str = "main"):
     """The children of ``up``, in start order (a list of ``ChildSpec``)."""
-    from server.stack.supervisor import ChildSpec, http_ok, port_open
+    from server.stack.supervisor import ChildSpec, http_json, port_open
+
+    def everything_up() -> bool:
+        """The API answers, the service behind it answers, and every simulated robot is alive."""
+        health = http_json(f"http://{HOST}:{api_port}/api/health", timeout=2.0) or {}
+        alive = set((health.get("service") or {}).get("robots_alive") or [])
+        return health.get("service") is not None and set(robots) <= alive
 
     endpoint = f"tcp/{HOST}:{zenoh_port}"
     service = ["service", "--connect", endpoint, "--data-dir", str(data_dir), "--service-id", service_id]
@@ -44,8 +50,7 @@ def build_plan(*, data_dir: Path, api_port: int, zenoh_port: int, robots: list[s
                                                          "--connect", endpoint)))
     plan.append(ChildSpec("api", _dmp_coach("api", "--connect", endpoint, "--host", HOST,
                                             "--port", str(api_port), "--service-id", service_id),
-                          ready=lambda: http_ok(f"http://{HOST}:{api_port}/api/health"),
-                          ready_timeout=90))
+                          ready=everything_up, ready_timeout=180))
     return plan
 
 

@@ -9,6 +9,7 @@ others.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -178,9 +179,11 @@ def port_free(host: str, port: int) -> bool:
             return False
 
 
-def http_ok(url: str, timeout: float = 1.0) -> bool:
+def http_json(url: str, timeout: float = 1.0):
+    """The JSON body of a 2xx answer from ``url``, or None (not up, not 2xx, not JSON)."""
     try:
         with urllib.request.urlopen(url, timeout=timeout) as resp:
-            return 200 <= resp.status < 300
+            return json.loads(resp.read()) if 200 <= resp.status < 300 else None
     except (urllib.error.URLError, OSError, ValueError):
-        return False
+        return None
+

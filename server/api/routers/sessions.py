@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Literal
 
 from fastapi import APIRouter, Path
-from fastapi.responses import JSONResponse
 
 from server.api.routers.common import ERRORS, BehaviourId, GatewayDep, SessionId, TokenDep
 from server.api.schemas import (
