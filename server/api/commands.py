@@ -36,7 +36,7 @@ def api(
     app = create_app(settings)
     print(f"API on http://{settings.api_host}:{settings.api_port} (service {settings.service_id})", flush=True)
     uvicorn.run(app, host=settings.api_host, port=settings.api_port, log_level=log_level.lower(),
-                ws_max_size=MAX_PAYLOAD_BYTES, ws="websockets", timeout_graceful_shutdown=3)
+                ws_max_size=MAX_PAYLOAD_BYTES, ws="websockets-sansio", timeout_graceful_shutdown=3)
 
 
 def register(app: typer.Typer) -> None:

@@ -248,7 +248,24 @@ class SessionViewer:
         mg = self._mg
         self._vis["coach"][name].set_object(
             mg.Line(mg.PointsGeometry(path.T), mg.LineBasicMaterial(color=color, linewidth=3)))
+        if name == "original" and self._last_paths.get(name) is None:
+            self._aim_camera(path)
         self._last_paths[name] = path
+
+    def _aim_camera(self, path: np.ndarray) -> None:
+        """Orbit around the path's centre, from the front (3-D tasks) or from above (planar)."""
+        center = path.mean(axis=0)
+        span = float(np.ptp(path, axis=0).max())
+        distance = max(4.0 * span, 0.8)
+        if self.robot.task_dim == 2:
+            offset = np.array([0.0, -0.35 * distance, distance])  # above, slightly from the side
+        else:
+            offset = np.array([distance, 0.4 * distance, 0.3 * distance])  # in front of the robot (+x)
+        translation = np.eye(4)
+        translation[:3, 3] = center
+        self._vis["/Cameras/default"].set_transform(translation)
+        # the camera's own frame is y-up: world (x, y, z) is (x, z, -y) there
+        self._vis["/Cameras/default/rotated/<object>"].set_property("position", [offset[0], offset[2], -offset[1]])
 
     def _send_marker(self, origin, direction, r_m) -> None:
         o = _as_vec3(origin)

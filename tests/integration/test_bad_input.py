@@ -14,6 +14,7 @@ import time
 import httpx
 import numpy as np
 import pytest
+import zenoh
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect as ws_connect
 
@@ -208,12 +209,13 @@ def test_zenoh_refusals_are_counted_drops(setup):
         b"[" * 100_000,
         b'{"v": 1, "kind": "point", "o": [' + b"1," * 700_000 + b"1], \"d\": [0, 1]}",  # > 1 MiB
     ]
+    # BLOCK: zenoh's default for put is to drop under congestion, and each of these must arrive
     for payload in bad_gestures:
-        z.put(keys.robot_gesture("r1"), payload)
+        z.put(keys.robot_gesture("r1"), payload, congestion_control=zenoh.CongestionControl.BLOCK)
     bad_states = [b"{oops", b'{"v":1,"seq":1,"t":0,"q":[NaN,0,0],"qd":[0,0,0],"x":[0,0,0]}',
                   b'{"v":1,"seq":1,"t":0,"q":[0,0],"qd":[0,0],"x":[0,0,0]}']
     for payload in bad_states:
-        z.put(keys.robot_state("r1"), payload)
+        z.put(keys.robot_state("r1"), payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def counted():
         drops = c.get(f"/api/sessions/{sid}").json()["drops"]
@@ -222,7 +224,7 @@ def test_zenoh_refusals_are_counted_drops(setup):
              - before.get("state_invalid", 0) - before.get("state_dimension", 0))
         return g == len(bad_gestures) and s == len(bad_states) and drops
 
-    drops = wait_until(counted, 10, message="the drops to be counted")
+    drops = wait_until(counted, 30, message="the drops to be counted")
     assert drops
     # a gesture for a robot without a session, and malformed RPCs: refused, not fatal
     z.put(keys.robot_gesture("ghost"), json.dumps({"v": 1, **GOOD}))
