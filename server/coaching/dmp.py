@@ -62,7 +62,7 @@ def periodic_dmp_step(phase, omega, dt, weights, centers, width, amplitude, goal
     transformation_step(y, z, y_dot, goal, f, omega, alpha_z, beta_z, dt)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # computed beside running control loops: must not hold the GIL
 def periodic_limit_cycle(weights, centers, width, amplitude, goal, alpha_z, beta_z, omega, dt, y0, z0, periods, n_samples):
     """Joint positions of the periodic DMP over one period after ``periods`` settling periods.
 

@@ -195,10 +195,12 @@ class CoachingLoop:
 
         The DMP then converges from there onto the pattern (its attractor), without a jump.
         """
+        shape = (self.robot.n_joints,)
         q = np.asarray(q, dtype=float)
-        if q.shape != (self.robot.n_joints,) or not np.all(np.isfinite(q)):
-            raise ValueError(f"joint state must be {self.robot.n_joints} finite numbers")
-        self.dmp.reset(q, None if qd is None else np.asarray(qd, dtype=float), self.phase_source.omega)
+        qd = np.zeros(shape) if qd is None else np.asarray(qd, dtype=float)
+        if q.shape != shape or qd.shape != shape or not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
+            raise ValueError(f"joint positions and velocities must be {self.robot.n_joints} finite numbers each")
+        self.dmp.reset(q, qd, self.phase_source.omega)
 
     def set_gesture(self, gesture: PointGesture | None) -> None:
         """Set (or clear, with None) the coaching point: origin o and unit direction d, task frame."""
@@ -296,9 +298,14 @@ class CoachingLoop:
         """Joint positions of one steady period of the current (or given) weights, (n, k)."""
         return self.dmp.limit_cycle(self.phase_source.omega, self.dt, n_samples, weights)
 
-    def path(self, n_samples: int = 200, weights=None) -> np.ndarray:
-        """End-effector positions (n, 3) of one steady period of the current (or given) weights."""
-        return np.array([self.robot.ee_position(q) for q in self.joint_cycle(n_samples, weights)])
+    def path(self, n_samples: int = 200, weights=None, robot=None) -> np.ndarray:
+        """End-effector positions (n, 3) of one steady period of the current (or given) weights.
+
+        ``robot``: another instance of the same model, for a caller on another thread than the
+        one ticking (each instance has its own Pinocchio data).
+        """
+        robot = robot or self.robot
+        return robot.ee_path(self.joint_cycle(n_samples, weights))
 
 
 def _oscillator_signal(positions: np.ndarray) -> np.ndarray:

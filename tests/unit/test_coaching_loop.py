@@ -108,6 +108,9 @@ def test_non_finite_gestures_are_refused_and_weights_untouched(planar):
         loop.weights = np.full_like(before, np.nan)
     with pytest.raises(ValueError):
         loop.reset_state([0.0, np.nan, 0.0])
+    with pytest.raises(ValueError):
+        loop.reset_state([0.0, 1.0, 0.0], [0.0, np.inf, 0.0])
+    assert np.all(np.isfinite(loop.tick().q))
     assert np.array_equal(loop.weights, before)
 
 
