@@ -16,8 +16,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    # Inside a container the processes must be reachable from the other containers;
-    # compose publishes them on the host's 127.0.0.1 only.
+    # The behaviours database (the volume below).
     DMP_COACH_DATA_DIR=/data
 WORKDIR /app
 

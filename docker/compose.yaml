@@ -16,7 +16,7 @@ x-python: &python
     context: ..
     dockerfile: docker/Dockerfile
   restart: unless-stopped
-  environment: &python-env
+  environment:
     DMP_COACH_ZENOH_USER: ${DMP_COACH_ZENOH_USER:-coach}
     DMP_COACH_ZENOH_PASSWORD: ${DMP_COACH_ZENOH_PASSWORD:-change-me}
   depends_on:

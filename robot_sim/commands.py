@@ -12,19 +12,15 @@ from typing import Optional
 import typer
 
 
-def _parse_q0(text: str | None, n: int):
+def _parse_q0(text: str | None, n: int) -> list[float] | None:
+    """The numbers of ``--q0`` (their count and finiteness are checked by ``RobotSimulator``)."""
     if text is None:
         return None
-    import numpy as np
-
     parts = [p for p in re.split(r"[,\s]+", text.strip()) if p]
     try:
-        q = np.array([float(p) for p in parts])
+        return [float(p) for p in parts]
     except ValueError:
         raise ValueError(f"--q0 must be {n} numbers separated by commas, got {text!r}") from None
-    if q.shape != (n,) or not np.all(np.isfinite(q)):
-        raise ValueError(f"--q0 must be {n} finite numbers separated by commas, got {text!r}")
-    return q
 
 
 def _fail(message: str, code: int) -> None:
@@ -59,23 +55,22 @@ def sim(
     rid = robot_id if robot_id is not None else re.sub(r"[^A-Za-z0-9_-]", "_", robot)[:64]
     if not keys.valid_id(rid):
         _fail(f"invalid robot id {rid!r}: expected 1-64 characters of [A-Za-z0-9_-]", 2)
-    try:
-        q_init = _parse_q0(q0, model.n_joints)
-    except ValueError as exc:
-        _fail(str(exc), 2)
-    if not (1.0 <= rate <= 10_000.0):
-        _fail(f"--rate must be within [1, 10000] Hz, got {rate}", 2)
-
     from robot_sim.sim import RobotSimulator
     from server.service.fabric import open_session
+
+    # The simulator checks --q0 and --rate itself; build it before connecting so a bad
+    # argument is reported at once, whether or not the router is reachable.
+    try:
+        simulator = RobotSimulator(model, rid, None, rate=rate, q0=_parse_q0(q0, model.n_joints))
+    except ValueError as exc:
+        _fail(str(exc), 2)
 
     try:
         session = open_session(settings.zenoh_connect, user=settings.zenoh_user,
                                password=settings.zenoh_password)
     except Exception as exc:
         _fail(f"cannot open a zenoh session to {settings.zenoh_connect}: {str(exc).splitlines()[0] if str(exc) else exc}", 1)
-
-    simulator = RobotSimulator(model, rid, session, rate=rate, q0=q_init)
+    simulator.session = session
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: simulator.stop())

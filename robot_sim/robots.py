@@ -160,6 +160,15 @@ class Robot:
         pin.forwardKinematics(self.model, self.data, q)
         return pin.updateFramePlacement(self.model, self.data, self.ee_frame_id).translation.copy()
 
+    def ee_position_unchecked(self, q: np.ndarray) -> np.ndarray:
+        """``ee_position`` without the input check, for hot loops (the robot simulator).
+
+        ``q`` must already be a float64 array of shape ``(n_joints,)``: nothing is checked
+        or converted. Returns a fresh ``(3,)`` array.
+        """
+        pin.forwardKinematics(self.model, self.data, q)
+        return pin.updateFramePlacement(self.model, self.data, self.ee_frame_id).translation.copy()
+
     def kinematics(self, q) -> tuple[np.ndarray, np.ndarray]:
         """Task-space position and position Jacobian of the end-effector, one FK pass.
 
@@ -217,6 +226,11 @@ class Robot:
         """Joint positions clipped to ``[lower_limits, upper_limits]`` (a fresh array)."""
         q = self._check_q(q)
         return np.clip(q, self.lower_limits, self.upper_limits)
+
+    def neutral(self) -> np.ndarray:
+        """Pinocchio's neutral configuration clipped into the position limits (a fresh array)."""
+        return np.clip(np.asarray(pin.neutral(self.model), dtype=float), self.lower_limits,
+                       self.upper_limits)
 
     def within_limits(self, q, tol: float = 0.0) -> bool:
         """True if every joint of ``q`` is inside its position limits (up to ``tol``)."""

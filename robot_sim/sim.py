@@ -10,14 +10,17 @@ One ``RobotSimulator`` per robot id. On the Zenoh fabric it
   drift; a tick that is more than a period late is counted and the schedule re-based instead of
   bursting);
 - answers the queryable ``coach/robot/<rid>/info`` (``RobotInfo``; ``model`` is the robot's
-  canonical name, so ``load_robot(info.model)`` rebuilds it);
+  canonical name, so ``load_robot(info.model)`` rebuilds it), polled about every
+  ``INFO_POLL_S`` (50 ms, every 25th tick at 500 Hz);
 - declares the liveliness token ``coach/alive/robot/<rid>`` while it runs.
 
 Input safety: a command is accepted only if it is valid JSON of the ``CommandPayload`` schema,
 at most ``MAX_COMMAND_BYTES`` long, with ``n_joints`` finite values in ``q`` (and ``qd``); its
 ``q`` is clamped to the position limits and its ``qd`` to the velocity limits. Anything else is
 dropped, counted per reason (``stats()``) and logged at a limited rate. Whatever arrives, the
-state stays finite and inside the limits.
+state stays finite and inside the limits: the initial position, every accepted command, the
+gain and the velocity limits are finite (checked once, on receipt or at construction), so the
+control tick itself needs no check.
 
 When no valid command has arrived for ``hold_after_s`` (100 ms), the robot holds: the target
 becomes the position at that moment, with zero feed-forward velocity.
@@ -26,11 +29,16 @@ Zenoh callbacks never call the Zenoh API: the command callback only parses and s
 latest command under a lock; info queries are taken from a channel and answered by the
 simulation thread.
 
-Tracking model (per joint, period dt)::
+Tracking model (per joint, period dt): the position error decays exactly as the first-order
+system e' = -kp e over one period (not an Euler step of it, which oscillates once kp dt > 2,
+i.e. below 25 Hz with kp = 50), then the speed is saturated and the position clipped::
 
-    qd_des = clip(qd_cmd + kp * (q_cmd - q), -v_max, v_max)
+    qd_des = clip(qd_cmd + (q_cmd - q) * (1 - exp(-kp dt)) / dt, -v_max, v_max)
     q'     = clip(q + qd_des * dt, lower, upper)
     qd     = (q' - q) / dt                 # what is published, |qd| <= v_max
+
+With qd_cmd = 0 the error shrinks by the factor exp(-kp dt) in (0, 1) per tick (less when
+saturated), so a step converges monotonically, without overshoot, at any rate.
 """
 
 from __future__ import annotations
@@ -63,6 +71,8 @@ MAX_COMMAND_BYTES = 16 * 1024
 #: Speed used for joints whose model has no (or a non-positive) velocity limit.
 FALLBACK_VELOCITY_LIMIT = 2.0 * np.pi
 DROP_LOG_PERIOD_S = 5.0
+#: How often the info queryable is polled (the simulation thread answers it between ticks).
+INFO_POLL_S = 0.05
 
 
 @dataclass
@@ -80,18 +90,27 @@ def effective_velocity_limits(robot) -> np.ndarray:
     return v
 
 
-def track(q, q_cmd, qd_cmd, dt, kp, lower, upper, vmax):
-    """One step of the tracking model; returns (q_next, qd). Pure, vectorised."""
-    qd_des = np.clip(qd_cmd + kp * (q_cmd - q), -vmax, vmax)
+def tracking_gain(kp: float, dt: float) -> float:
+    """The gain that makes one period of ``track`` the exact first-order decay exp(-kp dt)."""
+    return float(-np.expm1(-kp * dt) / dt)
+
+
+def track(q, q_cmd, qd_cmd, dt, kp, lower, upper, vmax, gain=None):
+    """One step of the tracking model; returns (q_next, qd). Pure, vectorised.
+
+    ``gain`` is ``tracking_gain(kp, dt)`` (computed when not given): below 1/dt at any rate,
+    so the error never changes sign within a period.
+    """
+    if gain is None:
+        gain = tracking_gain(kp, dt)
+    qd_des = np.clip(qd_cmd + gain * (q_cmd - q), -vmax, vmax)
     q_next = np.clip(q + qd_des * dt, lower, upper)
-    qd = (q_next - q) / dt
-    # Clipping q can only shrink |qd|; guard against rounding anyway.
-    qd = np.clip(qd, -vmax, vmax)
-    return q_next, qd
+    # Clipping q can only shrink |qd|, so |qd| <= vmax.
+    return q_next, (q_next - q) / dt
 
 
 def default_q0(robot) -> np.ndarray:
-    """First sample of the robot's default demonstration, else the neutral pose, in limits."""
+    """First sample of the robot's default demonstration, else ``robot.neutral()``, in limits."""
     q0 = None
     try:
         from robot_sim.demos import default_demonstration
@@ -103,16 +122,8 @@ def default_q0(robot) -> np.ndarray:
     except Exception as exc:  # demos not available for this robot (e.g. a URDF)
         log.debug("no default demonstration for %s: %s", robot.name, exc)
     if q0 is None:
-        import pinocchio as pin
-
-        q0 = np.asarray(pin.neutral(robot.model), dtype=float)
-    return _clamp_into(q0, robot)
-
-
-def _clamp_into(q, robot) -> np.ndarray:
-    lo = np.asarray(robot.lower_limits, dtype=float)
-    hi = np.asarray(robot.upper_limits, dtype=float)
-    return np.clip(np.asarray(q, dtype=float), lo, hi)
+        return robot.neutral()
+    return robot.clamp(q0)
 
 
 class RobotSimulator:
@@ -124,12 +135,15 @@ class RobotSimulator:
         keys.check_id(robot_id)
         if not (np.isfinite(rate) and 1.0 <= rate <= 10_000.0):
             raise ValueError(f"rate must be within [1, 10000] Hz, got {rate}")
+        if not (np.isfinite(kp) and kp > 0):
+            raise ValueError(f"kp must be a positive number, got {kp}")
         self.robot = robot
         self.robot_id = robot_id
         self.session = session
         self.rate = float(rate)
         self.period = 1.0 / self.rate
         self.kp = float(kp)
+        self._gain = tracking_gain(self.kp, self.period)
         self.hold_after_s = float(hold_after_s)
         self._clock = clock
         n = robot.n_joints
@@ -143,10 +157,10 @@ class RobotSimulator:
             q = np.asarray(q0, dtype=float).ravel()
             if q.shape != (n,) or not np.all(np.isfinite(q)):
                 raise ValueError(f"q0 must be {n} finite joint positions, got {np.asarray(q0).tolist()}")
-            q = _clamp_into(q, robot)
+            q = robot.clamp(q)
         self.q = q
         self.qd = np.zeros(n)
-        self.x = np.asarray(robot.ee_position(self.q), dtype=float)
+        self.x = robot.ee_position(self.q)
         self.seq = 0
         self.t0 = clock()
         self.t = 0.0
@@ -234,12 +248,11 @@ class RobotSimulator:
                 self._hold_q = self.q.copy()
                 self.holding = True
             target, ff = self._hold_q, 0.0
-        q, qd = track(self.q, target, ff, self.period, self.kp, self.lower, self.upper, self.vmax)
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):  # cannot happen; stay safe
-            self._counts["nonfinite_step"] += 1
-            q, qd = self.q, np.zeros(self.n_joints)
+        # Every input is finite (validated on receipt / at construction): no per-tick check.
+        q, qd = track(self.q, target, ff, self.period, self.kp, self.lower, self.upper, self.vmax,
+                      self._gain)
         self.q, self.qd = q, qd
-        self.x = np.asarray(self.robot.ee_position(q), dtype=float)
+        self.x = self.robot.ee_position_unchecked(q)
         self.seq += 1
         self.t = now - self.t0
         return {"v": 1, "seq": self.seq, "t": self.t, "q": q.tolist(), "qd": qd.tolist(),
@@ -284,7 +297,7 @@ class RobotSimulator:
         log.info("robot %s (%s) on the fabric, %d joints, %.0f Hz", rid, self.robot.name,
                  self.n_joints, self.rate)
 
-    def _answer_queries(self, budget: int = 8) -> None:
+    def _answer_queries(self, budget: int = 64) -> None:
         if self._queryable is None:
             return
         for _ in range(budget):
@@ -322,6 +335,8 @@ class RobotSimulator:
         start = clock()
         end = None if duration is None else start + duration
         k = 0
+        info_every = max(1, int(round(self.rate * INFO_POLL_S)))
+        ticks = 0
         try:
             while not self._stop.is_set():
                 deadline = start + k * period
@@ -340,7 +355,9 @@ class RobotSimulator:
                     k = 0
                 state = self.step(now)
                 self._publish(state)
-                self._answer_queries()
+                if ticks % info_every == 0:
+                    self._answer_queries()
+                ticks += 1
                 k += 1
                 if end is not None and now >= end:
                     break

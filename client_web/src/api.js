@@ -58,7 +58,6 @@ export async function request(method, path, { body, token, timeoutMs = 8000 } = 
 }
 
 export const api = {
-  health: () => request('GET', '/api/health', { timeoutMs: 3000 }),
   robots: () => request('GET', '/api/robots', { timeoutMs: 4000 }),
   sessions: () => request('GET', '/api/sessions', { timeoutMs: 4000 }),
   session: (sid) => request('GET', `/api/sessions/${encodeURIComponent(sid)}`),

@@ -27,6 +27,13 @@ function timeGaps(u, sidx, idx0, idx1, nullGaps) {
   return out;
 }
 
+/** |C|: the norm of the coupling term C_y. */
+export function couplingNorm(c) {
+  let c2 = 0;
+  for (const v of c) c2 += v * v;
+  return Math.sqrt(c2);
+}
+
 const JOINT_COLOURS = ['#2563eb', '#dc2626', '#16a34a', '#9333ea', '#ea580c', '#0891b2', '#ca8a04', '#db2777'];
 
 function baseOptions(el, title, series, extra = {}) {
@@ -68,10 +75,6 @@ class LiveChart {
   /** uPlot's data (what the chart holds), for tests: [t[], series1[], ...] */
   get data() {
     return this.plot.data;
-  }
-
-  get samples() {
-    return this.ring.length;
   }
 
   push(values) {
@@ -194,26 +197,20 @@ export class Charts {
     this.lastT = -Infinity;
   }
 
-  /** One telemetry message: {t, q, c_y, s, omega, ...}. */
+  /** One telemetry message (TelemetryPayload): {t, q, c_y, s, omega, ...}. */
   push(msg) {
-    const t = Number(msg.t);
-    if (!Number.isFinite(t)) return;
+    const { t, q } = msg;
     if (t < this.lastT - 1e-9) this.clear(); // the session restarted: its clock began again
     if (t === this.lastT) return;
     this.lastT = t;
-    const q = Array.isArray(msg.q) ? msg.q : [];
-    if (q.length && q.length !== this.jointNames.length) {
-      this.setJoints(q.map((_, i) => `q${i + 1}`));
-    }
-    const row = new Array(1 + this.jointNames.length);
+    // Telemetry can come before the session state that names the joints.
+    if (q.length !== this.jointNames.length) this.setJoints(q.map((_, i) => `q${i + 1}`));
+    const row = new Array(1 + q.length);
     row[0] = t;
-    for (let i = 0; i < this.jointNames.length; i++) row[i + 1] = q[i];
+    for (let i = 0; i < q.length; i++) row[i + 1] = q[i];
     this.joints.push(row);
-    const c = Array.isArray(msg.c_y) ? msg.c_y : [];
-    let c2 = 0;
-    for (const v of c) c2 += v * v;
-    this.coupling.push([t, Math.sqrt(c2), Number(msg.s)]);
-    this.omega.push([t, Number(msg.omega)]);
+    this.coupling.push([t, couplingNorm(msg.c_y), msg.s]);
+    this.omega.push([t, msg.omega]);
   }
 
   draw() {

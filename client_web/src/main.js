@@ -3,7 +3,7 @@
 
 import './style.css';
 import { api, ApiError } from './api.js';
-import { Charts } from './charts.js';
+import { Charts, couplingNorm } from './charts.js';
 import { PathView, PLANES } from './pathview.js';
 import { SessionSocket } from './socket.js';
 import * as store from './store.js';
@@ -13,40 +13,19 @@ const $$ = (sel, root = document) => Array.from(root.querySelectorAll(sel));
 
 const POLL_ROBOTS_MS = 2000;
 const POLL_SESSIONS_MS = 2000;
-const POLL_SESSION_MS = 1000;
+const POLL_SESSION_MS = 1000; // only while the WebSocket does not push the session state
+const STATE_STALE_MS = 5000; // the WebSocket pushes it once a second; poll only if it stays silent
 const POLL_PATH_MS = 1000;
 const POLL_BEHAVIOURS_MS = 5000;
 const TELEMETRY_STALE_MS = 2000;
+const REST_GESTURE_MS = 100; // gestures over REST (no stream) at 10 Hz
 
-// --- tolerant readers of API objects ---------------------------------------------------------
+// The API's objects are read exactly as docs/architecture.md and server/api/schemas.py define
+// them: robots {robot_id, model, paper_coupling, session_id, ...}, sessions (SessionState)
+// {session_id, robot_id, parameters.coupling, ...}, behaviours {id, name, robot_model, ...}.
 
-const asList = (data, key) => (Array.isArray(data) ? data : (data && Array.isArray(data[key]) ? data[key] : []));
-const robotIdOf = (r) => r.robot_id ?? r.id;
-const sessionIdOf = (s) => s.session_id ?? s.id;
-const behaviourIdOf = (b) => b.behaviour_id ?? b.id;
-const behaviourModelOf = (b) => b.model ?? b.robot_model ?? (b.robot && b.robot.model) ?? b.robot ?? '';
-
-function couplingDefaultsOf(robot) {
-  if (!robot) return null;
-  const candidates = [
-    robot.coupling,
-    robot.paper_coupling,
-    robot.defaults && robot.defaults.coupling,
-    robot.paper_defaults && robot.paper_defaults.coupling,
-    robot.paper_defaults,
-    robot.defaults,
-  ];
-  return candidates.find((c) => c && typeof c === 'object' && 'gamma' in c) || null;
-}
-
-function sessionRadius(session) {
-  const p = session && session.parameters;
-  const c = p && (p.coupling || p);
-  if (c && Number.isFinite(c.r_m)) return c.r_m;
-  const robot = session && state.robots.find((r) => robotIdOf(r) === session.robot_id);
-  const d = couplingDefaultsOf(robot);
-  return d && Number.isFinite(d.r_m) ? d.r_m : 0.2;
-}
+/** r_m of the open session's coaching field (the radius drawn around the gesture). */
+const sessionRadius = (session) => (session ? session.parameters.coupling.r_m : 0);
 
 // --- state -----------------------------------------------------------------------------------
 
@@ -70,6 +49,10 @@ const state = {
   gestureErrors: 0,
   lastVersion: null,
   paths: null,
+  stateAt: -Infinity, // when the WebSocket last pushed the session state
+  socketEverOpen: false, // per session: the next open is a reconnection
+  tokenRejected: false, // per session: reported once
+  wsRole: null,
 };
 
 const token = () => store.getToken(state.sid);
@@ -78,6 +61,7 @@ const token = () => store.getToken(state.sid);
 
 let toastTimer = 0;
 let lastToast = { text: '', at: 0 };
+let feedbackCount = 0; // activity lines ever written (each line's data-seq)
 
 function feedback(text, kind = 'ok') {
   const now = performance.now();
@@ -92,6 +76,7 @@ function feedback(text, kind = 'ok') {
   const li = document.createElement('li');
   li.className = kind;
   li.dataset.kind = kind;
+  li.dataset.seq = String(++feedbackCount);
   const time = new Date().toLocaleTimeString();
   li.innerHTML = `<time>${time}</time> `;
   li.appendChild(document.createTextNode(text));
@@ -155,13 +140,18 @@ function renderWsIndicator() {
   setIndicator('#ind-ws', 'down', `disconnected · retry${secs}`, `attempt ${ws.attempt}; exponential backoff`);
 }
 
+/** The latest telemetry while it is fresh (robot there, stream flowing), else null. */
+function freshTelemetry() {
+  return state.telemetry && performance.now() - state.telemetryAt < TELEMETRY_STALE_MS ? state.telemetry : null;
+}
+
 function robotStatus() {
   const s = state.session;
   if (!s) return null;
-  const fresh = state.telemetry && performance.now() - state.telemetryAt < TELEMETRY_STALE_MS;
-  if (!fresh && state.apiOk === false) return 'unknown'; // nobody to ask
-  let st = (fresh && state.telemetry.robot) || s.robot || 'waiting';
-  if (state.robotsLoaded && state.apiOk && !state.robots.some((r) => robotIdOf(r) === s.robot_id && r.alive !== false)) st = 'gone';
+  const t = freshTelemetry();
+  if (!t && state.apiOk === false) return 'unknown'; // nobody to ask
+  let st = t ? t.robot : s.robot;
+  if (state.robotsLoaded && state.apiOk && !state.robots.some((r) => r.robot_id === s.robot_id && r.alive)) st = 'gone';
   return st;
 }
 
@@ -208,11 +198,11 @@ function renderRobots() {
   } else {
     ul.innerHTML = state.robots
       .map((r) => {
-        const rid = robotIdOf(r);
+        const rid = r.robot_id;
         const sess = r.session_id || state.sessions.find((s) => s.robot_id === rid);
         const about = r.model ? `${esc(r.model)} · ${esc(r.n_joints)} joints` : 'model unknown (no answer yet)';
         return `<li class="robot" data-robot="${esc(rid)}" data-testid="robot-${esc(rid)}">
-          <i class="dot ${r.alive === false ? 'down' : 'ok'}"></i><b>${esc(rid)}</b> <span class="muted">${about}</span>
+          <i class="dot ${r.alive ? 'ok' : 'down'}"></i><b>${esc(rid)}</b> <span class="muted">${about}</span>
           ${sess ? `<span class="tag">in session</span>` : ''}</li>`;
       })
       .join('');
@@ -220,11 +210,11 @@ function renderRobots() {
   // The form's robot choice, keeping the current selection.
   const sel = $('#f-robot');
   const prev = sel.value;
-  const ids = state.robots.map(robotIdOf);
+  const ids = state.robots.map((r) => r.robot_id);
   const same = ids.length === sel.options.length && ids.every((id, i) => sel.options[i].value === id);
   if (!same) {
     sel.innerHTML = state.robots
-      .map((r) => `<option value="${esc(robotIdOf(r))}">${esc(robotIdOf(r))} (${esc(r.model)})</option>`)
+      .map((r) => `<option value="${esc(r.robot_id)}">${esc(r.robot_id)} (${esc(r.model)})</option>`)
       .join('');
     if (ids.includes(prev)) sel.value = prev;
     else if (ids.length) onRobotChosen();
@@ -232,14 +222,18 @@ function renderRobots() {
   $('#f-submit').disabled = !ids.length;
 }
 
+/** The robot chosen in the start form (undefined when none is listed). */
+function chosenRobot() {
+  return state.robots.find((r) => r.robot_id === $('#f-robot').value);
+}
+
 function onRobotChosen() {
-  const robot = state.robots.find((r) => robotIdOf(r) === $('#f-robot').value);
-  fillCouplingDefaults(robot);
+  fillCouplingDefaults(chosenRobot());
   renderBehaviourChoice();
 }
 
 function fillCouplingDefaults(robot) {
-  const c = couplingDefaultsOf(robot);
+  const c = robot && robot.paper_coupling; // null while the robot's model is unknown
   if (!c) return;
   const round = (v) => (Number.isFinite(v) ? Number(v.toPrecision(6)) : '');
   $('#f-gamma').value = round(c.gamma);
@@ -249,14 +243,14 @@ function fillCouplingDefaults(robot) {
 }
 
 function renderBehaviourChoice() {
-  const robot = state.robots.find((r) => robotIdOf(r) === $('#f-robot').value);
+  const robot = chosenRobot();
   const sel = $('#f-behaviour');
   const prev = sel.value;
-  const fits = state.behaviours.filter((b) => !robot || !behaviourModelOf(b) || behaviourModelOf(b) === robot.model);
+  const fits = state.behaviours.filter((b) => !robot || b.robot_model === robot.model);
   sel.innerHTML =
     '<option value="">its demonstration (learned)</option>' +
-    fits.map((b) => `<option value="${esc(behaviourIdOf(b))}">saved: ${esc(b.name)}</option>`).join('');
-  if (fits.some((b) => behaviourIdOf(b) === prev)) sel.value = prev;
+    fits.map((b) => `<option value="${esc(b.id)}">saved: ${esc(b.name)}</option>`).join('');
+  if (fits.some((b) => b.id === prev)) sel.value = prev;
 }
 
 function renderBehaviours() {
@@ -267,12 +261,10 @@ function renderBehaviours() {
     const model = state.session && state.session.model;
     ul.innerHTML = state.behaviours
       .map((b) => {
-        const bid = behaviourIdOf(b);
-        const m = behaviourModelOf(b);
-        const fits = !model || !m || m === model;
-        return `<li class="behaviour" data-bid="${esc(bid)}" data-name="${esc(b.name)}">
-          <div><b>${esc(b.name)}</b> <span class="muted">${esc(m)}${b.steps != null ? ` · ${esc(b.steps)} step${b.steps === 1 ? '' : 's'}` : ''}${
-            Number.isFinite(b.created_at) ? ` · ${new Date(b.created_at * 1000).toLocaleString()}` : ''}</span></div>
+        const fits = !model || b.robot_model === model;
+        return `<li class="behaviour" data-bid="${esc(b.id)}" data-name="${esc(b.name)}">
+          <div><b>${esc(b.name)}</b> <span class="muted">${esc(b.robot_model)} · ${esc(b.steps)} step${b.steps === 1 ? '' : 's'} · ${
+            new Date(b.created_at * 1000).toLocaleString()}</span></div>
           <div class="row">
             <button data-bact="load" ${fits && state.sid ? '' : 'disabled'} title="Load these weights into the open session">Load</button>
             <button data-bact="export" title="Download as JSON">Export</button>
@@ -283,15 +275,13 @@ function renderBehaviours() {
   renderBehaviourChoice();
 }
 
+let sessionsHtml = null; // what the session list shows now
+
+/** Re-render the session list only when its content changed (it keeps keyboard focus). */
 function renderSessions() {
-  const ul = $('#session-list');
-  if (!state.sessions.length) {
-    ul.innerHTML = '<li class="empty">No sessions yet.</li>';
-    return;
-  }
-  ul.innerHTML = state.sessions
+  const html = !state.sessions.length ? '<li class="empty">No sessions yet.</li>' : state.sessions
     .map((s) => {
-      const sid = sessionIdOf(s);
+      const sid = s.session_id;
       const mine = !!store.getToken(sid);
       return `<li class="session ${sid === state.sid ? 'selected' : ''}" data-sid="${esc(sid)}" tabindex="0">
         <div><b>${esc(s.robot_id)}</b> <span class="muted">${esc(s.model)}</span>
@@ -303,6 +293,9 @@ function renderSessions() {
         </div></li>`;
     })
     .join('');
+  if (html === sessionsHtml) return;
+  sessionsHtml = html;
+  $('#session-list').innerHTML = html;
 }
 
 // --- the selected session --------------------------------------------------------------------
@@ -314,10 +307,9 @@ function renderSession() {
   if (!s) {
     chips.innerHTML = '';
   } else {
-    const t = state.telemetry;
-    const coaching = (t && t.coaching) || s.coaching;
-    const pattern = (t && t.pattern) || s.pattern;
-    const version = t ? t.behaviour_version : s.behaviour_version;
+    // The telemetry is newer than the session state, but only while it flows: stale (robot
+    // gone, stream stalled) it would hide what a control just changed.
+    const { coaching, pattern, behaviour_version: version } = freshTelemetry() || s;
     chips.innerHTML = `
       <span class="chip coaching-${esc(coaching)}" data-testid="chip-coaching" data-value="${esc(coaching)}">coaching ${esc(coaching)}</span>
       <span class="chip" data-testid="chip-pattern" data-value="${esc(pattern)}">pattern: ${esc(pattern)}</span>
@@ -338,7 +330,7 @@ function renderSession() {
 }
 
 function behaviourName(bid) {
-  const b = state.behaviours.find((x) => behaviourIdOf(x) === bid);
+  const b = state.behaviours.find((x) => x.id === bid);
   return b ? b.name : bid;
 }
 
@@ -363,19 +355,24 @@ function renderMeshcat() {
   }
 }
 
+/** A behaviour version seen (session state or telemetry): on a change the paths are re-fetched. */
+function noteVersion(version) {
+  if (state.lastVersion !== null && version !== state.lastVersion) refreshPath();
+  state.lastVersion = version;
+}
+
 function applySession(s) {
-  if (!s || sessionIdOf(s) !== state.sid) return;
+  if (s.session_id !== state.sid) return;
   const first = !state.session;
   state.session = s;
   if (first) {
     charts.setJoints(s.joint_names);
     if (!view.planes[state.sid]) setPlane(s.task_dim === 2 ? 'xy' : null, false);
   }
-  if (state.lastVersion !== null && s.behaviour_version !== state.lastVersion) refreshPath();
-  state.lastVersion = s.behaviour_version;
+  noteVersion(s.behaviour_version);
   // Keep the session list's entry in step with what the session just told us.
-  const i = state.sessions.findIndex((x) => sessionIdOf(x) === state.sid);
-  if (i >= 0 && state.sessions[i] !== s) {
+  const i = state.sessions.findIndex((x) => x.session_id === state.sid);
+  if (i >= 0) {
     state.sessions[i] = s;
     renderSessions();
   }
@@ -394,6 +391,11 @@ function selectSession(sid) {
   state.lastVersion = null;
   state.paths = null;
   state.ws = { state: 'idle', attempt: 0 };
+  state.stateAt = -Infinity;
+  state.socketEverOpen = false;
+  state.tokenRejected = false;
+  state.wsRole = null;
+  cancelRestGesture();
   charts.clear();
   pathView.reset();
   store.updateView({ sessionId: sid });
@@ -411,10 +413,9 @@ function selectSession(sid) {
 function onSocketStatus(st) {
   const was = state.ws.state;
   state.ws = st;
-  if (st.state === 'open' && was !== 'open' && st.attempt === 0 && state.socketEverOpen) {
+  if (st.state === 'open' && was !== 'open' && state.socketEverOpen) {
     feedback('Stream reconnected', 'ok');
-    refreshSession();
-    refreshPath();
+    refreshPath(); // the session state is the socket's first message
   }
   if (st.state === 'open') state.socketEverOpen = true;
   if (st.state === 'closed' && was === 'open') feedback('Stream lost; reconnecting…', 'warn');
@@ -428,10 +429,7 @@ function onSocketMessage(msg) {
     state.telemetryCount++;
     charts.push(msg);
     pathView.setEndEffector(msg.x);
-    if (state.lastVersion !== null && msg.behaviour_version !== state.lastVersion) {
-      state.lastVersion = msg.behaviour_version;
-      refreshPath();
-    }
+    noteVersion(msg.behaviour_version);
     if (state.telemetryCount % 10 === 1) {
       renderReadout();
       renderSession();
@@ -441,8 +439,9 @@ function onSocketMessage(msg) {
       state.tokenRejected = true;
       feedback('The service does not accept this browser\'s coach token: watching only', 'warn');
     } else if (msg.role === 'coach') state.tokenRejected = false;
-    state.wsRole = msg.role || null;
-    applySession(msg.session || msg.state || msg);
+    state.wsRole = msg.role;
+    state.stateAt = performance.now();
+    applySession(msg.session);
   } else if (msg.type === 'error') {
     state.gestureErrors++;
     feedback(`Stream refused: ${msg.detail}`, 'error');
@@ -452,7 +451,7 @@ function onSocketMessage(msg) {
 function renderReadout() {
   const t = state.telemetry;
   if (!t) return;
-  const c = Math.hypot(...(t.c_y || [0]));
+  const c = couplingNorm(t.c_y);
   const hz = t.omega / (2 * Math.PI);
   $('#readout').textContent = `t ${t.t.toFixed(1)} s · Ω ${t.omega.toFixed(3)} rad/s (${hz.toFixed(3)} Hz) · |C| ${c.toFixed(2)} · s ${t.s.toFixed(2)}`;
 }
@@ -477,7 +476,7 @@ function poller(fn, ms) {
 
 async function refreshRobots() {
   try {
-    state.robots = asList(await api.robots(), 'robots');
+    state.robots = await api.robots();
     state.robotsLoaded = true;
     state.apiOk = true;
   } catch (err) {
@@ -497,13 +496,13 @@ async function refreshSessions() {
   const epoch = sessionsEpoch;
   let list;
   try {
-    list = asList(await api.sessions(), 'sessions');
+    list = await api.sessions();
   } catch {
     return;
   }
   if (epoch !== sessionsEpoch) return;
   state.sessions = list;
-  const ids = list.map(sessionIdOf);
+  const ids = list.map((s) => s.session_id);
   store.pruneTokens(ids);
   renderSessions();
   renderRobots();
@@ -513,7 +512,7 @@ async function refreshSessions() {
   } else if (!state.sid && view.sessionId && ids.includes(view.sessionId)) {
     selectSession(view.sessionId); // restore the tab's view after a reload
   } else if (state.sid) {
-    const s = list.find((x) => sessionIdOf(x) === state.sid);
+    const s = list.find((x) => x.session_id === state.sid);
     if (s && !state.session) applySession(s);
   }
 }
@@ -523,7 +522,7 @@ async function refreshSession() {
   if (!sid) return;
   try {
     const s = await api.session(sid);
-    if (sid === state.sid) applySession(s.session || s);
+    if (sid === state.sid) applySession(s);
   } catch {
     /* the sessions poll reports a session that ended */
   }
@@ -541,9 +540,9 @@ async function refreshPath() {
   pathBusy = true;
   try {
     const p = await api.path(sid);
-    if (sid === state.sid && p) {
+    if (sid === state.sid) {
       state.paths = p;
-      if (!view.planes[sid] && Array.isArray(p.original) && p.original.length) setPlane(bestPlane(p.original), false);
+      if (!view.planes[sid] && p.original.length) setPlane(bestPlane(p.original), false);
       pathView.setPaths(p.original, p.current);
     }
   } catch {
@@ -559,7 +558,7 @@ async function refreshPath() {
 
 async function refreshBehaviours() {
   try {
-    state.behaviours = asList(await api.behaviours(), 'behaviours');
+    state.behaviours = await api.behaviours();
   } catch {
     return;
   }
@@ -585,40 +584,47 @@ function bestPlane(points) {
 
 // --- coaching by pointer ---------------------------------------------------------------------
 
-let restQueue = null;
+let restQueue = null; // {sid, g}: the newest gesture waiting for the next REST send
 let restTimer = 0;
+
+function cancelRestGesture() {
+  clearTimeout(restTimer);
+  restTimer = 0;
+  restQueue = null;
+}
+
+function postGesture(sid, g) {
+  const what = g.kind === 'release' ? 'Release' : 'Gesture';
+  api.gestures(sid, [g], token()).catch((err) => feedback(`${what} refused: ${errorText(err)}`, 'error'));
+}
+
+/** One gesture to the service: over the WebSocket when it is open, else over REST (a point
+ * gesture at most at 10 Hz, the newest one winning; a release at once). */
+function deliverGesture(g) {
+  const sid = state.sid;
+  if (!sid) return;
+  if (g.kind === 'release') cancelRestGesture();
+  if (state.socket && state.socket.send({ type: 'gesture', gesture: g })) return;
+  if (g.kind === 'release') return postGesture(sid, g);
+  restQueue = { sid, g };
+  if (!restTimer) {
+    restTimer = setTimeout(() => {
+      const q = restQueue;
+      cancelRestGesture();
+      if (q) postGesture(q.sid, q.g);
+    }, REST_GESTURE_MS);
+  }
+}
 
 function sendGesture(g) {
   if (!state.sid) return;
   state.gesturesSent++;
-  if (state.socket && state.socket.send({ type: 'gesture', gesture: g })) return;
-  // No stream right now: send over REST at 10 Hz so the gesture still reaches the service.
-  restQueue = g;
-  if (!restTimer) {
-    restTimer = setTimeout(async () => {
-      restTimer = 0;
-      const q = restQueue;
-      restQueue = null;
-      if (!q) return;
-      try {
-        await api.gestures(state.sid, [q], token());
-      } catch (err) {
-        feedback(`Gesture refused: ${errorText(err)}`, 'error');
-      }
-    }, 100);
-  }
+  deliverGesture(g);
 }
 
 function releaseGesture() {
-  const status = $('#gesture-status');
-  status.textContent = `Released after ${pathView.sent} gesture messages. The field is off.`;
-  if (!state.sid) return;
-  const g = { kind: 'release' };
-  clearTimeout(restTimer);
-  restTimer = 0;
-  restQueue = null;
-  if (state.socket && state.socket.send({ type: 'gesture', gesture: g })) return;
-  api.gestures(state.sid, [g], token()).catch((err) => feedback(`Release refused: ${errorText(err)}`, 'error'));
+  $('#gesture-status').textContent = `Released after ${pathView.sent} gesture messages. The field is off.`;
+  deliverGesture({ kind: 'release' });
 }
 
 const pathView = new PathView($('#pathview'), {
@@ -658,7 +664,7 @@ const charts = new Charts({ joints: $('#chart-joints'), coupling: $('#chart-coup
 
 $('#f-robot').addEventListener('change', onRobotChosen);
 $('#f-defaults').addEventListener('click', () => {
-  fillCouplingDefaults(state.robots.find((r) => robotIdOf(r) === $('#f-robot').value));
+  fillCouplingDefaults(chosenRobot());
   feedback("Coaching field reset to the paper's values", 'ok');
 });
 
@@ -680,10 +686,10 @@ $('#session-form').addEventListener('submit', async (e) => {
     ok: (r) => `Session started on ${r.session.robot_id}; you are its coach`,
   });
   if (!res) return;
-  const sid = sessionIdOf(res.session);
+  const sid = res.session.session_id;
   sessionsEpoch++;
   store.setToken(sid, res.coach_token);
-  state.sessions = [...state.sessions.filter((s) => sessionIdOf(s) !== sid), res.session];
+  state.sessions = [...state.sessions.filter((s) => s.session_id !== sid), res.session];
   selectSession(sid);
   applySession(res.session);
   refreshSessions();
@@ -701,21 +707,25 @@ $('#robot-list').addEventListener('click', (e) => {
   const li = e.target.closest('li[data-robot]');
   if (!li) return;
   const sess = state.sessions.find((s) => s.robot_id === li.dataset.robot);
-  if (sess) selectSession(sessionIdOf(sess));
+  if (sess) selectSession(sess.session_id);
   else {
     $('#f-robot').value = li.dataset.robot;
     onRobotChosen();
   }
 });
 
+// Each control, and the session state in its reply: coaching {step, session}, undo
+// {undone, session}, pattern the session state itself; delete {deleted}.
+const inReply = (r) => r.session;
+const isReply = (r) => r;
 const ACTIONS = {
-  start: { label: 'Start coaching', run: (sid, tk) => api.coaching(sid, 'start', tk), ok: 'Coaching on: your gestures are being learned' },
-  pause: { label: 'Pause coaching', run: (sid, tk) => api.coaching(sid, 'pause', tk), ok: 'Coaching paused' },
-  stop: { label: 'Stop coaching', run: (sid, tk) => api.coaching(sid, 'stop', tk), ok: 'Coaching stopped: step kept (undo to revert)' },
-  undo: { label: 'Undo', run: (sid, tk) => api.undo(sid, tk), ok: 'Last coaching step undone' },
-  original: { label: 'Switch to original', run: (sid, tk) => api.pattern(sid, 'original', tk), ok: 'Showing the original pattern' },
-  coached: { label: 'Switch to coached', run: (sid, tk) => api.pattern(sid, 'coached', tk), ok: 'Back to the coached pattern' },
-  delete: { label: 'End session', run: (sid, tk) => api.deleteSession(sid, tk), ok: 'Session ended' },
+  start: { label: 'Start coaching', run: (sid, tk) => api.coaching(sid, 'start', tk), session: inReply, ok: 'Coaching on: your gestures are being learned' },
+  pause: { label: 'Pause coaching', run: (sid, tk) => api.coaching(sid, 'pause', tk), session: inReply, ok: 'Coaching paused' },
+  stop: { label: 'Stop coaching', run: (sid, tk) => api.coaching(sid, 'stop', tk), session: inReply, ok: 'Coaching stopped: step kept (undo to revert)' },
+  undo: { label: 'Undo', run: (sid, tk) => api.undo(sid, tk), session: inReply, ok: 'Last coaching step undone' },
+  original: { label: 'Switch to original', run: (sid, tk) => api.pattern(sid, 'original', tk), session: isReply, ok: 'Showing the original pattern' },
+  coached: { label: 'Switch to coached', run: (sid, tk) => api.pattern(sid, 'coached', tk), session: isReply, ok: 'Back to the coached pattern' },
+  delete: { label: 'End session', run: (sid, tk) => api.deleteSession(sid, tk), session: null, ok: 'Session ended' },
 };
 
 $('#controls').addEventListener('click', async (e) => {
@@ -734,7 +744,7 @@ $('#controls').addEventListener('click', async (e) => {
     refreshSessions();
     return;
   }
-  applySession(res && (res.session || res));
+  applySession(a.session(res));
   refreshPath();
 });
 
@@ -745,7 +755,7 @@ $('#save-form').addEventListener('submit', async (e) => {
   const name = $('#save-name').value.trim();
   if (!name) return;
   const res = await act('Save behaviour', $('#save-form button'), () => api.saveBehaviour(sid, name, token()), {
-    ok: (r) => `Saved “${(r && (r.name || (r.behaviour && r.behaviour.name))) || name}”`,
+    ok: (r) => `Saved “${r.name}”`,
   });
   if (res !== undefined) {
     $('#save-name').value = '';
@@ -764,7 +774,7 @@ $('#behaviour-list').addEventListener('click', async (e) => {
     if (!sid) return feedback('Select or start a session first', 'warn');
     const res = await act(`Load “${name}”`, b, () => api.loadBehaviour(sid, bid, token()), { ok: `Loaded “${name}”` });
     if (res !== undefined) {
-      applySession(res && (res.session || res));
+      applySession(res.session); // {step, session}
       refreshPath();
     }
   } else {
@@ -812,7 +822,11 @@ setPlane('xy', false);
 poller(refreshRobots, POLL_ROBOTS_MS);
 poller(refreshSessions, POLL_SESSIONS_MS);
 poller(refreshBehaviours, POLL_BEHAVIOURS_MS);
-setInterval(refreshSession, POLL_SESSION_MS);
+// The WebSocket pushes the session state once a second: poll it only while that does not come
+// (socket down, or open but silent).
+setInterval(() => {
+  if (state.ws.state !== 'open' || performance.now() - state.stateAt > STATE_STALE_MS) refreshSession();
+}, POLL_SESSION_MS);
 setInterval(refreshPath, POLL_PATH_MS);
 setInterval(() => {
   renderWsIndicator();
@@ -828,13 +842,16 @@ window.dmpCoach = {
   pathView,
   state,
   store,
+  /** Hand one message to the page as if the session's WebSocket had delivered it. */
+  receive: (msg) => onSocketMessage(msg),
   get stats() {
     return {
       telemetry: state.telemetryCount,
       gesturesSent: state.gesturesSent,
       gestureErrors: state.gestureErrors,
       ws: state.ws.state,
-      role: state.wsRole || null,
+      role: state.wsRole,
+      feedback: feedbackCount,
     };
   },
 };

@@ -52,7 +52,6 @@ export class PathView {
     this.pointer = null; // {id, press: [u, v], at: [u, v], o: [3], d: [3] | null}
     this.streamTimer = 0;
     this.sent = 0; // gestures streamed (for tests and the status line)
-    this.sendTimes = new Float64Array(64); // when the last 64 were sent (ring, ms)
 
     this.svg = el('svg', { class: 'pathview', role: 'img', 'aria-label': 'end-effector path' }, container);
     this.gGrid = el('g', { class: 'grid' }, this.svg);
@@ -78,13 +77,20 @@ export class PathView {
       this.svg.addEventListener(type, (e) => this.up(e));
     }
     this.svg.addEventListener('contextmenu', (e) => e.preventDefault());
-    this.ro = new ResizeObserver(() => this.render());
+    this.measured = null; // [w, h] of the container, re-measured only when it resizes
+    this.ro = new ResizeObserver(() => {
+      this.measured = null;
+      this.render();
+    });
     this.ro.observe(container);
     this.render();
   }
 
+  /** The container's size; cached between resizes, so drawing the end-effector at the
+   * telemetry rate never forces a layout. */
   get size() {
-    return [Math.max(100, this.container.clientWidth), Math.max(100, this.container.clientHeight)];
+    if (!this.measured) this.measured = [Math.max(100, this.container.clientWidth), Math.max(100, this.container.clientHeight)];
+    return this.measured;
   }
 
   setPlane(plane) {
@@ -96,14 +102,14 @@ export class PathView {
 
   /** New paths (arrays of [x, y, z]); the view fits them once and then only grows. */
   setPaths(original, current) {
-    this.original = Array.isArray(original) ? original : [];
-    this.current = Array.isArray(current) ? current : [];
+    this.original = original;
+    this.current = current;
     this.fit(false);
     this.render();
   }
 
   setEndEffector(x) {
-    this.ee = Array.isArray(x) && x.length ? x : null;
+    this.ee = x;
     this.renderEE();
   }
 
@@ -248,7 +254,6 @@ export class PathView {
     const p = this.pointer;
     if (!p || !p.d) return;
     this.sent++;
-    this.sendTimes[this.sent % this.sendTimes.length] = performance.now();
     this.onGesture({ kind: 'point', o: p.o.slice(), d: p.d.slice() });
   }
 
@@ -263,20 +268,7 @@ export class PathView {
     this.onRelease();
   }
 
-  /** Median interval (ms) between the last streamed gestures (the stream rate, for tests). */
-  medianInterval() {
-    const n = Math.min(this.sent, this.sendTimes.length);
-    const t = [];
-    for (let k = this.sent - n + 1; k <= this.sent; k++) t.push(this.sendTimes[k % this.sendTimes.length]);
-    const dt = t.slice(1).map((v, i) => v - t[i]).sort((a, b) => a - b);
-    return dt.length ? dt[Math.floor(dt.length / 2)] : NaN;
-  }
-
-  get holding() {
-    return !!this.pointer;
-  }
-
-  /** Server-side field (telemetry): drawn faintly when not the local pointer's. */
+  /** Redraw everything (grid, paths, end-effector, gesture) at the current size. */
   render() {
     const [w, h] = this.size;
     this.svg.setAttribute('viewBox', `0 0 ${w} ${h}`);

@@ -35,13 +35,6 @@ export class RingSeries {
     this.total++;
   }
 
-  /** Last value of column c, or NaN when empty. */
-  last(c = 0) {
-    if (this.length === 0) return NaN;
-    const i = (this.head - 1 + this.capacity) % this.capacity;
-    return this.buffers[c][i];
-  }
-
   /** Contiguous views (oldest first) of every column: uPlot's data layout, zero copy. */
   views() {
     const end = this.head + this.capacity;

@@ -17,7 +17,6 @@ export class SessionSocket {
     this.attempt = 0;
     this.timer = null;
     this.closed = false;
-    this.lastMessageAt = 0;
     this.connect();
   }
 
@@ -48,7 +47,6 @@ export class SessionSocket {
       this.onStatus({ state: 'open', attempt: 0, coach: !!token });
     };
     ws.onmessage = (ev) => {
-      this.lastMessageAt = performance.now();
       let msg;
       try {
         msg = JSON.parse(ev.data);

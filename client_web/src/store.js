@@ -37,6 +37,11 @@ window.addEventListener('storage', (e) => {
   }
 });
 
+function saveTokens() {
+  writeJSON(localStorage, TOKENS_KEY, tokens);
+  writeJSON(localStorage, TOKENS_KEY + '.at', stamps);
+}
+
 export function getToken(sid) {
   return sid ? tokens[sid] || null : null;
 }
@@ -50,10 +55,8 @@ export function setToken(sid, token) {
     delete tokens[sid];
     delete stamps[sid];
   }
-  writeJSON(localStorage, TOKENS_KEY, tokens);
-  writeJSON(localStorage, TOKENS_KEY + '.at', stamps);
+  saveTokens();
 }
-
 
 /** Forget tokens of sessions that no longer exist (keeps storage from growing); a token
  * stored less than a minute ago is kept whatever the list says (another tab's fresh session). */
@@ -68,10 +71,7 @@ export function pruneTokens(liveIds) {
       changed = true;
     }
   }
-  if (changed) {
-    writeJSON(localStorage, TOKENS_KEY, tokens);
-    writeJSON(localStorage, TOKENS_KEY + '.at', stamps);
-  }
+  if (changed) saveTokens();
 }
 
 const defaults = { sessionId: null, plane: null, mode: 'push' };

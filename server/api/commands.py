@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import logging
-import sys
 from typing import Optional
 
 import typer
+
+from server.service.commands import setup_logging
 
 
 def api(
@@ -19,8 +19,7 @@ def api(
     log_level: str = typer.Option("INFO", "--log-level"),
 ) -> None:
     """Run the REST / WebSocket API and the dashboard (a stateless gateway to the service)."""
-    logging.basicConfig(level=getattr(logging, log_level.upper(), logging.INFO),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    setup_logging(log_level)
     import uvicorn
 
     from server.api.main import create_app

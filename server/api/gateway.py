@@ -9,6 +9,7 @@ import anyio
 from fastapi import HTTPException
 
 from server.service import keys
+from server.service.fabric import payload_bytes
 from server.service.protocol import ProtocolError, RpcReply, decode
 
 log = logging.getLogger(__name__)
@@ -36,7 +37,7 @@ class Gateway:
                 if reply.ok is None:
                     continue
                 try:
-                    return decode(RpcReply, reply.ok.payload.to_bytes())
+                    return decode(RpcReply, payload_bytes(reply.ok))
                 except ProtocolError as exc:
                     log.warning("invalid RPC reply from the service: %s", exc)
                     return RpcReply(ok=False, status=502, error=f"invalid reply from the service: {exc}")

@@ -90,8 +90,7 @@ class BodyLimitMiddleware:
             try:
                 parse_json(body)
             except ProtocolError as exc:
-                status = 422 if "not a valid JSON number" in str(exc) else 400
-                return await self._reply(send, status, str(exc))
+                return await self._reply(send, exc.status, str(exc))
             headers.append((b"content-type", b"application/json"))
         headers.append((b"content-length", str(len(body)).encode()))
         scope = {**scope, "headers": headers}

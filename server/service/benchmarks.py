@@ -95,7 +95,7 @@ class _Fabric:
 def latency_benchmark(n_gestures: int = 2000, *, period_s: float = 0.01, robot: str = "planar3") -> dict:
     """Gesture on zenoh -> first joint command reflecting it, and the raw zenoh round trip."""
     from server.service import keys
-    from server.service.fabric import open_session
+    from server.service.fabric import open_session, payload_bytes
 
     rid = "bench1"
     with tempfile.TemporaryDirectory(prefix="dmp-coach-bench-") as data_dir:
@@ -117,7 +117,7 @@ def latency_benchmark(n_gestures: int = 2000, *, period_s: float = 0.01, robot: 
             def on_command(sample) -> None:
                 now = time.perf_counter()
                 try:
-                    seq = json.loads(sample.payload.to_bytes()).get("gesture_seq")
+                    seq = json.loads(payload_bytes(sample)).get("gesture_seq")
                 except Exception:
                     return
                 if seq is None or seq <= last_seen[0]:
@@ -148,7 +148,7 @@ def latency_benchmark(n_gestures: int = 2000, *, period_s: float = 0.01, robot: 
 
             def on_ping(sample) -> None:  # hand over to a thread: no zenoh API in the callback
                 with cond:
-                    echo_q.append(sample.payload.to_bytes())
+                    echo_q.append(payload_bytes(sample))
                     cond.notify()
 
             stop = threading.Event()
@@ -169,7 +169,7 @@ def latency_benchmark(n_gestures: int = 2000, *, period_s: float = 0.01, robot: 
             rtt_got: dict[int, float] = {}
 
             def on_pong(sample) -> None:
-                rtt_got[int(sample.payload.to_bytes())] = time.perf_counter()
+                rtt_got[int(payload_bytes(sample))] = time.perf_counter()
 
             pong_sub = client.declare_subscriber("coach/bench/echo/out", on_pong)
             ping_pub = client.declare_publisher("coach/bench/echo/in", express=True)

@@ -4,29 +4,20 @@
 from __future__ import annotations
 
 import logging
-import signal
 import sys
-import threading
 from pathlib import Path
 from typing import Optional
 
 import typer
 
 
-def _logging(level: str) -> None:
+def setup_logging(level: str) -> None:
+    """Log to stderr at ``level`` (every dmp-coach process command shares this format)."""
     logging.basicConfig(
         level=getattr(logging, level.upper(), logging.INFO),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
-
-
-def _wait_for_signal() -> threading.Event:
-    stop = threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
-    return stop
 
 
 def router(
@@ -36,7 +27,7 @@ def router(
     log_level: str = typer.Option("INFO", "--log-level"),
 ) -> None:
     """Run an in-process zenoh router (multicast scouting off)."""
-    _logging(log_level)
+    setup_logging(log_level)
     from server.service.fabric import run_router
     from server.settings import get_settings
 
@@ -54,13 +45,13 @@ def service(
     service_id: Optional[str] = typer.Option(None, "--service-id", help="service id on the fabric [DMP_COACH_SERVICE_ID, main]"),
     meshcat: Optional[bool] = typer.Option(None, "--meshcat/--no-meshcat", help="draw each session in Meshcat [DMP_COACH_MESHCAT_ENABLED]"),
     meshcat_host: Optional[str] = typer.Option(None, "--meshcat-host", help="Meshcat bind address [127.0.0.1]"),
-    meshcat_port: Optional[int] = typer.Option(None, "--meshcat-port", help="Meshcat port of the first session [7000]"),
+    meshcat_port: Optional[int] = typer.Option(None, "--meshcat-port", help="Meshcat port of the first session, the next ones count up from it [7000]"),
     zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help="zenoh usrpwd user [DMP_COACH_ZENOH_USER]"),
     zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help="zenoh usrpwd password [DMP_COACH_ZENOH_PASSWORD]"),
     log_level: str = typer.Option("INFO", "--log-level"),
 ) -> None:
     """Run the coaching service: one 500 Hz coaching session per robot, RPC for the API."""
-    _logging(log_level)
+    setup_logging(log_level)
     from server.service import keys
     from server.settings import get_settings
 
@@ -77,7 +68,9 @@ def service(
     if not keys.valid_id(settings.service_id):
         typer.echo(f"error: invalid service id {settings.service_id!r}", err=True)
         raise typer.Exit(2)
-    stop = _wait_for_signal()
+    from server.service.fabric import stop_on_signal
+
+    stop = stop_on_signal()
     from server.service.host import SessionsHost
 
     try:

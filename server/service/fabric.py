@@ -101,8 +101,10 @@ def router_config(
 ) -> zenoh.Config:
     """Config of a router listening on explicit ``listen`` endpoints.
 
-    With ``user``/``password`` (or a ``dictionary_file`` of ``user:password`` lines) the
-    router requires usrpwd authentication from every session that connects.
+    With a ``dictionary_file`` of ``user:password`` lines the router requires usrpwd
+    authentication from every session that connects; ``user``/``password`` are the router's
+    own credentials when it connects out. (:func:`open_router` writes a dictionary for a
+    single ``user``/``password`` pair itself.)
     """
     endpoints = split_endpoints(listen)
     if not endpoints:
@@ -110,17 +112,7 @@ def router_config(
     config = _base_config("router")
     config.insert_json5("listen/endpoints", json.dumps(endpoints))
     config.insert_json5("connect/endpoints", json.dumps(split_endpoints(connect)))
-    if user is not None or password is not None:
-        if user is None or password is None:
-            raise ValueError("zenoh user and password must be given together")
-        if dictionary_file is None:
-            fd, path = tempfile.mkstemp(prefix="dmp-coach-zenoh-", suffix=".txt")
-            with os.fdopen(fd, "w") as fh:
-                fh.write(f"{user}:{password}\n")
-            dictionary_file = path
-        # the router authenticates itself with the same credentials when it connects out
-        config.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
-        config.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    _auth(config, user, password)
     if dictionary_file is not None:
         config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(Path(dictionary_file))))
     return config
@@ -147,9 +139,38 @@ def open_router(
     password: str | None = None,
     dictionary_file: str | os.PathLike | None = None,
 ) -> zenoh.Session:
-    """Open an in-process router session (the caller closes it)."""
+    """Open an in-process router session (the caller closes it).
+
+    With ``user``/``password`` and no ``dictionary_file``, a temporary dictionary holding that
+    one pair is written for zenoh to load while the router opens, then deleted.
+    """
     _init_logging()
-    return zenoh.open(router_config(listen, user=user, password=password, dictionary_file=dictionary_file))
+    if (user is None) != (password is None):
+        raise ValueError("zenoh user and password must be given together")
+    temporary = None
+    if user is not None and dictionary_file is None:
+        fd, temporary = tempfile.mkstemp(prefix="dmp-coach-zenoh-", suffix=".txt")
+        with os.fdopen(fd, "w") as fh:
+            fh.write(f"{user}:{password}\n")
+        dictionary_file = temporary
+    try:
+        # zenoh reads the dictionary while it opens: the temporary file is not needed after
+        return zenoh.open(router_config(listen, user=user, password=password, dictionary_file=dictionary_file))
+    finally:
+        if temporary is not None:
+            try:
+                os.unlink(temporary)
+            except OSError:
+                pass
+
+
+def stop_on_signal(stop: threading.Event | None = None) -> threading.Event:
+    """An event set by SIGINT / SIGTERM (handlers installed only on the main thread)."""
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    return stop
 
 
 def run_router(
@@ -161,11 +182,8 @@ def run_router(
     stop: threading.Event | None = None,
 ) -> None:
     """Run a router until SIGINT / SIGTERM (or ``stop`` is set)."""
-    stop = stop or threading.Event()
+    stop = stop_on_signal(stop)
     session = open_router(listen, user=user, password=password, dictionary_file=dictionary_file)
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
     log.info("zenoh router %s listening on %s", session.zid(), ", ".join(split_endpoints(listen)))
     print(f"zenoh router listening on {', '.join(split_endpoints(listen))}", flush=True)
     try:

@@ -17,8 +17,10 @@ telemetry with its own publishers.
 One gesture path
 ----------------
 Zenoh gestures, REST batches and WebSocket gestures all go through
-:meth:`Session.submit_gestures`: validated against the robot (dimensions, interpretable), then
-queued; the control thread applies queued gestures in order at the start of its next tick.
+:meth:`Session.submit_gestures`: validated against the robot (dimensions, interpretable) and
+converted to the task frame once, then queued as one batch; at the start of its next tick the
+control thread takes every queued batch, counts all its gestures and applies only the latest
+one (each gesture replaces the one before it, so the earlier ones would not act anyway).
 """
 
 from __future__ import annotations
@@ -34,30 +36,30 @@ import threading
 import time
 from collections import Counter, deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 from pydantic import ValidationError
+from pydantic_core import to_json
 
 from robot_sim.demos import default_demonstration
-from robot_sim.robots import load_robot
+from robot_sim.robots import RobotError, load_robot
 from server.coaching.calibration import Calibration
 from server.coaching.gestures import GestureError, Hand, interpret_skeleton, point_gesture, to_task_space
 from server.coaching.gestures import SkeletonGesture as SG
 from server.coaching.session import CoachingLoop, compile_kernels
 from server.service import keys
+from server.service.fabric import payload_bytes
 from server.service.protocol import (
     MAX_PAYLOAD_BYTES,
     BehaviourSave,
     CalibrationRequest,
-    CommandPayload,
     GestureBatch,
     PatternSwitch,
     PointGesture,
     ProtocolError,
-    ReleaseGesture,
     RobotInfo,
     RpcReply,
     RpcRequest,
@@ -66,12 +68,13 @@ from server.service.protocol import (
     SkeletonGesture,
     StatePayload,
     TelemetryPayload,
+    check_task_vector,
     decode,
     decode_gesture,
     encode,
     validation_message,
 )
-from server.store import BehaviourRow, SessionRow, Store
+from server.store import BehaviourRow, SessionRow, StepRow, Store
 
 log = logging.getLogger(__name__)
 
@@ -81,8 +84,10 @@ PATH_SAMPLES = 200
 MAX_CATCH_UP_TICKS = 25
 #: Rate of the Meshcat drawing thread.
 VIEWER_PERIOD_S = 0.05
-#: Longest gesture inbox per session (older entries are dropped and counted).
+#: Longest gesture inbox per session, in accepted batches (the oldest are dropped and counted).
 INBOX_LIMIT = 4096
+#: Meshcat ports per service: session viewers get ``meshcat_port + i``, i < MESHCAT_PORTS.
+MESHCAT_PORTS = 10
 
 
 class RpcError(Exception):
@@ -139,32 +144,57 @@ def engine_parameters(model: str, params: dict, control_period: float):
     return EngineParameters(coupling=coupling, gesture=gesture, learning=learning, control_period=control_period)
 
 
-def parameters_dict(p) -> dict:
-    """JSON form of EngineParameters."""
-    return asdict(p)
-
-
 # =============================================================================================
 # Session
 # =============================================================================================
 
 
+def _skeleton(g: SkeletonGesture) -> SG:
+    """The engine's skeleton gesture of a protocol ``SkeletonGesture``."""
+    return SG(
+        left=None if g.left is None else Hand(g.left.wrist, g.left.elbow),
+        right=None if g.right is None else Hand(g.right.wrist, g.right.elbow),
+    )
+
+
+@dataclass(slots=True)
+class _Queued:
+    """One accepted batch of gestures in a session's inbox, converted once when it arrived.
+
+    Only its last gesture (``pg``, None for a release) is applied; ``hands`` counts every
+    gesture of the batch by ``source:hand`` (for the step log), ``n`` how many it held.
+    """
+
+    pg: object | None
+    hand: str | None
+    o: list | None
+    d: list | None
+    seq: int | None
+    received: float
+    source: str
+    n: int
+    hands: Counter
+
+
 class Session:
-    """One robot's coaching session (created by the host; thread-safe public methods)."""
+    """One robot's coaching session (created by the host; thread-safe public methods).
 
-    def __init__(self, host: "SessionsHost", row: SessionRow, steps: list, *, restored: bool = False):
+    Locks: ``lock`` guards what the 500 Hz control tick shares with other threads and is
+    never held across a disk write; ``rpc_lock`` orders the operations that change the session
+    (each copies what it needs under ``lock``, writes the store without it, then updates
+    memory under ``lock`` again).
+    """
 
+    def __init__(self, host: "SessionsHost", row: SessionRow, steps: list, robot=None):
         self.host = host
         self.id = row.id
         self.robot_id = row.robot_id
         self.model = row.model
-        self.row = row
         self.created_at = row.created_at
         self.token_hash = row.token_hash
-        self.params = row.params
         self.engine_parameters = engine_parameters(row.model, row.params, host.control_period)
-        self.robot = load_robot(row.model)
-        self.path_robot = load_robot(row.model)  # own Pinocchio data for other threads
+        self.robot = robot if robot is not None else load_robot(row.model)  # the control thread's
+        self.path_robot = load_robot(row.model)  # own Pinocchio data for the RPC / viewer threads
         demo = default_demonstration(self.robot)
         self.loop = CoachingLoop.from_demonstration(self.robot, demo, self.engine_parameters)
         self.n_joints = self.robot.n_joints
@@ -183,7 +213,8 @@ class Session:
         self.steps = list(steps)  # finished, not undone StepRow, oldest first
 
         self.lock = threading.RLock()
-        self.inbox: deque = deque()
+        self.rpc_lock = threading.Lock()
+        self.inbox: deque[_Queued] = deque(maxlen=INBOX_LIMIT)
         self.drops: Counter = Counter()
         self.counts: Counter = Counter()
         self.coaching = "off"
@@ -192,6 +223,7 @@ class Session:
         self.step_log: Counter = Counter()
         self.behaviour_version = 0
         self.learned_ticks = 0
+        self.learned_ticks_at_start = 0
 
         # robot link
         self.robot_status = "waiting"  # waiting (for a state), alive, gone
@@ -205,7 +237,6 @@ class Session:
         self.gesture_active = False
         self.gesture_time = 0.0
         self.gesture_seq: int | None = None
-        self.applied_seq: int | None = None
         self.active_hand: str | None = None
         self.gesture_o: list[float] | None = None
         self.gesture_d: list[float] | None = None
@@ -221,15 +252,16 @@ class Session:
         self.max_lateness = 0.0
         self.cmd_seq = 0
         self.t_start = time.monotonic()
+        #: end-effector position (3,), replaced (never changed in place) by the control thread
         self.last_x = np.asarray(self.robot.ee_position(self.loop.dmp.y), dtype=float)
         self.last_q = self.loop.dmp.y.copy()
-        self._last_tel = None
 
         # paths
         self._path_lock = threading.Lock()
         self._original_path = self._compute_path(self.original_weights)
         self._current_path = None
         self._current_path_key = None
+        self._current_path_at = -math.inf  # monotonic time of the snapshot it was computed from
 
         self._stop = threading.Event()
         self._cmd_pub = host.zsession.declare_publisher(keys.robot_command(self.robot_id), express=True)
@@ -237,6 +269,7 @@ class Session:
         self._thread = threading.Thread(target=self._run, name=f"session-{self.id}", daemon=True)
         self._viewer = None
         self.meshcat_url: str | None = None
+        self.meshcat_port: int | None = None
         self._viewer_thread = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -265,12 +298,19 @@ class Session:
                 self._viewer.close()
             except Exception:
                 pass
+        self.host.release_meshcat_port(self.meshcat_port)
+        self.meshcat_port = None
+
+    def count_drop(self, reason: str, n: int = 1) -> None:
+        """Count a dropped input (any thread)."""
+        with self.lock:
+            self.drops[reason] += n
 
     # ------------------------------------------------------------------ robot link (callbacks)
     def on_state(self, state: StatePayload) -> None:
         """Zenoh thread: keep the latest valid state."""
         if len(state.q) != self.n_joints:
-            self.drops["state_dimension"] += 1
+            self.count_drop("state_dimension")
             return
         self.latest_state = state
         self.state_count += 1
@@ -291,41 +331,58 @@ class Session:
                 self.need_reset = True
 
     # ------------------------------------------------------------------ gestures (one path)
-    def validate_gesture(self, g) -> None:
-        """Raise ``ProtocolError`` when ``g`` cannot be applied to this robot."""
+    def convert_gesture(self, g):
+        """The task-space point gesture of ``g`` and its hand, ``(None, None)`` for a release.
 
+        Raises ``ProtocolError`` when ``g`` cannot be applied to this robot (dimensions, not
+        interpretable). A skeleton is interpreted at the latest end-effector position.
+        """
         try:
             if isinstance(g, PointGesture):
-                if not (len(g.o) == self.task_dim or (self.task_dim == 2 and len(g.o) == 3)):
-                    raise ProtocolError(
-                        f"o and d have {len(g.o)} entries, this robot's task space has {self.task_dim}"
-                    )
-                to_task_space(point_gesture(g.o, g.d), self.task_dim)
-            elif isinstance(g, SkeletonGesture):
-                sk = SG(
-                    left=None if g.left is None else Hand(g.left.wrist, g.left.elbow),
-                    right=None if g.right is None else Hand(g.right.wrist, g.right.elbow),
-                )
-                ig = interpret_skeleton(sk, self.last_x, self.engine_parameters.gesture, self.calibration)
-                to_task_space(ig, self.task_dim)
+                check_task_vector("o and d", g.o, self.task_dim)
+                return to_task_space(point_gesture(g.o, g.d), self.task_dim), "point"
+            if isinstance(g, SkeletonGesture):
+                ig = interpret_skeleton(_skeleton(g), self.last_x, self.engine_parameters.gesture, self.calibration)
+                return to_task_space(ig, self.task_dim), ig.active_hand
         except GestureError as exc:
             raise ProtocolError(str(exc)) from None
+        return None, None  # ReleaseGesture
 
     def submit_gestures(self, gestures: list, source: str) -> int:
-        """Validate every gesture, then queue them all (none if one is invalid). Returns count."""
+        """Validate and convert every gesture, then queue them all as one batch (none if one is
+        invalid). The control tick applies the batch's last gesture. Returns the count."""
+        last = None
+        hands: Counter = Counter()
+        seq = None
         for i, g in enumerate(gestures):
             try:
-                self.validate_gesture(g)
+                pg, hand = self.convert_gesture(g)
             except ProtocolError as exc:
                 raise ProtocolError(f"gesture {i}: {exc}" if len(gestures) > 1 else str(exc)) from None
-        now = time.monotonic()
-        for g in gestures:
-            if len(self.inbox) >= INBOX_LIMIT:
-                self.inbox.popleft()
-                self.drops[f"{source}_gesture_overflow"] += 1
-            self.inbox.append((g, now, source))
-        self.counts["gestures"] += len(gestures)
-        self.counts[f"gestures_{source}"] += len(gestures)
+            if hand is not None:
+                hands[f"{source}:{hand}"] += 1
+            if g.seq is not None:
+                seq = int(g.seq)
+            last = (pg, hand)
+        pg, hand = last
+        item = _Queued(
+            pg=pg,
+            hand=hand,
+            o=None if pg is None else [float(v) for v in pg.origin],
+            d=None if pg is None else [float(v) for v in pg.direction],
+            seq=seq,
+            received=time.monotonic(),
+            source=source,
+            n=len(gestures),
+            hands=hands,
+        )
+        with self.lock:
+            if len(self.inbox) == self.inbox.maxlen:  # the oldest batch makes room (dropped)
+                old = self.inbox[0]
+                self.drops[f"{old.source}_gesture_overflow"] += old.n
+            self.inbox.append(item)
+            self.counts["gestures"] += len(gestures)
+            self.counts[f"gestures_{source}"] += len(gestures)
         return len(gestures)
 
     def on_zenoh_gesture(self, data: bytes | None) -> None:
@@ -336,45 +393,46 @@ class Session:
             g = decode_gesture(data)
             self.submit_gestures([g], "zenoh")
         except ProtocolError as exc:
-            self.drops["zenoh_gesture_invalid"] += 1
+            self.count_drop("zenoh_gesture_invalid")
             self.host.log_drop(f"session {self.id}: dropped a zenoh gesture: {exc}")
         except Exception as exc:  # never let a hostile payload escape into zenoh
-            self.drops["zenoh_gesture_error"] += 1
+            self.count_drop("zenoh_gesture_error")
             self.host.log_drop(f"session {self.id}: dropped a zenoh gesture ({type(exc).__name__}): {exc}")
 
-    def _apply_gesture(self, g, received: float, source: str) -> None:
-        """Control thread, under the lock."""
-
-        if isinstance(g, ReleaseGesture):
-            self.loop.set_gesture(None)
+    def _apply_inbox(self) -> None:
+        """Control thread, under the lock: take every queued batch, apply only the last gesture."""
+        inbox = self.inbox
+        last = None
+        n = 0
+        coaching = self.coaching != "off"
+        while inbox:
+            item = inbox.popleft()
+            n += item.n
+            if coaching and item.hands:
+                self.step_log.update(item.hands)
+            if item.seq is not None:
+                self.gesture_seq = item.seq
+            last = item
+        if last is None:
+            return
+        self.counts["gestures_applied"] += n
+        self._pending_latency = last.received
+        try:
+            self.loop.set_gesture(last.pg)
+        except Exception as exc:  # validated when queued: not expected
+            self.drops[f"{last.source}_gesture_unusable"] += 1
+            self.host.log_drop(f"session {self.id}: gesture not applied: {exc}")
+            return
+        if last.pg is None:
             self.gesture_active = False
             self.active_hand = None
             self.gesture_o = self.gesture_d = None
         else:
-            if isinstance(g, PointGesture):
-                pg = to_task_space(point_gesture(g.o, g.d), self.task_dim)
-                hand = "point"
-            else:
-                sk = SG(
-                    left=None if g.left is None else Hand(g.left.wrist, g.left.elbow),
-                    right=None if g.right is None else Hand(g.right.wrist, g.right.elbow),
-                )
-                x = self.robot.ee_position(self.loop.dmp.y)
-                ig = interpret_skeleton(sk, x, self.engine_parameters.gesture, self.calibration)
-                hand = ig.active_hand
-                pg = to_task_space(ig, self.task_dim)
-            self.loop.set_gesture(pg)
             self.gesture_active = True
-            self.gesture_time = received
-            self.active_hand = hand
-            self.gesture_o = [float(v) for v in pg.origin]
-            self.gesture_d = [float(v) for v in pg.direction]
-            if self.coaching != "off":
-                self.step_log[f"{source}:{hand}"] += 1
-        if g.seq is not None:
-            self.gesture_seq = int(g.seq)
-        self._pending_latency = received
-        self.counts["gestures_applied"] += 1
+            self.gesture_time = last.received
+            self.active_hand = last.hand
+            self.gesture_o = last.o
+            self.gesture_d = last.d
 
     # ------------------------------------------------------------------ control thread
     def _run(self) -> None:
@@ -410,128 +468,131 @@ class Session:
                 k += behind
 
     def _tick(self) -> None:
+        """One control period: gestures, loop tick, command out; telemetry every 10th command."""
         now = time.monotonic()
+        telemetry = None
         command = None
         with self.lock:
-            while self.inbox:
-                g, received, source = self.inbox.popleft()
-                try:
-                    self._apply_gesture(g, received, source)
-                except Exception as exc:
-                    self.drops[f"{source}_gesture_unusable"] += 1
-                    self.host.log_drop(f"session {self.id}: gesture not applied: {exc}")
+            if self.inbox:
+                self._apply_inbox()
             if self.gesture_active and now - self.gesture_time > self.gesture_timeout:
                 self.loop.set_gesture(None)
                 self.gesture_active = False
                 self.active_hand = None
                 self.counts["gestures_stale"] += 1
             self.ticks += 1
-            if self.robot_status == "waiting":
-                state = self.latest_state
-                if state is not None and self.state_count > self.state_count_at_wait:
-                    self.robot_status = "alive"
+            if self.robot_status == "waiting" and self.latest_state is not None \
+                    and self.state_count > self.state_count_at_wait:
+                self.robot_status = "alive"
             if self.robot_status != "alive":
                 self.commanding = False
-                telemetry = None
                 if self.ticks % 25 == 0:  # keep watchers informed (robot gone / waiting), 20 Hz
-                    telemetry = self._telemetry(now, self.last_x, self.loop.state)
-                idle = True
+                    telemetry = self._telemetry_fields(now)
             else:
-                idle = False
-        if idle:
-            if telemetry is not None:
-                try:
-                    self._tel_pub.put(telemetry)
-                except Exception:
-                    self.counts["publish_errors"] += 1
-            return
-        with self.lock:
-            if self.robot_status != "alive":
-                return
-            if self.need_reset:
-                state = self.latest_state
-                q = np.asarray(state.q, dtype=float)
-                qd = np.asarray(state.qd, dtype=float)
-                self.loop.reset_state(q, qd)
-                self.need_reset = False
-                self.commanding = True
-                q_cmd, qd_cmd = q, qd
-            else:
-                st = self.loop.tick()
-                if st.learned:
-                    self.learned_ticks += 1
-                q_cmd, qd_cmd = st.q, st.qd
-            if not (np.all(np.isfinite(q_cmd)) and np.all(np.isfinite(qd_cmd))):
-                # cannot happen (the engine keeps everything finite); never publish it
-                self.counts["nonfinite_command"] += 1
-                return
-            self.cmd_seq += 1
-            self.applied_seq = self.gesture_seq
-            command = CommandPayload(
-                seq=self.cmd_seq,
-                t=now - self.t_start,
-                q=q_cmd.tolist(),
-                qd=qd_cmd.tolist(),
-                gesture_seq=self.gesture_seq,
-            )
-            self.last_q = q_cmd.copy()
-            telemetry = None
-            if self.cmd_seq % 10 == 1:
-                st = self.loop.state
-                x = self.robot.ee_position(q_cmd)
-                self.last_x = np.asarray(x, dtype=float)
-                telemetry = self._telemetry(now, x, st)
+                ticked = not self.need_reset
+                if self.need_reset:
+                    state = self.latest_state
+                    q_cmd = np.asarray(state.q, dtype=float)
+                    qd_cmd = np.asarray(state.qd, dtype=float)
+                    self.loop.reset_state(q_cmd, qd_cmd)
+                    self.need_reset = False
+                    self.commanding = True
+                else:
+                    st = self.loop.tick()
+                    if st.learned:
+                        self.learned_ticks += 1
+                    q_cmd, qd_cmd = st.q, st.qd
+                if not math.isfinite(float(q_cmd.sum() + qd_cmd.sum())):
+                    # cannot happen (the engine keeps everything finite); never publish it
+                    self.counts["nonfinite_command"] += 1
+                    return
+                self.cmd_seq += 1
+                q_list = q_cmd.tolist()
+                # the fields of CommandPayload, in its order
+                command = {"v": 1, "seq": self.cmd_seq, "t": now - self.t_start, "q": q_list,
+                           "qd": qd_cmd.tolist(), "gesture_seq": self.gesture_seq}
+                self.last_q[:] = q_cmd
+                if self.cmd_seq % 10 == 1:
+                    telemetry = self._telemetry_fields(now)
+                    telemetry["q"] = q_list
+                    # the loop computed x this tick while a gesture is active
+                    if ticked and self.loop.gesture is not None:
+                        telemetry["x_task"] = self.loop.state.x.copy()
         try:
-            self._cmd_pub.put(command.model_dump_json())
-            if self._pending_latency is not None:
-                # receipt of the gesture -> publication of the first command reflecting it
-                self.gesture_latencies.append(time.monotonic() - self._pending_latency)
-                self._pending_latency = None
+            if command is not None:
+                self._cmd_pub.put(to_json(command))
+                if self._pending_latency is not None:
+                    # receipt of the gesture -> publication of the first command reflecting it
+                    self.gesture_latencies.append(time.monotonic() - self._pending_latency)
+                    self._pending_latency = None
             if telemetry is not None:
-                self._tel_pub.put(telemetry)
+                self._tel_pub.put(self._telemetry(telemetry, command is not None))
         except Exception as exc:
             self.counts["publish_errors"] += 1
             if self.counts["publish_errors"] in (1, 1000):
                 log.warning("session %s: publish failed: %s", self.id, exc)
 
-    def _telemetry(self, now: float, x, st) -> bytes:
-        c = _finite_list(st.coupling) if self.gesture_active else [0.0] * self.task_dim
-        tel = TelemetryPayload(
-            session_id=self.id,
-            t=now - self.t_start,
-            tick=self.ticks,
-            phase=float(st.phase),
-            omega=float(st.omega),
-            c_y=c,
-            s=float(st.gate) if self.gesture_active and math.isfinite(st.gate) else 0.0,
-            active_hand=self.active_hand if self.gesture_active else None,
-            gesture_active=self.gesture_active,
-            gesture_o=self.gesture_o if self.gesture_active else None,
-            gesture_d=self.gesture_d if self.gesture_active else None,
-            gesture_seq=self.gesture_seq,
-            behaviour_version=self.behaviour_version,
-            q=_finite_list(self.last_q),
-            x=_finite_list(x),
-            coaching=self.coaching,
-            pattern=self.pattern,
-            robot=self.robot_status,
-            late_ticks=self.late_ticks,
-        )
-        return encode(tel)
+    def _telemetry_fields(self, now: float) -> dict:
+        """Control thread, under the lock: what the telemetry needs of the shared state."""
+        st = self.loop.state
+        active = self.gesture_active
+        return {
+            "session_id": self.id,
+            "t": now - self.t_start,
+            "tick": self.ticks,
+            "phase": float(st.phase),
+            "omega": float(st.omega),
+            "c_y": _finite_list(st.coupling) if active else [0.0] * self.task_dim,
+            "s": float(st.gate) if active and math.isfinite(st.gate) else 0.0,
+            "active_hand": self.active_hand if active else None,
+            "gesture_active": active,
+            "gesture_o": self.gesture_o if active else None,
+            "gesture_d": self.gesture_d if active else None,
+            "gesture_seq": self.gesture_seq,
+            "behaviour_version": self.behaviour_version,
+            "q": None,
+            "x_task": None,
+            "coaching": self.coaching,
+            "pattern": self.pattern,
+            "robot": self.robot_status,
+            "late_ticks": self.late_ticks,
+        }
+
+    def _telemetry(self, fields: dict, commanded: bool) -> bytes:
+        """Control thread, without the lock: the encoded TelemetryPayload of ``fields``."""
+        x_task = fields.pop("x_task")
+        if commanded:
+            if x_task is not None:  # the loop's x (task_dim entries): the rest does not move
+                x = np.concatenate([x_task, self.last_x[len(x_task):]])
+            else:
+                x = np.asarray(self.robot.ee_position(self.last_q), dtype=float)
+            self.last_x = x  # replaced, never changed in place: other threads read it
+        else:
+            x = self.last_x
+        fields["x"] = _finite_list(x)
+        fields["q"] = _finite_list(self.last_q if fields["q"] is None else fields["q"])
+        return encode(TelemetryPayload(**fields))
 
     # ------------------------------------------------------------------ paths and viewer
     def _compute_path(self, weights) -> np.ndarray:
-        cycle = self.loop.dmp.limit_cycle(self.loop.phase_source.omega, self.dt, PATH_SAMPLES, np.array(weights))
-        return np.array([self.path_robot.ee_position(q) for q in cycle])
+        return self.loop.path(PATH_SAMPLES, np.array(weights), robot=self.path_robot)
 
     def paths(self) -> tuple[np.ndarray, np.ndarray]:
-        with self.lock:
-            key = (self.pattern, self.behaviour_version, self.learned_ticks)
-            weights = self.loop.target_weights.copy()
+        """The original and the current path. Concurrent callers (RPC, viewer) share one
+        computation: a path computed from a snapshot taken after a caller asked is reused."""
+        asked = time.monotonic()
         with self._path_lock:  # path_robot's Pinocchio data is shared by the RPC and viewer threads
-            if self._current_path is None or self._current_path_key != key:
+            if self._current_path is not None and self._current_path_at >= asked:
+                return self._original_path, self._current_path
+            with self.lock:
+                key = (self.pattern, self.behaviour_version, self.learned_ticks)
+                snapshot_at = time.monotonic()
+                fresh = self._current_path is not None and key == self._current_path_key
+                weights = None if fresh else self.loop.target_weights.copy()
+            if weights is not None:
                 self._current_path = self._compute_path(weights)
                 self._current_path_key = key
+            self._current_path_at = snapshot_at
             return self._original_path, self._current_path
 
     def _open_viewer(self) -> None:
@@ -540,14 +601,17 @@ class Session:
             from server.viz.viewer import SessionViewer
 
             port = host.claim_meshcat_port()
-            robot = self.path_robot_viz()
+            self.meshcat_port = port
+            # the viewer copies the model and keeps its own data: the robot is only read
             try:
-                self._viewer = SessionViewer(robot, host=host.meshcat_host, port=port)
+                self._viewer = SessionViewer(self.robot, host=host.meshcat_host, port=port)
             except Exception as exc:
                 if port is None:
                     raise
                 log.warning("session %s: meshcat port %s unusable (%s), using a free port", self.id, port, exc)
-                self._viewer = SessionViewer(robot, host=host.meshcat_host, port=None)
+                host.release_meshcat_port(port)
+                self.meshcat_port = None
+                self._viewer = SessionViewer(self.robot, host=host.meshcat_host, port=None)
             self.meshcat_url = self._viewer.url
             log.info("session %s: meshcat viewer at %s", self.id, self.meshcat_url)
         except Exception as exc:
@@ -574,25 +638,10 @@ class Session:
             except Exception as exc:
                 host.log_drop(f"session {self.id}: viewer update failed: {exc}")
 
-    def path_robot_viz(self):
-
-        return load_robot(self.model)
-
     # ------------------------------------------------------------------ state
     def state(self) -> dict:
         with self.lock:
-            cal = None
-            if self.calibration is not None:
-                cal = self.calibration.to_dict()
-            ticks = max(self.ticks, 1)
-            st = SessionState(
-                session_id=self.id,
-                robot_id=self.robot_id,
-                model=self.model,
-                n_joints=self.n_joints,
-                joint_names=list(self.robot.joint_names),
-                task_dim=self.task_dim,
-                created_at=self.created_at,
+            fields = dict(
                 robot=self.robot_status,
                 commanding=self.commanding,
                 coaching=self.coaching,
@@ -603,7 +652,6 @@ class Session:
                 can_undo=bool(self.steps) and self.coaching == "off" and self.pattern == "coached",
                 ticks=self.ticks,
                 late_ticks=self.late_ticks,
-                late_tick_share=self.late_ticks / ticks,
                 max_lateness_ms=1000.0 * self.max_lateness,
                 omega=float(self.loop.phase_source.omega),
                 phase=float(self.loop.phase_source.phase),
@@ -614,16 +662,29 @@ class Session:
                 gesture_d=self.gesture_d,
                 gestures_received=self.counts["gestures"],
                 drops=dict(self.drops),
-                calibration=cal,
-                parameters={
-                    "coupling": asdict(self.engine_parameters.coupling),
-                    "gesture": asdict(self.engine_parameters.gesture),
-                    "learner": self.engine_parameters.learning.learner,
-                    "control_period": self.dt,
-                    "gesture_timeout": self.gesture_timeout,
-                },
-                meshcat_url=self.meshcat_url,
+                calibration=self.calibration,
             )
+        cal = fields.pop("calibration")
+        st = SessionState(
+            session_id=self.id,
+            robot_id=self.robot_id,
+            model=self.model,
+            n_joints=self.n_joints,
+            joint_names=list(self.robot.joint_names),
+            task_dim=self.task_dim,
+            created_at=self.created_at,
+            late_tick_share=fields["late_ticks"] / max(fields["ticks"], 1),
+            calibration=None if cal is None else cal.to_dict(),
+            parameters={
+                "coupling": asdict(self.engine_parameters.coupling),
+                "gesture": asdict(self.engine_parameters.gesture),
+                "learner": self.engine_parameters.learning.learner,
+                "control_period": self.dt,
+                "gesture_timeout": self.gesture_timeout,
+            },
+            meshcat_url=self.meshcat_url,
+            **fields,
+        )
         return st.model_dump()
 
     # ------------------------------------------------------------------ operations
@@ -634,7 +695,7 @@ class Session:
             raise RpcError(403, "wrong coach token for this session")
 
     def coaching_start(self) -> None:
-        with self.lock:
+        with self.rpc_lock, self.lock:
             if self.pattern != "coached":
                 raise RpcError(409, 'the original pattern is playing: switch to "coached" before coaching')
             if self.coaching == "on":
@@ -648,102 +709,120 @@ class Session:
             self.loop.coaching = True
 
     def coaching_pause(self) -> None:
-        with self.lock:
+        with self.rpc_lock, self.lock:
             if self.coaching == "off":
                 raise RpcError(409, "coaching is not running")
             self.coaching = "paused"
             self.loop.coaching = False
 
+    def _new_step(self, kind: str, before: np.ndarray, after: np.ndarray, started: float, finished: float,
+                  summary: dict, **session_fields) -> StepRow:
+        """Persist a finished step (and the session's new fields, one transaction): its row."""
+        before_l, after_l = before.tolist(), after.tolist()
+        step_id = self.host.store.add_step(self.id, kind, before_l, after_l, started, finished, summary,
+                                           coached_weights=after_l, **session_fields)
+        return StepRow(id=step_id, session_id=self.id, kind=kind, weights_before=before_l, weights_after=after_l,
+                       started_at=started, finished_at=finished, summary=summary, undone=False)
+
     def coaching_stop(self) -> dict:
-        with self.lock:
-            if self.coaching == "off":
-                raise RpcError(409, "coaching is not running")
-            self.loop.coaching = False
-            self.coaching = "off"
-            before = self.step_weights_before
-            after = self.loop.target_weights.copy()
-            started = self.step_started_at
-            summary = {
-                "gestures": dict(self.step_log),
-                "gesture_count": int(sum(self.step_log.values())),
-                "learning_ticks": int(self.learned_ticks - getattr(self, "learned_ticks_at_start", 0)),
-                "duration_s": time.time() - started,
-                "weight_change": float(np.linalg.norm(after - before)),
-            }
-            self.coached_weights = after.copy()
-            step_id = self.host.store.add_step(
-                self.id, "coaching", before.tolist(), after.tolist(), started, time.time(), summary,
-                coached_weights=after.tolist(),
-            )
-            step = next(st for st in self.host.store.steps(self.id) if st.id == step_id)
-            self.steps.append(step)
+        with self.rpc_lock:
+            with self.lock:
+                if self.coaching == "off":
+                    raise RpcError(409, "coaching is not running")
+                self.loop.coaching = False  # no more learning: the step ends with these weights
+                before = self.step_weights_before
+                after = self.loop.target_weights.copy()
+                started = self.step_started_at
+                summary = {
+                    "gestures": dict(self.step_log),
+                    "gesture_count": int(sum(self.step_log.values())),
+                    "learning_ticks": int(self.learned_ticks - self.learned_ticks_at_start),
+                    "duration_s": time.time() - started,
+                    "weight_change": float(np.linalg.norm(after - before)),
+                }
+            try:
+                step = self._new_step("coaching", before, after, started, time.time(), summary)
+            except BaseException:
+                with self.lock:  # not saved: the step goes on
+                    self.loop.coaching = self.coaching == "on"
+                raise
+            with self.lock:
+                self.coaching = "off"
+                self.coached_weights = after
+                self.steps.append(step)
             return step.public()
 
     def undo(self) -> dict:
-        with self.lock:
-            if self.coaching != "off":
-                raise RpcError(409, "stop coaching before undoing a step")
-            if self.pattern != "coached":
-                raise RpcError(409, 'switch to the "coached" pattern before undoing a step')
-            if not self.steps:
-                raise RpcError(409, "there is no finished coaching step to undo")
-            step = self.steps[-1]
+        with self.rpc_lock:
+            with self.lock:
+                if self.coaching != "off":
+                    raise RpcError(409, "stop coaching before undoing a step")
+                if self.pattern != "coached":
+                    raise RpcError(409, 'switch to the "coached" pattern before undoing a step')
+                if not self.steps:
+                    raise RpcError(409, "there is no finished coaching step to undo")
+                step = self.steps[-1]
+            self.host.store.undo_step(step.id, self.id, step.weights_before)
             before = np.asarray(step.weights_before, dtype=float)
-            self.host.store.undo_step(step.id, self.id, before.tolist())
-            self.steps.pop()
-            self.coached_weights = before.copy()
-            self.loop.blend_weights(before)
-            self.behaviour_version += 1
+            with self.lock:
+                self.steps.pop()
+                self.coached_weights = before
+                self.loop.blend_weights(before)
+                self.behaviour_version += 1
             return step.public()
 
     def switch_pattern(self, pattern: str) -> None:
-        with self.lock:
-            if pattern == self.pattern:
-                return
-            if self.coaching != "off":
-                raise RpcError(409, "stop coaching before switching the pattern")
-            if pattern == "original":
-                self.coached_weights = self.loop.target_weights.copy()
-                self.loop.blend_weights(self.original_weights)
-            else:
-                self.loop.blend_weights(self.coached_weights)
-            self.pattern = pattern
-            self.behaviour_version += 1
-            self.host.store.update_session(self.id, pattern=pattern, coached_weights=self.coached_weights.tolist())
+        with self.rpc_lock:
+            with self.lock:
+                if pattern == self.pattern:
+                    return
+                if self.coaching != "off":
+                    raise RpcError(409, "stop coaching before switching the pattern")
+                coached = self.loop.target_weights.copy() if pattern == "original" else self.coached_weights
+            self.host.store.update_session(self.id, pattern=pattern, coached_weights=coached.tolist())
+            with self.lock:
+                self.coached_weights = coached
+                self.loop.blend_weights(self.original_weights if pattern == "original" else coached)
+                self.pattern = pattern
+                self.behaviour_version += 1
 
     def load_weights(self, weights: np.ndarray, behaviour_id: str) -> dict:
-        with self.lock:
-            if self.coaching != "off":
-                raise RpcError(409, "stop coaching before loading a behaviour")
-            before = self.coached_weights.copy() if self.pattern == "coached" else self.coached_weights.copy()
+        with self.rpc_lock:
+            with self.lock:
+                if self.coaching != "off":
+                    raise RpcError(409, "stop coaching before loading a behaviour")
+                before = self.coached_weights.copy()
             now = time.time()
-            self.host.store.add_step(
-                self.id, "load", before.tolist(), weights.tolist(), now, now,
-                {"behaviour_id": behaviour_id}, coached_weights=weights.tolist(),
-            )
-            self.host.store.update_session(self.id, pattern="coached", behaviour_id=behaviour_id)
-            self.steps = self.host.store.steps(self.id)
-            self.coached_weights = weights.copy()
-            self.pattern = "coached"
-            self.loop.blend_weights(weights)
-            self.behaviour_id = behaviour_id
-            self.behaviour_version += 1
-            return self.steps[-1].public()
+            weights = np.array(weights, dtype=float)
+            step = self._new_step("load", before, weights, now, now, {"behaviour_id": behaviour_id},
+                                  pattern="coached", behaviour_id=behaviour_id)
+            with self.lock:
+                self.steps.append(step)
+                self.coached_weights = weights
+                self.pattern = "coached"
+                self.loop.blend_weights(weights)
+                self.behaviour_id = behaviour_id
+                self.behaviour_version += 1
+            return step.public()
 
     def set_calibration(self, cal) -> None:
-        with self.lock:
-            self.calibration = cal
-        self.host.store.update_session(self.id, calibration=cal.to_dict())
+        with self.rpc_lock:
+            self.host.store.update_session(self.id, calibration=cal.to_dict())
+            with self.lock:
+                self.calibration = cal
 
     def weights_snapshot(self) -> dict:
         with self.lock:
-            return {
-                "weights": self.loop.target_weights.tolist(),
-                "original": self.original_weights.tolist(),
-                "coached": self.coached_weights.tolist(),
-                "pattern": self.pattern,
-                "coaching": self.coaching,
-            }
+            weights = self.loop.target_weights.copy()
+            coached = self.coached_weights.copy()
+            pattern, coaching = self.pattern, self.coaching
+        return {
+            "weights": weights.tolist(),
+            "original": self.original_weights.tolist(),
+            "coached": coached.tolist(),
+            "pattern": pattern,
+            "coaching": coaching,
+        }
 
 
 # =============================================================================================
@@ -786,7 +865,7 @@ class SessionsHost:
         self.meshcat = bool(meshcat)
         self.meshcat_host = meshcat_host
         self.meshcat_port = meshcat_port
-        self._meshcat_port_claimed = False
+        self._meshcat_ports_claimed: set[int] = set()
         self.control_period = float(control_period)
         self.gesture_timeout = float(gesture_timeout)
         self.store = Store(self.data_dir)
@@ -804,6 +883,9 @@ class SessionsHost:
         self._drop_log_at = 0.0
         self._drop_log_suppressed = 0
         self._pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="rpc")
+        # robot info queries (a hung robot can take seconds): never on the events or RPC threads
+        self._info_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="info")
+        self._info_pending: set[str] = set()
         self._threads: list[threading.Thread] = []
         self._entities: list = []
         self.started_at = time.time()
@@ -820,11 +902,30 @@ class SessionsHost:
             self._drop_log_suppressed += 1
 
     def claim_meshcat_port(self) -> int | None:
+        """The lowest free port of ``meshcat_port + i`` (i < MESHCAT_PORTS), None when there is
+        no base port or all are taken (Meshcat then searches a free one itself)."""
+        if not self.meshcat_port:
+            return None
         with self._lock:
-            if self.meshcat_port and not self._meshcat_port_claimed:
-                self._meshcat_port_claimed = True
-                return int(self.meshcat_port)
+            for i in range(MESHCAT_PORTS):
+                port = int(self.meshcat_port) + i
+                if port not in self._meshcat_ports_claimed:
+                    self._meshcat_ports_claimed.add(port)
+                    return port
+        log.warning("all %d meshcat ports from %s are taken: the viewer picks a free port", MESHCAT_PORTS,
+                    self.meshcat_port)
         return None
+
+    def release_meshcat_port(self, port: int | None) -> None:
+        """A closed session's port can be claimed again."""
+        if port is not None:
+            with self._lock:
+                self._meshcat_ports_claimed.discard(port)
+
+    def count_drop(self, reason: str) -> None:
+        """Count a service-wide dropped input (any thread)."""
+        with self._lock:
+            self.drops[reason] += 1
 
     # ------------------------------------------------------------------ start / stop
     def start(self) -> None:
@@ -843,26 +944,28 @@ class SessionsHost:
             if s is None:
                 return
             try:
-                data = sample.payload.to_bytes()
+                data = payload_bytes(sample)
+                if data is None:
+                    raise ProtocolError("empty state")
                 if len(data) > MAX_PAYLOAD_BYTES:
                     raise ProtocolError("oversize state")
                 s.on_state(decode(StatePayload, data))
             except ProtocolError as exc:
-                s.drops["state_invalid"] += 1
+                s.count_drop("state_invalid")
                 self.log_drop(f"robot {rid}: dropped a state: {exc}")
             except Exception as exc:
-                s.drops["state_error"] += 1
+                s.count_drop("state_error")
                 self.log_drop(f"robot {rid}: dropped a state ({type(exc).__name__}): {exc}")
 
         def on_gesture(sample) -> None:
             rid = keys.robot_id_of(str(sample.key_expr))
             s = self.by_robot.get(rid) if rid else None
             if s is None:
-                self.drops["gesture_no_session"] += 1
+                self.count_drop("gesture_no_session")
                 self.log_drop(f"dropped a gesture on {sample.key_expr}: no session for this robot")
                 return
             try:
-                data = sample.payload.to_bytes()
+                data = payload_bytes(sample)
             except Exception:
                 data = None
             s.on_zenoh_gesture(data)
@@ -904,6 +1007,7 @@ class SessionsHost:
         for t in self._threads:
             t.join(timeout=2.0)
         self._pool.shutdown(wait=False, cancel_futures=True)
+        self._info_pool.shutdown(wait=False, cancel_futures=True)
         if self._own_zsession:
             try:
                 self.zsession.close()
@@ -914,7 +1018,7 @@ class SessionsHost:
     def _restore(self) -> None:
         for row in self.store.sessions():
             try:
-                s = Session(self, row, self.store.steps(row.id), restored=True)
+                s = Session(self, row, self.store.steps(row.id))
             except Exception as exc:
                 log.error("session %s (robot %s) could not be restored: %s", row.id, row.robot_id, exc)
                 continue
@@ -943,10 +1047,29 @@ class SessionsHost:
             if s is not None:
                 s.robot_alive(alive)
             if alive:
-                try:
-                    self.robot_info(rid, refresh=True)
-                except RpcError:
-                    pass
+                self._refresh_info(rid)
+
+    def _refresh_info(self, rid: str) -> None:
+        """Query a robot's info on the info pool (one query per robot at a time)."""
+        with self._lock:
+            if rid in self._info_pending or self._stop.is_set():
+                return
+            self._info_pending.add(rid)
+
+        def run() -> None:
+            try:
+                self.robot_info(rid, refresh=True)
+            except RpcError as exc:
+                log.debug("%s", exc)
+            finally:
+                with self._lock:
+                    self._info_pending.discard(rid)
+
+        try:
+            self._info_pool.submit(run)
+        except RuntimeError:  # shut down
+            with self._lock:
+                self._info_pending.discard(rid)
 
     def robot_info(self, rid: str, *, refresh: bool = False, timeout: float = 2.0) -> RobotInfo:
         if not refresh and rid in self.infos:
@@ -958,9 +1081,9 @@ class SessionsHost:
                     if reply.ok is None:
                         continue
                     try:
-                        info = decode(RobotInfo, reply.ok.payload.to_bytes())
+                        info = decode(RobotInfo, payload_bytes(reply.ok))
                     except ProtocolError as exc:
-                        self.drops["info_invalid"] += 1
+                        self.count_drop("info_invalid")
                         self.log_drop(f"robot {rid}: invalid info: {exc}")
                         continue
                     break
@@ -972,7 +1095,8 @@ class SessionsHost:
         if info is None:
             raise RpcError(503, f"robot {rid} does not answer its info query")
         with self._lock:
-            self.infos[rid] = info
+            if rid in self.alive:  # not gone meanwhile
+                self.infos[rid] = info
         return info
 
     # ------------------------------------------------------------------ queries
@@ -1005,12 +1129,12 @@ class SessionsHost:
 
     def _handle_rpc(self, query) -> bytes:
         try:
-            data = query.payload.to_bytes() if query.payload is not None else None
+            data = payload_bytes(query)
             if data is None:
                 raise ProtocolError("empty RPC request")
             req = decode(RpcRequest, data)
         except ProtocolError as exc:
-            self.drops["rpc_invalid"] += 1
+            self.count_drop("rpc_invalid")
             self.log_drop(f"dropped an RPC request: {exc}")
             return encode(RpcReply(ok=False, status=400, error=str(exc)))
         return self.call(req.op, req.args, req.token)
@@ -1023,7 +1147,7 @@ class SessionsHost:
         except RpcError as exc:
             reply = RpcReply(ok=False, status=exc.status, error=exc.message)
         except ProtocolError as exc:
-            reply = RpcReply(ok=False, status=422, error=str(exc))
+            reply = RpcReply(ok=False, status=exc.status, error=str(exc))
         except Exception as exc:
             log.exception("rpc %s failed", op)
             reply = RpcReply(ok=False, status=500, error=f"internal error in {op}: {type(exc).__name__}: {exc}")
@@ -1042,6 +1166,12 @@ class SessionsHost:
             raise RpcError(404, f"unknown session {sid}")
         return s
 
+    def _behaviour(self, bid) -> BehaviourRow:
+        b = self.store.behaviour(bid) if isinstance(bid, str) and keys.valid_id(bid) else None
+        if b is None:
+            raise RpcError(404, f"unknown behaviour {bid!r}")
+        return b
+
     def _body(self, args: dict) -> dict:
         body = args.get("body")
         if body is None:
@@ -1051,6 +1181,7 @@ class SessionsHost:
         return body
 
     def dispatch(self, op: str, args: dict, token: str | None):
+        """``op`` is an ``RpcOp`` (validated by ``RpcRequest``); every one is handled below."""
         if op == "health":
             return 200, {
                 "status": "ok",
@@ -1072,10 +1203,7 @@ class SessionsHost:
         if op == "behaviour.list":
             return 200, [b.summary() for b in self.store.behaviours()]
         if op in ("behaviour.get", "behaviour.export"):
-            bid = args.get("behaviour_id")
-            b = self.store.behaviour(bid) if isinstance(bid, str) and keys.valid_id(bid) else None
-            if b is None:
-                raise RpcError(404, f"unknown behaviour {bid!r}")
+            b = self._behaviour(args.get("behaviour_id"))
             return 200, (behaviour_document(b) if op == "behaviour.export" else {**b.summary(), "weights": b.weights,
                                                                                    "parameters": b.parameters,
                                                                                    "provenance": b.provenance})
@@ -1131,47 +1259,41 @@ class SessionsHost:
             req = _validation(BehaviourSave, body)
             return 201, self.save_behaviour(s, req.name)
         if op == "behaviour.load":
-            bid = args.get("behaviour_id")
-            b = self.store.behaviour(bid) if isinstance(bid, str) and keys.valid_id(bid) else None
-            if b is None:
-                raise RpcError(404, f"unknown behaviour {bid!r}")
-            if b.robot_model != s.model:
-                raise RpcError(409, f"behaviour {b.id} is for robot model {b.robot_model}, the session's is {s.model}")
-            w = np.asarray(b.weights, dtype=float)
-            if w.shape != s.original_weights.shape or not np.all(np.isfinite(w)):
-                raise RpcError(409, f"behaviour {b.id} has weights of shape {w.shape}, expected {s.original_weights.shape}")
-            step = s.load_weights(w, b.id)
+            b = self._behaviour(args.get("behaviour_id"))
+            step = s.load_weights(_behaviour_weights(b, s.model, s.original_weights.shape), b.id)
             return 200, {"step": step, "session": s.state()}
-        raise RpcError(400, f"unknown operation {op}")
 
     # ------------------------------------------------------------------ operations
     def robots_list(self) -> list[dict]:
+        """The live robots with their cached info (never waits for a robot: a robot whose info
+        is not known yet is listed with what its session knows, and its info is asked for)."""
         from server.coaching.parameters import paper_coupling
 
         with self._lock:
             alive = sorted(self.alive)
+            infos = {rid: self.infos.get(rid) for rid in alive}
         out = []
         for rid in alive:
-            try:
-                info = self.robot_info(rid, timeout=1.0)
-            except RpcError:
-                out.append({"robot_id": rid, "alive": True, "info": None, "session_id": None})
-                continue
+            info = infos[rid]
             s = self.by_robot.get(rid)
-            out.append(
-                {
-                    "robot_id": rid,
-                    "alive": True,
-                    "model": info.model,
-                    "n_joints": info.n_joints,
-                    "joint_names": info.joint_names,
-                    "lower": info.lower,
-                    "upper": info.upper,
-                    "velocity_limit": info.velocity_limit,
-                    "paper_coupling": asdict(paper_coupling(info.model)),
-                    "session_id": s.id if s is not None else None,
-                }
+            entry = {"robot_id": rid, "alive": True, "session_id": s.id if s is not None else None}
+            if info is None:
+                self._refresh_info(rid)
+                if s is not None:
+                    entry.update(model=s.model, n_joints=s.n_joints, joint_names=list(s.robot.joint_names),
+                                 paper_coupling=asdict(paper_coupling(s.model)))
+                out.append(entry)
+                continue
+            entry.update(
+                model=info.model,
+                n_joints=info.n_joints,
+                joint_names=info.joint_names,
+                lower=info.lower,
+                upper=info.upper,
+                velocity_limit=info.velocity_limit,
+                paper_coupling=asdict(paper_coupling(info.model)),
             )
+            out.append(entry)
         return out
 
     def create_session(self, req: SessionCreate) -> dict:
@@ -1182,8 +1304,6 @@ class SessionsHost:
             if rid not in self.alive:
                 raise RpcError(404, f"robot {rid} is not on the fabric (no liveliness token)")
             info = self.robot_info(rid)
-            from robot_sim.robots import RobotError, load_robot
-
             try:
                 robot = load_robot(info.model)
             except RobotError as exc:
@@ -1195,41 +1315,34 @@ class SessionsHost:
                 "coupling": req.coupling.model_dump(exclude_none=True) if req.coupling else {},
                 "gesture": req.gesture.model_dump(exclude_none=True) if req.gesture else {},
             }
-            behaviour = None
+            coached, behaviour_id = [], None
             if req.behaviour_id is not None:
-                behaviour = self.store.behaviour(req.behaviour_id)
-                if behaviour is None:
-                    raise RpcError(404, f"unknown behaviour {req.behaviour_id}")
-                if behaviour.robot_model != info.model:
-                    raise RpcError(409, f"behaviour {behaviour.id} is for {behaviour.robot_model}, robot {rid} is {info.model}")
+                b = self._behaviour(req.behaviour_id)
+                n_kernels = engine_parameters(info.model, params, self.control_period).dmp.n_kernels
+                coached = _behaviour_weights(b, info.model, (robot.n_joints, n_kernels)).tolist()
+                behaviour_id = b.id
             token = secrets.token_urlsafe(24)
+            now = time.time()
             row = SessionRow(
                 id=_new_id("s"),
                 robot_id=rid,
                 model=info.model,
                 params=params,
                 token_hash=hash_token(token),
-                created_at=time.time(),
-                updated_at=time.time(),
-                coached_weights=[],
+                created_at=now,
+                updated_at=now,
+                coached_weights=coached,
                 pattern="coached",
-                behaviour_id=None,
+                behaviour_id=behaviour_id,
                 calibration=None,
             )
-            s = Session(self, row, [])
-            if behaviour is not None:
-                w = np.asarray(behaviour.weights, dtype=float)
-                if w.shape != s.original_weights.shape:
-                    s.close()
-                    raise RpcError(409, f"behaviour {behaviour.id} has weights of shape {w.shape}")
-                s.coached_weights = w.copy()
-                s.loop.weights = w
-                s.behaviour_id = behaviour.id
+            s = Session(self, row, [], robot=robot)
             row.coached_weights = s.coached_weights.tolist()
-            row.behaviour_id = s.behaviour_id
-            self.store.save_session(row)
-            if s.behaviour_id is not None:
-                self.store.update_session(row.id, behaviour_id=s.behaviour_id)
+            try:
+                self.store.save_session(row)
+            except BaseException:
+                s.close()
+                raise
             s.robot_status = "waiting" if rid in self.alive else "gone"
             with self._lock:
                 self.sessions[s.id] = s
@@ -1251,14 +1364,15 @@ class SessionsHost:
         with s.lock:
             weights = (s.loop.target_weights if s.pattern == "coached" else s.coached_weights).copy()
             steps = [st.public() for st in s.steps]
-            counts = {k: v for k, v in s.counts.items() if k.startswith("gestures")}
-            parameters = parameters_dict(s.engine_parameters)
+            counts = dict(s.counts)
             in_progress = s.coaching != "off"
+        counts = {k: v for k, v in counts.items() if k.startswith("gestures")}
         gesture_log = {"counts": counts, "steps": len(steps)}
+        by_source_hand: Counter = Counter()
         for st in steps:
-            for k, v in (st["summary"].get("gestures") or {}).items():
-                gesture_log.setdefault("by_source_hand", {}).setdefault(k, 0)
-                gesture_log["by_source_hand"][k] += v
+            by_source_hand.update(st["summary"].get("gestures") or {})
+        if by_source_hand:
+            gesture_log["by_source_hand"] = dict(by_source_hand)
         row = BehaviourRow(
             id=_new_id("b"),
             name=name,
@@ -1266,7 +1380,7 @@ class SessionsHost:
             n_joints=s.n_joints,
             n_kernels=int(weights.shape[1]),
             weights=weights.tolist(),
-            parameters=parameters,
+            parameters=asdict(s.engine_parameters),
             provenance={
                 "session_id": s.id,
                 "robot_id": s.robot_id,
@@ -1281,6 +1395,18 @@ class SessionsHost:
         )
         self.store.add_behaviour(row)
         return {**row.summary(), "provenance": row.provenance}
+
+
+def _behaviour_weights(b: BehaviourRow, model: str, shape: tuple) -> np.ndarray:
+    """A behaviour's weights for a session of robot ``model`` with weights of ``shape`` (409 if
+    they do not fit: another model, another shape, not finite)."""
+    if b.robot_model != model:
+        raise RpcError(409, f"behaviour {b.id} is for robot model {b.robot_model}, the session's is {model}")
+    w = np.asarray(b.weights, dtype=float)
+    if w.shape != tuple(shape) or not np.all(np.isfinite(w)):
+        raise RpcError(409, f"behaviour {b.id} has weights of shape {w.shape} (finite {bool(np.all(np.isfinite(w)))}),"
+                            f" expected finite weights of shape {tuple(shape)}")
+    return w
 
 
 def behaviour_document(b: BehaviourRow) -> dict:

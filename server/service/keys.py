@@ -71,7 +71,6 @@ def service_rpc(sid: str) -> str:
 
 ALIVE_PREFIX = f"{PREFIX}/alive"
 ALIVE_ROBOTS = f"{ALIVE_PREFIX}/robot/*"
-ALIVE_SERVICES = f"{ALIVE_PREFIX}/service/*"
 
 
 def alive_robot(rid: str) -> str:
@@ -88,8 +87,6 @@ def alive_service(sid: str) -> str:
 
 ALL_STATES = f"{PREFIX}/robot/*/state"
 ALL_GESTURES = f"{PREFIX}/robot/*/gesture"
-ALL_COMMANDS = f"{PREFIX}/robot/*/command"
-ALL_TELEMETRY = f"{PREFIX}/robot/*/telemetry"
 ALL_SESSIONS = f"{PREFIX}/robot/*/session"
 
 
@@ -104,14 +101,3 @@ def robot_id_of(key: str) -> str | None:
         return None
     return rid if valid_id(rid) else None
 
-
-def service_id_of(key: str) -> str | None:
-    """The service id in ``coach/service/<sid>/...`` or ``coach/alive/service/<sid>``, else None."""
-    parts = str(key).split("/")
-    if len(parts) >= 3 and parts[0] == PREFIX and parts[1] == "service":
-        sid = parts[2]
-    elif len(parts) == 4 and parts[0] == PREFIX and parts[1] == "alive" and parts[2] == "service":
-        sid = parts[3]
-    else:
-        return None
-    return sid if valid_id(sid) else None

@@ -13,8 +13,7 @@ Validation lives here, not in the callers:
 * raw payloads larger than ``MAX_PAYLOAD_BYTES`` are refused before parsing.
 
 Dimension checks that need a robot model (``len(q) == n_joints`` of a given robot, the task
-dimension of a point gesture) are done by the receiver with ``check_joint_vector`` /
-``check_task_vector``.
+dimension of a point gesture) are done by the receiver (``check_task_vector`` for points).
 """
 
 from __future__ import annotations
@@ -45,10 +44,13 @@ MAX_JOINTS = 64
 MAX_GESTURES = 1000
 #: Largest number of calibration point pairs.
 MAX_CALIBRATION_POINTS = 1000
-#: Largest magnitude of a coordinate, joint value, or time stamp accepted.
+#: Largest magnitude of a coordinate or joint value accepted (time stamps are not capped).
 MAX_ABS = 1.0e6
 
 Finite = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_ABS, le=MAX_ABS)]
+#: A clock reading in seconds: finite and non-negative, but not capped (a service runs for
+#: months: 1e6 s is only 11.6 days).
+Timestamp = Annotated[float, Field(allow_inf_nan=False, ge=0.0)]
 Positive = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=MAX_ABS)]
 Identifier = Annotated[str, StringConstraints(pattern=ID_PATTERN)]
 Name = Annotated[str, StringConstraints(min_length=1, max_length=200, strip_whitespace=True)]
@@ -60,7 +62,15 @@ SeqNo = Annotated[int, Field(ge=0, le=2**63 - 1)]
 
 
 class ProtocolError(ValueError):
-    """A payload that cannot be accepted (too large, not JSON, NaN, invalid schema, ...)."""
+    """A payload that cannot be accepted (too large, not JSON, NaN, invalid schema, ...).
+
+    ``status`` is the HTTP-like status of the refusal: 400 for a payload that is not
+    (UTF-8, size-capped) JSON at all, 422 for JSON that is not valid input.
+    """
+
+    def __init__(self, message: str, status: int = 422):
+        super().__init__(message)
+        self.status = int(status)
 
 
 class _Model(BaseModel):
@@ -89,7 +99,7 @@ class StatePayload(_Model):
 
     v: Literal[1] = _version_field()
     seq: SeqNo
-    t: Finite = Field(description="robot clock, seconds")
+    t: Timestamp = Field(description="robot clock, seconds")
     q: JointVector = Field(description="joint positions, rad")
     qd: JointVector = Field(description="joint velocities, rad/s")
     x: Point3 = Field(description="end-effector position in the base frame, m")
@@ -111,7 +121,7 @@ class CommandPayload(_Model):
 
     v: Literal[1] = _version_field()
     seq: SeqNo
-    t: Finite = Field(description="service clock (monotonic), seconds")
+    t: Timestamp = Field(description="service clock (monotonic), seconds")
     q: JointVector
     qd: JointVector
     gesture_seq: SeqNo | None = None
@@ -221,7 +231,7 @@ class TelemetryPayload(_Model):
 
     v: Literal[1] = _version_field()
     session_id: str
-    t: Finite = Field(description="session time, seconds since the session started")
+    t: Timestamp = Field(description="session time, seconds since the session started")
     tick: int
     phase: Finite
     omega: Finite = Field(description="Omega, rad/s")
@@ -413,25 +423,25 @@ def parse_json(data: bytes | bytearray | memoryview | str) -> Any:
     """Strict JSON: size-capped, UTF-8, no ``NaN`` / ``Infinity`` literals."""
     if isinstance(data, str):
         if len(data) > MAX_PAYLOAD_BYTES:  # a str has at least as many bytes as characters
-            raise ProtocolError(f"payload of {len(data)} characters exceeds the limit of {MAX_PAYLOAD_BYTES} bytes")
+            raise ProtocolError(f"payload of {len(data)} characters exceeds the limit of {MAX_PAYLOAD_BYTES} bytes", 400)
         text = data
         size = len(data.encode("utf-8", errors="surrogatepass"))
     else:
         size = len(data)
         if size > MAX_PAYLOAD_BYTES:
-            raise ProtocolError(f"payload of {size} bytes exceeds the limit of {MAX_PAYLOAD_BYTES} bytes")
+            raise ProtocolError(f"payload of {size} bytes exceeds the limit of {MAX_PAYLOAD_BYTES} bytes", 400)
         try:
             text = bytes(data).decode("utf-8")
         except UnicodeDecodeError as exc:
-            raise ProtocolError(f"payload is not UTF-8: {exc}") from None
+            raise ProtocolError(f"payload is not UTF-8: {exc}", 400) from None
     if size > MAX_PAYLOAD_BYTES:
-        raise ProtocolError(f"payload of {size} bytes exceeds the limit of {MAX_PAYLOAD_BYTES} bytes")
+        raise ProtocolError(f"payload of {size} bytes exceeds the limit of {MAX_PAYLOAD_BYTES} bytes", 400)
     try:
         return json.loads(text, parse_constant=_reject_constant)
     except ProtocolError:
         raise
     except (ValueError, RecursionError) as exc:
-        raise ProtocolError(f"malformed JSON: {exc}") from None
+        raise ProtocolError(f"malformed JSON: {exc}", 400) from None
 
 
 def validation_message(exc: ValidationError) -> str:
@@ -477,17 +487,11 @@ def dumps(obj: Any) -> bytes:
 # =============================================================================================
 
 
-def check_joint_vector(name: str, values, n_joints: int) -> None:
-    """Raise ``ProtocolError`` when ``values`` does not have ``n_joints`` entries."""
-    if len(values) != n_joints:
-        raise ProtocolError(f"{name} has {len(values)} entries, the robot has {n_joints} joints")
-
-
 def check_task_vector(name: str, values, task_dim: int) -> None:
     """Accept a task-frame point of the robot's task dimension (or 3-D for a 2-D robot, z ignored)."""
     if len(values) == task_dim or (task_dim == 2 and len(values) == 3):
         return
-    raise ProtocolError(f"{name} has {len(values)} entries, this robot's task space has {task_dim}")
+    raise ProtocolError(f"{name}: {len(values)} entries, this robot's task space has {task_dim}")
 
 
 __all__ = [
@@ -525,6 +529,5 @@ __all__ = [
     "encode",
     "dumps",
     "validation_message",
-    "check_joint_vector",
     "check_task_vector",
 ]

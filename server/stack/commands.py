@@ -64,7 +64,6 @@ def up(
 ) -> None:
     """Start the embedded default (router, service, simulated robots, API) until Ctrl-C."""
     from robot_sim.robots import ROBOT_NAMES
-    from server.service import keys
     from server.settings import get_settings
     from server.stack.supervisor import ChildDied, Supervisor, port_free
 
@@ -72,7 +71,7 @@ def up(
                             default_robots=robots)
     zport = zenoh_port if zenoh_port is not None else int(settings.zenoh_listen.rsplit(":", 1)[-1])
     names = [r.strip() for r in settings.default_robots.split(",") if r.strip()]
-    bad = [r for r in names if r.partition("#")[0] not in ROBOT_NAMES or not keys.valid_id(r)]
+    bad = [r for r in names if r not in ROBOT_NAMES]  # a built-in name is also a valid robot id
     if bad or not names:
         typer.echo(f"error: unknown robot(s) {', '.join(bad) or '(none given)'}; known: {', '.join(ROBOT_NAMES)}",
                    err=True)
@@ -116,9 +115,8 @@ def up(
                 f"  data       {data}",
             ]
             if meshcat:
-                lines.append(f"  Meshcat    http://{HOST}:{settings.meshcat_port}/static/ "
-                             f"(one viewer per session, ports from {settings.meshcat_port}; "
-                             "the session's URL is in GET /api/sessions/<id>)")
+                lines.append(f"  Meshcat    one viewer per session on ports from {settings.meshcat_port} "
+                             f"(http://{HOST}:<port>/static/; the session's URL is in GET /api/sessions/<id>)")
             lines += ["Press Ctrl-C to stop.", ""]
             sup.say("\n".join(lines))
             sup.watch()

@@ -5,10 +5,16 @@ the supervisor, which then stops them in reverse start order: SIGINT, wait, SIGT
 SIGKILL. Their output is copied line by line to the supervisor's stderr with a
 ``[name]`` prefix. If a child dies on its own, the supervisor reports which one and stops the
 others.
+
+If the supervisor itself dies without stopping them (SIGKILL, a crash), the children get
+SIGTERM from the kernel (Linux ``PR_SET_PDEATHSIG``, see ``die_with_parent``), so nothing
+keeps running and holding the ports. Elsewhere that guarantee is silently absent.
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import json
 import os
 import signal
@@ -21,6 +27,50 @@ import urllib.error
 import urllib.request
 from dataclasses import dataclass, field
 from typing import Callable, TextIO
+
+
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def _find_prctl():
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        prctl = libc.prctl
+    except (OSError, AttributeError):
+        return None
+    prctl.restype = ctypes.c_int
+    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    return prctl
+
+
+# Resolved once, in the parent: the forked child must only call it (no dlopen after fork).
+_PRCTL = _find_prctl()
+
+
+def die_with_parent(sig: int = signal.SIGTERM) -> Callable[[], None] | None:
+    """A ``preexec_fn`` making the child receive ``sig`` when its parent dies (Linux), else None.
+
+    The kernel sends it when the *thread* that started the child exits, so start children
+    from a long-lived thread (the main thread). If the parent is already gone when the child
+    runs it (a race with a SIGKILL), the child sends ``sig`` to itself. Failures are silent:
+    the child then simply does not get the guarantee.
+    """
+    prctl = _PRCTL
+    if prctl is None:
+        return None
+    parent = os.getpid()
+
+    def preexec() -> None:  # runs in the forked child before exec: keep it minimal
+        try:
+            prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+            if os.getppid() != parent:
+                os.kill(os.getpid(), sig)
+        except Exception:
+            pass
+
+    return preexec
 
 
 @dataclass
@@ -78,7 +128,7 @@ class Supervisor:
         proc = subprocess.Popen(
             spec.argv, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT, text=True, bufsize=1, errors="replace",
-            start_new_session=True,
+            start_new_session=True, preexec_fn=die_with_parent(),
         )
         self.children.append((spec, proc))
         t = threading.Thread(target=self._pump, args=(spec.name, proc.stdout), daemon=True,
@@ -151,7 +201,10 @@ class Supervisor:
                 continue
         self.say(f"{spec.name} did not stop, killing it")
         try:
-            os.killpg(proc.pid, signal.SIGKILL)  # its own group: helpers (e.g. Meshcat) too
+            # Its own process group: helpers started in that group die too. Meshcat servers
+            # are not among them (each runs in a session of its own); they stop by themselves
+            # once their parent, the service, is gone.
+            os.killpg(proc.pid, signal.SIGKILL)
         except (ProcessLookupError, PermissionError):
             proc.kill()
         try:

@@ -155,6 +155,8 @@ class Store:
             self._db.execute(
                 "INSERT OR IGNORE INTO meta(key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
             )
+            # databases written before a session's deletion took its steps along
+            self._db.execute("DELETE FROM steps WHERE session_id NOT IN (SELECT id FROM sessions)")
 
     def close(self) -> None:
         with self._lock:
@@ -164,16 +166,21 @@ class Store:
         with self._lock:
             return self._db.execute(f"PRAGMA {name}").fetchone()[0]
 
-    def _tx(self, statements: list[tuple[str, tuple]]) -> None:
+    def _tx(self, statements: list[tuple[str, tuple]]) -> int | None:
+        """Run ``statements`` in one transaction; the ``lastrowid`` of the first one (an INSERT's id)."""
         with self._lock:
             self._db.execute("BEGIN IMMEDIATE")
             try:
-                for sql, args in statements:
-                    self._db.execute(sql, args)
+                rowid = None
+                for i, (sql, args) in enumerate(statements):
+                    cur = self._db.execute(sql, args)
+                    if i == 0:
+                        rowid = cur.lastrowid
                 self._db.execute("COMMIT")
             except BaseException:
                 self._db.execute("ROLLBACK")
                 raise
+            return rowid
 
     # --- sessions -----------------------------------------------------------------------
 
@@ -200,22 +207,30 @@ class Store:
             ]
         )
 
-    def update_session(self, session_id: str, **fields) -> None:
-        allowed = {"coached_weights", "pattern", "behaviour_id", "calibration"}
+    _SESSION_FIELDS = ("coached_weights", "pattern", "behaviour_id", "calibration")
+
+    @classmethod
+    def _session_update(cls, session_id: str, fields: dict) -> tuple[str, tuple]:
+        """The UPDATE statement setting ``fields`` (and ``updated_at``) of one session."""
         sets, args = [], []
         for k, v in fields.items():
-            if k not in allowed:
+            if k not in cls._SESSION_FIELDS:
                 raise KeyError(k)
             sets.append(f"{k} = ?")
             args.append(v if k in ("pattern", "behaviour_id") else (None if v is None else _j(v)))
         sets.append("updated_at = ?")
         args.append(time.time())
-        self._tx([(f"UPDATE sessions SET {', '.join(sets)} WHERE id = ?", (*args, session_id))])
+        return f"UPDATE sessions SET {', '.join(sets)} WHERE id = ?", (*args, session_id)
+
+    def update_session(self, session_id: str, **fields) -> None:
+        self._tx([self._session_update(session_id, fields)])
 
     def delete_session(self, session_id: str) -> None:
+        """Delete a session and its steps (one transaction)."""
         self._tx(
             [
                 ("DELETE FROM sessions WHERE id = ?", (session_id,)),
+                ("DELETE FROM steps WHERE session_id = ?", (session_id,)),
             ]
         )
 
@@ -251,28 +266,20 @@ class Store:
         started_at: float,
         finished_at: float,
         summary: dict,
-        *,
-        coached_weights=None,
+        **session_fields,
     ) -> int:
-        """Record a finished step (and, atomically, the session's new coached weights)."""
-        with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
-                cur = self._db.execute(
-                    "INSERT INTO steps(session_id, kind, weights_before, weights_after, started_at, finished_at, summary)"
-                    " VALUES (?,?,?,?,?,?,?)",
-                    (session_id, kind, _j(weights_before), _j(weights_after), started_at, finished_at, _j(summary)),
-                )
-                if coached_weights is not None:
-                    self._db.execute(
-                        "UPDATE sessions SET coached_weights = ?, updated_at = ? WHERE id = ?",
-                        (_j(coached_weights), time.time(), session_id),
-                    )
-                self._db.execute("COMMIT")
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
-            return int(cur.lastrowid)
+        """Record a finished step and, in the same transaction, the session's new
+        ``session_fields`` (``coached_weights``, ``pattern``, ``behaviour_id``); its id."""
+        statements = [
+            (
+                "INSERT INTO steps(session_id, kind, weights_before, weights_after, started_at, finished_at, summary)"
+                " VALUES (?,?,?,?,?,?,?)",
+                (session_id, kind, _j(weights_before), _j(weights_after), started_at, finished_at, _j(summary)),
+            )
+        ]
+        if session_fields:
+            statements.append(self._session_update(session_id, session_fields))
+        return int(self._tx(statements))
 
     def undo_step(self, step_id: int, session_id: str, coached_weights) -> None:
         self._tx(

@@ -18,8 +18,6 @@ import os
 import signal
 import sys
 
-MAX_ATTEMPTS = 200
-
 
 def _make_bridge(host: str, port: int | None, zmq_port: int | None, zmq_host: str = "127.0.0.1"):
     from meshcat.servers import zmqserver

@@ -21,6 +21,7 @@ import contextlib
 import io
 import logging
 import os
+import select
 import subprocess
 import sys
 import threading
@@ -74,25 +75,20 @@ def _as_path(points) -> np.ndarray | None:
     return np.ascontiguousarray(a, dtype=np.float32)
 
 
-def _as_vector(v) -> np.ndarray | None:
-    if v is None:
-        return None
-    try:
-        return np.asarray(v, dtype=float).ravel()
-    except (TypeError, ValueError):
-        return None
+def _as_vector(v, size: int, *, planar_ok: bool = False) -> np.ndarray | None:
+    """``size`` finite numbers as a flat float array, or None (anything else).
 
-
-def _as_vec3(v) -> np.ndarray | None:
+    ``planar_ok``: a 2-vector is also accepted for ``size == 3`` and gets z = 0.
+    """
     if v is None:
         return None
     try:
         a = np.asarray(v, dtype=float).ravel()
     except (TypeError, ValueError):
         return None
-    if a.size == 2:
+    if planar_ok and size == 3 and a.size == 2:
         a = np.append(a, 0.0)
-    if a.size != 3 or not np.all(np.isfinite(a)):
+    if a.size != size or not np.all(np.isfinite(a)):
         return None
     return a
 
@@ -110,11 +106,64 @@ def _rotation_y_to(d: np.ndarray) -> np.ndarray:
     return np.eye(3) + s * K + (1 - c) * (K @ K)
 
 
-def start_meshcat_server(host: str = "127.0.0.1", port: int | None = None) -> tuple[subprocess.Popen, str, str]:
-    """Start ``server.viz.meshcat_server`` as a child; return (process, zmq_url, web_url)."""
+def read_startup_lines(proc: subprocess.Popen, keys: tuple[str, ...], deadline: float) -> dict[str, str]:
+    """Read ``key=value`` lines from ``proc.stdout`` until every key of ``keys`` was seen.
+
+    Never blocks past ``deadline`` (a ``time.monotonic()`` value): the pipe is polled with
+    ``select`` and read unbuffered, so a child that hangs before printing is detected too.
+    On any failure (a timeout, an ``error=...`` line, the child exiting) the child is killed
+    and reaped and ``RuntimeError`` is raised.
+    """
+    assert proc.stdout is not None
+    fd = proc.stdout.fileno()
+    buf = b""
+    found: dict[str, str] = {}
+
+    def fail(why: str):
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        proc.stdout.close()
+        raise RuntimeError(f"the Meshcat server did not start: {why}")
+
+    while True:
+        while b"\n" in buf:
+            raw, buf = buf.split(b"\n", 1)
+            key, _, value = raw.decode("utf-8", "replace").strip().partition("=")
+            if key == "error":
+                fail(value)
+            if key in keys:
+                found[key] = value
+                if len(found) == len(keys):
+                    return found
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            fail("no answer in time")
+        ready, _, _ = select.select([fd], [], [], min(remaining, 0.5))
+        if ready:
+            chunk = os.read(fd, 4096)
+            if not chunk:
+                try:  # EOF comes just before the exit, usually: wait a little for the code
+                    code = proc.wait(timeout=max(0.0, min(1.0, deadline - time.monotonic())))
+                except subprocess.TimeoutExpired:
+                    code = None
+                fail("its output ended" if code is None else f"it exited with code {code}")
+            buf += chunk
+
+
+def start_meshcat_server(host: str = "127.0.0.1", port: int | None = None, *,
+                         timeout: float = START_TIMEOUT_S,
+                         command: list[str] | None = None) -> tuple[subprocess.Popen, str, str]:
+    """Start ``server.viz.meshcat_server`` as a child; return (process, zmq_url, web_url).
+
+    Raises ``RuntimeError`` if it has not printed its URLs within ``timeout`` seconds.
+    ``command`` replaces the server's command line (tests).
+    """
     cmd = [sys.executable, "-u", "-m", "server.viz.meshcat_server", "--host", host]
     if port is not None:
         cmd += ["--port", str(int(port))]
+    if command is not None:
+        cmd = list(command)
     env = dict(os.environ)
     root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
@@ -122,22 +171,7 @@ def start_meshcat_server(host: str = "127.0.0.1", port: int | None = None) -> tu
         cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, env=env,
         start_new_session=True,  # a Ctrl-C in the terminal is handled by our owner, not the server
     )
-    deadline = time.monotonic() + START_TIMEOUT_S
-    urls: dict[str, str] = {}
-    assert proc.stdout is not None
-    while len(urls) < 2:
-        line = proc.stdout.readline().decode("utf-8", "replace").strip()
-        if not line:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                proc.kill()
-                proc.wait()
-                raise RuntimeError("the Meshcat server did not start")
-            continue
-        key, _, value = line.partition("=")
-        if key == "error":
-            proc.wait()
-            raise RuntimeError(f"the Meshcat server did not start: {value}")
-        urls[key] = value
+    urls = read_startup_lines(proc, ("zmq_url", "web_url"), time.monotonic() + timeout)
     proc.stdout.close()
     return proc, urls["zmq_url"], urls["web_url"]
 
@@ -177,9 +211,11 @@ class SessionViewer:
         self._placed: bool | None = None
         self._last_paths: dict[str, np.ndarray | None] = {"original": None, "current": None}
         self._last_marker: tuple | None = None
+        # Aimed once per viewer: resending after an error must not reset the user's orbit.
+        self._camera_aimed = False
         try:
             q0 = getattr(robot, "q0", None)
-            self._display(np.asarray(q0 if q0 is not None else _neutral(robot)))
+            self._display(np.asarray(q0 if q0 is not None else robot.neutral()))
         except Exception as exc:
             self._warn("meshcat: initial display failed: %s", exc)
 
@@ -248,8 +284,9 @@ class SessionViewer:
         mg = self._mg
         self._vis["coach"][name].set_object(
             mg.Line(mg.PointsGeometry(path.T), mg.LineBasicMaterial(color=color, linewidth=3)))
-        if name == "original" and self._last_paths.get(name) is None:
+        if name == "original" and not self._camera_aimed:
             self._aim_camera(path)
+            self._camera_aimed = True
         self._last_paths[name] = path
 
     def _aim_camera(self, path: np.ndarray) -> None:
@@ -268,8 +305,8 @@ class SessionViewer:
         self._vis["/Cameras/default/rotated/<object>"].set_property("position", [offset[0], offset[2], -offset[1]])
 
     def _send_marker(self, origin, direction, r_m) -> None:
-        o = _as_vec3(origin)
-        d = _as_vec3(direction)
+        o = _as_vector(origin, 3, planar_ok=True)
+        d = _as_vector(direction, 3, planar_ok=True)
         try:
             r = None if r_m is None else float(r_m)
         except (TypeError, ValueError):
@@ -316,12 +353,10 @@ class SessionViewer:
         if not self._lock.acquire(timeout=0.05):
             return False  # another update is in flight: skip this one, stay cheap
         try:
-            qa = _as_vector(q)
-            if qa is not None:
-                if qa.size == self.robot.model.nq and np.all(np.isfinite(qa)):
-                    if self._last_q is None or not np.array_equal(qa, self._last_q):
-                        self._display(qa)
-                        self._last_q = qa.copy()
+            qa = _as_vector(q, self.robot.model.nq)
+            if qa is not None and (self._last_q is None or not np.array_equal(qa, self._last_q)):
+                self._display(qa)
+                self._last_q = qa.copy()
             self._send_path("original", original_path, ORIGINAL_COLOR)
             self._send_path("current", current_path, CURRENT_COLOR)
             self._send_marker(origin, direction, r_m)
@@ -330,7 +365,7 @@ class SessionViewer:
             self.errors += 1
             self._warn("meshcat update failed: %s: %s", type(exc).__name__, exc)
             # A timed-out REQ socket is stuck in its send/recv state machine: start afresh,
-            # and resend everything next time.
+            # and resend everything next time (except the camera: the user may have moved it).
             self._reset_socket()
             self._last_q = None
             self._placed = None
@@ -378,17 +413,6 @@ class SessionViewer:
                 self.close()
         except Exception:
             pass
-
-
-def _neutral(robot) -> np.ndarray:
-    import pinocchio as pin
-
-    q = pin.neutral(robot.model)
-    lo = getattr(robot, "lower_limits", None)
-    hi = getattr(robot, "upper_limits", None)
-    if lo is not None and hi is not None and len(lo) == len(q):
-        q = np.clip(q, lo, hi)
-    return q
 
 
 def _translation(p) -> np.ndarray:

@@ -49,16 +49,26 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.integration)
 
 
+def _newest_source() -> float:
+    """mtime of the newest file the bundle is built from (sources, page, build config, packages)."""
+    files = [p for p in (WEB_DIR / "src").rglob("*") if p.is_file()]
+    files += [WEB_DIR / n for n in ("index.html", "vite.config.js", "package.json", "package-lock.json")]
+    return max(p.stat().st_mtime for p in files if p.exists())
+
+
 @pytest.fixture(scope="session")
 def dashboard_dist() -> Path:
-    """The built dashboard (``make test`` builds it; built here if it is missing)."""
+    """The built dashboard, rebuilt here when it is missing or older than any of its sources
+    (so ``pytest`` without ``make`` never tests a stale bundle)."""
     index = WEB_DIR / "dist" / "index.html"
-    if not index.exists():
+    if not index.exists() or index.stat().st_mtime < _newest_source():
         npm = shutil.which("npm")
         if npm is None:
-            _unavailable("client_web/dist is not built and npm is not installed")
-        install = "ci" if (WEB_DIR / "package-lock.json").exists() else "install"
-        subprocess.run([npm, install, "--no-audit", "--no-fund"], cwd=WEB_DIR, check=True)
+            _unavailable("client_web/dist is missing or stale and npm is not installed")
+        installed = WEB_DIR / "node_modules" / ".package-lock.json"
+        lock = WEB_DIR / "package-lock.json"
+        if not installed.exists() or installed.stat().st_mtime < lock.stat().st_mtime:
+            subprocess.run([npm, "ci", "--no-audit", "--no-fund"], cwd=WEB_DIR, check=True)
         subprocess.run([npm, "run", "build"], cwd=WEB_DIR, check=True)
     return index.parent
 

@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import json
 import math
-import time
+import re
 
-import httpx
 import pytest
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
 from playwright.sync_api import expect
 
 from tests.browser.conftest import VIEWPORT, ConsoleLog
-from tests.support.stack import wait_until
+from tests.support.stack import get_json, wait_until
 
 RID = "r1"
 # The paper's push-in (Fig. 2): o just below the circle centred (1.8, 0.1), radius 0.6; d up.
@@ -29,18 +29,12 @@ HOLD_S = 8.0
 
 # ----------------------------------------------------------------------------- helpers
 
-def get_json(stack, path: str):
-    r = httpx.get(f"{stack.api_url}{path}", timeout=10)
-    r.raise_for_status()
-    return r.json()
-
-
-def as_list(data, key):
-    return data if isinstance(data, list) else data.get(key, [])
+def api_json(stack, path: str):
+    return get_json(f"{stack.api_url}{path}", timeout=10)
 
 
 def session_of(stack, rid=RID):
-    for s in as_list(get_json(stack, "/api/sessions"), "sessions"):
+    for s in api_json(stack, "/api/sessions"):
         if s["robot_id"] == rid:
             return s
     return None
@@ -65,13 +59,33 @@ def toast(page):
     return page.get_by_test_id("toast")
 
 
-def expect_feedback(page, kind: str, text: str | None = None, timeout=10_000):
-    """The newest activity line has the kind (ok / error) and contains text."""
-    line = page.locator("#activity li").first
-    expect(line).to_have_attribute("data-kind", kind, timeout=timeout)
-    if text:
-        expect(line).to_contain_text(text, timeout=timeout)
-    return line.inner_text()
+def feedback_count(page) -> int:
+    """Activity lines the page has written so far (each line carries its number, data-seq)."""
+    return page.evaluate("window.dmpCoach.stats.feedback")
+
+
+def expect_feedback(page, since: int, kind: str, text: str, timeout=10_000) -> str:
+    """A NEW activity line (written after the first ``since``) has the kind (ok / error / warn)
+    and contains text: a line of an earlier click never passes. Returns its text."""
+    try:
+        return page.wait_for_function(
+            """([since, kind, text]) => {
+                for (const li of document.querySelectorAll('#activity li')) {
+                    if (Number(li.dataset.seq) <= since) break;  // newest first
+                    if (li.dataset.kind === kind && li.textContent.includes(text)) return li.textContent;
+                }
+                return null;
+            }""", arg=[since, kind, text], timeout=timeout).json_value()
+    except PlaywrightTimeout:
+        lines = page.locator("#activity li").all_inner_texts()[:5]
+        pytest.fail(f"no new {kind} activity line containing {text!r} after line {since}; newest: {lines}")
+
+
+def click_expecting(page, target, kind: str, text: str, timeout=10_000) -> str:
+    """Click (a data-testid or a locator) and wait for the new activity line it causes."""
+    since = feedback_count(page)
+    (page.get_by_test_id(target) if isinstance(target, str) else target).click()
+    return expect_feedback(page, since, kind, text, timeout)
 
 
 def chart_data(page, name):
@@ -110,7 +124,7 @@ def test_page_loads_without_console_errors_and_lists_the_live_robot(coach, stack
     expect(page.get_by_test_id("robot-list").locator(f'[data-robot="{RID}"]')).to_be_visible()
     expect(page.get_by_test_id("api-status")).to_have_attribute("data-state", "ok")
     # The form is pre-filled with the paper's coaching parameters for the robot.
-    robots = as_list(get_json(stack, "/api/robots"), "robots")
+    robots = api_json(stack, "/api/robots")
     assert [r["robot_id"] for r in robots] == [RID]
     expect(page.locator("#f-robot")).to_have_value(RID)
     expect(page.locator("#f-gamma")).to_have_value("100")
@@ -124,8 +138,7 @@ def test_page_loads_without_console_errors_and_lists_the_live_robot(coach, stack
 
 def test_a_session_starts_and_the_plots_receive_data(coach, stack, screenshot):
     page = coach
-    page.get_by_test_id("start-session").click()
-    expect_feedback(page, "ok", "Session started")
+    click_expecting(page, "start-session", "ok", "Session started")
     expect(page.get_by_test_id("role")).to_have_attribute("data-role", "coach")
     sess = session_of(stack)
     assert sess is not None, "the API lists no session for r1"
@@ -135,14 +148,13 @@ def test_a_session_starts_and_the_plots_receive_data(coach, stack, screenshot):
     assert tokens.get(sid)
     expect(page.locator(f'#session-list li[data-sid="{sid}"]')).to_have_class("session selected")
 
-    # Plots: what the charts hold, not that a canvas exists.
+    # Plots: what the charts hold, not that a canvas exists (how fast telemetry comes is for
+    # the benchmarks: here, that it streamed and what it carries).
     page.wait_for_function("window.dmpCoach.charts.joints.data[0].length >= 150", timeout=20_000)
     joints = chart_data(page, "joints")
     assert len(joints) == 1 + sess["n_joints"]
     t = joints[0]
     assert all(b > a for a, b in zip(t, t[1:])), "time must increase"
-    rate = (len(t) - 1) / (t[-1] - t[0])
-    assert 35 <= rate <= 65, f"telemetry at {rate:.1f} Hz, expected ~50"
     for q in joints[1:]:
         assert all(math.isfinite(v) for v in q)
         assert max(q) - min(q) > 1e-3, "a joint of the periodic movement does not move"
@@ -163,11 +175,10 @@ def test_a_session_starts_and_the_plots_receive_data(coach, stack, screenshot):
 def test_pointer_drag_streams_gestures_and_moves_the_path_along_the_drag(coach, stack, screenshot):
     page = coach
     sess = session_of(stack)
-    before = get_json(stack, f"/api/sessions/{sess['session_id']}/path")
+    before = api_json(stack, f"/api/sessions/{sess['session_id']}/path")
     assert max_difference(before) < 1e-6, "current path should start as the original"
 
-    page.get_by_test_id("btn-start").click()
-    expect_feedback(page, "ok", "Coaching on")
+    click_expecting(page, "btn-start", "ok", "Coaching on")
     expect(page.get_by_test_id("chip-coaching")).to_have_attribute("data-value", "on")
 
     start = page.evaluate(f"window.dmpCoach.pathView.clientPoint({list(PUSH_O)})")
@@ -175,31 +186,24 @@ def test_pointer_drag_streams_gestures_and_moves_the_path_along_the_drag(coach, 
     page.mouse.move(start["x"], start["y"])
     page.mouse.down()
     page.mouse.move(start["x"], start["y"] - DRAG_PX, steps=8)  # drag up: d = +y
-    t0 = time.monotonic()
-    page.wait_for_timeout(2000)
-    # While held, the gesture streams at the stream rate (50 Hz: a 20 ms median interval;
-    # the mean rate can dip on a loaded 2-core machine, the watchdog allows 200 ms) ...
-    n = page.evaluate("window.dmpCoach.stats.gesturesSent") - sent0
-    rate = n / (time.monotonic() - t0)
-    interval = page.evaluate("window.dmpCoach.pathView.medianInterval()")
-    assert 15 <= interval <= 30, f"median gesture interval {interval:.1f} ms (mean rate {rate:.1f} Hz)"
-    assert rate >= 20, f"gestures streamed at only {rate:.1f} Hz"
+    # While held, the gesture streams (its rate is the benchmarks' business, not a test's) ...
+    page.wait_for_function(f"window.dmpCoach.stats.gesturesSent > {sent0 + 10}", timeout=10_000)
     # ... and reaches the service: the field is on, at o, along d.
     wait_until(lambda: (telemetry(page) or {}).get("gesture_active"), 5, message="the field to switch on")
     tel = telemetry(page)
     assert tel["gesture_o"][:2] == pytest.approx(PUSH_O[:2], abs=0.02)
     assert tel["gesture_d"][:2] == pytest.approx(PUSH_D[:2], abs=0.05)
     screenshot(page, "03-dragging")
-    page.wait_for_timeout(int(HOLD_S * 1000) - 2000)
+    page.wait_for_timeout(int(HOLD_S * 1000))
     page.mouse.up()
     # Released: a release is sent and the field switches off.
     wait_until(lambda: not telemetry(page)["gesture_active"], 3, message="the field to switch off")
     expect(page.get_by_test_id("gesture-status")).to_contain_text("Released")
-    page.get_by_test_id("btn-stop").click()
-    expect_feedback(page, "ok", "Coaching stopped")
+    click_expecting(page, "btn-stop", "ok", "Coaching stopped")
 
-    # After some seconds the current path has moved along the dragged direction (API).
-    path = get_json(stack, f"/api/sessions/{sess['session_id']}/path")
+    # The effect: after some seconds of coaching the current path has moved along the
+    # dragged direction (API).
+    path = api_json(stack, f"/api/sessions/{sess['session_id']}/path")
     moved = displacement_along(path, PUSH_O, PUSH_D)
     assert moved > 0.01, f"the path moved {moved:.4f} m along d at o"
     # ... and the page shows that path (it re-fetches /path).
@@ -248,30 +252,26 @@ def test_switch_back_and_undo_change_the_path_back(coach, stack, screenshot):
     page = coach
     sid = session_of(stack)["session_id"]
     url = f"/api/sessions/{sid}/path"
-    coached = get_json(stack, url)
+    coached = api_json(stack, url)
     assert displacement_along(coached, PUSH_O, PUSH_D) > 0.01
 
-    page.get_by_test_id("btn-original").click()
-    expect_feedback(page, "ok", "original pattern")
+    click_expecting(page, "btn-original", "ok", "original pattern")
     expect(page.get_by_test_id("chip-pattern")).to_have_attribute("data-value", "original")
-    wait_until(lambda: max_difference(get_json(stack, url)) < 1e-3, 5, message="the original path back")
+    wait_until(lambda: max_difference(api_json(stack, url)) < 1e-3, 5, message="the original path back")
     screenshot(page, "05-original")
 
-    page.get_by_test_id("btn-coached").click()
-    expect_feedback(page, "ok", "coached pattern")
-    wait_until(lambda: displacement_along(get_json(stack, url), PUSH_O, PUSH_D) > 0.01, 5,
+    click_expecting(page, "btn-coached", "ok", "coached pattern")
+    wait_until(lambda: displacement_along(api_json(stack, url), PUSH_O, PUSH_D) > 0.01, 5,
                message="the coached path again")
 
     # Save it before undoing (the save must appear in the behaviour list).
     page.get_by_test_id("save-name").fill("pushed in")
-    page.get_by_test_id("btn-save").click()
-    expect_feedback(page, "ok", "Saved")
+    click_expecting(page, "btn-save", "ok", "Saved")
     expect(page.locator('#behaviour-list li[data-name="pushed in"]')).to_be_visible()
-    assert any(b["name"] == "pushed in" for b in as_list(get_json(stack, "/api/behaviours"), "behaviours"))
+    assert any(b["name"] == "pushed in" for b in api_json(stack, "/api/behaviours"))
 
-    page.get_by_test_id("btn-undo").click()
-    expect_feedback(page, "ok", "undone")
-    wait_until(lambda: max_difference(get_json(stack, url)) < 1e-3, 5, message="undo to restore the path")
+    click_expecting(page, "btn-undo", "ok", "undone")
+    wait_until(lambda: max_difference(api_json(stack, url)) < 1e-3, 5, message="undo to restore the path")
     # The page follows.
     wait_until(lambda: page.evaluate(
         "(() => { const v = window.dmpCoach.pathView; return Math.max(...v.current.map((p, i) =>"
@@ -283,17 +283,17 @@ def test_switch_back_and_undo_change_the_path_back(coach, stack, screenshot):
 def test_saved_behaviour_exports_and_loads(coach, stack, screenshot):
     page = coach
     item = page.locator('#behaviour-list li[data-name="pushed in"]')
+    since = feedback_count(page)
     with page.expect_download() as dl:
         item.get_by_role("button", name="Export").click()
     exported = json.loads(open(dl.value.path()).read())
     assert exported, "empty export"
     assert "pushed in" in json.dumps(exported)
-    expect_feedback(page, "ok", "Exported")
+    expect_feedback(page, since, "ok", "Exported")
 
     sid = session_of(stack)["session_id"]
-    item.get_by_role("button", name="Load").click()
-    expect_feedback(page, "ok", "Loaded")
-    wait_until(lambda: displacement_along(get_json(stack, f"/api/sessions/{sid}/path"), PUSH_O, PUSH_D) > 0.01, 5,
+    click_expecting(page, item.get_by_role("button", name="Load"), "ok", "Loaded")
+    wait_until(lambda: displacement_along(api_json(stack, f"/api/sessions/{sid}/path"), PUSH_O, PUSH_D) > 0.01, 5,
                message="the loaded behaviour's path")
     screenshot(page, "07-loaded")
 
@@ -301,7 +301,7 @@ def test_saved_behaviour_exports_and_loads(coach, stack, screenshot):
 def test_a_watcher_sees_the_session_but_its_controls_are_refused(browser, coach, stack, screenshot):
     sess = session_of(stack)
     sid = sess["session_id"]
-    path_before = get_json(stack, f"/api/sessions/{sid}/path")
+    path_before = api_json(stack, f"/api/sessions/{sid}/path")
     ctx = browser.new_context(viewport=VIEWPORT)  # fresh storage: no token
     try:
         page = ctx.new_page()
@@ -312,13 +312,12 @@ def test_a_watcher_sees_the_session_but_its_controls_are_refused(browser, coach,
         expect(page.get_by_test_id("role")).to_have_attribute("data-role", "watcher")
         page.wait_for_function("window.dmpCoach.charts.joints.data[0].length >= 50", timeout=20_000)
 
-        for testid in ("btn-start", "btn-undo", "btn-original"):
-            page.get_by_test_id(testid).click()
-            text = expect_feedback(page, "error", "refused")
+        # Each click gets its own refusal (a line of the previous click does not count).
+        for testid, label in (("btn-start", "Start coaching"), ("btn-undo", "Undo"), ("btn-original", "Switch to original")):
+            text = click_expecting(page, testid, "error", f"{label} refused")
             assert "HTTP 401" in text or "HTTP 403" in text, text
         page.get_by_test_id("save-name").fill("not mine")
-        page.get_by_test_id("btn-save").click()
-        expect_feedback(page, "error", "refused")
+        click_expecting(page, "btn-save", "error", "Save behaviour refused")
 
         # A gesture by the watcher is refused too and never reaches the field.
         p = page.evaluate(f"window.dmpCoach.pathView.clientPoint({list(PUSH_O)})")
@@ -335,9 +334,9 @@ def test_a_watcher_sees_the_session_but_its_controls_are_refused(browser, coach,
     after = session_of(stack)
     assert after["coaching"] == sess["coaching"] and after["pattern"] == sess["pattern"]
     assert after["behaviour_version"] == sess["behaviour_version"]
-    path_after = get_json(stack, f"/api/sessions/{sid}/path")
+    path_after = api_json(stack, f"/api/sessions/{sid}/path")
     assert max(math.dist(a, b) for a, b in zip(path_before["current"], path_after["current"])) < 1e-9
-    assert not any(b["name"] == "not mine" for b in as_list(get_json(stack, "/api/behaviours"), "behaviours"))
+    assert not any(b["name"] == "not mine" for b in api_json(stack, "/api/behaviours"))
 
 
 def test_killing_the_sim_shows_disconnected_and_restarting_recovers(coach, stack, screenshot):
@@ -374,10 +373,8 @@ def test_the_stream_reconnects_by_itself_and_keeps_the_coach_in_control(coach, s
     # Nothing lost: same session open, still the coach, the controls work.
     assert page.evaluate("window.dmpCoach.state.sid") == sid
     expect(page.get_by_test_id("role")).to_have_attribute("data-role", "coach")
-    page.get_by_test_id("btn-start").click()
-    expect_feedback(page, "ok", "Coaching on")
-    page.get_by_test_id("btn-pause").click()
-    expect_feedback(page, "ok", "paused")
+    click_expecting(page, "btn-start", "ok", "Coaching on")
+    click_expecting(page, "btn-pause", "ok", "paused")
     expect(page.get_by_test_id("chip-coaching")).to_have_attribute("data-value", "paused")
     n = page.evaluate("window.dmpCoach.stats.telemetry")
     page.wait_for_function(f"window.dmpCoach.stats.telemetry > {n + 25}")
@@ -388,41 +385,140 @@ def test_the_stream_reconnects_by_itself_and_keeps_the_coach_in_control(coach, s
     screenshot(page, "12-reconnected")
 
 
-def test_an_hour_of_telemetry_keeps_the_plots_memory_flat(browser, stack):
-    """180 000 samples (an hour at 50 Hz) through the charts of an idle page: fixed buffers,
-    no heap growth, the charts hold exactly their capacity."""
-    ctx = browser.new_context(viewport=VIEWPORT)
-    try:
+def test_the_session_state_comes_from_the_socket_and_the_session_list_keeps_focus(coach, stack):
+    """While the WebSocket pushes the session state (once a second) the page does not poll
+    GET /api/sessions/{sid}, and the session list is not rebuilt under the keyboard focus."""
+    page = coach
+    sid = page.evaluate("window.dmpCoach.state.sid")
+    expect(page.get_by_test_id("ws-status")).to_have_attribute("data-state", "ok")
+    polls = []
+    on_request = lambda r: polls.append(r.url) if r.url.endswith(f"/api/sessions/{sid}") else None
+    page.on("request", on_request)
+    item = page.locator(f'#session-list li[data-sid="{sid}"]')
+    item.focus()
+    seen = page.evaluate("window.dmpCoach.stats.telemetry")
+    page.wait_for_timeout(3000)  # three state pushes, a dozen session-list refreshes
+    page.remove_listener("request", on_request)
+    assert page.evaluate("window.dmpCoach.stats.telemetry") > seen, "the stream stopped"
+    assert polls == [], f"polled the session while the socket pushes it: {polls}"
+    assert page.evaluate("document.activeElement.dataset.sid") == sid, "the focused session entry was rebuilt"
+
+
+# ----------------------------------------------------------------------------- a page with a
+# mocked stream: the test plays the WebSocket's part (nothing reaches the real one)
+
+def synthetic_telemetry(session: dict, t: float, **fields) -> dict:
+    """A telemetry message of the WebSocket (``{"type": "telemetry", ...TelemetryPayload}``)."""
+    msg = {
+        "type": "telemetry", "v": 1, "session_id": session["session_id"], "t": t, "tick": round(t * 500),
+        "phase": 0.0, "omega": math.pi, "c_y": [0.0] * session["task_dim"], "s": 0.0, "active_hand": None,
+        "gesture_active": False, "gesture_o": None, "gesture_d": None, "gesture_seq": None,
+        "behaviour_version": session["behaviour_version"], "q": [0.1] * session["n_joints"],
+        "x": [1.8, 0.1, 0.0], "coaching": session["coaching"], "pattern": session["pattern"],
+        "robot": "alive", "late_ticks": 0,
+    }
+    msg.update(fields)
+    return msg
+
+
+@pytest.fixture
+def mocked_stream(browser, stack):
+    """``open(sid, token=None) -> (page, sockets)``: a fresh page showing session ``sid`` whose
+    WebSocket is answered by the test (``sockets``: the routes the page opened; ``.send()`` on
+    one delivers a message as the service's socket would). The REST API is the real one."""
+    contexts = []
+
+    def open_page(sid: str, token: str | None = None):
+        ctx = browser.new_context(viewport=VIEWPORT)
+        contexts.append(ctx)
+        init = f"sessionStorage.setItem('dmpCoach.view', JSON.stringify({json.dumps({'sessionId': sid})}));"
+        if token:
+            init += f"localStorage.setItem('dmpCoach.tokens', JSON.stringify({json.dumps({sid: token})}));"
+        ctx.add_init_script(init)
+        sockets = []
+        ctx.route_web_socket(re.compile(r"/api/sessions/[^/]+/ws$"), sockets.append)  # never connects
         page = ctx.new_page()
+        page.set_default_timeout(15_000)
         page.goto(f"{stack.api_url}/")
-        page.wait_for_function("window.dmpCoach && window.dmpCoach.chartsHub")
-        cdp = ctx.new_cdp_session(page)
-        feed = """(n) => {
-            const c = window.dmpCoach.chartsHub;
-            c.setJoints(['a', 'b', 'c']);
-            const t0 = (c.lastT > -Infinity ? c.lastT : 0) + 0.02;
-            for (let i = 0; i < n; i++) {
-                const t = t0 + 0.02 * i;
-                c.push({t, q: [Math.sin(t), Math.cos(t), 0.1 * t % 1], c_y: [Math.sin(3 * t), 0],
-                        s: 0.5 + 0.5 * Math.sin(t), omega: Math.PI});
-                if (i % 500 === 0) c.draw();
-            }
-            c.draw();
-            return c.joints.ring.total;
-        }"""
+        page.wait_for_function(f"window.dmpCoach.state.session?.session_id === {json.dumps(sid)}")
+        page.wait_for_function("window.dmpCoach.stats.ws === 'open'")
+        wait_until(lambda: sockets, 5, message="the page's WebSocket")
+        return page, sockets
 
-        def heap():
-            cdp.send("HeapProfiler.collectGarbage")
-            return cdp.send("Runtime.getHeapUsage")["usedSize"]
-
-        page.evaluate(feed, 3000)  # warm up: buffers full, code compiled
-        before = heap()
-        total = page.evaluate(feed, 180_000)
-        after = heap()
-        assert total == 183_000
-        sizes = page.evaluate("""(() => { const c = window.dmpCoach.chartsHub;
-            return [c.joints, c.coupling, c.omega].map((ch) => [ch.data[0].length, ch.ring.buffers[0].length]); })()""")
-        assert sizes == [[1024, 2048]] * 3
-        assert after - before < 2_000_000, f"heap grew by {(after - before) / 1e6:.1f} MB over an hour of samples"
-    finally:
+    yield open_page
+    for ctx in contexts:
         ctx.close()
+
+
+def test_a_stalled_stream_does_not_hide_what_a_control_changed(coach, stack, mocked_stream):
+    """The chips show the telemetry only while it is fresh; once the stream stalls they show the
+    session state from the API, so a successful Start shows "on" at once."""
+    sid = session_of(stack)["session_id"]
+    token = json.loads(coach.evaluate("localStorage.getItem('dmpCoach.tokens')"))[sid]
+    page, sockets = mocked_stream(sid, token)
+    expect(page.get_by_test_id("role")).to_have_attribute("data-role", "coach")
+    session = page.evaluate("window.dmpCoach.state.session")
+    assert session["coaching"] == "paused"  # as the previous test left it
+    chip = page.get_by_test_id("chip-coaching")
+    expect(chip).to_have_attribute("data-value", "paused")
+
+    # One telemetry message (it says "off"), then the stream stalls.
+    sockets[0].send(json.dumps(synthetic_telemetry(session, 1.0, coaching="off")))
+    expect(chip).to_have_attribute("data-value", "off")  # fresh: the telemetry is newest
+    expect(page.get_by_test_id("ws-status")).to_contain_text("stalled")
+    expect(chip).to_have_attribute("data-value", "paused")  # stale: the session state again
+
+    click_expecting(page, "btn-start", "ok", "Coaching on")
+    expect(chip).to_have_attribute("data-value", "on")
+    click_expecting(page, "btn-pause", "ok", "paused")
+    expect(chip).to_have_attribute("data-value", "paused")
+
+
+def test_an_hour_of_telemetry_through_the_socket_handler_keeps_the_plots_memory_flat(stack, mocked_stream):
+    """180 000 telemetry messages (an hour at 50 Hz) through the page's socket message handler
+    (``dmpCoach.receive``, what the WebSocket calls) on a page showing the session: the charts
+    keep fixed buffers and are redrawn up to the newest sample, the readout follows, and the JS
+    heap does not grow."""
+    sid = session_of(stack)["session_id"]
+    page, _ = mocked_stream(sid)  # a watcher; the test is the stream
+    session = page.evaluate("window.dmpCoach.state.session")
+    template = synthetic_telemetry(session, 0.0)
+    cdp = page.context.new_cdp_session(page)
+    feed = """async ([template, n]) => {
+        const d = window.dmpCoach;
+        const last = d.chartsHub.lastT;
+        const t0 = Number.isFinite(last) ? last + 0.02 : 0.02;
+        // yield to the page now and then: its frames redraw the charts, its polls run
+        const frame = () => new Promise((r) => { requestAnimationFrame(() => r()); setTimeout(r, 100); });
+        let t = t0;
+        for (let i = 0; i < n; i++) {
+            t = t0 + 0.02 * i;
+            d.receive({...template, t, tick: Math.round(t * 500),
+                       q: [Math.sin(t), Math.cos(t), (0.1 * t) % 1], c_y: [Math.sin(3 * t), 0],
+                       s: 0.5 + 0.5 * Math.sin(t), x: [1.8 + 0.6 * Math.cos(t), 0.1 + 0.6 * Math.sin(t), 0]});
+            if (i % 2000 === 1999) await frame();
+        }
+        await new Promise((r) => setTimeout(r, 60));  // past the redraw throttle (40 ms)
+        await frame();
+        return {t, received: d.stats.telemetry};
+    }"""
+
+    def heap():
+        cdp.send("HeapProfiler.collectGarbage")
+        return cdp.send("Runtime.getHeapUsage")["usedSize"]
+
+    page.evaluate(feed, [template, 3000])  # warm up: buffers full, code compiled
+    before = heap()
+    fed = page.evaluate(feed, [template, 180_000])
+    after = heap()
+    assert fed["received"] == 183_000
+    charts = page.evaluate("""(() => { const c = window.dmpCoach.chartsHub;
+        return [c.joints, c.coupling, c.omega].map((ch) => ({
+            shown: ch.data[0].length, buffer: ch.ring.buffers[0].length, total: ch.ring.total,
+            newest: ch.data[0][ch.data[0].length - 1], series: ch.data.length })); })()""")
+    assert [(c["shown"], c["buffer"], c["total"]) for c in charts] == [(1024, 2048, 183_000)] * 3
+    assert [c["series"] for c in charts] == [1 + session["n_joints"], 3, 2]
+    # redrawn through the page's own frames, up to the newest sample
+    assert all(c["newest"] == pytest.approx(fed["t"]) for c in charts), charts
+    expect(page.get_by_test_id("readout")).to_contain_text("Ω 3.142 rad/s")
+    assert after - before < 2_000_000, f"heap grew by {(after - before) / 1e6:.1f} MB over an hour of samples"

@@ -7,12 +7,11 @@ view picks the plane of the arm's demonstration (its circle is in the y-z plane)
 
 from __future__ import annotations
 
-import httpx
 import pytest
 from playwright.sync_api import expect
 
 from tests.browser.conftest import VIEWPORT, ConsoleLog
-from tests.support.stack import START_TIMEOUT_S, Stack, free_port, wait_until
+from tests.support.stack import START_TIMEOUT_S, Stack, free_port, get_json, wait_until
 
 RID = "t1"
 
@@ -23,7 +22,7 @@ def talos_stack(tmp_path_factory, dashboard_dist):
         s.start_service(extra_args=["--meshcat-host", "127.0.0.1", "--meshcat-port", str(free_port())])
         s.start_sim("talos_left_arm", RID)
         wait_until(lambda: any(r["robot_id"] == RID and r.get("model")
-                               for r in httpx.get(f"{s.api_url}/api/robots", timeout=5).json()),
+                               for r in get_json(f"{s.api_url}/api/robots")),
                    START_TIMEOUT_S, 0.2, message="the API to list the arm")
         yield s
 
@@ -42,7 +41,7 @@ def test_the_sessions_meshcat_viewer_is_embedded(browser, talos_stack, screensho
         page.get_by_test_id("start-session").click()
         expect(page.get_by_test_id("role")).to_have_attribute("data-role", "coach", timeout=60_000)
         sid = page.evaluate("window.dmpCoach.state.sid")
-        url = wait_until(lambda: httpx.get(f"{talos_stack.api_url}/api/sessions/{sid}", timeout=5).json().get("meshcat_url"),
+        url = wait_until(lambda: get_json(f"{talos_stack.api_url}/api/sessions/{sid}")["meshcat_url"],
                          30, 0.5, message="the session's meshcat_url")
         frame = page.get_by_test_id("meshcat")
         expect(frame).to_be_visible()

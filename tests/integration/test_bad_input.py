@@ -100,7 +100,9 @@ def test_rest_other_refusals(setup):
         (httpx.post(f"{api}/api/sessions/{sid}/gestures", json=body, headers=auth("wrong")), 403, "wrong"),
         (httpx.post(f"{api}/api/sessions/{sid}/gestures", json=body, headers={"Authorization": "Basic x"}), 401, "Bearer"),
         (c.post("/api/sessions/s-0000000000/gestures", json=body), 404, "unknown session"),
-        (c.post("/api/sessions/bad*id/gestures", json=body), 422, "pattern"),
+        (c.post("/api/sessions/bad*id/gestures", json=body), 404, "unknown session"),
+        (c.get("/api/sessions/a.b"), 404, "unknown session"),
+        (c.get("/api/behaviours/a.b"), 404, "unknown behaviour"),
         (c.get("/api/sessions/s-0000000000"), 404, "unknown session"),
         (c.get("/api/behaviours/b-0000000000"), 404, "unknown behaviour"),
         (c.post("/api/sessions", json={"robot_id": "nobody"}), 404, "not on the fabric"),
@@ -177,6 +179,10 @@ def test_websocket_refusals(setup):
             ws.send(text)
             err = _next(ws)
             assert err["status"] == status and fragment.lower() in err["detail"].lower(), (text, err)
+        # a binary frame that is not UTF-8: refused with the decoder's message
+        ws.send(b"\xff\xfe{")
+        err = _next(ws)
+        assert err["status"] == 400 and "utf-8" in err["detail"].lower(), err
         # still open and usable
         ws.send(json.dumps({"type": "telemetry?"}))
         assert _next(ws)["status"] == 422

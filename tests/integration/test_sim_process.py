@@ -190,7 +190,10 @@ def test_sigint_is_a_clean_exit(endpoint, client):
 
 @pytest.mark.parametrize("args, message", [
     (("--robot", "nope"), "unknown robot"),
-    (("--robot", "planar3", "--q0", "1,2"), "--q0"),
+    (("--robot", "planar3", "--q0", "1,2"), "q0 must be 3 finite joint positions"),
+    (("--robot", "planar3", "--q0", "1,nan,2"), "q0 must be 3 finite joint positions"),
+    (("--robot", "planar3", "--q0", "1,x,2"), "--q0 must be 3 numbers"),
+    (("--robot", "planar3", "--rate", "0.5"), "rate must be within [1, 10000] Hz"),
     (("--robot", "planar3", "--id", "bad/id"), "invalid robot id"),
 ])
 def test_bad_arguments_are_one_line_errors(args, message):

@@ -9,22 +9,16 @@ import subprocess
 import sys
 import threading
 import time
-import urllib.request
 from pathlib import Path
 
 import psutil
 import pytest
 
-from tests.support.stack import free_port
+from tests.support.stack import free_port, get_json
 
 pytestmark = pytest.mark.integration
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def get_json(url: str):
-    with urllib.request.urlopen(url, timeout=5) as resp:
-        return json.loads(resp.read())
 
 
 def test_up_starts_everything_and_stops_cleanly_on_ctrl_c(tmp_path):

@@ -28,7 +28,13 @@ API
 ``zenoh()``          a client zenoh session of the test (opened once, closed with the stack)
 ``rpc(op, args=None, token=None, timeout=10)`` -> reply dict (the service's RPC, directly)
 ``wait_until(predicate, timeout, interval, message)``
+    polls ``predicate``; other exceptions are retried, ``ChildExited`` (a process of the
+    stack died, raised by the readiness checks) is re-raised at once
 ``free_port()``      module function: a free TCP port on 127.0.0.1
+``get_json(url, timeout=5)``  the decoded JSON body of a GET (raises on HTTP errors)
+
+Every process is started with ``PR_SET_PDEATHSIG`` (Linux): if the test process is killed,
+the kernel sends its children SIGTERM, so nothing is left behind holding ports.
 """
 
 from __future__ import annotations
@@ -40,8 +46,11 @@ import socket
 import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 from typing import Callable
+
+from server.stack.supervisor import die_with_parent, port_open
 
 ROOT = Path(__file__).resolve().parents[2]
 DMP_COACH = str(Path(sys.executable).with_name("dmp-coach"))
@@ -58,9 +67,23 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+class ChildExited(RuntimeError):
+    """A process of the stack has exited while it was waited for (not worth polling on)."""
+
+
+def get_json(url: str, timeout: float = 5.0):
+    """The decoded JSON body of ``GET url`` (``urllib.error.HTTPError`` on a non-2xx answer)."""
+    with urllib.request.urlopen(url, timeout=timeout) as resp:
+        return json.loads(resp.read())
+
+
 def wait_until(predicate: Callable[[], object], timeout: float = 30.0, interval: float = 0.05,
                message: str = "condition") -> object:
-    """Call ``predicate`` until it returns a truthy value (returned) or ``timeout`` passes."""
+    """Call ``predicate`` until it returns a truthy value (returned) or ``timeout`` passes.
+
+    Exceptions from ``predicate`` are retried (the last one is named on timeout), except
+    ``ChildExited``, which is re-raised at once.
+    """
     end = time.monotonic() + timeout
     last_exc = None
     while True:
@@ -68,18 +91,14 @@ def wait_until(predicate: Callable[[], object], timeout: float = 30.0, interval:
             value = predicate()
             if value:
                 return value
+        except ChildExited:
+            raise
         except Exception as exc:  # keep polling; report the last error on timeout
             last_exc = exc
         if time.monotonic() > end:
             extra = f" (last error: {last_exc!r})" if last_exc else ""
             raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {message}{extra}")
         time.sleep(interval)
-
-
-def _port_open(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.settimeout(0.2)
-        return s.connect_ex(("127.0.0.1", port)) == 0
 
 
 class Proc:
@@ -92,9 +111,14 @@ class Proc:
         self._log = open(log_path, "ab")
         self._log.write(f"\n=== {' '.join(args)}\n".encode())
         self._log.flush()
-        self.popen = subprocess.Popen(
-            args, stdout=self._log, stderr=subprocess.STDOUT, env=env, cwd=str(ROOT), start_new_session=True
-        )
+        try:
+            self.popen = subprocess.Popen(
+                args, stdout=self._log, stderr=subprocess.STDOUT, env=env, cwd=str(ROOT),
+                start_new_session=True, preexec_fn=die_with_parent(),
+            )
+        except BaseException:
+            self._log.close()
+            raise
 
     @property
     def pid(self) -> int:
@@ -111,14 +135,19 @@ class Proc:
                 pass
 
     def stop(self, sig: int = signal.SIGTERM, timeout: float = 10.0) -> int | None:
-        """Send ``sig``, wait, SIGKILL if it does not exit; returns the exit code."""
-        self.send_signal(sig)
+        """Send ``sig``, wait, SIGKILL if it does not exit; returns the exit code.
+
+        Also for a process that has already exited: its log file is closed either way.
+        """
         try:
-            self.popen.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.send_signal(signal.SIGKILL)
-            self.popen.wait(timeout=10)
-        self._log.close()
+            self.send_signal(sig)
+            try:
+                self.popen.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.send_signal(signal.SIGKILL)
+                self.popen.wait(timeout=10)
+        finally:
+            self._log.close()
         return self.popen.returncode
 
     def tail(self, n: int = 40) -> str:
@@ -182,28 +211,30 @@ class Stack:
             self._zenoh = None
         # stop clients first, the router last
         for name in sorted(self.procs, key=lambda n: (n == "router", n)):
-            proc = self.procs[name]
-            if proc.alive():
-                proc.stop(signal.SIGTERM, timeout=10)
+            # A dead process is only reaped and its log closed.
+            self.procs[name].stop(signal.SIGTERM, timeout=10)
         self.procs.clear()
 
     # ------------------------------------------------------------------ processes
     def _spawn(self, name: str, args: list[str]) -> Proc:
         old = self.procs.get(name)
-        if old is not None and old.alive():
-            raise RuntimeError(f"{name} is already running")
+        if old is not None:
+            if old.alive():
+                raise RuntimeError(f"{name} is already running")
+            old.stop()  # reaps it and closes its log
         proc = Proc(name, [DMP_COACH, *args], self.log_dir / f"{name}.log", self.env)
         self.procs[name] = proc
         return proc
 
     def _check_alive(self, proc: Proc) -> bool:
         if not proc.alive():
-            raise RuntimeError(f"{proc.name} exited with {proc.popen.returncode}:\n{proc.tail()}")
+            raise ChildExited(f"{proc.name} exited with {proc.popen.returncode}:\n{proc.tail()}")
         return True
 
     def start_router(self) -> Proc:
         proc = self._spawn("router", ["router", "--listen", self.zenoh_endpoint])
-        wait_until(lambda: self._check_alive(proc) and _port_open(self.zenoh_port), START_TIMEOUT_S,
+        wait_until(lambda: self._check_alive(proc) and port_open("127.0.0.1", self.zenoh_port, timeout=0.2),
+                   START_TIMEOUT_S,
                    message="the zenoh router")
         return proc
 

@@ -203,3 +203,83 @@ def test_track_is_pure_and_saturates():
     assert qd[0] == pytest.approx(2.0) and q[0] == pytest.approx(0.004)
     q, qd = track(np.array([0.999]), np.array([5.0]), np.array([0.0]), 0.002, 50.0, lo, hi, v)
     assert q[0] == 1.0 and qd[0] == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("rate", [5.0, 20.0])
+def test_low_rates_converge_monotonically_without_overshoot(robot, rate):
+    # kp * dt = 10 and 2.5: an Euler step of the error (1 - kp dt < -1) would oscillate.
+    sim, clock = make_sim(robot, rate=rate)
+    assert sim.kp * sim.period > 2
+    for offset in (0.3, -1.5):  # one step inside the speed limit, one saturated
+        target = np.clip(sim.q + offset, sim.lower, sim.upper)
+        e0 = target - sim.q
+        states = run(sim, clock, 60, cmd(target))
+        assert_safe(sim, states)
+        err = target - np.array([s["q"] for s in states])
+        assert np.all(err * e0 >= -1e-12), "overshoot"  # never past the target
+        assert np.all(np.diff(np.abs(err), axis=0) <= 1e-12), "not monotonic"
+        np.testing.assert_allclose(states[-1]["q"], target, atol=1e-9)
+
+
+def test_tracking_step_is_the_exact_first_order_decay():
+    from robot_sim.sim import tracking_gain
+
+    lo, hi, v = np.array([-10.0]), np.array([10.0]), np.array([100.0])
+    for dt in (0.002, 0.05, 0.2, 1.0):
+        q, _ = track(np.array([0.0]), np.array([1.0]), np.array([0.0]), dt, 50.0, lo, hi, v)
+        assert 1.0 - q[0] == pytest.approx(np.exp(-50.0 * dt), rel=1e-9, abs=1e-15)
+        assert 0 < tracking_gain(50.0, dt) * dt <= 1  # never past the target in one period
+    assert tracking_gain(50.0, 1e-4) == pytest.approx(50.0, rel=1e-2)  # ~kp at high rates
+
+
+def test_info_queries_are_polled_every_few_ticks():
+    robot = load_robot("planar3")
+    sim = RobotSimulator(robot, "r1", None, rate=500.0)
+
+    class Queryable:
+        polls = 0
+
+        def try_recv(self):
+            Queryable.polls += 1
+            return None
+
+    sim._queryable = Queryable()
+    ticks = []
+    step = sim.step
+
+    def counted_step(now=None):
+        ticks.append(1)
+        if len(ticks) == 100:
+            sim.stop()
+        return step(now)
+
+    sim.step = counted_step
+    sim.run()
+    assert len(ticks) == 100
+    assert Queryable.polls == 4  # ticks 0, 25, 50, 75 at 500 Hz (every 50 ms)
+
+
+def test_kp_and_rate_are_checked():
+    robot = load_robot("planar3")
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="kp"):
+            make_sim(robot, kp=bad)
+    for bad in (0.5, 10_001.0, float("nan")):
+        with pytest.raises(ValueError, match="rate"):
+            make_sim(robot, rate=bad)
+
+
+def test_robot_neutral_and_unchecked_ee_position(robot):
+    import pinocchio as pin
+
+    q = robot.neutral()
+    np.testing.assert_array_equal(q, np.clip(pin.neutral(robot.model), robot.lower_limits, robot.upper_limits))
+    assert robot.within_limits(q)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q = rng.uniform(np.maximum(robot.lower_limits, -3), np.minimum(robot.upper_limits, 3))
+        x = robot.ee_position_unchecked(q)
+        np.testing.assert_allclose(x, robot.ee_position(q), atol=1e-15)
+        x_before = x.copy()
+        robot.ee_position_unchecked(q + 0.1)
+        np.testing.assert_array_equal(x, x_before)  # a fresh array, not a view into data

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import io
+import os
+import signal
 import socket
 import subprocess
 import sys
@@ -100,3 +102,147 @@ def test_up_refuses_a_busy_port(tmp_path):
         assert not port_free("127.0.0.1", busy)
         proc = run_up("--zenoh-port", str(busy), "--data-dir", str(tmp_path))
     assert proc.returncode == 1 and "in use" in proc.stderr and "Traceback" not in proc.stderr
+
+
+# -- children die with their parent (Linux PR_SET_PDEATHSIG) -------------------------------------
+
+SUPERVISOR_PARENT = """
+import sys, time
+from server.stack.supervisor import ChildSpec, Supervisor
+sup = Supervisor()
+child = sup.start(ChildSpec("sleeper", [sys.executable, "-c", sys.argv[1]]))
+print(child.pid, flush=True)
+while True:
+    time.sleep(1)
+"""
+
+STACK_PARENT = """
+import os, sys, time
+from pathlib import Path
+from tests.support.stack import Proc
+proc = Proc("sleeper", [sys.executable, "-c", sys.argv[1]], Path(sys.argv[2]), dict(os.environ))
+print(proc.pid, flush=True)
+while True:
+    time.sleep(1)
+"""
+
+
+def _gone(pid: int) -> bool:
+    import psutil
+
+    try:
+        return psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return True
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux only")
+@pytest.mark.parametrize("script", [SUPERVISOR_PARENT, STACK_PARENT], ids=["supervisor", "test-stack"])
+def test_children_die_when_their_parent_is_sigkilled(script, tmp_path):
+    parent = subprocess.Popen([PY, "-c", script, SLEEPER, str(tmp_path / "child.log")], cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                              env={**os.environ, "PYTHONPATH": str(ROOT)})
+    child = None
+    try:
+        line = parent.stdout.readline()
+        assert line.strip().isdigit(), f"the parent printed {line!r} (exit code {parent.poll()})"
+        child = int(line)
+        assert not _gone(child)
+        parent.kill()  # SIGKILL: no chance to stop its children
+        parent.wait()
+        deadline = time.monotonic() + 30  # generous: a bound on the wait, not a timing assertion
+        while not _gone(child) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _gone(child), "the child outlived its SIGKILLed parent"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait()
+        if child is not None and not _gone(child):
+            os.kill(child, signal.SIGKILL)
+
+
+def test_die_with_parent_is_a_preexec_fn_or_none():
+    from server.stack.supervisor import die_with_parent
+
+    fn = die_with_parent()
+    if sys.platform.startswith("linux"):
+        assert callable(fn)
+    # Usable as given (None or a function), and the child runs normally.
+    out = subprocess.run([PY, "-c", "print('ok')"], preexec_fn=fn, capture_output=True, text=True,
+                         timeout=30)
+    assert out.returncode == 0 and out.stdout.strip() == "ok"
+
+
+
+# -- the shared test helpers (tests/support/stack.py) without a stack ---------------------------
+
+def test_wait_until_retries_errors_but_not_a_dead_child():
+    from tests.support.stack import ChildExited, wait_until
+
+    calls = []
+
+    def flaky():
+        calls.append(1)
+        if len(calls) < 3:
+            raise ValueError("not yet")
+        return "done"
+
+    assert wait_until(flaky, timeout=60, interval=0.01) == "done" and len(calls) == 3
+
+    def dead():
+        calls.append(1)
+        raise ChildExited("router exited with 1")
+
+    calls.clear()
+    with pytest.raises(ChildExited):
+        wait_until(dead, timeout=600, interval=0.01)  # at once, not after the timeout
+    assert len(calls) == 1
+    with pytest.raises(TimeoutError, match="not yet"):
+        wait_until(lambda: (_ for _ in ()).throw(ValueError("not yet")), timeout=0.1, interval=0.01)
+
+
+def test_a_dead_process_is_reported_at_once_and_its_log_closed(tmp_path):
+    from tests.support.stack import ChildExited, Proc, Stack, wait_until
+
+    stack = Stack(tmp_path)  # not entered: nothing started
+    proc = Proc("quitter", [PY, "-c", "print('bye')"], stack.log_dir / "quitter.log", stack.env)
+    stack.procs["quitter"] = proc
+    proc.popen.wait(timeout=60)
+    with pytest.raises(ChildExited, match="quitter exited with 0"):
+        wait_until(lambda: stack._check_alive(proc), timeout=600)
+    stack.close()
+    assert proc._log.closed and not stack.procs
+    assert "bye" in proc.tail()
+
+
+def test_get_json(tmp_path):
+    import http.server
+    import threading
+    import urllib.error
+
+    from tests.support.stack import get_json
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):
+            body = b'{"ok": true}' if self.path == "/ok" else b"{}"
+            self.send_response(200 if self.path == "/ok" else 404)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args):
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    t = threading.Thread(target=server.serve_forever, daemon=True)
+    t.start()
+    try:
+        base = f"http://127.0.0.1:{server.server_address[1]}"
+        assert get_json(f"{base}/ok") == {"ok": True}
+        with pytest.raises(urllib.error.HTTPError):
+            get_json(f"{base}/missing")
+    finally:
+        server.shutdown()
+        server.server_close()

@@ -8,10 +8,10 @@ from fastapi import Depends, Path, Request
 
 from server.api.auth import bearer_token
 from server.api.gateway import Gateway
-from server.service.keys import ID_PATTERN
-
-SessionId = Annotated[str, Path(pattern=ID_PATTERN, description="session id")]
-BehaviourId = Annotated[str, Path(pattern=ID_PATTERN, description="behaviour id")]
+# no pattern here: the service checks ids, so a malformed id is an unknown one (404), as on
+# the WebSocket, not a 422
+SessionId = Annotated[str, Path(description="session id")]
+BehaviourId = Annotated[str, Path(description="behaviour id")]
 
 
 def gateway(request: Request) -> Gateway:

@@ -22,8 +22,8 @@ import logging
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from server.service import keys
+from server.service.fabric import payload_bytes
 from server.service.protocol import (
-    MAX_PAYLOAD_BYTES,
     ProtocolError,
     WsGestureMessage,
     WsHello,
@@ -44,7 +44,10 @@ def _error(status: int, detail: str) -> str:
 
 
 async def _receive_text(ws: WebSocket) -> str | None:
-    """Next text (or UTF-8 binary) message; None when the client has gone."""
+    """Next text (or UTF-8 binary) message; None when the client has gone.
+
+    A binary message that is not UTF-8 raises ``ProtocolError`` (status 400).
+    """
     msg = await ws.receive()
     if msg["type"] == "websocket.disconnect":
         return None
@@ -53,8 +56,8 @@ async def _receive_text(ws: WebSocket) -> str | None:
     data = msg.get("bytes") or b""
     try:
         return data.decode("utf-8")
-    except UnicodeDecodeError:
-        return "\x00invalid-utf8"
+    except UnicodeDecodeError as exc:
+        raise ProtocolError(f"payload is not UTF-8: {exc}", 400) from None
 
 
 @router.websocket("/api/sessions/{sid}/ws")
@@ -72,6 +75,10 @@ async def session_socket(ws: WebSocket, sid: str):
         await ws.close(code=1008)
         return
     except WebSocketDisconnect:
+        return
+    except ProtocolError as exc:
+        await ws.send_text(_error(exc.status, f'first message must be {{"token": "<coach token>" | null}}: {exc}'))
+        await ws.close(code=1008)
         return
     if text is None:
         return
@@ -111,7 +118,7 @@ async def session_socket(ws: WebSocket, sid: str):
 
     def on_telemetry(sample) -> None:  # zenoh thread: no zenoh API, hand over to the loop
         try:
-            raw = sample.payload.to_bytes().decode("utf-8")
+            raw = payload_bytes(sample).decode("utf-8")
         except Exception:
             return
         if raw.startswith("{") and len(raw) > 2:
@@ -139,17 +146,13 @@ async def session_socket(ws: WebSocket, sid: str):
         while True:
             try:
                 text = await _receive_text(ws)
+                if text is None:
+                    return
+                msg = decode(WsGestureMessage, text)
             except WebSocketDisconnect:
                 return
-            if text is None:
-                return
-            if len(text) > MAX_PAYLOAD_BYTES:
-                put(_error(413, f"message exceeds {MAX_PAYLOAD_BYTES} bytes"))
-                continue
-            try:
-                msg = decode(WsGestureMessage, text)
             except ProtocolError as exc:
-                put(_error(422 if not str(exc).startswith(("malformed", "payload")) else 400, str(exc)))
+                put(_error(exc.status, str(exc)))
                 continue
             if token is None:
                 put(_error(401, "watchers cannot send gestures: open the socket with the coach token"))
