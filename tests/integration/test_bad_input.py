@@ -19,7 +19,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect as ws_connect
 
 from server.service import keys
-from tests.support.stack import Stack, auth, create_session, wait_until
+from tests.support.stack import Stack, auth, commanding_session, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -30,9 +30,7 @@ GOOD = {"kind": "point", "o": [1.8, -0.6], "d": [0.0, 1.0]}
 def setup(tmp_path_factory):
     with Stack(tmp_path_factory.mktemp("bad")) as st:
         st.start_sim("planar3", "r1")
-        sid, token = create_session(st, "r1")
-        c = httpx.Client(base_url=st.api_url, headers=auth(token), timeout=30)
-        wait_until(lambda: c.get(f"/api/sessions/{sid}").json()["commanding"], 20, message="commanding")
+        sid, token, c = commanding_session(st, "r1")
         assert c.post(f"/api/sessions/{sid}/coaching/start").status_code == 200
         w0 = np.array(c.get(f"/api/sessions/{sid}/weights").json()["weights"])
         yield st, sid, token, c, w0

@@ -20,7 +20,7 @@ import pytest
 from websockets.sync.client import connect as ws_connect
 
 from server.service import keys
-from tests.support.stack import Stack, StateRecorder, auth, create_session, wait_until
+from tests.support.stack import Stack, StateRecorder, commanding_session, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -33,9 +33,7 @@ PERIOD_S = 2.0
 def setup(tmp_path_factory):
     with Stack(tmp_path_factory.mktemp("doors")) as st:
         st.start_sim("planar3", "r1")
-        sid, token = create_session(st, "r1")
-        c = httpx.Client(base_url=st.api_url, headers=auth(token), timeout=30)
-        wait_until(lambda: c.get(f"/api/sessions/{sid}").json()["commanding"], 20, message="commanding")
+        sid, token, c = commanding_session(st, "r1")
         yield st, sid, token, c
 
 

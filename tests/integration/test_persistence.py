@@ -16,7 +16,7 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.support.stack import Stack, auth, create_session, wait_until
+from tests.support.stack import Stack, commanding_session, create_session, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -34,9 +34,7 @@ def _coach(c, sid, seconds):
 def test_kill_9_and_restart_keeps_behaviours_and_steps(tmp_path):
     with Stack(tmp_path) as st:
         st.start_sim("planar3", "r1")
-        sid, token = create_session(st, "r1")
-        c = httpx.Client(base_url=st.api_url, headers=auth(token), timeout=30)
-        wait_until(lambda: c.get(f"/api/sessions/{sid}").json()["commanding"], 20, message="commanding")
+        sid, token, c = commanding_session(st, "r1")
         w_start = np.array(c.get(f"/api/sessions/{sid}/weights").json()["weights"])
 
         # two finished steps and a behaviour saved between them

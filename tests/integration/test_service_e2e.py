@@ -15,7 +15,7 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.support.stack import Stack, StateRecorder, auth, create_session, wait_until
+from tests.support.stack import Stack, StateRecorder, auth, commanding_session, create_session, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -179,12 +179,9 @@ def test_watchers_read_but_cannot_change(stack):
 
 
 def test_pause_suspends_learning_within_one_step(stack):
-    api = stack.api_url
     # a session of its own, on a second robot
     stack.start_sim("planar3", "r2")
-    sid, token = create_session(stack, "r2")
-    c = httpx.Client(base_url=api, headers=auth(token), timeout=30)
-    wait_until(lambda: c.get(f"/api/sessions/{sid}").json()["commanding"], 20, message="commanding")
+    sid, token, c = commanding_session(stack, "r2")
     gesture = {"gestures": [{"kind": "point", "o": O.tolist(), "d": D.tolist()}]}
 
     def coach_for(seconds):

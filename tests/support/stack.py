@@ -340,6 +340,17 @@ def create_session(stack: Stack, robot_id: str, **body) -> tuple[str, str]:
     return data["session"]["session_id"], data["coach_token"]
 
 
+def commanding_session(stack: Stack, robot_id: str, **body):
+    """Create a session and wait until it commands its robot; returns (session_id, coach_token,
+    an httpx client on the API carrying the token)."""
+    import httpx
+
+    sid, token = create_session(stack, robot_id, **body)
+    client = httpx.Client(base_url=stack.api_url, headers=auth(token), timeout=30)
+    wait_until(lambda: client.get(f"/api/sessions/{sid}").json()["commanding"], 20, message="commanding")
+    return sid, token, client
+
+
 def auth(token: str | None) -> dict:
     """The Authorization header of a coach token."""
     return {} if token is None else {"Authorization": f"Bearer {token}"}
