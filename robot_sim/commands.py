@@ -44,7 +44,7 @@ def sim(
     logging.basicConfig(level=getattr(logging, log_level.upper(), logging.INFO),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     from robot_sim.robots import RobotError, load_robot
-    from server.service import keys
+    from server.wire import keys
     from server.settings import get_settings
 
     settings = get_settings(zenoh_connect=connect, zenoh_user=zenoh_user, zenoh_password=zenoh_password)
@@ -56,7 +56,7 @@ def sim(
     if not keys.valid_id(rid):
         _fail(f"invalid robot id {rid!r}: expected 1-64 characters of [A-Za-z0-9_-]", 2)
     from robot_sim.sim import RobotSimulator
-    from server.service.fabric import open_session
+    from server.wire.fabric import open_session
 
     # The simulator checks --q0 and --rate itself; build it before connecting so a bad
     # argument is reported at once, whether or not the router is reachable.

@@ -51,8 +51,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from server.service import keys
-from server.service.protocol import (
+from server.wire import keys
+from server.wire.protocol import (
     CommandPayload,
     ProtocolError,
     RobotInfo,

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from fastapi import HTTPException, Request
 
-from server.service.protocol import Token  # noqa: F401  (documented type of a token)
+from server.wire.protocol import Token  # noqa: F401  (documented type of a token)
 
 MAX_TOKEN_LENGTH = 512
 

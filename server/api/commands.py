@@ -23,8 +23,8 @@ def api(
     import uvicorn
 
     from server.api.main import create_app
-    from server.service import keys
-    from server.service.protocol import MAX_PAYLOAD_BYTES
+    from server.wire import keys
+    from server.wire.protocol import MAX_PAYLOAD_BYTES
     from server.settings import get_settings
 
     settings = get_settings(zenoh_connect=connect, api_host=host, api_port=port, service_id=service_id,

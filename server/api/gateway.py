@@ -8,9 +8,9 @@ import logging
 import anyio
 from fastapi import HTTPException
 
-from server.service import keys
-from server.service.fabric import payload_bytes
-from server.service.protocol import ProtocolError, RpcReply, decode
+from server.wire import keys
+from server.wire.fabric import payload_bytes
+from server.wire.protocol import ProtocolError, RpcReply, decode
 
 log = logging.getLogger(__name__)
 

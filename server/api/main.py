@@ -21,7 +21,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from server.api.gateway import Gateway
 from server.api.routers import behaviours, robots, sessions, websocket
 from server.api.schemas import Config, Health
-from server.service.protocol import (
+from server.wire.protocol import (
     MAX_CALIBRATION_POINTS,
     MAX_GESTURES,
     MAX_JOINTS,
@@ -133,7 +133,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        from server.service.fabric import open_session
+        from server.wire.fabric import open_session
 
         zsession = open_session(settings.zenoh_connect, user=settings.zenoh_user, password=settings.zenoh_password)
         app.state.gateway = Gateway(zsession, settings.service_id)

@@ -1,4 +1,4 @@
-"""REST-only response schemas (requests reuse ``server.service.protocol`` models).
+"""REST-only response schemas (requests reuse ``server.wire.protocol`` models).
 
 Responses are what the service's RPC returns; these schemas document them in OpenAPI and are
 permissive about extra fields so that a newer service never breaks an older API.
@@ -10,7 +10,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict
 
-from server.service.protocol import SessionState
+from server.wire.protocol import SessionState
 
 
 class _Out(BaseModel):

@@ -48,7 +48,7 @@ class _Fabric:
     def __init__(self, robots: list[tuple[str, str]], data_dir: str):
         from robot_sim.robots import load_robot
         from robot_sim.sim import RobotSimulator
-        from server.service.fabric import open_router, open_session
+        from server.wire.fabric import open_router, open_session
         from server.service.host import SessionsHost
 
         self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
@@ -94,8 +94,8 @@ class _Fabric:
 
 def latency_benchmark(n_gestures: int = 2000, *, period_s: float = 0.01, robot: str = "planar3") -> dict:
     """Gesture on zenoh -> first joint command reflecting it, and the raw zenoh round trip."""
-    from server.service import keys
-    from server.service.fabric import open_session, payload_bytes
+    from server.wire import keys
+    from server.wire.fabric import open_session, payload_bytes
 
     rid = "bench1"
     with tempfile.TemporaryDirectory(prefix="dmp-coach-bench-") as data_dir:

@@ -28,7 +28,7 @@ def router(
 ) -> None:
     """Run an in-process zenoh router (multicast scouting off)."""
     setup_logging(log_level)
-    from server.service.fabric import run_router
+    from server.wire.fabric import run_router
     from server.settings import get_settings
 
     settings = get_settings(zenoh_listen=listen, zenoh_user=zenoh_user, zenoh_password=zenoh_password)
@@ -52,7 +52,7 @@ def service(
 ) -> None:
     """Run the coaching service: one 500 Hz coaching session per robot, RPC for the API."""
     setup_logging(log_level)
-    from server.service import keys
+    from server.wire import keys
     from server.settings import get_settings
 
     settings = get_settings(
@@ -68,7 +68,7 @@ def service(
     if not keys.valid_id(settings.service_id):
         typer.echo(f"error: invalid service id {settings.service_id!r}", err=True)
         raise typer.Exit(2)
-    from server.service.fabric import stop_on_signal
+    from server.wire.fabric import stop_on_signal
 
     stop = stop_on_signal()
     from server.service.host import SessionsHost

@@ -50,9 +50,9 @@ from server.coaching.calibration import Calibration
 from server.coaching.gestures import GestureError, Hand, interpret_skeleton, point_gesture, to_task_space
 from server.coaching.gestures import SkeletonGesture as SG
 from server.coaching.session import CoachingLoop, compile_kernels
-from server.service import keys
-from server.service.fabric import payload_bytes
-from server.service.protocol import (
+from server.wire import keys
+from server.wire.fabric import payload_bytes
+from server.wire.protocol import (
     MAX_PAYLOAD_BYTES,
     BehaviourSave,
     CalibrationRequest,
@@ -857,7 +857,7 @@ class SessionsHost:
         mode: str = "client",
         zsession=None,
     ):
-        from server.service.fabric import open_session
+        from server.wire.fabric import open_session
 
         self.service_id = keys.check_id(service_id)
         self.connect = connect

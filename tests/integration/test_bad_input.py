@@ -18,7 +18,7 @@ import zenoh
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect as ws_connect
 
-from server.service import keys
+from server.wire import keys
 from tests.support.stack import Stack, auth, commanding_session, wait_until
 
 pytestmark = pytest.mark.integration

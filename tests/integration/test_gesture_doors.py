@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from websockets.sync.client import connect as ws_connect
 
-from server.service import keys
+from server.wire import keys
 from tests.support.stack import Stack, StateRecorder, commanding_session, wait_until
 
 pytestmark = pytest.mark.integration

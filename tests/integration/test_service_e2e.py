@@ -171,7 +171,7 @@ def test_watchers_read_but_cannot_change(stack):
     # the session state is also a queryable on the fabric
     import json
 
-    from server.service import keys
+    from server.wire import keys
 
     replies = [r for r in stack.zenoh().get(keys.robot_session("r1"), timeout=5) if r.ok is not None]
     reply = json.loads(replies[0].ok.payload.to_bytes())

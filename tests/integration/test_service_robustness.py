@@ -11,7 +11,7 @@ import time
 import httpx
 import pytest
 
-from server.service.protocol import CommandPayload, TelemetryPayload, decode
+from server.wire.protocol import CommandPayload, TelemetryPayload, decode
 from server.store import DB_NAME
 from tests.support.stack import Stack, StateRecorder, auth, create_session, wait_until
 

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.service import keys
-from server.service.fabric import open_router, open_session
-from server.service.protocol import RobotInfo, StatePayload
+from server.wire import keys
+from server.wire.fabric import open_router, open_session
+from server.wire.protocol import RobotInfo, StatePayload
 
 from tests.support.stack import free_port
 

@@ -304,20 +304,20 @@ class Stack:
     def zenoh(self):
         """The test's own client zenoh session (multicast off, this stack's router)."""
         if self._zenoh is None:
-            from server.service.fabric import open_session
+            from server.wire.fabric import open_session
 
             self._zenoh = open_session(self.zenoh_endpoint)
         return self._zenoh
 
     def robot_alive(self, rid: str) -> bool:
-        from server.service import keys
+        from server.wire import keys
 
         replies = self.zenoh().liveliness().get(keys.alive_robot(rid), timeout=1.0)
         return any(r.ok is not None for r in replies)
 
     def rpc(self, op: str, args: dict | None = None, token: str | None = None, timeout: float = 10.0) -> dict:
         """One RPC to the service; returns the reply as a dict ({"ok": False, "status": 503} if none)."""
-        from server.service import keys
+        from server.wire import keys
 
         payload = json.dumps({"v": 1, "op": op, "token": token, "args": args or {}})
         for reply in self.zenoh().get(keys.service_rpc(self.service_id), payload=payload, timeout=timeout):
@@ -362,7 +362,7 @@ class StateRecorder:
     def __init__(self, stack: Stack, robot_id: str, key: str | None = None):
         import threading
 
-        from server.service import keys
+        from server.wire import keys
 
         self._lock = threading.Lock()
         self.samples: list[tuple[float, list, list | None, dict]] = []

@@ -125,7 +125,7 @@ def test_router_config_really_requires_the_credentials(tmp_path):
     """The zenohd config, loaded by zenoh itself (loopback port, local credentials file)."""
     import zenoh
 
-    from server.service.fabric import client_config
+    from server.wire.fabric import client_config
 
     creds = tmp_path / "credentials.txt"
     creds.write_text((DOCKER / "zenoh" / "credentials.txt").read_text())

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from server.service.protocol import (
+from server.wire.protocol import (
     CommandPayload,
     ProtocolError,
     StatePayload,

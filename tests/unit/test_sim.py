@@ -9,7 +9,7 @@ import pytest
 
 from robot_sim.robots import load_robot
 from robot_sim.sim import MAX_COMMAND_BYTES, RobotSimulator, default_q0, track
-from server.service.protocol import RobotInfo, StatePayload
+from server.wire.protocol import RobotInfo, StatePayload
 
 
 class FakeClock:

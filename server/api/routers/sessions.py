@@ -18,7 +18,7 @@ from server.api.schemas import (
     UndoResult,
     WeightsOut,
 )
-from server.service.protocol import (
+from server.wire.protocol import (
     BehaviourSave,
     CalibrationRequest,
     GestureBatch,

@@ -21,9 +21,9 @@ import logging
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
-from server.service import keys
-from server.service.fabric import payload_bytes
-from server.service.protocol import (
+from server.wire import keys
+from server.wire.fabric import payload_bytes
+from server.wire.protocol import (
     ProtocolError,
     WsGestureMessage,
     WsHello,

@@ -32,7 +32,7 @@ from pydantic import (
     model_validator,
 )
 
-from server.service.keys import ID_PATTERN
+from server.wire.keys import ID_PATTERN
 
 VERSION = 1
 
