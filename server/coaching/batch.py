@@ -1,0 +1,249 @@
+"""Many coaching loops of one robot model stepped together: the service's batched engine.
+
+A :class:`LoopBatch` holds the state of S :class:`~server.coaching.session.CoachingLoop`
+objects of one robot model in stacked arrays, ``(S, k)`` for joints, ``(S, k, N)`` for the
+weights, ``(S, N)`` for kernels and per-kernel covariances, and re-points every loop's arrays
+at its rows (numpy views). The loops keep working as before (``weights``, ``blend_weights``,
+``reset_state``, ``path`` all write in place), while one control period of all S loops is
+three kernel calls instead of S Python-level ticks:
+
+1. :func:`batch_dmp_step`: kernels, forcing term and transformation step (eq. 4-7) of every
+   ticking loop, and the phase advance ``phi += Omega dt`` (fixed frequency);
+2. the end-effector position and Jacobian of each loop with an active gesture (Pinocchio,
+   per robot instance: the only per-loop Python call);
+3. :func:`batch_coaching_step`: ``x' = J y'``, ``C_y`` (eq. 14-16), ``C_q = J# C_y`` (eq. 17)
+   and the per-kernel RLS update with ``e_r = C_q`` (eq. 9, 10, 13) for the loops that learn.
+
+The result is the same as ``CoachingLoop.tick`` loop by loop (tests/unit/test_batch.py checks
+it to the last bit). Loops whose phase source is not a fixed frequency are not batched.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from server.coaching.coupling import coupling_term
+from server.coaching.dmp import periodic_dmp_step
+from server.coaching.learning import per_kernel_coaching_update
+from server.coaching.mapping import map_coupling_to_joints
+from server.coaching.phase import TWO_PI, FixedFrequency
+
+#: Field parameters per loop, in this order (columns of ``LoopBatch.field_parameters``).
+FIELD_PARAMETERS = ("gamma", "eta", "r_m", "beta", "singular_value_threshold", "max_damping")
+
+
+@njit(cache=True)
+def batch_dmp_step(ticking, phase, omega, dt, weights, centers, width, amplitude, goal, alpha_z, beta_z,
+                   y, z, y_dot, psi, forcing, tick_phase):  # fmt: skip
+    """One control period of the periodic DMPs (eq. 4-7) of every ticking loop of a batch.
+
+    Parameters
+    ----------
+    ticking : ndarray of bool, shape (S,)
+        Loops to step; the others are left exactly as they are.
+    phase, omega : ndarray, shape (S,)
+        Phase (advanced in place by ``omega dt``, modulo 2 pi) and frequency (rad/s).
+    weights : ndarray, shape (S, k, N)
+    centers : ndarray, shape (N,); width, amplitude, alpha_z, beta_z : float
+        Shared by every loop of the batch (one DMP parametrisation per model).
+    goal, y, z, y_dot, forcing : ndarray, shape (S, k)
+    psi : ndarray, shape (S, N)
+        Kernel activations at this tick's phase (the RLS regressor of step 3).
+    tick_phase : ndarray, shape (S,)
+        Receives the phase the forcing term was evaluated at.
+    """
+    for s in range(ticking.shape[0]):
+        if not ticking[s]:
+            continue
+        tick_phase[s] = phase[s]
+        periodic_dmp_step(phase[s], omega[s], dt, weights[s], centers, width, amplitude, goal[s], alpha_z, beta_z,
+                          y[s], z[s], y_dot[s], psi[s], forcing[s])  # fmt: skip
+        phase[s] = (phase[s] + dt * omega[s]) % TWO_PI
+
+
+@njit(cache=True)
+def batch_coaching_step(gesture, learn, jacobian, x, y_dot, origin, direction, field_parameters, x_dot, c_y, c_q,
+                        gate, weights, covariance, psi, amplitude, forgetting_factor, p_min, p_max,
+                        learned):  # fmt: skip
+    """Gesture field, its joint mapping and the coaching update of a batch (eq. 9-17).
+
+    Parameters
+    ----------
+    gesture : ndarray of bool, shape (S,)
+        Loops with an active gesture (the others are not touched).
+    learn : ndarray of bool, shape (S,)
+        Loops whose weights learn from ``C_q`` with the per-kernel RLS (eq. 9, 10, 13); a
+        loop with a gesture that does not learn only gets ``C_y``, ``s`` and ``C_q``.
+    jacobian : ndarray, shape (S, m, k)
+        Position Jacobian of each loop's end-effector at its new ``y``.
+    x, origin, direction, x_dot, c_y : ndarray, shape (S, m)
+        End-effector position, field origin o and direction d, and the outputs ``x' = J y'``
+        and ``C_y`` (eq. 14).
+    field_parameters : ndarray, shape (S, 6)
+        ``gamma, eta, r_m, beta, singular-value threshold, maximal damping`` per loop.
+    c_q : ndarray, shape (S, k)
+        Receives ``C_q = J# C_y`` (eq. 17).
+    gate : ndarray, shape (S,)
+        Receives the field gate ``s(|o - x|)`` (eq. 16).
+    weights, covariance, psi : ndarray, shapes (S, k, N), (S, N), (S, N)
+        Updated in place where ``learn``.
+    learned : ndarray of bool, shape (S,)
+        Receives whether the weights changed.
+    """
+    for s in range(gesture.shape[0]):
+        learned[s] = False
+        if not gesture[s]:
+            continue
+        J = jacobian[s]
+        for a in range(J.shape[0]):
+            acc = 0.0
+            for j in range(J.shape[1]):
+                acc += J[a, j] * y_dot[s, j]
+            x_dot[s, a] = acc
+        p = field_parameters[s]
+        gate[s] = coupling_term(x[s], x_dot[s], origin[s], direction[s], p[0], p[1], p[2], p[3], c_y[s])
+        map_coupling_to_joints(J, c_y[s], p[4], p[5], c_q[s])
+        if learn[s]:
+            learned[s] = per_kernel_coaching_update(weights[s], covariance[s], psi[s], c_q[s], amplitude,
+                                                    forgetting_factor, p_min, p_max)  # fmt: skip
+
+
+class LoopBatch:
+    """The stacked state of the coaching loops of one robot model (see the module docstring).
+
+    Parameters
+    ----------
+    loops : list of CoachingLoop
+        Same robot model, same DMP parameters, fixed-frequency phase sources.
+
+    Attributes
+    ----------
+    loops : list of CoachingLoop
+        Row s of every array is ``loops[s]``.
+    ticking, gesture, learn, learned : ndarray of bool, shape (S,)
+        Set per tick by the caller (``ticking``, ``gesture``, ``learn``); ``learned`` is output.
+    origin, direction : ndarray, shape (S, m)
+        The active gesture of each loop (rows of loops without a gesture are ignored).
+    """
+
+    def __init__(self, loops: list) -> None:
+        if not loops:
+            raise ValueError("a batch needs at least one loop")
+        first = loops[0]
+        p = first.parameters.dmp
+        for loop in loops:
+            if loop.parameters.dmp != p or loop.robot.n_joints != first.robot.n_joints \
+                    or loop.robot.task_dim != first.robot.task_dim:
+                raise ValueError("every loop of a batch must have the same robot dimensions and DMP parameters")
+            if not batchable(loop):
+                raise ValueError("only loops with a fixed-frequency phase source can be batched")
+        self.loops = list(loops)
+        self.dt = float(first.dt)
+        self.centers = first.dmp.centers
+        self.width = float(first.dmp.width)
+        self.amplitude = float(p.amplitude)
+        self.alpha_z, self.beta_z = float(p.alpha_z), float(p.beta_z)
+        lp = first.parameters.learning
+        self.forgetting_factor = float(lp.forgetting_factor)
+        self.p_min, self.p_max = float(lp.min_covariance), float(lp.max_covariance)
+        S, k, m, N = len(loops), first.robot.n_joints, first.robot.task_dim, p.n_kernels
+        self.size, self.n_joints, self.task_dim, self.n_kernels = S, k, m, N
+        z = np.zeros
+        self.weights, self.goal = z((S, k, N)), z((S, k))
+        self.y, self.z, self.y_dot, self.forcing = z((S, k)), z((S, k)), z((S, k)), z((S, k))
+        self.psi, self.covariance = z((S, N)), np.ones((S, N))
+        self.phase, self.omega, self.tick_phase, self.gate = z(S), z(S), z(S), z(S)
+        self.x, self.x_dot, self.c_y, self.origin, self.direction = z((S, m)), z((S, m)), z((S, m)), z((S, m)), z((S, m))
+        self.jacobian, self.c_q = z((S, m, k)), z((S, k))
+        self.field_parameters = z((S, len(FIELD_PARAMETERS)))
+        self.ticking, self.gesture = np.zeros(S, dtype=bool), np.zeros(S, dtype=bool)
+        self.learn, self.learned = np.zeros(S, dtype=bool), np.zeros(S, dtype=bool)
+        self.per_kernel = np.array([loop.learner.name == "per_kernel" for loop in loops])
+        for s, loop in enumerate(loops):
+            self._adopt(s, loop)
+
+    def _adopt(self, s: int, loop) -> None:
+        """Copy loop ``s``'s state into row s and point its arrays at that row."""
+        dmp, st = loop.dmp, loop.state
+        for name in ("weights", "goal", "y", "z", "y_dot", "psi", "forcing"):
+            row = getattr(self, name)[s]
+            row[...] = getattr(dmp, name)
+            setattr(dmp, name, row)
+        if loop.learner.name == "per_kernel":
+            self.covariance[s] = loop.learner.covariance
+            loop.learner.covariance = self.covariance[s]
+        self.x[s], self.c_y[s], self.c_q[s] = st.x, st.coupling, st.coupling_joints
+        st.q, st.qd, st.x, st.coupling, st.coupling_joints = dmp.y, dmp.y_dot, self.x[s], self.c_y[s], self.c_q[s]
+        self.phase[s], self.omega[s] = loop.phase_source.phase, loop.phase_source.omega
+        c, mp = loop.parameters.coupling, loop.parameters.mapping
+        self.field_parameters[s] = (c.gamma, c.eta, c.r_m, c.beta, mp.singular_value_threshold, mp.max_damping)
+
+    def release(self) -> None:
+        """Give every loop its own arrays back (copies of its rows): the batch is dropped."""
+        for s, loop in enumerate(self.loops):
+            self.sync_phase(s)
+            dmp, st = loop.dmp, loop.state
+            for name in ("weights", "goal", "y", "z", "y_dot", "psi", "forcing"):
+                setattr(dmp, name, getattr(dmp, name).copy())
+            if loop.learner.name == "per_kernel":
+                loop.learner.covariance = loop.learner.covariance.copy()
+            st.q, st.qd = dmp.y, dmp.y_dot
+            st.x, st.coupling, st.coupling_joints = st.x.copy(), st.coupling.copy(), st.coupling_joints.copy()
+
+    def sync_phase(self, s: int) -> None:
+        """Write row s's phase back to its loop's phase source (what ``state()`` reports)."""
+        self.loops[s].phase_source.phase = float(self.phase[s])
+
+    def set_phase(self, s: int, phase: float) -> None:
+        self.phase[s] = phase
+        self.loops[s].phase_source.phase = float(phase)
+
+    def step(self) -> None:
+        """One control period of every loop whose ``ticking`` flag is set (steps 1-3 above).
+
+        The caller sets ``ticking``, ``gesture`` (with ``origin``/``direction``) and ``learn``
+        first; a learning loop whose learner is not the per-kernel RLS is updated here with its
+        own learner, after the batched field.
+        """
+        batch_dmp_step(self.ticking, self.phase, self.omega, self.dt, self.weights, self.centers, self.width,
+                       self.amplitude, self.goal, self.alpha_z, self.beta_z, self.y, self.z, self.y_dot, self.psi,
+                       self.forcing, self.tick_phase)  # fmt: skip
+        gesture = self.gesture & self.ticking
+        if not gesture.any():
+            self.learned[:] = False
+            return
+        for s in np.flatnonzero(gesture):
+            x, J = self.loops[s].robot.kinematics(self.y[s])
+            self.x[s] = x
+            self.jacobian[s] = J
+        learn = self.learn & gesture
+        batch_coaching_step(gesture, learn & self.per_kernel, self.jacobian, self.x, self.y_dot, self.origin,
+                            self.direction, self.field_parameters, self.x_dot, self.c_y, self.c_q, self.gate,
+                            self.weights, self.covariance, self.psi, self.amplitude, self.forgetting_factor,
+                            self.p_min, self.p_max, self.learned)  # fmt: skip
+        for s in np.flatnonzero(learn & ~self.per_kernel):
+            loop = self.loops[s]
+            self.learned[s] = loop.learner.coach(self.weights[s], self.psi[s], self.c_q[s], self.amplitude)
+
+
+def batchable(loop) -> bool:
+    """Whether ``loop`` can join a :class:`LoopBatch` (its phase is a fixed frequency)."""
+    return type(loop.phase_source) is FixedFrequency and math.isfinite(loop.phase_source.omega)
+
+
+def compile_batch_kernels() -> None:
+    """Compile (or load from numba's cache) the batch kernels, for services at start-up."""
+    S, k, m, N = 1, 3, 2, 4
+    b = np.ones(S, dtype=bool)
+    w = np.zeros((S, k, N))
+    batch_dmp_step(b, np.zeros(S), np.ones(S), 0.002, w, np.linspace(0, 6, N), 10.0, 1.0, np.zeros((S, k)), 8.0, 2.0,
+                   np.zeros((S, k)), np.zeros((S, k)), np.zeros((S, k)), np.zeros((S, N)), np.zeros((S, k)),
+                   np.zeros(S))  # fmt: skip
+    for m in (2, 3):
+        batch_coaching_step(b, b, np.ones((S, m, k)), np.zeros((S, m)), np.ones((S, k)), np.ones((S, m)),
+                            np.ones((S, m)) / math.sqrt(m), np.array([[1.0, 1.0, 0.1, -1.0, 0.05, 0.05]]),
+                            np.zeros((S, m)), np.zeros((S, m)), np.zeros((S, k)), np.zeros(S), w, np.ones((S, N)),
+                            np.ones((S, N)), 1.0, 0.9995, 1e-9, 1.0, np.zeros(S, dtype=bool))  # fmt: skip
