@@ -11,6 +11,7 @@ import typer
 from robot_sim import commands as robot_sim_commands
 from server.api import commands as api_commands
 from server.experiments import commands as experiment_commands
+from server.recording import commands as recording_commands
 from server.service import commands as service_commands
 from server.stack import commands as stack_commands
 
@@ -22,7 +23,8 @@ app = typer.Typer(
     add_completion=False,
 )
 
-for module in (experiment_commands, robot_sim_commands, service_commands, api_commands, stack_commands):
+for module in (experiment_commands, robot_sim_commands, service_commands, api_commands, stack_commands,
+               recording_commands):
     module.register(app)
 
 

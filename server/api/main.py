@@ -19,7 +19,7 @@ from fastapi.responses import HTMLResponse, JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from server.api.gateway import Gateway
-from server.api.routers import behaviours, robots, sessions, websocket
+from server.api.routers import behaviours, recordings, robots, sessions, websocket
 from server.api.schemas import Config, Health
 from server.wire.protocol import (
     MAX_CALIBRATION_POINTS,
@@ -199,6 +199,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(sessions.router)
     app.include_router(behaviours.router)
     app.include_router(websocket.router)
+    app.include_router(recordings.router)
 
     if (DASHBOARD_DIST / "index.html").exists():
         from fastapi.staticfiles import StaticFiles
