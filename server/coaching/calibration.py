@@ -9,6 +9,11 @@ solution would be a reflection. No scale is fitted (both frames are metric).
 
 The fit reports its residuals (``|R p_s + t - p_r|`` per pair: RMS and maximum) so a bad
 calibration can be seen before it is used.
+
+Before any calibration a session uses :func:`default_calibration`: the coach faces the robot,
+2 m in front of it. The sensor frame is the dashboard webcam's (docs/protocol.md): origin at
+the coach's mid-hip, x to the coach's left, y up, z from the coach towards the camera (which
+stands at the robot, looking at the coach), metres.
 """
 
 from __future__ import annotations
@@ -18,7 +23,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Calibration", "CalibrationError", "MIN_POINTS", "fit_rigid_transform"]
+__all__ = [
+    "DEFAULT_COACH_DISTANCE",
+    "Calibration",
+    "CalibrationError",
+    "MIN_POINTS",
+    "default_calibration",
+    "fit_rigid_transform",
+]
 
 #: Fewest point pairs :func:`fit_rigid_transform` accepts (the paper uses at least four).
 MIN_POINTS = 4
@@ -27,6 +39,8 @@ MIN_POINTS = 4
 _RANK_RTOL = 1e-6
 _MIN_SPREAD = 1e-9
 _ORTHONORMAL_TOL = 1e-6
+#: Distance (m) from the robot's base to the coach's mid-hip in :func:`default_calibration`.
+DEFAULT_COACH_DISTANCE = 2.0
 
 
 class CalibrationError(ValueError):
@@ -217,3 +231,29 @@ def fit_rigid_transform(sensor_points, robot_points) -> Calibration:
         max_residual=float(residuals.max()),
         n_points=n,
     )
+
+
+def default_calibration(distance: float = DEFAULT_COACH_DISTANCE) -> Calibration:
+    """The sensor-to-robot transform used before a session is calibrated.
+
+    The coach stands ``distance`` metres in front of the robot (on its +x axis), facing it,
+    mid-hip at the height of the robot's base. In the sensor frame (origin at the coach's
+    mid-hip, x to the coach's left, y up, z towards the robot) that gives
+    ``p_robot = R p_sensor + t`` with ``R`` mapping sensor x to robot -y, y to +z and z to -x
+    and ``t = (distance, 0, 0)``: a hand held forward moves towards the robot (-x), a hand
+    raised moves up (+z), the coach's right hand is on the robot's left (+y).
+
+    Parameters
+    ----------
+    distance : float
+        Robot base to coach, metres (finite, >= 0).
+
+    Returns
+    -------
+    Calibration
+        With zero residuals and ``n_points = 0`` (not fitted).
+    """
+    if not (isinstance(distance, (int, float)) and math.isfinite(distance) and distance >= 0.0):
+        raise CalibrationError(f"distance must be a finite number >= 0, got {distance!r}")
+    rotation = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    return Calibration(rotation, np.array([float(distance), 0.0, 0.0]))

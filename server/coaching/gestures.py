@@ -16,7 +16,9 @@ report wrist and elbow; a hand joint, where present, is noisier). The active han
 whose wrist is nearer to the robot's end-effector.
 
 All points are in the robot's base frame; skeletons arrive in the sensor frame and are mapped
-through a :class:`~server.coaching.calibration.Calibration` first. Every constructor validates
+through a :class:`~server.coaching.calibration.Calibration` first (the session's, or
+:func:`~server.coaching.calibration.default_calibration` before it has one: the coach faces
+the robot, 2 m away). Every constructor validates
 its input and raises :class:`GestureError` (a ``ValueError``) with a one-line message. The
 dataclasses hold read-only float64 arrays and compare by identity (``eq=False``: an array
 ``==`` has no single truth value).
@@ -32,6 +34,8 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 from .parameters import GestureParameters
+
+from .calibration import default_calibration
 
 if TYPE_CHECKING:
     from .calibration import Calibration
@@ -240,15 +244,16 @@ def interpret_skeleton(
     Parameters
     ----------
     skeleton : SkeletonGesture
-        Wrist and elbow of each tracked arm, in the sensor frame (robot frame if
-        ``calibration`` is None).
+        Wrist and elbow of each tracked arm, in the sensor frame.
     ee_position : array_like, shape (3,) or (2,)
         The robot's end-effector position in its base frame; a (2,) position compares the
         wrists in x-y only.
     gesture_params : GestureParameters, optional
         ``xi_push`` and ``xi_pull`` (defaults if None).
     calibration : Calibration, optional
-        Sensor-to-robot transform applied to every point first.
+        Sensor-to-robot transform applied to every point first; None (a session not yet
+        calibrated) applies :func:`~server.coaching.calibration.default_calibration`. Pass
+        ``Calibration.identity()`` for a skeleton already in the robot frame.
 
     Returns
     -------
@@ -265,11 +270,13 @@ def interpret_skeleton(
     if not isinstance(skeleton, SkeletonGesture):
         raise GestureError(f"expected a SkeletonGesture, got {type(skeleton).__name__}")
     params = GestureParameters() if gesture_params is None else gesture_params
+    if calibration is None:
+        calibration = default_calibration()
     ee = _vector(ee_position, "ee_position", (2, 3))
     k = ee.shape[0]
 
     def to_robot(hand: Hand | None) -> Hand | None:
-        if hand is None or calibration is None:
+        if hand is None:
             return hand
         return Hand(calibration.apply(hand.wrist), calibration.apply(hand.elbow))
 

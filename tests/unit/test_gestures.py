@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from server.coaching.calibration import Calibration
+from server.coaching.calibration import Calibration, default_calibration
 from server.coaching.gestures import (
     GestureError,
     Hand,
@@ -24,6 +24,7 @@ from server.coaching.parameters import GestureParameters
 RIGHT = Hand(wrist=[1.0, -0.4, 1.0], elbow=[0.7, -0.4, 0.6])  # wrist - elbow = (0.3, 0, 0.4)
 LEFT = Hand(wrist=[1.0, 0.5, 1.0], elbow=[1.3, 0.5, 1.4])  # elbow - wrist = (0.3, 0, 0.4)
 PARAMS = GestureParameters(xi_push=0.1, xi_pull=0.2)
+ROBOT_FRAME = Calibration.identity()  # skeletons given directly in the robot frame
 
 
 def test_push_direction_and_origin_eq_18_20():
@@ -55,7 +56,7 @@ def test_origin_is_in_front_of_the_hand_in_the_pointing_direction():
     ],
 )
 def test_active_hand_is_the_wrist_nearer_to_the_end_effector(ee, hand, origin, direction):
-    g = interpret_skeleton(SkeletonGesture(left=LEFT, right=RIGHT), ee, PARAMS)
+    g = interpret_skeleton(SkeletonGesture(left=LEFT, right=RIGHT), ee, PARAMS, calibration=ROBOT_FRAME)
     assert isinstance(g, InterpretedGesture)
     assert g.active_hand == hand
     np.testing.assert_allclose(g.origin, origin, atol=1e-15)
@@ -64,22 +65,22 @@ def test_active_hand_is_the_wrist_nearer_to_the_end_effector(ee, hand, origin, d
 
 def test_one_hand_missing_uses_the_other():
     far_from_left = [1.0, -5.0, 1.0]
-    g = interpret_skeleton(SkeletonGesture(left=LEFT, right=None), far_from_left, PARAMS)
+    g = interpret_skeleton(SkeletonGesture(left=LEFT, right=None), far_from_left, PARAMS, calibration=ROBOT_FRAME)
     assert g.active_hand == "left"
-    g = interpret_skeleton(SkeletonGesture(left=None, right=RIGHT), [1.0, 5.0, 1.0], PARAMS)
+    g = interpret_skeleton(SkeletonGesture(left=None, right=RIGHT), [1.0, 5.0, 1.0], PARAMS, calibration=ROBOT_FRAME)
     assert g.active_hand == "right"
 
 
 def test_both_hands_missing_is_an_error():
     with pytest.raises(GestureError, match="neither"):
-        interpret_skeleton(SkeletonGesture(), [0.0, 0.0, 0.0], PARAMS)
+        interpret_skeleton(SkeletonGesture(), [0.0, 0.0, 0.0], PARAMS, calibration=ROBOT_FRAME)
 
 
 def test_tie_goes_to_the_right_hand_and_planar_ee_compares_x_y():
     mirrored_left = Hand(wrist=[1.0, 0.4, 1.0], elbow=[1.3, 0.4, 1.4])  # exact mirror of RIGHT
-    g = interpret_skeleton(SkeletonGesture(left=mirrored_left, right=RIGHT), [1.0, 0.0, 1.0])
+    g = interpret_skeleton(SkeletonGesture(left=mirrored_left, right=RIGHT), [1.0, 0.0, 1.0], calibration=ROBOT_FRAME)
     assert g.active_hand == "right"
-    g = interpret_skeleton(SkeletonGesture(left=LEFT, right=RIGHT), [1.0, 0.45], PARAMS)
+    g = interpret_skeleton(SkeletonGesture(left=LEFT, right=RIGHT), [1.0, 0.45], PARAMS, calibration=ROBOT_FRAME)
     assert g.active_hand == "left"
     assert g.dim == 3
 
@@ -101,8 +102,27 @@ def test_skeleton_is_mapped_through_the_calibration_first():
     np.testing.assert_allclose(g.direction, [0.6, 0.0, 0.8], atol=1e-12)
 
 
+def test_an_uncalibrated_skeleton_goes_through_the_default_transform():
+    # Coach 2 m in front of the robot, facing it; sensor frame: origin at the coach's mid-hip,
+    # x to the coach's left, y up, z towards the robot. Right wrist 0.4 m forward, 0.2 m to
+    # the coach's right, 0.1 m up; elbow 0.3 m behind it: the forearm points at the robot.
+    wrist, elbow = [-0.2, 0.1, 0.4], [-0.2, 0.1, 0.1]
+    # by hand: robot = (2 - z, -x, y) -> wrist (1.6, 0.2, 0.1), elbow (1.9, 0.2, 0.1)
+    # eq. 18: d_R = unit(wrist - elbow) = (-1, 0, 0); eq. 20: o_R = wrist + 0.1 d_R
+    g = interpret_skeleton(SkeletonGesture(right=Hand(wrist, elbow)), [1.6, 0.0, 0.0], PARAMS)
+    np.testing.assert_allclose(g.direction, [-1.0, 0.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(g.origin, [1.5, 0.2, 0.1], atol=1e-15)
+    # the left hand (coach's left: robot -y) pulls: eq. 19 d_L = unit(elbow - wrist), eq. 21
+    left = Hand([0.3, 0.0, 0.5], [0.3, -0.3, 0.5])  # robot wrist (1.5, -0.3, 0), elbow (1.5, -0.3, -0.3)
+    g = interpret_skeleton(SkeletonGesture(left=left, right=Hand(wrist, elbow)), [1.5, -0.4, 0.0], PARAMS)
+    assert g.active_hand == "left"
+    np.testing.assert_allclose(g.direction, [0.0, 0.0, -1.0], atol=1e-15)
+    np.testing.assert_allclose(g.origin, [1.5, -0.3, 0.2], atol=1e-15)  # wrist - 0.2 d_L
+    np.testing.assert_allclose(default_calibration().apply([0.0, 0.0, 0.0]), [2.0, 0.0, 0.0])
+
+
 def test_default_parameters_are_used():
-    g = interpret_skeleton(SkeletonGesture(right=RIGHT), [1.0, 0.0, 1.0])
+    g = interpret_skeleton(SkeletonGesture(right=RIGHT), [1.0, 0.0, 1.0], calibration=ROBOT_FRAME)
     np.testing.assert_allclose(g.origin, RIGHT.wrist + GestureParameters().xi_push * g.direction)
 
 
@@ -119,7 +139,7 @@ def test_default_parameters_are_used():
         (lambda: push_gesture(RIGHT, -0.1), "xi"),
         (lambda: push_gesture(None, 0.1), "Hand"),
         (lambda: SkeletonGesture(left=[1, 2, 3]), "Hand"),
-        (lambda: interpret_skeleton(SkeletonGesture(right=RIGHT), [0.0, math.inf, 0.0]), "finite"),
+        (lambda: interpret_skeleton(SkeletonGesture(right=RIGHT), [0.0, math.inf, 0.0], calibration=ROBOT_FRAME), "finite"),
         (lambda: interpret_skeleton("skeleton", [0.0, 0.0, 0.0]), "SkeletonGesture"),
         (lambda: point_gesture([0.0, 0.0, 0.0], [0.0, 0.0, 0.0]), "zero length"),
         (lambda: point_gesture([0.0, 0.0], [0.0, 1.0, 0.0]), "same length"),
@@ -152,7 +172,7 @@ def test_to_task_space_drops_z_and_renormalises():
 
 
 def test_to_task_space_keeps_the_active_hand_and_same_dimension():
-    g = interpret_skeleton(SkeletonGesture(left=LEFT), [1.0, 0.5, 1.0], PARAMS)
+    g = interpret_skeleton(SkeletonGesture(left=LEFT), [1.0, 0.5, 1.0], PARAMS, calibration=ROBOT_FRAME)
     planar = to_task_space(g, 2)
     assert isinstance(planar, InterpretedGesture) and planar.active_hand == "left"
     assert to_task_space(g, 3) is g
