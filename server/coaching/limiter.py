@@ -1,0 +1,570 @@
+"""Command limiter between the engine and the robot, and the bound on the learned weights.
+
+Two safety layers (docs/limits.md):
+
+* :func:`limit_commands` turns the engine's joint positions into commands that stay inside
+  ``[lower + margin, upper - margin]`` and whose finite differences at ``dt`` respect the
+  velocity, acceleration and jerk bounds, for *any* input (NaN, inf, jumps, 1e9 rad/s),
+  after ros2_control's joint limiters and Franka's rate limiter, with braking-aware bounds.
+* :func:`weight_bounds` / :func:`bound_weights` keep the periodic DMP's weights inside the
+  interval for which its limit cycle (eq. 4-7) cannot leave the position limits.
+
+Definitions: the limiter's outputs ``q_n`` are what the driver receives every ``dt``; the bounds
+hold for their backward differences ``qd_n = (q_n - q_{n-1}) / dt``, ``qdd_n = (qd_n - qd_{n-1})
+/ dt`` and ``qddd_n = (qdd_n - qdd_{n-1}) / dt`` (up to floating-point rounding).
+
+Why the position bound holds with bounded acceleration and jerk: every accepted command leaves
+the joint in a state ``(q, qd, qdd)`` from which the *stop policy* (:func:`stop_step`, a
+jerk-limited bang-bang stop that ends at rest) stays inside the position and velocity bounds.
+That set of states is invariant under the stop policy (the stop from the next state is the tail
+of the stop from this one, computed by the same floating-point operations), so the stop step is
+always an admissible fallback; a command is accepted only if it keeps the state in the set,
+otherwise the limiter bisects between it and the stop step.
+
+Layout: stateless ``numba`` kernels over ``(S, k)`` arrays (S sessions of one robot model,
+k joints), the state and limits as small containers, and :class:`CommandLimiter` for one session.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+#: Kinds of limit hit, in the order of the last axis of the ``hits`` counters.
+LIMIT_KINDS = ("position", "velocity", "acceleration", "jerk", "nonfinite")
+POSITION, VELOCITY, ACCELERATION, JERK, NONFINITE = range(5)
+
+#: Default position margin on each side, as a fraction of the joint's range.
+MARGIN_FRACTION = 0.02
+#: Default acceleration bound ``a_max = v_max / ACCELERATION_TIME`` (full speed in 0.1 s).
+ACCELERATION_TIME = 0.1
+#: Default jerk bound ``j_max = a_max / JERK_TIME`` (full acceleration in 20 ms).
+JERK_TIME = 0.02
+
+_BISECTIONS = 14  # the choice between a command and the stop step: 2 J dt / 2^14 resolution
+_ROOT_BISECTIONS = 48  # the stop policy's switching step
+_REST = 1e-12  # relative |qd|, |qdd| below which a simulated stop is at rest
+
+
+# --------------------------------------------------------------------------- stop policy
+@njit(cache=True)
+def residual_velocity(v, a, da, dt):
+    """Velocity left once the acceleration ``a`` is ramped to zero at the jerk bound.
+
+    The ramp's accelerations are ``a - i da`` (towards zero, ``da = j_max dt``) until zero,
+    so ``v_r = v + dt sign(a) sum_i max(|a| - i da, 0)``.
+    """
+    x = abs(a)
+    m = math.ceil(x / da) - 1.0
+    if m < 0.0:
+        m = 0.0
+    s = dt * (m * x - da * m * (m + 1.0) * 0.5)
+    return v + s if a > 0.0 else v - s
+
+
+@njit(cache=True)
+def stop_step(v, a, da, amax, dt):
+    """Next acceleration of the stop policy: bring ``(qd, qdd)`` to rest within the bounds.
+
+    Bang-bang on the jerk: while the residual velocity (:func:`residual_velocity`) is positive
+    the acceleration decreases at the jerk bound down to ``-a_max``; on the step where that
+    would overshoot, the acceleration is chosen so the residual velocity is zero, and from
+    there it is ramped to zero, arriving at ``qd = 0`` (mirrored for a negative residual).
+    The step changes the acceleration by at most ``da = j_max dt`` and keeps ``|qdd| <= a_max``.
+    """
+    vr = residual_velocity(v, a, da, dt)
+    if vr == 0.0:
+        return a - min(abs(a), da) if a > 0.0 else a + min(abs(a), da)
+    sign = 1.0 if vr > 0.0 else -1.0
+    v *= sign
+    a *= sign
+    toward_zero = a - min(a, da) if a > 0.0 else a + min(-a, da)
+    lo = max(a - da, -amax)
+    if lo > toward_zero:  # only if |a| > a_max, which the limiter never produces
+        lo = toward_zero
+    if residual_velocity(v + lo * dt, lo, da, dt) >= 0.0:
+        return sign * lo
+    hi = toward_zero  # its residual velocity is vr > 0
+    for _ in range(_ROOT_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        if residual_velocity(v + mid * dt, mid, da, dt) >= 0.0:
+            hi = mid
+        else:
+            lo = mid
+    return sign * hi
+
+
+@njit(cache=True)
+def stop_excursion(p, v, a, da, amax, vmax, dt):
+    """Lowest and highest position and highest speed of the stop policy from ``(p, v, a)``.
+
+    Simulates :func:`stop_step` until rest with the limiter's own update (``v += a dt``,
+    ``p += v dt``). Returns ``(p_min, p_max, speed_max, stopped)``; ``stopped`` is False if
+    the stop did not end within the longest possible stop (then the state is not admissible).
+    """
+    p_min = p
+    p_max = p
+    speed = abs(v)
+    cap = int(4.0 * amax / da + 3.0 * vmax / (amax * dt)) + 50
+    rest_v = _REST * vmax
+    rest_a = _REST * amax
+    for _ in range(cap):
+        if abs(v) <= rest_v and abs(a) <= rest_a:
+            return p_min, p_max, speed, True
+        a = stop_step(v, a, da, amax, dt)
+        v = v + a * dt
+        p = p + v * dt
+        p_min = min(p_min, p)
+        p_max = max(p_max, p)
+        speed = max(speed, abs(v))
+    return p_min, p_max, speed, False
+
+
+@njit(cache=True)
+def _admissible(p, v, a, a1, low, high, vmax, amax, da, dt):
+    """Whether acceleration ``a1`` leaves an admissible state: -1 if so, else the refusing kind (POSITION, VELOCITY)."""
+    v1 = v + a1 * dt
+    p1 = p + v1 * dt
+    if not (abs(v1) <= vmax):
+        return VELOCITY
+    vr = residual_velocity(v1, a1, da, dt)
+    if not (abs(vr) <= vmax):
+        return VELOCITY
+    if not (low <= p1 <= high):
+        return POSITION
+    # Cheap sufficient test: the stop never exceeds max(|v1|, |vr|) and lasts at most n steps.
+    speed = max(abs(v1), abs(vr))
+    steps = 2.0 * (abs(a1) + amax) / da + 2.0 * speed / (amax * dt) + 4.0
+    reach = speed * dt * steps
+    if p1 - reach >= low and p1 + reach <= high:
+        return -1
+    p_min, p_max, peak, stopped = stop_excursion(p1, v1, a1, da, amax, vmax, dt)
+    if not stopped or peak > vmax:
+        return VELOCITY
+    if p_min < low or p_max > high:
+        return POSITION
+    return -1
+
+
+# --------------------------------------------------------------------------- tracking
+@njit(cache=True)
+def _ramp(p, v, a, j, t):
+    """State after ``t`` seconds of constant jerk ``j``."""
+    return p + t * (v + t * (0.5 * a + t * j / 6.0)), v + t * (a + 0.5 * j * t), a + j * t
+
+
+@njit(cache=True)
+def stopping_offset(v, a, amax, jmax):
+    """Distance travelled by a continuous time-optimal jerk-limited stop from ``(v, a)``.
+
+    Jerk ``-j_max``, optionally a hold at ``-a_max``, then ``+j_max`` back to zero
+    acceleration at zero velocity (mirrored when the residual ``v + a|a|/(2 j_max)`` is
+    negative). Used only to steer the command towards the target; the limits are enforced by
+    :func:`stop_excursion`.
+    """
+    vr = v + a * abs(a) / (2.0 * jmax)
+    sign = 1.0 if vr >= 0.0 else -1.0
+    v *= sign
+    a *= sign
+    peak_sq = jmax * v + 0.5 * a * a
+    peak = math.sqrt(max(peak_sq, 0.0))
+    p = 0.0
+    if peak <= amax:
+        p, v, a = _ramp(p, v, a, -jmax, max((a + peak) / jmax, 0.0))
+    else:
+        p, v, a = _ramp(p, v, a, -jmax, max((a + amax) / jmax, 0.0))
+        hold = max((v - amax * amax / (2.0 * jmax)) / amax, 0.0)
+        p, v, a = _ramp(p, v, a, 0.0, hold)
+    p, v, a = _ramp(p, v, a, jmax, max(-a / jmax, 0.0))
+    return sign * p
+
+
+@njit(cache=True)
+def _tracking_acceleration(p, v, target, target_v, target_a, lo, hi, amax, jmax, dt):
+    """Acceleration in ``[lo, hi]`` that brings the joint onto the target without overshoot.
+
+    Chosen so the error to the target would stop at zero (``e + stopping_offset(e', e'') = 0``,
+    by bisection: the offset grows with the acceleration).
+    """
+
+    def gap(a1):
+        v1 = v + a1 * dt
+        return (p + v1 * dt - target) + stopping_offset(v1 - target_v, a1 - target_a, amax, jmax)
+
+    if gap(hi) <= 0.0:
+        return hi
+    if gap(lo) >= 0.0:
+        return lo
+    for _ in range(_BISECTIONS + 4):
+        mid = 0.5 * (lo + hi)
+        if gap(mid) > 0.0:
+            hi = mid
+        else:
+            lo = mid
+    return 0.5 * (lo + hi)
+
+
+# --------------------------------------------------------------------------- kernels
+@njit(cache=True)
+def _limit_joint(s, j, target, q, qd, qdd, q_ref, qd_ref, low, high, lower, upper, vmax, amax, jmax, dt, hits):
+    p, v, a = q[s, j], qd[s, j], qdd[s, j]
+    vm, am = vmax[j], amax[j]
+    da = jmax[j] * dt
+    box_lo = max(a - da, -am)
+    box_hi = min(a + da, am)
+    lo_j, hi_j = low[s, j], high[s, j]
+    t = target[s, j]
+    if not math.isfinite(t):
+        hits[s, j, NONFINITE] += 1
+        a1 = stop_step(v, a, da, am, dt)  # admissible from an admissible state
+    else:
+        clipped = not (lower[j] <= t <= upper[j])
+        if clipped:
+            hits[s, j, POSITION] += 1
+            t = min(max(t, lower[j]), upper[j])
+        t_v = min(max((t - q_ref[s, j]) / dt, -vm), vm)
+        t_a = min(max((t_v - qd_ref[s, j]) / dt, -am), am)
+        q_ref[s, j] = t
+        qd_ref[s, j] = t_v
+        v_pass = (t - p) / dt  # the command that reaches the target in one step
+        a_pass = (v_pass - v) / dt
+        kind = -1
+        if not abs(v_pass) <= vm:
+            kind = VELOCITY
+        elif not abs(a_pass) <= am:
+            kind = ACCELERATION
+        elif not abs(a_pass - a) <= da:
+            kind = JERK
+        if kind < 0:
+            a1 = a_pass
+        else:
+            hits[s, j, kind] += 1
+            a1 = _tracking_acceleration(p, v, t, t_v, t_a, box_lo, box_hi, am, jmax[j], dt)
+        refused = _admissible(p, v, a, a1, lo_j, hi_j, vm, am, da, dt)
+        if refused >= 0:
+            if refused != kind and not (refused == POSITION and clipped):
+                hits[s, j, refused] += 1  # each kind counted once per tick
+            good = stop_step(v, a, da, am, dt)
+            bad = a1
+            for _ in range(_BISECTIONS):
+                mid = 0.5 * (good + bad)
+                if _admissible(p, v, a, mid, lo_j, hi_j, vm, am, da, dt) >= 0:
+                    bad = mid
+                else:
+                    good = mid
+            a1 = good
+    v1 = v + a1 * dt
+    p1 = p + v1 * dt
+    if lo_j < lower[j] or hi_j > upper[j]:  # recovering from a start outside the margin
+        p_min, p_max, peak, stopped = stop_excursion(p1, v1, a1, da, am, vm, dt)
+        if stopped:
+            low[s, j] = max(lo_j, min(lower[j], p_min))
+            high[s, j] = min(hi_j, max(upper[j], p_max))
+    q[s, j] = min(max(p1, lo_j), hi_j)  # a no-op but for rounding: the position is sacred
+    qd[s, j] = v1
+    qdd[s, j] = a1
+
+
+@njit(cache=True)
+def limit_commands(target, q, qd, qdd, q_ref, qd_ref, low, high, lower, upper, vmax, amax, jmax, dt, hits):
+    """Limit one tick of joint commands for S sessions of one robot model, in place.
+
+    Parameters
+    ----------
+    target : ndarray, shape (S, k)
+        The engine's joint positions (any values: NaN, inf and jumps are handled).
+    q, qd, qdd : ndarray, shape (S, k)
+        The limiter's state, updated to this tick's command: the position to send and its
+        backward differences (``qd`` is the velocity to send with it).
+    q_ref, qd_ref : ndarray, shape (S, k)
+        Last clipped target and its velocity estimate (the tracking reference).
+    low, high : ndarray, shape (S, k)
+        Position bounds in force: ``lower``/``upper`` except while a session recovers from a
+        start outside the margin (set by :func:`reset_commands`, shrinking back).
+    lower, upper, vmax, amax, jmax : ndarray, shape (k,)
+        Position bounds with the margin, velocity, acceleration and jerk bounds.
+    dt : float
+        Control period, seconds.
+    hits : ndarray of int64, shape (S, k, 5)
+        Counters per session, joint and kind (:data:`LIMIT_KINDS`), incremented in place.
+    """
+    for s in range(target.shape[0]):
+        for j in range(target.shape[1]):
+            _limit_joint(s, j, target, q, qd, qdd, q_ref, qd_ref, low, high, lower, upper, vmax, amax, jmax, dt,
+                         hits)  # fmt: skip
+
+
+@njit(cache=True)
+def reset_commands(s, q_measured, qd_measured, q, qd, qdd, q_ref, qd_ref, low, high, lower, upper, hard_lower,
+                   hard_upper, vmax, amax, jmax, dt):  # fmt: skip
+    """Start session ``s`` from the robot's measured state ``(q_measured, qd_measured)``, (k,).
+
+    The position is clamped into the robot's limits and the velocity into ``+-v_max``, then
+    reduced until the stop from there stays inside the robot's limits (at rest it always does);
+    the acceleration starts at zero. A start outside the margin widens ``low``/``high`` to the
+    stop's reach, and the limiter brings the joint back inside with bounded derivatives.
+    Non-finite measured values count as the limits' middle at rest.
+    """
+    for j in range(q_measured.shape[0]):
+        p = q_measured[j]
+        v = qd_measured[j]
+        if not math.isfinite(p):
+            p = 0.5 * (hard_lower[j] + hard_upper[j]) if math.isfinite(hard_lower[j] + hard_upper[j]) else 0.0
+            v = 0.0
+        if not math.isfinite(v):
+            v = 0.0
+        p = min(max(p, hard_lower[j]), hard_upper[j])
+        v = min(max(v, -vmax[j]), vmax[j])
+        da = jmax[j] * dt
+        p_min, p_max = p, p
+        inside = False
+        for _ in range(60):
+            p_min, p_max, peak, stopped = stop_excursion(p, v, 0.0, da, amax[j], vmax[j], dt)
+            if stopped and hard_lower[j] <= p_min and p_max <= hard_upper[j]:
+                inside = True
+                break
+            v *= 0.5
+        if not inside:
+            v = 0.0
+            p_min, p_max = p, p
+        q[s, j], qd[s, j], qdd[s, j] = p, v, 0.0
+        q_ref[s, j], qd_ref[s, j] = p, v
+        low[s, j] = min(lower[j], p_min)
+        high[s, j] = max(upper[j], p_max)
+
+
+# --------------------------------------------------------------------------- weight bound
+def weight_bounds(lower, upper, goal, dmp_params, margin=None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-joint interval of weights whose periodic DMP pattern stays inside the position limits.
+
+    On the limit cycle of eq. 4-5 with ``a_z = 4 b_z`` (critically damped), ``y - g`` is the
+    forcing term filtered by a non-negative impulse response of unit gain ``1 / (a_z b_z)``, and
+    ``f`` (eq. 6) is ``r`` times a convex combination of the weights, so
+    ``r min_i w_ji <= a_z b_z (y_j - g_j) <= r max_i w_ji``. Weights in
+    ``[a_z b_z (lower_j - g_j) / r, a_z b_z (upper_j - g_j) / r]`` therefore keep joint j in
+    ``[lower_j, upper_j]`` (docs/limits.md has the argument and its discrete-time check).
+
+    Parameters
+    ----------
+    lower, upper : array_like, shape (k,)
+        Position limits of the robot.
+    goal : array_like, shape (k,)
+        The DMP's goal g (must lie inside the limits less the margin).
+    dmp_params : DMPParameters
+        ``alpha_z``, ``beta_z`` and the amplitude r.
+    margin : array_like, shape (k,), optional
+        Taken off both limits; default :data:`MARGIN_FRACTION` of the range.
+
+    Returns
+    -------
+    w_lo, w_hi : ndarray, shape (k,)
+    """
+    lower = np.asarray(lower, dtype=float)
+    upper = np.asarray(upper, dtype=float)
+    goal = np.asarray(goal, dtype=float)
+    margin = default_margin(lower, upper) if margin is None else np.broadcast_to(np.asarray(margin, float), lower.shape)
+    a_z, b_z, r = float(dmp_params.alpha_z), float(dmp_params.beta_z), float(dmp_params.amplitude)
+    if not (a_z > 0 and b_z > 0 and a_z >= 4.0 * b_z - 1e-12 and r > 0):
+        raise ValueError("the weight bound needs a_z >= 4 b_z > 0 (no overshoot) and an amplitude r > 0")
+    lo = lower + margin
+    hi = upper - margin
+    inside = np.isfinite(goal) & (lo <= goal) & (goal <= hi)
+    if not np.all(inside):
+        joints = ", ".join(str(int(j)) for j in np.flatnonzero(~inside))
+        raise ValueError(f"the pattern's centre (goal) of joint(s) {joints} is outside the joint limits less the margin")
+    gain = a_z * b_z / r
+    return gain * (lo - goal), gain * (hi - goal)
+
+
+@njit(cache=True)
+def bound_weights(weights, w_lo, w_hi, hits):
+    """Clip the weights ``w_ji`` (k, N) of one session to ``[w_lo_j, w_hi_j]``; count clipped entries.
+
+    ``hits`` (k,) int64 is incremented per joint by the number of entries clipped; returns the
+    total. Non-finite weights are set to zero (the goal) and counted.
+    """
+    total = 0
+    for j in range(weights.shape[0]):
+        for i in range(weights.shape[1]):
+            w = weights[j, i]
+            if w > w_hi[j]:
+                weights[j, i] = w_hi[j]
+            elif w < w_lo[j]:
+                weights[j, i] = w_lo[j]
+            elif math.isfinite(w):
+                continue
+            else:
+                weights[j, i] = 0.0
+            hits[j] += 1
+            total += 1
+    return total
+
+
+@njit(cache=True)
+def bound_weights_batch(weights, w_lo, w_hi, hits):
+    """:func:`bound_weights` for S sessions: ``weights`` (S, k, N), ``w_lo``, ``w_hi``, ``hits`` (S, k)."""
+    total = 0
+    for s in range(weights.shape[0]):
+        total += bound_weights(weights[s], w_lo[s], w_hi[s], hits[s])
+    return total
+
+
+# --------------------------------------------------------------------------- containers
+def default_margin(lower, upper) -> np.ndarray:
+    """:data:`MARGIN_FRACTION` of each joint's range (zero for an unbounded joint)."""
+    span = np.asarray(upper, dtype=float) - np.asarray(lower, dtype=float)
+    return np.where(np.isfinite(span), MARGIN_FRACTION * span, 0.0)
+
+
+@dataclass(frozen=True, eq=False)
+class JointLimits:
+    """Per-joint bounds of one robot model, the limiter's parameters, all ``(k,)`` float64.
+
+    ``lower``/``upper`` already have the margin taken off; ``hard_lower``/``hard_upper`` are
+    the robot's own limits.
+    """
+
+    lower: np.ndarray
+    upper: np.ndarray
+    hard_lower: np.ndarray
+    hard_upper: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    jerk: np.ndarray
+    dt: float
+
+    @classmethod
+    def from_robot(cls, robot, dt: float, margin=None, acceleration=None, jerk=None, velocity=None) -> JointLimits:
+        """Limits of ``robot`` (``lower_limits``, ``upper_limits``, ``velocity_limits``).
+
+        URDFs carry no acceleration or jerk limits: the defaults are
+        ``a_max = v_max / ACCELERATION_TIME`` and ``j_max = a_max / JERK_TIME``; ``margin``
+        defaults to :func:`default_margin`. Each may be a scalar or a ``(k,)`` array.
+        """
+        k = robot.n_joints
+        hard_lower = np.asarray(robot.lower_limits, dtype=float).copy()
+        hard_upper = np.asarray(robot.upper_limits, dtype=float).copy()
+        unbounded = ~(np.isfinite(hard_lower) & np.isfinite(hard_upper)) | (hard_upper - hard_lower > 1e6)
+        hard_lower[unbounded], hard_upper[unbounded] = -np.inf, np.inf
+
+        def per_joint(value, default, name):
+            out = np.array(np.broadcast_to(np.asarray(default if value is None else value, dtype=float), (k,)))
+            if not np.all(np.isfinite(out) & (out > 0)):
+                raise ValueError(f"robot {robot.name}: {name} must be positive and finite for every joint, got {out}")
+            return out
+
+        v = per_joint(velocity, robot.velocity_limits, "velocity limit")
+        a = per_joint(acceleration, v / ACCELERATION_TIME, "acceleration limit")
+        j = per_joint(jerk, a / JERK_TIME, "jerk limit")
+        m = np.array(np.broadcast_to(np.asarray(default_margin(hard_lower, hard_upper) if margin is None else margin,
+                                                dtype=float), (k,)))  # fmt: skip
+        m[unbounded] = 0.0
+        if not np.all(np.isfinite(m) & (m >= 0) & (2 * m <= np.where(unbounded, np.inf, hard_upper - hard_lower))):
+            raise ValueError(f"robot {robot.name}: margin must be >= 0 and at most half the range, got {m}")
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be positive, got {dt}")
+        return cls(hard_lower + m, hard_upper - m, hard_lower, hard_upper, v, a, j, float(dt))
+
+    @property
+    def margin(self) -> np.ndarray:
+        return np.where(np.isfinite(self.hard_lower), self.lower - self.hard_lower, 0.0)
+
+
+@dataclass(frozen=True, eq=False)
+class LimiterState:
+    """The limiter's state for S sessions of one model, each array ``(S, k)``; ``hits`` (S, k, 5)."""
+
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    q_ref: np.ndarray
+    qd_ref: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    hits: np.ndarray
+
+    @classmethod
+    def zeros(cls, n_sessions: int, n_joints: int) -> LimiterState:
+        f = lambda: np.zeros((n_sessions, n_joints))  # noqa: E731
+        return cls(f(), f(), f(), f(), f(), f(), f(), np.zeros((n_sessions, n_joints, len(LIMIT_KINDS)), np.int64))
+
+    def reset(self, s: int, limits: JointLimits, q, qd=None) -> None:
+        """:func:`reset_commands` for session row ``s``."""
+        q = np.ascontiguousarray(q, dtype=float)
+        qd = np.zeros_like(q) if qd is None else np.ascontiguousarray(qd, dtype=float)
+        if q.shape != (self.q.shape[1],) or qd.shape != q.shape:
+            raise ValueError(f"measured state must be {self.q.shape[1]} positions and velocities")
+        lm = limits
+        reset_commands(s, q, qd, self.q, self.qd, self.qdd, self.q_ref, self.qd_ref, self.low, self.high, lm.lower,
+                       lm.upper, lm.hard_lower, lm.hard_upper, lm.velocity, lm.acceleration, lm.jerk, lm.dt)  # fmt: skip
+
+    def limit(self, target: np.ndarray, limits: JointLimits) -> None:
+        """:func:`limit_commands` for all rows; ``target`` (S, k) float64, C-contiguous."""
+        lm = limits
+        limit_commands(target, self.q, self.qd, self.qdd, self.q_ref, self.qd_ref, self.low, self.high, lm.lower,
+                       lm.upper, lm.velocity, lm.acceleration, lm.jerk, lm.dt, self.hits)  # fmt: skip
+
+
+def hit_counts(hits: np.ndarray) -> dict[str, list[int]]:
+    """Counters of one session, ``hits`` (k, 5), as ``{kind: [count per joint]}``."""
+    return {kind: [int(c) for c in hits[:, i]] for i, kind in enumerate(LIMIT_KINDS)}
+
+
+class CommandLimiter:
+    """The command limiter of one session: its limits, state and counters.
+
+    Parameters
+    ----------
+    limits : JointLimits
+
+    Examples
+    --------
+    >>> limiter = CommandLimiter.from_robot(robot, dt=0.002)   # doctest: +SKIP
+    >>> limiter.reset(q_measured, qd_measured)                 # doctest: +SKIP
+    >>> q, qd = limiter.limit(engine_q)                        # doctest: +SKIP
+    """
+
+    def __init__(self, limits: JointLimits) -> None:
+        self.limits = limits
+        k = limits.lower.shape[0]
+        self.state = LimiterState.zeros(1, k)
+        self._target = np.zeros((1, k))
+        self.reset(np.clip(np.zeros(k), limits.lower, limits.upper))
+
+    @classmethod
+    def from_robot(cls, robot, dt: float, **overrides) -> CommandLimiter:
+        """A limiter with :meth:`JointLimits.from_robot` (``margin``, ``acceleration``, ``jerk``, ``velocity``)."""
+        return cls(JointLimits.from_robot(robot, dt, **overrides))
+
+    def reset(self, q, qd=None) -> None:
+        """Start from the robot's measured joint state (see :func:`reset_commands`)."""
+        self.state.reset(0, self.limits, q, qd)
+
+    def limit(self, target) -> tuple[np.ndarray, np.ndarray]:
+        """Limit one command; returns ``(q, qd)`` to send (views of the state: copy to keep)."""
+        self._target[0] = target
+        self.state.limit(self._target, self.limits)
+        return self.state.q[0], self.state.qd[0]
+
+    @property
+    def hits(self) -> np.ndarray:
+        """Limit hits per joint and kind, (k, 5) int64 (the order of :data:`LIMIT_KINDS`)."""
+        return self.state.hits[0]
+
+    def hit_counts(self) -> dict[str, list[int]]:
+        """``{kind: [count per joint]}`` for the session state."""
+        return hit_counts(self.hits)
+
+
+def compile_kernels() -> None:
+    """Compile (or load from numba's cache) the limiter's and the weight bound's kernels."""
+    limits = JointLimits(np.array([-1.0]), np.array([1.0]), np.array([-1.1]), np.array([1.1]), np.array([1.0]),
+                         np.array([10.0]), np.array([500.0]), 0.002)  # fmt: skip
+    state = LimiterState.zeros(1, 1)
+    state.reset(0, limits, np.array([1.05]), np.array([1.0]))
+    state.limit(np.array([[np.nan]]), limits)
+    state.limit(np.array([[5.0]]), limits)
+    bound_weights_batch(np.zeros((1, 1, 2)), np.full((1, 1), -1.0), np.ones((1, 1)), np.zeros((1, 1), np.int64))
