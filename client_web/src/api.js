@@ -71,11 +71,16 @@ export const api = {
   pattern: (sid, pattern, token) =>
     request('POST', `/api/sessions/${encodeURIComponent(sid)}/pattern`, { body: { pattern }, token }),
   undo: (sid, token) => request('POST', `/api/sessions/${encodeURIComponent(sid)}/undo`, { token }),
+  redo: (sid, token) => request('POST', `/api/sessions/${encodeURIComponent(sid)}/redo`, { token }),
+  // {role: 'coach' | 'watcher'}; 403 for a wrong token
+  role: (sid, token) => request('GET', `/api/sessions/${encodeURIComponent(sid)}/role`, { token }),
   path: (sid) => request('GET', `/api/sessions/${encodeURIComponent(sid)}/path`, { timeoutMs: 4000 }),
   saveBehaviour: (sid, name, token) =>
     request('POST', `/api/sessions/${encodeURIComponent(sid)}/behaviours`, { body: { name }, token }),
   loadBehaviour: (sid, bid, token) =>
     request('POST', `/api/sessions/${encodeURIComponent(sid)}/behaviours/${encodeURIComponent(bid)}/load`, { token, timeoutMs: 20000 }),
   behaviours: () => request('GET', '/api/behaviours', { timeoutMs: 4000 }),
+  // an exported behaviour document (GET .../export) saved again: 201 the saved behaviour
+  importBehaviour: (doc) => request('POST', '/api/behaviours', { body: doc, timeoutMs: 20000 }),
   exportBehaviour: (bid) => request('GET', `/api/behaviours/${encodeURIComponent(bid)}/export`),
 };

@@ -1,15 +1,22 @@
 // dmp-coach dashboard: robots and sessions, the Meshcat view, live plots, coaching by pointer,
 // controls, and the connection state. Talks to the API of docs/architecture.md only.
+// Modules: state.js (page state), feedback.js, lists.js (sidebar), coach.js (gestures),
+// shortcuts.js (keys, help overlay), api.js, socket.js, charts.js, pathview.js, store.js.
 
 import './style.css';
 import { api, ApiError } from './api.js';
 import { Charts, couplingNorm } from './charts.js';
-import { PathView, PLANES } from './pathview.js';
+import { pathView, stream, openStream, release, renderRate, setMode, setPlane, setTypedDims } from './coach.js';
+import { act, errorText, feedback, feedbackCount } from './feedback.js';
+import {
+  READ_ONLY, behaviourName, chosenRobot, fillCouplingDefaults, onRobotChosen, patternText,
+  renderBehaviours, renderRobots, renderSessions,
+} from './lists.js';
+import { installShortcuts } from './shortcuts.js';
 import { SessionSocket } from './socket.js';
+import { $, $$, esc, isCoach, state, token, view } from './state.js';
+import { PLANES } from './pathview.js';
 import * as store from './store.js';
-
-const $ = (sel, root = document) => root.querySelector(sel);
-const $$ = (sel, root = document) => Array.from(root.querySelectorAll(sel));
 
 const POLL_ROBOTS_MS = 2000;
 const POLL_SESSIONS_MS = 2000;
@@ -18,98 +25,10 @@ const STATE_STALE_MS = 5000; // the WebSocket pushes it once a second; poll only
 const POLL_PATH_MS = 1000;
 const POLL_BEHAVIOURS_MS = 5000;
 const TELEMETRY_STALE_MS = 2000;
-const REST_GESTURE_MS = 100; // gestures over REST (no stream) at 10 Hz
 
 // The API's objects are read exactly as docs/architecture.md and server/api/schemas.py define
 // them: robots {robot_id, model, paper_coupling, session_id, ...}, sessions (SessionState)
 // {session_id, robot_id, parameters.coupling, ...}, behaviours {id, name, robot_model, ...}.
-
-/** r_m of the open session's coaching field (the radius drawn around the gesture). */
-const sessionRadius = (session) => (session ? session.parameters.coupling.r_m : 0);
-
-// --- state -----------------------------------------------------------------------------------
-
-const view = store.getView();
-if (!view.planes) view.planes = {};
-
-const state = {
-  apiOk: null,
-  robots: [],
-  robotsLoaded: false,
-  sessions: [],
-  behaviours: [],
-  sid: null,
-  session: null,
-  socket: null,
-  ws: { state: 'idle', attempt: 0 },
-  telemetry: null,
-  telemetryAt: 0,
-  telemetryCount: 0,
-  gesturesSent: 0,
-  gestureErrors: 0,
-  lastVersion: null,
-  paths: null,
-  stateAt: -Infinity, // when the WebSocket last pushed the session state
-  socketEverOpen: false, // per session: the next open is a reconnection
-  tokenRejected: false, // per session: reported once
-  wsRole: null,
-};
-
-const token = () => store.getToken(state.sid);
-
-// --- feedback --------------------------------------------------------------------------------
-
-let toastTimer = 0;
-let lastToast = { text: '', at: 0 };
-let feedbackCount = 0; // activity lines ever written (each line's data-seq)
-
-function feedback(text, kind = 'ok') {
-  const now = performance.now();
-  if (text === lastToast.text && now - lastToast.at < 2000) return; // no storm of equal messages
-  lastToast = { text, at: now };
-  const toast = $('#toast');
-  toast.textContent = text;
-  toast.className = `show ${kind}`;
-  toast.dataset.kind = kind;
-  clearTimeout(toastTimer);
-  toastTimer = setTimeout(() => (toast.className = ''), kind === 'error' ? 6000 : 3000);
-  const li = document.createElement('li');
-  li.className = kind;
-  li.dataset.kind = kind;
-  li.dataset.seq = String(++feedbackCount);
-  const time = new Date().toLocaleTimeString();
-  li.innerHTML = `<time>${time}</time> `;
-  li.appendChild(document.createTextNode(text));
-  const log = $('#activity');
-  log.prepend(li);
-  while (log.children.length > 60) log.lastChild.remove();
-}
-
-function errorText(err) {
-  if (err instanceof ApiError) return err.status ? `${err.detail} (HTTP ${err.status})` : err.detail;
-  return String(err && err.message ? err.message : err);
-}
-
-/** Run one user action with a busy button, then report success or the API's refusal. */
-async function act(label, button, fn, { ok } = {}) {
-  if (button) {
-    button.classList.add('busy');
-    button.disabled = true;
-  }
-  try {
-    const result = await fn();
-    feedback(typeof ok === 'function' ? ok(result) : ok || `${label}: done`, 'ok');
-    return result;
-  } catch (err) {
-    feedback(`${label} refused: ${errorText(err)}`, 'error');
-    return undefined;
-  } finally {
-    if (button) {
-      button.classList.remove('busy');
-      button.disabled = false;
-    }
-  }
-}
 
 // --- indicators ------------------------------------------------------------------------------
 
@@ -167,135 +86,58 @@ function renderRobotIndicator() {
   document.body.classList.toggle('robot-gone', st === 'gone');
 }
 
+// --- role and controls -----------------------------------------------------------------------
+
+/** The controls that change the session: off for a watcher, with the reason as tooltip. */
+const COACH_CONTROLS = '#controls [data-action], #save-form input, #save-form button, #typed-form input, #typed-form button';
+
 function renderRole() {
   const el = $('#role');
+  const watching = !!state.sid && !token();
   if (!state.sid) {
     el.dataset.role = 'none';
     el.textContent = 'no session';
-  } else if (token()) {
+    el.title = '';
+  } else if (!watching) {
     el.dataset.role = 'coach';
     el.textContent = 'Coach';
-    el.title = 'you hold this session\'s coach token';
+    el.title = "you hold this session's coach token (the service accepted it)";
   } else {
     el.dataset.role = 'watcher';
     el.textContent = 'Watching (read-only)';
     el.title = 'without the coach token the service refuses changes';
   }
-  $('#claim-form').hidden = !(state.sid && !token());
-  document.body.classList.toggle('watcher', !!state.sid && !token());
+  $('#claim-form').hidden = !watching;
+  $('#readonly-reason').hidden = !watching;
+  document.body.classList.toggle('watcher', watching);
+  renderControls();
 }
 
-// --- robots, behaviours, sessions lists -------------------------------------------------------
-
-function esc(s) {
-  return String(s ?? '').replace(/[&<>"']/g, (c) => ({ '&': '&amp;', '<': '&lt;', '>': '&gt;', '"': '&quot;', "'": '&#39;' })[c]);
+/** Steps to redo: what the session state says, else what this page undid (null: unknown). */
+function redoCount(s) {
+  if (!s) return 0;
+  if (Number.isFinite(s.redo_steps)) return s.redo_steps;
+  if (typeof s.can_redo === 'boolean') return s.can_redo ? Math.max(1, state.undone) : 0;
+  return state.undone || null;
 }
 
-function renderRobots() {
-  const ul = $('#robot-list');
-  if (!state.robots.length) {
-    ul.innerHTML = `<li class="empty">${state.apiOk === false ? 'API unreachable.' : 'No live robot. Start one with <code>dmp-coach sim</code>.'}</li>`;
-  } else {
-    ul.innerHTML = state.robots
-      .map((r) => {
-        const rid = r.robot_id;
-        const sess = r.session_id || state.sessions.find((s) => s.robot_id === rid);
-        const about = r.model ? `${esc(r.model)} · ${esc(r.n_joints)} joints` : 'model unknown (no answer yet)';
-        return `<li class="robot" data-robot="${esc(rid)}" data-testid="robot-${esc(rid)}">
-          <i class="dot ${r.alive ? 'ok' : 'down'}"></i><b>${esc(rid)}</b> <span class="muted">${about}</span>
-          ${sess ? `<span class="tag">in session</span>` : ''}</li>`;
-      })
-      .join('');
+function renderControls() {
+  const watching = !!state.sid && !token();
+  for (const c of $$(COACH_CONTROLS)) {
+    if (c.classList.contains('busy')) continue;
+    c.disabled = watching;
+    if (!c.dataset.title) c.dataset.title = c.title || '';
+    c.title = watching ? READ_ONLY : c.dataset.title;
   }
-  // The form's robot choice, keeping the current selection.
-  const sel = $('#f-robot');
-  const prev = sel.value;
-  const ids = state.robots.map((r) => r.robot_id);
-  const same = ids.length === sel.options.length && ids.every((id, i) => sel.options[i].value === id);
-  if (!same) {
-    sel.innerHTML = state.robots
-      .map((r) => `<option value="${esc(r.robot_id)}">${esc(r.robot_id)} (${esc(r.model)})</option>`)
-      .join('');
-    if (ids.includes(prev)) sel.value = prev;
-    else if (ids.length) onRobotChosen();
+  $('#controls').title = watching ? READ_ONLY : '';
+  const redo = $('[data-testid="btn-redo"]');
+  const n = redoCount(state.session);
+  redo.dataset.available = n === null ? '' : String(n);
+  if (!watching && !redo.classList.contains('busy')) {
+    redo.disabled = n === 0;
+    redo.title = n ? `Redo the step last undone (${n} to redo)` : n === 0 ? 'Nothing to redo (undo a step first)' : 'Redo the step last undone';
   }
-  $('#f-submit').disabled = !ids.length;
-}
-
-/** The robot chosen in the start form (undefined when none is listed). */
-function chosenRobot() {
-  return state.robots.find((r) => r.robot_id === $('#f-robot').value);
-}
-
-function onRobotChosen() {
-  fillCouplingDefaults(chosenRobot());
-  renderBehaviourChoice();
-}
-
-function fillCouplingDefaults(robot) {
-  const c = robot && robot.paper_coupling; // null while the robot's model is unknown
-  if (!c) return;
-  const round = (v) => (Number.isFinite(v) ? Number(v.toPrecision(6)) : '');
-  $('#f-gamma').value = round(c.gamma);
-  $('#f-eta').value = round(c.eta);
-  $('#f-rm').value = round(c.r_m);
-  $('#f-beta').value = round(c.beta);
-}
-
-function renderBehaviourChoice() {
-  const robot = chosenRobot();
-  const sel = $('#f-behaviour');
-  const prev = sel.value;
-  const fits = state.behaviours.filter((b) => !robot || b.robot_model === robot.model);
-  sel.innerHTML =
-    '<option value="">its demonstration (learned)</option>' +
-    fits.map((b) => `<option value="${esc(b.id)}">saved: ${esc(b.name)}</option>`).join('');
-  if (fits.some((b) => b.id === prev)) sel.value = prev;
-}
-
-function renderBehaviours() {
-  const ul = $('#behaviour-list');
-  if (!state.behaviours.length) {
-    ul.innerHTML = '<li class="empty">None saved yet.</li>';
-  } else {
-    const model = state.session && state.session.model;
-    ul.innerHTML = state.behaviours
-      .map((b) => {
-        const fits = !model || b.robot_model === model;
-        return `<li class="behaviour" data-bid="${esc(b.id)}" data-name="${esc(b.name)}">
-          <div><b>${esc(b.name)}</b> <span class="muted">${esc(b.robot_model)} · ${esc(b.steps)} step${b.steps === 1 ? '' : 's'} · ${
-            new Date(b.created_at * 1000).toLocaleString()}</span></div>
-          <div class="row">
-            <button data-bact="load" ${fits && state.sid ? '' : 'disabled'} title="Load these weights into the open session">Load</button>
-            <button data-bact="export" title="Download as JSON">Export</button>
-          </div></li>`;
-      })
-      .join('');
-  }
-  renderBehaviourChoice();
-}
-
-let sessionsHtml = null; // what the session list shows now
-
-/** Re-render the session list only when its content changed (it keeps keyboard focus). */
-function renderSessions() {
-  const html = !state.sessions.length ? '<li class="empty">No sessions yet.</li>' : state.sessions
-    .map((s) => {
-      const sid = s.session_id;
-      const mine = !!store.getToken(sid);
-      return `<li class="session ${sid === state.sid ? 'selected' : ''}" data-sid="${esc(sid)}" tabindex="0">
-        <div><b>${esc(s.robot_id)}</b> <span class="muted">${esc(s.model)}</span>
-        <span class="tag ${mine ? 'coach' : 'watch'}">${mine ? 'coach' : 'watch'}</span></div>
-        <div class="chips small">
-          <span class="chip coaching-${esc(s.coaching)}">coaching ${esc(s.coaching)}</span>
-          <span class="chip">${esc(s.pattern)}</span>
-          <span class="chip robot-${esc(s.robot)}">robot ${esc(s.robot)}</span>
-        </div></li>`;
-    })
-    .join('');
-  if (html === sessionsHtml) return;
-  sessionsHtml = html;
-  $('#session-list').innerHTML = html;
+  renderBehaviours();
 }
 
 // --- the selected session --------------------------------------------------------------------
@@ -309,50 +151,60 @@ function renderSession() {
   } else {
     // The telemetry is newer than the session state, but only while it flows: stale (robot
     // gone, stream stalled) it would hide what a control just changed.
-    const { coaching, pattern, behaviour_version: version } = freshTelemetry() || s;
+    const t = freshTelemetry();
+    const { coaching, pattern, behaviour_version: version } = t || s;
+    const version_ = Math.max(version ?? 0, s.behaviour_version ?? 0);
+    const words = patternText({ ...s, coaching, pattern, behaviour_version: version_ });
+    const redo = redoCount(s);
     chips.innerHTML = `
       <span class="chip coaching-${esc(coaching)}" data-testid="chip-coaching" data-value="${esc(coaching)}">coaching ${esc(coaching)}</span>
-      <span class="chip" data-testid="chip-pattern" data-value="${esc(pattern)}">pattern: ${esc(pattern)}</span>
-      <span class="chip" data-testid="chip-version">version ${esc(version)}</span>
+      <span class="chip" data-testid="chip-pattern" data-value="${esc(pattern)}" title="what the robot plays">pattern: ${esc(words)}</span>
+      <span class="chip" data-testid="chip-version" data-value="${esc(version_)}" title="the behaviour's version: +1 after every finished step (stop, undo, redo, load, switch)">version ${esc(version_)}</span>
       <span class="chip" data-testid="chip-steps">${esc(s.steps)} step${s.steps === 1 ? '' : 's'} to undo</span>
+      ${redo ? `<span class="chip" data-testid="chip-redo">${esc(redo)} to redo</span>` : ''}
       ${s.behaviour_id ? `<span class="chip" data-testid="chip-behaviour">from “${esc(behaviourName(s.behaviour_id))}”</span>` : ''}`;
     for (const b of $$('#controls [data-action]')) {
       const a = b.dataset.action;
       b.classList.toggle('active', (a === 'start' && coaching === 'on') || (a === 'pause' && coaching === 'paused') ||
-        (a === 'original' && pattern === 'original') || (a === 'coached' && pattern === 'coached'));
+        (a === 'original' && words.startsWith('original')) || (a === 'coached' && pattern === 'coached' && !words.startsWith('original')));
     }
   }
+  const rec = $('#recording-link');
+  rec.hidden = !state.sid;
+  if (state.sid) rec.href = `/api/sessions/${encodeURIComponent(state.sid)}/recording.mcap`;
   $('#session-bar').classList.toggle('empty', !state.sid);
   renderMeshcat();
   renderRole();
   renderRobotIndicator();
   renderWsIndicator();
+  renderRate();
 }
 
-function behaviourName(bid) {
-  const b = state.behaviours.find((x) => x.id === bid);
-  return b ? b.name : bid;
-}
-
+/** The 3-D view: the session's Meshcat viewer in an iframe, unless switched off (remembered
+ * per browser): then the iframe has no document at all, so it renders nothing. */
 function renderMeshcat() {
   const url = state.session && state.session.meshcat_url;
+  const on = store.getPref('meshcat', true);
+  $('#meshcat-toggle').checked = on;
   const frame = $('#meshcat');
   const link = $('#meshcat-link');
-  if (url) {
+  const placeholder = $('#meshcat-placeholder');
+  link.hidden = !url;
+  if (url) link.href = url;
+  if (url && on) {
     if (frame.getAttribute('src') !== url) frame.setAttribute('src', url);
     frame.hidden = false;
-    link.href = url;
-    link.hidden = false;
-    $('#meshcat-placeholder').hidden = true;
-  } else {
-    if (frame.getAttribute('src')) frame.removeAttribute('src');
-    frame.hidden = true;
-    link.hidden = true;
-    $('#meshcat-placeholder').hidden = false;
-    $('#meshcat-placeholder').textContent = state.sid
+    placeholder.hidden = true;
+    return;
+  }
+  if (frame.getAttribute('src')) frame.removeAttribute('src');
+  frame.hidden = true;
+  placeholder.hidden = false;
+  placeholder.textContent = url
+    ? '3-D view off (it renders nothing, so the page and the gesture stream have the CPU). Switch it on above, or open it in its own tab.'
+    : state.sid
       ? 'This session has no Meshcat viewer (the service runs without one).'
       : "The session's Meshcat viewer appears here.";
-  }
 }
 
 /** A behaviour version seen (session state or telemetry): on a change the paths are re-fetched. */
@@ -367,6 +219,7 @@ function applySession(s) {
   state.session = s;
   if (first) {
     charts.setJoints(s.joint_names);
+    setTypedDims(s.task_dim);
     if (!view.planes[state.sid]) setPlane(s.task_dim === 2 ? 'xy' : null, false);
   }
   noteVersion(s.behaviour_version);
@@ -381,29 +234,22 @@ function applySession(s) {
 
 function selectSession(sid) {
   if (sid === state.sid) return;
+  release();
   if (state.socket) state.socket.close();
-  state.socket = null;
-  state.sid = sid;
-  state.session = null;
-  state.telemetry = null;
-  state.telemetryCount = 0;
-  state.telemetryAt = 0;
-  state.lastVersion = null;
-  state.paths = null;
-  state.ws = { state: 'idle', attempt: 0 };
-  state.stateAt = -Infinity;
-  state.socketEverOpen = false;
-  state.tokenRejected = false;
-  state.wsRole = null;
-  cancelRestGesture();
+  Object.assign(state, {
+    socket: null, sid, session: null, telemetry: null, telemetryCount: 0, telemetryAt: 0, lastVersion: null,
+    paths: null, ws: { state: 'idle', attempt: 0 }, stateAt: -Infinity, socketEverOpen: false,
+    tokenRejected: false, wsRole: null, undone: 0,
+  });
   charts.clear();
   pathView.reset();
   store.updateView({ sessionId: sid });
   const plane = sid && view.planes[sid];
   if (plane) setPlane(plane, false);
+  $('#claim-msg').textContent = '';
   renderSessions();
   renderSession();
-  renderBehaviours();
+  openStream();
   if (!sid) return;
   state.socket = new SessionSocket(sid, { token, onMessage: onSocketMessage, onStatus: onSocketStatus });
   refreshSession();
@@ -422,6 +268,26 @@ function onSocketStatus(st) {
   renderWsIndicator();
 }
 
+/** The socket says this browser's stored token is not the coach's: check it once over REST and
+ * forget it if the service refuses it (a wrong token never stays). */
+async function checkStoredToken() {
+  const sid = state.sid;
+  const tk = token();
+  if (!tk || state.tokenRejected) return;
+  state.tokenRejected = true;
+  try {
+    await api.role(sid, tk);
+  } catch (err) {
+    if (err instanceof ApiError && (err.status === 401 || err.status === 403) && sid === state.sid && token() === tk) {
+      store.setToken(sid, null);
+      feedback("The service does not accept this browser's coach token: forgotten, watching only", 'warn');
+      openStream();
+      renderSessions();
+      renderRole();
+    }
+  }
+}
+
 function onSocketMessage(msg) {
   if (msg.type === 'telemetry') {
     state.telemetry = msg;
@@ -435,10 +301,8 @@ function onSocketMessage(msg) {
       renderSession();
     }
   } else if (msg.type === 'state') {
-    if (msg.role === 'watcher' && token() && !state.tokenRejected) {
-      state.tokenRejected = true;
-      feedback('The service does not accept this browser\'s coach token: watching only', 'warn');
-    } else if (msg.role === 'coach') state.tokenRejected = false;
+    if (msg.role === 'watcher' && token()) checkStoredToken();
+    else if (msg.role === 'coach') state.tokenRejected = false;
     state.wsRole = msg.role;
     state.stateAt = performance.now();
     applySession(msg.session);
@@ -582,85 +446,11 @@ function bestPlane(points) {
   return best;
 }
 
-// --- coaching by pointer ---------------------------------------------------------------------
-
-let restQueue = null; // {sid, g}: the newest gesture waiting for the next REST send
-let restTimer = 0;
-
-function cancelRestGesture() {
-  clearTimeout(restTimer);
-  restTimer = 0;
-  restQueue = null;
-}
-
-function postGesture(sid, g) {
-  const what = g.kind === 'release' ? 'Release' : 'Gesture';
-  api.gestures(sid, [g], token()).catch((err) => feedback(`${what} refused: ${errorText(err)}`, 'error'));
-}
-
-/** One gesture to the service: over the WebSocket when it is open, else over REST (a point
- * gesture at most at 10 Hz, the newest one winning; a release at once). */
-function deliverGesture(g) {
-  const sid = state.sid;
-  if (!sid) return;
-  if (g.kind === 'release') cancelRestGesture();
-  if (state.socket && state.socket.send({ type: 'gesture', gesture: g })) return;
-  if (g.kind === 'release') return postGesture(sid, g);
-  restQueue = { sid, g };
-  if (!restTimer) {
-    restTimer = setTimeout(() => {
-      const q = restQueue;
-      cancelRestGesture();
-      if (q) postGesture(q.sid, q.g);
-    }, REST_GESTURE_MS);
-  }
-}
-
-function sendGesture(g) {
-  if (!state.sid) return;
-  state.gesturesSent++;
-  deliverGesture(g);
-}
-
-function releaseGesture() {
-  $('#gesture-status').textContent = `Released after ${pathView.sent} gesture messages. The field is off.`;
-  deliverGesture({ kind: 'release' });
-}
-
-const pathView = new PathView($('#pathview'), {
-  onGesture: (g) => {
-    sendGesture(g);
-    if (pathView.sent % 10 === 1) {
-      const f = (v) => v.map((x) => x.toFixed(2)).join(', ');
-      $('#gesture-status').textContent = `Streaming: o (${f(g.o)}), d (${f(g.d)}) · ${pathView.sent} sent`;
-    }
-  },
-  onRelease: releaseGesture,
-  mode: () => view.mode,
-  radius: () => sessionRadius(state.session),
-});
-
-function setPlane(plane, remember = true) {
-  if (!plane || !PLANES[plane]) return;
-  pathView.setPlane(plane);
-  if (state.paths) pathView.setPaths(state.paths.original, state.paths.current);
-  if (remember && state.sid) {
-    view.planes[state.sid] = plane;
-    store.updateView({ planes: view.planes });
-  }
-  for (const b of $$('#plane-seg button')) b.classList.toggle('active', b.dataset.plane === plane);
-}
-
-function setMode(mode) {
-  store.updateView({ mode });
-  for (const b of $$('#mode-seg button')) b.classList.toggle('active', b.dataset.mode === mode);
-}
-
 // --- charts ----------------------------------------------------------------------------------
 
 const charts = new Charts({ joints: $('#chart-joints'), coupling: $('#chart-coupling'), omega: $('#chart-omega') });
 
-// --- wiring ----------------------------------------------------------------------------------
+// --- wiring: sidebar -------------------------------------------------------------------------
 
 $('#f-robot').addEventListener('change', onRobotChosen);
 $('#f-defaults').addEventListener('click', () => {
@@ -701,7 +491,11 @@ $('#session-list').addEventListener('click', (e) => {
 });
 $('#session-list').addEventListener('keydown', (e) => {
   const li = e.target.closest('li[data-sid]');
-  if (li && (e.key === 'Enter' || e.key === ' ')) selectSession(li.dataset.sid);
+  if (li && (e.key === 'Enter' || e.key === ' ')) {
+    e.preventDefault();
+    e.stopPropagation(); // not the Space shortcut
+    selectSession(li.dataset.sid);
+  }
 });
 $('#robot-list').addEventListener('click', (e) => {
   const li = e.target.closest('li[data-robot]');
@@ -714,38 +508,56 @@ $('#robot-list').addEventListener('click', (e) => {
   }
 });
 
-// Each control, and the session state in its reply: coaching {step, session}, undo
-// {undone, session}, pattern the session state itself; delete {deleted}.
+// --- wiring: session controls ----------------------------------------------------------------
+
+// Each control, and the session state in its reply: coaching {step, session}, undo / redo
+// {undone | redone, session}, pattern the session state itself; delete {deleted}.
 const inReply = (r) => r.session;
 const isReply = (r) => r;
 const ACTIONS = {
   start: { label: 'Start coaching', run: (sid, tk) => api.coaching(sid, 'start', tk), session: inReply, ok: 'Coaching on: your gestures are being learned' },
   pause: { label: 'Pause coaching', run: (sid, tk) => api.coaching(sid, 'pause', tk), session: inReply, ok: 'Coaching paused' },
   stop: { label: 'Stop coaching', run: (sid, tk) => api.coaching(sid, 'stop', tk), session: inReply, ok: 'Coaching stopped: step kept (undo to revert)' },
-  undo: { label: 'Undo', run: (sid, tk) => api.undo(sid, tk), session: inReply, ok: 'Last coaching step undone' },
+  undo: { label: 'Undo', run: (sid, tk) => api.undo(sid, tk), session: inReply, ok: 'Last step undone (Redo brings it back)' },
+  redo: { label: 'Redo', run: (sid, tk) => api.redo(sid, tk), session: inReply, ok: 'Undone step redone' },
   original: { label: 'Switch to original', run: (sid, tk) => api.pattern(sid, 'original', tk), session: isReply, ok: 'Showing the original pattern' },
   coached: { label: 'Switch to coached', run: (sid, tk) => api.pattern(sid, 'coached', tk), session: isReply, ok: 'Back to the coached pattern' },
   delete: { label: 'End session', run: (sid, tk) => api.deleteSession(sid, tk), session: null, ok: 'Session ended' },
 };
 
-$('#controls').addEventListener('click', async (e) => {
-  const b = e.target.closest('button[data-action]');
-  if (!b) return;
+async function runAction(name, button) {
   const sid = state.sid;
   if (!sid) return feedback('Select or start a session first', 'warn');
-  const a = ACTIONS[b.dataset.action];
-  if (b.dataset.action === 'delete' && !confirm('End this session? Unsaved coaching is lost.')) return;
-  const res = await act(a.label, b, () => a.run(sid, token()), { ok: a.ok });
+  if (!isCoach()) return feedback(`${ACTIONS[name].label} refused: ${READ_ONLY}`, 'error');
+  const a = ACTIONS[name];
+  if (name === 'delete' && !confirm('End this session? Unsaved coaching is lost.')) return;
+  const before = state.session;
+  const res = await act(a.label, button, () => a.run(sid, token()), { ok: a.ok, done: renderControls });
   if (res === undefined) return;
-  if (b.dataset.action === 'delete') {
+  if (name === 'delete') {
     sessionsEpoch++;
     store.setToken(sid, null);
     selectSession(null);
     refreshSessions();
     return;
   }
+  if (name === 'undo') state.undone++;
+  else if (name === 'redo') state.undone = Math.max(0, state.undone - 1);
+  else if (name === 'stop' || (name === 'start' && before && before.coaching === 'off')) state.undone = 0; // a new step: nothing to redo
   applySession(a.session(res));
+  // "Coached" plays the current weights: a step undone before is not in them. Say so.
+  if (name === 'coached' && redoCount(state.session) > 0) {
+    feedback('Coached plays the current weights; the step you undid is not in them: Redo (R) brings it back', 'warn');
+    const redo = $('[data-testid="btn-redo"]');
+    redo.classList.add('offer');
+    setTimeout(() => redo.classList.remove('offer'), 4000);
+  }
   refreshPath();
+}
+
+$('#controls').addEventListener('click', (e) => {
+  const b = e.target.closest('button[data-action]');
+  if (b) runAction(b.dataset.action, b);
 });
 
 $('#save-form').addEventListener('submit', async (e) => {
@@ -755,7 +567,7 @@ $('#save-form').addEventListener('submit', async (e) => {
   const name = $('#save-name').value.trim();
   if (!name) return;
   const res = await act('Save behaviour', $('#save-form button'), () => api.saveBehaviour(sid, name, token()), {
-    ok: (r) => `Saved “${r.name}”`,
+    ok: (r) => `Saved “${r.name}”`, done: renderControls,
   });
   if (res !== undefined) {
     $('#save-name').value = '';
@@ -772,8 +584,9 @@ $('#behaviour-list').addEventListener('click', async (e) => {
   if (b.dataset.bact === 'load') {
     const sid = state.sid;
     if (!sid) return feedback('Select or start a session first', 'warn');
-    const res = await act(`Load “${name}”`, b, () => api.loadBehaviour(sid, bid, token()), { ok: `Loaded “${name}”` });
+    const res = await act(`Load “${name}”`, b, () => api.loadBehaviour(sid, bid, token()), { ok: `Loaded “${name}”`, done: renderControls });
     if (res !== undefined) {
+      state.undone = 0;
       applySession(res.session); // {step, session}
       refreshPath();
     }
@@ -791,17 +604,68 @@ $('#behaviour-list').addEventListener('click', async (e) => {
   }
 });
 
-$('#claim-form').addEventListener('submit', (e) => {
+// Import: an exported behaviour document (file picker) -> POST /api/behaviours.
+$('#import-btn').addEventListener('click', () => $('#import-file').click());
+$('#import-file').addEventListener('change', async (e) => {
+  const file = e.target.files && e.target.files[0];
+  e.target.value = '';
+  if (!file) return;
+  let doc;
+  try {
+    doc = JSON.parse(await file.text());
+  } catch (err) {
+    return feedback(`Import refused: ${file.name} is not JSON (${err.message})`, 'error');
+  }
+  const res = await act(`Import ${file.name}`, $('#import-btn'), () => api.importBehaviour(doc), {
+    ok: (r) => `Imported “${r.name}” (${r.robot_model})`,
+  });
+  if (res !== undefined) refreshBehaviours();
+});
+
+// --- wiring: tokens --------------------------------------------------------------------------
+
+// A pasted token is checked with the service (GET .../role) before the page claims Coach; a
+// refused one is said so and never stored.
+$('#claim-form').addEventListener('submit', async (e) => {
   e.preventDefault();
   const tk = $('#claim-token').value.trim();
-  if (!tk || !state.sid) return;
-  store.setToken(state.sid, tk);
+  const sid = state.sid;
+  if (!tk || !sid) return;
+  const msg = $('#claim-msg');
+  msg.textContent = 'Checking the token…';
+  msg.dataset.kind = 'busy';
+  let role = null;
+  try {
+    role = (await api.role(sid, tk)).role;
+  } catch (err) {
+    const wrong = err instanceof ApiError && (err.status === 401 || err.status === 403);
+    msg.textContent = wrong
+      ? 'Wrong token: the service refused it. It was not stored; you are still watching.'
+      : `Could not check the token (${errorText(err)}): not stored; you are still watching.`;
+    msg.dataset.kind = 'error';
+    $('#claim-token').value = '';
+    feedback(wrong ? `Take control refused: wrong coach token (${errorText(err)})` : `Take control refused: ${errorText(err)}`, 'error');
+    return;
+  }
+  if (sid !== state.sid) return;
   $('#claim-token').value = '';
+  if (role !== 'coach') {
+    msg.textContent = 'The service does not take this token as the coach’s: not stored; you are still watching.';
+    msg.dataset.kind = 'error';
+    feedback('Take control refused: the token is not the coach token', 'error');
+    return;
+  }
+  msg.textContent = '';
+  store.setToken(sid, tk);
+  state.tokenRejected = false;
   if (state.socket) state.socket.restart();
-  feedback('Token stored: your changes now carry it', 'ok');
+  openStream();
+  feedback('Token accepted: you are the coach', 'ok');
   renderRole();
   renderSessions();
 });
+
+// --- wiring: views ---------------------------------------------------------------------------
 
 $('#plane-seg').addEventListener('click', (e) => {
   const b = e.target.closest('button[data-plane]');
@@ -815,9 +679,26 @@ $('#fit').addEventListener('click', () => {
   pathView.fit(true);
   pathView.render();
 });
+$('#meshcat-toggle').addEventListener('change', (e) => {
+  store.setPref('meshcat', e.target.checked);
+  renderMeshcat();
+});
+
+installShortcuts({
+  startOrPause: () => {
+    const s = state.session;
+    const coaching = (freshTelemetry() || s || {}).coaching;
+    runAction(coaching === 'on' ? 'pause' : 'start', $(`[data-testid="btn-${coaching === 'on' ? 'pause' : 'start'}"]`));
+  },
+  release: () => release(),
+});
+document.addEventListener('refused-shortcut', () => {
+  if (state.sid && !isCoach()) feedback(READ_ONLY, 'warn');
+});
 
 setMode(view.mode === 'pull' ? 'pull' : 'push');
 setPlane('xy', false);
+renderSession();
 
 poller(refreshRobots, POLL_ROBOTS_MS);
 poller(refreshSessions, POLL_SESSIONS_MS);
@@ -831,6 +712,7 @@ setInterval(refreshPath, POLL_PATH_MS);
 setInterval(() => {
   renderWsIndicator();
   renderRobotIndicator();
+  renderRate();
 }, 500);
 
 // For tests and the curious: what the page holds.
@@ -840,18 +722,27 @@ window.dmpCoach = {
     return { joints: charts.joints, coupling: charts.coupling, omega: charts.omega };
   },
   pathView,
+  stream,
   state,
   store,
   /** Hand one message to the page as if the session's WebSocket had delivered it. */
   receive: (msg) => onSocketMessage(msg),
   get stats() {
+    const c = stream.counts;
     return {
       telemetry: state.telemetryCount,
-      gesturesSent: state.gesturesSent,
+      gesturesSent: c.sent, // gesture messages the stream sent (points and releases)
+      gesturePoints: c.points,
+      gestureReleases: c.releases,
+      gesturesAccepted: c.accepted,
+      gesturesDropped: c.dropped,
+      gestureHeld: c.held,
       gestureErrors: state.gestureErrors,
+      gestureWs: stream.ws,
+      gestureRole: stream.role,
       ws: state.ws.state,
       role: state.wsRole,
-      feedback: feedbackCount,
+      feedback: feedbackCount(),
     };
   },
 };

@@ -1,11 +1,13 @@
-// The coaching view: the end-effector path projected on a plane (x-y, y-z or x-z), the
-// original pattern in red and the current one in green, the live end-effector, and the
-// coach's gesture. Press to place the field origin o, drag to give the direction d; while the
-// pointer is held the gesture streams (onGesture at STREAM_HZ), on release onRelease fires.
+// The coaching view: the end-effector path of one period (a closed loop) projected on a plane
+// (x-y, y-z or x-z), the original pattern in red (dashed, drawn on top so it stays visible
+// where the current one still equals it) and the current one in green, the live end-effector,
+// and the coach's gesture. While the pointer is held, the field origin o follows the pointer
+// and the direction d is the drag's: from the press point to the pointer (reversed in Pull),
+// once the pointer is 6 px away. Every pointer event hands the gesture to onGesture (the page
+// streams it: gesturestream.js renews it at 50 Hz); on release onRelease fires.
 // Pointer events with touch-action: none, so touch and pen work exactly like the mouse.
 
 const SVG_NS = 'http://www.w3.org/2000/svg';
-export const STREAM_HZ = 50;
 const DRAG_THRESHOLD_PX = 6;
 
 export const PLANES = {
@@ -36,27 +38,30 @@ export class PathView {
   /**
    * @param {HTMLElement} container
    * @param {{ onGesture: (g: {kind: 'point', o: number[], d: number[]}) => void,
-   *           onRelease: () => void, mode: () => 'push'|'pull', radius: () => number }} opts
+   *           onRelease: () => void, mode: () => 'push'|'pull', radius: () => number,
+   *           canGesture?: () => boolean, onRefused?: () => void }} opts
    */
-  constructor(container, { onGesture, onRelease, mode, radius }) {
+  constructor(container, { onGesture, onRelease, mode, radius, canGesture = () => true, onRefused = () => {} }) {
     this.container = container;
     this.onGesture = onGesture;
     this.onRelease = onRelease;
     this.mode = mode;
     this.radius = radius;
+    this.canGesture = canGesture;
+    this.onRefused = onRefused;
+    this.shown = null; // a gesture drawn without a pointer (typed o and d): {o, d, mode}
     this.plane = 'xy';
     this.original = [];
     this.current = [];
     this.ee = null;
     this.bounds = null; // world bounds of the view [xmin, xmax, ymin, ymax] (in-plane)
-    this.pointer = null; // {id, press: [u, v], at: [u, v], o: [3], d: [3] | null}
-    this.streamTimer = 0;
-    this.sent = 0; // gestures streamed (for tests and the status line)
+    this.pointer = null; // {id, press: [px, py], at: [px, py], o: [3], d: [3] | null, mode}
+    this.sent = 0; // gestures handed to onGesture (pointer events)
 
     this.svg = el('svg', { class: 'pathview', role: 'img', 'aria-label': 'end-effector path' }, container);
     this.gGrid = el('g', { class: 'grid' }, this.svg);
-    this.pOriginal = el('polyline', { class: 'path original' }, this.svg);
-    this.pCurrent = el('polyline', { class: 'path current' }, this.svg);
+    this.pCurrent = el('polygon', { class: 'path current' }, this.svg);
+    this.pOriginal = el('polygon', { class: 'path original' }, this.svg);
     this.gGesture = el('g', { class: 'gesture' }, this.svg);
     this.cField = el('circle', { class: 'field', r: 0 }, this.gGesture);
     this.lArrow = el('line', { class: 'arrow', 'marker-end': 'url(#arrowhead)' }, this.gGesture);
@@ -202,29 +207,38 @@ export class PathView {
     return [e.clientX - r.left, e.clientY - r.top];
   }
 
-  down(e) {
-    if (this.pointer) return; // one gesture at a time (a second finger is ignored)
-    if (e.pointerType === 'mouse' && e.button !== 0) return;
-    e.preventDefault();
-    try {
-      this.svg.setPointerCapture(e.pointerId);
-    } catch {
-      /* synthetic events may not be capturable */
-    }
-    const px = this.eventPixel(e);
+  /** The 3-D world point under a pixel: in-plane from the pixel, the out-of-plane coordinate
+   * from the nearest point of the current path (so o lies in the path's plane). */
+  worldAt(px) {
     const [u, v] = this.toWorld(...px);
     const [a, b] = PLANES[this.plane].axes;
     const o = [0, 0, 0];
     o[a] = u;
     o[b] = v;
     o[3 - a - b] = this.depthAt(u, v);
+    return o;
+  }
+
+  down(e) {
+    if (this.pointer) return; // one gesture at a time (a second finger is ignored)
+    if (e.pointerType === 'mouse' && e.button !== 0) return;
+    e.preventDefault();
+    if (!this.canGesture()) {
+      this.onRefused();
+      return;
+    }
+    try {
+      this.svg.setPointerCapture(e.pointerId);
+    } catch {
+      /* synthetic events may not be capturable */
+    }
+    const px = this.eventPixel(e);
     // Shift (or the Pull toggle) pulls; holding Shift with Pull selected pushes.
     const base = this.mode();
     const mode = e.shiftKey ? (base === 'pull' ? 'push' : 'pull') : base;
-    this.pointer = { id: e.pointerId, press: px, at: px, o, d: null, mode };
+    this.shown = null;
+    this.pointer = { id: e.pointerId, press: px, at: px, o: this.worldAt(px), d: null, mode };
     this.container.classList.add('dragging', mode);
-    clearInterval(this.streamTimer);
-    this.streamTimer = setInterval(() => this.stream(), 1000 / STREAM_HZ);
     this.renderGesture();
   }
 
@@ -232,6 +246,7 @@ export class PathView {
     const p = this.pointer;
     if (!p || e.pointerId !== p.id) return;
     p.at = this.eventPixel(e);
+    p.o = this.worldAt(p.at);
     const dx = p.at[0] - p.press[0], dy = p.at[1] - p.press[1];
     const len = Math.hypot(dx, dy);
     if (len >= DRAG_THRESHOLD_PX) {
@@ -248,24 +263,25 @@ export class PathView {
       p.d = d;
     }
     this.renderGesture();
-  }
-
-  stream() {
-    const p = this.pointer;
-    if (!p || !p.d) return;
-    this.sent++;
-    this.onGesture({ kind: 'point', o: p.o.slice(), d: p.d.slice() });
+    if (p.d) {
+      this.sent++;
+      this.onGesture({ kind: 'point', o: p.o.slice(), d: p.d.slice() });
+    }
   }
 
   up(e) {
     const p = this.pointer;
     if (!p || e.pointerId !== p.id) return;
     this.pointer = null;
-    clearInterval(this.streamTimer);
-    this.streamTimer = 0;
     this.container.classList.remove('dragging', 'push', 'pull');
     this.renderGesture();
     this.onRelease();
+  }
+
+  /** Draw a gesture that no pointer holds (typed o and d); null hides it. */
+  showGesture(g) {
+    this.shown = g;
+    this.renderGesture();
   }
 
   /** Redraw everything (grid, paths, end-effector, gesture) at the current size. */
@@ -318,7 +334,7 @@ export class PathView {
   }
 
   renderGesture() {
-    const p = this.pointer;
+    const p = this.pointer || this.shown;
     if (!p) {
       this.gGesture.style.display = 'none';
       return;

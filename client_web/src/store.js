@@ -1,9 +1,12 @@
 // What the coach did that must survive a reconnection or a reload: the coach token of each
-// session this browser started (localStorage, so a reload keeps control), and the view state
-// (selected session, plane, push/pull, pattern shown) in sessionStorage, per tab.
+// session this browser started or whose token the service accepted (localStorage, so a reload
+// keeps control; a token the service refused is never stored), the view state (selected
+// session, plane, push/pull) in sessionStorage, per tab, and the browser's preferences (the
+// 3-D view on or off) in localStorage.
 
 const TOKENS_KEY = 'dmpCoach.tokens';
 const VIEW_KEY = 'dmpCoach.view';
+const PREFS_KEY = 'dmpCoach.prefs';
 
 function readJSON(storage, key, fallback) {
   try {
@@ -84,4 +87,16 @@ export function getView() {
 export function updateView(patch) {
   Object.assign(view, patch);
   writeJSON(sessionStorage, VIEW_KEY, view);
+}
+
+const prefs = readJSON(localStorage, PREFS_KEY, {});
+
+/** A preference of this browser (kept across reloads and tabs). */
+export function getPref(name, fallback) {
+  return name in prefs ? prefs[name] : fallback;
+}
+
+export function setPref(name, value) {
+  prefs[name] = value;
+  writeJSON(localStorage, PREFS_KEY, prefs);
 }

@@ -1,0 +1,61 @@
+// Feedback for every action: a toast and a numbered line in Activity (each line's data-seq),
+// the API's refusal text shown as it comes.
+
+import { ApiError } from './api.js';
+import { $ } from './state.js';
+
+let toastTimer = 0;
+let lastToast = { text: '', at: 0 };
+let count = 0; // activity lines ever written
+
+export const feedbackCount = () => count;
+
+export function feedback(text, kind = 'ok') {
+  const now = performance.now();
+  if (text === lastToast.text && now - lastToast.at < 2000) return; // no storm of equal messages
+  lastToast = { text, at: now };
+  const toast = $('#toast');
+  toast.textContent = text;
+  toast.className = `show ${kind}`;
+  toast.dataset.kind = kind;
+  clearTimeout(toastTimer);
+  toastTimer = setTimeout(() => (toast.className = ''), kind === 'error' ? 6000 : 3000);
+  const li = document.createElement('li');
+  li.className = kind;
+  li.dataset.kind = kind;
+  li.dataset.seq = String(++count);
+  const time = new Date().toLocaleTimeString();
+  li.innerHTML = `<time>${time}</time> `;
+  li.appendChild(document.createTextNode(text));
+  const log = $('#activity');
+  log.prepend(li);
+  while (log.children.length > 60) log.lastChild.remove();
+}
+
+export function errorText(err) {
+  if (err instanceof ApiError) return err.status ? `${err.detail} (HTTP ${err.status})` : err.detail;
+  return String(err && err.message ? err.message : err);
+}
+
+/** Run one user action with a busy button, then report success or the API's refusal;
+ * afterwards `done()` puts the controls back as the role allows. */
+export async function act(label, button, fn, { ok, done } = {}) {
+  if (button) {
+    button.classList.add('busy');
+    button.disabled = true;
+  }
+  try {
+    const result = await fn();
+    feedback(typeof ok === 'function' ? ok(result) : ok || `${label}: done`, 'ok');
+    return result;
+  } catch (err) {
+    feedback(`${label} refused: ${errorText(err)}`, 'error');
+    return undefined;
+  } finally {
+    if (button) {
+      button.classList.remove('busy');
+      button.disabled = false;
+    }
+    if (done) done();
+  }
+}
