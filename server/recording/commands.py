@@ -45,7 +45,7 @@ def replay_command(
         span = (gestures[-1].log_time - gestures[0].log_time) / 1e9
         if not quiet:
             typer.echo(f"replaying {len(gestures)} gestures ({span:.1f} s recorded, {span / speed:.1f} s at "
-                       f"speed {speed:g}) into session {session}", err=True)
+                       f"speed {speed:g}) into session {session}")
         try:
             n = replay(gestures, sender, speed=speed)
         except KeyboardInterrupt:
@@ -62,7 +62,7 @@ def replay_command(
         if sender is not None:
             sender.close()
     if not quiet:
-        typer.echo(f"sent {n} gestures", err=True)
+        typer.echo(f"sent {n} gestures")
 
 
 def register(app: typer.Typer) -> None:
