@@ -30,21 +30,21 @@ def _fail(message: str, code: int) -> None:
 
 def sim(
     robot: str = typer.Option("planar3", "--robot", help="robot model: planar3, talos_left_arm, or urdf:<path>#<frame>"),
-    robot_id: Optional[str] = typer.Option(None, "--id", help="robot id on the fabric ([A-Za-z0-9_-], default: the model name)"),
+    robot_id: Optional[str] = typer.Option(None, "--id", help="robot id on the fabric ([A-Za-z0-9_-], default: the model name); with --count N the robots are <id>-1 ... <id>-N"),
+    count: int = typer.Option(1, "--count", help="robots of this model in this process, 1-100 (stepped together)"),
     connect: Optional[str] = typer.Option(None, "--connect", help="zenoh endpoint(s), comma-separated [DMP_COACH_ZENOH_CONNECT, tcp/127.0.0.1:7447]"),
     urdf: Optional[str] = typer.Option(None, "--urdf", help="URDF file (any fixed-base robot; --robot is then a label)"),
     ee_frame: Optional[str] = typer.Option(None, "--ee-frame", help="end-effector frame (default: the model's)"),
-    rate: float = typer.Option(500.0, "--rate", help="state rate and simulation frequency, Hz"),
+    rate: float = typer.Option(500.0, "--rate", help="state rate and simulation frequency, 1-2000 Hz"),
     q0: Optional[str] = typer.Option(None, "--q0", help="initial joint positions, comma-separated (default: first sample of the default demonstration)"),
     zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help="zenoh usrpwd user [DMP_COACH_ZENOH_USER]"),
     zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help="zenoh usrpwd password [DMP_COACH_ZENOH_PASSWORD]"),
     log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING, ERROR"),
 ) -> None:
-    """Run a simulated robot: follows joint commands within its limits, publishes joint states."""
+    """Run simulated robots (one, or --count of one model): each follows its joint commands within its limits and publishes its joint states."""
     logging.basicConfig(level=getattr(logging, log_level.upper(), logging.INFO),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     from robot_sim.robots import RobotError, load_robot
-    from server.wire import keys
     from server.settings import get_settings
 
     settings = get_settings(zenoh_connect=connect, zenoh_user=zenoh_user, zenoh_password=zenoh_password)
@@ -52,16 +52,15 @@ def sim(
         model = load_robot(robot, urdf=urdf, ee_frame=ee_frame)
     except RobotError as exc:
         _fail(str(exc), 2)
-    rid = robot_id if robot_id is not None else re.sub(r"[^A-Za-z0-9_-]", "_", robot)[:64]
-    if not keys.valid_id(rid):
-        _fail(f"invalid robot id {rid!r}: expected 1-64 characters of [A-Za-z0-9_-]", 2)
-    from robot_sim.sim import RobotSimulator
+    base = robot_id if robot_id is not None else re.sub(r"[^A-Za-z0-9_-]", "_", robot)[:64]
+    from robot_sim.sim import RobotSimulator, robot_ids
     from server.wire.fabric import open_session
 
-    # The simulator checks --q0 and --rate itself; build it before connecting so a bad
-    # argument is reported at once, whether or not the router is reachable.
+    # The simulator checks --count, --q0 and --rate itself; build it before connecting so a
+    # bad argument is reported at once, whether or not the router is reachable.
     try:
-        simulator = RobotSimulator(model, rid, None, rate=rate, q0=_parse_q0(q0, model.n_joints))
+        rids = robot_ids(base, count)
+        simulator = RobotSimulator(model, rids, None, rate=rate, q0=_parse_q0(q0, model.n_joints))
     except ValueError as exc:
         _fail(str(exc), 2)
 
@@ -70,19 +69,37 @@ def sim(
                                password=settings.zenoh_password)
     except Exception as exc:
         _fail(f"cannot open a zenoh session to {settings.zenoh_connect}: {str(exc).splitlines()[0] if str(exc) else exc}", 1)
-    simulator.session = session
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: simulator.stop())
-    typer.echo(f"robot {rid} ({model.name}, {model.n_joints} joints) on {settings.zenoh_connect} at {rate:g} Hz",
-               err=True)
     try:
+        taken = sorted(set(rids) & alive_robot_ids(session))
+        if taken:
+            more = f" (and {len(taken) - 1} more)" if len(taken) > 1 else ""
+            _fail(f"robot id {taken[0]!r}{more} is already on the fabric (another sim runs it); choose another --id", 2)
+        simulator.session = session
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: simulator.stop())
+        names = rids[0] if count == 1 else f"{rids[0]} ... {rids[-1]}"
+        typer.echo(f"robot {names} ({model.name}, {model.n_joints} joints) on {settings.zenoh_connect} at {rate:g} Hz",
+                   err=True)
         simulator.run()
     finally:
         try:
             session.close()
         except Exception:
             pass
+
+
+def alive_robot_ids(session, timeout: float = 2.0) -> set[str]:
+    """Ids of the robots whose liveliness token is on the fabric now."""
+    from server.wire import keys
+
+    ids = set()
+    for reply in session.liveliness().get(keys.ALIVE_ROBOTS, timeout=timeout):
+        if reply.ok is not None:
+            rid = keys.robot_id_of(str(reply.ok.key_expr))
+            if rid is not None:
+                ids.add(rid)
+    return ids
 
 
 def register(app: typer.Typer) -> None:

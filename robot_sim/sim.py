@@ -1,33 +1,37 @@
-"""The simulated robot process (``dmp-coach sim``).
+"""The simulated robots of one process (``dmp-coach sim``).
 
-One ``RobotSimulator`` per robot id. On the Zenoh fabric it
+One ``RobotSimulator`` hosts ``count`` robots of one model (``--count``; one by default), each
+its own robot on the Zenoh fabric, stepped together by one ``DeadlineLoop`` thread. For every
+robot id it
 
 - subscribes ``coach/robot/<rid>/command`` (``CommandPayload``) and follows the latest valid
   command with a velocity-saturated tracking model that keeps every joint inside its position
   limits and every joint speed within its velocity limit;
 - publishes ``coach/robot/<rid>/state`` (``StatePayload``: seq, t, q, qd and the end-effector
-  position x from Pinocchio) at ``rate`` Hz on a monotonic clock with absolute deadlines (no
-  drift; a tick that is more than a period late is counted and the schedule re-based instead of
-  bursting);
+  position x from Pinocchio) at ``rate`` Hz on absolute deadlines (``server.realtime``: small
+  lags are caught up, a lag of more than 25 periods is skipped and counted);
 - answers the queryable ``coach/robot/<rid>/info`` (``RobotInfo``; ``model`` is the robot's
   canonical name, so ``load_robot(info.model)`` rebuilds it), polled about every
-  ``INFO_POLL_S`` (50 ms, every 25th tick at 500 Hz);
+  ``INFO_POLL_S`` (50 ms), the robots' polls spread over the ticks;
 - declares the liveliness token ``coach/alive/robot/<rid>`` while it runs.
 
-Input safety: a command is accepted only if it is valid JSON of the ``CommandPayload`` schema,
-at most ``MAX_COMMAND_BYTES`` long, with ``n_joints`` finite values in ``q`` (and ``qd``); its
-``q`` is clamped to the position limits and its ``qd`` to the velocity limits. Anything else is
-dropped, counted per reason (``stats()``) and logged at a limited rate. Whatever arrives, the
-state stays finite and inside the limits: the initial position, every accepted command, the
-gain and the velocity limits are finite (checked once, on receipt or at construction), so the
-control tick itself needs no check.
+The per-sample Python cost is kept low: commands wait in a zenoh ``RingChannel(1)`` per robot
+(no Python callback per sample; a newer command replaces an unread one) and are read with
+``try_recv`` at the start of each tick; they are checked by ``parse_command`` (plain ``json``
+and one numpy conversion, no schema object); the tracking model runs on ``(count, n_joints)``
+arrays; states are formatted straight to JSON bytes (``state_format``).
 
-When no valid command has arrived for ``hold_after_s`` (100 ms), the robot holds: the target
-becomes the position at that moment, with zero feed-forward velocity.
+Input safety: a command is accepted only if it is at most ``MAX_COMMAND_BYTES`` long, valid
+JSON of the ``CommandPayload`` schema, with ``n_joints`` finite values (at most ``MAX_ABS``)
+in ``q`` and ``qd``; its ``q`` is clamped to the position limits and its ``qd`` to the velocity
+limits. Anything else is dropped, counted per robot and reason (``size``, ``schema``,
+``non_finite``, ``n_joints``, ``error``; ``stats()``) and logged at a limited rate. Whatever
+arrives, the state stays finite and inside the limits: the initial position, every accepted
+command, the gain and the velocity limits are finite (checked once, on receipt or at
+construction), so the control tick itself needs no check.
 
-Zenoh callbacks never call the Zenoh API: the command callback only parses and stores the
-latest command under a lock; info queries are taken from a channel and answered by the
-simulation thread.
+When no valid command has arrived for ``hold_after_s`` (100 ms), a robot holds: its target
+becomes its position at that moment, with zero feed-forward velocity.
 
 Tracking model (per joint, period dt): the position error decays exactly as the first-order
 system e' = -kp e over one period (not an Euler step of it, which oscillates once kp dt > 2,
@@ -43,27 +47,26 @@ saturated), so a step converges monotonically, without overshoot, at any rate.
 
 from __future__ import annotations
 
+import json
 import logging
+import math
 import threading
 import time
-from collections import Counter
-from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
+from server.realtime import DeadlineLoop
 from server.wire import keys
-from server.wire.protocol import (
-    CommandPayload,
-    ProtocolError,
-    RobotInfo,
-    decode,
-    dumps,
-    encode,
-)
+from server.wire.protocol import MAX_ABS, ProtocolError, RobotInfo, encode
 
 log = logging.getLogger(__name__)
 
 DEFAULT_RATE_HZ = 500.0
+#: Accepted simulation rates, Hz.
+MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 2000.0
+#: Most robots one process hosts (``--count``).
+MAX_ROBOTS = 100
 DEFAULT_KP = 50.0  # 1/s: 20 ms time constant of the position error
 HOLD_AFTER_S = 0.1
 #: Commands are small (two vectors of at most 64 numbers); anything bigger is refused unparsed.
@@ -71,16 +74,101 @@ MAX_COMMAND_BYTES = 16 * 1024
 #: Speed used for joints whose model has no (or a non-positive) velocity limit.
 FALLBACK_VELOCITY_LIMIT = 2.0 * np.pi
 DROP_LOG_PERIOD_S = 5.0
-#: How often the info queryable is polled (the simulation thread answers it between ticks).
+#: How often each robot's info queryable is polled (the simulation thread answers it).
 INFO_POLL_S = 0.05
+#: Why a command was dropped (the keys of ``stats()["dropped"]``).
+DROP_REASONS = ("size", "schema", "non_finite", "n_joints", "error")
 
 
-@dataclass
-class _Command:
-    q: np.ndarray
-    qd: np.ndarray
-    seq: int
-    received: float  # monotonic
+class CommandRejected(ProtocolError):
+    """A command that is not accepted; ``reason`` is one of ``DROP_REASONS``."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def _non_finite_literal(name: str):
+    raise CommandRejected("non_finite", f"{name} is not a finite number")
+
+
+# One decoder for every command: json.loads(..., parse_constant=...) would build one per call.
+_DECODE = json.JSONDecoder(parse_constant=_non_finite_literal).decode
+_NUMBER_TYPES = frozenset((int, float))
+
+
+def _check_numbers(name: str, values: list) -> None:
+    if not _NUMBER_TYPES.issuperset(map(type, values)):  # no strings, booleans, lists, null
+        raise CommandRejected("schema", f"{name} must be a list of numbers")
+    # NaN cannot occur (its literal is refused by the decoder); inf comes from e.g. 1e400.
+    if max(map(abs, values)) > MAX_ABS:
+        if any(type(v) is float and math.isinf(v) for v in values):
+            raise CommandRejected("non_finite", f"{name} has a non-finite value")
+        raise CommandRejected("schema", f"{name} has a value beyond {MAX_ABS:g} in magnitude")
+
+
+def parse_command(data, n_joints: int) -> tuple[list, list, int]:
+    """Check one raw ``CommandPayload``; return ``(q, qd, seq)`` or raise ``CommandRejected``.
+
+    The rules of the schema (version 1, ``seq`` a non-negative integer, ``t`` a finite
+    non-negative number, ``q`` and ``qd`` lists of finite numbers of magnitude at most
+    ``MAX_ABS``; a little stricter: no string or boolean is taken for a number), plus the
+    robot's joint count, checked with plain ``json`` and built-ins (no schema object: this
+    runs for every command of every robot). ``q`` and ``qd`` are returned as lists.
+    """
+    if data is None or len(data) == 0:
+        raise CommandRejected("size", "empty payload")
+    if len(data) > MAX_COMMAND_BYTES:
+        raise CommandRejected("size", f"payload of {len(data)} bytes exceeds {MAX_COMMAND_BYTES}")
+    try:
+        obj = _DECODE(data if isinstance(data, str) else bytes(data).decode("utf-8"))
+    except CommandRejected:
+        raise
+    except (ValueError, RecursionError, TypeError) as exc:  # UnicodeDecodeError is a ValueError
+        raise CommandRejected("schema", f"malformed JSON: {str(exc)[:100]}") from None
+    if type(obj) is not dict:
+        raise CommandRejected("schema", f"expected a JSON object, got {type(obj).__name__}")
+    v = obj.get("v", 1)
+    if type(v) is not int or v != 1:
+        raise CommandRejected("schema", f"unsupported version v={v!r} (expected 1)")
+    seq = obj.get("seq")
+    if type(seq) is not int or not 0 <= seq < 2**63:
+        raise CommandRejected("schema", f"seq must be a non-negative integer, got {seq!r}")
+    t = obj.get("t")
+    if type(t) is not float and type(t) is not int:
+        raise CommandRejected("schema", f"t must be a number, got {t!r}")
+    if not math.isfinite(t):
+        raise CommandRejected("non_finite", "t is not finite")
+    if t < 0:
+        raise CommandRejected("schema", "t must not be negative")
+    q, qd = obj.get("q"), obj.get("qd")
+    if type(q) is not list or type(qd) is not list:
+        raise CommandRejected("schema", "q and qd must be lists of numbers")
+    if len(q) != n_joints or len(qd) != n_joints:
+        raise CommandRejected("n_joints", f"q/qd have {len(q)}/{len(qd)} entries, the robot has {n_joints} joints")
+    _check_numbers("q", q)
+    _check_numbers("qd", qd)
+    return q, qd, seq
+
+
+def state_format(n_joints: int) -> str:
+    """``%``-template of a ``StatePayload`` of ``n_joints`` joints, filled by ``encode_state``.
+
+    Values have 12 significant digits (a relative error below 5e-13, far below the tracking
+    model's own): ``%.12g`` costs under half of ``%.17g`` and a third of ``repr``, and this runs
+    for every state of every robot.
+    """
+    def floats(k: int) -> str:
+        return ",".join(["%.12g"] * k)
+
+    return ('{"v":1,"seq":%d,"t":%.17g,"q":[' + floats(n_joints) + '],"qd":[' + floats(n_joints)
+            + '],"x":[' + floats(3) + "]}")
+
+
+def encode_state(seq: int, t: float, q, qd, x, fmt: str | None = None) -> bytes:
+    """JSON bytes of a ``StatePayload`` from sequences of finite floats (no schema object)."""
+    fmt = fmt or state_format(len(q))
+    return (fmt % (seq, t, *q, *qd, *x)).encode()
 
 
 def effective_velocity_limits(robot) -> np.ndarray:
@@ -98,8 +186,9 @@ def tracking_gain(kp: float, dt: float) -> float:
 def track(q, q_cmd, qd_cmd, dt, kp, lower, upper, vmax, gain=None):
     """One step of the tracking model; returns (q_next, qd). Pure, vectorised.
 
-    ``gain`` is ``tracking_gain(kp, dt)`` (computed when not given): below 1/dt at any rate,
-    so the error never changes sign within a period.
+    Any shape that broadcasts: ``(n,)`` for one robot, ``(count, n)`` for a batch with the
+    limits of shape ``(n,)``. ``gain`` is ``tracking_gain(kp, dt)`` (computed when not given):
+    below 1/dt at any rate, so the error never changes sign within a period.
     """
     if gain is None:
         gain = tracking_gain(kp, dt)
@@ -126,19 +215,63 @@ def default_q0(robot) -> np.ndarray:
     return robot.clamp(q0)
 
 
-class RobotSimulator:
-    """A simulated robot on the fabric (``session=None``: no Zenoh, for tests and benches)."""
+def robot_ids(base: str, count: int) -> list[str]:
+    """The ids of ``count`` robots of one process: ``base`` alone, or ``base-1 ... base-count``.
 
-    def __init__(self, robot, robot_id: str, session=None, *, rate: float = DEFAULT_RATE_HZ,
-                 q0=None, kp: float = DEFAULT_KP, hold_after_s: float = HOLD_AFTER_S,
-                 clock=time.monotonic):
-        keys.check_id(robot_id)
-        if not (np.isfinite(rate) and 1.0 <= rate <= 10_000.0):
-            raise ValueError(f"rate must be within [1, 10000] Hz, got {rate}")
+    Raises ``ValueError`` for a count outside [1, ``MAX_ROBOTS``] or an id that is not a
+    valid robot id (``server.wire.keys``).
+    """
+    if type(count) is not int or not 1 <= count <= MAX_ROBOTS:
+        raise ValueError(f"count must be within [1, {MAX_ROBOTS}], got {count!r}")
+    if not keys.valid_id(base):
+        raise ValueError(f"invalid robot id {base!r}: expected 1-64 characters of [A-Za-z0-9_-]")
+    if count == 1:
+        return [base]
+    ids = [f"{base}-{i}" for i in range(1, count + 1)]
+    if not keys.valid_id(ids[-1]):
+        raise ValueError(f"invalid robot id {ids[-1]!r}: with --count {count} the id {base!r} is too long "
+                         "(ids are at most 64 characters)")
+    return ids
+
+
+class RobotSimulator:
+    """``count`` simulated robots of one model (``session=None``: no Zenoh, for tests).
+
+    Parameters
+    ----------
+    robot : robot_sim.robots.Robot
+        The model shared by every robot of this process.
+    robot_ids : str or sequence of str
+        One id, or one per robot (distinct, valid ids).
+    session : zenoh.Session, optional
+    rate : float
+        Simulation and state rate, Hz (``MIN_RATE_HZ`` .. ``MAX_RATE_HZ``).
+    q0 : array_like, optional
+        Initial joint positions of every robot (default ``default_q0``), clamped.
+    kp, hold_after_s : float
+        Tracking gain (1/s) and hold timeout (s).
+    clock : callable
+        Monotonic clock of the loop and of command receipt.
+    """
+
+    def __init__(self, robot, robot_ids: str | Sequence[str], session=None, *,
+                 rate: float = DEFAULT_RATE_HZ, q0=None, kp: float = DEFAULT_KP,
+                 hold_after_s: float = HOLD_AFTER_S, clock=time.monotonic):
+        ids = [robot_ids] if isinstance(robot_ids, str) else list(robot_ids)
+        if not 1 <= len(ids) <= MAX_ROBOTS:
+            raise ValueError(f"count must be within [1, {MAX_ROBOTS}], got {len(ids)}")
+        for rid in ids:
+            keys.check_id(rid)
+        if len(set(ids)) != len(ids):
+            raise ValueError("robot ids must be distinct")
+        if not (np.isfinite(rate) and MIN_RATE_HZ <= rate <= MAX_RATE_HZ):
+            raise ValueError(f"rate must be within [{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}] Hz, got {rate}")
         if not (np.isfinite(kp) and kp > 0):
             raise ValueError(f"kp must be a positive number, got {kp}")
         self.robot = robot
-        self.robot_id = robot_id
+        self.robot_ids = ids
+        self.count = m = len(ids)
+        self._index = {rid: i for i, rid in enumerate(ids)}
         self.session = session
         self.rate = float(rate)
         self.period = 1.0 / self.rate
@@ -146,8 +279,7 @@ class RobotSimulator:
         self._gain = tracking_gain(self.kp, self.period)
         self.hold_after_s = float(hold_after_s)
         self._clock = clock
-        n = robot.n_joints
-        self.n_joints = n
+        self.n_joints = n = robot.n_joints
         self.lower = np.asarray(robot.lower_limits, dtype=float).copy()
         self.upper = np.asarray(robot.upper_limits, dtype=float).copy()
         self.vmax = effective_velocity_limits(robot)
@@ -158,170 +290,208 @@ class RobotSimulator:
             if q.shape != (n,) or not np.all(np.isfinite(q)):
                 raise ValueError(f"q0 must be {n} finite joint positions, got {np.asarray(q0).tolist()}")
             q = robot.clamp(q)
-        self.q = q
-        self.qd = np.zeros(n)
-        self.x = robot.ee_position(self.q)
+        self.q = np.tile(q, (m, 1))
+        self.qd = np.zeros((m, n))
+        self.x = np.tile(robot.ee_position(q), (m, 1))
+        # Latest accepted command per robot, as received and clamped; never received: the
+        # receipt time is -inf (the robot holds).
+        self._q_raw = self.q.copy()
+        self._qd_raw = np.zeros((m, n))
+        self.q_cmd = self.q.copy()
+        self.qd_cmd = np.zeros((m, n))
+        self.cmd_seq = np.zeros(m, dtype=np.int64)
+        self.cmd_received = np.full(m, -np.inf)
+        self.holding = np.ones(m, dtype=bool)
+        self._hold_q = self.q.copy()
         self.seq = 0
         self.t0 = clock()
         self.t = 0.0
-        self.holding = True
-        self._hold_q = self.q.copy()
-        self._cmd: _Command | None = None
-        self._cmd_lock = threading.Lock()
-        self._counts: Counter = Counter()
-        self._drops: Counter = Counter()
-        self._drop_log_at = 0.0
+        self.accepted = np.zeros(m, dtype=np.int64)
+        self._drops = [dict.fromkeys(DROP_REASONS, 0) for _ in range(m)]
+        self.publish_errors = 0
+        self._drop_log_at = -np.inf
         self._drop_log_pending = 0
-        self.late_ticks = 0
-        self.max_lateness_s = 0.0
         self._stop = threading.Event()
+        self.loop = DeadlineLoop(self.period, self._tick, clock=clock, name=f"sim {ids[0]}")
         self._declared = False
-        self._pub = self._sub = self._queryable = self._token = None
-        self.info = RobotInfo(
-            robot_id=robot_id,
+        self._pubs: list = []
+        self._subs: list = []
+        self._queryables: list = []
+        self._tokens: list = []
+        self._state_format = state_format(n)
+        self._info_every = max(1, int(round(self.rate * INFO_POLL_S)))
+        self.infos = [RobotInfo(
+            robot_id=rid,
             model=robot.name,
             n_joints=n,
             joint_names=list(robot.joint_names),
             lower=[float(v) for v in np.clip(self.lower, -1e6, 1e6)],
             upper=[float(v) for v in np.clip(self.upper, -1e6, 1e6)],
             velocity_limit=[float(v) for v in self.vmax],
-        )
-        self._info_bytes = encode(self.info)
+        ) for rid in ids]
+        self._info_bytes = [encode(info) for info in self.infos]
 
-    # -- commands (called from Zenoh's thread: no Zenoh API here) -----------------------------
-    def on_command(self, data: bytes | bytearray | memoryview | str | None, now: float | None = None) -> bool:
-        """Validate one raw command; keep it as the latest if valid. Never raises."""
+    def index(self, robot_id: str) -> int:
+        """Row of ``robot_id`` in the state arrays."""
+        return self._index[robot_id]
+
+    # -- commands ----------------------------------------------------------------------------
+    def on_command(self, data, i: int = 0, now: float | None = None) -> bool:
+        """Validate one raw command for robot ``i``; keep it as its latest if valid. Never raises."""
         try:
-            if data is None:
-                raise ProtocolError("empty payload")
-            if len(data) > MAX_COMMAND_BYTES:
-                raise ProtocolError(f"payload of {len(data)} bytes exceeds {MAX_COMMAND_BYTES}")
-            cmd = decode(CommandPayload, data)
-            n = self.n_joints
-            if len(cmd.q) != n or len(cmd.qd) != n:
-                raise ProtocolError(f"q/qd have {len(cmd.q)}/{len(cmd.qd)} entries, the robot has {n} joints")
-            q = np.asarray(cmd.q, dtype=float)
-            qd = np.asarray(cmd.qd, dtype=float)
-            if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
-                raise ProtocolError("non-finite value")
-        except ProtocolError as exc:
-            self._drop("invalid", exc)
+            q, qd, seq = parse_command(data, self.n_joints)
+        except CommandRejected as exc:
+            self._drop(i, exc.reason, exc)
             return False
         except Exception as exc:  # anything unexpected from a hostile payload
-            self._drop("error", exc)
+            self._drop(i, "error", exc)
             return False
-        q = np.clip(q, self.lower, self.upper)
-        qd = np.clip(qd, -self.vmax, self.vmax)
-        stamp = self._clock() if now is None else now
-        with self._cmd_lock:
-            self._cmd = _Command(q, qd, int(cmd.seq), stamp)
-            self._counts["accepted"] += 1
+        try:
+            self._q_raw[i] = q  # clamped to the limits in ``step``, all robots at once
+            self._qd_raw[i] = qd
+        except (ValueError, TypeError, OverflowError) as exc:  # pragma: no cover - checked above
+            self._drop(i, "error", exc)
+            return False
+        self.cmd_seq[i] = seq
+        self.cmd_received[i] = self._clock() if now is None else now
+        self.accepted[i] += 1
         return True
 
-    def _drop(self, reason: str, exc: Exception) -> None:
-        with self._cmd_lock:
-            self._drops[reason] += 1
-            now = time.monotonic()
-            if now - self._drop_log_at >= DROP_LOG_PERIOD_S:
-                more = f" (+{self._drop_log_pending} more since the last report)" if self._drop_log_pending else ""
-                self._drop_log_at = now
-                self._drop_log_pending = 0
-                emit = True
-            else:
-                self._drop_log_pending += 1
-                emit = False
-        if emit:
-            log.warning("robot %s: dropped a command (%s): %s%s", self.robot_id, reason,
+    def _drop(self, i: int, reason: str, exc: Exception) -> None:
+        self._drops[i][reason] += 1
+        now = time.monotonic()
+        if now - self._drop_log_at >= DROP_LOG_PERIOD_S:
+            more = f" (+{self._drop_log_pending} more since the last report)" if self._drop_log_pending else ""
+            self._drop_log_at = now
+            self._drop_log_pending = 0
+            log.warning("robot %s: dropped a command (%s): %s%s", self.robot_ids[i], reason,
                         str(exc)[:200], more)
+        else:
+            self._drop_log_pending += 1
+
+    def _take_commands(self, now: float) -> None:
+        for i, sub in enumerate(self._subs):
+            try:
+                sample = sub.try_recv()
+            except Exception as exc:  # a closed session during shutdown
+                self._drop(i, "error", exc)
+                continue
+            if sample is not None:
+                try:
+                    data = sample.payload.to_bytes()
+                except Exception as exc:
+                    self._drop(i, "error", exc)
+                    continue
+                self.on_command(data, i, now)
 
     # -- simulation --------------------------------------------------------------------------
-    def step(self, now: float | None = None) -> dict:
-        """Advance one period; returns the state payload (a dict of the StatePayload schema)."""
+    def step(self, now: float | None = None) -> list[bytes]:
+        """Advance every robot one period; returns their state payloads (``StatePayload`` JSON)."""
         now = self._clock() if now is None else now
-        with self._cmd_lock:
-            cmd = self._cmd
-        if cmd is not None and now - cmd.received <= self.hold_after_s:
-            target, ff = cmd.q, cmd.qd
-            self.holding = False
+        np.clip(self._q_raw, self.lower, self.upper, out=self.q_cmd)
+        np.clip(self._qd_raw, -self.vmax, self.vmax, out=self.qd_cmd)
+        fresh = (now - self.cmd_received) <= self.hold_after_s
+        if fresh.all():
+            self.holding[:] = False
+            target, ff = self.q_cmd, self.qd_cmd
         else:
-            if not self.holding:
-                self._hold_q = self.q.copy()
-                self.holding = True
-            target, ff = self._hold_q, 0.0
+            start_hold = ~fresh & ~self.holding  # the position to hold is taken once
+            if start_hold.any():
+                self._hold_q[start_hold] = self.q[start_hold]
+            self.holding = ~fresh
+            f = fresh[:, None]
+            target = np.where(f, self.q_cmd, self._hold_q)
+            ff = np.where(f, self.qd_cmd, 0.0)
         # Every input is finite (validated on receipt / at construction): no per-tick check.
         q, qd = track(self.q, target, ff, self.period, self.kp, self.lower, self.upper, self.vmax,
                       self._gain)
         self.q, self.qd = q, qd
-        self.x = self.robot.ee_position_unchecked(q)
+        fk = self.robot.ee_position_unchecked
+        x = self.x
+        for i in range(self.count):
+            x[i] = fk(q[i])
         self.seq += 1
-        self.t = now - self.t0
-        return {"v": 1, "seq": self.seq, "t": self.t, "q": q.tolist(), "qd": qd.tolist(),
-                "x": self.x.tolist()}
+        self.t = t = now - self.t0
+        head = (self.seq, t)
+        fmt = self._state_format
+        return [(fmt % (head + tuple(row))).encode() for row in np.hstack((q, qd, x)).tolist()]
 
-    def stats(self) -> dict:
-        with self._cmd_lock:
+    def _tick(self, k: int, deadline: float) -> None:
+        now = self._clock()
+        self._take_commands(now)
+        states = self.step(now)
+        for pub, payload in zip(self._pubs, states):
+            try:
+                pub.put(payload)
+            except Exception as exc:  # a closed session during shutdown
+                self.publish_errors += 1
+                if self.publish_errors == 1 or self.publish_errors % 5000 == 0:
+                    log.warning("publishing states failed (%d times): %s", self.publish_errors, exc)
+        self._answer_queries(k)
+
+    def stats(self, robot_id: str | None = None) -> dict:
+        """Counters of one robot (``robot_id``), or of the process with ``robots`` per id."""
+        if robot_id is not None:
+            i = self.index(robot_id)
+            drops = dict(self._drops[i])
             return {
+                "robot_id": robot_id,
                 "seq": self.seq,
-                "accepted": self._counts["accepted"],
-                "dropped": dict(self._drops),
-                "dropped_total": sum(self._drops.values()),
-                "late_ticks": self.late_ticks,
-                "max_lateness_ms": 1000.0 * self.max_lateness_s,
-                "holding": self.holding,
+                "accepted": int(self.accepted[i]),
+                "dropped": drops,
+                "dropped_total": sum(drops.values()),
+                "holding": bool(self.holding[i]),
             }
+        loop = self.loop.stats()
+        return {
+            "count": self.count,
+            "seq": self.seq,
+            "late_ticks": loop["late"],
+            "skipped_ticks": loop["skipped"],
+            "tick_errors": loop["tick_errors"],
+            "max_lateness_ms": 1000.0 * loop["max_lateness_s"],
+            "lateness_p99_ms": 1000.0 * loop["lateness_p99_s"],
+            "us_per_tick": loop["step_mean_us"],
+            "publish_errors": self.publish_errors,
+            "robots": {rid: self.stats(rid) for rid in self.robot_ids},
+        }
 
     # -- fabric ------------------------------------------------------------------------------
     def declare(self) -> None:
-        """Declare publisher, subscriber, queryable and liveliness token on the session."""
+        """Declare, per robot, publisher, subscriber, queryable and liveliness token."""
         if self.session is None or self._declared:
             return
         import zenoh
 
         s = self.session
-        rid = self.robot_id
-        self._pub = s.declare_publisher(keys.robot_state(rid), express=True,
-                                        congestion_control=zenoh.CongestionControl.DROP)
-
-        def on_sample(sample) -> None:  # Zenoh thread: parse and store only
-            try:
-                data = sample.payload.to_bytes()
-            except Exception as exc:
-                self._drop("error", exc)
-                return
-            self.on_command(data)
-
-        self._sub = s.declare_subscriber(keys.robot_command(rid), on_sample)
-        self._queryable = s.declare_queryable(keys.robot_info(rid), zenoh.handlers.FifoChannel(64))
-        self._token = s.liveliness().declare_token(keys.alive_robot(rid))
+        for rid in self.robot_ids:
+            self._pubs.append(s.declare_publisher(keys.robot_state(rid), express=True,
+                                                  congestion_control=zenoh.CongestionControl.DROP))
+            self._subs.append(s.declare_subscriber(keys.robot_command(rid), zenoh.handlers.RingChannel(1)))
+            self._queryables.append(s.declare_queryable(keys.robot_info(rid), zenoh.handlers.FifoChannel(64)))
+            self._tokens.append(s.liveliness().declare_token(keys.alive_robot(rid)))
         self._declared = True
-        log.info("robot %s (%s) on the fabric, %d joints, %.0f Hz", rid, self.robot.name,
-                 self.n_joints, self.rate)
+        names = self.robot_ids[0] if self.count == 1 else f"{self.robot_ids[0]} ... {self.robot_ids[-1]}"
+        log.info("%d robot(s) %s (%s) on the fabric, %d joints, %.0f Hz", self.count, names,
+                 self.robot.name, self.n_joints, self.rate)
 
-    def _answer_queries(self, budget: int = 64) -> None:
-        if self._queryable is None:
-            return
-        for _ in range(budget):
-            try:
-                query = self._queryable.try_recv()
-            except Exception:
-                return
-            if query is None:
-                return
-            try:
-                with query:  # leaving the block finalises the query (the querier stops waiting)
-                    query.reply(keys.robot_info(self.robot_id), self._info_bytes)
-            except Exception as exc:
-                log.debug("info reply failed: %s", exc)
-
-    def _publish(self, state: dict) -> None:
-        if self._pub is None:
-            return
-        try:
-            self._pub.put(dumps(state))
-        except Exception as exc:  # a closed session during shutdown
-            self._counts["publish_errors"] += 1
-            if self._counts["publish_errors"] == 1 or self._counts["publish_errors"] % 5000 == 0:
-                log.warning("robot %s: publishing state failed: %s", self.robot_id, exc)
+    def _answer_queries(self, k: int, budget: int = 64) -> None:
+        """Poll the info queryables of the robots whose turn it is at tick ``k``."""
+        every = self._info_every
+        for i in range(k % every, len(self._queryables), every):
+            queryable = self._queryables[i]
+            for _ in range(budget):
+                try:
+                    query = queryable.try_recv()
+                except Exception:
+                    break
+                if query is None:
+                    break
+                try:
+                    with query:  # leaving the block finalises the query (the querier stops waiting)
+                        query.reply(keys.robot_info(self.robot_ids[i]), self._info_bytes[i])
+                except Exception as exc:
+                    log.debug("info reply failed: %s", exc)
 
     def stop(self) -> None:
         """Ask ``run`` to return (thread- and signal-safe)."""
@@ -330,37 +500,8 @@ class RobotSimulator:
     def run(self, duration: float | None = None) -> None:
         """Step and publish at ``rate`` Hz until ``stop()`` (or ``duration`` seconds)."""
         self.declare()
-        period = self.period
-        clock = self._clock
-        start = clock()
-        end = None if duration is None else start + duration
-        k = 0
-        info_every = max(1, int(round(self.rate * INFO_POLL_S)))
-        ticks = 0
         try:
-            while not self._stop.is_set():
-                deadline = start + k * period
-                now = clock()
-                if deadline > now:
-                    # Sleep to the absolute deadline; wake at it even on a signal.
-                    if self._stop.wait(deadline - now):
-                        break
-                    now = clock()
-                lateness = now - deadline
-                if lateness > period:
-                    self.late_ticks += 1
-                    self.max_lateness_s = max(self.max_lateness_s, lateness)
-                    # Re-base the schedule: no burst of catch-up ticks.
-                    start = now
-                    k = 0
-                state = self.step(now)
-                self._publish(state)
-                if ticks % info_every == 0:
-                    self._answer_queries()
-                ticks += 1
-                k += 1
-                if end is not None and now >= end:
-                    break
+            self.loop.run(self._stop, duration)
         finally:
             self.close()
 
@@ -369,12 +510,14 @@ class RobotSimulator:
         if not self._declared:
             return
         self._declared = False
-        for ent in (self._token, self._queryable, self._sub, self._pub):
-            if ent is None:
-                continue
+        for ent in (*self._tokens, *self._queryables, *self._subs, *self._pubs):
             try:
                 ent.undeclare()
             except Exception as exc:
                 log.debug("undeclare failed: %s", exc)
-        self._token = self._queryable = self._sub = self._pub = None
-        log.info("robot %s stopped: %s", self.robot_id, self.stats())
+        self._tokens, self._queryables, self._subs, self._pubs = [], [], [], []
+        st = self.stats()
+        dropped = sum(r["dropped_total"] for r in st["robots"].values())
+        log.info("%d robot(s) stopped after %d ticks: %d late, %d skipped, max lateness %.2f ms, "
+                 "%d commands accepted, %d dropped", self.count, st["seq"], st["late_ticks"],
+                 st["skipped_ticks"], st["max_lateness_ms"], int(self.accepted.sum()), dropped)

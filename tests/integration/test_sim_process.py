@@ -193,8 +193,13 @@ def test_sigint_is_a_clean_exit(endpoint, client):
     (("--robot", "planar3", "--q0", "1,2"), "q0 must be 3 finite joint positions"),
     (("--robot", "planar3", "--q0", "1,nan,2"), "q0 must be 3 finite joint positions"),
     (("--robot", "planar3", "--q0", "1,x,2"), "--q0 must be 3 numbers"),
-    (("--robot", "planar3", "--rate", "0.5"), "rate must be within [1, 10000] Hz"),
+    (("--robot", "planar3", "--rate", "0.5"), "rate must be within [1, 2000] Hz"),
+    (("--robot", "planar3", "--rate", "2001"), "rate must be within [1, 2000] Hz"),
     (("--robot", "planar3", "--id", "bad/id"), "invalid robot id"),
+    (("--robot", "planar3", "--id", "bad/id", "--count", "3"), "invalid robot id"),
+    (("--robot", "planar3", "--count", "0"), "count must be within [1, 100]"),
+    (("--robot", "planar3", "--count", "101"), "count must be within [1, 100]"),
+    (("--robot", "planar3", "--id", "a" * 63, "--count", "10"), "is too long"),
 ])
 def test_bad_arguments_are_one_line_errors(args, message):
     proc = subprocess.run(sim_cmd(*args, "--connect", "tcp/127.0.0.1:1"), cwd=ROOT,
@@ -213,3 +218,55 @@ def test_dmp_coach_sim_is_the_same_command():
                           env={**os.environ})
     assert proc.returncode == 2
     assert "unknown robot" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_one_process_hosts_many_robots_each_its_own(endpoint, client):
+    """A count-3 sim: three robots live, each follows its own commands only, each publishes
+    its own states with increasing seq; an id already on the fabric is refused."""
+    ids = ["multi-1", "multi-2", "multi-3"]
+    states = {rid: States(client, rid) for rid in ids}
+    proc = start_sim(endpoint, "planar3", "multi", "--count", "3", "--q0", "0,0,0")
+    try:
+        for rid in ids:
+            assert wait_for(lambda: states[rid].count() > 20), \
+                proc.stderr.read() if proc.poll() is not None else f"no states of {rid}"
+        assert wait_for(lambda: set(map(keys.alive_robot, ids)) <= alive_robots(client))
+        for rid in ids:
+            replies = [r.ok for r in client.get(keys.robot_info(rid), timeout=5.0) if r.ok]
+            info = RobotInfo.model_validate_json(replies[0].payload.to_bytes())
+            assert info.robot_id == rid and info.model == "planar3"
+
+        # Robot 1 and robot 3 get different targets; robot 2 gets none.
+        targets = {"multi-1": [0.5, -0.5, 0.25], "multi-3": [-1.0, 0.75, 1.5]}
+        pubs = {rid: client.declare_publisher(keys.robot_command(rid)) for rid in targets}
+
+        def reached() -> bool:
+            for i, (rid, target) in enumerate(targets.items()):
+                pubs[rid].put(json.dumps({"v": 1, "seq": i, "t": 0.0, "q": target, "qd": [0.0] * 3}))
+            return all(np.allclose(states[rid].last().q, t, atol=1e-3) for rid, t in targets.items())
+
+        assert wait_for(reached, timeout=30, step=0.01)
+        for pub in pubs.values():
+            pub.undeclare()
+        np.testing.assert_allclose(states["multi-2"].last().q, [0.0, 0.0, 0.0], atol=1e-12)
+
+        # Each robot's own stream: strictly increasing seq, in limits, finite.
+        for rid in ids:
+            seen = states[rid].all()
+            seqs = [x.seq for x in seen]
+            assert all(b > a for a, b in zip(seqs, seqs[1:])), rid
+            assert np.all(np.abs(np.array([x.q for x in seen])) <= np.pi + 1e-9)
+
+        # The same id from another process is refused before it is declared twice.
+        dup = subprocess.run(sim_cmd("--robot", "planar3", "--id", "multi-2", "--connect", endpoint), cwd=ROOT,
+                             capture_output=True, text=True, timeout=60)
+        assert dup.returncode == 2
+        assert "'multi-2' is already on the fabric" in dup.stderr and "Traceback" not in dup.stderr
+        assert len(dup.stderr.strip().splitlines()) == 1
+        assert proc.poll() is None
+    finally:
+        rc = stop(proc, signal.SIGTERM)
+        for st in states.values():
+            st.close()
+    assert rc == 0, proc.stderr.read()
+    assert wait_for(lambda: not set(map(keys.alive_robot, ids)) & alive_robots(client), timeout=10)

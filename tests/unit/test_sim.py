@@ -8,8 +8,18 @@ import numpy as np
 import pytest
 
 from robot_sim.robots import load_robot
-from robot_sim.sim import MAX_COMMAND_BYTES, RobotSimulator, default_q0, track
-from server.wire.protocol import RobotInfo, StatePayload
+from robot_sim.sim import (
+    DROP_REASONS,
+    MAX_COMMAND_BYTES,
+    CommandRejected,
+    RobotSimulator,
+    default_q0,
+    encode_state,
+    parse_command,
+    robot_ids,
+    track,
+)
+from server.wire.protocol import CommandPayload, ProtocolError, RobotInfo, StatePayload, decode
 
 
 class FakeClock:
@@ -36,13 +46,18 @@ def cmd(q, qd=None, seq=0):
     return json.dumps({"v": 1, "seq": seq, "t": 0.0, "q": q, "qd": [0.0] * len(q) if qd is None else list(qd)})
 
 
+def step(sim, i=0):
+    """One tick; robot ``i``'s published state, decoded."""
+    return json.loads(sim.step()[i])
+
+
 def run(sim, clock, steps, command=None):
     states = []
     for _ in range(steps):
         clock.t += sim.period
         if command is not None:
             sim.on_command(command)
-        states.append(sim.step())
+        states.append(step(sim))
     return states
 
 
@@ -85,7 +100,7 @@ def test_far_out_of_range_commands_respect_position_and_velocity_limits(robot):
 
 def test_tracks_a_moving_command(robot):
     sim, clock = make_sim(robot)
-    q0 = sim.q.copy()
+    q0 = sim.q[0].copy()
     w = 2 * np.pi * 0.5
     amp = 0.2
     errs = []
@@ -93,52 +108,85 @@ def test_tracks_a_moving_command(robot):
         clock.t += sim.period
         t = k * sim.period
         sim.on_command(cmd(q0 + amp * np.sin(w * t), qd=amp * w * np.cos(w * t) * np.ones(robot.n_joints)))
-        s = sim.step()
+        s = step(sim)
         errs.append(np.max(np.abs(np.array(s["q"]) - (q0 + amp * np.sin(w * t)))))
     assert max(errs[500:]) < 0.01  # feed-forward + kp: tight tracking once settled
 
 
 BAD_PAYLOADS = [
-    b"not json",
-    b"",
-    b"[1, 2, 3]",
-    b"null",
-    b'{"v": 1, "seq": 0, "t": 0, "q": [NaN, 0, 0], "qd": [0, 0, 0]}',
-    b'{"v": 1, "seq": 0, "t": 0, "q": [Infinity, 0, 0], "qd": [0, 0, 0]}',
-    b'{"v": 1, "seq": 0, "t": 0, "q": [0, 0, 0], "qd": [-Infinity, 0, 0]}',
-    b'{"v": 1, "seq": 0, "t": 0, "q": [1e400, 0, 0], "qd": [0, 0, 0]}',
-    b'{"v": 1, "seq": 0, "t": 0, "q": [0, 0], "qd": [0, 0]}',
-    b'{"v": 1, "seq": 0, "t": 0, "q": [0, 0, 0, 0], "qd": [0, 0, 0, 0]}',
-    b'{"v": 1, "seq": 0, "t": 0, "q": [0, 0, 0], "qd": [0, 0]}',
-    b'{"v": 1, "seq": 0, "t": 0, "q": ["a", 0, 0], "qd": [0, 0, 0]}',
-    b'{"v": 1, "seq": 0, "t": 0, "q": {"a": 1}, "qd": [0, 0, 0]}',
-    b'{"v": 1, "seq": 0, "t": 0, "q": null, "qd": [0, 0, 0]}',
-    b'{"v": 2, "seq": 0, "t": 0, "q": [0, 0, 0], "qd": [0, 0, 0]}',
-    b'{"v": 1, "seq": -1, "t": 0, "q": [0, 0, 0], "qd": [0, 0, 0]}',
-    b"\xff\xfe\x00garbage",
-    b"[" * 100_000,
-    b'{"v": 1, "seq": 0, "t": 0, "q": [' + b"0," * 20_000 + b"0]}",
-    b" " * (MAX_COMMAND_BYTES + 1),
+    (b"not json", "schema"),
+    (b"", "size"),
+    (b"[1, 2, 3]", "schema"),
+    (b"null", "schema"),
+    (b'{"v": 1, "seq": 0, "t": 0, "q": [NaN, 0, 0], "qd": [0, 0, 0]}', "non_finite"),
+    (b'{"v": 1, "seq": 0, "t": 0, "q": [Infinity, 0, 0], "qd": [0, 0, 0]}', "non_finite"),
+    (b'{"v": 1, "seq": 0, "t": 0, "q": [0, 0, 0], "qd": [-Infinity, 0, 0]}', "non_finite"),
+    (b'{"v": 1, "seq": 0, "t": 0, "q": [1e400, 0, 0], "qd": [0, 0, 0]}', "non_finite"),
+    (b'{"v": 1, "seq": 0, "t": 1e400, "q": [0, 0, 0], "qd": [0, 0, 0]}', "non_finite"),
+    (b'{"v": 1, "seq": 0, "t": 0, "q": [2e6, 0, 0], "qd": [0, 0, 0]}', "schema"),
+    (b'{"v": 1, "seq": 0, "t": 0, "q": [0, 0], "qd": [0, 0]}', "n_joints"),
+    (b'{"v": 1, "seq": 0, "t": 0, "q": [0, 0, 0, 0], "qd": [0, 0, 0, 0]}', "n_joints"),
+    (b'{"v": 1, "seq": 0, "t": 0, "q": [0, 0, 0], "qd": [0, 0]}', "n_joints"),
+    (b'{"v": 1, "seq": 0, "t": 0, "q": ["a", 0, 0], "qd": [0, 0, 0]}', "schema"),
+    (b'{"v": 1, "seq": 0, "t": 0, "q": ["1", "2", "3"], "qd": [0, 0, 0]}', "schema"),
+    (b'{"v": 1, "seq": 0, "t": 0, "q": [[0], [0], [0]], "qd": [0, 0, 0]}', "schema"),
+    (b'{"v": 1, "seq": 0, "t": 0, "q": [1' + b"0" * 400 + b', 0, 0], "qd": [0, 0, 0]}', "schema"),
+    (b'{"v": 1, "seq": 0, "t": 0, "q": {"a": 1}, "qd": [0, 0, 0]}', "schema"),
+    (b'{"v": 1, "seq": 0, "t": 0, "q": null, "qd": [0, 0, 0]}', "schema"),
+    (b'{"v": 1, "seq": 0, "t": 0, "qd": [0, 0, 0]}', "schema"),
+    (b'{"v": 1, "seq": 0, "q": [0, 0, 0], "qd": [0, 0, 0]}', "schema"),
+    (b'{"v": 1, "seq": 0, "t": -1, "q": [0, 0, 0], "qd": [0, 0, 0]}', "schema"),
+    (b'{"v": 2, "seq": 0, "t": 0, "q": [0, 0, 0], "qd": [0, 0, 0]}', "schema"),
+    (b'{"v": true, "seq": 0, "t": 0, "q": [0, 0, 0], "qd": [0, 0, 0]}', "schema"),
+    (b'{"v": 1, "seq": -1, "t": 0, "q": [0, 0, 0], "qd": [0, 0, 0]}', "schema"),
+    (b'{"v": 1, "seq": 1.5, "t": 0, "q": [0, 0, 0], "qd": [0, 0, 0]}', "schema"),
+    (b'{"v": 1, "t": 0, "q": [0, 0, 0], "qd": [0, 0, 0]}', "schema"),
+    (b"\xff\xfe\x00garbage", "schema"),
+    (b"[" * 10_000, "schema"),
+    (b"[" * 100_000, "size"),
+    (b'{"v": 1, "seq": 0, "t": 0, "q": [' + b"0," * 20_000 + b"0]}", "size"),
+    (b" " * (MAX_COMMAND_BYTES + 1), "size"),
 ]
 
 
-@pytest.mark.parametrize("payload", BAD_PAYLOADS, ids=range(len(BAD_PAYLOADS)))
-def test_bad_commands_are_dropped_and_counted(payload):
+@pytest.mark.parametrize("payload, reason", BAD_PAYLOADS, ids=range(len(BAD_PAYLOADS)))
+def test_bad_commands_are_dropped_and_counted_per_reason(payload, reason):
     robot = load_robot("planar3")
     sim, clock = make_sim(robot)
-    q_before = sim.q.copy()
+    q_before = sim.q[0].copy()
     assert sim.on_command(payload) is False
-    st = sim.stats()
+    st = sim.stats("r1")
     assert st["dropped_total"] == 1 and st["accepted"] == 0
+    assert st["dropped"][reason] == 1, st["dropped"]
     states = run(sim, clock, 50)
     assert_safe(sim, states)
     np.testing.assert_allclose(states[-1]["q"], q_before)  # nothing moved it
 
 
+def test_the_schema_rejects_what_parse_command_rejects():
+    # parse_command is a fast path of the CommandPayload schema, a little stricter: it does not
+    # coerce strings or booleans to numbers. Every other payload above the schema refuses too.
+    stricter = {b'{"v": 1, "seq": 0, "t": 0, "q": ["1", "2", "3"], "qd": [0, 0, 0]}',
+                b'{"v": true, "seq": 0, "t": 0, "q": [0, 0, 0], "qd": [0, 0, 0]}'}
+    for payload, reason in BAD_PAYLOADS:
+        if reason == "n_joints" or (reason == "size" and payload) or payload in stricter:
+            continue  # the joint count is the robot's rule; the size cap is the sim's own
+        with pytest.raises(ProtocolError):
+            decode(CommandPayload, payload)
+    good = cmd([0.1, -0.2, 0.3], qd=[1.0, 2.0, -3.0], seq=7)
+    q, qd, seq = parse_command(good, 3)
+    ref = decode(CommandPayload, good)
+    assert q == ref.q and qd == ref.qd and seq == ref.seq == 7
+    with pytest.raises(CommandRejected) as err:
+        parse_command(good, 4)
+    assert err.value.reason == "n_joints"
+    assert set(DROP_REASONS) == set(RobotSimulator(robot_ids=["a"], robot=load_robot("planar3")).stats("a")["dropped"])
+
+
 def test_bad_commands_between_good_ones_do_not_disturb(robot):
     sim, clock = make_sim(robot)
     n = robot.n_joints
-    target = np.clip(sim.q + 0.3, sim.lower, sim.upper)
+    target = np.clip(sim.q[0] + 0.3, sim.lower, sim.upper)
     good = cmd(target)
     bad = [b"{", cmd([float("nan")] * n), cmd([float("inf")] * n), cmd([0.0] * (n + 1)), None, b"x" * 10**6]
     states = []
@@ -146,10 +194,10 @@ def test_bad_commands_between_good_ones_do_not_disturb(robot):
         clock.t += sim.period
         sim.on_command(good)
         sim.on_command(bad[k % len(bad)])
-        states.append(sim.step())
+        states.append(step(sim))
     assert_safe(sim, states)
     np.testing.assert_allclose(states[-1]["q"], target, atol=1e-6)
-    st = sim.stats()
+    st = sim.stats("r1")
     assert st["accepted"] == 1500 and st["dropped_total"] == 1500
 
 
@@ -157,12 +205,12 @@ def test_holds_position_when_commands_stop(robot):
     sim, clock = make_sim(robot)
     n = robot.n_joints
     # Command a motion towards a far target (velocity-saturated), then stop commanding.
-    target = np.clip(sim.q + 2.0, sim.lower, sim.upper)
+    target = np.clip(sim.q[0] + 2.0, sim.lower, sim.upper)
     run(sim, clock, 20, cmd(target, qd=np.zeros(n)))
-    assert not sim.holding
-    moving_q = sim.q.copy()
+    assert not sim.holding[0]
+    moving_q = sim.q[0].copy()
     states = run(sim, clock, int(0.1 / sim.period) + 1)  # within the hold timeout it still moves
-    assert sim.holding
+    assert sim.holding[0]
     held = np.array(states[-1]["q"])
     assert not np.allclose(held, moving_q)
     later = run(sim, clock, 500)
@@ -173,16 +221,16 @@ def test_holds_position_when_commands_stop(robot):
     assert_safe(sim, states + later)
     # A new command resumes tracking.
     run(sim, clock, 2000, cmd(target))
-    np.testing.assert_allclose(sim.q, target, atol=1e-6)
+    np.testing.assert_allclose(sim.q[0], target, atol=1e-6)
 
 
 def test_state_and_info_match_the_protocol(robot):
     sim, clock = make_sim(robot)
     clock.t += sim.period
-    state = StatePayload.model_validate(sim.step())
+    state = StatePayload.model_validate_json(sim.step()[0])
     assert len(state.q) == robot.n_joints
     np.testing.assert_allclose(state.x, robot.ee_position(np.array(state.q)))
-    info = RobotInfo.model_validate_json(sim._info_bytes)
+    info = RobotInfo.model_validate_json(sim._info_bytes[0])
     assert info.model == robot.name and info.n_joints == robot.n_joints
     assert load_robot(info.model).n_joints == robot.n_joints
 
@@ -190,7 +238,7 @@ def test_state_and_info_match_the_protocol(robot):
 def test_q0_override_is_clamped_and_checked():
     robot = load_robot("planar3")
     sim, _ = make_sim(robot, q0=[10.0, 0.0, -10.0])
-    np.testing.assert_allclose(sim.q, [np.pi, 0.0, -np.pi])
+    np.testing.assert_allclose(sim.q[0], [np.pi, 0.0, -np.pi])
     with pytest.raises(ValueError):
         make_sim(robot, q0=[0.0, 0.0])
     with pytest.raises(ValueError):
@@ -211,8 +259,8 @@ def test_low_rates_converge_monotonically_without_overshoot(robot, rate):
     sim, clock = make_sim(robot, rate=rate)
     assert sim.kp * sim.period > 2
     for offset in (0.3, -1.5):  # one step inside the speed limit, one saturated
-        target = np.clip(sim.q + offset, sim.lower, sim.upper)
-        e0 = target - sim.q
+        target = np.clip(sim.q[0] + offset, sim.lower, sim.upper)
+        e0 = target - sim.q[0]
         states = run(sim, clock, 60, cmd(target))
         assert_safe(sim, states)
         err = target - np.array([s["q"] for s in states])
@@ -232,31 +280,35 @@ def test_tracking_step_is_the_exact_first_order_decay():
     assert tracking_gain(50.0, 1e-4) == pytest.approx(50.0, rel=1e-2)  # ~kp at high rates
 
 
-def test_info_queries_are_polled_every_few_ticks():
+def test_info_queries_are_polled_every_few_ticks_spread_over_the_robots():
     robot = load_robot("planar3")
-    sim = RobotSimulator(robot, "r1", None, rate=500.0)
+    sim = RobotSimulator(robot, ["a", "b", "c"], None, rate=500.0)
+    polls = []
 
     class Queryable:
-        polls = 0
+        def __init__(self, i):
+            self.i = i
 
         def try_recv(self):
-            Queryable.polls += 1
+            polls.append((ticks[0], self.i))
             return None
 
-    sim._queryable = Queryable()
-    ticks = []
-    step = sim.step
+    sim._queryables = [Queryable(i) for i in range(3)]
+    ticks = [0]
+    tick = sim._tick
 
-    def counted_step(now=None):
-        ticks.append(1)
-        if len(ticks) == 100:
+    def counted_tick(k, deadline):
+        tick(k, deadline)
+        ticks[0] += 1
+        if ticks[0] == 100:
             sim.stop()
-        return step(now)
 
-    sim.step = counted_step
+    sim.loop.step = counted_tick
     sim.run()
-    assert len(ticks) == 100
-    assert Queryable.polls == 4  # ticks 0, 25, 50, 75 at 500 Hz (every 50 ms)
+    assert ticks[0] == 100
+    # every robot every 25th tick at 500 Hz (every 50 ms), each at its own tick
+    for i in range(3):
+        assert [t for t, j in polls if j == i] == [i, 25 + i, 50 + i, 75 + i]
 
 
 def test_kp_and_rate_are_checked():
@@ -264,7 +316,7 @@ def test_kp_and_rate_are_checked():
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="kp"):
             make_sim(robot, kp=bad)
-    for bad in (0.5, 10_001.0, float("nan")):
+    for bad in (0.5, 2001.0, float("nan")):
         with pytest.raises(ValueError, match="rate"):
             make_sim(robot, rate=bad)
 
@@ -283,3 +335,67 @@ def test_robot_neutral_and_unchecked_ee_position(robot):
         x_before = x.copy()
         robot.ee_position_unchecked(q + 0.1)
         np.testing.assert_array_equal(x, x_before)  # a fresh array, not a view into data
+
+
+def test_robot_ids_of_a_process():
+    assert robot_ids("planar3", 1) == ["planar3"]
+    assert robot_ids("p", 3) == ["p-1", "p-2", "p-3"]
+    assert len(robot_ids("p", 100)) == 100
+    for bad in (0, 101, -1):
+        with pytest.raises(ValueError, match=r"count must be within \[1, 100\]"):
+            robot_ids("p", bad)
+    with pytest.raises(ValueError, match="invalid robot id"):
+        robot_ids("bad/id", 2)
+    with pytest.raises(ValueError, match="too long"):
+        robot_ids("a" * 63, 12)  # "aaa...-12" has 66 characters
+    assert robot_ids("a" * 64, 1) == ["a" * 64]
+    with pytest.raises(ValueError, match="distinct"):
+        RobotSimulator(load_robot("planar3"), ["a", "a"])
+
+
+def test_a_batch_steps_each_robot_exactly_as_a_robot_alone(robot):
+    """Three robots in one process: each follows its own commands, as three single sims would."""
+    ids = ["b-1", "b-2", "b-3"]
+    clock = FakeClock()
+    batch = RobotSimulator(robot, ids, None, clock=clock)
+    alone = [RobotSimulator(robot, rid, None, clock=clock) for rid in ids]
+    n = robot.n_joints
+    rng = np.random.default_rng(3)
+    targets = [np.clip(batch.q[0] + rng.uniform(-1, 1, n), batch.lower, batch.upper) for _ in ids]
+    for k in range(400):
+        clock.t += batch.period
+        for i, target in enumerate(targets):
+            if i == 1 and k >= 100:
+                continue  # robot 2 stops being commanded: it alone goes into hold
+            c = cmd(target, qd=0.1 * np.ones(n), seq=k)
+            batch.on_command(c, i)
+            alone[i].on_command(c)
+        if k % 7 == 0:
+            batch.on_command(b"{bad", 2)
+            alone[2].on_command(b"{bad")
+        got = batch.step()
+        for i in range(3):
+            assert got[i] == alone[i].step()[0]
+    assert batch.holding.tolist() == [False, True, False]
+    states = [StatePayload.model_validate_json(p) for p in batch.step()]
+    assert [s.seq for s in states] == [401] * 3
+    assert not np.allclose(states[0].q, states[2].q)  # different commands, different robots
+    assert batch.stats("b-3")["dropped"]["schema"] == 58 and batch.stats("b-1")["dropped_total"] == 0
+    assert [batch.stats(r)["accepted"] for r in ids] == [400, 100, 400]
+    infos = [RobotInfo.model_validate_json(b) for b in batch._info_bytes]
+    assert [i.robot_id for i in infos] == ids
+
+
+def test_encoded_states_are_the_protocol_and_exact():
+    q, qd, x = [0.1, -2.5e-17, 3.0], [1e5, -0.0, 7.0], [1 / 3, 2.0, -1.0]
+    raw = encode_state(12, 0.25, q, qd, x)
+    state = StatePayload.model_validate_json(raw)
+    assert state.seq == 12 and state.t == 0.25
+    assert state.q == q and state.qd == qd and state.x[1:] == x[1:]  # short values exactly
+    assert state.x[0] == pytest.approx(1 / 3, rel=1e-12, abs=0)  # 12 significant digits
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        v = rng.normal(0, 10.0 ** rng.integers(-8, 6), 17).tolist()
+        back = json.loads(encode_state(1, 1e6 + 0.123456789, v[:7], v[7:14], v[14:]))
+        np.testing.assert_allclose(back["q"] + back["qd"] + back["x"], v, rtol=5e-12, atol=0)
+        assert back["t"] == 1e6 + 0.123456789  # the time stamp is exact
