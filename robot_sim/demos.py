@@ -1,6 +1,6 @@
 """Demonstrations: the joint trajectories a DMP imitates before coaching starts.
 
-The reference demonstrations of DESIGN section 2 are generated here (a circle per robot,
+The reference demonstrations (README, "Decisions": the experiments) are generated here (a circle per robot,
 exactly one period of an exactly periodic joint path); recorded ones are read from CSV or
 NPZ files by :func:`load_demonstration` and written by :func:`save_demonstration`.
 """
@@ -17,6 +17,8 @@ import numpy as np
 from robot_sim.robots import Robot, load_robot
 
 __all__ = [
+    "MAX_GAP",
+    "MIN_PERIODS",
     "MIN_SAMPLES",
     "Demonstration",
     "DemonstrationError",
@@ -29,6 +31,15 @@ __all__ = [
 
 MIN_SAMPLES = 10
 """Fewest samples a loaded demonstration may have."""
+
+MIN_PERIODS = 2.0
+"""Fewest periods a recording must span (its frequency and its pattern need two)."""
+
+MAX_GAP = 3.0
+"""A recorded time step longer than this many median steps is a gap."""
+
+STILL_JOINT = 1e-9
+"""A joint whose recorded range is below this (relative to its value, rad) never moves."""
 
 # Relative spread of the time steps below which a recording counts as uniformly sampled.
 _UNIFORM_RTOL = 1e-6
@@ -100,7 +111,7 @@ class Demonstration:
 
 
 # --------------------------------------------------------------------------------------
-# Reference demonstrations (DESIGN section 2)
+# Reference demonstrations
 # --------------------------------------------------------------------------------------
 
 # Orientation of link 3 held fixed along the planar circle, and the elbow branch: chosen
@@ -310,7 +321,7 @@ def _talos_circle(name, radius, frequency_hz, q_ref, dt):
 
 
 def default_demonstration(robot: Robot) -> Demonstration:
-    """The reference demonstration of DESIGN section 2 for a built-in robot.
+    """The reference demonstration of a built-in robot (one period of a circle).
 
     ``planar3``: :func:`planar_circle`; ``talos_left_arm``: :func:`talos_circle`.
 
@@ -336,7 +347,7 @@ def default_demonstration(robot: Robot) -> Demonstration:
 # --------------------------------------------------------------------------------------
 
 
-def load_demonstration(path, n_joints: int) -> Demonstration:
+def load_demonstration(path, n_joints: int, frequency_hz: float | None = None) -> Demonstration:
     """Read a recorded demonstration from a CSV or NPZ file.
 
     CSV: one row per sample, columns ``time, q_1, ..., q_n`` separated by commas,
@@ -346,7 +357,9 @@ def load_demonstration(path, n_joints: int) -> Demonstration:
 
     The time is shifted to start at 0. A non-uniformly sampled recording is resampled,
     by linear interpolation per joint, onto a uniform grid whose step is the median of
-    the recorded steps (spanning the recorded duration, the last partial step dropped).
+    the recorded steps (spanning the recorded duration, the last partial step dropped);
+    a step longer than :data:`MAX_GAP` median steps is a gap and refused (interpolating
+    across it would invent motion).
 
     Parameters
     ----------
@@ -354,18 +367,23 @@ def load_demonstration(path, n_joints: int) -> Demonstration:
         ``.csv`` (or ``.txt``) or ``.npz`` file.
     n_joints : int
         Number of joints the robot has.
+    frequency_hz : float, optional
+        The recording's frequency, if known: it must then span at least
+        :data:`MIN_PERIODS` periods. Without it the imitation extracts the frequency and
+        counts the periods itself.
 
     Returns
     -------
     Demonstration
-        ``frequency_hz=None`` (the oscillator finds it), ``periodic=False``.
+        ``frequency_hz`` as given (None: the imitation extracts it), ``periodic=False``.
 
     Raises
     ------
     DemonstrationError
         Missing file, unknown extension, unreadable or malformed content, wrong joint
         count, non-finite values, fewer than ``MIN_SAMPLES`` samples, time not strictly
-        increasing.
+        increasing, a gap, a joint that never moves, fewer than two periods of
+        ``frequency_hz``.
     """
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
@@ -386,9 +404,31 @@ def load_demonstration(path, n_joints: int) -> Demonstration:
             f"{path}: time not strictly increasing at sample {bad[0] + 1} "
             f"({t[bad[0]]!r} then {t[bad[0] + 1]!r})"
         )
+    median = float(np.median(steps))
+    gap = int(np.argmax(steps))
+    if steps[gap] > MAX_GAP * median:
+        raise DemonstrationError(
+            f"{path}: gap of {steps[gap]:.4g} s at t = {t[gap] - t[0]:.4g} s (sample {gap + 1}), "
+            f"the recording's step is {median:.4g} s: record without interruption"
+        )
+    still = np.flatnonzero(np.ptp(q, axis=0) <= STILL_JOINT * np.maximum(1.0, np.abs(q).max(axis=0)))
+    if still.size:
+        raise DemonstrationError(
+            f"{path}: joint {still[0] + 1} never moves (constant {q[0, still[0]]:.6g}): "
+            "a dead channel or a wrong column? every joint must be recorded"
+        )
     t, q = _uniform(t, q)
+    if frequency_hz is not None:
+        if not (math.isfinite(frequency_hz) and frequency_hz > 0):
+            raise DemonstrationError(f"frequency must be a positive number of Hz, got {frequency_hz!r}")
+        periods = (t[-1] - t[0] + median) * frequency_hz
+        if periods < MIN_PERIODS:
+            raise DemonstrationError(
+                f"{path}: {periods:.2f} periods of {frequency_hz:g} Hz; record at least {MIN_PERIODS:g} "
+                f"({MIN_PERIODS / frequency_hz:.3g} s; 3 or more is better)"
+            )
     stem = os.path.splitext(os.path.basename(path))[0]
-    return Demonstration(t - t[0], q, None, False, stem)
+    return Demonstration(t - t[0], q, None if frequency_hz is None else float(frequency_hz), False, stem)
 
 
 def _unknown_type(ext: str) -> str:

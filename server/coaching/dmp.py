@@ -13,6 +13,7 @@ import numpy as np
 from numba import njit
 
 from server.coaching.parameters import DMPParameters
+from server.coaching.phase import require_omega
 
 TWO_PI = 2.0 * math.pi
 
@@ -67,13 +68,15 @@ def periodic_limit_cycle(weights, centers, width, amplitude, goal, alpha_z, beta
     """Joint positions of the periodic DMP over one period after ``periods`` settling periods.
 
     Integrates eq. 4-7 with a fixed frequency from phase 0 and ``(y0, z0)``; returns
-    ``(n_samples, n_joints)`` positions at phases ``2 pi k / n_samples`` of the last period.
+    ``(n_samples, n_joints)`` positions at phases ``2 pi k / n_samples`` of the last period,
+    interpolated linearly between the two integration steps around each such phase.
     """
     n_joints = weights.shape[0]
     steps_per_period = max(int(round(TWO_PI / (omega * dt))), 1)
     y = y0.copy()
     z = z0.copy()
     y_dot = np.zeros(n_joints)
+    y_before = np.zeros(n_joints)
     psi = np.zeros(centers.shape[0])
     f = np.zeros(n_joints)
     out = np.zeros((n_samples, n_joints))
@@ -81,21 +84,25 @@ def periodic_limit_cycle(weights, centers, width, amplitude, goal, alpha_z, beta
     total = (periods + 1) * steps_per_period
     next_sample = 0
     for k in range(total):
-        if k >= periods * steps_per_period:
-            local = k - periods * steps_per_period
-            while next_sample < n_samples and next_sample * steps_per_period <= local * n_samples:
-                out[next_sample] = y
-                next_sample += 1
+        y_before[:] = y
         phase = (k * step_omega * dt) % TWO_PI
         periodic_dmp_step(phase, step_omega, dt, weights, centers, width, amplitude, goal, alpha_z, beta_z, y, z, y_dot, psi, f)
-    while next_sample < n_samples:
-        out[next_sample] = y
-        next_sample += 1
+        local = k - periods * steps_per_period  # y_before is the state at phase 2 pi local / steps
+        if local >= 0:
+            while next_sample < n_samples and next_sample * steps_per_period < (local + 1) * n_samples:
+                frac = next_sample * steps_per_period / n_samples - local
+                for j in range(n_joints):
+                    out[next_sample, j] = y_before[j] + frac * (y[j] - y_before[j])
+                next_sample += 1
     return out
 
 
 def imitation_target(y_d, y_d_dot, y_d_ddot, goal, omega, alpha_z, beta_z):
-    """Target of the forcing term for imitation, ``f_d = y''/Omega^2 - a_z (b_z (g - y) - y'/Omega)`` (eq. 8)."""
+    """Target of the forcing term for imitation, ``f_d = y''/Omega^2 - a_z (b_z (g - y) - y'/Omega)`` (eq. 8).
+
+    Raises ValueError for an Omega below :data:`~server.coaching.phase.OMEGA_MIN`.
+    """
+    omega = require_omega(omega)
     return y_d_ddot / omega**2 - alpha_z * (beta_z * (goal - y_d) - y_d_dot / omega)
 
 
@@ -147,6 +154,7 @@ class PeriodicDMP:
 
     def reset(self, y, y_dot=None, omega: float = 1.0) -> None:
         """Set the state: position ``y`` and velocity ``y_dot`` (z = y_dot / Omega)."""
+        omega = require_omega(omega)
         self.y[:] = y
         self.y_dot[:] = 0.0 if y_dot is None else y_dot
         self.z[:] = self.y_dot / omega
@@ -172,6 +180,9 @@ class PeriodicDMP:
     def limit_cycle(self, omega: float, dt: float, n_samples: int = 200, weights=None, periods: int = 3) -> np.ndarray:
         """Joint positions over one steady period, ``(n_samples, n_joints)`` at phases ``2 pi k / n``."""
         p = self.parameters
+        omega = require_omega(omega)
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
         w = self.weights if weights is None else np.ascontiguousarray(weights, dtype=float)
         return periodic_limit_cycle(
             w, self.centers, self.width, p.amplitude, self.goal, p.alpha_z, p.beta_z, float(omega), float(dt),

@@ -16,6 +16,25 @@ from server.coaching.parameters import OscillatorParameters
 
 TWO_PI = 2.0 * math.pi
 
+OMEGA_MIN = TWO_PI * 0.01
+"""Lowest frequency (rad/s) a phase source runs at: a 100 s period. The oscillator's Omega is
+held at or above it (eq. 2 could otherwise drive it to 0 or below), and everything that
+divides by Omega (eq. 8, the DMP's z = y'/Omega, steps per period) can rely on it."""
+
+
+def require_omega(omega: float) -> float:
+    """``omega`` as a float if it is a finite frequency of at least :data:`OMEGA_MIN` rad/s.
+
+    Raises
+    ------
+    ValueError
+        Otherwise, naming the value.
+    """
+    omega = float(omega)
+    if not (math.isfinite(omega) and omega >= OMEGA_MIN):
+        raise ValueError(f"frequency must be finite and at least {OMEGA_MIN:.4g} rad/s (0.01 Hz), got {omega!r}")
+    return omega
+
 
 @njit(cache=True)
 def fourier_estimate(phase, alpha, beta):
@@ -67,9 +86,7 @@ class FixedFrequency:
     """
 
     def __init__(self, omega: float, phase: float = 0.0) -> None:
-        if not (math.isfinite(omega) and omega > 0.0):
-            raise ValueError(f"frequency must be a positive finite number of rad/s, got {omega!r}")
-        self.omega = float(omega)
+        self.omega = require_omega(omega)
         self.phase = float(phase) % TWO_PI
 
     def step(self, dt: float, signal: float | None = None) -> float:
@@ -100,6 +117,7 @@ class AdaptiveFrequencyOscillator:
     -----
     With no ``signal`` (or a non-finite one) the oscillator free-runs at its current
     ``omega``: the error is taken as zero, so the learned frequency and waveform are kept.
+    ``omega`` never falls below :data:`OMEGA_MIN` (an input that stops cannot stop the phase).
     """
 
     def __init__(
@@ -110,8 +128,7 @@ class AdaptiveFrequencyOscillator:
         signal_offset: float = 0.0,
         signal_scale: float = 1.0,
     ) -> None:
-        if not (math.isfinite(omega) and omega > 0.0):
-            raise ValueError(f"initial frequency must be a positive finite number of rad/s, got {omega!r}")
+        omega = require_omega(omega)
         if not (math.isfinite(signal_scale) and signal_scale > 0.0 and math.isfinite(signal_offset)):
             raise ValueError("signal offset must be finite and signal scale positive")
         self.signal_offset = float(signal_offset)
@@ -131,6 +148,7 @@ class AdaptiveFrequencyOscillator:
             self.phase = (self.phase + dt * self.omega) % TWO_PI
             return self.phase
         p = self.parameters
+        phase, omega = self.phase, self.omega
         self.phase, self.omega, self.estimate = oscillator_step(
             self.phase,
             self.omega,
@@ -141,4 +159,7 @@ class AdaptiveFrequencyOscillator:
             p.coupling_strength,
             p.learning_rate,
         )
+        if not (math.isfinite(self.phase) and math.isfinite(self.omega)):  # a diverged step: free-run instead
+            self.phase, self.omega = (phase + dt * omega) % TWO_PI, omega
+        self.omega = max(self.omega, OMEGA_MIN)
         return self.phase

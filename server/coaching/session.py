@@ -15,12 +15,12 @@ import numpy as np
 from numba import njit
 
 from server.coaching.coupling import GestureCouplingTerm, coupling_term
-from server.coaching.dmp import PeriodicDMP, imitation_target, periodic_derivatives
+from server.coaching import imitation as imitation_module
+from server.coaching.dmp import PeriodicDMP
 from server.coaching.gestures import GestureError, PointGesture
 from server.coaching.learning import make_learner
 from server.coaching.mapping import DampedJacobianMapping, map_coupling_to_joints
 from server.coaching.parameters import EngineParameters
-from server.coaching.phase import TWO_PI, AdaptiveFrequencyOscillator, FixedFrequency
 
 
 @njit(cache=True)
@@ -80,7 +80,7 @@ class LoopState:
 
 
 class CoachingLoop:
-    """The coaching loop of one robot (paper Sec. II, DESIGN section 1).
+    """The coaching loop of one robot (paper Sec. II; docs/architecture.md).
 
     Parameters
     ----------
@@ -110,6 +110,7 @@ class CoachingLoop:
         self.gesture: PointGesture | None = None
         self.original_weights = dmp.weights.copy()
         self.weights_version = 0
+        self.imitation: imitation_module.Imitation | None = None  # set by from_demonstration
         self._blend: tuple[np.ndarray, np.ndarray, int, int] | None = None  # from, to, done, total
         k, m = robot.n_joints, robot.task_dim
         c, mp = p.coupling, p.mapping
@@ -124,15 +125,23 @@ class CoachingLoop:
     def from_demonstration(cls, robot, demonstration, parameters: EngineParameters | None = None) -> CoachingLoop:
         """Learn ``demonstration`` by imitation (eq. 8-11) and return a loop ready to run.
 
-        With ``demonstration.frequency_hz`` the phase is a fixed frequency; without it the
-        adaptive frequency oscillator (eq. 1-3) extracts it from the joint that moves most,
-        starting from the strongest Fourier peak of that joint, and keeps running. The loop
-        learns at least ``parameters.imitation_periods`` periods and is then settled onto
-        the learned pattern at phase 0 (the run's t = 0).
+        A reference demonstration (``periodic``: exactly one period) is learned as it is. A
+        recording is reduced to its periodic pattern first, each sample at its own phase
+        (:mod:`server.coaching.imitation`); with ``frequency_hz`` the phase is a fixed
+        frequency, without it the adaptive frequency oscillator (eq. 1-3), started at the
+        estimated frequency. The loop learns ``parameters.imitation_periods`` periods in
+        whole-period passes and is then settled onto the learned pattern at phase 0 (the
+        run's t = 0). ``loop.imitation`` records the frequency and phase it learned at.
+
+        Raises
+        ------
+        ValueError
+            Wrong joint count or non-finite positions; a
+            :class:`~robot_sim.demos.DemonstrationError` for a recording shorter than two
+            periods or one that does not move.
         """
         parameters = parameters or EngineParameters()
         positions = np.asarray(demonstration.positions, dtype=float)
-        time = np.asarray(demonstration.time, dtype=float)
         if positions.ndim != 2 or positions.shape[1] != robot.n_joints:
             raise ValueError(
                 f"demonstration has {positions.shape[-1] if positions.ndim == 2 else '?'} joints, "
@@ -140,54 +149,14 @@ class CoachingLoop:
             )
         if not np.all(np.isfinite(positions)):
             raise ValueError("demonstration contains non-finite joint positions")
-        dmp = PeriodicDMP(robot.n_joints, parameters.dmp, goal=positions.mean(axis=0))
-        dt_demo = float(np.median(np.diff(time))) if time.shape[0] > 1 else parameters.control_period
-        if demonstration.frequency_hz is not None:
-            phase_source = FixedFrequency(TWO_PI * float(demonstration.frequency_hz))
-        else:
-            phase_source = _oscillator_for(positions, dt_demo, parameters)
+        imitation, phase_source = imitation_module.phase_source_for(demonstration, parameters)
+        dmp = PeriodicDMP(robot.n_joints, parameters.dmp, goal=imitation_module.goal_of(demonstration, imitation))
         loop = cls(robot, dmp, phase_source, parameters)
-        loop._imitate(positions, dt_demo, periodic=bool(demonstration.periodic))
+        loop.imitation = imitation
+        imitation_module.imitate(loop, demonstration, imitation)
         loop.original_weights = dmp.weights.copy()
-        loop._settle(positions, dt_demo)
+        imitation_module.settle(loop, demonstration, imitation)
         return loop
-
-    def _imitate(self, positions: np.ndarray, dt_demo: float, periodic: bool) -> None:
-        """Imitation learning (eq. 8-11) over repeated passes of the demonstration."""
-        p = self.parameters
-        if periodic:
-            velocities, accelerations = periodic_derivatives(positions, dt_demo)
-        else:
-            velocities = np.gradient(positions, dt_demo, axis=0)
-            accelerations = np.gradient(velocities, dt_demo, axis=0)
-        ps, dmp = self.phase_source, self.dmp
-        signal = _oscillator_signal(positions) if isinstance(ps, AdaptiveFrequencyOscillator) else None
-        if signal is not None:  # a locking pass before anything is learned
-            for passes in range(max(1, math.ceil(30.0 / (positions.shape[0] * dt_demo)))):
-                for value in signal:
-                    ps.step(dt_demo, value)
-        learned_periods = 0.0
-        while learned_periods < p.imitation_periods:
-            for n in range(positions.shape[0]):
-                omega = ps.omega
-                dmp.psi[:] = dmp.kernels(ps.phase)
-                target = imitation_target(positions[n], velocities[n], accelerations[n], dmp.goal, omega,
-                                          p.dmp.alpha_z, p.dmp.beta_z)  # fmt: skip
-                self.learner.imitate(dmp.weights, dmp.psi, target, self.amplitude)
-                ps.step(dt_demo, None if signal is None else signal[n])
-                learned_periods += omega * dt_demo / TWO_PI
-
-    def _settle(self, positions: np.ndarray, dt_demo: float, periods: int = 3) -> None:
-        """Run the learned pattern until it is on its limit cycle and the phase is back at 0."""
-        omega = self.phase_source.omega
-        self.dmp.reset(positions[0], (positions[1] - positions[0]) / dt_demo, omega)
-        self.phase_source.phase = 0.0
-        steps = int(round(periods * TWO_PI / (omega * self.dt)))
-        for _ in range(steps):
-            self.dmp.step(self.phase_source.phase, self.phase_source.omega, self.dt)
-            self.phase_source.step(self.dt)
-        self.phase_source.phase = 0.0
-        self.state.t = 0.0
 
     # ------------------------------------------------------------------ commands
     def reset_state(self, q, qd=None) -> None:
@@ -306,24 +275,6 @@ class CoachingLoop:
         """
         robot = robot or self.robot
         return robot.ee_path(self.joint_cycle(n_samples, weights))
-
-
-def _oscillator_signal(positions: np.ndarray) -> np.ndarray:
-    """The joint that moves most: the oscillator's input."""
-    return positions[:, int(np.argmax(positions.std(axis=0)))]
-
-
-def _oscillator_for(positions: np.ndarray, dt: float, parameters: EngineParameters) -> AdaptiveFrequencyOscillator:
-    """An oscillator normalised to the demonstration, started at its strongest Fourier peak."""
-    signal = _oscillator_signal(positions)
-    spectrum = np.abs(np.fft.rfft(signal - signal.mean()))
-    frequencies = np.fft.rfftfreq(signal.shape[0], dt)
-    spectrum[0] = 0.0
-    peak_hz = float(frequencies[int(np.argmax(spectrum))])
-    if not peak_hz > 0.0:
-        raise ValueError("demonstration does not move: no frequency to extract")
-    scale = math.sqrt(2.0) * float(signal.std())
-    return AdaptiveFrequencyOscillator(TWO_PI * peak_hz, parameters.oscillator, 0.0, float(signal.mean()), scale)
 
 
 def compile_kernels() -> None:

@@ -65,12 +65,12 @@ def simulate(
     switch_back_at: Annotated[Optional[float], typer.Option(help="switch back to the original pattern at [s]")] = None,
     duration: Annotated[Optional[float], typer.Option(help="length of the run [s]")] = None,
     learner: Annotated[str, typer.Option(help="per_kernel (the paper's) or global")] = "per_kernel",
-    demo: Annotated[Optional[Path], typer.Option(help="recorded demonstration (CSV or NPZ: time, one column per joint)")] = None,
+    demo: Annotated[Optional[Path], typer.Option(help="recorded demonstration (CSV or NPZ: time, one column per joint; at least 2 periods, see README)")] = None,
     frequency: Annotated[Optional[float], typer.Option(help="frequency of --demo [Hz]; omitted: the oscillator extracts it")] = None,
     json_out: Annotated[Optional[str], typer.Option("--json", help="write the figures as JSON to FILE, or - for stdout")] = None,
     plot: Annotated[Optional[Path], typer.Option(help="draw the paper-style figure to FILE.png")] = None,
 ) -> None:
-    """Run one coaching case in simulated time and report its figures (DESIGN section 2)."""
+    """Run one coaching case in simulated time and report its figures (README: "Measured here")."""
     try:
         figures = _simulate(**locals())
     except CommandError as error:
@@ -105,17 +105,15 @@ def _simulate(robot, scenario, o, d, follow, follow_distance, gamma, eta, r_m, b
     try:
         demonstration = None
         if demo is not None:
-            demonstration = load_demonstration(demo, model.n_joints)
-            if frequency is not None:
-                if frequency <= 0:
-                    raise CommandError("--frequency must be positive")
-                demonstration = replace(demonstration, frequency_hz=frequency)
-        cases = named_cases(model) if demonstration is None else {}
+            if frequency is not None and frequency <= 0:
+                raise CommandError("--frequency must be positive")
+            demonstration = load_demonstration(demo, model.n_joints, frequency)
+        cases = named_cases(model, demonstration)
     except (DemonstrationError, RobotError) as error:
         raise CommandError(str(error)) from None
     if scenario is not None:
         if scenario not in cases:
-            known = ", ".join(cases) or "none (named cases need the robot's default demonstration)"
+            known = ", ".join(cases) or "none"
             raise CommandError(f"unknown scenario {scenario!r} for {model.name}; known: {known}")
         case = cases[scenario]
     else:

@@ -1,4 +1,4 @@
-"""The figures of a run (DESIGN section 2), computed from a :class:`RunRecord`.
+"""The figures of a run (README, "Measured here"), computed from a :class:`RunRecord`.
 
 "First period" is the period just before coaching starts, "last period" the final whole
 period of the run; both are compared at equal phase (interpolated on a common phase grid).
@@ -34,7 +34,12 @@ def _task(points: np.ndarray, record: RunRecord) -> np.ndarray:
 
 
 def imitation_error(record: RunRecord) -> float:
-    """Largest end-effector distance between one period of the learned DMP and the demonstration."""
+    """Largest end-effector distance between one period of the learned DMP and the demonstration.
+
+    At equal phase, against the demonstration's own mean period
+    (:func:`~server.experiments.scenarios.demonstration_path`): the one period of a reference
+    demonstration, the phase-aligned average of a recording's periods.
+    """
     return float(np.linalg.norm(record.learned_path - record.demonstration_path, axis=1).max())
 
 

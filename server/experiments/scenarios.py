@@ -1,4 +1,4 @@
-"""The paper's coaching experiments as runnable cases (DESIGN section 2).
+"""The paper's coaching experiments as runnable cases (README, "Decisions": the experiments).
 
 A :class:`CoachingCase` says where, when and how the coach points; :func:`run_case` learns
 the robot's demonstration, runs the coaching loop in simulated time at the control period
@@ -89,7 +89,7 @@ class RunRecord:
     gate: np.ndarray
     origin: np.ndarray  # o per tick (task frame), NaN without a gesture
     direction: np.ndarray
-    demonstration_path: np.ndarray  # (n, 3), one period at phases 2 pi k / n
+    demonstration_path: np.ndarray  # (n, 3), the demonstration's mean period at phases 2 pi k / n
     learned_path: np.ndarray  # the learned pattern, same phases
     active_hand: list[str] = field(default_factory=list)
 
@@ -191,7 +191,7 @@ def run_case(robot: Robot, case: CoachingCase, parameters: EngineParameters | No
     demonstration = demonstration or default_demonstration(robot)
     loop = CoachingLoop.from_demonstration(robot, demonstration, parameters)
     learned_path = loop.path(360)
-    demo_path = _demonstration_path(robot, demonstration, 360)
+    demo_path = demonstration_path(robot, demonstration, loop.imitation, learned_path)
     dt = loop.dt
     n = int(round(case.duration / dt))
     m = robot.task_dim
@@ -248,11 +248,28 @@ def run_case(robot: Robot, case: CoachingCase, parameters: EngineParameters | No
                      rec["coupling"], rec["gate"], origins, directions, demo_path, learned_path, hands)  # fmt: skip
 
 
-def _demonstration_path(robot: Robot, demonstration: Demonstration, n_samples: int) -> np.ndarray:
-    """The demonstration's end-effector path at phases 2 pi k / n (periodic demonstrations)."""
-    positions = np.asarray(demonstration.positions)
-    index = np.linspace(0.0, positions.shape[0], n_samples, endpoint=False)
-    lower = np.floor(index).astype(int) % positions.shape[0]
-    upper = (lower + 1) % positions.shape[0]
-    frac = (index - np.floor(index))[:, None]
-    return robot.ee_path(positions[lower] * (1.0 - frac) + positions[upper] * frac)
+def demonstration_path(robot: Robot, demonstration: Demonstration, imitation, learned_path: np.ndarray) -> np.ndarray:
+    """The demonstration's mean period, phase-aligned with ``learned_path`` (n, 3), phases 2 pi k / n.
+
+    Every sample is placed at the phase it was learned at (``imitation``); its end-effector
+    offset from the learned path at that phase is averaged in n phase bins, and the mean
+    period is the learned path plus that mean offset. A one-period demonstration is thus
+    compared sample by sample; a recording of several periods by its average period, so its
+    sensor noise counts only as much as it survives averaging, and a drift of its mean counts.
+    Bins no sample falls into take the offset interpolated from their neighbours.
+    """
+    n = learned_path.shape[0]
+    phase = imitation.sample_phases(demonstration) % (2 * math.pi)
+    grid = np.arange(n + 1) * (2 * math.pi / n)
+    closed = np.vstack([learned_path, learned_path[:1]])
+    learned_at_samples = np.column_stack([np.interp(phase, grid, closed[:, a]) for a in range(3)])
+    offset = robot.ee_path(demonstration.positions) - learned_at_samples
+    bins = np.rint(phase * n / (2 * math.pi)).astype(int) % n
+    counts = np.bincount(bins, minlength=n)
+    mean = np.column_stack([np.bincount(bins, offset[:, a], minlength=n) for a in range(3)])
+    filled = counts > 0
+    mean[filled] /= counts[filled, None]
+    if not filled.all():
+        centres = grid[:n]
+        mean = np.column_stack([np.interp(centres, centres[filled], mean[filled, a], period=2 * math.pi) for a in range(3)])
+    return learned_path + mean
