@@ -17,6 +17,7 @@ import { SessionSocket } from './socket.js';
 import { $, $$, esc, isCoach, state, token, view } from './state.js';
 import { PLANES } from './pathview.js';
 import * as store from './store.js';
+import { initWebcam } from './pose/panel.js'; // issue 10: webcam coaching
 
 const POLL_ROBOTS_MS = 2000;
 const POLL_SESSIONS_MS = 2000;
@@ -695,6 +696,15 @@ installShortcuts({
 document.addEventListener('refused-shortcut', () => {
   if (state.sid && !isCoach()) feedback(READ_ONLY, 'warn');
 });
+
+// --- issue 10: webcam coaching (src/pose/): the panel streams skeleton gestures on the gesture
+// stream; the pointer (or a typed gesture) has the field while it holds one.
+initWebcam($('#webcam'), {
+  sessionId: () => state.sid, token, session: () => state.session, telemetry: () => state.telemetry,
+  path: () => (state.paths ? state.paths.current : null), pathView,
+  hold: (g) => stream.hold(g), release: () => stream.release(), busy: () => !!(pathView.pointer || state.typed),
+});
+// --- end issue 10
 
 setMode(view.mode === 'pull' ? 'pull' : 'push');
 setPlane('xy', false);
