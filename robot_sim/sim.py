@@ -465,7 +465,9 @@ class RobotSimulator:
 
         s = self.session
         for rid in self.robot_ids:
-            self._pubs.append(s.declare_publisher(keys.robot_state(rid), express=True,
+            # Not express: the states of one tick leave in one batch (one write instead of one
+            # per robot; express puts cost 4x as much CPU with 24 robots).
+            self._pubs.append(s.declare_publisher(keys.robot_state(rid), express=False,
                                                   congestion_control=zenoh.CongestionControl.DROP))
             self._subs.append(s.declare_subscriber(keys.robot_command(rid), zenoh.handlers.RingChannel(1)))
             self._queryables.append(s.declare_queryable(keys.robot_info(rid), zenoh.handlers.FifoChannel(64)))
