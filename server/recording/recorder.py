@@ -51,7 +51,6 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
-    Message,
     MessageIndex,
     Metadata,
     MetadataIndex,
@@ -67,6 +66,7 @@ from server.wire.protocol import ProtocolError
 log = logging.getLogger(__name__)
 
 MAGIC = struct.pack("<8B", 137, 77, 67, 65, 80, 48, 13, 10)
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 
 #: Disk cap of one session's recording (segments together), bytes.
 DEFAULT_CAP_BYTES = 64 * 1024 * 1024
@@ -228,6 +228,11 @@ class SessionRecorder:
         ``robot`` metadata record.
     cap_bytes : int
         Disk cap of the segments, bytes (at least 64 KiB).
+
+    Notes
+    -----
+    A payload is encoded later, by the writer thread: pass a dict (or pydantic model) that is
+    not changed after the call, or the JSON bytes already published (cheapest: no encoding).
     """
 
     def __init__(self, directory: Path, session_id: str, *, robot: dict, cap_bytes: int = DEFAULT_CAP_BYTES):
@@ -261,7 +266,7 @@ class SessionRecorder:
         self._compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
         self._segments: list[_Segment] = []
         self._next_segment = 1
-        self._builder = RecordBuilder()
+        self._chunk = bytearray()  # the records of the chunk in progress
         self._indices: dict[int, list[tuple[int, int]]] = {}
         self._chunk_start = self._chunk_end = 0
         self._chunk_messages = 0
@@ -311,15 +316,19 @@ class SessionRecorder:
     # ------------------------------------------------------------------ writer thread
     def _run(self) -> None:
         while not self._stop.is_set():
-            if self._queue:
-                with self._lock:
-                    self._drain(DRAIN_BATCH)
-            else:
-                time.sleep(POLL_S)
-                self._expire_snapshots()
-            if self._chunk_messages and time.monotonic() - self._chunk_opened > CHUNK_SECONDS:
-                with self._lock:
-                    self._finish_chunk()
+            try:
+                if self._queue:
+                    with self._lock:
+                        self._drain(DRAIN_BATCH)
+                else:
+                    time.sleep(POLL_S)
+                    self._expire_snapshots()
+                if self._chunk_messages and time.monotonic() - self._chunk_opened > CHUNK_SECONDS:
+                    with self._lock:
+                        self._finish_chunk()
+            except Exception:  # never let the writer die: the recording would silently stop
+                log.exception("recording %s: writer error", self.session_id)
+                time.sleep(1.0)
 
     def _drain(self, limit: int | None = None) -> None:
         """Encode queued messages into the current chunk (caller holds the lock)."""
@@ -342,18 +351,22 @@ class SessionRecorder:
             raise ValueError(f"log time {t!r} is not a finite time >= 0")
         data = _ENCODERS[self._topics[channel_id - 1]](payload)
         log_time = int(round(t * 1e9))
+        buf = self._chunk
         if self._chunk_messages == 0:
             self._chunk_start = self._chunk_end = log_time
             self._chunk_opened = time.monotonic()
-        self._sequence[channel_id] = (self._sequence[channel_id] + 1) & 0xFFFFFFFF
-        self._indices.setdefault(channel_id, []).append((log_time, self._builder.count))
-        Message(channel_id=channel_id, log_time=log_time, data=data, publish_time=log_time,
-                sequence=self._sequence[channel_id]).write(self._builder)
-        self._chunk_start = min(self._chunk_start, log_time)
-        self._chunk_end = max(self._chunk_end, log_time)
+        seq = self._sequence[channel_id] = (self._sequence[channel_id] + 1) & 0xFFFFFFFF
+        self._indices.setdefault(channel_id, []).append((log_time, len(buf)))
+        # one Message record (opcode, length, channel, sequence, log and publish time, data)
+        buf += _MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, seq, log_time, log_time)
+        buf += data
+        if log_time < self._chunk_start:
+            self._chunk_start = log_time
+        if log_time > self._chunk_end:
+            self._chunk_end = log_time
         self._chunk_messages += 1
         self._messages += 1
-        if self._builder.count >= self.chunk_bytes:
+        if len(buf) >= self.chunk_bytes:
             self._finish_chunk()
 
     def _open_segment(self) -> None:
@@ -366,7 +379,8 @@ class SessionRecorder:
         """Compress the chunk in progress and append it to the current segment (lock held)."""
         if self._chunk_messages == 0:
             return
-        data = self._builder.end()
+        data = bytes(self._chunk)
+        self._chunk = bytearray()
         compressed = self._compressor.compress(data)
         rb = RecordBuilder()
         Chunk(compression="zstd", data=compressed, message_start_time=self._chunk_start,
@@ -668,5 +682,7 @@ def recording_chunk(recorder: SessionRecorder, offset: int = 0, length: int = MA
         data = recorder.read_snapshot(snapshot, offset, length) if offset < size else b""
     except KeyError:
         raise ProtocolError(f"unknown or expired recording snapshot {snapshot!r}: download it again", 404) from None
+    except OSError as exc:  # the recording was closed (session deleted) during the download
+        raise ProtocolError(f"the recording is no longer available: {exc}", 410) from None
     return {"snapshot": snapshot, "size": size, "offset": offset, "length": len(data),
             "data": base64.b64encode(data).decode("ascii"), "done": offset + len(data) >= size}
