@@ -220,7 +220,8 @@ class SessionRecorder:
     ----------
     directory : Path
         Where recordings live; this session's segments go to ``directory / session_id``
-        (emptied when the recorder starts: a recording covers one run of the service).
+        (emptied when the recorder starts: a recording covers one run of the service); the
+        whole recording is kept in ``directory`` when the recorder closes (:meth:`close`).
     session_id : str
         The session's id (``^[A-Za-z0-9_-]{1,64}$``).
     robot : dict
@@ -620,21 +621,32 @@ class SessionRecorder:
             self._drain()
             self._finish_chunk()
 
-    def close(self, keep: Path | None = None) -> None:
-        """Stop recording; everything queued is written first. With ``keep``, the whole
-        recording is written there as one MCAP file; the segments are deleted either way."""
+    def close(self, keep: bool | Path = True) -> Path | None:
+        """Stop recording (everything queued is written first) and delete the segments.
+
+        With ``keep`` (the default) the whole recording is kept as one MCAP file,
+        ``<directory>/<session_id>-<start, UTC>.mcap`` (or the path given), which is returned:
+        a session's recording outlives the session and the service run. Never raises.
+        """
         if self._closed:
-            return
+            return None
         self._closed = True
         self._stop.set()
         self._thread.join(timeout=10)
-        self.flush()
-        if keep is not None:
-            tmp = Path(keep).with_suffix(".partial")
-            with open(tmp, "wb") as f:
-                for piece in self.snapshot():
-                    f.write(piece)
-            os.replace(tmp, keep)
+        kept = None
+        try:
+            self.flush()
+            if keep:
+                kept = Path(keep) if not isinstance(keep, bool) else self.directory.parent / (
+                    f"{self.session_id}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime(self.started_at))}.mcap")
+                tmp = kept.with_name(kept.name + ".partial")
+                with open(tmp, "wb") as f:
+                    for piece in self.snapshot():
+                        f.write(piece)
+                os.replace(tmp, kept)
+        except Exception as exc:
+            log.warning("recording %s: could not keep the recording: %s", self.session_id, exc)
+            kept = None
         with self._lock:
             for sid in list(self._snapshots):
                 self._release_locked(sid)
@@ -644,6 +656,7 @@ class SessionRecorder:
                     seg.file = None
             self._segments = []
         shutil.rmtree(self.directory, ignore_errors=True)
+        return kept
 
 
 def recording_chunk(recorder: SessionRecorder, offset: int = 0, length: int = MAX_RANGE_BYTES,

@@ -79,7 +79,7 @@ def _coach(rec: SessionRecorder, seconds: float, start: int = 0) -> int:
 def rec(tmp_path):
     r = SessionRecorder(tmp_path / "recordings", "s-test", robot=ROBOT)
     yield r
-    r.close()
+    r.close(keep=False)
 
 
 def _read(data: bytes):
@@ -195,7 +195,7 @@ def test_the_cap_drops_the_oldest_chunks_and_counts_them(tmp_path):
         assert kept[-1] == 39_999 and kept[0] > 0 and kept == sorted(kept)
         assert len(kept) + stats["dropped_chunk_messages"] == 40_000
     finally:
-        rec.close()
+        rec.close(keep=False)
 
 
 def test_a_snapshot_keeps_its_segments_until_it_is_read(tmp_path):
@@ -227,7 +227,7 @@ def test_a_snapshot_keeps_its_segments_until_it_is_read(tmp_path):
             recording_chunk(rec, 0, 10, first["snapshot"])
         assert exc.value.status == 404
     finally:
-        rec.close()
+        rec.close(keep=False)
 
 
 def test_ranges_reassemble_the_snapshot_and_bad_ranges_are_refused(rec):
@@ -277,16 +277,21 @@ def test_bad_payloads_are_counted_never_raised(rec):
 def test_close_keeps_one_complete_file_and_removes_the_segments(tmp_path):
     rec = SessionRecorder(tmp_path, "s-close", robot=ROBOT)
     _coach(rec, 1.0)
-    keep = tmp_path / "s-close.mcap"
-    rec.close(keep=keep)
-    assert not (tmp_path / "s-close").exists()
-    reader, messages = _read(keep.read_bytes())
+    kept = rec.close()
+    assert kept.parent == tmp_path and kept.name.startswith("s-close-") and kept.suffix == ".mcap"
+    assert not (tmp_path / "s-close").exists() and sorted(tmp_path.iterdir()) == [kept]
+    reader, messages = _read(kept.read_bytes())
     assert Counter(c.topic for _, c, _ in messages)[channels.STATE] == 500
     rec.state(T0, _state(0))  # after close: dropped, counted, no error
     assert rec.stats()["dropped_messages"] == 1
     with pytest.raises(ProtocolError) as exc:
         recording_chunk(rec, 0, 10)
     assert exc.value.status == 410
+    assert rec.close() is None  # twice: nothing more
+
+    other = SessionRecorder(tmp_path, "s-drop", robot=ROBOT)
+    _coach(other, 0.1)
+    assert other.close(keep=False) is None and not (tmp_path / "s-drop").exists()
 
 
 def test_a_30_s_coaching_session_records_to_under_10_mb(rec, capsys):
