@@ -1,22 +1,38 @@
-"""The API's only link to the service: one RPC query per REST call (stateless gateway)."""
+"""The API's only link to the service: one RPC query per REST call (stateless gateway).
+
+An RPC never blocks the event loop and takes no thread: ``Session.get`` is given a zenoh
+callback handler whose reply callback and drop callback (called once the query is finished:
+every reply in, the timeout passed, or no queryable matched) only hand the raw reply over to
+the event loop with ``loop.call_soon_threadsafe``. Zenoh callbacks must not call the zenoh
+API, and these do not. So any number of requests wait concurrently, each only for its own
+round trip.
+"""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 
-import anyio
+import zenoh
 from fastapi import HTTPException
 
 from server.wire import keys
-from server.wire.fabric import payload_bytes
+from server.wire.operations import timeout_of
 from server.wire.protocol import ProtocolError, RpcReply, decode
 
 log = logging.getLogger(__name__)
 
-#: RPC timeouts, seconds (creating a session learns the demonstration first).
-DEFAULT_TIMEOUT_S = 10.0
-SLOW_OPS = {"session.create": 60.0, "behaviour.load": 20.0, "path": 20.0}
+#: Extra wait beyond the zenoh timeout before the API gives up on a query's drop callback.
+GRACE_S = 2.0
+
+
+def _callback(on_item, on_drop) -> zenoh.handlers.Callback:
+    """A zenoh callback run on the zenoh thread itself (no extra Python thread per query)."""
+    try:
+        return zenoh.handlers.Callback(on_item, on_drop, indirect=False)
+    except TypeError:  # a zenoh without the ``indirect`` switch
+        return zenoh.handlers.Callback(on_item, on_drop)
 
 
 class Gateway:
@@ -27,34 +43,66 @@ class Gateway:
         self.service_id = keys.check_id(service_id)
         self.key = keys.service_rpc(service_id)
 
-    def call_blocking(self, op: str, args: dict | None = None, token: str | None = None,
-                      timeout: float | None = None) -> RpcReply:
-        timeout = timeout or SLOW_OPS.get(op, DEFAULT_TIMEOUT_S)
-        payload = json.dumps({"v": 1, "op": op, "token": token, "args": args or {}}, allow_nan=False)
-        try:
-            replies = self.zsession.get(self.key, payload=payload, timeout=timeout)
-            for reply in replies:
-                if reply.ok is None:
-                    continue
-                try:
-                    return decode(RpcReply, payload_bytes(reply.ok))
-                except ProtocolError as exc:
-                    log.warning("invalid RPC reply from the service: %s", exc)
-                    return RpcReply(ok=False, status=502, error=f"invalid reply from the service: {exc}")
-        except Exception as exc:
-            log.warning("RPC %s failed: %s", op, exc)
-            return RpcReply(ok=False, status=503, error=f"coaching service {self.service_id} not reachable: {exc}")
-        return RpcReply(ok=False, status=503, error=f"coaching service {self.service_id} did not answer (timeout)")
+    def _unreachable(self, why: str) -> RpcReply:
+        return RpcReply(ok=False, status=503, error=f"coaching service {self.service_id} {why}")
 
     async def call(self, op: str, args: dict | None = None, token: str | None = None,
                    timeout: float | None = None) -> RpcReply:
-        return await anyio.to_thread.run_sync(self.call_blocking, op, args, token, timeout)
+        """One RPC; the reply, or a 503 (unreachable, timeout) / 502 (invalid reply) ``RpcReply``."""
+        timeout = timeout or timeout_of(op)
+        try:
+            payload = json.dumps({"v": 1, "op": op, "token": token, "args": args or {}},
+                                 allow_nan=False, separators=(",", ":"))
+        except ValueError as exc:  # a non-finite number in args: never sent
+            return RpcReply(ok=False, status=422, error=f"request not encodable: {exc}")
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future = loop.create_future()
+
+        def settle(value) -> None:  # event loop
+            if not fut.done():
+                fut.set_result(value)
+
+        def on_reply(reply) -> None:  # zenoh thread: copy the bytes, nothing else
+            try:
+                ok = reply.ok
+                data = None if ok is None or ok.payload is None else ok.payload.to_bytes()
+            except Exception:
+                return
+            if data is not None:
+                loop.call_soon_threadsafe(settle, data)
+
+        def on_done() -> None:  # zenoh thread: the query is finished
+            try:
+                loop.call_soon_threadsafe(settle, None)
+            except RuntimeError:  # the loop is closed: nobody waits any more
+                pass
+
+        try:
+            self.zsession.get(self.key, _callback(on_reply, on_done), payload=payload, timeout=timeout)
+        except Exception as exc:
+            log.warning("RPC %s failed: %s", op, exc)
+            return self._unreachable(f"not reachable: {exc}")
+        try:
+            data = await asyncio.wait_for(fut, timeout + GRACE_S)
+        except asyncio.TimeoutError:
+            data = None
+        if data is None:
+            return self._unreachable("did not answer (not running, or timeout)")
+        try:
+            return decode(RpcReply, data)
+        except ProtocolError as exc:
+            log.warning("invalid RPC reply from the service: %s", exc)
+            return RpcReply(ok=False, status=502, error=f"invalid reply from the service: {exc}")
 
     async def result(self, op: str, args: dict | None = None, token: str | None = None,
                      timeout: float | None = None):
         """The RPC's result, or an HTTPException with the reply's status and message."""
         reply = await self.call(op, args, token, timeout)
         if not reply.ok:
-            status = reply.status if 400 <= reply.status <= 599 else 502
-            raise HTTPException(status, reply.error or "error")
+            raise HTTPException(http_status(reply.status), reply.error or "error")
         return reply.result
+
+
+def http_status(status: int) -> int:
+    """The HTTP status of a refused RPC (a service status outside 4xx / 5xx is a 502)."""
+    return status if 400 <= status <= 599 else 502

@@ -1,9 +1,11 @@
 """The FastAPI application: a thin, stateless gateway to the coaching service.
 
 ``create_app(settings)`` builds the app; its lifespan opens one zenoh client session. Every
-REST call becomes one RPC on ``coach/service/<sid>/rpc`` and the reply's status becomes the
-HTTP status. Errors are always ``{"detail": "<message>"}`` with a 4xx status (a 500 only as a
-logged last resort). Bodies over 1 MiB are refused with 413 before they are parsed.
+REST call becomes one RPC on ``coach/service/<sid>/rpc`` (non-blocking, ``server.api.gateway``)
+and the reply's status becomes the HTTP status. Errors are always ``{"detail": "<message>"}``
+with a 4xx status (a 500 only as a logged last resort). Bodies over 1 MiB are refused with 413
+before they are parsed. ``/docs`` and ``/redoc`` are served from local files (fastapi-offline),
+``/metrics`` in Prometheus text format.
 """
 
 from __future__ import annotations
@@ -16,9 +18,12 @@ from pathlib import Path
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from server.api import metrics
 from server.api.gateway import Gateway
+from server.api.hub import ApiCounters, TelemetryHub
 from server.api.routers import behaviours, recordings, robots, sessions, websocket
 from server.api.schemas import Config, Health
 from server.wire.protocol import (
@@ -93,7 +98,7 @@ class BodyLimitMiddleware:
                 return await self._reply(send, exc.status, str(exc))
             headers.append((b"content-type", b"application/json"))
         headers.append((b"content-length", str(len(body)).encode()))
-        scope = {**scope, "headers": headers}
+        scope["headers"] = headers  # in place: the outer RequestCounter reads the matched route
         sent = False
 
         async def replay():
@@ -111,6 +116,32 @@ class BodyLimitMiddleware:
         await send({"type": "http.response.start", "status": status,
                     "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
         await send({"type": "http.response.body", "body": body})
+
+
+class RequestCounter:
+    """Counts every HTTP answer by method, route template and status (``/metrics``)."""
+
+    def __init__(self, app, counters: ApiCounters):
+        self.app = app
+        self.counters = counters
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        status = [500]
+
+        async def send_counted(message):
+            if message["type"] == "http.response.start":
+                status[0] = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_counted)
+        finally:
+            route = scope.get("route")
+            path = getattr(route, "path", None)
+            name = path if path else ("static" if route is not None or status[0] < 400 else "unmatched")
+            self.counters.requests[scope.get("method", "?"), name, status[0]] += 1
 
 
 def _validation_detail(exc: RequestValidationError) -> tuple[str, list]:
@@ -137,15 +168,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
         zsession = open_session(settings.zenoh_connect, user=settings.zenoh_user, password=settings.zenoh_password)
         app.state.gateway = Gateway(zsession, settings.service_id)
+        app.state.hub = TelemetryHub(zsession, app.state.gateway, app.state.counters)
         try:
             yield
         finally:
+            app.state.hub.close()
             try:
                 zsession.close()
             except Exception:
                 pass
 
-    app = FastAPI(
+    app = FastAPIOffline(  # Swagger UI and ReDoc from the package's files, no CDN
         title="dmp-coach",
         version="0.1.0",
         description="Coach a robot's rhythmic movement online by pointing. Changing calls need the "
@@ -153,7 +186,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.settings = settings
+    app.state.counters = ApiCounters()
     app.add_middleware(BodyLimitMiddleware, limit=MAX_PAYLOAD_BYTES)
+    app.add_middleware(RequestCounter, counters=app.state.counters)  # outermost: counts refusals too
 
     @app.exception_handler(RequestValidationError)
     async def on_validation(request: Request, exc: RequestValidationError):
@@ -199,6 +234,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(sessions.router)
     app.include_router(behaviours.router)
     app.include_router(websocket.router)
+    app.include_router(metrics.router)
     app.include_router(recordings.router)
 
     if (DASHBOARD_DIST / "index.html").exists():

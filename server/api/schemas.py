@@ -108,6 +108,11 @@ class Behaviour(BehaviourSummary):
     provenance: dict[str, Any]
 
 
+class Role(_Out):
+    role: str
+    reason: str
+
+
 class Deleted(_Out):
     deleted: str
 

@@ -396,6 +396,44 @@ class BehaviourSave(_Request):
     name: Name
 
 
+#: Largest number of kernels per joint in a behaviour document.
+MAX_KERNELS = 1000
+
+
+class BehaviourRobot(_Model):
+    model: Name = Field(description='robot model name, e.g. "planar3"')
+    n_joints: int = Field(ge=1, le=MAX_JOINTS)
+
+
+class BehaviourDocument(_Model):
+    """An exported behaviour (``GET /api/behaviours/{bid}/export``), the body of an import.
+
+    ``weights`` is ``n_joints`` rows of ``n_kernels`` finite numbers; ``id`` and ``created_at``
+    of the export are accepted and ignored (an import is a new behaviour).
+    """
+
+    format: Literal["dmp-coach.behaviour"]
+    v: Literal[1]
+    id: str | None = None
+    created_at: float | None = None
+    name: Name
+    robot: BehaviourRobot
+    n_kernels: int = Field(ge=1, le=MAX_KERNELS)
+    weights: list[Annotated[list[Finite], Field(min_length=1, max_length=MAX_KERNELS)]] = Field(
+        min_length=1, max_length=MAX_JOINTS)
+    parameters: dict[str, Any] | None = None
+    provenance: dict[str, Any] | None = None
+
+    @model_validator(mode="after")
+    def _shape(self):
+        if len(self.weights) != self.robot.n_joints:
+            raise ValueError(f"weights has {len(self.weights)} rows, robot.n_joints is {self.robot.n_joints}")
+        for j, row in enumerate(self.weights):
+            if len(row) != self.n_kernels:
+                raise ValueError(f"weights row {j} has {len(row)} entries, n_kernels is {self.n_kernels}")
+        return self
+
+
 # WebSocket messages (client -> API)
 
 
@@ -521,6 +559,9 @@ __all__ = [
     "PatternSwitch",
     "CalibrationRequest",
     "BehaviourSave",
+    "BehaviourDocument",
+    "BehaviourRobot",
+    "MAX_KERNELS",
     "WsHello",
     "WsGestureMessage",
     "parse_json",

@@ -1,4 +1,4 @@
-"""``/api/behaviours``: saved behaviours (list, get, export)."""
+"""``/api/behaviours``: saved behaviours (list, get, export, import)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from fastapi.responses import JSONResponse
 
 from server.api.routers.common import ERRORS, BehaviourId, GatewayDep
 from server.api.schemas import Behaviour, BehaviourSummary
+from server.wire.protocol import BehaviourDocument
 
 router = APIRouter(prefix="/api/behaviours", tags=["behaviours"], responses=ERRORS)
 
@@ -26,3 +27,10 @@ async def export_behaviour(bid: BehaviourId, gw: GatewayDep):
     """The behaviour as a self-contained JSON document (weights, parameters, robot, provenance)."""
     doc = await gw.result("behaviour.export", {"behaviour_id": bid})
     return JSONResponse(doc, headers={"Content-Disposition": f'attachment; filename="behaviour-{bid}.json"'})
+
+
+@router.post("", status_code=201, response_model=Behaviour)
+async def import_behaviour(body: BehaviourDocument, gw: GatewayDep):
+    """Import an exported behaviour document (the JSON of ``GET /api/behaviours/{bid}/export``)
+    as a new behaviour. Behaviours are global: no session token is needed."""
+    return await gw.result("behaviour.import", {"body": body.model_dump(mode="json")})

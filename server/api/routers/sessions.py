@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from fastapi import APIRouter, Path
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Path, Request
 
 from server.api.routers.common import ERRORS, BehaviourId, GatewayDep, SessionId, TokenDep
 from server.api.schemas import (
@@ -13,6 +15,7 @@ from server.api.schemas import (
     CalibrationOut,
     Deleted,
     PathOut,
+    Role,
     SessionCreated,
     StepResult,
     UndoResult,
@@ -59,10 +62,18 @@ async def coaching(sid: SessionId, gw: GatewayDep, token: TokenDep,
 
 
 @router.post("/{sid}/gestures", response_model=Accepted)
-async def post_gestures(sid: SessionId, body: GestureBatch, gw: GatewayDep, token: TokenDep):
-    """Gestures applied in order at the next control tick (the last stays active for 200 ms)."""
-    return await gw.result("gestures", {"session_id": sid, "source": "rest",
-                                        "body": body.model_dump(mode="json")}, token)
+async def post_gestures(request: Request, sid: SessionId, body: GestureBatch, gw: GatewayDep, token: TokenDep):
+    """Gestures applied in order at the next control tick. The last one stays active for 200 ms
+    only (stale-gesture watchdog): a client holding a gesture re-sends it faster than that."""
+    counters = request.app.state.counters
+    try:
+        result = await gw.result("gestures", {"session_id": sid, "source": "rest",
+                                              "body": body.model_dump(mode="json")}, token)
+    except HTTPException:
+        counters.gestures["rest", "refused"] += len(body.gestures)
+        raise
+    counters.gestures["rest", "forwarded"] += len(body.gestures)
+    return result
 
 
 @router.post("/{sid}/pattern", response_model=SessionState)
@@ -75,6 +86,23 @@ async def switch_pattern(sid: SessionId, body: PatternSwitch, gw: GatewayDep, to
 async def undo(sid: SessionId, gw: GatewayDep, token: TokenDep):
     """Undo the last finished coaching step: the weights before it come back."""
     return await gw.result("undo", {"session_id": sid}, token)
+
+
+@router.post("/{sid}/redo", response_model=dict[str, Any])
+async def redo(sid: SessionId, gw: GatewayDep, token: TokenDep):
+    """Bring back the last undone coaching step (the service's answer, as for undo)."""
+    return await gw.result("redo", {"session_id": sid}, token)
+
+
+@router.get("/{sid}/role", response_model=Role)
+async def role(sid: SessionId, gw: GatewayDep, token: TokenDep):
+    """The role the bearer token gives on this session: check a pasted token before claiming
+    Coach. No token: watcher; the session's coach token: coach; another token: 403."""
+    if token is None:
+        await gw.result("session.get", {"session_id": sid})  # 404 for an unknown session
+        return {"role": "watcher", "reason": "no coach token given (Authorization: Bearer <coach token>)"}
+    await gw.result("auth", {"session_id": sid}, token)
+    return {"role": "coach", "reason": "the token is this session's coach token"}
 
 
 @router.get("/{sid}/path", response_model=PathOut)

@@ -1,14 +1,16 @@
 """``WS /api/sessions/{sid}/ws``: telemetry out (~50 Hz), gestures in.
 
-Protocol (docs/protocol.md):
+Protocol (docs/protocol.md, section WebSocket):
 
 * first client message ``{"token": "<coach token>"}`` (or ``{"token": null}`` to only watch),
   within 10 s;
-* server -> client: ``{"type": "state", "role": "coach"|"watcher", "session": {...}}`` at once
-  and about once a second, ``{"type": "telemetry", ...TelemetryPayload}`` ~50 Hz,
-  ``{"type": "error", "status": 4xx, "detail": "..."}`` for every refused message;
-* client -> server: ``{"type": "gesture", "gesture": {...}}``, one RPC each through the same
-  gesture path as REST and Zenoh.
+* server -> client: ``{"type": "state", "role": "coach"|"watcher", "telemetry_dropped": n,
+  "telemetry_dropped_total": N, "session": {...}}`` at once and about once a second,
+  ``{"type": "telemetry", ...TelemetryPayload}`` ~50 Hz, ``{"type": "gestures", "accepted": n,
+  "dropped": m, "seq": s}`` after each forwarded batch of gestures, and
+  ``{"type": "error", "status": 4xx|5xx, "detail": "..."}`` for every refused message;
+* client -> server: ``{"type": "gesture", "gesture": {...}}``, batched per socket into gesture
+  RPCs, one in flight at a time (``server.api.hub``).
 
 Bad messages never close the socket (an oversize frame does: uvicorn's ``ws_max_size``).
 """
@@ -16,31 +18,25 @@ Bad messages never close the socket (an oversize frame does: uvicorn's ``ws_max_
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
+from server.api.gateway import http_status
+from server.api.hub import GestureForwarder, Outbox, error_frame
 from server.wire import keys
-from server.wire.fabric import payload_bytes
-from server.wire.protocol import (
-    ProtocolError,
-    WsGestureMessage,
-    WsHello,
-    decode,
-)
+from server.wire.protocol import ProtocolError, WsGestureMessage, WsHello, decode
 
 log = logging.getLogger(__name__)
 
 router = APIRouter(tags=["websocket"])
 
 HELLO_TIMEOUT_S = 10.0
-STATE_PERIOD_S = 1.0
-QUEUE_LIMIT = 256
-
-
-def _error(status: int, detail: str) -> str:
-    return json.dumps({"type": "error", "status": status, "detail": detail})
+#: How long a closing socket may take to forward the gestures it still holds, seconds.
+FLUSH_TIMEOUT_S = 15.0
+HELLO_HELP = 'first message must be {"token": "<coach token>" | null}'
 
 
 async def _receive_text(ws: WebSocket) -> str | None:
@@ -60,87 +56,74 @@ async def _receive_text(ws: WebSocket) -> str | None:
         raise ProtocolError(f"payload is not UTF-8: {exc}", 400) from None
 
 
-@router.websocket("/api/sessions/{sid}/ws")
-async def session_socket(ws: WebSocket, sid: str):
-    gw = ws.app.state.gateway
-    await ws.accept()
-    if not keys.valid_id(sid):
-        await ws.send_text(_error(404, f"unknown session {sid!r}"))
-        await ws.close(code=4404)
-        return
+async def _refuse(ws: WebSocket, status: int, detail: str, code: int) -> None:
+    with contextlib.suppress(Exception):
+        await ws.send_text(error_frame(status, detail))
+        await ws.close(code=code)
+
+
+async def _hello(ws: WebSocket) -> WsHello | None:
+    """The first message, or None (refused and closed, or the client has gone)."""
     try:
         text = await asyncio.wait_for(_receive_text(ws), HELLO_TIMEOUT_S)
     except asyncio.TimeoutError:
-        await ws.send_text(_error(400, 'expected {"token": ...} as the first message'))
-        await ws.close(code=1008)
-        return
+        await _refuse(ws, 400, 'expected {"token": ...} as the first message', 1008)
+        return None
     except WebSocketDisconnect:
-        return
+        return None
     except ProtocolError as exc:
-        await ws.send_text(_error(exc.status, f'first message must be {{"token": "<coach token>" | null}}: {exc}'))
-        await ws.close(code=1008)
-        return
+        await _refuse(ws, exc.status, f"{HELLO_HELP}: {exc}", 1008)
+        return None
     if text is None:
-        return
+        return None
     try:
-        hello = decode(WsHello, text)
+        return decode(WsHello, text)
     except ProtocolError as exc:
-        await ws.send_text(_error(400, f'first message must be {{"token": "<coach token>" | null}}: {exc}'))
-        await ws.close(code=1008)
+        await _refuse(ws, 400, f"{HELLO_HELP}: {exc}", 1008)
+        return None
+
+
+@router.websocket("/api/sessions/{sid}/ws")
+async def session_socket(ws: WebSocket, sid: str):
+    app = ws.app
+    gw, hub, counters = app.state.gateway, app.state.hub, app.state.counters
+    await ws.accept()
+    if not keys.valid_id(sid):
+        await _refuse(ws, 404, f"unknown session {sid!r}", 4404)
+        return
+    hello = await _hello(ws)
+    if hello is None:
         return
     reply = await gw.call("session.get", {"session_id": sid})
     if not reply.ok:
-        await ws.send_text(_error(reply.status, reply.error or "error"))
-        await ws.close(code=4000 + reply.status if 400 <= reply.status < 600 else 1011)
+        status = http_status(reply.status)
+        await _refuse(ws, status, reply.error or "error", 4000 + status)
         return
     session = reply.result
     token = hello.token
-    role = "watcher"
+    first_error = None
     if token:
         auth = await gw.call("auth", {"session_id": sid}, token)
-        if auth.ok:
-            role = "coach"
-        else:
-            # a wrong token: say so, keep the socket as a watcher
-            await ws.send_text(_error(auth.status, auth.error or "wrong coach token"))
+        if not auth.ok:  # a wrong token: say so, keep the socket as a watcher
+            first_error = error_frame(http_status(auth.status), auth.error or "wrong coach token")
             token = None
-    await ws.send_text(json.dumps({"type": "state", "role": role, "session": session}))
+    role = "coach" if token else "watcher"
 
-    loop = asyncio.get_running_loop()
-    out: asyncio.Queue = asyncio.Queue(maxsize=QUEUE_LIMIT)
-    dropped = [0]
-
-    def put(item: str) -> None:  # event loop thread
-        try:
-            out.put_nowait(item)
-        except asyncio.QueueFull:
-            dropped[0] += 1
-
-    def on_telemetry(sample) -> None:  # zenoh thread: no zenoh API, hand over to the loop
-        try:
-            raw = payload_bytes(sample).decode("utf-8")
-        except Exception:
-            return
-        if raw.startswith("{") and len(raw) > 2:
-            loop.call_soon_threadsafe(put, '{"type":"telemetry",' + raw[1:])
-
-    sub = gw.zsession.declare_subscriber(keys.robot_telemetry(session["robot_id"]), on_telemetry)
+    box = Outbox(role, counters)
+    if first_error is not None:
+        box.control.append(first_error)
+    box.session_state(json.dumps(session, allow_nan=False, separators=(",", ":")))
+    forwarder = GestureForwarder(gw, sid, token, box, counters) if token else None
+    counters.sockets_open[role] += 1
+    counters.sockets_opened[role] += 1
+    hub.join(sid, session["robot_id"], box)
 
     async def sender():
         while True:
-            item = await out.get()
-            await ws.send_text(item)
-
-    async def state_poller():
-        while True:
-            await asyncio.sleep(STATE_PERIOD_S)
-            r = await gw.call("session.get", {"session_id": sid}, timeout=2.0)
-            if r.ok:
-                put(json.dumps({"type": "state", "role": role, "session": r.result}))
-            else:
-                put(_error(r.status, r.error or "error"))
-                if r.status == 404:
-                    return
+            frame = await box.next()
+            if frame is None:
+                return
+            await ws.send_text(frame)
 
     async def receiver():
         while True:
@@ -152,32 +135,33 @@ async def session_socket(ws: WebSocket, sid: str):
             except WebSocketDisconnect:
                 return
             except ProtocolError as exc:
-                put(_error(exc.status, str(exc)))
+                counters.gestures["ws", "refused"] += 1
+                await box.answer(error_frame(exc.status, str(exc), refused=1))
                 continue
-            if token is None:
-                put(_error(401, "watchers cannot send gestures: open the socket with the coach token"))
+            if forwarder is None:
+                counters.gestures["ws", "refused"] += 1
+                await box.answer(error_frame(401, "watchers cannot send gestures: open the socket with the "
+                                                  "coach token", refused=1, seq=msg.gesture.seq))
                 continue
-            r = await gw.call("gestures", {"session_id": sid, "source": "ws",
-                                           "body": {"gestures": [msg.gesture.model_dump(mode="json")]}}, token)
-            if not r.ok:
-                put(_error(r.status, r.error or "error"))
+            forwarder.offer(msg.gesture.model_dump(mode="json"), msg.gesture.seq)
 
-    tasks = [asyncio.create_task(c()) for c in (sender, state_poller, receiver)]
+    tasks = [asyncio.create_task(sender()), asyncio.create_task(receiver())]
+    forwarding = asyncio.create_task(forwarder.run()) if forwarder else None
     try:
-        done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
-        # the receiver ends on disconnect; the poller when the session is deleted
-        if tasks[1] in done and not tasks[2].done():
-            await asyncio.sleep(0.2)  # let the sender flush the last error
+        await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
     except Exception:
         pass
     finally:
         for t in tasks:
             t.cancel()
-        try:
-            sub.undeclare()
-        except Exception:
-            pass
-        try:
+        hub.leave(sid, box)
+        box.close()
+        counters.sockets_open[role] -= 1
+        if forwarding is not None:  # gestures received before the close still go to the service
+            forwarder.close()
+            try:
+                await asyncio.wait_for(forwarding, FLUSH_TIMEOUT_S)
+            except (asyncio.TimeoutError, asyncio.CancelledError, Exception):
+                forwarding.cancel()
+        with contextlib.suppress(Exception):
             await ws.close()
-        except Exception:
-            pass

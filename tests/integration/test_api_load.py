@@ -1,0 +1,267 @@
+"""The API's doors under load: behaviour, not rates (rates: ``dmp-coach bench api``).
+
+1. A burst of 2000 WebSocket gestures: every one is answered (acked as accepted or dropped,
+   or refused with an error frame) and the service received exactly the accepted ones; a
+   burst followed at once by a close loses nothing either (counted on ``/metrics``).
+2. Watchers of one session share one zenoh subscriber and one state poll; it goes away with
+   the last socket.
+3. A watcher that stops reading drops its own oldest telemetry frames and is told so in its
+   next state frame, while another watcher keeps receiving and the coach's gestures are acked.
+4. No request waits behind another's round trip: with 50 RPCs held unanswered by a service
+   (a real zenoh queryable of the test), another request is answered.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+
+import httpx
+import pytest
+import zenoh
+from websockets.sync.client import connect as ws_connect
+
+from server.wire import keys
+from tests.support.stack import Stack, commanding_session, wait_until
+
+pytestmark = pytest.mark.integration
+
+N_BURST = 2000
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    with Stack(tmp_path_factory.mktemp("load")) as st:
+        st.start_sim("planar3", "r1")
+        sid, token, c = commanding_session(st, "r1")
+        yield st, sid, token, c
+
+
+def _ws(st, sid, **kw):
+    return ws_connect(f"ws://127.0.0.1:{st.api_port}/api/sessions/{sid}/ws", max_size=None, open_timeout=10,
+                      compression=None, **kw)
+
+
+def _gesture(k: int) -> str:
+    return json.dumps({"type": "gesture", "gesture": {"kind": "point", "o": [1.8, -0.6], "d": [0.0, 1.0], "seq": k}})
+
+
+def _received(st, sid) -> int:
+    return st.rpc("session.get", {"session_id": sid})["result"]["gestures_received"]
+
+
+def metrics(st) -> dict[str, float]:
+    """``/metrics`` as {'name{labels}': value}."""
+    out = {}
+    for line in httpx.get(f"{st.api_url}/metrics", timeout=10).text.splitlines():
+        if line and not line.startswith("#"):
+            name, _, value = line.rpartition(" ")
+            out[name] = float(value)
+    return out
+
+
+def _ws_gestures(st) -> dict[str, float]:
+    m = metrics(st)
+    return {o: m[f'dmp_coach_api_gestures_total{{door="ws",outcome="{o}"}}'] for o in ("forwarded", "refused", "dropped")}
+
+
+def _first(ws, kind: str, timeout: float = 10.0) -> dict:
+    end = time.monotonic() + timeout
+    while True:
+        msg = json.loads(ws.recv(timeout=max(end - time.monotonic(), 0.01)))
+        if msg["type"] == kind:
+            return msg
+
+
+def test_burst_of_gestures_is_answered_and_counted(setup):
+    st, sid, token, c = setup
+    before = _received(st, sid)
+    accepted = dropped = refused = 0
+    with _ws(st, sid) as ws:
+        ws.send(json.dumps({"token": token}))
+        assert _first(ws, "state")["role"] == "coach"
+        for k in range(N_BURST):
+            ws.send(_gesture(k))
+        last_seq = None
+        while accepted + dropped + refused < N_BURST:
+            msg = json.loads(ws.recv(timeout=30))
+            if msg["type"] == "gestures":
+                accepted += msg["accepted"]
+                dropped += msg["dropped"]
+                last_seq = msg["seq"]
+            elif msg["type"] == "error":
+                refused += msg.get("refused", 0)
+                dropped += msg.get("dropped", 0)
+    assert accepted + dropped + refused == N_BURST
+    assert accepted > 0 and last_seq == N_BURST - 1  # the newest gesture always goes through
+    wait_until(lambda: _received(st, sid) - before == accepted, 20,
+               message=f"the service to count the {accepted} accepted gestures")
+    assert _received(st, sid) - before == accepted
+
+
+def test_burst_then_close_loses_nothing(setup):
+    st, sid, token, c = setup
+    before, counted = _received(st, sid), _ws_gestures(st)
+    with _ws(st, sid) as ws:
+        ws.send(json.dumps({"token": token}))
+        assert _first(ws, "state")["role"] == "coach"
+        for k in range(N_BURST):
+            ws.send(_gesture(k))
+    # the socket is closed: what it sent is still forwarded, and every gesture is counted
+
+    def delta():
+        now = _ws_gestures(st)
+        return {k: now[k] - counted[k] for k in now}
+
+    wait_until(lambda: sum(delta().values()) == N_BURST, 30, message="every gesture of the closed socket counted")
+    d = delta()
+    assert d["forwarded"] > 0
+    wait_until(lambda: _received(st, sid) - before == d["forwarded"], 20, message="the service's count")
+
+
+def _subscriptions(st) -> float:
+    return metrics(st)["dmp_coach_api_telemetry_subscriptions"]
+
+
+def test_watchers_share_one_subscription(setup):
+    st, sid, token, c = setup
+    wait_until(lambda: _subscriptions(st) == 0, 20, message="no socket open")
+    sockets = [_ws(st, sid) for _ in range(4)]
+    try:
+        for i, ws in enumerate(sockets):
+            ws.send(json.dumps({"token": token if i == 0 else None}))
+            assert _first(ws, "state")["role"] == ("coach" if i == 0 else "watcher")
+        ticks = [[_first(ws, "telemetry")["tick"] for _ in range(3)] for ws in sockets]
+        assert all(t == sorted(t) and len(set(t)) == 3 for t in ticks), ticks
+        m = metrics(st)
+        assert m["dmp_coach_api_telemetry_subscriptions"] == 1
+        assert m['dmp_coach_api_websockets{role="watcher"}'] == 3
+        assert m['dmp_coach_api_websockets{role="coach"}'] == 1
+    finally:
+        for ws in sockets:
+            ws.close()
+    wait_until(lambda: _subscriptions(st) == 0, 20, message="the subscription closed with the last socket")
+
+
+def test_slow_watcher_drops_only_its_own_frames(setup):
+    st, sid, token, c = setup
+    dropped0 = metrics(st)["dmp_coach_api_telemetry_frames_dropped_total"]
+    # the slow watcher: a tiny receive buffer, and a client that reads nothing for now
+    raw = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 2048)
+    raw.connect(("127.0.0.1", st.api_port))
+    slow = _ws(st, sid, sock=raw, max_queue=1)
+    slow.send(json.dumps({"token": None}))
+    fast, coach = _ws(st, sid), _ws(st, sid)
+    fast.send(json.dumps({"token": None}))
+    coach.send(json.dumps({"token": token}))
+    assert _first(coach, "state")["role"] == "coach"
+    fast_ticks: list[int] = []
+    stop = threading.Event()
+
+    def read_fast():
+        while not stop.is_set():
+            try:
+                msg = json.loads(fast.recv(timeout=0.5))
+            except TimeoutError:
+                continue
+            except Exception:
+                return
+            if msg["type"] == "telemetry":
+                fast_ticks.append(msg["tick"])
+
+    reader = threading.Thread(target=read_fast, daemon=True)
+    reader.start()
+    try:
+        wait_until(lambda: metrics(st)["dmp_coach_api_telemetry_frames_dropped_total"] > dropped0, 60, 0.5,
+                   message="the slow watcher to drop telemetry")
+        # the others are not held up: the fast watcher receives new frames, the coach is acked
+        n = len(fast_ticks)
+        wait_until(lambda: len(fast_ticks) > n + 10, 20, message="the fast watcher to go on receiving")
+        coach.send(_gesture(7))
+        ack = _first(coach, "gestures")
+        assert ack["accepted"] == 1 and ack["seq"] == 7
+        # the slow watcher, reading again, is told how many of its frames it lost
+        end = time.monotonic() + 60
+        reported = 0
+        while not reported and time.monotonic() < end:
+            msg = json.loads(slow.recv(timeout=30))
+            if msg["type"] == "state":
+                reported = msg["telemetry_dropped"]
+        assert reported > 0
+        assert msg["telemetry_dropped_total"] >= reported
+    finally:
+        stop.set()
+        reader.join(timeout=5)
+        for ws in (slow, fast, coach):
+            ws.close()
+
+
+class HeldService:
+    """A stand-in coaching service on the fabric (a real zenoh queryable) that answers
+    ``health`` at once and holds every ``session.get`` of session ``held`` until released."""
+
+    def __init__(self, zsession, service_id: str):
+        self.held: list = []
+        self.lock = threading.Lock()
+        self.queryable = zsession.declare_queryable(keys.service_rpc(service_id), zenoh.handlers.FifoChannel(1024))
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while True:
+            try:
+                query = self.queryable.recv()
+            except Exception:
+                return
+            req = json.loads(query.payload.to_bytes())
+            if req["op"] == "session.get" and req["args"].get("session_id") == "held":
+                with self.lock:
+                    self.held.append(query)
+                continue
+            if req["op"] == "health":
+                reply = {"v": 1, "ok": True, "status": 200, "result": {"status": "ok", "robots_alive": []}}
+            else:
+                reply = {"v": 1, "ok": False, "status": 404, "error": f"unknown session {req['args'].get('session_id')}"}
+            with query:
+                query.reply(query.key_expr, json.dumps(reply))
+
+    def release(self):
+        with self.lock:
+            held, self.held = self.held, []
+        for query in held:
+            with query:
+                query.reply(query.key_expr, json.dumps({"v": 1, "ok": True, "status": 200,
+                                                        "result": {"session_id": "held"}}))
+
+    def close(self):
+        self.release()
+        self.queryable.undeclare()
+
+
+def test_no_request_waits_behind_another(tmp_path):
+    with Stack(tmp_path, service=False, api=False, service_id="held") as st:
+        fake = HeldService(st.zenoh(), "held")
+        try:
+            st.start_api()
+            n = 50  # more than a thread pool's 40 workers
+            results: list = []
+
+            def slow_get():
+                results.append(httpx.get(f"{st.api_url}/api/sessions/held/role", timeout=60).status_code)
+
+            threads = [threading.Thread(target=slow_get) for _ in range(n)]
+            for t in threads:
+                t.start()
+            wait_until(lambda: len(fake.held) == n, 30, message=f"{n} RPCs held by the service")
+            r = httpx.get(f"{st.api_url}/api/sessions/other/role", timeout=30)
+            assert r.status_code == 404 and "unknown session" in r.json()["detail"]
+            assert results == []  # answered while all 50 were still waiting
+            fake.release()
+            for t in threads:
+                t.join(timeout=30)
+            assert results == [200] * n
+        finally:
+            fake.close()
