@@ -14,7 +14,7 @@ import logging
 from fastapi import APIRouter, HTTPException
 from fastapi.responses import StreamingResponse
 
-from server.api.gateway import Gateway
+from server.api.gateway import Gateway, http_status
 from server.api.routers.common import ERRORS, GatewayDep, SessionId
 
 log = logging.getLogger(__name__)
@@ -41,8 +41,7 @@ async def _fetch(gw: Gateway, sid: str, snapshot: str | None, offset: int) -> tu
         args["snapshot"] = snapshot
     reply = await gw.call("recording.get", args)
     if not reply.ok:
-        status = reply.status if 400 <= reply.status <= 599 else 502
-        raise HTTPException(status, reply.error or "error")
+        raise HTTPException(http_status(reply.status), reply.error or "error")
     return _decode(reply)
 
 
