@@ -281,16 +281,33 @@ class Store:
             statements.append(self._session_update(session_id, session_fields))
         return int(self._tx(statements))
 
-    def undo_step(self, step_id: int, session_id: str, coached_weights) -> None:
+    def undo_step(self, step_id: int, session_id: str, coached_weights, **session_fields) -> None:
+        """Mark a step undone and, in the same transaction, set the session's weights (and
+        ``session_fields``, e.g. the ``behaviour_id`` an undone load returns to)."""
+        self._flag_step(step_id, session_id, True, coached_weights, session_fields)
+
+    def redo_step(self, step_id: int, session_id: str, coached_weights, **session_fields) -> None:
+        """Mark an undone step done again (redo), with the session's weights it gives."""
+        self._flag_step(step_id, session_id, False, coached_weights, session_fields)
+
+    def _flag_step(self, step_id: int, session_id: str, undone: bool, coached_weights, session_fields) -> None:
+        fields = {"coached_weights": coached_weights, **session_fields}
         self._tx(
             [
-                ("UPDATE steps SET undone = 1, undone_at = ? WHERE id = ?", (time.time(), step_id)),
-                (
-                    "UPDATE sessions SET coached_weights = ?, updated_at = ? WHERE id = ?",
-                    (_j(coached_weights), time.time(), session_id),
-                ),
+                ("UPDATE steps SET undone = ?, undone_at = ? WHERE id = ?",
+                 (int(undone), time.time() if undone else None, step_id)),
+                self._session_update(session_id, fields),
             ]
         )
+
+    def redo_stack(self, session_id: str) -> list[StepRow]:
+        """The undone steps that redo can bring back: those after the last live step, the most
+        recently undone last (a new step after an undo discards the undone ones for redo)."""
+        steps = self.steps(session_id, include_undone=True)
+        live = [st.id for st in steps if not st.undone]
+        after = max(live) if live else -1
+        undone = [st for st in steps if st.undone and st.id > after]
+        return sorted(undone, key=lambda st: st.id, reverse=True)
 
     def steps(self, session_id: str, *, include_undone: bool = False) -> list[StepRow]:
         sql = "SELECT * FROM steps WHERE session_id = ?" + ("" if include_undone else " AND undone = 0") + " ORDER BY id"

@@ -33,6 +33,7 @@ from pydantic import (
 )
 
 from server.wire.keys import ID_PATTERN
+from server.wire.operations import OPERATION_NAMES
 
 VERSION = 1
 
@@ -270,10 +271,12 @@ class SessionState(_Model):
     behaviour_id: str | None
     steps: int = Field(description="finished coaching steps kept (undo stack depth)")
     can_undo: bool
+    can_redo: bool = Field(False, description="an undone step can be redone")
     ticks: int
     late_ticks: int
     late_tick_share: float
     max_lateness_ms: float
+    lateness_p99_ms: float = Field(0.0, description="99th percentile of the scheduler's tick lateness")
     omega: float
     phase: float
     gesture_active: bool
@@ -282,7 +285,13 @@ class SessionState(_Model):
     gesture_o: list[float] | None
     gesture_d: list[float] | None
     gestures_received: int
+    gesture_rate_hz: float = Field(0.0, description="gestures received per second over the last second")
     drops: dict[str, int] = Field(description="dropped inputs per door/reason (zenoh gestures, states, rpc)")
+    counters: dict[str, int] = Field(default_factory=dict, description="every counter of the session's runtime "
+                                     "(gestures per door, applied, stale; tick and publish errors, skipped ticks, "
+                                     "non-finite commands)")
+    limiter_hits: dict[str, list[int]] = Field(default_factory=dict, description="command limiter hits per kind "
+                                               "(position, velocity, acceleration, jerk, nonfinite, weight), per joint")
     calibration: dict[str, Any] | None
     parameters: dict[str, Any]
     meshcat_url: str | None
@@ -292,29 +301,8 @@ class SessionState(_Model):
 # RPC (queryable ``coach/service/<sid>/rpc``)
 # =============================================================================================
 
-RpcOp = Literal[
-    "health",
-    "robots.list",
-    "session.create",
-    "session.list",
-    "session.get",
-    "session.delete",
-    "coaching.start",
-    "coaching.pause",
-    "coaching.stop",
-    "gestures",
-    "pattern",
-    "undo",
-    "path",
-    "calibration",
-    "behaviour.save",
-    "behaviour.load",
-    "behaviour.list",
-    "behaviour.get",
-    "behaviour.export",
-    "weights",
-    "auth",
-]
+#: The operations of the table in ``server.wire.operations`` (one row per op).
+RpcOp = Literal[OPERATION_NAMES]  # type: ignore[valid-type]
 
 
 class RpcRequest(_Request):

@@ -70,7 +70,9 @@ def test_kill_9_and_restart_keeps_behaviours_and_steps(tmp_path):
         doc = export.json()
         assert doc["format"] == "dmp-coach.behaviour" and doc["robot"]["model"] == "planar3"
         assert doc["parameters"]["coupling"]["gamma"] == 100.0
-        assert doc["provenance"]["gesture_log"]["by_source_hand"]["rest:point"] > 10
+        # the gesture log counts the gestures of the steps it came from, by door and hand
+        assert doc["provenance"]["gesture_log"]["by_source_hand"] == step1["summary"]["gestures"]
+        assert step1["summary"]["gestures"]["rest:point"] > 0
 
         # the session is back with both finished steps; the unfinished one is gone
         s = wait_until(lambda: (r := httpx.get(f"{st.api_url}/api/sessions/{sid}")).status_code == 200 and r.json(),

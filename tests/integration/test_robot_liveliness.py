@@ -26,16 +26,20 @@ def test_robot_gone_and_back(tmp_path):
 
         wait_until(lambda: state()["commanding"], 20, message="commanding")
         cmds = StateRecorder(st, "r1", key="coach/robot/r1/command")
+        telemetry = StateRecorder(st, "r1", key="coach/robot/r1/telemetry")
         try:
-            time.sleep(1.0)
+            wait_until(lambda: len(cmds.samples) > 100, 20, message="commands before the kill")
             st.kill_sim("r1", signal.SIGKILL)
             s = wait_until(lambda: (s := state())["robot"] == "gone" and s, 15, message="robot reported gone")
             assert not s["commanding"]
             robots = httpx.get(f"{api}/api/robots").json()
             assert "r1" not in [r["robot_id"] for r in robots]
-            time.sleep(0.5)
+            # the service goes on ticking (its telemetry says "gone", 20 per second) but commands nothing:
+            # wait for 20 such telemetry samples after the last command seen
+            gone_at = time.monotonic()
             n = len(cmds.samples)
-            time.sleep(1.0)
+            wait_until(lambda: sum(1 for x in telemetry.since(gone_at) if x[3].get("robot") == "gone") >= 20, 20,
+                       message="telemetry of the gone robot")
             assert len(cmds.samples) == n, "the service kept commanding a robot that is gone"
 
             # back: a fresh sim starts at its default pose; the session continues from there
@@ -50,8 +54,15 @@ def test_robot_gone_and_back(tmp_path):
             before = [x for x in states.samples if x[0] <= resumed[0][0]]
             assert before, "no state of the restarted robot before its first command"
             np.testing.assert_allclose(first_q, before[-1][1], atol=1e-9)
+            # no jump: per command period (seq), no joint moves faster than its velocity limit
+            # (zenoh may drop a command under load: the seq says how many periods lie between two)
             q = np.array([x[1] for x in resumed[:200]])
-            assert np.abs(np.diff(q, axis=0)).max() < 0.03
+            periods = np.diff([x[3]["seq"] for x in resumed[:200]])
+            assert np.all(periods >= 1)
+            per_period = np.abs(np.diff(q, axis=0)) / periods[:, None]
+            velocity_limit, dt = 10.0, s["parameters"]["control_period"]  # planar3: 10 rad/s
+            assert per_period.max() <= velocity_limit * dt * (1 + 1e-6)
             states.close()
         finally:
             cmds.close()
+            telemetry.close()

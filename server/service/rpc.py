@@ -1,0 +1,222 @@
+"""The service's RPC operations: one handler per row of :data:`server.wire.operations.OPERATIONS`.
+
+:func:`dispatch` looks the operation up in the table, finds its session when it addresses
+one (404 otherwise), checks the coach token when the table says so (401 / 403), validates the
+body against its schema (422) and calls the handler, which returns ``(status, result)``.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Callable
+
+import numpy as np
+from pydantic import ValidationError
+
+from server.service.steps import StepError
+from server.wire import keys
+from server.wire.operations import OPERATIONS
+from server.wire.protocol import (
+    BehaviourSave,
+    CalibrationRequest,
+    GestureBatch,
+    PatternSwitch,
+    SessionCreate,
+    validation_message,
+)
+
+if TYPE_CHECKING:  # pragma: no cover
+    from server.service.host import SessionsHost
+    from server.service.session import Session
+
+RpcError = StepError  # one error type for every refusal: HTTP-like status and a message
+
+
+def _validated(model, body):
+    if body is None:
+        body = {}
+    if not isinstance(body, dict):
+        raise RpcError(422, "the request body must be a JSON object")
+    try:
+        return model.model_validate(body)
+    except ValidationError as exc:
+        raise RpcError(422, validation_message(exc)) from None
+
+
+def _session(host: SessionsHost, args: dict) -> Session:
+    sid = args.get("session_id")
+    if not isinstance(sid, str) or not keys.valid_id(sid):
+        raise RpcError(404, f"unknown session {sid!r}")
+    s = host.sessions.get(sid)
+    if s is None:
+        raise RpcError(404, f"unknown session {sid}")
+    return s
+
+
+# ----------------------------------------------------------------------- service-wide
+def _health(host, args, token):
+    return 200, host.health()
+
+
+def _robots_list(host, args, token):
+    return 200, host.robots_list()
+
+
+def _session_create(host, args, token):
+    return 201, host.create_session(_validated(SessionCreate, args.get("body")))
+
+
+def _session_list(host, args, token):
+    stats = host.scheduler.stats()
+    return 200, [s.state(stats) for s in list(host.sessions.values())]
+
+
+def _behaviour_list(host, args, token):
+    return 200, [b.summary() for b in host.store.behaviours()]
+
+
+def _behaviour_get(host, args, token):
+    b = host.behaviours.get(args.get("behaviour_id"))
+    return 200, {**b.summary(), "weights": b.weights, "parameters": b.parameters, "provenance": b.provenance}
+
+
+def _behaviour_export(host, args, token):
+    return 200, host.behaviours.document(host.behaviours.get(args.get("behaviour_id")))
+
+
+def _behaviour_import(host, args, token):
+    return 201, host.behaviours.import_document(args.get("body"))
+
+
+# ----------------------------------------------------------------------- one session
+def _session_get(host, s, args, token):
+    return 200, s.state(host.scheduler.stats())
+
+
+def _session_delete(host, s, args, token):
+    host.delete_session(s)
+    return 200, {"deleted": s.id}
+
+
+def _auth(host, s, args, token):
+    return 200, {"role": "coach", "session_id": s.id}
+
+
+def _coaching(action: str) -> Callable:
+    def handler(host, s, args, token):
+        step = getattr(s.steps, action)()
+        host.record_event(s, f"coaching_{action}", {"step": step})
+        return 200, {"step": step, "session": s.state(host.scheduler.stats())}
+
+    return handler
+
+
+def _gestures(host, s, args, token):
+    batch = _validated(GestureBatch, args.get("body"))
+    source = args.get("source") if args.get("source") in ("rest", "ws") else "rest"
+    return 200, {"accepted": s.runtime.submit_gestures(list(batch.gestures), source)}
+
+
+def _pattern(host, s, args, token):
+    sw = _validated(PatternSwitch, args.get("body"))
+    s.steps.switch_pattern(sw.pattern)
+    host.record_event(s, "pattern", {"pattern": sw.pattern})
+    return 200, s.state(host.scheduler.stats())
+
+
+def _undo_redo(action: str) -> Callable:
+    def handler(host, s, args, token):
+        step = getattr(s.steps, action)()
+        host.record_event(s, action, {"step": step})
+        return 200, {"undone" if action == "undo" else "redone": step, "session": s.state(host.scheduler.stats())}
+
+    return handler
+
+
+def _path(host, s, args, token):
+    original, current = s.paths()
+    return 200, {"session_id": s.id, "original": original.tolist(), "current": current.tolist(),
+                 "pattern": s.steps.pattern, "samples": original.shape[0]}  # fmt: skip
+
+
+def _weights(host, s, args, token):
+    return 200, s.weights_snapshot()
+
+
+def _calibration(host, s, args, token):
+    from server.coaching.calibration import CalibrationError, fit_rigid_transform
+
+    req = _validated(CalibrationRequest, args.get("body"))
+    try:
+        cal = fit_rigid_transform(np.array(req.sensor_points), np.array(req.robot_points))
+    except CalibrationError as exc:
+        raise RpcError(422, str(exc)) from None
+    s.set_calibration(cal)
+    host.record_event(s, "calibration", cal.to_dict())
+    return 200, cal.to_dict()
+
+
+def _behaviour_save(host, s, args, token):
+    req = _validated(BehaviourSave, args.get("body"))
+    return 201, host.behaviours.save(s, req.name)
+
+
+def _behaviour_load(host, s, args, token):
+    b = host.behaviours.get(args.get("behaviour_id"))
+    step = s.steps.load(host.behaviours.weights_for(b, s.model, s.original_weights.shape), b.id)
+    host.record_event(s, "load", {"behaviour_id": b.id, "step": step})
+    return 200, {"step": step, "session": s.state(host.scheduler.stats())}
+
+
+def _recording_get(host, s, args, token):
+    from server.recording.recorder import recording_chunk
+
+    recorder = s.runtime.recorder
+    if recorder is None:
+        raise RpcError(404, f"session {s.id} is not recorded (recording is off in this service)")
+    kwargs = {k: args[k] for k in ("offset", "length", "snapshot") if k in args}
+    return 200, recording_chunk(recorder, **kwargs)
+
+
+#: handler of every operation of the table: ``(host, args, token)`` for service-wide ones,
+#: ``(host, session, args, token)`` for those addressing a session
+HANDLERS: dict[str, Callable] = {
+    "health": _health,
+    "robots.list": _robots_list,
+    "session.create": _session_create,
+    "session.list": _session_list,
+    "behaviour.list": _behaviour_list,
+    "behaviour.get": _behaviour_get,
+    "behaviour.export": _behaviour_export,
+    "behaviour.import": _behaviour_import,
+    "session.get": _session_get,
+    "session.delete": _session_delete,
+    "auth": _auth,
+    "coaching.start": _coaching("start"),
+    "coaching.pause": _coaching("pause"),
+    "coaching.stop": _coaching("stop"),
+    "gestures": _gestures,
+    "pattern": _pattern,
+    "undo": _undo_redo("undo"),
+    "redo": _undo_redo("redo"),
+    "path": _path,
+    "weights": _weights,
+    "calibration": _calibration,
+    "behaviour.save": _behaviour_save,
+    "behaviour.load": _behaviour_load,
+    "recording.get": _recording_get,
+}
+
+
+def dispatch(host: SessionsHost, op: str, args: dict, token: str | None) -> tuple[int, object]:
+    """Carry out ``op`` (see the module docstring); raises ``RpcError`` / ``ProtocolError``."""
+    operation = OPERATIONS.get(op)
+    handler = HANDLERS.get(op)
+    if operation is None or handler is None:
+        raise RpcError(400, f"unknown operation {op!r}")
+    if not operation.session:
+        return handler(host, args, token)
+    s = _session(host, args)
+    if operation.token:
+        s.check_token(token)
+    return handler(host, s, args, token)
+

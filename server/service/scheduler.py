@@ -1,0 +1,276 @@
+"""One scheduler per service: a single deadline loop steps every session, batched by model.
+
+Each control period (2 ms at 500 Hz) the scheduler thread, under the engine lock:
+
+1. applies pending joins and leaves (a session's loop joins the :class:`~server.coaching.batch.
+   LoopBatch` of its robot model; the batch is rebuilt, which moves the loops' arrays);
+2. runs :meth:`SessionRuntime.prepare` for every session (gestures, robot state, reset);
+3. steps each model's batch once (:meth:`LoopBatch.step`: the engine kernels over all its
+   sessions), bounds the weights learned this tick and passes the DMP output through the
+   batch's command limiter (:mod:`server.coaching.limiter`) into the commands;
+4. runs :meth:`SessionRuntime.finish` (counters, encoding),
+
+then, without the lock, publishes every command and telemetry sample. The loop is a
+:class:`~server.realtime.deadline.DeadlineLoop` (absolute deadlines, late and skipped ticks
+counted, lateness histogram); its clock is injected so the scheduler runs on a fake clock in
+the unit tests. No thread per session.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from server.coaching.batch import LoopBatch
+from server.coaching.limiter import JointLimits, LimiterState, bound_weights_batch
+from server.realtime.deadline import DeadlineLoop
+from server.service.runtime import IDLE, RESET, TICK, SessionRuntime
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(eq=False)
+class ModelGroup:
+    """The sessions of one robot model: their engine batch, command limiter and weight bounds.
+
+    The limiter's state (:class:`~server.coaching.limiter.LimiterState`) has one row per
+    session, like the batch; ``weight_hits`` counts the weights clipped by the bound
+    (:func:`~server.coaching.limiter.bound_weights`), per session and joint.
+    """
+
+    key: tuple
+    runtimes: list = field(default_factory=list)
+    batch: LoopBatch | None = None
+    limits: JointLimits | None = None
+    limiter: LimiterState | None = None
+    weight_lo: np.ndarray | None = None
+    weight_hi: np.ndarray | None = None
+    weight_hits: np.ndarray | None = None
+    modes: np.ndarray | None = None
+    _members: list = field(default_factory=list)  # the runtimes the arrays were stacked for
+
+    def rebuild(self) -> None:
+        """Re-stack the batch and the limiter after sessions joined or left (rows move)."""
+        previous = {id(rt): s for s, rt in enumerate(self._members)} if self.limiter is not None else {}
+        old_limiter, old_hits = self.limiter, self.weight_hits
+        if self.batch is not None:
+            self.batch.release()
+        self._members = list(self.runtimes)
+        self.batch = self.limiter = None
+        if not self.runtimes:
+            return
+        self.batch = LoopBatch([rt.loop for rt in self.runtimes])
+        self.limits = self.runtimes[0].limits  # one robot model: the same limits for every session
+        S, k = len(self.runtimes), self.batch.n_joints
+        self.limiter = LimiterState.zeros(S, k)
+        self.weight_hits = np.zeros((S, k), dtype=np.int64)
+        self.weight_lo = np.array([rt.weight_bounds[0] for rt in self.runtimes])
+        self.weight_hi = np.array([rt.weight_bounds[1] for rt in self.runtimes])
+        for s, rt in enumerate(self.runtimes):
+            old = previous.get(id(rt))
+            if old is not None:  # a session that stays keeps its limiter state and counters
+                for name in ("q", "qd", "qdd", "q_ref", "qd_ref", "low", "high", "hits"):
+                    getattr(self.limiter, name)[s] = getattr(old_limiter, name)[old]
+                self.weight_hits[s] = old_hits[old]
+            rt.limiter_row = (self, s)
+        self.modes = np.zeros(S, dtype=np.int8)
+
+    def limit(self, idle: np.ndarray) -> None:
+        """Bound every session's weights, then limit the DMP positions into the commands.
+
+        Idle sessions hold their last command (their target is their limiter position)."""
+        batch, state = self.batch, self.limiter
+        bound_weights_batch(batch.weights, self.weight_lo, self.weight_hi, self.weight_hits)
+        target = batch.y
+        if idle.any():
+            target = target.copy()
+            target[idle] = state.q[idle]
+        state.limit(target, self.limits)
+
+
+class Scheduler:
+    """Steps every session of a service at one rate in one thread (see the module docstring).
+
+    Parameters
+    ----------
+    period : float
+        Control period in seconds.
+    clock, wait : callable, optional
+        Injected into the :class:`DeadlineLoop` (fake clock in tests).
+    realtime_priority : int
+        SCHED_FIFO priority for the scheduler thread when the process may set it (0: never).
+    """
+
+    def __init__(self, period: float, *, clock=time.monotonic, wait=None, realtime_priority: int = 0):
+        self.period = float(period)
+        self.lock = threading.RLock()  # the engine lock: held for a whole tick but the puts
+        self.clock = clock
+        self.groups: dict[tuple, ModelGroup] = {}
+        self._pending: list[tuple[str, SessionRuntime]] = []
+        self._stop = threading.Event()
+        self.loop = DeadlineLoop(self.period, self.tick, clock=clock, wait=wait, name="scheduler")
+        self.realtime_priority = int(realtime_priority)
+        self._thread: threading.Thread | None = None
+        self._skipped_seen = 0
+        self.session_ticks = 0
+        self.tick_busy_s = 0.0
+
+    # ------------------------------------------------------------------ membership
+    def add(self, runtime: SessionRuntime) -> None:
+        """Start stepping ``runtime`` from the next tick."""
+        with self.lock:
+            self._pending.append(("add", runtime))
+        if self._thread is None:  # not running (tests stepping by hand): apply now
+            with self.lock:
+                self._apply_pending()
+
+    def remove(self, runtime: SessionRuntime) -> None:
+        """Stop stepping ``runtime``; returns once no tick uses it any more."""
+        with self.lock:
+            self._pending.append(("remove", runtime))
+            self._apply_pending()
+
+    def _apply_pending(self) -> None:
+        touched = set()
+        for what, rt in self._pending:
+            key = (rt.robot.name, rt.loop.parameters.dmp, rt.robot.n_joints)
+            group = self.groups.setdefault(key, ModelGroup(key))
+            if what == "add" and rt not in group.runtimes:
+                group.runtimes.append(rt)
+            elif what == "remove" and rt in group.runtimes:
+                group.runtimes.remove(rt)
+            touched.add(key)
+        self._pending.clear()
+        for key in touched:
+            group = self.groups[key]
+            group.rebuild()
+            if not group.runtimes:
+                del self.groups[key]
+
+    @property
+    def runtimes(self) -> list[SessionRuntime]:
+        return [rt for g in self.groups.values() for rt in g.runtimes]
+
+    # ------------------------------------------------------------------ the thread
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="scheduler", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        if self.realtime_priority > 0:
+            set_realtime_priority(self.realtime_priority)
+        self.loop.run(self._stop)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+
+    # ------------------------------------------------------------------ one tick
+    def tick(self, k: int = 0, deadline: float | None = None) -> None:
+        """One control period of every session (steps 1-4 of the module docstring), then the puts."""
+        clock = self.clock
+        started = clock()
+        deadline = started if deadline is None else deadline
+        out = []
+        with self.lock:
+            if self._pending:
+                self._apply_pending()
+            for group in self.groups.values():
+                out.extend(self._tick_group(group, started))
+        for rt, command, telemetry in out:
+            rt.publish(command, telemetry)
+        done = clock()
+        self.session_ticks += len(out)
+        self.tick_busy_s += done - started
+        late = done - deadline > self.period
+        skipped = self.loop.skipped - self._skipped_seen
+        if late or skipped:
+            self._skipped_seen = self.loop.skipped
+            for rt, _, _ in out:
+                rt.late_ticks += int(late) + skipped
+                if skipped:
+                    rt.counters["skipped_ticks"] += skipped
+
+    def _tick_group(self, group: ModelGroup, now: float) -> list:
+        batch, limiter, modes = group.batch, group.limiter, group.modes
+        batch.ticking[:] = False
+        batch.gesture[:] = False
+        batch.learn[:] = False
+        runtimes = group.runtimes
+        resets = []
+        for s, rt in enumerate(runtimes):
+            try:
+                mode, q, qd = rt.prepare(now, batch, s)
+            except Exception as exc:
+                mode = IDLE
+                batch.ticking[s] = False
+                _count_error(rt, exc)
+            modes[s] = mode
+            if mode == RESET:
+                resets.append((s, q, qd))
+        batch.step()
+        group.limit(modes != TICK)  # idle and reset rows hold; reset rows are then set below
+        for s, q, qd in resets:  # the first command is the robot's measured state (clamped)
+            limiter.reset(s, group.limits, q, qd)
+        out = []
+        for s, rt in enumerate(runtimes):
+            mode = modes[s]
+            try:
+                q = qd = None
+                ticked = mode == TICK
+                if ticked:
+                    st = rt.loop.state
+                    st.phase, st.omega = float(batch.tick_phase[s]), float(batch.omega[s])
+                    st.gate = float(batch.gate[s]) if batch.gesture[s] else 0.0
+                    st.learned = bool(batch.learned[s])
+                    batch.sync_phase(s)
+                if mode != IDLE:
+                    q, qd = limiter.q[s], limiter.qd[s]
+                    if not (math.isfinite(q.sum()) and math.isfinite(qd.sum())):  # the limiter holds: never
+                        rt.counters["nonfinite_commands"] += 1
+                        q = qd = None
+                command, telemetry = rt.finish(now, q, qd, ticked and bool(batch.learned[s]), ticked,
+                                               batch.x[s] if ticked and batch.gesture[s] else None)  # fmt: skip
+            except Exception as exc:
+                _count_error(rt, exc)
+                continue
+            out.append((rt, command, telemetry))
+        return out
+
+    # ------------------------------------------------------------------ reading
+    def stats(self) -> dict:
+        """The loop's counters and what a session-tick costs (service-wide)."""
+        s = self.loop.stats()
+        n = max(self.session_ticks, 1)
+        s.update(sessions=sum(len(g.runtimes) for g in self.groups.values()), groups=len(self.groups),
+                 session_ticks=self.session_ticks,
+                 us_per_session_tick=1e6 * self.tick_busy_s / n if self.session_ticks else None)  # fmt: skip
+        return s
+
+
+def _count_error(rt: SessionRuntime, exc: Exception) -> None:
+    rt.counters["tick_errors"] += 1
+    n = rt.counters["tick_errors"]
+    if n <= 5 or n % 1000 == 0:
+        log.error("session %s: tick failed (%d so far): %s: %s", rt.session_id, n, type(exc).__name__, exc,
+                  exc_info=n == 1)  # fmt: skip
+
+
+def set_realtime_priority(priority: int) -> bool:
+    """Give the calling thread SCHED_FIFO ``priority`` if the process may (root or
+    CAP_SYS_NICE); log and go on without it otherwise. Returns whether it was set."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+    except (AttributeError, OSError, ValueError) as exc:
+        log.info("real-time priority %d not available (%s): the control thread runs at normal priority",
+                 priority, exc)  # fmt: skip
+        return False
+    log.info("control thread at SCHED_FIFO priority %d", priority)
+    return True

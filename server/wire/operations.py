@@ -1,0 +1,80 @@
+"""The table of the service's RPC operations (``coach/service/<sid>/rpc``).
+
+One row per operation: its name (the request's ``op``), whether it addresses one session
+(``args.session_id``), whether it needs that session's coach token, how long the caller
+waits for it, and the REST route the API serves it at. From this table come
+
+- the service's dispatch and token rule (:mod:`server.service.rpc` binds a handler to every
+  name and checks the token before calling it),
+- the API gateway's timeouts (:mod:`server.api.gateway`),
+- the REST routes: ``tests/unit/test_operations.py`` checks that the API serves every route
+  of the table, and that the service handles every operation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+#: Caller's wait for an operation without its own timeout, seconds.
+DEFAULT_TIMEOUT_S = 10.0
+
+
+@dataclass(frozen=True)
+class Operation:
+    """One RPC operation (see the module docstring)."""
+
+    name: str
+    method: str | None = None  # REST method and path in the API, None when it has no route
+    path: str | None = None
+    session: bool = True  # addresses the session ``args.session_id``
+    token: bool = False  # needs that session's coach token
+    timeout_s: float = DEFAULT_TIMEOUT_S
+    summary: str = ""
+
+
+_S = "/api/sessions/{sid}"
+
+OPERATIONS: dict[str, Operation] = {
+    op.name: op
+    for op in (
+        Operation("health", "GET", "/api/health", session=False, summary="service status and counters"),
+        Operation("robots.list", "GET", "/api/robots", session=False, summary="live robots"),
+        Operation("session.create", "POST", "/api/sessions", session=False, timeout_s=60.0,
+                  summary="create a session for a live robot (learns its demonstration first)"),
+        Operation("session.list", "GET", "/api/sessions", session=False, summary="every session's state"),
+        Operation("session.get", "GET", _S, summary="one session's state"),
+        Operation("session.delete", "DELETE", _S, token=True, summary="end a session"),
+        Operation("auth", "GET", f"{_S}/role", token=True, summary="check a coach token"),
+        Operation("coaching.start", "POST", f"{_S}/coaching/{{action}}", token=True, summary="start coaching"),
+        Operation("coaching.pause", "POST", f"{_S}/coaching/{{action}}", token=True, summary="pause coaching"),
+        Operation("coaching.stop", "POST", f"{_S}/coaching/{{action}}", token=True,
+                  summary="stop coaching: the step is stored"),
+        Operation("gestures", "POST", f"{_S}/gestures", token=True, summary="a batch of gestures"),
+        Operation("pattern", "POST", f"{_S}/pattern", token=True, summary="play the original or the coached pattern"),
+        Operation("undo", "POST", f"{_S}/undo", token=True, summary="undo the last step"),
+        Operation("redo", "POST", f"{_S}/redo", token=True, summary="redo the last undone step"),
+        Operation("path", "GET", f"{_S}/path", timeout_s=20.0, summary="original and current end-effector path"),
+        Operation("weights", "GET", f"{_S}/weights", summary="the DMP weights"),
+        Operation("calibration", "POST", f"{_S}/calibration", token=True, summary="sensor-to-robot calibration"),
+        Operation("behaviour.save", "POST", f"{_S}/behaviours", token=True, summary="save the current behaviour"),
+        Operation("behaviour.load", "POST", f"{_S}/behaviours/{{bid}}/load", token=True, timeout_s=20.0,
+                  summary="load a saved behaviour (an undoable step)"),
+        Operation("behaviour.list", "GET", "/api/behaviours", session=False, summary="saved behaviours"),
+        Operation("behaviour.get", "GET", "/api/behaviours/{bid}", session=False, summary="one saved behaviour"),
+        Operation("behaviour.export", "GET", "/api/behaviours/{bid}/export", session=False,
+                  summary="a behaviour as a self-contained document"),
+        Operation("behaviour.import", "POST", "/api/behaviours", session=False, timeout_s=20.0,
+                  summary="save an exported behaviour document"),
+        Operation("recording.get", "GET", f"{_S}/recording.mcap", timeout_s=20.0,
+                  summary="a chunk of the session's MCAP recording"),
+    )
+}
+
+#: Every operation name, for the request schema's ``op`` field.
+OPERATION_NAMES: tuple[str, ...] = tuple(OPERATIONS)
+
+
+def timeout_of(op: str) -> float:
+    """How long a caller waits for ``op`` (seconds)."""
+    operation = OPERATIONS.get(op)
+    return operation.timeout_s if operation is not None else DEFAULT_TIMEOUT_S

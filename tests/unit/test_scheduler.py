@@ -1,0 +1,155 @@
+"""The service's scheduler (server/service/scheduler.py): one thread steps every session.
+
+Real parts: an in-process zenoh router on a loopback port, a client session, Pinocchio
+models and the SQLite store; the scheduler's clock is a fake one, and ticks are driven by hand.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from server.service.scheduler import Scheduler
+from server.service.session import Session, hash_token
+from server.store import SessionRow, Store
+from server.wire import keys
+from server.wire.fabric import open_router, open_session
+from tests.support.stack import free_port
+
+DT = 0.002
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 1000.0
+
+    def __call__(self):
+        return self.t
+
+
+@pytest.fixture(scope="module")
+def fabric():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(endpoint)
+    z = open_session(endpoint)
+    yield z
+    z.close()
+    router.close()
+
+
+@pytest.fixture
+def world(fabric, tmp_path):
+    """A scheduler with sessions for two planar3 robots and one talos_left_arm."""
+    clock = FakeClock()
+    scheduler = Scheduler(DT, clock=clock)
+    store = Store(tmp_path)
+    sessions, subs = [], {}
+    for i, model in enumerate(("planar3", "planar3", "talos_left_arm")):
+        rid = f"unit-{model}-{i}-{time.monotonic_ns()}"
+        row = SessionRow(id=f"s-{i}", robot_id=rid, model=model, params={}, token_hash=hash_token("t"),
+                         created_at=0.0, updated_at=0.0, coached_weights=[], pattern="coached", behaviour_id=None,
+                         calibration=None)  # fmt: skip
+        s = Session(row, [], store, scheduler.lock, control_period=DT, gesture_timeout=0.2)
+        rt = s.runtime
+        rt.cmd_pub = fabric.declare_publisher(keys.robot_command(rid))
+        rt.tel_pub = fabric.declare_publisher(keys.robot_telemetry(rid))
+        rt.state_sub = fabric.declare_subscriber(keys.robot_state(rid), zenoh.handlers.RingChannel(1))
+        subs[rid] = fabric.declare_subscriber(keys.robot_command(rid), zenoh.handlers.FifoChannel(100000))
+        scheduler.add(rt)
+        sessions.append(s)
+    yield clock, scheduler, sessions, subs, fabric
+    for s in sessions:
+        scheduler.remove(s.runtime)
+    store.close()
+
+
+def _publish_state(z, s, q, seq=1):
+    z.put(keys.robot_state(s.robot_id), json.dumps({"v": 1, "seq": seq, "t": 0.0, "q": list(q),
+                                                    "qd": [0.0] * len(q), "x": [0.0, 0.0, 0.0]}))
+
+
+def _wait_state_taken(s, clock, scheduler):
+    """Tick until the scheduler took the robot's state (zenoh delivers asynchronously)."""
+    for _ in range(2000):
+        if s.runtime.state_count > 0:
+            return
+        clock.t += DT
+        scheduler.tick(0, clock.t)
+        time.sleep(0.001)  # let zenoh deliver; the loop exits on the event, not on time
+    raise AssertionError("the robot's state never reached the session")
+
+
+def _commands(sub, n, timeout=10.0):
+    out = []
+    end = time.monotonic() + timeout
+    while len(out) < n and time.monotonic() < end:
+        sample = sub.try_recv()
+        if sample is None:
+            time.sleep(0.001)
+            continue
+        out.append(json.loads(sample.payload.to_bytes()))
+    assert len(out) == n, f"{len(out)} of {n} commands arrived"
+    return out
+
+
+def test_one_tick_commands_every_session_and_starts_at_the_robot_state(world):
+    clock, scheduler, sessions, subs, z = world
+    assert len(scheduler.groups) == 2  # planar3 batched together, talos apart
+    starts = []
+    for s in sessions:
+        q0 = np.array(s.loop.dmp.y) + 0.01
+        starts.append(q0)
+        s.runtime.robot_status = "waiting"
+        _publish_state(z, s, q0)
+    for s in sessions:
+        _wait_state_taken(s, clock, scheduler)
+    for _ in range(50):
+        clock.t += DT
+        scheduler.tick(0, clock.t)
+    for s, q0 in zip(sessions, starts):
+        cmds = _commands(subs[s.robot_id], 50)
+        assert np.allclose(cmds[0]["q"], np.clip(q0, s.limits.hard_lower, s.limits.hard_upper))
+        assert [c["seq"] for c in cmds] == list(range(1, 51))
+        assert s.runtime.commanding
+
+
+def test_late_ticks_are_counted_per_session(world):
+    clock, scheduler, sessions, subs, z = world
+    for s in sessions:
+        _publish_state(z, s, s.loop.dmp.y)
+    for s in sessions:
+        _wait_state_taken(s, clock, scheduler)
+    before = [s.runtime.late_ticks for s in sessions]
+    deadline = clock.t
+    clock.t = deadline + 3 * DT  # the tick finishes after the next deadline
+    scheduler.tick(0, deadline)
+    assert [s.runtime.late_ticks for s in sessions] == [b + 1 for b in before]
+
+
+def test_no_weights_drive_a_command_out_of_the_limits(world):
+    clock, scheduler, sessions, subs, z = world
+    for s in sessions:
+        _publish_state(z, s, s.loop.dmp.y)
+    for s in sessions:
+        _wait_state_taken(s, clock, scheduler)
+    for s in sessions:
+        with scheduler.lock:
+            s.loop.weights = np.full_like(s.loop.weights, 3e3)  # what the issue's parameters learned
+    n = 600
+    for _ in range(n):
+        clock.t += DT
+        scheduler.tick(0, clock.t)
+    for s in sessions:
+        lm = s.limits
+        cmds = _commands(subs[s.robot_id], n, timeout=20.0)[-n:]
+        q = np.array([c["q"] for c in cmds])
+        assert np.all(q >= lm.lower - 1e-9) and np.all(q <= lm.upper + 1e-9)
+        v = np.diff(q, axis=0) / DT
+        assert np.all(np.abs(v) <= lm.velocity * (1 + 1e-6) + 1e-9)
+        hits = s.runtime.limiter_hits()
+        assert sum(hits["weight"]) > 0  # the bound clipped the weights, counted per joint
+        assert np.all(s.loop.weights <= s.runtime.weight_bounds[1][:, None] + 1e-12)
