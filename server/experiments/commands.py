@@ -214,22 +214,28 @@ def bench_late_ticks(
     write_json(late_ticks_benchmark(duration, robots), json_out)
 
 
-@bench_app.command("api")
-def bench_api(
-    watchers: Annotated[int, typer.Option(min=0, max=1000, help="WebSocket watchers of the coached session")] = 50,
-    rate: Annotated[float, typer.Option(min=1.0, max=500.0, help="coach's WebSocket gesture rate [Hz]")] = 50.0,
-    duration: Annotated[float, typer.Option(min=1.0, max=600.0, help="seconds of WebSocket coaching")] = 10.0,
-    rest_clients: Annotated[int, typer.Option(min=1, max=256, help="concurrent REST clients")] = 8,
-    rest_count: Annotated[int, typer.Option(min=1, max=1_000_000, help="REST gestures in all")] = 4000,
+@bench_app.command("scale")
+def bench_scale(
+    robots: Annotated[str, typer.Option(help="robot counts to measure, comma-separated (planar3 and talos_left_arm, about half each)")] = "1,10,25",
+    duration: Annotated[float, typer.Option(help="measured seconds per count")] = 20.0,
     json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
 ) -> None:
-    """API doors on the real processes: WS gesture-to-command with watchers, REST rate, API memory."""
-    from server.api.bench import BenchError, api_benchmark
+    """The deployment of `up` (router, service, sim hosts as processes) per robot count: late ticks, CPU, latency."""
+    from server.service.bench_scale import BenchError, check_duration, parse_robot_counts, scale_benchmark
 
     try:
-        result = api_benchmark(watchers, rate, duration, rest_clients, rest_count)
-    except BenchError as error:
+        counts = parse_robot_counts(robots)
+        check_duration(duration)
+    except ValueError as error:
         fail(str(error))
+    try:
+        result = scale_benchmark(counts, duration)
+    except BenchError as error:
+        typer.echo(f"error: {str(error).splitlines()[0]}", err=True)
+        raise typer.Exit(1)
+    except KeyboardInterrupt:
+        typer.echo("error: interrupted (every process stopped)", err=True)
+        raise typer.Exit(130)
     write_json(result, json_out)
 
 

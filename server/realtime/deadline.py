@@ -11,7 +11,7 @@ A tick is *late* when its step finishes after the next deadline (its output is t
 when the next period begins). Its *lateness* is ``finish - (deadline + period)``, zero for a
 tick on time. Latenesses go into a fixed histogram (geometric bins, 40 per decade from 1 us),
 so the p99 costs one ``bisect`` per tick and its reading is the upper edge of its bin (at most
-6 % above the true value).
+6 % above the true value, and never above the largest lateness).
 
 An exception raised by ``step`` is counted (``tick_errors``) and logged at a limited rate; it
 never ends the loop.
@@ -197,8 +197,11 @@ class DeadlineLoop:
 
     # -- reading -----------------------------------------------------------------------------
     def lateness_quantile(self, q: float) -> float:
-        """Quantile ``q`` of the lateness of every tick so far (skipped ones included), s."""
-        return histogram_quantile(list(self._hist), LATENESS_EDGES_S, q)
+        """Quantile ``q`` of the lateness of every tick so far (skipped ones included), s.
+
+        The upper edge of its histogram bin, but never above the largest lateness seen.
+        """
+        return min(histogram_quantile(list(self._hist), LATENESS_EDGES_S, q), self.max_lateness)
 
     def stats(self) -> dict:
         """Counters and timings so far (safe to call from another thread).

@@ -92,10 +92,119 @@ class _Fabric:
         self.router.close()
 
 
+def gesture_latencies(client, rid: str, o, d, n_gestures: int, period_s: float, *, first_seq: int = 0) -> list[float]:
+    """Publish ``n_gestures`` point gestures (``o``, ``d``) to robot ``rid`` every ``period_s``
+    and return, in seconds, the time from each to the first ``coach/robot/<rid>/command``
+    whose ``gesture_seq`` reflects it (gestures never reflected are missing from the list)."""
+    from server.wire import keys
+    from server.wire.fabric import payload_bytes
+
+    sent: dict[int, float] = {}
+    got: dict[int, float] = {}
+    lock = threading.Lock()
+    last_seen = [first_seq - 1]
+
+    def on_command(sample) -> None:
+        now = time.perf_counter()
+        try:
+            seq = json.loads(payload_bytes(sample)).get("gesture_seq")
+        except Exception:
+            return
+        if seq is None or seq <= last_seen[0]:
+            return
+        with lock:
+            for k in range(last_seen[0] + 1, seq + 1):
+                if k in sent and k not in got:
+                    got[k] = now
+            last_seen[0] = seq
+
+    sub = client.declare_subscriber(keys.robot_command(rid), on_command)
+    pub = client.declare_publisher(keys.robot_gesture(rid), express=True)
+    try:
+        time.sleep(0.5)
+        o, d = [float(v) for v in o], [float(v) for v in d]
+        for k in range(first_seq, first_seq + n_gestures):
+            payload = json.dumps({"v": 1, "kind": "point", "o": o, "d": d, "seq": k})
+            with lock:
+                sent[k] = time.perf_counter()
+            pub.put(payload)
+            time.sleep(period_s)
+        time.sleep(0.2)
+    finally:
+        sub.undeclare()
+        pub.undeclare()
+    with lock:
+        return [got[k] - sent[k] for k in sorted(got)]
+
+
+def zenoh_round_trips(client, echo, n: int, period_s: float) -> list[float]:
+    """The raw zenoh-python round trip, seconds: ``client`` pub -> ``echo`` sub -> ``echo`` pub
+    -> ``client`` sub, ``n`` pings every ``period_s`` (the baseline of ``gesture_latencies``)."""
+    from server.wire.fabric import payload_bytes
+
+    echo_pub = echo.declare_publisher("coach/bench/echo/out", express=True)
+    echo_q: list = []
+    cond = threading.Condition()
+
+    def on_ping(sample) -> None:  # hand over to a thread: no zenoh API in the callback
+        with cond:
+            echo_q.append(payload_bytes(sample))
+            cond.notify()
+
+    stop = threading.Event()
+
+    def echo_run() -> None:
+        while not stop.is_set():
+            with cond:
+                while not echo_q and not stop.is_set():
+                    cond.wait(0.1)
+                items = echo_q[:]
+                echo_q.clear()
+            for item in items:
+                echo_pub.put(item)
+
+    et = threading.Thread(target=echo_run, daemon=True)
+    et.start()
+    echo_sub = echo.declare_subscriber("coach/bench/echo/in", on_ping)
+    rtt_got: dict[int, float] = {}
+
+    def on_pong(sample) -> None:
+        rtt_got[int(payload_bytes(sample))] = time.perf_counter()
+
+    pong_sub = client.declare_subscriber("coach/bench/echo/out", on_pong)
+    ping_pub = client.declare_publisher("coach/bench/echo/in", express=True)
+    rtt_sent = {}
+    try:
+        time.sleep(0.5)
+        for k in range(n):
+            rtt_sent[k] = time.perf_counter()
+            ping_pub.put(str(k))
+            time.sleep(period_s)
+        time.sleep(0.2)
+    finally:
+        stop.set()
+        et.join(timeout=1)
+        for e in (echo_sub, pong_sub, ping_pub, echo_pub):
+            e.undeclare()
+    return [rtt_got[k] - rtt_sent[k] for k in sorted(rtt_got) if k in rtt_sent]
+
+
+def latency_figures(service: list[float], raw: list[float], n_gestures: int) -> dict:
+    """Percentiles of gesture-to-command and raw round trip, and what the service adds."""
+    svc = _percentiles(service)
+    rt = _percentiles(raw)
+    return {
+        "gesture_to_command": svc,
+        "zenoh_round_trip": rt,
+        "service_added_p50_ms": svc.get("p50_ms", float("nan")) - rt.get("p50_ms", float("nan")),
+        "service_added_p99_ms": svc.get("p99_ms", float("nan")) - rt.get("p99_ms", float("nan")),
+        "lost": n_gestures - svc.get("n", 0),
+    }
+
+
 def latency_benchmark(n_gestures: int = 2000, *, period_s: float = 0.01, robot: str = "planar3") -> dict:
     """Gesture on zenoh -> first joint command reflecting it, and the raw zenoh round trip."""
-    from server.wire import keys
-    from server.wire.fabric import open_session, payload_bytes
+    from server.wire.fabric import open_session
 
     rid = "bench1"
     with tempfile.TemporaryDirectory(prefix="dmp-coach-bench-") as data_dir:
@@ -107,104 +216,27 @@ def latency_benchmark(n_gestures: int = 2000, *, period_s: float = 0.01, robot: 
             x = s.robot.ee_position(s.loop.dmp.y)
             o = [float(x[0]), float(x[1] - 0.2)] + ([float(x[2])] if s.task_dim == 3 else [])
             dvec = [0.0, 1.0] + ([0.0] if s.task_dim == 3 else [])
-
-            # --- service: gesture -> command
-            sent: dict[int, float] = {}
-            got: dict[int, float] = {}
-            lock = threading.Lock()
-            last_seen = [-1]
-
-            def on_command(sample) -> None:
-                now = time.perf_counter()
-                try:
-                    seq = json.loads(payload_bytes(sample)).get("gesture_seq")
-                except Exception:
-                    return
-                if seq is None or seq <= last_seen[0]:
-                    return
-                with lock:
-                    for k in range(last_seen[0] + 1, seq + 1):
-                        if k in sent and k not in got:
-                            got[k] = now
-                    last_seen[0] = seq
-
-            sub = client.declare_subscriber(keys.robot_command(rid), on_command)
-            pub = client.declare_publisher(keys.robot_gesture(rid), express=True)
-            time.sleep(0.5)
-            for k in range(n_gestures):
-                payload = json.dumps({"v": 1, "kind": "point", "o": o, "d": dvec, "seq": k})
-                with lock:
-                    sent[k] = time.perf_counter()
-                pub.put(payload)
-                time.sleep(period_s)
-            time.sleep(0.2)
-            sub.undeclare()
-            service = [got[k] - sent[k] for k in sorted(got)]
-
-            # --- raw zenoh round trip: client pub -> echo sub -> echo pub -> client sub
-            echo_pub = echo.declare_publisher("coach/bench/echo/out", express=True)
-            echo_q: list = []
-            cond = threading.Condition()
-
-            def on_ping(sample) -> None:  # hand over to a thread: no zenoh API in the callback
-                with cond:
-                    echo_q.append(payload_bytes(sample))
-                    cond.notify()
-
-            stop = threading.Event()
-
-            def echo_run() -> None:
-                while not stop.is_set():
-                    with cond:
-                        while not echo_q and not stop.is_set():
-                            cond.wait(0.1)
-                        items = echo_q[:]
-                        echo_q.clear()
-                    for item in items:
-                        echo_pub.put(item)
-
-            et = threading.Thread(target=echo_run, daemon=True)
-            et.start()
-            echo_sub = echo.declare_subscriber("coach/bench/echo/in", on_ping)
-            rtt_got: dict[int, float] = {}
-
-            def on_pong(sample) -> None:
-                rtt_got[int(payload_bytes(sample))] = time.perf_counter()
-
-            pong_sub = client.declare_subscriber("coach/bench/echo/out", on_pong)
-            ping_pub = client.declare_publisher("coach/bench/echo/in", express=True)
-            time.sleep(0.5)
-            rtt_sent = {}
-            for k in range(n_gestures):
-                rtt_sent[k] = time.perf_counter()
-                ping_pub.put(str(k))
-                time.sleep(period_s)
-            time.sleep(0.2)
-            stop.set()
-            et.join(timeout=1)
-            for e in (echo_sub, pong_sub, ping_pub, echo_pub, pub):
-                e.undeclare()
-            raw = [rtt_got[k] - rtt_sent[k] for k in sorted(rtt_got) if k in rtt_sent]
+            service = gesture_latencies(client, rid, o, dvec, n_gestures, period_s)
+            raw = zenoh_round_trips(client, echo, n_gestures, period_s)
             internal = list(s.gesture_latencies)
             state = s.state()
         finally:
             client.close()
             echo.close()
             fab.close()
-    svc = _percentiles(service)
-    rt = _percentiles(raw)
+    figures = latency_figures(service, raw, n_gestures)
     return {
         "benchmark": "latency",
         "robot": robot,
         "n_gestures": n_gestures,
         "gesture_period_s": period_s,
         "control_period_ms": 1000.0 * s.dt,
-        "gesture_to_command": svc,
-        "zenoh_round_trip": rt,
+        "gesture_to_command": figures["gesture_to_command"],
+        "zenoh_round_trip": figures["zenoh_round_trip"],
         "service_internal": _percentiles(internal),
-        "service_added_p50_ms": svc.get("p50_ms", float("nan")) - rt.get("p50_ms", float("nan")),
-        "service_added_p99_ms": svc.get("p99_ms", float("nan")) - rt.get("p99_ms", float("nan")),
-        "lost": n_gestures - svc.get("n", 0),
+        "service_added_p50_ms": figures["service_added_p50_ms"],
+        "service_added_p99_ms": figures["service_added_p99_ms"],
+        "lost": figures["lost"],
         "late_ticks": state["late_ticks"],
         "ticks": state["ticks"],
     }

@@ -117,14 +117,17 @@ def test_step_errors_are_counted_logged_rate_limited_and_never_stop_the_loop(cap
 
 
 def test_p99_lateness_from_the_histogram():
-    # Every 50th tick overruns its period by 0.3 ms: 2 % of the ticks are late by 0.3 ms.
+    # Every 50th tick overruns its period by 0.3 ms: 2 % of the ticks are late by 0.3 ms,
+    # 0.1 % by 0.5 ms.
     costs = {k: 1.0 + 0.3e-3 / P for k in range(0, 5000, 50)}
+    costs.update({k: 1.0 + 0.5e-3 / P for k in range(25, 5000, 1000)})  # 0.1 % late by 0.5 ms
     loop, ft, stop, calls = make(costs, n=5000)
     loop.run(stop)
     s = loop.stats()
-    assert s["late"] == 100
-    assert 0.3e-3 <= s["lateness_p99_s"] <= 0.3e-3 * 1.07
-    assert s["max_lateness_s"] == pytest.approx(0.3e-3)
+    assert s["late"] == 105
+    assert s["max_lateness_s"] == pytest.approx(0.5e-3)
+    assert 0.3e-3 <= s["lateness_p99_s"] <= 0.3e-3 * 1.07  # the upper edge of its bin
+    assert loop.lateness_quantile(0.9999) == s["max_lateness_s"]  # an edge, capped at the largest seen
     assert loop.lateness_quantile(0.5) == 0.0
 
 

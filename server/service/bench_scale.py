@@ -1,0 +1,361 @@
+"""``dmp-coach bench scale``: the real deployment under load, one robot count after another.
+
+For each count N the stack runs as ``dmp-coach up`` runs it (``server.stack.commands.
+build_plan``: the same router, service and simulator commands, credentials and environment),
+each a separate process on free 127.0.0.1 ports, the simulated robots in two sim hosts::
+
+    dmp-coach sim --robot planar3        --count ceil(N/2)  --id p     # p-1 ... (p alone if 1)
+    dmp-coach sim --robot talos_left_arm --count floor(N/2) --id t
+
+One session per robot is created over the service's RPC (``session.create``, as the API does),
+and the first planar3 session is coached (``coaching.start``). Over the measured window
+(``duration`` seconds) point gestures are published to the coached robot every 10 ms and the
+time to the first joint command reflecting each one (``gesture_seq``) is taken
+(``benchmarks.gesture_latencies``); the raw zenoh round trip follows in the same run
+(``benchmarks.zenoh_round_trips``), under the same load. Reported per count:
+
+- ``late_share``: late ticks / ticks of every session over the window, and the mean rate of
+  the session ticks (below the control rate when the scheduler skipped ticks);
+- ``lateness_p99_ms`` and ``max_lateness_ms``: the sessions' own figures (since their start,
+  so they include the creation of the later sessions);
+- ``cpu_cores``: CPU seconds per wall second over the window of each process (router,
+  service, each sim host) and their total;
+- ``service_us_per_session_tick``: the service's scheduler figure (``health``), or null;
+- the gesture-to-command latency, the raw round trip and their difference.
+
+Every process is stopped when a count is done, also on Ctrl-C or an error.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import math
+import os
+import signal
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from server.service.benchmarks import _free_port, gesture_latencies, latency_figures, zenoh_round_trips
+
+#: Most robots of one count: two sim hosts of at most 100 robots each.
+MAX_ROBOTS = 200
+MIN_DURATION_S, MAX_DURATION_S = 2.0, 3600.0
+#: The two models, their id prefixes; planar3 takes the larger half.
+HOSTS = (("planar3", "p"), ("talos_left_arm", "t"))
+GESTURE_PERIOD_S = 0.01
+WARM_UP_S = 2.0
+SERVICE_ID = "bench"
+HOST = "127.0.0.1"
+
+
+class BenchError(RuntimeError):
+    """The benchmark could not run (a process died or did not come up): one line."""
+
+
+def parse_robot_counts(text: str) -> list[int]:
+    """``"1,10,25"`` -> ``[1, 10, 25]``; each count within [1, ``MAX_ROBOTS``] (``ValueError``)."""
+    parts = [p.strip() for p in str(text).split(",")]
+    if not parts or any(not p for p in parts):
+        raise ValueError(f"--robots must be comma-separated robot counts like 1,10,25, got {text!r}")
+    counts = []
+    for p in parts:
+        try:
+            n = int(p)
+        except ValueError:
+            raise ValueError(f"--robots must be comma-separated robot counts like 1,10,25, got {text!r}") from None
+        if not 1 <= n <= MAX_ROBOTS:
+            raise ValueError(f"--robots: each count must be within [1, {MAX_ROBOTS}], got {n}")
+        counts.append(n)
+    return counts
+
+
+def check_duration(duration: float) -> float:
+    """The measured seconds per count, within [``MIN_DURATION_S``, ``MAX_DURATION_S``]."""
+    if not (isinstance(duration, (int, float)) and math.isfinite(duration)
+            and MIN_DURATION_S <= duration <= MAX_DURATION_S):
+        raise ValueError(f"--duration must be within [{MIN_DURATION_S:g}, {MAX_DURATION_S:g}] s, got {duration!r}")
+    return float(duration)
+
+
+def split_robots(n: int) -> list[tuple[str, str, int]]:
+    """``(model, id prefix, count)`` of each sim host for ``n`` robots (about half each)."""
+    counts = (n - n // 2, n // 2)
+    return [(model, prefix, c) for (model, prefix), c in zip(HOSTS, counts) if c > 0]
+
+
+def host_robot_ids(prefix: str, count: int) -> list[str]:
+    from robot_sim.sim import robot_ids
+
+    return robot_ids(prefix, count)
+
+
+def _say(text: str) -> None:
+    print(f"bench scale: {text}", file=sys.stderr, flush=True)
+
+
+class Deployment:
+    """Router, service and sim hosts for ``n`` robots, as separate processes (``close`` stops them)."""
+
+    def __init__(self, n: int, work_dir: Path):
+        from server.stack.supervisor import Supervisor
+
+        self.n = n
+        self.work_dir = Path(work_dir)
+        self.data_dir = self.work_dir / "data"
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.log_path = self.work_dir / "processes.log"
+        self._log = open(self.log_path, "w")
+        self.sup = Supervisor(out=self._log, stop_timeout=10.0)
+        self.zenoh_port = _free_port()
+        self.endpoint = f"tcp/{HOST}:{self.zenoh_port}"
+        self.hosts = split_robots(n)
+        self.robot_ids = [rid for _, prefix, c in self.hosts for rid in host_robot_ids(prefix, c)]
+        self.client = self.echo = None
+        self.credentials = None
+        self.sessions: dict[str, dict] = {}  # robot id -> {"session_id", "coach_token"}
+
+    # -- processes -----------------------------------------------------------------------------
+    def _plan(self):
+        """The router, service and a sim ``ChildSpec`` of ``dmp-coach up`` for this stack."""
+        from server.stack import commands as stack
+
+        kwargs = dict(data_dir=self.data_dir, api_port=_free_port(), zenoh_port=self.zenoh_port,
+                      robots=["planar3"], meshcat=False, meshcat_port=7000, service_id=SERVICE_ID)
+        if "credentials" in inspect.signature(stack.build_plan).parameters:
+            from server.wire.credentials import ensure_credentials
+
+            self.credentials = ensure_credentials(self.data_dir)
+            kwargs["credentials"] = self.credentials
+        plan = {spec.name.split(" ")[0]: spec for spec in stack.build_plan(**kwargs)}
+        return plan["router"], plan["service"], plan["sim"]
+
+    def start(self) -> None:
+        from server.stack.supervisor import ChildSpec
+
+        router, service, sim = self._plan()
+        dmp_coach = sim.argv[:sim.argv.index("sim")]  # this interpreter running dmp-coach
+        self.sup.start(router)
+        self._open_clients()
+        service.ready = lambda: self.rpc("health", timeout=1.0).get("ok")
+        service.ready_timeout = 90.0
+        self.sup.start(service)
+        for model, prefix, count in self.hosts:
+            ids = set(host_robot_ids(prefix, count))
+            argv = [*dmp_coach, "sim", "--robot", model, "--id", prefix, "--count", str(count),
+                    "--connect", self.endpoint]
+            self.sup.start(ChildSpec(f"sim {prefix}", argv, env=dict(sim.env), ready_timeout=90.0,
+                                     ready=lambda ids=ids: ids <= set(self.health().get("robots_alive") or [])))
+
+    def _open_clients(self) -> None:
+        from server.wire.fabric import open_session
+
+        kwargs = {}
+        if self.credentials is not None:
+            from server.wire.credentials import COMMAND_IDENTITY
+
+            cred = self.credentials.of(COMMAND_IDENTITY.get("bench", "service"))
+            kwargs = dict(user=cred.user, password=cred.password)
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                self.client = open_session(self.endpoint, **kwargs)
+                self.echo = open_session(self.endpoint, **kwargs)
+                return
+            except Exception as exc:
+                if time.monotonic() > deadline:
+                    raise BenchError(f"cannot open a zenoh session to {self.endpoint}: {exc}") from None
+                time.sleep(0.2)
+
+    def pids(self) -> dict[str, int]:
+        return {spec.name: proc.pid for spec, proc in self.sup.children}
+
+    def check(self) -> None:
+        from server.stack.supervisor import ChildDied
+
+        try:
+            self.sup.check()
+        except ChildDied as exc:
+            raise BenchError(f"{exc}; see the log tail:\n{self.log_tail()}") from None
+
+    def log_tail(self, n: int = 15) -> str:
+        try:
+            self._log.flush()
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+    def close(self) -> None:
+        for s in (self.client, self.echo):
+            if s is not None:
+                try:
+                    s.close()
+                except Exception:
+                    pass
+        self.client = self.echo = None
+        self.sup.stop_all()
+        self._log.close()
+
+    # -- the service's RPC -------------------------------------------------------------------
+    def rpc(self, op: str, args: dict | None = None, token: str | None = None, timeout: float = 10.0) -> dict:
+        """One RPC to the service: its reply as a dict ({"ok": False, ...} when none came)."""
+        from server.wire import keys
+
+        payload = json.dumps({"v": 1, "op": op, "token": token, "args": args or {}})
+        for reply in self.client.get(keys.service_rpc(SERVICE_ID), payload=payload, timeout=timeout):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+        return {"ok": False, "status": 503, "error": "no reply"}
+
+    def result(self, op: str, args: dict | None = None, token: str | None = None, timeout: float = 10.0):
+        reply = self.rpc(op, args, token, timeout)
+        if not reply.get("ok"):
+            raise BenchError(f"{op} failed: {reply.get('status')} {reply.get('error')}")
+        return reply.get("result")
+
+    def health(self) -> dict:
+        reply = self.rpc("health", timeout=2.0)
+        return (reply.get("result") or {}) if reply.get("ok") else {}
+
+    def create_sessions(self, timeout: float = 120.0) -> None:
+        for rid in self.robot_ids:
+            res = self.result("session.create", {"body": {"robot_id": rid}}, timeout=60.0)
+            self.sessions[rid] = {"session_id": res["session"]["session_id"], "coach_token": res["coach_token"]}
+        deadline = time.monotonic() + timeout
+        while not all(s.get("commanding") for s in self.states().values()):
+            self.check()
+            if time.monotonic() > deadline:
+                raise BenchError(f"the sessions did not all command their robots within {timeout:g} s")
+            time.sleep(0.2)
+
+    def states(self) -> dict[str, dict]:
+        """Every session's state by robot id (``session.list``)."""
+        return {s["robot_id"]: s for s in self.result("session.list", timeout=10.0)}
+
+    def coach(self, rid: str) -> None:
+        s = self.sessions[rid]
+        self.result("coaching.start", {"session_id": s["session_id"]}, token=s["coach_token"])
+
+    def ee_position(self, rid: str, timeout: float = 10.0) -> list[float]:
+        """The robot's end-effector position from its next published state."""
+        import zenoh
+
+        from server.wire import keys
+
+        sub = self.client.declare_subscriber(keys.robot_state(rid), zenoh.handlers.RingChannel(1))
+        try:
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline:
+                sample = sub.try_recv()
+                if sample is not None:
+                    return [float(v) for v in json.loads(sample.payload.to_bytes())["x"]]
+                time.sleep(0.01)
+        finally:
+            sub.undeclare()
+        raise BenchError(f"no state from robot {rid} within {timeout:g} s")
+
+
+def _cpu_seconds(pids: dict[str, int]) -> dict[str, float | None]:
+    import psutil
+
+    out = {}
+    for name, pid in pids.items():
+        try:
+            t = psutil.Process(pid).cpu_times()
+            out[name] = t.user + t.system
+        except psutil.Error:
+            out[name] = None
+    return out
+
+
+def _window(before: dict[str, dict], after: dict[str, dict]) -> dict:
+    ticks = late = 0
+    p99 = worst = None
+    for rid, a in after.items():
+        b = before.get(rid, {})
+        ticks += a.get("ticks", 0) - b.get("ticks", 0)
+        late += a.get("late_ticks", 0) - b.get("late_ticks", 0)
+        if a.get("lateness_p99_ms") is not None:
+            p99 = max(p99 or 0.0, float(a["lateness_p99_ms"]))
+        if a.get("max_lateness_ms") is not None:
+            worst = max(worst or 0.0, float(a["max_lateness_ms"]))
+    return {"session_ticks": ticks, "late_ticks": late, "late_share": late / ticks if ticks else None,
+            "lateness_p99_ms": p99, "max_lateness_ms": worst}
+
+
+def run_count(n: int, duration_s: float) -> dict:
+    """Measure one robot count (see the module docstring)."""
+    with tempfile.TemporaryDirectory(prefix="dmp-coach-scale-") as tmp:
+        dep = Deployment(n, Path(tmp))
+        try:
+            _say(f"{n} robot(s): starting router, service and {len(dep.hosts)} sim host(s)")
+            dep.start()
+            _say(f"{n} robot(s): creating {n} session(s)")
+            dep.create_sessions()
+            coached = dep.robot_ids[0]
+            dep.coach(coached)
+            x = dep.ee_position(coached)
+            o, d = [x[0], x[1] - 0.2, x[2]], [0.0, 1.0, 0.0]
+            time.sleep(WARM_UP_S)
+            dep.check()
+            _say(f"{n} robot(s): measuring for {duration_s:g} s")
+            pids = dep.pids()
+            before, cpu0, t0 = dep.states(), _cpu_seconds(pids), time.monotonic()
+            n_gestures = max(1, int(duration_s / GESTURE_PERIOD_S))
+            service = gesture_latencies(dep.client, coached, o, d, n_gestures, GESTURE_PERIOD_S)
+            cpu1, t1 = _cpu_seconds(pids), time.monotonic()
+            after, health = dep.states(), dep.health()
+            dep.check()
+            raw = zenoh_round_trips(dep.client, dep.echo, max(200, n_gestures // 4), GESTURE_PERIOD_S)
+            dep.check()
+        except KeyboardInterrupt:
+            _say("interrupted: stopping every process")
+            raise
+        finally:
+            dep.close()
+    wall = t1 - t0
+    cores = {name: (None if cpu0[name] is None or cpu1[name] is None else round((cpu1[name] - cpu0[name]) / wall, 3))
+             for name in pids}
+    cores["total"] = round(sum(v for v in cores.values() if v is not None), 3)
+    scheduler = health.get("scheduler") if isinstance(health.get("scheduler"), dict) else {}
+    latency = latency_figures(service, raw, n_gestures)
+    figures = _window(before, after)
+    return {
+        "robots": n,
+        "sim_hosts": {f"{model} --id {prefix}": count for model, prefix, count in split_robots(n)},
+        "window_s": round(wall, 3),
+        **figures,
+        # below the control rate when ticks were skipped
+        "session_tick_rate_hz": round(figures["session_ticks"] / wall / n, 1),
+        "cpu_cores": cores,
+        "service_us_per_session_tick": scheduler.get("us_per_session_tick"),
+        "coached_robot": coached,
+        **latency,
+    }
+
+
+def scale_benchmark(counts: list[int], duration_s: float) -> dict:
+    """``run_count`` for every count, one after the other, each on a fresh stack."""
+    previous = signal.getsignal(signal.SIGTERM)
+
+    def terminate(*_):  # a SIGTERM tears the processes down like Ctrl-C
+        raise KeyboardInterrupt
+
+    in_main = threading.current_thread() is threading.main_thread()
+    if in_main:
+        signal.signal(signal.SIGTERM, terminate)
+    try:
+        runs = [run_count(n, duration_s) for n in counts]
+    finally:
+        if in_main:
+            signal.signal(signal.SIGTERM, previous)
+    return {
+        "benchmark": "scale",
+        "duration_s": duration_s,
+        "gesture_period_s": GESTURE_PERIOD_S,
+        "cpu_count": os.cpu_count(),
+        "runs": runs,
+    }
