@@ -16,13 +16,18 @@ def default_data_dir() -> Path:
 class Settings(BaseSettings):
     """Settings shared by all processes; command-line flags override them."""
 
-    model_config = SettingsConfigDict(env_prefix="DMP_COACH_", extra="ignore")
+    model_config = SettingsConfigDict(env_prefix="DMP_COACH_", extra="ignore", env_ignore_empty=True)
 
     # Zenoh fabric
     zenoh_listen: str = Field("tcp/127.0.0.1:7447", description="router listen endpoint")
     zenoh_connect: str = Field("tcp/127.0.0.1:7447", description="endpoint(s) clients connect to, comma-separated")
     zenoh_user: str | None = Field(None, description="zenoh user (usrpwd authentication)")
     zenoh_password: str | None = Field(None, description="zenoh password (usrpwd authentication)")
+    zenoh_password_file: Path | None = Field(None, description="file whose first line is the zenoh password")
+    # TLS (tls/ endpoints), PEM files; the router then requires client certificates (mTLS)
+    zenoh_tls_root_ca: str | None = Field(None, description="CA certificate that signs every host's certificate")
+    zenoh_tls_certificate: str | None = Field(None, description="this host's certificate")
+    zenoh_tls_private_key: str | None = Field(None, description="this host's private key")
     service_id: str = "main"
 
     # Control loop
@@ -39,6 +44,9 @@ class Settings(BaseSettings):
     meshcat_host: str = "127.0.0.1"
     meshcat_port: int = 7000
     meshcat_enabled: bool = True
+
+    # Calibration: point sets that no rigid transform fits are refused
+    calibration_max_rms_m: float = Field(0.05, gt=0.0, description="largest RMS residual of a calibration, metres")
 
     # Embedded default (`dmp-coach up`)
     default_robots: str = Field("planar3,talos_left_arm", description="robot models to simulate, comma-separated")

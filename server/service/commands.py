@@ -20,20 +20,88 @@ def setup_logging(level: str) -> None:
     )
 
 
+PORT = dict(min=1, max=65535)
+
+
+def zenoh_options(identity: str):
+    """Help texts of the credential flags every fabric command shares."""
+    return {
+        "user": f"zenoh usrpwd user [DMP_COACH_ZENOH_USER; default: the {identity!r} user of --data-dir, if it has credentials]",
+        "password": "zenoh usrpwd password [DMP_COACH_ZENOH_PASSWORD]",
+        "password_file": "file whose first line is the zenoh password [DMP_COACH_ZENOH_PASSWORD_FILE]",
+    }
+
+
+def fabric_login(settings, identity: str):
+    """``(Credential | None, Tls | None)`` for a command, or one error line and exit 2."""
+    from server.wire.credentials import CredentialsError, login
+
+    try:
+        return login(settings, identity)
+    except CredentialsError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+
+
+def join_fabric(settings, cred, tls, stop) -> bool:
+    """Wait for the router at ``settings.zenoh_connect`` and check the credentials: True when
+    the fabric takes them, False when ``stop`` was set first; one error line and exit 1 when
+    the router refuses them."""
+    from server.wire.fabric import FabricAuthError, wait_for_router
+
+    try:
+        return wait_for_router(settings.zenoh_connect, user=cred.user if cred else None,
+                               password=cred.password if cred else None, tls=tls, stop=stop,
+                               source=cred.source if cred else "")
+    except FabricAuthError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1)
+    except Exception as exc:
+        typer.echo(f"error: cannot reach the zenoh router at {settings.zenoh_connect}: {str(exc).splitlines()[0]}",
+                   err=True)
+        raise typer.Exit(1)
+
+
+_R = zenoh_options("router")
+_S = zenoh_options("service")
+
+
 def router(
     listen: Optional[str] = typer.Option(None, "--listen", help="endpoint(s) to listen on, comma-separated [DMP_COACH_ZENOH_LISTEN, tcp/127.0.0.1:7447]"),
-    zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help="require usrpwd authentication: user [DMP_COACH_ZENOH_USER]"),
-    zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help="usrpwd password [DMP_COACH_ZENOH_PASSWORD]"),
+    data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="the stack's data dir: its credentials (created if missing) and access control list [DMP_COACH_DATA_DIR]"),
+    zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help="instead of the stack's credentials: one user, allowed everything [DMP_COACH_ZENOH_USER]"),
+    zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help=_R["password"]),
+    zenoh_password_file: Optional[Path] = typer.Option(None, "--zenoh-password-file", help=_R["password_file"]),
+    open_fabric: bool = typer.Option(False, "--open", help="no authentication, no access control: anyone who reaches the endpoint may do anything"),
     log_level: str = typer.Option("INFO", "--log-level"),
 ) -> None:
-    """Run an in-process zenoh router (multicast scouting off)."""
+    """Run an in-process zenoh router (multicast scouting off; by default with the stack's
+    credentials and access control list, see docs/security.md)."""
     setup_logging(log_level)
-    from server.wire.fabric import run_router
+    from server.wire.acl import access_control
+    from server.wire.credentials import CredentialsError, credential_for, ensure_credentials
+    from server.wire.fabric import Tls, run_router
     from server.settings import get_settings
 
-    settings = get_settings(zenoh_listen=listen, zenoh_user=zenoh_user, zenoh_password=zenoh_password)
+    settings = get_settings(zenoh_listen=listen, data_dir=data_dir, zenoh_user=zenoh_user,
+                            zenoh_password=zenoh_password, zenoh_password_file=zenoh_password_file)
+    kwargs: dict = {}
     try:
-        run_router(settings.zenoh_listen, user=settings.zenoh_user, password=settings.zenoh_password)
+        tls = Tls.from_settings(settings)
+        single = credential_for("router", user=settings.zenoh_user, password=settings.zenoh_password,
+                                password_file=settings.zenoh_password_file)
+        if single is not None and open_fabric:
+            raise CredentialsError("--open and --zenoh-user exclude each other")
+        if single is not None:
+            kwargs = {"user": single.user, "password": single.password}
+        elif not open_fabric:
+            creds = ensure_credentials(settings.data_dir)
+            kwargs = {"dictionary_file": creds.dictionary_file, "access_control": access_control(creds.usernames())}
+    except (CredentialsError, ValueError, OSError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    try:
+        run_router(settings.zenoh_listen, tls=tls, **kwargs)
     except Exception as exc:
         typer.echo(f"error: cannot start the zenoh router on {settings.zenoh_listen}: {str(exc).splitlines()[0]}", err=True)
         raise typer.Exit(1)
@@ -41,13 +109,14 @@ def router(
 
 def service(
     connect: Optional[str] = typer.Option(None, "--connect", help="zenoh endpoint(s), comma-separated [DMP_COACH_ZENOH_CONNECT]"),
-    data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="directory of the SQLite database [DMP_COACH_DATA_DIR]"),
+    data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="directory of the SQLite database and of the stack's credentials [DMP_COACH_DATA_DIR]"),
     service_id: Optional[str] = typer.Option(None, "--service-id", help="service id on the fabric [DMP_COACH_SERVICE_ID, main]"),
     meshcat: Optional[bool] = typer.Option(None, "--meshcat/--no-meshcat", help="draw each session in Meshcat [DMP_COACH_MESHCAT_ENABLED]"),
     meshcat_host: Optional[str] = typer.Option(None, "--meshcat-host", help="Meshcat bind address [127.0.0.1]"),
-    meshcat_port: Optional[int] = typer.Option(None, "--meshcat-port", help="Meshcat port of the first session, the next ones count up from it [7000]"),
-    zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help="zenoh usrpwd user [DMP_COACH_ZENOH_USER]"),
-    zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help="zenoh usrpwd password [DMP_COACH_ZENOH_PASSWORD]"),
+    meshcat_port: Optional[int] = typer.Option(None, "--meshcat-port", help="Meshcat port of the first session, the next ones count up from it [7000]", **PORT),
+    zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help=_S["user"]),
+    zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help=_S["password"]),
+    zenoh_password_file: Optional[Path] = typer.Option(None, "--zenoh-password-file", help=_S["password_file"]),
     log_level: str = typer.Option("INFO", "--log-level"),
 ) -> None:
     """Run the coaching service: one 500 Hz coaching session per robot, RPC for the API."""
@@ -64,16 +133,23 @@ def service(
         meshcat_port=meshcat_port,
         zenoh_user=zenoh_user,
         zenoh_password=zenoh_password,
+        zenoh_password_file=zenoh_password_file,
     )
     if not keys.valid_id(settings.service_id):
         typer.echo(f"error: invalid service id {settings.service_id!r}", err=True)
         raise typer.Exit(2)
-    from server.wire.fabric import stop_on_signal
+    cred, tls = fabric_login(settings, "service")
+    from server.wire.fabric import open_session, stop_on_signal
 
     stop = stop_on_signal()
+    if not join_fabric(settings, cred, tls, stop):
+        return
     from server.service.host import SessionsHost
 
+    zsession = None
     try:
+        zsession = open_session(settings.zenoh_connect, user=cred.user if cred else None,
+                                password=cred.password if cred else None, tls=tls)
         host = SessionsHost(
             settings.zenoh_connect,
             settings.data_dir,
@@ -81,12 +157,13 @@ def service(
             meshcat=settings.meshcat_enabled,
             meshcat_host=settings.meshcat_host,
             meshcat_port=settings.meshcat_port,
-            user=settings.zenoh_user,
-            password=settings.zenoh_password,
             control_period=settings.control_period_s,
             gesture_timeout=settings.gesture_timeout_s,
+            zsession=zsession,
         )
     except Exception as exc:
+        if zsession is not None:
+            zsession.close()
         typer.echo(f"error: cannot start the service: {str(exc).splitlines()[0] if str(exc) else exc!r}", err=True)
         raise typer.Exit(1)
     try:
@@ -96,6 +173,7 @@ def service(
             pass
     finally:
         host.close()
+        zsession.close()
 
 
 def register(app: typer.Typer) -> None:

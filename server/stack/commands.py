@@ -24,8 +24,13 @@ def _dmp_coach(*args: str) -> list[str]:
 
 
 def build_plan(*, data_dir: Path, api_port: int, zenoh_port: int, robots: list[str], meshcat: bool,
-               meshcat_port: int, service_id: str = "main"):
-    """The children of ``up``, in start order (a list of ``ChildSpec``)."""
+               meshcat_port: int, service_id: str = "main", credentials=None):
+    """The children of ``up``, in start order (a list of ``ChildSpec``).
+
+    Every child takes its zenoh identity from the credentials in ``data_dir`` (the router its
+    dictionary and access control list); ``credentials`` (of ``ensure_credentials``) give the
+    simulated robots theirs.
+    """
     from server.stack.supervisor import ChildSpec, http_json, port_open
 
     def everything_up() -> bool:
@@ -40,27 +45,35 @@ def build_plan(*, data_dir: Path, api_port: int, zenoh_port: int, robots: list[s
         service += ["--meshcat", "--meshcat-host", HOST, "--meshcat-port", str(meshcat_port)]
     else:
         service.append("--no-meshcat")
+    # the children's settings come from their flags and the data dir, not from this environment
+    clean = {"DMP_COACH_ZENOH_USER": "", "DMP_COACH_ZENOH_PASSWORD": "", "DMP_COACH_ZENOH_PASSWORD_FILE": "",
+             "DMP_COACH_DATA_DIR": str(data_dir)}
+    robot_env = dict(clean)
+    if credentials is not None:
+        robot = credentials.of("robot")
+        robot_env.update(DMP_COACH_ZENOH_USER=robot.user, DMP_COACH_ZENOH_PASSWORD=robot.password)
     plan = [
-        ChildSpec("router", _dmp_coach("router", "--listen", endpoint),
+        ChildSpec("router", _dmp_coach("router", "--listen", endpoint, "--data-dir", str(data_dir)), env=clean,
                   ready=lambda: port_open(HOST, zenoh_port), ready_timeout=30),
-        ChildSpec("service", _dmp_coach(*service)),
+        ChildSpec("service", _dmp_coach(*service), env=clean),
     ]
     for name in robots:
         plan.append(ChildSpec(f"sim {name}", _dmp_coach("sim", "--robot", name, "--id", name,
-                                                         "--connect", endpoint)))
+                                                         "--connect", endpoint), env=robot_env))
     plan.append(ChildSpec("api", _dmp_coach("api", "--connect", endpoint, "--host", HOST,
-                                            "--port", str(api_port), "--service-id", service_id),
+                                            "--port", str(api_port), "--service-id", service_id,
+                                            "--data-dir", str(data_dir)), env=clean,
                           ready=everything_up, ready_timeout=180))
     return plan
 
 
 def up(
-    data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="behaviours database folder [DMP_COACH_DATA_DIR]"),
-    api_port: Optional[int] = typer.Option(None, "--api-port", help="API and dashboard port [8000]"),
-    zenoh_port: Optional[int] = typer.Option(None, "--zenoh-port", help="zenoh router port [7447]"),
+    data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="behaviours database and zenoh credentials (created at the first start) [DMP_COACH_DATA_DIR]"),
+    api_port: Optional[int] = typer.Option(None, "--api-port", help="API and dashboard port [8000]", min=1, max=65535),
+    zenoh_port: Optional[int] = typer.Option(None, "--zenoh-port", help="zenoh router port [7447]", min=1, max=65535),
     robots: Optional[str] = typer.Option(None, "--robots", help="robot models to simulate, comma-separated [planar3,talos_left_arm]"),
     no_meshcat: bool = typer.Option(False, "--no-meshcat", help="do not start Meshcat viewers"),
-    meshcat_port: Optional[int] = typer.Option(None, "--meshcat-port", help="first Meshcat port (one per session) [7000]"),
+    meshcat_port: Optional[int] = typer.Option(None, "--meshcat-port", help="first Meshcat port (one per session) [7000]", min=1, max=65535),
 ) -> None:
     """Start the embedded default (router, service, simulated robots, API) until Ctrl-C."""
     from robot_sim.robots import ROBOT_NAMES
@@ -80,15 +93,19 @@ def up(
         typer.echo("error: --robots lists a robot twice", err=True)
         raise typer.Exit(2)
     for what, port in (("zenoh", zport), ("API", settings.api_port)):
-        if not (1 <= port <= 65535):
-            typer.echo(f"error: invalid {what} port {port}", err=True)
-            raise typer.Exit(2)
         if not port_free(HOST, port):
             typer.echo(f"error: {HOST}:{port} ({what}) is in use - is dmp-coach already running? "
                        f"(choose another with --{what.lower()}-port)", err=True)
             raise typer.Exit(1)
     data = Path(settings.data_dir).expanduser()
-    data.mkdir(parents=True, exist_ok=True)
+    from server.wire.credentials import CredentialsError, ensure_credentials, write_client_config
+
+    try:
+        creds = ensure_credentials(data)  # created at the first start, read afterwards
+        client_config = write_client_config(creds, [f"tcp/{HOST}:{zport}"])
+    except (CredentialsError, OSError) as exc:
+        typer.echo(f"error: cannot set up the zenoh credentials in {data}: {exc}", err=True)
+        raise typer.Exit(1)
     meshcat = settings.meshcat_enabled and not no_meshcat
 
     sup = Supervisor(name_width=max(len(f"sim {n}") for n in names + ["service"]))
@@ -96,7 +113,8 @@ def up(
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: sup.request_stop())
     plan = build_plan(data_dir=data, api_port=settings.api_port, zenoh_port=zport, robots=names,
-                      meshcat=meshcat, meshcat_port=settings.meshcat_port, service_id=settings.service_id)
+                      meshcat=meshcat, meshcat_port=settings.meshcat_port, service_id=settings.service_id,
+                      credentials=creds)
     code = 0
     try:
         for spec in plan:
@@ -110,7 +128,8 @@ def up(
                 "dmp-coach is up:",
                 f"  dashboard  {base}/",
                 f"  API docs   {base}/docs",
-                f"  zenoh      tcp/{HOST}:{zport}",
+                f"  zenoh      tcp/{HOST}:{zport} (authenticated, access control on)",
+                f"  observer   {client_config} (read-only zenoh client config)",
                 f"  robots     {', '.join(names)}",
                 f"  data       {data}",
             ]

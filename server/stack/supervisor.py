@@ -224,7 +224,13 @@ def port_open(host: str, port: int, timeout: float = 0.5) -> bool:
 
 
 def port_free(host: str, port: int) -> bool:
+    """True when a server could listen on ``host:port`` now.
+
+    ``SO_REUSEADDR`` as the servers themselves set it: connections of a process stopped a
+    moment ago that linger in TIME_WAIT do not count, a socket listening there does.
+    """
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, port))
             return True

@@ -1,10 +1,15 @@
 """The Zenoh fabric: configurations with explicit endpoints, sessions, the in-process router.
 
-Every process of dmp-coach opens its session through here, so all share one policy:
+Every process of dmp-coach opens its session through here, so all share one policy
+(docs/security.md):
 
 * explicit endpoints only (``connect`` for clients, ``listen`` for the router);
 * multicast scouting off (nothing is discovered on the LAN by accident);
-* optional usrpwd authentication (``user`` / ``password``; the router takes a dictionary).
+* usrpwd authentication (``user`` / ``password``; the router takes a dictionary) and the
+  router's access control list (``server.wire.acl``), which ``dmp-coach up`` turns on;
+* optional TLS with mutual authentication (``Tls``: a CA, this host's certificate and key);
+* a process started before its router waits for it (``open_session(..., wait=True)``), but a
+  router that is there and refuses the credentials is an error at once (``FabricAuthError``).
 """
 
 from __future__ import annotations
@@ -13,9 +18,12 @@ import json
 import logging
 import os
 import signal
+import socket
 import tempfile
 import threading
+import time
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
@@ -23,6 +31,12 @@ import zenoh
 log = logging.getLogger(__name__)
 
 _log_initialised = False
+
+#: Seconds between two attempts to reach a router that is not (yet) there.
+RETRY_PERIOD_S = 0.5
+#: Failed handshakes in a row with a router that accepts TCP connections before the
+#: credentials are blamed (the first one may race with a router that is still starting).
+AUTH_FAILURES = 3
 
 
 def _init_logging() -> None:
@@ -33,6 +47,33 @@ def _init_logging() -> None:
         except Exception:  # pragma: no cover - logging is optional
             pass
         _log_initialised = True
+
+
+class FabricAuthError(RuntimeError):
+    """The router answered but refused this session (wrong or missing credentials or certificate)."""
+
+
+@dataclass(frozen=True)
+class Tls:
+    """TLS files of one host (PEM): the CA that signs every host's certificate, this host's
+    certificate and its private key. Used for ``tls/`` endpoints; mutual authentication: the
+    router requires a client certificate signed by ``root_ca`` (``enable_mtls``)."""
+
+    root_ca: str
+    certificate: str
+    private_key: str
+
+    @classmethod
+    def from_settings(cls, settings) -> "Tls | None":
+        files = (settings.zenoh_tls_root_ca, settings.zenoh_tls_certificate, settings.zenoh_tls_private_key)
+        if not any(files):
+            return None
+        if not all(files):
+            raise ValueError("TLS needs all three of DMP_COACH_ZENOH_TLS_ROOT_CA, _CERTIFICATE and _PRIVATE_KEY")
+        for f in files:
+            if not Path(f).expanduser().is_file():
+                raise ValueError(f"TLS file {f} does not exist")
+        return cls(*(str(Path(f).expanduser()) for f in files))
 
 
 def split_endpoints(endpoints: Iterable[str] | str | None) -> list[str]:
@@ -57,6 +98,19 @@ def _base_config(mode: str) -> zenoh.Config:
     return config
 
 
+def _tls(config: zenoh.Config, tls: Tls | None, *, listening: bool) -> None:
+    if tls is None:
+        return
+    config.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(tls.root_ca))
+    if listening:
+        config.insert_json5("transport/link/tls/listen_certificate", json.dumps(tls.certificate))
+        config.insert_json5("transport/link/tls/listen_private_key", json.dumps(tls.private_key))
+        config.insert_json5("transport/link/tls/enable_mtls", "true")
+    # a router connecting to another router is a TLS client as well
+    config.insert_json5("transport/link/tls/connect_certificate", json.dumps(tls.certificate))
+    config.insert_json5("transport/link/tls/connect_private_key", json.dumps(tls.private_key))
+
+
 def client_config(
     connect: Iterable[str] | str,
     *,
@@ -64,6 +118,7 @@ def client_config(
     listen: Iterable[str] | str | None = None,
     user: str | None = None,
     password: str | None = None,
+    tls: Tls | None = None,
 ) -> zenoh.Config:
     """Config of a client (or peer) connecting to explicit ``connect`` endpoints."""
     endpoints = split_endpoints(connect)
@@ -72,14 +127,12 @@ def client_config(
     config = _base_config(mode)
     config.insert_json5("connect/endpoints", json.dumps(endpoints))
     listen_eps = split_endpoints(listen)
-    if mode == "client" or not listen_eps:
-        # clients never listen; a peer listens only where told
-        config.insert_json5("listen/endpoints", json.dumps(listen_eps if mode != "client" else []))
-    else:
-        config.insert_json5("listen/endpoints", json.dumps(listen_eps))
+    # clients never listen; a peer listens only where told
+    config.insert_json5("listen/endpoints", json.dumps(listen_eps if mode != "client" else []))
     if mode == "peer":
         config.insert_json5("scouting/gossip/enabled", "false")
     _auth(config, user, password)
+    _tls(config, tls, listening=mode == "peer" and bool(listen_eps))
     return config
 
 
@@ -98,12 +151,15 @@ def router_config(
     user: str | None = None,
     password: str | None = None,
     dictionary_file: str | os.PathLike | None = None,
+    access_control: dict | None = None,
+    tls: Tls | None = None,
 ) -> zenoh.Config:
     """Config of a router listening on explicit ``listen`` endpoints.
 
     With a ``dictionary_file`` of ``user:password`` lines the router requires usrpwd
     authentication from every session that connects; ``user``/``password`` are the router's
-    own credentials when it connects out. (:func:`open_router` writes a dictionary for a
+    own credentials when it connects out. ``access_control`` is zenoh's ACL config
+    (``server.wire.acl.access_control``). (:func:`open_router` writes a dictionary for a
     single ``user``/``password`` pair itself.)
     """
     endpoints = split_endpoints(listen)
@@ -115,7 +171,50 @@ def router_config(
     _auth(config, user, password)
     if dictionary_file is not None:
         config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(Path(dictionary_file))))
+    if access_control is not None:
+        config.insert_json5("access_control", json.dumps(access_control))
+    _tls(config, tls, listening=True)
     return config
+
+
+def _tcp_addresses(endpoints: list[str]) -> list[tuple[str, int]]:
+    """``(host, port)`` of the TCP-based endpoints (tcp, tls, ws)."""
+    out = []
+    for ep in endpoints:
+        proto, _, rest = ep.partition("/")
+        if proto not in ("tcp", "tls", "ws"):
+            continue
+        address = rest.split("#", 1)[0].split("?", 1)[0]
+        host, _, port = address.rpartition(":")
+        host = host.strip("[]")
+        try:
+            out.append((host, int(port)))
+        except ValueError:
+            continue
+    return out
+
+
+def _router_listening(endpoints: list[str]) -> bool:
+    """True when something accepts TCP connections on one of ``endpoints``."""
+    for host, port in _tcp_addresses(endpoints):
+        try:
+            with socket.create_connection((host, port), timeout=1.0):
+                return True
+        except OSError:
+            continue
+    return False
+
+
+def refusal_message(endpoints: list[str], user: str | None, tls: Tls | None = None, source: str = "") -> str:
+    where = ", ".join(endpoints)
+    who = f"user {user!r}" if user is not None else "a session without credentials"
+    if user is not None and source:
+        who += f" (from {source})"
+    hint = ("wrong zenoh user or password?" if user is not None else
+            "give --zenoh-user and --zenoh-password (or --zenoh-password-file), or --data-dir of the stack")
+    if tls is not None:
+        hint += " Or a certificate the router does not trust."
+    return f"the zenoh router at {where} refused {who} ({hint})"
 
 
 def open_session(
@@ -125,11 +224,60 @@ def open_session(
     user: str | None = None,
     password: str | None = None,
     listen: Iterable[str] | str | None = None,
-) -> zenoh.Session:
-    """Open a zenoh session connected to ``connect`` (explicit endpoints, no multicast)."""
+    tls: Tls | None = None,
+    wait: bool = False,
+    stop: threading.Event | None = None,
+    source: str = "",
+) -> zenoh.Session | None:
+    """Open a zenoh session connected to ``connect`` (explicit endpoints, no multicast).
+
+    With ``wait``, a router that is not there yet is waited for (logged once: "waiting for
+    the zenoh router at <endpoint>"); the call returns None if ``stop`` is set meanwhile.
+    A router that accepts the connection but refuses the session several times in a row
+    raises ``FabricAuthError`` (with or without ``wait``).
+    """
     _init_logging()
-    config = client_config(connect, mode=mode, listen=listen, user=user, password=password)
-    return zenoh.open(config)
+    config = client_config(connect, mode=mode, listen=listen, user=user, password=password, tls=tls)
+    endpoints = split_endpoints(connect)
+    refused = 0
+    announced = False
+    while True:
+        try:
+            return zenoh.open(config)
+        except Exception as exc:
+            listening = _router_listening(endpoints) if mode == "client" else False
+            if listening:
+                refused += 1
+                if refused >= AUTH_FAILURES:
+                    raise FabricAuthError(refusal_message(endpoints, user, tls, source)) from None
+            else:
+                refused = 0
+                if not wait:
+                    raise
+                if not announced:
+                    log.warning("waiting for the zenoh router at %s", ", ".join(endpoints))
+                    print(f"waiting for the zenoh router at {', '.join(endpoints)}", flush=True)
+                    announced = True
+                else:
+                    log.debug("zenoh router at %s not reachable yet: %s", ", ".join(endpoints), exc)
+        if stop is not None:
+            if stop.wait(RETRY_PERIOD_S):
+                return None
+        else:
+            time.sleep(RETRY_PERIOD_S)
+
+
+def wait_for_router(connect: Iterable[str] | str, *, user: str | None = None, password: str | None = None,
+                    tls: Tls | None = None, stop: threading.Event | None = None, source: str = "") -> bool:
+    """Block until a session to ``connect`` opens with these credentials (then closed again).
+
+    False if ``stop`` was set first; ``FabricAuthError`` if the router refuses them.
+    """
+    session = open_session(connect, user=user, password=password, tls=tls, wait=True, stop=stop, source=source)
+    if session is None:
+        return False
+    session.close()
+    return True
 
 
 def open_router(
@@ -138,6 +286,8 @@ def open_router(
     user: str | None = None,
     password: str | None = None,
     dictionary_file: str | os.PathLike | None = None,
+    access_control: dict | None = None,
+    tls: Tls | None = None,
 ) -> zenoh.Session:
     """Open an in-process router session (the caller closes it).
 
@@ -155,13 +305,22 @@ def open_router(
         dictionary_file = temporary
     try:
         # zenoh reads the dictionary while it opens: the temporary file is not needed after
-        return zenoh.open(router_config(listen, user=user, password=password, dictionary_file=dictionary_file))
+        return zenoh.open(router_config(listen, user=user, password=password, dictionary_file=dictionary_file,
+                                        access_control=access_control, tls=tls))
     finally:
         if temporary is not None:
             try:
                 os.unlink(temporary)
             except OSError:
                 pass
+
+
+def open_stack_router(listen: Iterable[str] | str, credentials, *, tls: Tls | None = None) -> zenoh.Session:
+    """The router of a stack: the credentials' dictionary and the identities' access control list."""
+    from server.wire.acl import access_control
+
+    return open_router(listen, dictionary_file=credentials.dictionary_file,
+                       access_control=access_control(credentials.usernames()), tls=tls)
 
 
 def stop_on_signal(stop: threading.Event | None = None) -> threading.Event:
@@ -179,13 +338,19 @@ def run_router(
     user: str | None = None,
     password: str | None = None,
     dictionary_file: str | os.PathLike | None = None,
+    access_control: dict | None = None,
+    tls: Tls | None = None,
     stop: threading.Event | None = None,
 ) -> None:
     """Run a router until SIGINT / SIGTERM (or ``stop`` is set)."""
     stop = stop_on_signal(stop)
-    session = open_router(listen, user=user, password=password, dictionary_file=dictionary_file)
-    log.info("zenoh router %s listening on %s", session.zid(), ", ".join(split_endpoints(listen)))
-    print(f"zenoh router listening on {', '.join(split_endpoints(listen))}", flush=True)
+    session = open_router(listen, user=user, password=password, dictionary_file=dictionary_file,
+                          access_control=access_control, tls=tls)
+    where = ", ".join(split_endpoints(listen))
+    guard = ("access control on" if access_control else
+             "usrpwd authentication" if dictionary_file or user else "open: no authentication")
+    log.info("zenoh router %s listening on %s (%s)", session.zid(), where, guard)
+    print(f"zenoh router listening on {where} ({guard})", flush=True)
     try:
         while not stop.wait(0.5):
             pass

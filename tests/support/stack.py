@@ -18,14 +18,21 @@ Typical use::
 
 API
 ---
-``Stack(base_dir, *, api=True, service=True, meshcat=False, service_id="main", env=None)``
-    ``base_dir`` holds ``data/`` (the service's SQLite) and ``logs/``.
+``Stack(base_dir, *, api=True, service=True, meshcat=False, service_id="main", env=None, secure=True)``
+    ``base_dir`` holds ``data/`` (the service's SQLite and the stack's zenoh credentials) and
+    ``logs/``. As ``dmp-coach up`` does, the credentials are created in ``data/`` and the
+    router runs with them and the access control list; each process takes its identity from
+    there. ``secure=False`` runs an open router (``router --open``) and no credentials.
 ``.zenoh_endpoint``  ``"tcp/127.0.0.1:<port>"`` of the router
 ``.api_url``         ``"http://127.0.0.1:<port>"`` (None without the API)
 ``.data_dir``, ``.log_dir``, ``.service_id``
 ``start_router()``, ``start_service()``, ``start_api()``, ``start_sim(robot, rid)``
 ``kill_service(sig=SIGKILL)``, ``kill_sim(rid, sig=SIGKILL)``, ``kill_api(sig)``, ``stop(name)``
-``zenoh()``          a client zenoh session of the test (opened once, closed with the stack)
+``zenoh()``          a client zenoh session of the test (opened once, closed with the stack),
+                     with the ``service`` identity's rights (everything under ``coach/**``)
+``open_zenoh(identity)``  a new session as ``identity`` (``"robot"``, ``"observer"``, ...; None:
+                     no credentials), closed with the stack
+``credentials``      the stack's ``Credentials`` (None when not ``secure``)
 ``rpc(op, args=None, token=None, timeout=10)`` -> reply dict (the service's RPC, directly)
 ``wait_until(predicate, timeout, interval, message)``
     polls ``predicate``; other exceptions are retried, ``ChildExited`` (a process of the
@@ -162,7 +169,7 @@ class Stack:
     """Router, service, API and sims as separate processes (see the module docstring)."""
 
     def __init__(self, base_dir, *, api: bool = True, service: bool = True, meshcat: bool = False,
-                 service_id: str = "main", env: dict | None = None):
+                 service_id: str = "main", env: dict | None = None, secure: bool = True):
         self.base_dir = Path(base_dir)
         self.data_dir = self.base_dir / "data"
         self.log_dir = self.base_dir / "logs"
@@ -178,6 +185,14 @@ class Stack:
         self.api_url: str | None = None
         self.procs: dict[str, Proc] = {}
         self._zenoh = None
+        self._sessions: list = []
+        self.secure = secure
+        if secure:
+            from server.wire.credentials import ensure_credentials
+
+            self.credentials = ensure_credentials(self.data_dir)
+        else:
+            self.credentials = None
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         # Settings come from flags; keep the environment from pointing anywhere else.
         for k in list(self.env):
@@ -203,12 +218,13 @@ class Stack:
         self.close()
 
     def close(self) -> None:
-        if self._zenoh is not None:
+        for z in self._sessions:
             try:
-                self._zenoh.close()
+                z.close()
             except Exception:
                 pass
-            self._zenoh = None
+        self._sessions.clear()
+        self._zenoh = None
         # stop clients first, the router last
         for name in sorted(self.procs, key=lambda n: (n == "router", n)):
             # A dead process is only reaped and its log closed.
@@ -216,13 +232,13 @@ class Stack:
         self.procs.clear()
 
     # ------------------------------------------------------------------ processes
-    def _spawn(self, name: str, args: list[str]) -> Proc:
+    def _spawn(self, name: str, args: list[str], env: dict | None = None) -> Proc:
         old = self.procs.get(name)
         if old is not None:
             if old.alive():
                 raise RuntimeError(f"{name} is already running")
             old.stop()  # reaps it and closes its log
-        proc = Proc(name, [DMP_COACH, *args], self.log_dir / f"{name}.log", self.env)
+        proc = Proc(name, [DMP_COACH, *args], self.log_dir / f"{name}.log", {**self.env, **(env or {})})
         self.procs[name] = proc
         return proc
 
@@ -232,7 +248,8 @@ class Stack:
         return True
 
     def start_router(self) -> Proc:
-        proc = self._spawn("router", ["router", "--listen", self.zenoh_endpoint])
+        guard = ["--data-dir", str(self.data_dir)] if self.secure else ["--open"]
+        proc = self._spawn("router", ["router", "--listen", self.zenoh_endpoint, *guard])
         wait_until(lambda: self._check_alive(proc) and port_open("127.0.0.1", self.zenoh_port, timeout=0.2),
                    START_TIMEOUT_S,
                    message="the zenoh router")
@@ -256,7 +273,8 @@ class Stack:
             self.api_port = free_port()
             self.api_url = f"http://127.0.0.1:{self.api_port}"
         proc = self._spawn("api", ["api", "--connect", self.zenoh_endpoint, "--host", "127.0.0.1",
-                                   "--port", str(self.api_port), "--service-id", self.service_id])
+                                   "--port", str(self.api_port), "--service-id", self.service_id,
+                                   "--data-dir", str(self.data_dir)])
         import httpx
 
         def ready():
@@ -269,7 +287,7 @@ class Stack:
     def start_sim(self, robot: str = "planar3", rid: str = "r1", extra_args: list[str] | None = None) -> Proc:
         """Start a simulated robot and wait until the service sees it live."""
         proc = self._spawn(f"sim-{rid}", ["sim", "--robot", robot, "--id", rid, "--connect", self.zenoh_endpoint,
-                                          *(extra_args or [])])
+                                          *(extra_args or [])], env=self.identity_env("robot"))
 
         def live():
             self._check_alive(proc)
@@ -301,12 +319,31 @@ class Stack:
         return "\n".join(f"--- {name}\n{p.tail(n)}" for name, p in self.procs.items())
 
     # ------------------------------------------------------------------ fabric access
-    def zenoh(self):
-        """The test's own client zenoh session (multicast off, this stack's router)."""
-        if self._zenoh is None:
-            from server.wire.fabric import open_session
+    def identity_env(self, identity: str) -> dict:
+        """Environment giving a process ``identity``'s credentials (empty when not secure)."""
+        if self.credentials is None:
+            return {}
+        c = self.credentials.of(identity)
+        return {"DMP_COACH_ZENOH_USER": c.user, "DMP_COACH_ZENOH_PASSWORD": c.password}
 
-            self._zenoh = open_session(self.zenoh_endpoint)
+    def open_zenoh(self, identity: str | None = "service", *, user: str | None = None,
+                   password: str | None = None):
+        """A new client session as ``identity`` (None: without credentials), or as
+        ``user``/``password``; closed with the stack. Raises if the router refuses it."""
+        from server.wire.fabric import open_session
+
+        if user is None and identity is not None and self.credentials is not None:
+            c = self.credentials.of(identity)
+            user, password = c.user, c.password
+        z = open_session(self.zenoh_endpoint, user=user, password=password)
+        self._sessions.append(z)
+        return z
+
+    def zenoh(self):
+        """The test's own client zenoh session (multicast off, this stack's router), with the
+        ``service`` identity's rights."""
+        if self._zenoh is None:
+            self._zenoh = self.open_zenoh("service")
         return self._zenoh
 
     def robot_alive(self, rid: str) -> bool:
