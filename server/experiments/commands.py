@@ -239,6 +239,25 @@ def bench_scale(
     write_json(result, json_out)
 
 
+@bench_app.command("api")
+def bench_api(
+    watchers: Annotated[int, typer.Option(min=0, max=1000, help="WebSocket watchers of the coached session")] = 50,
+    rate: Annotated[float, typer.Option(min=1.0, max=500.0, help="coach's WebSocket gesture rate [Hz]")] = 50.0,
+    duration: Annotated[float, typer.Option(min=1.0, max=600.0, help="seconds of WebSocket coaching")] = 10.0,
+    rest_clients: Annotated[int, typer.Option(min=1, max=256, help="concurrent REST clients")] = 8,
+    rest_count: Annotated[int, typer.Option(min=1, max=1_000_000, help="REST gestures in all")] = 4000,
+    json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
+) -> None:
+    """API doors on the real processes: WS gesture-to-command with watchers, REST rate, API memory."""
+    from server.api.bench import BenchError, api_benchmark
+
+    try:
+        result = api_benchmark(watchers, rate, duration, rest_clients, rest_count)
+    except BenchError as error:
+        fail(str(error))
+    write_json(result, json_out)
+
+
 def register(app: typer.Typer) -> None:
     """Add ``simulate``, ``paper`` and ``bench`` to the ``dmp-coach`` application."""
     app.command()(simulate)
