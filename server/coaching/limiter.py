@@ -33,19 +33,14 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from server.coaching.parameters import LimitParameters
+
 #: Kinds of limit hit, in the order of the last axis of the ``hits`` counters.
 LIMIT_KINDS = ("position", "velocity", "acceleration", "jerk", "nonfinite")
 POSITION, VELOCITY, ACCELERATION, JERK, NONFINITE = range(5)
 
-#: Default position margin on each side, as a fraction of the joint's range.
-MARGIN_FRACTION = 0.02
-#: Default acceleration bound ``a_max = v_max / ACCELERATION_TIME`` (full speed in 0.1 s).
-ACCELERATION_TIME = 0.1
-#: Default jerk bound ``j_max = a_max / JERK_TIME`` (full acceleration in 20 ms).
-JERK_TIME = 0.02
 
-_BISECTIONS = 14  # the choice between a command and the stop step: 2 J dt / 2^14 resolution
-_ROOT_BISECTIONS = 48  # the stop policy's switching step
+_BISECTIONS = 10  # the choice between a command and the stop step: 2 J dt / 2^10 resolution
 _REST = 1e-12  # relative |qd|, |qdd| below which a simulated stop is at rest
 
 
@@ -76,7 +71,7 @@ def stop_step(v, a, da, amax, dt):
     The step changes the acceleration by at most ``da = j_max dt`` and keeps ``|qdd| <= a_max``.
     """
     vr = residual_velocity(v, a, da, dt)
-    if vr == 0.0:
+    if abs(vr) <= 1e-14 * (abs(v) + dt * abs(a) * (abs(a) / da + 1.0)):  # zero but for rounding
         return a - min(abs(a), da) if a > 0.0 else a + min(abs(a), da)
     sign = 1.0 if vr > 0.0 else -1.0
     v *= sign
@@ -87,14 +82,22 @@ def stop_step(v, a, da, amax, dt):
         lo = toward_zero
     if residual_velocity(v + lo * dt, lo, da, dt) >= 0.0:
         return sign * lo
-    hi = toward_zero  # its residual velocity is vr > 0
-    for _ in range(_ROOT_BISECTIONS):
-        mid = 0.5 * (lo + hi)
-        if residual_velocity(v + mid * dt, mid, da, dt) >= 0.0:
-            hi = mid
-        else:
-            lo = mid
-    return sign * hi
+    # The switching step. On [lo, toward_zero] (<= 0) the residual velocity of x is piecewise
+    # linear, v + dt ((m + 1) x + da m (m + 1) / 2) with m = ceil(-x / da) - 1, and its root's
+    # piece is the m with T(m) < v / (dt da) <= T(m + 1), T the triangular numbers.
+    c = v / (dt * da)
+    if not c > 0.0:  # v > 0 on this branch but for rounding
+        return sign * toward_zero
+    m = max(math.ceil(0.5 * (math.sqrt(1.0 + 8.0 * c) - 1.0)) - 1.0, 0.0)
+    if m * (m + 1.0) * 0.5 >= c and m > 0.0:  # rounding at a piece boundary
+        m -= 1.0
+    x = -(c + 0.5 * m * (m + 1.0)) * da / (m + 1.0)
+    x = min(max(x, lo), toward_zero)
+    for _ in range(4):  # never leave a negative residual from rounding: the stop ends at rest
+        if residual_velocity(v + x * dt, x, da, dt) >= 0.0:
+            break
+        x = min(x + 4e-16 * (da + abs(x)), toward_zero)
+    return sign * x
 
 
 @njit(cache=True)
@@ -141,12 +144,31 @@ def _admissible(p, v, a, a1, low, high, vmax, amax, da, dt):
     reach = speed * dt * steps
     if p1 - reach >= low and p1 + reach <= high:
         return -1
-    p_min, p_max, peak, stopped = stop_excursion(p1, v1, a1, da, amax, vmax, dt)
-    if not stopped or peak > vmax:
-        return VELOCITY
-    if p_min < low or p_max > high:
-        return POSITION
-    return -1
+    return _stop_inside(p1, v1, a1, low, high, vmax, amax, da, dt)
+
+
+@njit(cache=True)
+def _stop_inside(p, v, a, low, high, vmax, amax, da, dt):
+    """:func:`stop_excursion` against bounds, ending as soon as the answer is known."""
+    cap = int(4.0 * amax / da + 3.0 * vmax / (amax * dt)) + 50
+    rest_v = _REST * vmax
+    rest_a = _REST * amax
+    for n in range(cap):
+        if abs(v) <= rest_v and abs(a) <= rest_a:
+            return -1
+        a = stop_step(v, a, da, amax, dt)
+        v = v + a * dt
+        p = p + v * dt
+        if not (low <= p <= high):
+            return POSITION
+        if not abs(v) <= vmax:
+            return VELOCITY
+        if n % 8 == 7:
+            speed = max(abs(v), abs(residual_velocity(v, a, da, dt)))
+            reach = speed * dt * (2.0 * (abs(a) + amax) / da + 2.0 * speed / (amax * dt) + 4.0)
+            if p - reach >= low and p + reach <= high:
+                return -1
+    return VELOCITY
 
 
 # --------------------------------------------------------------------------- tracking
@@ -256,6 +278,8 @@ def _limit_joint(s, j, target, q, qd, qdd, q_ref, qd_ref, low, high, lower, uppe
                 else:
                     good = mid
             a1 = good
+    if not math.isfinite(a1):  # cannot happen (every branch above is finite); never let a NaN out
+        a1 = a - min(a, da) if a > 0.0 else a + min(-a, da)
     v1 = v + a1 * dt
     p1 = p + v1 * dt
     if lo_j < lower[j] or hi_j > upper[j]:  # recovering from a start outside the margin
@@ -356,7 +380,7 @@ def weight_bounds(lower, upper, goal, dmp_params, margin=None) -> tuple[np.ndarr
     dmp_params : DMPParameters
         ``alpha_z``, ``beta_z`` and the amplitude r.
     margin : array_like, shape (k,), optional
-        Taken off both limits; default :data:`MARGIN_FRACTION` of the range.
+        Taken off both limits; default :func:`default_margin`.
 
     Returns
     -------
@@ -413,10 +437,10 @@ def bound_weights_batch(weights, w_lo, w_hi, hits):
 
 
 # --------------------------------------------------------------------------- containers
-def default_margin(lower, upper) -> np.ndarray:
-    """:data:`MARGIN_FRACTION` of each joint's range (zero for an unbounded joint)."""
+def default_margin(lower, upper, fraction: float = LimitParameters.margin_fraction) -> np.ndarray:
+    """``fraction`` (default 2 %) of each joint's range, on each side (zero for an unbounded joint)."""
     span = np.asarray(upper, dtype=float) - np.asarray(lower, dtype=float)
-    return np.where(np.isfinite(span), MARGIN_FRACTION * span, 0.0)
+    return np.where(np.isfinite(span), fraction * span, 0.0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -437,13 +461,16 @@ class JointLimits:
     dt: float
 
     @classmethod
-    def from_robot(cls, robot, dt: float, margin=None, acceleration=None, jerk=None, velocity=None) -> JointLimits:
+    def from_robot(cls, robot, dt: float, parameters: LimitParameters | None = None, margin=None,
+                   acceleration=None, jerk=None, velocity=None) -> JointLimits:  # fmt: skip
         """Limits of ``robot`` (``lower_limits``, ``upper_limits``, ``velocity_limits``).
 
-        URDFs carry no acceleration or jerk limits: the defaults are
-        ``a_max = v_max / ACCELERATION_TIME`` and ``j_max = a_max / JERK_TIME``; ``margin``
-        defaults to :func:`default_margin`. Each may be a scalar or a ``(k,)`` array.
+        URDFs carry no acceleration or jerk limits: by default (:class:`LimitParameters`)
+        ``a_max = v_max / acceleration_time`` and ``j_max = a_max / jerk_time``, and the margin
+        is ``margin_fraction`` of the range. ``margin``, ``acceleration``, ``jerk`` and
+        ``velocity`` override them, each a scalar or a ``(k,)`` array.
         """
+        lp = parameters or LimitParameters()
         k = robot.n_joints
         hard_lower = np.asarray(robot.lower_limits, dtype=float).copy()
         hard_upper = np.asarray(robot.upper_limits, dtype=float).copy()
@@ -457,10 +484,10 @@ class JointLimits:
             return out
 
         v = per_joint(velocity, robot.velocity_limits, "velocity limit")
-        a = per_joint(acceleration, v / ACCELERATION_TIME, "acceleration limit")
-        j = per_joint(jerk, a / JERK_TIME, "jerk limit")
-        m = np.array(np.broadcast_to(np.asarray(default_margin(hard_lower, hard_upper) if margin is None else margin,
-                                                dtype=float), (k,)))  # fmt: skip
+        a = per_joint(acceleration, v / lp.acceleration_time, "acceleration limit")
+        j = per_joint(jerk, a / lp.jerk_time, "jerk limit")
+        m = default_margin(hard_lower, hard_upper, lp.margin_fraction) if margin is None else margin
+        m = np.array(np.broadcast_to(np.asarray(m, dtype=float), (k,)))
         m[unbounded] = 0.0
         if not np.all(np.isfinite(m) & (m >= 0) & (2 * m <= np.where(unbounded, np.inf, hard_upper - hard_lower))):
             raise ValueError(f"robot {robot.name}: margin must be >= 0 and at most half the range, got {m}")
@@ -470,7 +497,12 @@ class JointLimits:
 
     @property
     def margin(self) -> np.ndarray:
+        """Margin taken off each side of the robot's limits, (k,)."""
         return np.where(np.isfinite(self.hard_lower), self.lower - self.hard_lower, 0.0)
+
+    def weight_bounds(self, goal, dmp_params) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`weight_bounds` inside these limits less their margin, for a DMP with ``goal``."""
+        return weight_bounds(self.lower, self.upper, goal, dmp_params, np.zeros_like(self.lower))
 
 
 @dataclass(frozen=True, eq=False)
@@ -535,9 +567,9 @@ class CommandLimiter:
         self.reset(np.clip(np.zeros(k), limits.lower, limits.upper))
 
     @classmethod
-    def from_robot(cls, robot, dt: float, **overrides) -> CommandLimiter:
-        """A limiter with :meth:`JointLimits.from_robot` (``margin``, ``acceleration``, ``jerk``, ``velocity``)."""
-        return cls(JointLimits.from_robot(robot, dt, **overrides))
+    def from_robot(cls, robot, dt: float, parameters: LimitParameters | None = None, **overrides) -> CommandLimiter:
+        """A limiter with :meth:`JointLimits.from_robot` (overrides: ``margin``, ``acceleration``, ``jerk``, ``velocity``)."""
+        return cls(JointLimits.from_robot(robot, dt, parameters, **overrides))
 
     def reset(self, q, qd=None) -> None:
         """Start from the robot's measured joint state (see :func:`reset_commands`)."""

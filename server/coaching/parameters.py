@@ -81,6 +81,20 @@ class GestureParameters:
 
 
 @dataclass(frozen=True)
+class LimitParameters:
+    """Command limiter and weight bound (docs/limits.md).
+
+    URDFs carry position and velocity limits only: the margin is a fraction of each joint's
+    range, and ``a_max = v_max / acceleration_time``, ``j_max = a_max / jerk_time``.
+    """
+
+    margin_fraction: float = 0.02
+    acceleration_time: float = 0.1  # s to full speed at a_max
+    jerk_time: float = 0.02  # s to full acceleration at j_max
+    bound_weights: bool = True  # clip the learned weights to the interval that keeps the pattern inside
+
+
+@dataclass(frozen=True)
 class EngineParameters:
     """Everything one coaching loop needs."""
 
@@ -90,6 +104,7 @@ class EngineParameters:
     coupling: CouplingParameters = field(default_factory=CouplingParameters)
     mapping: MappingParameters = field(default_factory=MappingParameters)
     gesture: GestureParameters = field(default_factory=GestureParameters)
+    limits: LimitParameters = field(default_factory=LimitParameters)
     control_period: float = 0.002  # dt, 500 Hz
     imitation_periods: int = 20  # periods of the demonstration learned before t = 0 (>= 10)
 
@@ -104,3 +119,50 @@ PAPER_COUPLING: dict[str, CouplingParameters] = {
 def paper_coupling(robot_name: str) -> CouplingParameters:
     """The paper's coaching parameters for ``robot_name`` (the humanoid's for other URDFs)."""
     return PAPER_COUPLING.get(robot_name, PAPER_COUPLING["talos_left_arm"])
+
+
+# --------------------------------------------------------------------------- accepted ranges
+# Inclusive (min, max) for the API's pydantic ``Field(ge=..., le=...)``. With the weight bound and
+# the command limiter no set inside these ranges can drive the pattern or the commands out of the
+# joint limits (docs/limits.md); the ranges keep the numbers meaningful and the RLS well scaled.
+
+#: Coupling (eq. 14-16): gamma (field strength), eta (gate steepness, 1/m), r_m (gate radius, m),
+#: beta (angular factor; only |beta| is used).
+COUPLING_RANGES: dict[str, tuple[float, float]] = {
+    "gamma": (0.0, 1000.0),
+    "eta": (0.0, 1000.0),
+    "r_m": (0.0, 10.0),
+    "beta": (-10.0, 10.0),
+}
+
+#: Gesture distances xi between a hand and its field origin (eq. 20-21), metres.
+GESTURE_RANGES: dict[str, tuple[float, float]] = {
+    "xi_push": (0.0, 1.0),
+    "xi_pull": (0.0, 1.0),
+}
+
+#: Limiter parameters (:class:`LimitParameters`).
+LIMIT_RANGES: dict[str, tuple[float, float]] = {
+    "margin_fraction": (0.0, 0.25),
+    "acceleration_time": (0.01, 10.0),
+    "jerk_time": (0.001, 1.0),
+}
+
+
+def clamp_to_range(values: dict, ranges: dict[str, tuple[float, float]]) -> tuple[dict, list[str]]:
+    """``values`` with every entry named in ``ranges`` clamped into it, and the names clamped.
+
+    For callers that clamp and report instead of refusing (the API refuses with a 422).
+    Non-finite values are not clamped: they raise ValueError naming the parameter.
+    """
+    out, clamped = dict(values), []
+    for name, (lo, hi) in ranges.items():
+        if name not in out:
+            continue
+        value = float(out[name])
+        if not math.isfinite(value):
+            raise ValueError(f"{name} must be a finite number, got {out[name]!r}")
+        if value < lo or value > hi:
+            out[name] = min(max(value, lo), hi)
+            clamped.append(name)
+    return out, clamped
