@@ -23,6 +23,7 @@ import math
 import os
 import threading
 import time
+from time import perf_counter
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,6 +34,11 @@ from server.realtime.deadline import DeadlineLoop
 from server.service.runtime import IDLE, RESET, TICK, SessionRuntime
 
 log = logging.getLogger(__name__)
+
+#: Stages of a tick whose time ``stats()`` reports per session-tick: gestures, robot state and
+#: reset (``prepare``); the batched engine (``engine``); weight bound and command limiter
+#: (``limit``); counters and JSON encoding (``finish``); zenoh puts (``publish``).
+STAGES = ("prepare", "engine", "limit", "finish", "publish")
 
 
 @dataclass(eq=False)
@@ -120,6 +126,8 @@ class Scheduler:
         self._skipped_seen = 0
         self.session_ticks = 0
         self.tick_busy_s = 0.0
+        #: seconds spent per stage of the tick, summed over every tick (see ``stats()``)
+        self.stage_s = dict.fromkeys(STAGES, 0.0)
 
     # ------------------------------------------------------------------ membership
     def add(self, runtime: SessionRuntime) -> None:
@@ -184,8 +192,10 @@ class Scheduler:
                 self._apply_pending()
             for group in self.groups.values():
                 out.extend(self._tick_group(group, started))
+        t = perf_counter()
         for rt, command, telemetry in out:
             rt.publish(command, telemetry)
+        self.stage_s["publish"] += perf_counter() - t
         done = clock()
         self.session_ticks += len(out)
         self.tick_busy_s += done - started
@@ -205,6 +215,8 @@ class Scheduler:
         batch.learn[:] = False
         runtimes = group.runtimes
         resets = []
+        stage = self.stage_s
+        t0 = perf_counter()
         for s, rt in enumerate(runtimes):
             try:
                 mode, q, qd = rt.prepare(now, batch, s)
@@ -215,10 +227,13 @@ class Scheduler:
             modes[s] = mode
             if mode == RESET:
                 resets.append((s, q, qd))
+        t1 = perf_counter()
         batch.step()
+        t2 = perf_counter()
         group.limit(modes != TICK)  # idle and reset rows hold; reset rows are then set below
         for s, q, qd in resets:  # the first command is the robot's measured state (clamped)
             limiter.reset(s, group.limits, q, qd)
+        t3 = perf_counter()
         out = []
         for s, rt in enumerate(runtimes):
             mode = modes[s]
@@ -242,6 +257,11 @@ class Scheduler:
                 _count_error(rt, exc)
                 continue
             out.append((rt, command, telemetry))
+        t4 = perf_counter()
+        stage["prepare"] += t1 - t0
+        stage["engine"] += t2 - t1
+        stage["limit"] += t3 - t2
+        stage["finish"] += t4 - t3
         return out
 
     # ------------------------------------------------------------------ reading
@@ -251,7 +271,8 @@ class Scheduler:
         n = max(self.session_ticks, 1)
         s.update(sessions=sum(len(g.runtimes) for g in self.groups.values()), groups=len(self.groups),
                  session_ticks=self.session_ticks,
-                 us_per_session_tick=1e6 * self.tick_busy_s / n if self.session_ticks else None)  # fmt: skip
+                 us_per_session_tick=1e6 * self.tick_busy_s / n if self.session_ticks else None,
+                 stage_us_per_session_tick={k: 1e6 * v / n for k, v in self.stage_s.items()})  # fmt: skip
         return s
 
 

@@ -32,6 +32,7 @@ from pydantic import (
     model_validator,
 )
 
+from server.coaching.parameters import COUPLING_RANGES, GESTURE_RANGES
 from server.wire.keys import ID_PATTERN
 from server.wire.operations import OPERATION_NAMES
 
@@ -75,15 +76,23 @@ class ProtocolError(ValueError):
 
 
 class _Model(BaseModel):
-    """Base of every schema: finite floats, no silent coercion of strings to numbers."""
+    """Base of the schemas the service produces (telemetry, session state, RPC replies): finite
+    floats; unknown fields are ignored, so a newer service does not break an older client."""
 
     model_config = ConfigDict(allow_inf_nan=False, extra="ignore", strict=False, frozen=False)
 
 
-class _Request(_Model):
-    """Base of request models: unknown fields are an error (catches typos)."""
+class _Input(_Model):
+    """Base of every schema received from a client or a robot (every door: REST, WebSocket,
+    Zenoh): an unknown field is an error (422 / dropped and counted), and nothing is coerced:
+    no string or boolean is taken for a number, no number for a string (pydantic strict mode;
+    an integer is still a valid float: JSON ``1`` for ``1.0``)."""
 
-    model_config = ConfigDict(allow_inf_nan=False, extra="forbid")
+    model_config = ConfigDict(allow_inf_nan=False, extra="forbid", strict=True)
+
+
+class _Request(_Input):
+    """Base of request models (REST bodies == RPC args)."""
 
 
 def _version_field():
@@ -95,7 +104,7 @@ def _version_field():
 # =============================================================================================
 
 
-class StatePayload(_Model):
+class StatePayload(_Input):
     """``coach/robot/<rid>/state``: the robot's measured joint state, 500 Hz."""
 
     v: Literal[1] = _version_field()
@@ -112,7 +121,7 @@ class StatePayload(_Model):
         return self
 
 
-class CommandPayload(_Model):
+class CommandPayload(_Input):
     """``coach/robot/<rid>/command``: the commanded joint state, 500 Hz.
 
     ``gesture_seq`` is the sequence number of the latest gesture the command reflects (the
@@ -134,7 +143,7 @@ class CommandPayload(_Model):
         return self
 
 
-class RobotInfo(_Model):
+class RobotInfo(_Input):
     """``coach/robot/<rid>/info`` (queryable of the robot): its model and limits."""
 
     v: Literal[1] = _version_field()
@@ -159,7 +168,7 @@ class RobotInfo(_Model):
 # =============================================================================================
 
 
-class PointGesture(_Model):
+class PointGesture(_Input):
     """A gesture already given as a field origin ``o`` and direction ``d`` in the robot base frame.
 
     ``o`` and ``d`` have 2 (x-y, planar robots) or 3 entries; ``d`` must not be zero and is
@@ -181,14 +190,14 @@ class PointGesture(_Model):
         return self
 
 
-class Hand(_Model):
+class Hand(_Input):
     """Wrist and elbow of one hand in the sensor frame, metres."""
 
     wrist: Point3
     elbow: Point3
 
 
-class SkeletonGesture(_Model):
+class SkeletonGesture(_Input):
     """Wrist and elbow of the left and/or right hand, in the sensor frame (mapped through the
     session's calibration; the hand whose wrist is nearer the end-effector is active:
     right pushes, left pulls)."""
@@ -206,7 +215,7 @@ class SkeletonGesture(_Model):
         return self
 
 
-class ReleaseGesture(_Model):
+class ReleaseGesture(_Input):
     """The coach lets go: the field is switched off at once."""
 
     v: Literal[1] = _version_field()
@@ -329,20 +338,32 @@ class RpcReply(_Model):
 # =============================================================================================
 
 
-class CouplingSettings(_Request):
-    """Gesture field parameters (eq. 14-16); omitted fields take the paper's value for the robot."""
+def _ranged(name: str, ranges: dict, *, positive: bool = False):
+    """A finite float in ``ranges[name]`` (inclusive; above 0 when ``positive``), or None."""
+    lo, hi = ranges[name]
+    low = {"gt": lo} if positive else {"ge": lo}
+    return Annotated[float, Field(allow_inf_nan=False, le=hi, **low)] | None
 
-    gamma: Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=1.0e4)] | None = None
-    eta: Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=1.0e4)] | None = None
-    r_m: Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=100.0)] | None = None
-    beta: Annotated[float, Field(allow_inf_nan=False, ge=-100.0, le=100.0)] | None = None
+
+class CouplingSettings(_Request):
+    """Gesture field parameters (eq. 14-16); omitted fields take the paper's value for the robot.
+
+    Accepted ranges: ``server.coaching.parameters.COUPLING_RANGES`` (a value outside is a 422
+    naming the parameter). Inside them, the weight bound and the command limiter keep every
+    command inside the robot's limits (docs/limits.md).
+    """
+
+    gamma: _ranged("gamma", COUPLING_RANGES) = None
+    eta: _ranged("eta", COUPLING_RANGES, positive=True) = None
+    r_m: _ranged("r_m", COUPLING_RANGES, positive=True) = None
+    beta: _ranged("beta", COUPLING_RANGES) = None
 
 
 class GestureSettings(_Request):
-    """Hand-to-origin distances xi (eq. 20-21), metres."""
+    """Hand-to-origin distances xi (eq. 20-21), metres (ranges: ``GESTURE_RANGES``)."""
 
-    xi_push: Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=10.0)] | None = None
-    xi_pull: Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=10.0)] | None = None
+    xi_push: _ranged("xi_push", GESTURE_RANGES) = None
+    xi_pull: _ranged("xi_pull", GESTURE_RANGES) = None
 
 
 class SessionCreate(_Request):
