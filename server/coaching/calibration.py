@@ -8,7 +8,9 @@ Umeyama (1991): ``det(R) = +1`` always, even for coplanar or noisy points where 
 solution would be a reflection. No scale is fitted (both frames are metric).
 
 The fit reports its residuals (``|R p_s + t - p_r|`` per pair: RMS and maximum) so a bad
-calibration can be seen before it is used.
+calibration can be seen before it is used; with ``max_rms_residual`` a point set that no rigid
+transform fits (RMS residual above the bound, e.g. points recorded in different units or
+mismatched pairs) is refused.
 
 Before any calibration a session uses :func:`default_calibration`: the coach faces the robot,
 2 m in front of it. The sensor frame is the dashboard webcam's (docs/protocol.md): origin at
@@ -27,6 +29,7 @@ __all__ = [
     "DEFAULT_COACH_DISTANCE",
     "Calibration",
     "CalibrationError",
+    "MAX_RMS_RESIDUAL",
     "MIN_POINTS",
     "default_calibration",
     "fit_rigid_transform",
@@ -34,6 +37,9 @@ __all__ = [
 
 #: Fewest point pairs :func:`fit_rigid_transform` accepts (the paper uses at least four).
 MIN_POINTS = 4
+#: Largest RMS residual (m) of a calibration the service accepts (setting
+#: ``calibration_max_rms_m``): a body tracker's joints are good to a few centimetres.
+MAX_RMS_RESIDUAL = 0.05
 #: Centred sensor points whose second singular value is below this fraction of the first
 #: (or whose spread is below ``_MIN_SPREAD`` metres) are collinear or coincident.
 _RANK_RTOL = 1e-6
@@ -172,7 +178,7 @@ class Calibration:
         )
 
 
-def fit_rigid_transform(sensor_points, robot_points) -> Calibration:
+def fit_rigid_transform(sensor_points, robot_points, max_rms_residual: float | None = None) -> Calibration:
     """Least-squares rigid transform from sensor points to robot points (Arun/Kabsch, SVD).
 
     Minimises ``sum_i |R s_i + t - r_i|^2`` over proper rotations ``R`` (``det = +1``) and
@@ -186,6 +192,8 @@ def fit_rigid_transform(sensor_points, robot_points) -> Calibration:
         Points in the sensor frame, ``N >= 4``.
     robot_points : array_like, shape (N, 3)
         The same points in the robot's base frame.
+    max_rms_residual : float, optional
+        Refuse the fit when its RMS residual is above this many metres (no bound if None).
 
     Returns
     -------
@@ -196,7 +204,8 @@ def fit_rigid_transform(sensor_points, robot_points) -> Calibration:
     ------
     CalibrationError
         Fewer than 4 pairs, different counts, wrong shapes, non-finite values, or degenerate
-        sensor points (all coincident or collinear: the rotation about the line is undefined).
+        sensor points (all coincident or collinear: the rotation about the line is undefined),
+        or an RMS residual above ``max_rms_residual`` (the message names it).
     """
     sensor = _points(sensor_points, "sensor_points")
     robot = _points(robot_points, "robot_points")
@@ -224,10 +233,17 @@ def fit_rigid_transform(sensor_points, robot_points) -> Calibration:
     rotation = v @ correction @ u.T
     translation = r_bar - rotation @ s_bar
     residuals = np.linalg.norm(sensor @ rotation.T + translation - robot, axis=1)
+    rms = float(np.sqrt(np.mean(residuals**2)))
+    if max_rms_residual is not None and not rms <= max_rms_residual:
+        raise CalibrationError(
+            f"no rigid transform fits these points: the RMS residual of the best fit is {rms:.4g} m "
+            f"(largest {float(residuals.max()):.4g} m), above the bound of {max_rms_residual:g} m; "
+            "check that both point sets are in metres and that the pairs match"
+        )
     return Calibration(
         rotation,
         translation,
-        rms_residual=float(np.sqrt(np.mean(residuals**2))),
+        rms_residual=rms,
         max_residual=float(residuals.max()),
         n_points=n,
     )

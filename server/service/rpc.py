@@ -144,10 +144,12 @@ def _weights(host, s, args, token):
 
 def _calibration(host, s, args, token):
     from server.coaching.calibration import CalibrationError, fit_rigid_transform
+    from server.settings import get_settings
 
     req = _validated(CalibrationRequest, args.get("body"))
     try:
-        cal = fit_rigid_transform(np.array(req.sensor_points), np.array(req.robot_points))
+        cal = fit_rigid_transform(np.array(req.sensor_points), np.array(req.robot_points),
+                                  max_rms_residual=get_settings().calibration_max_rms_m)
     except CalibrationError as exc:
         raise RpcError(422, str(exc)) from None
     s.set_calibration(cal)

@@ -149,3 +149,14 @@ def test_identity_and_dict_round_trip():
 def test_from_dict_refuses_malformed(data):
     with pytest.raises(CalibrationError):
         Calibration.from_dict(data)
+
+
+def test_points_no_rigid_transform_fits_are_refused_naming_the_residual():
+    rng = np.random.default_rng(7)
+    sensor = rng.uniform(-1.0, 1.0, size=(6, 3))
+    fitted = fit_rigid_transform(sensor, sensor + [0.1, 0.2, 0.3], max_rms_residual=0.05)  # rigid: accepted
+    assert fitted.rms_residual < 1e-9
+    with pytest.raises(CalibrationError, match=r"RMS residual of the best fit is [0-9.e+]+ m .*bound of 0.05 m"):
+        fit_rigid_transform(sensor, sensor * 1e6, max_rms_residual=0.05)  # robot points scaled by 1e6
+    loose = fit_rigid_transform(sensor, sensor * 1e6)  # without a bound the fit is only reported
+    assert loose.rms_residual > 1e3

@@ -1,4 +1,5 @@
-"""Payload schemas: time stamps are finite and non-negative but not capped; error statuses."""
+"""Payload schemas: time stamps are finite and non-negative but not capped; error statuses; strict inputs
+(unknown fields and coercions refused)."""
 
 from __future__ import annotations
 
@@ -60,3 +61,83 @@ def test_protocol_error_status():
     with pytest.raises(ProtocolError) as info:
         decode(CommandPayload, {"v": 1})
     assert info.value.status == 422
+
+
+# -- strict inputs: unknown fields and coercions are refused on every door ---------------------
+
+from server.wire.protocol import (  # noqa: E402
+    CalibrationRequest,
+    GestureBatch,
+    RobotInfo,
+    RpcRequest,
+    SessionCreate,
+    WsGestureMessage,
+    WsHello,
+    decode_gesture,
+)
+
+POINT = {"v": 1, "kind": "point", "o": [1.8, -0.6], "d": [0.0, 1.0], "seq": 3}
+STATE = {"v": 1, "seq": 1, "t": 0.5, "q": [0.1, 0.2], "qd": [0.0, 0.0], "x": [1.0, 0.0, 0.0]}
+COMMAND = {"v": 1, "seq": 1, "t": 0.5, "q": [0.1, 0.2], "qd": [0.0, 0.0], "gesture_seq": None}
+INFO = {"v": 1, "robot_id": "r1", "model": "planar3", "n_joints": 1, "joint_names": ["j"], "lower": [-1.0],
+        "upper": [1.0], "velocity_limit": [2.0]}
+HAND = {"wrist": [1.0, 0.0, 1.0], "elbow": [0.7, 0.0, 0.6]}
+
+INPUTS = [
+    (lambda d: decode_gesture(d), POINT),
+    (lambda d: decode_gesture(d), {"v": 1, "kind": "skeleton", "right": HAND}),
+    (lambda d: decode_gesture(d), {"v": 1, "kind": "release"}),
+    (lambda d: decode(StatePayload, d), STATE),
+    (lambda d: decode(CommandPayload, d), COMMAND),
+    (lambda d: decode(RobotInfo, d), INFO),
+    (lambda d: decode(RpcRequest, d), {"v": 1, "op": "health", "token": None, "args": {}}),
+    (lambda d: decode(SessionCreate, d), {"robot_id": "r1"}),
+    (lambda d: decode(GestureBatch, d), {"gestures": [POINT]}),
+    (lambda d: decode(WsHello, d), {"token": None}),
+    (lambda d: decode(WsGestureMessage, d), {"type": "gesture", "gesture": POINT}),
+    (lambda d: decode(CalibrationRequest, d), {"sensor_points": [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]],
+                                               "robot_points": [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]}),
+]
+
+
+@pytest.mark.parametrize("parse,good", INPUTS)
+def test_every_input_refuses_an_extra_field(parse, good):
+    parse(json.loads(json.dumps(good)))  # the good one passes
+    with pytest.raises(ProtocolError, match="force: Extra inputs are not permitted") as exc:
+        parse({**good, "force": 99})
+    assert exc.value.status == 422
+
+
+def test_an_extra_field_inside_a_nested_input_is_refused():
+    with pytest.raises(ProtocolError, match="Extra inputs"):
+        decode(GestureBatch, {"gestures": [{**POINT, "force": 99}]})
+    with pytest.raises(ProtocolError, match="Extra inputs"):
+        decode_gesture({"v": 1, "kind": "skeleton", "right": {**HAND, "force": 99}})
+
+
+@pytest.mark.parametrize("bad", [
+    {**POINT, "o": ["1.8", -0.6]},        # a string for a number
+    {**POINT, "o": [True, -0.6]},         # a boolean for a number
+    {**POINT, "seq": "3"},                # a string for an integer
+    {**POINT, "seq": 3.0},                # a float for an integer
+    {**POINT, "v": "1"},                  # a string for the version
+])
+def test_no_coercion(bad):
+    with pytest.raises(ProtocolError):
+        decode_gesture(bad)
+
+
+def test_json_integers_are_valid_floats():
+    g = decode_gesture({**POINT, "o": [2, -1], "d": [0, 1]})
+    assert g.o == [2.0, -1.0] and all(type(v) is float for v in g.o + g.d)
+    state = decode(StatePayload, {**STATE, "t": 1, "q": [0, 1]})
+    assert state.t == 1.0 and state.q == [0.0, 1.0]
+
+
+def test_no_coercion_in_requests():
+    with pytest.raises(ProtocolError):
+        decode(SessionCreate, {"robot_id": 7})
+    with pytest.raises(ProtocolError):
+        decode(WsHello, {"token": 12345})
+    with pytest.raises(ProtocolError):
+        decode(RpcRequest, {"v": 1, "op": "health", "args": [], "token": None})
