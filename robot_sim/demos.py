@@ -402,7 +402,7 @@ def load_demonstration(path, n_joints: int, frequency_hz: float | None = None) -
     if bad.size:
         raise DemonstrationError(
             f"{path}: time not strictly increasing at sample {bad[0] + 1} "
-            f"({t[bad[0]]!r} then {t[bad[0] + 1]!r})"
+            f"({float(t[bad[0]]):.6g} s then {float(t[bad[0] + 1]):.6g} s)"
         )
     median = float(np.median(steps))
     gap = int(np.argmax(steps))

@@ -32,6 +32,9 @@ MAX_PASSES = 50
 TREND_DEGREE = 2
 """Degree of the polynomial fitted as the drift of a recording's mean."""
 
+FIT_SAMPLES = 2048
+"""Samples (at most, evenly strided) the frequency search fits at each trial frequency."""
+
 
 # --------------------------------------------------------------------------- kernels
 def fourier_basis(phase: np.ndarray, n_harmonics: int) -> np.ndarray:
@@ -63,10 +66,21 @@ def fit_fourier_series(time, positions, omega, phase_offset=0.0, n_harmonics=12,
         Root-mean-square residual over all samples and joints (rad).
     """
     basis = np.hstack([trend_basis(time, degree), fourier_basis(phase_offset + omega * time, n_harmonics)])
-    coefficients, *_ = np.linalg.lstsq(basis, positions, rcond=None)
-    residual = float(np.sqrt(np.mean((positions - basis @ coefficients) ** 2)))
+    coefficients = _least_squares(basis, positions)
+    residual = float(np.sqrt(np.mean((positions - np.einsum("ni,ik->nk", basis, coefficients)) ** 2)))
     t, m = degree + 1, n_harmonics
     return coefficients[:t], coefficients[t : t + m].T, coefficients[t + m :].T, residual
+
+
+def _least_squares(basis: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``argmin_c |basis c - values|`` by the normal equations.
+
+    The columns (Legendre trend, Fourier series over at least two periods) are close to
+    orthogonal, so the normal equations are well conditioned; ``einsum`` keeps this off the
+    threaded BLAS, which on a shared machine spins more than it computes.
+    """
+    gram = np.einsum("ni,nj->ij", basis, basis)
+    return np.linalg.solve(gram + 1e-12 * np.trace(gram) * np.eye(gram.shape[0]), np.einsum("ni,nk->ik", basis, values))
 
 
 def spectral_frequency(time: np.ndarray, positions: np.ndarray) -> float:
@@ -80,8 +94,8 @@ def spectral_frequency(time: np.ndarray, positions: np.ndarray) -> float:
     """
     n = time.shape[0]
     dt = float(time[1] - time[0])
-    detrended = positions - trend_basis(time, TREND_DEGREE) @ np.linalg.lstsq(
-        trend_basis(time, TREND_DEGREE), positions, rcond=None)[0]  # fmt: skip
+    trend = trend_basis(time, TREND_DEGREE)
+    detrended = positions - np.einsum("ni,ik->nk", trend, _least_squares(trend, positions))
     size = 1 << int(math.ceil(math.log2(16 * n)))
     power = (np.abs(np.fft.rfft(detrended * np.hanning(n)[:, None], size, axis=0)) ** 2).sum(axis=1)
     frequencies = np.fft.rfftfreq(size, dt)
@@ -113,13 +127,19 @@ def estimate_frequency(time: np.ndarray, positions: np.ndarray, n_harmonics: int
 
     The fit's residual is minimised over Omega within +-0.3 spectral bins (1/T each) of the
     spectral estimate: first on a grid of 31 points, then by golden-section search around
-    the best. With 2 or more periods this gives Omega within 0.1 % on clean and on noisy
+    the best, on at most :data:`FIT_SAMPLES` of the samples. With 2 or more periods this gives Omega within 0.1 % on clean and on noisy
     planar circles (``tests/unit/test_recordings.py``).
     """
     duration = float(time[-1] - time[0]) + float(time[1] - time[0])
     coarse = TWO_PI * spectral_frequency(time, positions)
     half_width = TWO_PI * 0.3 / duration
     low, high = max(coarse - half_width, 0.5 * coarse), coarse + half_width
+    # The search needs no more than ~2000 samples (a long 500 Hz recording is oversampled for
+    # M harmonics); every sample is used by the final fit (fit_pattern).
+    stride = max(1, time.shape[0] // FIT_SAMPLES)
+    time, positions = time[::stride], positions[::stride]
+    samples_per_period = TWO_PI / (high * float(time[1] - time[0]))
+    n_harmonics = max(1, min(n_harmonics, int(samples_per_period / 4)))
 
     def residual(omega):
         return fit_fourier_series(time, positions, omega, 0.0, n_harmonics)[3]
@@ -178,7 +198,7 @@ class PeriodicPattern:
     def positions(self, phase) -> np.ndarray:
         """Joint positions at ``phase``, (n, k)."""
         basis = fourier_basis(np.atleast_1d(phase), self.cosines.shape[1])
-        return self.goal + basis @ np.hstack([self.cosines, self.sines]).T
+        return self.goal + np.einsum("ni,ki->nk", basis, np.hstack([self.cosines, self.sines]))
 
     def derivatives(self, phase) -> tuple[np.ndarray, np.ndarray]:
         """Joint velocities and accelerations at ``phase`` (time derivatives, at Omega), (n, k) each."""
@@ -186,7 +206,7 @@ class PeriodicPattern:
         basis = fourier_basis(np.atleast_1d(phase), m.shape[0])
         velocity = np.hstack([self.sines * m, -self.cosines * m]) * self.omega
         acceleration = -np.hstack([self.cosines * m**2, self.sines * m**2]) * self.omega**2
-        return basis @ velocity.T, basis @ acceleration.T
+        return np.einsum("ni,ki->nk", basis, velocity), np.einsum("ni,ki->nk", basis, acceleration)
 
 
 def fit_pattern(demonstration, n_harmonics: int = 12, frequency_hz: float | None = None) -> PeriodicPattern:

@@ -92,6 +92,7 @@ class RunRecord:
     demonstration_path: np.ndarray  # (n, 3), the demonstration's mean period at phases 2 pi k / n
     learned_path: np.ndarray  # the learned pattern, same phases
     active_hand: list[str] = field(default_factory=list)
+    imitation: object = None  # server.coaching.imitation.Imitation: the phase the demonstration was learned at
 
 
 # --------------------------------------------------------------------------- named cases
@@ -245,7 +246,7 @@ def run_case(robot: Robot, case: CoachingCase, parameters: EngineParameters | No
         if progress is not None and k % 500 == 0:
             progress(t / case.duration)
     return RunRecord(robot, case, parameters, dt, loop.phase_source.omega, rec["t"], rec["phase"], q, x,
-                     rec["coupling"], rec["gate"], origins, directions, demo_path, learned_path, hands)  # fmt: skip
+                     rec["coupling"], rec["gate"], origins, directions, demo_path, learned_path, hands, loop.imitation)  # fmt: skip
 
 
 def demonstration_path(robot: Robot, demonstration: Demonstration, imitation, learned_path: np.ndarray) -> np.ndarray:
