@@ -19,7 +19,6 @@ the unit tests. No thread per session.
 from __future__ import annotations
 
 import logging
-import math
 import os
 import threading
 import time
@@ -234,6 +233,7 @@ class Scheduler:
         for s, q, qd in resets:  # the first command is the robot's measured state (clamped)
             limiter.reset(s, group.limits, q, qd)
         t3 = perf_counter()
+        finite = np.isfinite(limiter.q).all(axis=1) & np.isfinite(limiter.qd).all(axis=1)
         out = []
         for s, rt in enumerate(runtimes):
             mode = modes[s]
@@ -247,10 +247,10 @@ class Scheduler:
                     st.learned = bool(batch.learned[s])
                     batch.sync_phase(s)
                 if mode != IDLE:
-                    q, qd = limiter.q[s], limiter.qd[s]
-                    if not (math.isfinite(q.sum()) and math.isfinite(qd.sum())):  # the limiter holds: never
+                    if finite[s]:
+                        q, qd = limiter.q[s], limiter.qd[s]
+                    else:  # cannot happen (the limiter holds on non-finite input): never published
                         rt.counters["nonfinite_commands"] += 1
-                        q = qd = None
                 command, telemetry = rt.finish(now, q, qd, ticked and bool(batch.learned[s]), ticked,
                                                batch.x[s] if ticked and batch.gesture[s] else None)  # fmt: skip
             except Exception as exc:
