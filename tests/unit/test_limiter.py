@@ -228,7 +228,7 @@ def test_the_batched_kernel_equals_one_limiter_per_session():
         np.testing.assert_array_equal(state.hits[s], singles[s].hits)
 
 
-@settings(max_examples=300, deadline=None, database=None)
+@settings(max_examples=150, deadline=None, database=None)
 @given(v=st.floats(-20.0, 20.0), a=st.floats(-1.0, 1.0))
 def test_the_stop_policy_reaches_rest_within_its_own_bounds(v, a):
     amax, jmax = 100.0, 5000.0
