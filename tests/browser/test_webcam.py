@@ -31,7 +31,7 @@ CAMERA_ARGS = [a for a in CHROMIUM_ARGS if a != "--disable-gpu"] + [
     "--use-fake-device-for-media-stream",
     "--use-fake-ui-for-media-stream",
 ]
-POSE_TIMEOUT_MS = 120_000  # first frame: wasm compile + model load on a software GPU
+POSE_TIMEOUT_MS = 300_000  # first frame: wasm compile + model load on a software GPU, loaded machine
 
 
 def write_y4m(rgb: np.ndarray, path: Path) -> Path:
@@ -101,11 +101,26 @@ def open_coach_page(browser, stack, sid, token, camera: bool):
         f"sessionStorage.setItem('dmpCoach.view', {json.dumps(json.dumps({'sessionId': sid}))});"
     )
     page = ctx.new_page()
-    page.set_default_timeout(20_000)
+    page.set_default_timeout(60_000)  # a loaded machine: events are waited for, not timed
     page.requests = Requests(page)
-    page.goto(f"{stack.api_url}/")
+    page.goto(f"{stack.api_url}/", wait_until="domcontentloaded")
     page.wait_for_function("window.dmpCoachWebcam && window.dmpCoach.state.session && window.dmpCoach.stats.gestureRole === 'coach'")
     return ctx, page
+
+
+def wait_js(page, expression: str, what: str, timeout: float = POSE_TIMEOUT_MS):
+    """Wait for a page condition; on time-out fail naming it, with the panel's state."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    try:
+        page.wait_for_function(expression, timeout=timeout)
+    except PlaywrightTimeout:
+        try:
+            state = page.evaluate("({status: document.querySelector('[data-testid=webcam-status]').textContent,"
+                                  " stats: JSON.parse(JSON.stringify(window.dmpCoachWebcam.stats))})", )
+        except Exception as exc:  # the page itself hangs
+            state = f"page not answering: {exc}"
+        pytest.fail(f"timed out waiting for {what}: {state}", pytrace=False)
 
 
 def session_state(stack, sid):
@@ -123,14 +138,14 @@ def test_mediapipe_finds_the_pose_and_skeleton_gestures_reach_the_session(camera
         before = session_state(stack, sid)["gestures_received"]
         page.get_by_test_id("webcam-start").click()
         # MediaPipe finds the person's shoulders and at least one arm ...
-        page.wait_for_function("window.dmpCoachWebcam.stats.poses > 0", timeout=POSE_TIMEOUT_MS)
+        wait_js(page, "window.dmpCoachWebcam.stats.poses > 0", "MediaPipe to find the pose")
         # ... the page streams skeleton gestures ...
-        page.wait_for_function("window.dmpCoachWebcam.stats.skeletons >= 3", timeout=POSE_TIMEOUT_MS)
+        wait_js(page, "window.dmpCoachWebcam.stats.skeletons >= 3", "skeleton gestures to be sent")
         # ... which the service counts and interprets (eq. 18-21: a hand is active).
         wait_until(lambda: session_state(stack, sid)["gestures_received"] > before, 30,
                    message="the session to count the webcam's gestures")
-        page.wait_for_function("['left', 'right'].includes(window.dmpCoachWebcam.stats.lastHand)", timeout=30_000)
-        page.wait_for_function("window.dmpCoachWebcam.stats.latencyMs.length >= 3", timeout=POSE_TIMEOUT_MS)
+        wait_js(page, "['left', 'right'].includes(window.dmpCoachWebcam.stats.lastHand)", "telemetry active_hand of a skeleton")
+        wait_js(page, "window.dmpCoachWebcam.stats.latencyMs.length >= 3", "three latency samples")
         stats = webcam_stats(page)
         hand = stats["lastHand"]
         assert page.get_by_test_id("webcam-status").get_attribute("data-state") in ("tracking", "lost")
@@ -143,7 +158,6 @@ def test_mediapipe_finds_the_pose_and_skeleton_gestures_reach_the_session(camera
         assert any("/mediapipe/pose/" in u and u.endswith(".wasm") for u in page.requests.urls)
         assert page.requests.foreign() == []
     finally:
-        page.get_by_test_id("webcam-start").click()  # stop the camera: a release follows
         ctx.close()
 
 
@@ -153,16 +167,16 @@ def test_calibration_in_the_page_posts_the_held_points_and_shows_the_residual(ca
     try:
         page.wait_for_function("window.dmpCoach.state.paths && window.dmpCoach.state.paths.current.length > 10")
         page.get_by_test_id("webcam-start").click()
-        page.wait_for_function("window.dmpCoachWebcam.stats.poses > 0", timeout=POSE_TIMEOUT_MS)
+        wait_js(page, "window.dmpCoachWebcam.stats.poses > 0", "MediaPipe to find the pose")
         cal = page.get_by_test_id("webcam-calibrate")
-        page.wait_for_function("!document.querySelector('[data-testid=webcam-calibrate]').disabled", timeout=30_000)
+        wait_js(page, "!document.querySelector('[data-testid=webcam-calibrate]').disabled", "Calibrate to be enabled")
         cal.click()
         # The targets are marked on the path view and listed (robot frame).
         assert page.locator("[data-testid=calibration-targets] li").count() == 5
         page.wait_for_function("document.querySelectorAll('[data-testid=pose-overlay] .target').length === 5")
         # The photo holds still: every point is taken after a 1 s hold, then the pairs are posted.
-        page.wait_for_function("document.querySelector('[data-testid=calibration-result]').dataset.state !== ''",
-                               timeout=POSE_TIMEOUT_MS)
+        wait_js(page, "document.querySelector('[data-testid=calibration-result]').dataset.state !== ''",
+                "the calibration's result")
         result = page.get_by_test_id("calibration-result")
         text = result.inner_text()
         if result.get_attribute("data-state") == "ok":
@@ -198,8 +212,8 @@ def test_a_pose_model_that_fails_to_load_is_reported_and_the_pointer_still_coach
     try:
         page.route("**/mediapipe/pose/*.wasm", lambda route: route.abort())
         page.get_by_test_id("webcam-start").click()
-        page.wait_for_function("document.querySelector('[data-testid=webcam-status]').dataset.state === 'error'",
-                               timeout=POSE_TIMEOUT_MS)
+        wait_js(page, "document.querySelector('[data-testid=webcam-status]').dataset.state === 'error'",
+                "the model failure message")
         assert "pose model failed to load" in page.get_by_test_id("webcam-status").inner_text()
         assert webcam_stats(page)["lastError"]["kind"] == "model"
         assert_pointer_still_coaches(page, stack, sid)

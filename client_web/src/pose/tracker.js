@@ -21,7 +21,7 @@ export const POSE_OPTIONS = Object.freeze({
 });
 
 /** Loading the model (script, wasm, first frame) may take this long before it counts as failed. */
-export const MODEL_TIMEOUT_MS = 60000;
+export const MODEL_TIMEOUT_MS = 120000;
 
 export class TrackerError extends Error {
   /** @param {'no-camera'|'refused'|'busy'|'camera'|'model'} kind */
