@@ -246,7 +246,7 @@ class SessionsHost:
                 from server.recording.recorder import SessionRecorder
 
                 rt.recorder = SessionRecorder(
-                    self.data_dir / "recordings" / s.id, s.id,
+                    self.data_dir / "recordings", s.id,
                     robot={"robot_id": s.robot_id, "model": s.model, "n_joints": s.n_joints,
                            "joint_names": list(s.robot.joint_names), "task_dim": s.task_dim},
                 )  # fmt: skip
