@@ -7,6 +7,7 @@ import re
 import signal
 import sys
 import threading
+from pathlib import Path
 from typing import Optional
 
 import typer
@@ -37,8 +38,10 @@ def sim(
     ee_frame: Optional[str] = typer.Option(None, "--ee-frame", help="end-effector frame (default: the model's)"),
     rate: float = typer.Option(500.0, "--rate", help="state rate and simulation frequency, 1-2000 Hz"),
     q0: Optional[str] = typer.Option(None, "--q0", help="initial joint positions, comma-separated (default: first sample of the default demonstration)"),
-    zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help="zenoh usrpwd user [DMP_COACH_ZENOH_USER]"),
+    data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="the stack's data dir (of dmp-coach up): the robots take its 'robot' credentials [DMP_COACH_DATA_DIR]"),
+    zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help="zenoh usrpwd user [DMP_COACH_ZENOH_USER; default: the 'robot' user of --data-dir, if it has credentials]"),
     zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help="zenoh usrpwd password [DMP_COACH_ZENOH_PASSWORD]"),
+    zenoh_password_file: Optional[Path] = typer.Option(None, "--zenoh-password-file", help="file whose first line is the zenoh password [DMP_COACH_ZENOH_PASSWORD_FILE]"),
     log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING, ERROR"),
 ) -> None:
     """Run simulated robots (one, or --count of one model): each follows its joint commands within its limits and publishes its joint states."""
@@ -47,14 +50,16 @@ def sim(
     from robot_sim.robots import RobotError, load_robot
     from server.settings import get_settings
 
-    settings = get_settings(zenoh_connect=connect, zenoh_user=zenoh_user, zenoh_password=zenoh_password)
+    settings = get_settings(zenoh_connect=connect, data_dir=data_dir, zenoh_user=zenoh_user,
+                            zenoh_password=zenoh_password, zenoh_password_file=zenoh_password_file)
     try:
         model = load_robot(robot, urdf=urdf, ee_frame=ee_frame)
     except RobotError as exc:
         _fail(str(exc), 2)
     base = robot_id if robot_id is not None else re.sub(r"[^A-Za-z0-9_-]", "_", robot)[:64]
     from robot_sim.sim import RobotSimulator, robot_ids
-    from server.wire.fabric import open_session
+    from server.wire.credentials import CredentialsError, login
+    from server.wire.fabric import FabricAuthError, open_session, stop_on_signal
 
     # The simulator checks --count, --q0 and --rate itself; build it before connecting so a
     # bad argument is reported at once, whether or not the router is reachable.
@@ -65,10 +70,20 @@ def sim(
         _fail(str(exc), 2)
 
     try:
-        session = open_session(settings.zenoh_connect, user=settings.zenoh_user,
-                               password=settings.zenoh_password)
+        cred, tls = login(settings, "robot")
+    except CredentialsError as exc:
+        _fail(str(exc), 2)
+    try:
+        # a router that is not there yet is waited for; one that refuses us is an error
+        session = open_session(settings.zenoh_connect, user=cred.user if cred else None,
+                               password=cred.password if cred else None, tls=tls, wait=True,
+                               stop=stop_on_signal(), source=cred.source if cred else "")
+    except FabricAuthError as exc:
+        _fail(str(exc), 1)
     except Exception as exc:
         _fail(f"cannot open a zenoh session to {settings.zenoh_connect}: {str(exc).splitlines()[0] if str(exc) else exc}", 1)
+    if session is None:  # stopped while waiting for the router
+        return
     try:
         taken = sorted(set(rids) & alive_robot_ids(session))
         if taken:

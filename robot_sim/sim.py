@@ -21,11 +21,14 @@ The per-sample Python cost is kept low: commands wait in a zenoh ``RingChannel(1
 and one numpy conversion, no schema object); the tracking model runs on ``(count, n_joints)``
 arrays; states are formatted straight to JSON bytes (``state_format``).
 
-Input safety: a command is accepted only if it is at most ``MAX_COMMAND_BYTES`` long, valid
-JSON of the ``CommandPayload`` schema, with ``n_joints`` finite values (at most ``MAX_ABS``)
-in ``q`` and ``qd``; its ``q`` is clamped to the position limits and its ``qd`` to the velocity
-limits. Anything else is dropped, counted per robot and reason (``size``, ``schema``,
-``non_finite``, ``n_joints``, ``error``; ``stats()``) and logged at a limited rate. Whatever
+Input safety: a command is accepted only if it comes from a running coaching service (its
+``source_info`` names the zenoh id of a session holding a ``coach/alive/service/<sid>/<zid>``
+token, docs/security.md), is at most ``MAX_COMMAND_BYTES`` long, valid JSON of the
+``CommandPayload`` schema (no unknown field), with ``n_joints`` finite values (at most
+``MAX_ABS``) in ``q`` and ``qd``; its ``q`` is clamped to the position limits and its ``qd`` to
+the velocity limits. Anything else is dropped, counted per robot and reason (``size``,
+``schema``, ``non_finite``, ``n_joints``, ``error``, ``source``; ``stats()``) and logged at a
+limited rate. States are published with the publisher's ``source_info``. Whatever
 arrives, the state stays finite and inside the limits: the initial position, every accepted
 command, the gain and the velocity limits are finite (checked once, on receipt or at
 construction), so the control tick itself needs no check.
@@ -58,6 +61,7 @@ import numpy as np
 
 from server.realtime import DeadlineLoop
 from server.wire import keys
+from server.wire.fabric import ServiceInstances, source_info_of, source_zid
 from server.wire.protocol import MAX_ABS, ProtocolError, RobotInfo, encode
 
 log = logging.getLogger(__name__)
@@ -77,7 +81,9 @@ DROP_LOG_PERIOD_S = 5.0
 #: How often each robot's info queryable is polled (the simulation thread answers it).
 INFO_POLL_S = 0.05
 #: Why a command was dropped (the keys of ``stats()["dropped"]``).
-DROP_REASONS = ("size", "schema", "non_finite", "n_joints", "error")
+DROP_REASONS = ("size", "schema", "non_finite", "n_joints", "error", "source")
+#: The fields of a ``CommandPayload`` (any other one is refused: strict inputs).
+COMMAND_FIELDS = frozenset(("v", "seq", "t", "q", "qd", "gesture_seq"))
 
 
 class CommandRejected(ProtocolError):
@@ -128,6 +134,8 @@ def parse_command(data, n_joints: int) -> tuple[list, list, int]:
         raise CommandRejected("schema", f"malformed JSON: {str(exc)[:100]}") from None
     if type(obj) is not dict:
         raise CommandRejected("schema", f"expected a JSON object, got {type(obj).__name__}")
+    if not COMMAND_FIELDS.issuperset(obj):
+        raise CommandRejected("schema", f"unknown field(s) {sorted(set(obj) - COMMAND_FIELDS)[:5]}")
     v = obj.get("v", 1)
     if type(v) is not int or v != 1:
         raise CommandRejected("schema", f"unsupported version v={v!r} (expected 1)")
@@ -315,6 +323,9 @@ class RobotSimulator:
         self.loop = DeadlineLoop(self.period, self._tick, clock=clock, name=f"sim {ids[0]}")
         self._declared = False
         self._pubs: list = []
+        self._sources: list = []  # zenoh.SourceInfo per state publisher: the service binds us by it
+        #: the live coaching services' zenoh ids: commands from any other session are dropped
+        self._services = None
         self._subs: list = []
         self._queryables: list = []
         self._tokens: list = []
@@ -377,6 +388,11 @@ class RobotSimulator:
                 self._drop(i, "error", exc)
                 continue
             if sample is not None:
+                services = self._services
+                if services is not None and source_zid(sample) not in services:
+                    self._drop(i, "source", ProtocolError(
+                        f"not from a running coaching service (source {source_zid(sample)})"))
+                    continue
                 try:
                     data = sample.payload.to_bytes()
                 except Exception as exc:
@@ -420,9 +436,9 @@ class RobotSimulator:
         now = self._clock()
         self._take_commands(now)
         states = self.step(now)
-        for pub, payload in zip(self._pubs, states):
+        for pub, source, payload in zip(self._pubs, self._sources, states):
             try:
-                pub.put(payload)
+                pub.put(payload, source_info=source)
             except Exception as exc:  # a closed session during shutdown
                 self.publish_errors += 1
                 if self.publish_errors == 1 or self.publish_errors % 5000 == 0:
@@ -464,11 +480,13 @@ class RobotSimulator:
         import zenoh
 
         s = self.session
+        self._services = ServiceInstances(s)
         for rid in self.robot_ids:
             # Not express: the states of one tick leave in one batch (one write instead of one
             # per robot; express puts cost 4x as much CPU with 24 robots).
             self._pubs.append(s.declare_publisher(keys.robot_state(rid), express=False,
                                                   congestion_control=zenoh.CongestionControl.DROP))
+            self._sources.append(source_info_of(self._pubs[-1]))
             self._subs.append(s.declare_subscriber(keys.robot_command(rid), zenoh.handlers.RingChannel(1)))
             self._queryables.append(s.declare_queryable(keys.robot_info(rid), zenoh.handlers.FifoChannel(64)))
             self._tokens.append(s.liveliness().declare_token(keys.alive_robot(rid)))
@@ -517,7 +535,9 @@ class RobotSimulator:
                 ent.undeclare()
             except Exception as exc:
                 log.debug("undeclare failed: %s", exc)
-        self._tokens, self._queryables, self._subs, self._pubs = [], [], [], []
+        self._tokens, self._queryables, self._subs, self._pubs, self._sources = [], [], [], [], []
+        if self._services is not None:
+            self._services.close()
         st = self.stats()
         dropped = sum(r["dropped_total"] for r in st["robots"].values())
         log.info("%d robot(s) stopped after %d ticks: %d late, %d skipped, max lateness %.2f ms, "

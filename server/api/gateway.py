@@ -6,6 +6,10 @@ every reply in, the timeout passed, or no queryable matched) only hand the raw r
 the event loop with ``loop.call_soon_threadsafe``. Zenoh callbacks must not call the zenoh
 API, and these do not. So any number of requests wait concurrently, each only for its own
 round trip.
+
+An answer counts only if it comes from a running instance of the service (its zenoh id holds
+a ``coach/alive/service/<sid>/<zid>`` token, which only the service identity may declare);
+any other answer is dropped and counted (``foreign_replies``), docs/security.md.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import zenoh
 from fastapi import HTTPException
 
 from server.wire import keys
+from server.wire.fabric import ServiceInstances, replier_zid
 from server.wire.operations import timeout_of
 from server.wire.protocol import ProtocolError, RpcReply, decode
 
@@ -42,6 +47,8 @@ class Gateway:
         self.zsession = zsession
         self.service_id = keys.check_id(service_id)
         self.key = keys.service_rpc(service_id)
+        self.instances = ServiceInstances(zsession, service_id)
+        self.foreign_replies = 0
 
     def _unreachable(self, why: str) -> RpcReply:
         return RpcReply(ok=False, status=503, error=f"coaching service {self.service_id} {why}")
@@ -62,14 +69,22 @@ class Gateway:
             if not fut.done():
                 fut.set_result(value)
 
+        foreign: list[str | None] = []
+
         def on_reply(reply) -> None:  # zenoh thread: copy the bytes, nothing else
             try:
                 ok = reply.ok
                 data = None if ok is None or ok.payload is None else ok.payload.to_bytes()
+                zid = replier_zid(reply)
             except Exception:
                 return
-            if data is not None:
-                loop.call_soon_threadsafe(settle, data)
+            if data is None:
+                return
+            if zid not in self.instances:
+                foreign.append(zid)  # checked again on the event loop: the token may be new
+                loop.call_soon_threadsafe(settle, (zid, data))
+                return
+            loop.call_soon_threadsafe(settle, data)
 
         def on_done() -> None:  # zenoh thread: the query is finished
             try:
@@ -86,6 +101,14 @@ class Gateway:
             data = await asyncio.wait_for(fut, timeout + GRACE_S)
         except asyncio.TimeoutError:
             data = None
+        if isinstance(data, tuple):  # answered by a zenoh id without a service instance token
+            zid, data = data
+            if zid is None or zid not in await asyncio.to_thread(self.instances.refresh):
+                self.foreign_replies += 1
+                log.warning("dropped an RPC answer from zenoh id %s: not a running instance of service %s",
+                            zid, self.service_id)
+                return RpcReply(ok=False, status=502, error=f"the answer did not come from coaching service "
+                                                            f"{self.service_id} (zenoh id {zid})")
         if data is None:
             return self._unreachable("did not answer (not running, or timeout)")
         try:

@@ -43,7 +43,7 @@ from server.service.session import Session, engine_parameters, hash_token
 from server.service.steps import StepError
 from server.store import SessionRow, Store
 from server.wire import keys
-from server.wire.fabric import payload_bytes
+from server.wire.fabric import payload_bytes, replier_zid, source_info_of
 from server.wire.protocol import ProtocolError, RobotInfo, RpcReply, RpcRequest, SessionCreate, decode, encode
 
 log = logging.getLogger(__name__)
@@ -96,6 +96,8 @@ class SessionsHost:
         self.by_robot: dict[str, Session] = {}
         self.alive: set[str] = set()
         self.infos: dict[str, RobotInfo] = {}
+        #: robot id -> zenoh id of the session that answered its info query (its states' source)
+        self.robot_zids: dict[str, str] = {}
         self.drops: Counter = Counter()
         self._lock = threading.RLock()
         self._create_lock = threading.Lock()
@@ -197,15 +199,18 @@ class SessionsHost:
             self._threads.append(t)
         self.scheduler.start()
         self._token = z.liveliness().declare_token(keys.alive_service(self.service_id))
+        # robots take commands and the API RPC answers only from the zenoh id named here
+        self._instance_token = z.liveliness().declare_token(keys.alive_service_instance(self.service_id, str(z.zid())))
         log.info("service %s up: %d session(s) restored, data in %s", self.service_id, len(self.sessions),
                  self.data_dir)  # fmt: skip
 
     def close(self) -> None:
         self._stop.set()
-        try:
-            self._token.undeclare()
-        except Exception:
-            pass
+        for token in (getattr(self, "_instance_token", None), getattr(self, "_token", None)):
+            try:
+                token.undeclare()
+            except Exception:
+                pass
         self.scheduler.close()
         for s in list(self.sessions.values()):
             self._detach(s)
@@ -240,6 +245,8 @@ class SessionsHost:
         rt.cmd_pub = z.declare_publisher(keys.robot_command(s.robot_id), express=True)
         rt.tel_pub = z.declare_publisher(keys.robot_telemetry(s.robot_id))
         rt.state_sub = z.declare_subscriber(keys.robot_state(s.robot_id), zenoh.handlers.RingChannel(1))
+        rt.cmd_source = source_info_of(rt.cmd_pub)
+        rt.robot_zid = self.robot_zids.get(s.robot_id)
         self._session_entities[s.id] = [rt.cmd_pub, rt.tel_pub, rt.state_sub]
         if self.record:
             try:
@@ -348,7 +355,10 @@ class SessionsHost:
                 else:
                     self.alive.discard(rid)
                     self.infos.pop(rid, None)
+                    self.robot_zids.pop(rid, None)
                 s = self.by_robot.get(rid)
+            if s is not None and not alive:
+                s.runtime.robot_zid = None
             if s is not None:
                 s.runtime.robot_alive(alive)
             if alive:
@@ -379,7 +389,7 @@ class SessionsHost:
     def robot_info(self, rid: str, *, refresh: bool = False, timeout: float = 2.0) -> RobotInfo:
         if not refresh and rid in self.infos:
             return self.infos[rid]
-        info = None
+        info = zid = None
         for _ in range(3):
             try:
                 for reply in self.zsession.get(keys.robot_info(rid), timeout=timeout):
@@ -391,6 +401,12 @@ class SessionsHost:
                         self.count_drop("info_invalid")
                         self.log_drop(f"robot {rid}: invalid info: {exc}")
                         continue
+                    if info.robot_id != rid:
+                        self.count_drop("info_invalid")
+                        self.log_drop(f"robot {rid}: its info names robot {info.robot_id}")
+                        info = None
+                        continue
+                    zid = replier_zid(reply)
                     break
             except Exception as exc:
                 log.debug("info query for %s failed: %s", rid, exc)
@@ -402,6 +418,11 @@ class SessionsHost:
         with self._lock:
             if rid in self.alive:  # not gone meanwhile
                 self.infos[rid] = info
+                if zid is not None:
+                    self.robot_zids[rid] = zid
+                    s = self.by_robot.get(rid)
+                    if s is not None:
+                        s.runtime.robot_zid = zid
         return info
 
     def robots_list(self) -> list[dict]:

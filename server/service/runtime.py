@@ -30,6 +30,7 @@ from pydantic_core import to_json
 from server.coaching.limiter import hit_counts
 from server.coaching.gestures import GestureError, Hand, interpret_skeleton, point_gesture, to_task_space
 from server.coaching.gestures import SkeletonGesture as EngineSkeleton
+from server.wire.fabric import source_zid
 from server.wire.protocol import (
     MAX_PAYLOAD_BYTES,
     PointGesture,
@@ -135,6 +136,9 @@ class SessionRuntime:
         # robot link
         self.robot_status = "waiting"  # waiting (for a state), alive, gone
         self.state_sub = None  # zenoh subscriber with a RingChannel(1) handler (set by the host)
+        #: zenoh id of the session that answered the robot's info query: only its states count
+        self.robot_zid: str | None = None
+        self.cmd_source = None  # zenoh.SourceInfo put with every command (set by the host)
         self.latest_state_bytes: bytes | None = None
         self.state_count = 0
         self.state_count_at_wait = 0
@@ -307,6 +311,12 @@ class SessionRuntime:
         if reason is not None:
             self.drops[reason] += 1
             return
+        if source_zid(sample) != self.robot_zid:  # not from the session that answered the robot's info
+            if self.robot_zid is None:
+                self.counters["states_before_info"] += 1  # the robot's info is still being asked for
+            else:
+                self.drops["state_source"] += 1
+            return
         self.latest_state_bytes = data
         self.state_count += 1
         if self.recorder is not None:
@@ -443,7 +453,7 @@ class SessionRuntime:
         """Scheduler thread, without the lock: put what :meth:`finish` encoded."""
         try:
             if command is not None:
-                self.cmd_pub.put(command)
+                self.cmd_pub.put(command, source_info=self.cmd_source)
                 if self.pending_latency is not None:
                     # receipt of the gesture -> publication of the first command reflecting it
                     self.gesture_latencies.append(time.monotonic() - self.pending_latency)

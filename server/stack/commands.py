@@ -24,12 +24,11 @@ def _dmp_coach(*args: str) -> list[str]:
 
 
 def build_plan(*, data_dir: Path, api_port: int, zenoh_port: int, robots: list[str], meshcat: bool,
-               meshcat_port: int, service_id: str = "main", credentials=None):
+               meshcat_port: int, service_id: str = "main"):
     """The children of ``up``, in start order (a list of ``ChildSpec``).
 
     Every child takes its zenoh identity from the credentials in ``data_dir`` (the router its
-    dictionary and access control list); ``credentials`` (of ``ensure_credentials``) give the
-    simulated robots theirs.
+    dictionary and access control list).
     """
     from server.stack.supervisor import ChildSpec, http_json, port_open
 
@@ -48,10 +47,6 @@ def build_plan(*, data_dir: Path, api_port: int, zenoh_port: int, robots: list[s
     # the children's settings come from their flags and the data dir, not from this environment
     clean = {"DMP_COACH_ZENOH_USER": "", "DMP_COACH_ZENOH_PASSWORD": "", "DMP_COACH_ZENOH_PASSWORD_FILE": "",
              "DMP_COACH_DATA_DIR": str(data_dir)}
-    robot_env = dict(clean)
-    if credentials is not None:
-        robot = credentials.of("robot")
-        robot_env.update(DMP_COACH_ZENOH_USER=robot.user, DMP_COACH_ZENOH_PASSWORD=robot.password)
     plan = [
         ChildSpec("router", _dmp_coach("router", "--listen", endpoint, "--data-dir", str(data_dir)), env=clean,
                   ready=lambda: port_open(HOST, zenoh_port), ready_timeout=30),
@@ -59,7 +54,7 @@ def build_plan(*, data_dir: Path, api_port: int, zenoh_port: int, robots: list[s
     ]
     for name in robots:
         plan.append(ChildSpec(f"sim {name}", _dmp_coach("sim", "--robot", name, "--id", name,
-                                                         "--connect", endpoint), env=robot_env))
+                                                         "--connect", endpoint, "--data-dir", str(data_dir)), env=clean))
     plan.append(ChildSpec("api", _dmp_coach("api", "--connect", endpoint, "--host", HOST,
                                             "--port", str(api_port), "--service-id", service_id,
                                             "--data-dir", str(data_dir)), env=clean,
@@ -113,8 +108,7 @@ def up(
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: sup.request_stop())
     plan = build_plan(data_dir=data, api_port=settings.api_port, zenoh_port=zport, robots=names,
-                      meshcat=meshcat, meshcat_port=settings.meshcat_port, service_id=settings.service_id,
-                      credentials=creds)
+                      meshcat=meshcat, meshcat_port=settings.meshcat_port, service_id=settings.service_id)
     code = 0
     try:
         for spec in plan:

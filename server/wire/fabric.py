@@ -364,3 +364,84 @@ def payload_bytes(sample_or_query) -> bytes | None:
     if payload is None:
         return None
     return payload.to_bytes()
+
+
+# -- who sent it: zenoh ids of samples and replies, live service instances ------------------------
+
+
+def source_zid(sample) -> str | None:
+    """The zenoh id in a sample's (or query's) ``source_info``, None without one.
+
+    The publisher sets it (``put(..., source_info=SourceInfo(publisher.id, sn))``); zenoh does
+    not authenticate it. It binds a key to the session that is expected to publish there; the
+    router's access control list decides who may publish at all (docs/security.md).
+    """
+    try:
+        info = sample.source_info
+        return None if info is None else str(info.source_id.zid)
+    except Exception:
+        return None
+
+
+def replier_zid(reply) -> str | None:
+    """The zenoh id of the session that sent a query ``reply`` (None if zenoh does not say)."""
+    try:
+        rid = reply.replier_id
+        return None if rid is None else str(rid.zid)
+    except Exception:
+        return None
+
+
+def source_info_of(publisher):
+    """A ``zenoh.SourceInfo`` naming ``publisher`` (pass it to every ``put`` of that publisher)."""
+    return zenoh.SourceInfo(publisher.id, 0)
+
+
+class ServiceInstances:
+    """The zenoh ids of the running instances of a service (``"*"``: of every service), from
+    their ``coach/alive/service/<sid>/<zid>`` liveliness tokens, which only the service
+    identity may declare. ``zid in instances`` is safe in zenoh callbacks (no zenoh call)."""
+
+    def __init__(self, session, service_id: str = "*"):
+        from server.wire import keys
+
+        self.session = session
+        self.key = keys.alive_service_instance(service_id, "*")
+        self._zids: set[str] = set()
+        self._lock = threading.Lock()
+        self._sub = session.liveliness().declare_subscriber(self.key, self._on_token, history=True)
+
+    @staticmethod
+    def _zid_of(key) -> str:
+        return str(key).rsplit("/", 1)[-1]
+
+    def _on_token(self, sample) -> None:  # zenoh thread
+        zid = self._zid_of(sample.key_expr)
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._zids.add(zid)
+            else:
+                self._zids.discard(zid)
+
+    def __contains__(self, zid) -> bool:
+        return zid is not None and zid in self._zids
+
+    @property
+    def zids(self) -> frozenset[str]:
+        return frozenset(self._zids)
+
+    def refresh(self, timeout: float = 1.0) -> frozenset[str]:
+        """Ask the fabric for the tokens now (not from a zenoh callback); returns the ids."""
+        found = set()
+        for reply in self.session.liveliness().get(self.key, timeout=timeout):
+            if reply.ok is not None:
+                found.add(self._zid_of(reply.ok.key_expr))
+        with self._lock:
+            self._zids |= found
+        return frozenset(found)
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:
+            pass

@@ -83,6 +83,12 @@ def alive_service(sid: str) -> str:
     return f"{ALIVE_PREFIX}/service/{check_id(sid)}"
 
 
+def alive_service_instance(sid: str, zid: str) -> str:
+    """Liveliness token naming the zenoh id of a running service (``*`` for any): robots take
+    commands, the API takes RPC answers only from a session holding one (docs/security.md)."""
+    return f"{ALIVE_PREFIX}/service/{sid if sid == '*' else check_id(sid)}/{zid if zid == '*' else check_id(zid)}"
+
+
 # --- wildcards and parsing ------------------------------------------------------------------
 
 ALL_STATES = f"{PREFIX}/robot/*/state"

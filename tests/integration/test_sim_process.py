@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from server.wire import keys
-from server.wire.fabric import open_router, open_session
+from server.wire.fabric import open_router, open_session, source_info_of
 from server.wire.protocol import RobotInfo, StatePayload
 
 from tests.support.stack import free_port
@@ -36,9 +36,25 @@ def endpoint():
 
 @pytest.fixture(scope="module")
 def client(endpoint):
+    """The test's session, acting as a coaching service: a sim takes commands only from a session
+    holding a service instance token, put with its publisher's source info."""
     session = open_session(endpoint)
+    token = session.liveliness().declare_token(keys.alive_service_instance("test", str(session.zid())))
     yield session
+    token.undeclare()
     session.close()
+
+
+def commander(client, rid):
+    """``put(payload)`` on the robot's command key, as a coaching service does."""
+    pub = client.declare_publisher(keys.robot_command(rid))
+    source = source_info_of(pub)
+
+    def put(payload):
+        pub.put(payload, source_info=source)
+
+    put.undeclare = pub.undeclare
+    return put
 
 
 def sim_cmd(*args: str) -> list[str]:
@@ -46,9 +62,14 @@ def sim_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "robot_sim.commands", "sim", *args]
 
 
+#: The router of these tests is open: the sims must not pick up a stack's credentials.
+SIM_ENV = {**{k: v for k, v in os.environ.items() if not k.startswith("DMP_COACH_")},
+           "DMP_COACH_DATA_DIR": str(ROOT / ".no-such-data-dir")}
+
+
 def start_sim(endpoint: str, robot: str, rid: str, *extra: str) -> subprocess.Popen:
     return subprocess.Popen(sim_cmd("--robot", robot, "--id", rid, "--connect", endpoint, *extra),
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=SIM_ENV)
 
 
 def stop(proc: subprocess.Popen, sig=signal.SIGTERM) -> int:
@@ -128,16 +149,16 @@ def test_sim_publishes_answers_and_goes_away(endpoint, client):
         assert keys.alive_robot(rid) in wait_for(lambda: keys.alive_robot(rid) in alive_robots(client) and alive_robots(client))
 
         # Hostile publishers: far targets, garbage, NaN, wrong size, huge payloads.
-        pub = client.declare_publisher(keys.robot_command(rid))
+        put = commander(client, rid)
         for i in range(400):
-            pub.put(json.dumps({"v": 1, "seq": i, "t": 0.0, "q": [100.0, -100.0, 100.0], "qd": [1e5, -1e5, 1e5]}))
-            pub.put(b"{not json")
-            pub.put(b'{"v":1,"seq":1,"t":0,"q":[NaN,0,0],"qd":[0,0,0]}')
-            pub.put(json.dumps({"v": 1, "seq": i, "t": 0.0, "q": [0.0] * 4, "qd": [0.0] * 4}))
+            put(json.dumps({"v": 1, "seq": i, "t": 0.0, "q": [100.0, -100.0, 100.0], "qd": [1e5, -1e5, 1e5]}))
+            put(b"{not json")
+            put(b'{"v":1,"seq":1,"t":0,"q":[NaN,0,0],"qd":[0,0,0]}')
+            put(json.dumps({"v": 1, "seq": i, "t": 0.0, "q": [0.0] * 4, "qd": [0.0] * 4}))
             if i % 50 == 0:
-                pub.put(b"[" * 200_000)
+                put(b"[" * 200_000)
             time.sleep(0.002)
-        pub.undeclare()
+        put.undeclare()
         time.sleep(0.3)
         seen = states.all()
         q = np.array([x.q for x in seen])
@@ -238,11 +259,11 @@ def test_one_process_hosts_many_robots_each_its_own(endpoint, client):
 
         # Robot 1 and robot 3 get different targets; robot 2 gets none.
         targets = {"multi-1": [0.5, -0.5, 0.25], "multi-3": [-1.0, 0.75, 1.5]}
-        pubs = {rid: client.declare_publisher(keys.robot_command(rid)) for rid in targets}
+        pubs = {rid: commander(client, rid) for rid in targets}
 
         def reached() -> bool:
             for i, (rid, target) in enumerate(targets.items()):
-                pubs[rid].put(json.dumps({"v": 1, "seq": i, "t": 0.0, "q": target, "qd": [0.0] * 3}))
+                pubs[rid](json.dumps({"v": 1, "seq": i, "t": 0.0, "q": target, "qd": [0.0] * 3}))
             return all(np.allclose(states[rid].last().q, t, atol=1e-3) for rid, t in targets.items())
 
         assert wait_for(reached, timeout=30, step=0.01)
@@ -258,7 +279,7 @@ def test_one_process_hosts_many_robots_each_its_own(endpoint, client):
             assert np.all(np.abs(np.array([x.q for x in seen])) <= np.pi + 1e-9)
 
         # The same id from another process is refused before it is declared twice.
-        dup = subprocess.run(sim_cmd("--robot", "planar3", "--id", "multi-2", "--connect", endpoint), cwd=ROOT,
+        dup = subprocess.run(sim_cmd("--robot", "planar3", "--id", "multi-2", "--connect", endpoint), cwd=ROOT, env=SIM_ENV,
                              capture_output=True, text=True, timeout=60)
         assert dup.returncode == 2
         assert "'multi-2' is already on the fabric" in dup.stderr and "Traceback" not in dup.stderr

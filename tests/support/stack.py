@@ -287,7 +287,7 @@ class Stack:
     def start_sim(self, robot: str = "planar3", rid: str = "r1", extra_args: list[str] | None = None) -> Proc:
         """Start a simulated robot and wait until the service sees it live."""
         proc = self._spawn(f"sim-{rid}", ["sim", "--robot", robot, "--id", rid, "--connect", self.zenoh_endpoint,
-                                          *(extra_args or [])], env=self.identity_env("robot"))
+                                          "--data-dir", str(self.data_dir), *(extra_args or [])])
 
         def live():
             self._check_alive(proc)
