@@ -40,7 +40,7 @@ LIMIT_KINDS = ("position", "velocity", "acceleration", "jerk", "nonfinite")
 POSITION, VELOCITY, ACCELERATION, JERK, NONFINITE = range(5)
 
 
-_BISECTIONS = 10  # the choice between a command and the stop step: 2 J dt / 2^10 resolution
+_BISECTIONS = 8  # the choice between a command and the stop step: 2 J dt / 2^8 resolution
 _REST = 1e-12  # relative |qd|, |qdd| below which a simulated stop is at rest
 
 
