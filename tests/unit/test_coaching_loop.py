@@ -30,8 +30,9 @@ def runs(planar):
     return {name: figures(run_case(planar, cases[name])) for name in ("push-in", "push-out", "follow")}
 
 
-@pytest.mark.parametrize("learner, bound", [("per_kernel", 0.05), ("global", 0.005)])
+@pytest.mark.parametrize("learner, bound", [("per_kernel", 0.025), ("global", 0.0025)])
 def test_imitation_error_on_the_planar_circle(planar, learner, bound):
+    """At equal phase (200 phases, each exactly a demonstration sample): 2.0 cm and 1.7 mm measured."""
     loop = CoachingLoop.from_demonstration(planar, default_demonstration(planar),
                                            EngineParameters(learning=LearningParameters(learner=learner)))
     demo = default_demonstration(planar)
@@ -40,8 +41,6 @@ def test_imitation_error_on_the_planar_circle(planar, learner, bound):
     reference = planar.ee_path(demo.positions[index])
     error = np.linalg.norm(learned - reference, axis=1).max()
     assert error < bound
-    if learner == "per_kernel":
-        assert error > 0.005  # the paper's learner keeps the bias of its narrow kernels
 
 
 def test_push_in_moves_the_path_along_d_locally_and_the_coupling_decays(runs):

@@ -193,6 +193,8 @@ def _bad_cases(tmp_path):
     rows_nan[4][2] = float("nan")
     rows_back = [list(r) for r in GOOD]
     rows_back[7][0] = rows_back[6][0]
+    rows_gap = [[r[0] + (0.05 if k >= 12 else 0.0)] + r[1:] for k, r in enumerate(GOOD)]
+    rows_still = [[r[0], r[1], 0.25] for r in GOOD]
     (tmp_path / "garbage.npz").write_bytes(b"not a zip file")
     np.savez(tmp_path / "keys.npz", a=np.zeros(3))
     np.savez(tmp_path / "wrongjoints.npz", time=np.arange(20.0), positions=np.zeros((20, 5)))
@@ -210,6 +212,8 @@ def _bad_cases(tmp_path):
         "non-finite": (_csv(tmp_path / "nan.csv", rows_nan), "line 6: non-finite"),
         "too few": (_csv(tmp_path / "few.csv", GOOD[: MIN_SAMPLES - 1]), f"need at least {MIN_SAMPLES}"),
         "not increasing": (_csv(tmp_path / "back.csv", rows_back), "not strictly increasing at sample 7"),
+        "gap": (_csv(tmp_path / "gap.csv", rows_gap), r"gap of 0\.06 s at t = 0\.11 s \(sample 12\)"),
+        "still joint": (_csv(tmp_path / "still.csv", rows_still), r"joint 2 never moves \(constant 0\.25\)"),
         "binary": (tmp_path / "binary.csv", "unreadable CSV"),
         "garbage npz": (tmp_path / "garbage.npz", "unreadable NPZ"),
         "npz keys": (tmp_path / "keys.npz", "needs arrays 'time' and 'positions'"),
@@ -220,7 +224,7 @@ def _bad_cases(tmp_path):
 
 CASES = [
     "missing", "extension", "empty", "header only", "text in data", "joint count", "header count",
-    "ragged", "non-finite", "too few", "not increasing", "binary", "garbage npz", "npz keys",
+    "ragged", "non-finite", "too few", "not increasing", "gap", "still joint", "binary", "garbage npz", "npz keys",
     "npz joints", "npz nan",
 ]
 
@@ -238,6 +242,21 @@ def test_bad_files(tmp_path, case):
 def test_good_csv_loads(tmp_path):
     demo = load_demonstration(_csv(tmp_path / "good.csv", GOOD), 2)
     assert demo.n_samples == 20 and demo.n_joints == 2
+
+
+def test_a_known_frequency_needs_two_periods(tmp_path):
+    path = _csv(tmp_path / "good.csv", GOOD)  # 20 samples of 10 ms: 0.2 s
+    with pytest.raises(DemonstrationError, match=r"1\.40 periods of 7 Hz; record at least 2 \(0\.286 s"):
+        load_demonstration(path, 2, frequency_hz=7.0)
+    demo = load_demonstration(path, 2, frequency_hz=10.0)
+    assert demo.frequency_hz == 10.0 and not demo.periodic
+
+
+def test_a_few_dropped_samples_are_not_a_gap(tmp_path):
+    rows = [r for k, r in enumerate(GOOD) if k not in (5, 11, 12)]  # 3 steps of 2-3 samples
+    demo = load_demonstration(_csv(tmp_path / "dropped.csv", rows), 2)
+    np.testing.assert_allclose(np.diff(demo.time), 0.01)
+    np.testing.assert_allclose(demo.positions[:, 0], 0.1 * np.arange(20) * 1.0, atol=1e-12)
 
 
 def test_save_unknown_extension(tmp_path, planar_demo):

@@ -56,15 +56,22 @@ def test_per_kernel_rls_eq9_to_11_by_hand():
     assert weights[0] == pytest.approx(w_new)
 
 
-def test_coaching_error_is_the_joint_coupling_term_eq13():
-    learner = PerKernelRLS(2)
-    weights = np.zeros((2, 2))
-    psi = np.array([1.0, 0.0])
+def test_coaching_update_eq9_and_eq13_by_hand():
+    """Coaching mode: eq. 9 for P_i, then w_ji += psi_i P_i r e_r with e_r = C_q,j (eq. 10, 13), twice."""
+    lam, p0, r = 0.9, 0.5, 1.5
+    learner = PerKernelRLS(3, LearningParameters(forgetting_factor=lam, initial_covariance=p0, max_covariance=10.0))
+    weights = np.array([[0.2, -0.1, 0.4], [0.0, 0.3, -0.2]])
+    psi = np.array([0.9, 0.2, 0.0])  # the last kernel is silent
     coupling = np.array([0.3, -0.6])
-    learner.coach(weights, psi, coupling, 1.0)
-    p = learner.covariance[0]
-    assert weights[:, 0] == pytest.approx(psi[0] * p * coupling)  # w += psi P r e_r, e_r = C_q,j
-    assert np.all(weights[:, 1] == 0.0)  # a silent kernel is not changed
+    expected_w, expected_p = weights.copy(), np.full(3, p0)
+    for _ in range(2):
+        expected_p = np.array([(p - p**2 * r**2 / (lam / s + p * r**2)) / lam if s > 0 else p / lam
+                               for p, s in zip(expected_p, psi)])  # eq. 9 as printed; psi = 0: P / lambda
+        expected_w = expected_w + np.outer(coupling, psi * expected_p * r)
+        assert learner.coach(weights, psi, coupling, r)
+        assert learner.covariance == pytest.approx(expected_p)
+        assert weights == pytest.approx(expected_w)
+    assert weights[:, 2] == pytest.approx([0.4, -0.2])  # a silent kernel is not changed
 
 
 @pytest.mark.parametrize("learner_name", ["per_kernel", "global"])

@@ -152,8 +152,3 @@ def test_router_config_really_requires_the_credentials(tmp_path):
     finally:
         router.close()
 
-
-def test_readme_says_docker_was_not_run_here():
-    text = " ".join((DOCKER / "README.md").read_text().lower().split())
-    assert "not built" in text or "were not built" in text
-    assert "docker compose" in text

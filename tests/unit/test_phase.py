@@ -64,3 +64,34 @@ def test_oscillator_free_runs_without_a_signal():
     oscillator.step(0.01, float("nan"))  # a non-finite input is ignored, never integrated
     assert oscillator.omega == 2.0
     assert oscillator.phase == pytest.approx(0.04)
+
+
+def test_a_frequency_below_the_floor_is_refused_everywhere_it_would_divide():
+    from server.coaching.dmp import PeriodicDMP, imitation_target
+    from server.coaching.phase import OMEGA_MIN
+
+    for bad in (0.0, -1.0, 0.5 * OMEGA_MIN, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="frequency"):
+            FixedFrequency(bad)
+        with pytest.raises(ValueError, match="frequency"):
+            AdaptiveFrequencyOscillator(bad)
+        with pytest.raises(ValueError, match="frequency"):
+            imitation_target(np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1), bad, 8.0, 2.0)
+        dmp = PeriodicDMP(1)
+        with pytest.raises(ValueError, match="frequency"):
+            dmp.reset(np.zeros(1), np.ones(1), bad)
+        with pytest.raises(ValueError, match="frequency"):
+            dmp.limit_cycle(bad, 0.002)
+
+
+def test_an_input_that_drives_omega_down_cannot_stop_or_reverse_the_phase():
+    from server.coaching.phase import OMEGA_MIN
+
+    # A strong coupling and an input locked half a period away push Omega down hard (eq. 2).
+    oscillator = AdaptiveFrequencyOscillator(0.2, OscillatorParameters(coupling_strength=200.0))
+    lowest = oscillator.omega
+    for k in range(20_000):
+        oscillator.step(0.002, -math.cos(oscillator.phase))
+        lowest = min(lowest, oscillator.omega)
+    assert lowest >= OMEGA_MIN
+    assert math.isfinite(oscillator.phase) and 0.0 <= oscillator.phase < 2 * math.pi
