@@ -1,12 +1,14 @@
 # dmp-coach on separate containers: the official zenoh router, the coaching service, two
 # simulated robots and the API. From the repository root:
 #
-#   cp docker/.env.example docker/.env        # then change the credentials (both files)
+#   cp docker/.env.example docker/.env        # then change the passwords (here and in zenoh/credentials.txt)
 #   docker compose -f docker/compose.yaml up --build
 #
 # Dashboard http://127.0.0.1:8000/, API docs http://127.0.0.1:8000/docs,
 # Meshcat http://127.0.0.1:7000/static/ (one port per session from 7000).
-# Everything is published on the host's 127.0.0.1 only.
+# Everything is published on the host's 127.0.0.1 only. zenohd runs with user/password
+# authentication and the access control list of zenoh/zenohd.json5: each container has its own
+# identity (service, api, robot), docs/security.md.
 
 name: dmp-coach
 
@@ -16,9 +18,6 @@ x-python: &python
     context: ..
     dockerfile: docker/Dockerfile
   restart: unless-stopped
-  environment:
-    DMP_COACH_ZENOH_USER: ${DMP_COACH_ZENOH_USER:-coach}
-    DMP_COACH_ZENOH_PASSWORD: ${DMP_COACH_ZENOH_PASSWORD:-change-me}
   depends_on:
     - zenohd
   stop_signal: SIGTERM
@@ -44,6 +43,9 @@ services:
     # the host publishes them on 127.0.0.1 only (below).
     command: ["service", "--connect", "tcp/zenohd:7447", "--data-dir", "/data", "--service-id", "main",
               "--meshcat", "--meshcat-host", "0.0.0.0", "--meshcat-port", "7000"]
+    environment:
+      DMP_COACH_ZENOH_USER: service
+      DMP_COACH_ZENOH_PASSWORD: ${DMP_COACH_SERVICE_PASSWORD:-change-me-service}
     volumes:
       - coach-data:/data
     ports:
@@ -52,6 +54,9 @@ services:
   sim-planar3:
     <<: *python
     command: ["sim", "--robot", "planar3", "--id", "planar3", "--connect", "tcp/zenohd:7447"]
+    environment: &robot-credentials
+      DMP_COACH_ZENOH_USER: robot
+      DMP_COACH_ZENOH_PASSWORD: ${DMP_COACH_ROBOT_PASSWORD:-change-me-robot}
     depends_on:
       - zenohd
       - service
@@ -59,6 +64,7 @@ services:
   sim-talos:
     <<: *python
     command: ["sim", "--robot", "talos_left_arm", "--id", "talos_left_arm", "--connect", "tcp/zenohd:7447"]
+    environment: *robot-credentials
     depends_on:
       - zenohd
       - service
@@ -66,6 +72,9 @@ services:
   api:
     <<: *python
     command: ["api", "--connect", "tcp/zenohd:7447", "--host", "0.0.0.0", "--port", "8000", "--service-id", "main"]
+    environment:
+      DMP_COACH_ZENOH_USER: api
+      DMP_COACH_ZENOH_PASSWORD: ${DMP_COACH_API_PASSWORD:-change-me-api}
     depends_on:
       - zenohd
       - service

@@ -152,3 +152,24 @@ def test_router_config_really_requires_the_credentials(tmp_path):
     finally:
         router.close()
 
+
+
+def test_router_config_has_the_access_control_list_of_up():
+    """zenohd.json5 holds the very ACL ``dmp-coach up`` generates (identities = user names), and
+    credentials.txt one user per identity."""
+    import zenoh
+
+    from server.wire.acl import access_control
+    from server.wire.credentials import IDENTITIES
+
+    cfg = zenoh.Config.from_file(str(DOCKER / "zenoh" / "zenohd.json5"))
+    generated = zenoh.Config()  # through zenoh as well: it fills in the fields left out
+    generated.insert_json5("access_control", json.dumps(access_control({i: i for i in IDENTITIES})))
+    assert json.loads(cfg.get_json("access_control")) == json.loads(generated.get_json("access_control"))
+    users = [line.split(":", 1)[0] for line in (DOCKER / "zenoh" / "credentials.txt").read_text().split()]
+    assert sorted(users) == sorted(IDENTITIES)
+
+
+def test_each_container_has_its_own_identity(compose):
+    identity = {name: svc["environment"]["DMP_COACH_ZENOH_USER"] for name, svc in python_services(compose).items()}
+    assert identity == {"service": "service", "sim-planar3": "robot", "sim-talos": "robot", "api": "api"}
