@@ -4,7 +4,7 @@ Three kinds of robot share the :class:`Robot` interface (``docs/architecture.md`
 "Robot interface"):
 
 ``planar3``
-    The paper's planar robot (Sec. III, DESIGN section 2), built in code: three revolute
+    The paper's planar robot (Sec. III), built in code: three revolute
     joints about z, links of 1 m along x, limits +-pi rad and 10 rad/s, end-effector frame
     ``ee`` at the tip of link 3; the task space is the x-y plane (``task_dim = 2``).
 ``talos_left_arm``
@@ -367,7 +367,7 @@ def _planar3() -> tuple[pin.Model, _LazyGeometry]:
             placement,
             f"joint{i + 1}",
             np.array([50.0]),  # effort limit (N m), unused by the kinematics
-            np.array([10.0]),  # velocity limit (rad/s), DESIGN section 2
+            np.array([10.0]),  # velocity limit (rad/s)
             np.array([-np.pi]),
             np.array([np.pi]),
         )
