@@ -1,4 +1,4 @@
-"""Parameters of the method, with the paper's defaults (README: "Decisions where the paper and the design brief are silent").
+"""Parameters of the method, with the paper's defaults (README, "Decisions").
 
 Plain frozen dataclasses: the engine takes them as they are, the service and API convert
 them from and to their pydantic schemas.
