@@ -117,6 +117,8 @@ def service(
     zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help=_S["user"]),
     zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help=_S["password"]),
     zenoh_password_file: Optional[Path] = typer.Option(None, "--zenoh-password-file", help=_S["password_file"]),
+    realtime_priority: Optional[int] = typer.Option(None, "--realtime-priority", min=0, max=99, help="SCHED_FIFO priority of the control thread if allowed (root / CAP_SYS_NICE), 0 = normal [DMP_COACH_REALTIME_PRIORITY, 0]"),
+    record: Optional[bool] = typer.Option(None, "--record/--no-record", help="record every session to MCAP in DATA_DIR/recordings [DMP_COACH_RECORD_SESSIONS, on]"),
     log_level: str = typer.Option("INFO", "--log-level"),
 ) -> None:
     """Run the coaching service: one 500 Hz coaching session per robot, RPC for the API."""
@@ -134,6 +136,8 @@ def service(
         zenoh_user=zenoh_user,
         zenoh_password=zenoh_password,
         zenoh_password_file=zenoh_password_file,
+        realtime_priority=realtime_priority,
+        record_sessions=record,
     )
     if not keys.valid_id(settings.service_id):
         typer.echo(f"error: invalid service id {settings.service_id!r}", err=True)
@@ -160,6 +164,8 @@ def service(
             control_period=settings.control_period_s,
             gesture_timeout=settings.gesture_timeout_s,
             zsession=zsession,
+            record=settings.record_sessions,
+            realtime_priority=settings.realtime_priority,
         )
     except Exception as exc:
         if zsession is not None:

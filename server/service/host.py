@@ -34,6 +34,7 @@ from typing import Callable
 
 from robot_sim.robots import RobotError, load_robot
 from server.coaching.batch import compile_batch_kernels
+from server.coaching.limiter import compile_kernels as compile_limiter_kernels
 from server.coaching.parameters import paper_coupling
 from server.coaching.session import compile_kernels
 from server.service import rpc
@@ -161,6 +162,7 @@ class SessionsHost:
         sys.setswitchinterval(0.0005)
         compile_kernels()  # before anything is announced: the first session must not wait for numba
         compile_batch_kernels()
+        compile_limiter_kernels()
         z = self.zsession
         import zenoh
 
@@ -319,7 +321,10 @@ class SessionsHost:
             row = SessionRow(id=new_id("s"), robot_id=rid, model=info.model, params=params,
                              token_hash=hash_token(token), created_at=now, updated_at=now, coached_weights=coached,
                              pattern="coached", behaviour_id=behaviour_id, calibration=None)  # fmt: skip
-            s = self._build(row, [], robot=robot)
+            try:
+                s = self._build(row, [], robot=robot)
+            except ValueError as exc:  # e.g. a model whose limits the limiter cannot work with
+                raise RpcError(422, f"robot {rid} ({info.model}) cannot be coached: {exc}") from None
             row.coached_weights = s.steps.coached_weights.tolist()
             self.store.save_session(row)
             s.runtime.robot_status = "waiting" if rid in self.alive else "gone"

@@ -27,7 +27,7 @@ import numpy as np
 from robot_sim.demos import default_demonstration
 from robot_sim.robots import load_robot
 from server.coaching.calibration import Calibration
-from server.coaching.limiter import JointLimits, weight_bounds
+from server.coaching.limiter import JointLimits
 from server.coaching.parameters import EngineParameters, GestureParameters, LearningParameters, paper_coupling
 from server.coaching.session import CoachingLoop
 from server.service.runtime import SessionRuntime
@@ -93,21 +93,24 @@ class Session:
         self.n_joints, self.task_dim = self.robot.n_joints, self.robot.task_dim
         self.dt = float(self.engine_parameters.control_period)
         self.original_weights = self.loop.original_weights.copy()
-        self.limits = JointLimits.from_robot(self.robot, self.dt)
+        self.limits = JointLimits.from_robot(self.robot, self.dt, self.engine_parameters.limits)
+        w_lo, w_hi = self.limits.weight_bounds(self.loop.dmp.goal, self.engine_parameters.dmp)
         coached = np.asarray(row.coached_weights if row.coached_weights else self.original_weights, dtype=float)
         if coached.shape != self.original_weights.shape or not np.all(np.isfinite(coached)):
             log.warning("session %s: stored weights unusable, starting from the imitation", self.id)
             coached = self.original_weights.copy()
         pattern = row.pattern if row.pattern in ("original", "coached") else "coached"
+        # loaded weights are bounded before they play, so what is reported and saved is what plays
         self.steps = StepMachine(self.id, self.loop, store, lock, steps=steps, undone=undone,
-                                 coached_weights=coached, pattern=pattern, behaviour_id=row.behaviour_id)  # fmt: skip
-        self.loop.weights = coached if pattern == "coached" else self.original_weights
+                                 coached_weights=np.clip(coached, w_lo[:, None], w_hi[:, None]), pattern=pattern,
+                                 behaviour_id=row.behaviour_id,
+                                 bound=lambda w: np.clip(w, w_lo[:, None], w_hi[:, None]))  # fmt: skip
+        self.loop.weights = self.steps.coached_weights if pattern == "coached" else self.original_weights
         self.runtime = SessionRuntime(self.id, self.robot_id, self.robot, self.loop, self.steps, lock,
                                       gesture_timeout=gesture_timeout, gesture_parameters=self.engine_parameters.gesture,
                                       calibration=Calibration.from_dict(row.calibration) if row.calibration else None)  # fmt: skip
         self.runtime.limits = self.limits
-        self.runtime.weight_bounds = weight_bounds(self.limits.hard_lower, self.limits.hard_upper, self.loop.dmp.goal,
-                                                   self.engine_parameters.dmp, self.limits.margin)  # fmt: skip
+        self.runtime.weight_bounds = (w_lo, w_hi)
         self.store = store
 
         self._path_lock = threading.Lock()

@@ -72,7 +72,8 @@ class StepMachine:
     """
 
     def __init__(self, session_id: str, loop, store: StepStore, lock, *, steps=(), undone=(),
-                 coached_weights=None, pattern: str = "coached", behaviour_id: str | None = None):  # fmt: skip
+                 coached_weights=None, pattern: str = "coached", behaviour_id: str | None = None,
+                 bound=None):  # fmt: skip
         self.session_id = session_id
         self.loop = loop
         self.store = store
@@ -83,6 +84,7 @@ class StepMachine:
         self.coached_weights = np.array(loop.original_weights if coached_weights is None else coached_weights)
         self.pattern = pattern
         self.behaviour_id = behaviour_id
+        self.bound = bound or (lambda w: w)  # the weight bound applied to loaded weights
         self.behaviour_version = 0
         self.coaching = "off"
         self.learned_ticks = 0  # counted by the control tick
@@ -243,7 +245,7 @@ class StepMachine:
             with self.lock:
                 self._require_off("loading a behaviour")
                 before, previous = self.coached_weights.copy(), self.behaviour_id
-            weights = np.array(weights, dtype=float)
+            weights = self.bound(np.array(weights, dtype=float))
             summary = {"behaviour_id": behaviour_id, "previous_behaviour_id": previous}
             step = self._store_step("load", before, weights, time.time(), summary, pattern="coached",
                                     behaviour_id=behaviour_id)  # fmt: skip
