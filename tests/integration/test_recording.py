@@ -58,8 +58,10 @@ def test_a_coached_session_downloads_as_mcap_with_every_channel(tmp_path):
         for k in range(10):
             r = c.post(f"/api/sessions/{sid}/gestures", json={"gestures": [{**point, "seq": k + 1}]})
             assert r.status_code == 200, r.text
-        skeleton = {"kind": "skeleton", "seq": 11, "right": {"wrist": [1.7, -0.5, 0.0], "elbow": [1.7, -0.8, 0.0]}}
-        assert c.post(f"/api/sessions/{sid}/gestures", json={"gestures": [skeleton]}).status_code == 200
+        # sensor frame; the forearm has a component on every axis, so it points in the robot's x-y plane
+        skeleton = {"kind": "skeleton", "seq": 11, "right": {"wrist": [0.7, 0.1, 0.3], "elbow": [0.95, 0.0, 0.45]}}
+        r = c.post(f"/api/sessions/{sid}/gestures", json={"gestures": [skeleton]})
+        assert r.status_code == 200, r.text
         with ws_connect(f"ws://127.0.0.1:{stack.api_port}/api/sessions/{sid}/ws") as ws:
             ws.send(json.dumps({"token": token}))
             assert json.loads(ws.recv(timeout=10))["role"] == "coach"
