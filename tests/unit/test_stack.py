@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -15,6 +16,7 @@ import pytest
 
 from server.stack.commands import build_plan
 from server.stack.supervisor import ChildDied, ChildSpec, Supervisor, port_free
+from tests.support.stack import wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
@@ -30,12 +32,13 @@ def test_start_output_and_clean_stop():
     sup = Supervisor(out=out, stop_timeout=4)
     a = sup.start(ChildSpec("alpha", [PY, "-c", SLEEPER]))
     b = sup.start(ChildSpec("beta", [PY, "-c", SLEEPER]))
-    time.sleep(0.5)
-    sup.check()
+    # each child's first line comes through with its name in front (waited for, not slept on)
+    printed = lambda name: re.search(rf"^\[{name}\s*\] hello$", out.getvalue(), re.M)
+    wait_until(lambda: printed("alpha") and printed("beta"), 60, message="both children's output")
+    sup.check()  # both still running
     codes = sup.stop_all()
     assert set(codes) == {"alpha", "beta"}
     assert a.poll() is not None and b.poll() is not None
-    assert "[alpha" in out.getvalue() and "hello" in out.getvalue()
 
 
 def test_a_dead_child_is_reported():
