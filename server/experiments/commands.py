@@ -236,6 +236,10 @@ def bench_scale(
     except KeyboardInterrupt:
         typer.echo("error: interrupted (every process stopped)", err=True)
         raise typer.Exit(130)
+    except Exception as error:  # e.g. the fabric: one line, the processes are stopped already
+        typer.echo(f"error: bench scale failed: {type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}",
+                   err=True)
+        raise typer.Exit(1)
     write_json(result, json_out)
 
 

@@ -134,6 +134,15 @@ class Deployment:
         return plan["router"], plan["service"], plan["sim"]
 
     def start(self) -> None:
+        """Start router, service and sim hosts, each once it answers (``BenchError`` if not)."""
+        from server.stack.supervisor import ChildDied
+
+        try:
+            self._start()
+        except (ChildDied, TimeoutError) as exc:
+            raise BenchError(f"{exc} (last output: {self.log_tail(3)})") from None
+
+    def _start(self) -> None:
         from server.stack.supervisor import ChildSpec
 
         router, service, sim = self._plan()
@@ -179,13 +188,14 @@ class Deployment:
         try:
             self.sup.check()
         except ChildDied as exc:
-            raise BenchError(f"{exc}; see the log tail:\n{self.log_tail()}") from None
+            raise BenchError(f"{exc} (last output: {self.log_tail(3)})") from None
 
-    def log_tail(self, n: int = 15) -> str:
+    def log_tail(self, n: int = 3) -> str:
+        """The last ``n`` lines the processes printed, on one line."""
         try:
             self._log.flush()
-            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
-        except OSError:
+            return " | ".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
+        except (OSError, ValueError):
             return ""
 
     def close(self) -> None:
