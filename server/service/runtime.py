@@ -250,6 +250,14 @@ class SessionRuntime:
             n += 1
         return n / GESTURE_RATE_WINDOW_S
 
+    def gesture_latency_ms(self) -> dict[str, float]:
+        """Percentiles of the service's share of the gesture-to-command latency, ms."""
+        lat = np.fromiter(self.gesture_latencies, dtype=float)
+        if lat.size == 0:
+            return {}
+        p50, p99 = np.percentile(lat, [50, 99])
+        return {"p50": 1e3 * p50, "p99": 1e3 * p99, "max": 1e3 * lat.max(), "n": float(lat.size)}
+
     def _apply_inbox(self) -> None:
         """Under the lock: take every queued batch, apply only the last gesture."""
         inbox, last, n = self.inbox, None, 0

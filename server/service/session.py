@@ -223,6 +223,7 @@ class Session:
                 gesture_d=rt.gesture_d,
                 gestures_received=rt.counters["gestures"],
                 gesture_rate_hz=rt.gesture_rate(),
+                gesture_latency_ms=rt.gesture_latency_ms(),
                 drops=dict(rt.drops),
                 counters={k: int(v) for k, v in rt.counters.items()},
                 limiter_hits=rt.limiter_hits(),

@@ -295,6 +295,9 @@ class SessionState(_Model):
     gesture_d: list[float] | None
     gestures_received: int
     gesture_rate_hz: float = Field(0.0, description="gestures received per second over the last second")
+    gesture_latency_ms: dict[str, float] = Field(default_factory=dict, description="the service's share of the "
+                                                 "gesture-to-command latency (receipt to the publication of the "
+                                                 "first command reflecting it, latest 10000): p50, p99, max")
     drops: dict[str, int] = Field(description="dropped inputs per door/reason (zenoh gestures, states, rpc)")
     counters: dict[str, int] = Field(default_factory=dict, description="every counter of the session's runtime "
                                      "(gestures per door, applied, stale; tick and publish errors, skipped ticks, "
