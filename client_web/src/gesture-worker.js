@@ -31,9 +31,17 @@ function status() {
   postMessage({ type: 'status', ws: wsState, role });
 }
 
+let countsTimer = 0;
+/** Post the counters at most every COUNTS_EVERY_MS; a change inside that window is posted at
+ * its end (the page always ends up with the last counts). */
 function postCounts(force = false) {
   const now = performance.now();
-  if (!force && now - countsAt < COUNTS_EVERY_MS) return;
+  if (!force && now - countsAt < COUNTS_EVERY_MS) {
+    if (!countsTimer) countsTimer = setTimeout(() => postCounts(true), COUNTS_EVERY_MS - (now - countsAt));
+    return;
+  }
+  clearTimeout(countsTimer);
+  countsTimer = 0;
   countsAt = now;
   postMessage({ type: 'counts', ...counts, held: !!held });
 }
@@ -71,6 +79,8 @@ function connect() {
       counts.dropped += Number(msg.dropped) || 0;
       postCounts();
     } else if (msg.type === 'error') {
+      // before the first state: the hello (token) was refused; the page's own socket says so
+      if (wsState !== 'open') return;
       counts.refused++;
       postMessage({ type: 'refused', status: msg.status, detail: msg.detail });
       postCounts();

@@ -37,7 +37,7 @@ export class GestureStream {
     const path = `/api/sessions/${encodeURIComponent(sid)}`;
     this.worker.postMessage({
       type: 'open',
-      url: `${proto}//${location.host}${path}/ws`,
+      url: `${proto}//${location.host}${path}/ws?purpose=gestures`, // (the page's own socket has no query)
       restUrl: `${location.origin}${path}/gestures`,
       token,
     });

@@ -2,7 +2,7 @@
 
 The tests of this module share one stack and one coach page and build on one another, in
 order: load -> session -> plots -> coaching by pointer (mouse, then touch) -> switch back /
-undo -> save, export, load -> a watcher is refused -> the sim is killed and restarted -> the
+undo -> save, export, load -> a watcher's controls are off -> the sim is killed and restarted -> the
 API is killed and restarted (the page reconnects by itself).
 """
 
@@ -181,11 +181,12 @@ def test_pointer_drag_streams_gestures_and_moves_the_path_along_the_drag(coach, 
     click_expecting(page, "btn-start", "ok", "Coaching on")
     expect(page.get_by_test_id("chip-coaching")).to_have_attribute("data-value", "on")
 
-    start = page.evaluate(f"window.dmpCoach.pathView.clientPoint({list(PUSH_O)})")
+    # o follows the pointer, d is the drag's direction: press below o, drag up to it.
+    end = page.evaluate(f"window.dmpCoach.pathView.clientPoint({list(PUSH_O)})")
     sent0 = page.evaluate("window.dmpCoach.stats.gesturesSent")
-    page.mouse.move(start["x"], start["y"])
+    page.mouse.move(end["x"], end["y"] + DRAG_PX)
     page.mouse.down()
-    page.mouse.move(start["x"], start["y"] - DRAG_PX, steps=8)  # drag up: d = +y
+    page.mouse.move(end["x"], end["y"], steps=8)  # drag up: d = +y
     # While held, the gesture streams (its rate is the benchmarks' business, not a test's) ...
     page.wait_for_function(f"window.dmpCoach.stats.gesturesSent > {sent0 + 10}", timeout=10_000)
     # ... and reaches the service: the field is on, at o, along d.
@@ -233,10 +234,9 @@ def test_touch_drag_works_like_the_mouse_and_pull_reverses_d(browser, coach, sta
         p = page.evaluate(f"window.dmpCoach.pathView.clientPoint({[1.8, 0.8, 0.0]})")
         cdp = ctx.new_cdp_session(page)
         touch = lambda kind, pts: cdp.send("Input.dispatchTouchEvent", {"type": kind, "touchPoints": pts})
-        touch("touchStart", [{"x": p["x"], "y": p["y"]}])
-        for k in range(1, 9):  # drag down towards the circle: pull gives d = up (+y)
-            touch("touchMove", [{"x": p["x"], "y": p["y"] + 6 * k}])
-            page.wait_for_timeout(20)
+        touch("touchStart", [{"x": p["x"], "y": p["y"] - 48}])
+        for k in range(1, 9):  # drag down onto the circle (o follows): pull gives d = up (+y)
+            touch("touchMove", [{"x": p["x"], "y": p["y"] - 48 + 6 * k}])
         wait_until(lambda: (telemetry(page) or {}).get("gesture_active"), 5, message="the touch gesture at the service")
         tel = telemetry(page)
         assert tel["gesture_o"][:2] == pytest.approx([1.8, 0.8], abs=0.02)
@@ -298,10 +298,11 @@ def test_saved_behaviour_exports_and_loads(coach, stack, screenshot):
     screenshot(page, "07-loaded")
 
 
-def test_a_watcher_sees_the_session_but_its_controls_are_refused(browser, coach, stack, screenshot):
+def test_a_watcher_sees_the_session_but_its_controls_are_off(browser, coach, stack, screenshot):
+    """A fresh browser (no token) watches: the plots stream; the controls are disabled with the
+    reason (tests/browser/test_tokens.py has the details) and a drag sends nothing."""
     sess = session_of(stack)
     sid = sess["session_id"]
-    path_before = api_json(stack, f"/api/sessions/{sid}/path")
     ctx = browser.new_context(viewport=VIEWPORT)  # fresh storage: no token
     try:
         page = ctx.new_page()
@@ -311,32 +312,23 @@ def test_a_watcher_sees_the_session_but_its_controls_are_refused(browser, coach,
         item.click()
         expect(page.get_by_test_id("role")).to_have_attribute("data-role", "watcher")
         page.wait_for_function("window.dmpCoach.charts.joints.data[0].length >= 50", timeout=20_000)
-
-        # Each click gets its own refusal (a line of the previous click does not count).
-        for testid, label in (("btn-start", "Start coaching"), ("btn-undo", "Undo"), ("btn-original", "Switch to original")):
-            text = click_expecting(page, testid, "error", f"{label} refused")
-            assert "HTTP 401" in text or "HTTP 403" in text, text
-        page.get_by_test_id("save-name").fill("not mine")
-        click_expecting(page, "btn-save", "error", "Save behaviour refused")
-
-        # A gesture by the watcher is refused too and never reaches the field.
+        expect(page.get_by_test_id("readonly-reason")).to_be_visible()
+        for testid in ("btn-start", "btn-undo", "btn-original", "btn-save"):
+            expect(page.get_by_test_id(testid)).to_be_disabled()
         p = page.evaluate(f"window.dmpCoach.pathView.clientPoint({list(PUSH_O)})")
         page.mouse.move(p["x"], p["y"])
         page.mouse.down()
         page.mouse.move(p["x"], p["y"] - DRAG_PX, steps=5)
-        page.wait_for_timeout(800)
-        assert not telemetry(page)["gesture_active"]
+        expect(page.get_by_test_id("gesture-status")).to_contain_text("Watching: drags do not coach")
         page.mouse.up()
-        expect(page.locator("#activity")).to_contain_text("Stream refused: watchers cannot send gestures")
-        screenshot(page, "08-watcher-refused")
+        assert page.evaluate("window.dmpCoach.stats.gesturesSent") == 0
+        screenshot(page, "08-watcher")
     finally:
         ctx.close()
     after = session_of(stack)
-    assert after["coaching"] == sess["coaching"] and after["pattern"] == sess["pattern"]
-    assert after["behaviour_version"] == sess["behaviour_version"]
-    path_after = api_json(stack, f"/api/sessions/{sid}/path")
-    assert max(math.dist(a, b) for a, b in zip(path_before["current"], path_after["current"])) < 1e-9
-    assert not any(b["name"] == "not mine" for b in api_json(stack, "/api/behaviours"))
+    assert after["gestures_received"] == sess["gestures_received"]
+    assert (after["coaching"], after["pattern"], after["behaviour_version"]) == \
+        (sess["coaching"], sess["pattern"], sess["behaviour_version"])
 
 
 def test_killing_the_sim_shows_disconnected_and_restarting_recovers(coach, stack, screenshot):

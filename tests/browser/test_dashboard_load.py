@@ -1,0 +1,162 @@
+"""The gesture stream survives a starved page (issue 8): Chromium with the session's Meshcat
+view open, on the 7-joint humanoid arm, with and without a bounded CPU load beside it.
+
+The page streams from a Worker (``client_web/src/gesture-worker.js``) that renews the held
+gesture at 50 Hz over its own WebSocket, so a busy main thread (Meshcat drawing, a loaded
+machine) does not stop it. The target: a 3 s drag under load delivers at least 80 % of the
+gestures the same drag delivers idle. Counts, not times: each drag is held for 3 s of wall
+clock (the mouse moving all along), then the test waits until every gesture the page reports
+sent was answered, and compares the session's ``gestures_received`` deltas.
+
+Also here because it needs Meshcat: the 3-D view switch (off removes the viewer, remembered by
+the browser) and the seven-joint legend inside its card.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+from playwright.sync_api import expect
+
+from tests.browser.conftest import VIEWPORT, ConsoleLog
+from tests.support.stack import START_TIMEOUT_S, Stack, free_port, get_json, wait_until
+
+RID = "t1"
+DRAG_S = 3.0
+LOAD_PROCESSES = 2  # one busy loop per core of the 2-core reference machine
+TARGET = 0.8
+
+
+@pytest.fixture(scope="module")
+def talos_stack(tmp_path_factory, dashboard_dist):
+    with Stack(tmp_path_factory.mktemp("load-stack"), service=False, meshcat=True) as s:
+        s.start_service(extra_args=["--meshcat-host", "127.0.0.1", "--meshcat-port", str(free_port())])
+        s.start_sim("talos_left_arm", RID)
+        wait_until(lambda: any(r["robot_id"] == RID and r.get("model")
+                               for r in get_json(f"{s.api_url}/api/robots")),
+                   START_TIMEOUT_S, 0.2, message="the API to list the arm")
+        yield s
+
+
+@pytest.fixture(scope="module")
+def coach(browser, talos_stack):
+    """A coach page on a session of the arm, its Meshcat view open and drawing."""
+    ctx = browser.new_context(viewport=VIEWPORT)
+    page = ctx.new_page()
+    page.console_log = ConsoleLog(page)
+    page.set_default_timeout(30_000)
+    page.goto(f"{talos_stack.api_url}/")
+    expect(page.locator(f'#robot-list [data-robot="{RID}"]')).to_be_visible()
+    page.get_by_test_id("start-session").click()
+    expect(page.get_by_test_id("role")).to_have_attribute("data-role", "coach", timeout=60_000)
+    expect(page.get_by_test_id("meshcat")).to_be_visible()
+    expect(page.frame_locator('[data-testid="meshcat"]').locator("canvas").first).to_be_attached()
+    page.wait_for_function("window.dmpCoach.pathView.current.length > 10")
+    page.wait_for_function("window.dmpCoach.stats.gestureWs === 'open' && window.dmpCoach.stats.gestureRole === 'coach'")
+    yield page
+    ctx.close()
+
+
+def session(stack, page) -> dict:
+    sid = page.evaluate("window.dmpCoach.state.sid")
+    return get_json(f"{stack.api_url}/api/sessions/{sid}")
+
+
+def stats(page) -> dict:
+    return page.evaluate("window.dmpCoach.stats")
+
+
+def drag(page, stack, seconds: float = DRAG_S) -> tuple[int, int]:
+    """Hold a drag on the path for ``seconds`` of wall clock, the mouse moving all along;
+    returns (gestures the page reports sent, the session's gestures_received delta), counted
+    once every gesture sent has been answered by the API."""
+    received0 = session(stack, page)["gestures_received"]
+    s0 = stats(page)
+    path = page.evaluate("window.dmpCoach.pathView.current")
+    x, y = page.evaluate(f"(() => {{ const p = window.dmpCoach.pathView.clientPoint({json.dumps(path[0])});"
+                         " return [p.x, p.y]; })()")
+    page.mouse.move(x, y)
+    page.mouse.down()
+    end = time.monotonic() + seconds
+    k = 0
+    while time.monotonic() < end:  # the drag itself: 3 s of pointer moves
+        k += 1
+        page.mouse.move(x + 10 + 5 * (k % 8), y - 20 - 3 * (k % 5))
+    page.mouse.up()
+    # Released (the worker counted its release), then every gesture answered by the API.
+    page.wait_for_function(f"window.dmpCoach.stats.gestureReleases > {s0['gestureReleases']}")
+    page.wait_for_function("(() => { const s = window.dmpCoach.stats;"
+                           " return !s.gestureHeld && s.gesturesAccepted + s.gesturesDropped >= s.gesturesSent; })()")
+    s1 = stats(page)
+    sent = s1["gesturesSent"] - s0["gesturesSent"]
+    assert s1["gesturesDropped"] == s0["gesturesDropped"], f"the API dropped gestures: {s1}"
+    received = wait_until(lambda: (r := session(stack, page)["gestures_received"] - received0) >= sent and r,
+                          10, 0.1, message=f"the service to count the {sent} gestures the page sent")
+    return sent, received
+
+
+def test_a_drag_under_cpu_load_with_meshcat_open_delivers_80_percent_of_the_idle_drag(coach, talos_stack):
+    page = coach
+    page.get_by_test_id("btn-start").click()
+    expect(page.get_by_test_id("chip-coaching")).to_have_attribute("data-value", "on")
+    assert page.get_by_test_id("meshcat").get_attribute("src")  # the 3-D view draws all along
+
+    idle_sent, idle_received = drag(page, talos_stack)
+    load = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(LOAD_PROCESSES)]
+    try:
+        loaded_sent, loaded_received = drag(page, talos_stack)
+    finally:
+        for p in load:
+            p.kill()
+        for p in load:
+            p.wait(timeout=10)
+    page.get_by_test_id("btn-stop").click()
+    expect(page.get_by_test_id("chip-coaching")).to_have_attribute("data-value", "off")
+
+    # What the page reports sent is what the service received (nothing lost on the way) ...
+    assert idle_received == idle_sent and loaded_received == loaded_sent, \
+        (idle_sent, idle_received, loaded_sent, loaded_received)
+    # ... a drag of 3 s streams (50 Hz renewal: about 150, not one per handful of moves) ...
+    assert idle_received > 60, idle_received
+    # ... and the loaded page keeps up.
+    print(f"\ngestures delivered in a {DRAG_S:.0f} s drag: idle {idle_received}, loaded {loaded_received}"
+          f" ({loaded_received / idle_received:.0%})")
+    assert loaded_received >= TARGET * idle_received, (idle_received, loaded_received)
+
+
+def test_the_3d_switch_removes_the_viewer_and_the_browser_remembers_it(coach, talos_stack, browser):
+    page = coach
+    frame = page.get_by_test_id("meshcat")
+    url = session(talos_stack, page)["meshcat_url"]
+    expect(frame).to_have_attribute("src", url)
+    page.get_by_test_id("meshcat-toggle").uncheck()
+    # Off: no document in the iframe (nothing renders), a line says why.
+    expect(frame).to_be_hidden()
+    assert frame.get_attribute("src") is None
+    expect(page.locator("#meshcat-placeholder")).to_contain_text("3-D view off")
+    assert json.loads(page.evaluate("localStorage.getItem('dmpCoach.prefs')"))["meshcat"] is False
+    # Remembered per browser: a reload keeps it off.
+    page.reload()
+    page.wait_for_function("window.dmpCoach.state.session !== null")
+    expect(page.get_by_test_id("meshcat-toggle")).not_to_be_checked()
+    expect(page.locator("#meshcat-placeholder")).to_contain_text("3-D view off")
+    assert page.get_by_test_id("meshcat").get_attribute("src") is None
+    page.get_by_test_id("meshcat-toggle").check()
+    expect(page.get_by_test_id("meshcat")).to_have_attribute("src", url)
+    expect(page.get_by_test_id("meshcat")).to_be_visible()
+
+
+def test_the_seven_joint_legend_fits_its_card(coach):
+    page = coach
+    page.wait_for_function("window.dmpCoach.charts.joints.data.length === 8")
+    box = page.locator("#chart-joints").bounding_box()
+    legend = page.locator("#chart-joints .u-legend").bounding_box()
+    assert legend["width"] > 0
+    assert legend["x"] >= box["x"] - 1 and legend["x"] + legend["width"] <= box["x"] + box["width"] + 1, (box, legend)
+    for cell in page.locator("#chart-joints .u-legend .u-series").all():
+        b = cell.bounding_box()
+        assert b["x"] >= box["x"] - 1 and b["x"] + b["width"] <= box["x"] + box["width"] + 1, (box, b)
