@@ -12,6 +12,7 @@ import json
 import math
 import re
 
+import httpx
 import pytest
 from playwright.sync_api import TimeoutError as PlaywrightTimeout
 from playwright.sync_api import expect
@@ -131,7 +132,9 @@ def test_page_loads_without_console_errors_and_lists_the_live_robot(coach, stack
     expect(page.locator("#f-eta")).to_have_value("20")
     expect(page.locator("#f-rm")).to_have_value("0.35")
     assert float(page.locator("#f-beta").input_value()) == pytest.approx(-8 / math.pi, rel=1e-5)
-    page.wait_for_timeout(2500)  # a few polling rounds
+    for _ in range(3):  # three rounds of the page's polling: an error of any would be logged by now
+        with page.expect_response(lambda r: r.url.endswith("/api/robots"), timeout=30_000):
+            pass
     assert page.console_log.errors() == []
     screenshot(page, "01-loaded")
 
@@ -389,7 +392,10 @@ def test_the_session_state_comes_from_the_socket_and_the_session_list_keeps_focu
     item = page.locator(f'#session-list li[data-sid="{sid}"]')
     item.focus()
     seen = page.evaluate("window.dmpCoach.stats.telemetry")
-    page.wait_for_timeout(3000)  # three state pushes, a dozen session-list refreshes
+    for _ in range(6):  # six session-list refreshes (events, not a wait) ...
+        with page.expect_response(lambda r: r.url.endswith("/api/sessions"), timeout=30_000):
+            pass
+    page.wait_for_function(f"window.dmpCoach.stats.telemetry > {seen + 150}")  # ... and 3 s of stream
     page.remove_listener("request", on_request)
     assert page.evaluate("window.dmpCoach.stats.telemetry") > seen, "the stream stopped"
     assert polls == [], f"polled the session while the socket pushes it: {polls}"
@@ -447,10 +453,16 @@ def test_a_stalled_stream_does_not_hide_what_a_control_changed(coach, stack, moc
     session state from the API, so a successful Start shows "on" at once."""
     sid = session_of(stack)["session_id"]
     token = json.loads(coach.evaluate("localStorage.getItem('dmpCoach.tokens')"))[sid]
+    # coaching paused, whatever the tests before left (REST, the coach's token)
+    headers = {"Authorization": f"Bearer {token}"}
+    if session_of(stack)["coaching"] == "off":
+        assert httpx.post(f"{stack.api_url}/api/sessions/{sid}/coaching/start", headers=headers).status_code == 200
+    if session_of(stack)["coaching"] == "on":
+        assert httpx.post(f"{stack.api_url}/api/sessions/{sid}/coaching/pause", headers=headers).status_code == 200
     page, sockets = mocked_stream(sid, token)
     expect(page.get_by_test_id("role")).to_have_attribute("data-role", "coach")
     session = page.evaluate("window.dmpCoach.state.session")
-    assert session["coaching"] == "paused"  # as the previous test left it
+    assert session["coaching"] == "paused"
     chip = page.get_by_test_id("chip-coaching")
     expect(chip).to_have_attribute("data-value", "paused")
 
