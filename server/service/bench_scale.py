@@ -14,8 +14,8 @@ time to the first joint command reflecting each one (``gesture_seq``) is taken
 (``benchmarks.gesture_latencies``); the raw zenoh round trip follows in the same run
 (``benchmarks.zenoh_round_trips``), under the same load. Reported per count:
 
-- ``late_share``: late ticks / ticks of every session over the window, and the mean rate of
-  the session ticks (below the control rate when the scheduler skipped ticks);
+- ``late_share``: late ticks / ticks due (run or skipped) of every session over the window,
+  and the mean rate of the session ticks run (below the control rate when ticks were skipped);
 - ``lateness_p99_ms`` and ``max_lateness_ms``: the sessions' own figures (since their start,
   so they include the creation of the later sessions);
 - ``cpu_cores``: CPU seconds per wall second over the window of each process (router,
@@ -28,7 +28,6 @@ Every process is stopped when a count is done, also on Ctrl-C or an error.
 
 from __future__ import annotations
 
-import inspect
 import json
 import math
 import os
@@ -93,6 +92,12 @@ def host_robot_ids(prefix: str, count: int) -> list[str]:
     return robot_ids(prefix, count)
 
 
+def _set_option(argv: list[str], option: str, value: str) -> list[str]:
+    """``argv`` with the value after ``option`` replaced."""
+    i = argv.index(option)
+    return [*argv[:i + 1], value, *argv[i + 2:]]
+
+
 def _say(text: str) -> None:
     print(f"bench scale: {text}", file=sys.stderr, flush=True)
 
@@ -121,17 +126,14 @@ class Deployment:
     # -- processes -----------------------------------------------------------------------------
     def _plan(self):
         """The router, service and a sim ``ChildSpec`` of ``dmp-coach up`` for this stack."""
-        from server.stack import commands as stack
+        from server.stack.commands import build_plan
+        from server.wire.credentials import ensure_credentials
 
-        kwargs = dict(data_dir=self.data_dir, api_port=_free_port(), zenoh_port=self.zenoh_port,
-                      robots=["planar3"], meshcat=False, meshcat_port=7000, service_id=SERVICE_ID)
-        if "credentials" in inspect.signature(stack.build_plan).parameters:
-            from server.wire.credentials import ensure_credentials
-
-            self.credentials = ensure_credentials(self.data_dir)
-            kwargs["credentials"] = self.credentials
-        plan = {spec.name.split(" ")[0]: spec for spec in stack.build_plan(**kwargs)}
-        return plan["router"], plan["service"], plan["sim"]
+        self.credentials = ensure_credentials(self.data_dir)  # as `up` does at its first start
+        plan = build_plan(data_dir=self.data_dir, api_port=_free_port(), zenoh_port=self.zenoh_port,
+                          robots=["planar3"], meshcat=False, meshcat_port=7000, service_id=SERVICE_ID)
+        specs = {spec.name.split(" ")[0]: spec for spec in plan}
+        return specs["router"], specs["service"], specs["sim"]
 
     def start(self) -> None:
         """Start router, service and sim hosts, each once it answers (``BenchError`` if not)."""
@@ -146,7 +148,6 @@ class Deployment:
         from server.stack.supervisor import ChildSpec
 
         router, service, sim = self._plan()
-        dmp_coach = sim.argv[:sim.argv.index("sim")]  # this interpreter running dmp-coach
         self.sup.start(router)
         self._open_clients()
         service.ready = lambda: self.rpc("health", timeout=1.0).get("ok")
@@ -154,30 +155,28 @@ class Deployment:
         self.sup.start(service)
         for model, prefix, count in self.hosts:
             ids = set(host_robot_ids(prefix, count))
-            argv = [*dmp_coach, "sim", "--robot", model, "--id", prefix, "--count", str(count),
-                    "--connect", self.endpoint]
+            # up's sim command with this host's model, id prefix and count
+            argv = _set_option(_set_option(sim.argv, "--robot", model), "--id", prefix) + ["--count", str(count)]
             self.sup.start(ChildSpec(f"sim {prefix}", argv, env=dict(sim.env), ready_timeout=90.0,
                                      ready=lambda ids=ids: ids <= set(self.health().get("robots_alive") or [])))
 
     def _open_clients(self) -> None:
+        from server.wire.credentials import COMMAND_IDENTITY
         from server.wire.fabric import open_session
 
-        kwargs = {}
-        if self.credentials is not None:
-            from server.wire.credentials import COMMAND_IDENTITY
-
-            cred = self.credentials.of(COMMAND_IDENTITY.get("bench", "service"))
-            kwargs = dict(user=cred.user, password=cred.password)
-        deadline = time.monotonic() + 30
-        while True:
-            try:
-                self.client = open_session(self.endpoint, **kwargs)
-                self.echo = open_session(self.endpoint, **kwargs)
-                return
-            except Exception as exc:
-                if time.monotonic() > deadline:
-                    raise BenchError(f"cannot open a zenoh session to {self.endpoint}: {exc}") from None
-                time.sleep(0.2)
+        cred = self.credentials.of(COMMAND_IDENTITY["bench"])
+        give_up = threading.Event()
+        timer = threading.Timer(30.0, give_up.set)  # the router is up: this is only a bound
+        timer.start()
+        try:
+            self.client, self.echo = (open_session(self.endpoint, user=cred.user, password=cred.password,
+                                                   wait=True, stop=give_up) for _ in range(2))
+        except Exception as exc:
+            raise BenchError(f"cannot open a zenoh session to {self.endpoint}: {str(exc).splitlines()[0]}") from None
+        finally:
+            timer.cancel()
+        if self.client is None or self.echo is None:
+            raise BenchError(f"no zenoh session to the router at {self.endpoint} within 30 s")
 
     def pids(self) -> dict[str, int]:
         return {spec.name: proc.pid for spec, proc in self.sup.children}
@@ -282,18 +281,20 @@ def _cpu_seconds(pids: dict[str, int]) -> dict[str, float | None]:
 
 
 def _window(before: dict[str, dict], after: dict[str, dict]) -> dict:
-    ticks = late = 0
+    ticks = late = skipped = 0
     p99 = worst = None
     for rid, a in after.items():
         b = before.get(rid, {})
         ticks += a.get("ticks", 0) - b.get("ticks", 0)
-        late += a.get("late_ticks", 0) - b.get("late_ticks", 0)
+        late += a.get("late_ticks", 0) - b.get("late_ticks", 0)  # skipped ticks count as late
+        skipped += (a.get("counters") or {}).get("skipped_ticks", 0) - (b.get("counters") or {}).get("skipped_ticks", 0)
         if a.get("lateness_p99_ms") is not None:
             p99 = max(p99 or 0.0, float(a["lateness_p99_ms"]))
         if a.get("max_lateness_ms") is not None:
             worst = max(worst or 0.0, float(a["max_lateness_ms"]))
-    return {"session_ticks": ticks, "late_ticks": late, "late_share": late / ticks if ticks else None,
-            "lateness_p99_ms": p99, "max_lateness_ms": worst}
+    due = ticks + skipped
+    return {"session_ticks": ticks, "skipped_ticks": skipped, "late_ticks": late,
+            "late_share": late / due if due else None, "lateness_p99_ms": p99, "max_lateness_ms": worst}
 
 
 def run_count(n: int, duration_s: float) -> dict:
