@@ -159,11 +159,24 @@ def ensure_credentials(data_dir: str | os.PathLike) -> Credentials:
         if identity not in users:
             users[identity] = Credential(identity, _new_password(), str(credentials_path(data)))
             changed = True
-    creds = Credentials(data, users)
     if changed:
-        doc = {"version": VERSION, "users": {i: {"user": c.user, "password": c.password} for i, c in users.items()}}
-        _write_private(credentials_path(data), json.dumps(doc, indent=2) + "\n")
+        return write_credentials(data, users)
     os.chmod(credentials_path(data), stat.S_IRUSR | stat.S_IWUSR)
+    creds = Credentials(data, users)
+    _write_private(creds.dictionary_file, "".join(f"{c.user}:{c.password}\n" for c in users.values()))
+    return creds
+
+
+def write_credentials(data_dir: str | os.PathLike, users: dict[str, Credential]) -> Credentials:
+    """Store ``users`` (identity -> credential) as the stack's credentials in ``data_dir``, e.g.
+    the docker compose ones, so that ``--data-dir`` hands them to every command."""
+    data = Path(data_dir).expanduser()
+    _private_dir(data)
+    _private_dir(data / FABRIC_DIR)
+    doc = {"version": VERSION, "users": {i: {"user": c.user, "password": c.password} for i, c in users.items()}}
+    _write_private(credentials_path(data), json.dumps(doc, indent=2) + "\n")
+    path = str(credentials_path(data))
+    creds = Credentials(data, {i: Credential(c.user, c.password, path) for i, c in users.items()})
     _write_private(creds.dictionary_file, "".join(f"{c.user}:{c.password}\n" for c in users.values()))
     return creds
 

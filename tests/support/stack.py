@@ -22,7 +22,9 @@ API
     ``base_dir`` holds ``data/`` (the service's SQLite and the stack's zenoh credentials) and
     ``logs/``. As ``dmp-coach up`` does, the credentials are created in ``data/`` and the
     router runs with them and the access control list; each process takes its identity from
-    there. ``secure=False`` runs an open router (``router --open``) and no credentials.
+    there. ``secure=False`` runs an open router (``router --open``) and no credentials;
+    ``router=False`` starts no router (the test runs one on ``zenoh_endpoint``), ``users``
+    (identity -> ``Credential``) are the credentials to use instead of new ones.
 ``.zenoh_endpoint``  ``"tcp/127.0.0.1:<port>"`` of the router
 ``.api_url``         ``"http://127.0.0.1:<port>"`` (None without the API)
 ``.data_dir``, ``.log_dir``, ``.service_id``
@@ -169,7 +171,8 @@ class Stack:
     """Router, service, API and sims as separate processes (see the module docstring)."""
 
     def __init__(self, base_dir, *, api: bool = True, service: bool = True, meshcat: bool = False,
-                 service_id: str = "main", env: dict | None = None, secure: bool = True):
+                 service_id: str = "main", env: dict | None = None, secure: bool = True,
+                 router: bool = True, users: dict | None = None):
         self.base_dir = Path(base_dir)
         self.data_dir = self.base_dir / "data"
         self.log_dir = self.base_dir / "logs"
@@ -187,7 +190,12 @@ class Stack:
         self._zenoh = None
         self._sessions: list = []
         self.secure = secure
-        if secure:
+        self._want_router = router
+        if users is not None:  # given credentials (e.g. the docker compose ones)
+            from server.wire.credentials import write_credentials
+
+            self.credentials = write_credentials(self.data_dir, users)
+        elif secure:
             from server.wire.credentials import ensure_credentials
 
             self.credentials = ensure_credentials(self.data_dir)
@@ -204,7 +212,8 @@ class Stack:
     # ------------------------------------------------------------------ context manager
     def __enter__(self) -> "Stack":
         try:
-            self.start_router()
+            if self._want_router:
+                self.start_router()
             if self._want_service:
                 self.start_service()
             if self._want_api:
