@@ -25,11 +25,8 @@ def api(
 ) -> None:
     """Run the REST / WebSocket API and the dashboard (a stateless gateway to the service)."""
     setup_logging(log_level)
-    import uvicorn
-
-    from server.api.main import create_app
+    from server.api.main import create_app, serve
     from server.wire import keys
-    from server.wire.protocol import MAX_PAYLOAD_BYTES
     from server.settings import get_settings
 
     settings = get_settings(zenoh_connect=connect, api_host=host, api_port=port, service_id=service_id,
@@ -48,8 +45,11 @@ def api(
                                            "zenoh_password": cred.password if cred else None})
     app = create_app(settings)
     print(f"API on http://{settings.api_host}:{settings.api_port} (service {settings.service_id})", flush=True)
-    uvicorn.run(app, host=settings.api_host, port=settings.api_port, log_level=log_level.lower(),
-                ws_max_size=MAX_PAYLOAD_BYTES, ws="websockets-sansio", timeout_graceful_shutdown=3)
+    try:
+        serve(app, settings.api_host, settings.api_port, log_level)
+    except OSError as exc:  # the port is taken, or the address is not this host's
+        typer.echo(f"error: cannot listen on {settings.api_host}:{settings.api_port}: {exc.strerror or exc}", err=True)
+        raise typer.Exit(1)
 
 
 def register(app: typer.Typer) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import socket
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -118,12 +119,34 @@ class BodyLimitMiddleware:
         await send({"type": "http.response.body", "body": body})
 
 
-class RequestCounter:
-    """Counts every HTTP answer by method, route template and status (``/metrics``)."""
+def route_template(routes, scope) -> str | None:
+    """The path template of the route ``scope`` goes to (``"static"`` for a mount), or None."""
+    from starlette.routing import Match
 
-    def __init__(self, app, counters: ApiCounters):
+    for route in routes:
+        sub = getattr(route, "original_router", None)
+        if sub is not None:  # an included router
+            found = route_template(sub.routes, scope)
+            if found:
+                return found
+            continue
+        match, _ = route.matches(scope)
+        if match == Match.FULL:
+            return getattr(route, "path", None) or "static"
+    return None
+
+
+class RequestCounter:
+    """Counts every HTTP answer by method, route template and status (``/metrics``).
+
+    A request refused before routing (413, 400 of ``BodyLimitMiddleware``) is looked up in
+    ``router``; a path no route serves is counted as ``unmatched`` (no raw paths as labels).
+    """
+
+    def __init__(self, app, counters: ApiCounters, router):
         self.app = app
         self.counters = counters
+        self.router = router
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -139,8 +162,9 @@ class RequestCounter:
             await self.app(scope, receive, send_counted)
         finally:
             route = scope.get("route")
-            path = getattr(route, "path", None)
-            name = path if path else ("static" if route is not None or status[0] < 400 else "unmatched")
+            name = getattr(route, "path", None) or ("static" if route is not None else None)
+            if name is None:
+                name = route_template(self.router.routes, scope) or "unmatched"
             self.counters.requests[scope.get("method", "?"), name, status[0]] += 1
 
 
@@ -184,11 +208,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description="Coach a robot's rhythmic movement online by pointing. Changing calls need the "
                     "session's coach token: `Authorization: Bearer <coach_token>`.",
         lifespan=lifespan,
+        swagger_ui_parameters={"validatorUrl": None},  # no badge from an online validator
     )
     app.state.settings = settings
     app.state.counters = ApiCounters()
     app.add_middleware(BodyLimitMiddleware, limit=MAX_PAYLOAD_BYTES)
-    app.add_middleware(RequestCounter, counters=app.state.counters)  # outermost: counts refusals too
+    app.add_middleware(RequestCounter, counters=app.state.counters, router=app.router)  # outermost: counts refusals too
 
     @app.exception_handler(RequestValidationError)
     async def on_validation(request: Request, exc: RequestValidationError):
@@ -248,3 +273,42 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             return _NO_DASHBOARD
 
     return app
+
+
+#: Kernel send buffer of every connection of the API, bytes. A fixed size (no autotuning up to
+#: 4 MiB) bounds how far a slow WebSocket client can lag behind before its own queue drops
+#: telemetry (~26 kB/s per socket: a few seconds instead of minutes).
+SEND_BUFFER_BYTES = 64 * 1024
+
+
+def listening_socket(host: str, port: int, send_buffer: int = SEND_BUFFER_BYTES) -> socket.socket:
+    """A listening TCP socket whose accepted connections inherit ``send_buffer``."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, send_buffer)
+        sock.bind((host, port))
+        sock.listen(2048)
+    except OSError:
+        sock.close()
+        raise
+    sock.set_inheritable(True)
+    return sock
+
+
+def serve(app: FastAPI, host: str, port: int, log_level: str = "info") -> None:
+    """Run ``app`` with uvicorn on ``host:port`` until SIGINT / SIGTERM.
+
+    WebSocket frames over 1 MiB close the socket (1009); no per-message compression (telemetry
+    frames are small, and compressing each one per socket would cost CPU per watcher).
+    """
+    import uvicorn
+
+    sock = listening_socket(host, port)
+    config = uvicorn.Config(app, log_level=log_level.lower(), ws_max_size=MAX_PAYLOAD_BYTES, ws="websockets-sansio",
+                            ws_per_message_deflate=False, timeout_graceful_shutdown=3)
+    try:
+        uvicorn.Server(config).run(sockets=[sock])
+    finally:
+        sock.close()

@@ -13,8 +13,11 @@
 
 from __future__ import annotations
 
+import base64
 import json
+import os
 import socket
+import struct
 import threading
 import time
 
@@ -145,20 +148,68 @@ def test_watchers_share_one_subscription(setup):
     wait_until(lambda: _subscriptions(st) == 0, 20, message="the subscription closed with the last socket")
 
 
+class RawWatcher:
+    """A WebSocket watcher on a bare socket with a tiny receive buffer that reads nothing
+    until told to: the slow client (a library client would keep reading in the background)."""
+
+    def __init__(self, port: int, sid: str):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024)
+        self.sock.settimeout(30)
+        self.sock.connect(("127.0.0.1", port))
+        key = base64.b64encode(os.urandom(16)).decode()
+        self.sock.sendall((f"GET /api/sessions/{sid}/ws HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
+                           f"Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                           "Sec-WebSocket-Version: 13\r\n\r\n").encode())
+        head = b""
+        while b"\r\n\r\n" not in head:
+            head += self.sock.recv(1)
+        assert head.startswith(b"HTTP/1.1 101"), head
+        self.send(json.dumps({"token": None}))
+
+    def send(self, text: str) -> None:
+        data, mask = text.encode(), os.urandom(4)
+        assert len(data) < 126
+        self.sock.sendall(bytes([0x81, 0x80 | len(data)]) + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(data)))
+
+    def _exactly(self, n: int) -> bytes:
+        out = b""
+        while len(out) < n:
+            chunk = self.sock.recv(n - len(out))
+            if not chunk:
+                raise ConnectionError("closed")
+            out += chunk
+        return out
+
+    def recv(self) -> str:
+        """The next text frame (server frames are not masked, not fragmented)."""
+        while True:
+            b0, b1 = self._exactly(2)
+            n = b1 & 0x7F
+            if n == 126:
+                n = struct.unpack("!H", self._exactly(2))[0]
+            elif n == 127:
+                n = struct.unpack("!Q", self._exactly(8))[0]
+            payload = self._exactly(n)
+            if b0 & 0x0F == 0x1:
+                return payload.decode()
+            if b0 & 0x0F == 0x8:
+                raise ConnectionError(f"closed by the server: {payload!r}")
+
+    def close(self) -> None:
+        self.sock.close()
+
+
 def test_slow_watcher_drops_only_its_own_frames(setup):
     st, sid, token, c = setup
     dropped0 = metrics(st)["dmp_coach_api_telemetry_frames_dropped_total"]
-    # the slow watcher: a tiny receive buffer, and a client that reads nothing for now
-    raw = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 2048)
-    raw.connect(("127.0.0.1", st.api_port))
-    slow = _ws(st, sid, sock=raw, max_queue=1)
-    slow.send(json.dumps({"token": None}))
+    slow = RawWatcher(st.api_port, sid)
     fast, coach = _ws(st, sid), _ws(st, sid)
     fast.send(json.dumps({"token": None}))
     coach.send(json.dumps({"token": token}))
     assert _first(coach, "state")["role"] == "coach"
     fast_ticks: list[int] = []
+    fast_dropped: list[int] = []
     stop = threading.Event()
 
     def read_fast():
@@ -171,11 +222,13 @@ def test_slow_watcher_drops_only_its_own_frames(setup):
                 return
             if msg["type"] == "telemetry":
                 fast_ticks.append(msg["tick"])
+            elif msg["type"] == "state":
+                fast_dropped.append(msg["telemetry_dropped_total"])
 
     reader = threading.Thread(target=read_fast, daemon=True)
     reader.start()
     try:
-        wait_until(lambda: metrics(st)["dmp_coach_api_telemetry_frames_dropped_total"] > dropped0, 60, 0.5,
+        wait_until(lambda: metrics(st)["dmp_coach_api_telemetry_frames_dropped_total"] > dropped0, 90, 0.5,
                    message="the slow watcher to drop telemetry")
         # the others are not held up: the fast watcher receives new frames, the coach is acked
         n = len(fast_ticks)
@@ -185,48 +238,44 @@ def test_slow_watcher_drops_only_its_own_frames(setup):
         assert ack["accepted"] == 1 and ack["seq"] == 7
         # the slow watcher, reading again, is told how many of its frames it lost
         end = time.monotonic() + 60
-        reported = 0
-        while not reported and time.monotonic() < end:
-            msg = json.loads(slow.recv(timeout=30))
-            if msg["type"] == "state":
-                reported = msg["telemetry_dropped"]
-        assert reported > 0
-        assert msg["telemetry_dropped_total"] >= reported
+        reported = None
+        while reported is None and time.monotonic() < end:
+            msg = json.loads(slow.recv())
+            if msg["type"] == "state" and msg["telemetry_dropped"] > 0:
+                reported = msg
+        assert reported is not None, "no state frame told the slow watcher of its drops"
+        assert reported["telemetry_dropped_total"] >= reported["telemetry_dropped"] > 0
     finally:
         stop.set()
         reader.join(timeout=5)
-        for ws in (slow, fast, coach):
+        slow.close()
+        for ws in (fast, coach):
             ws.close()
 
 
 class HeldService:
-    """A stand-in coaching service on the fabric (a real zenoh queryable) that answers
-    ``health`` at once and holds every ``session.get`` of session ``held`` until released."""
+    """A stand-in coaching service on the fabric (a real zenoh queryable, with the service's
+    instance token) that answers ``health`` at once and holds every ``session.get`` of
+    session ``held`` until released."""
 
     def __init__(self, zsession, service_id: str):
         self.held: list = []
         self.lock = threading.Lock()
-        self.queryable = zsession.declare_queryable(keys.service_rpc(service_id), zenoh.handlers.FifoChannel(1024))
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
+        self.token = zsession.liveliness().declare_token(keys.alive_service_instance(service_id, str(zsession.zid())))
+        self.queryable = zsession.declare_queryable(keys.service_rpc(service_id), self._on_query)
 
-    def _run(self):
-        while True:
-            try:
-                query = self.queryable.recv()
-            except Exception:
-                return
-            req = json.loads(query.payload.to_bytes())
-            if req["op"] == "session.get" and req["args"].get("session_id") == "held":
-                with self.lock:
-                    self.held.append(query)
-                continue
-            if req["op"] == "health":
-                reply = {"v": 1, "ok": True, "status": 200, "result": {"status": "ok", "robots_alive": []}}
-            else:
-                reply = {"v": 1, "ok": False, "status": 404, "error": f"unknown session {req['args'].get('session_id')}"}
-            with query:
-                query.reply(query.key_expr, json.dumps(reply))
+    def _on_query(self, query) -> None:  # zenoh thread: hold, or answer at once
+        req = json.loads(query.payload.to_bytes())
+        if req["op"] == "session.get" and req["args"].get("session_id") == "held":
+            with self.lock:
+                self.held.append(query)
+            return
+        if req["op"] == "health":
+            reply = {"v": 1, "ok": True, "status": 200, "result": {"status": "ok", "robots_alive": []}}
+        else:
+            reply = {"v": 1, "ok": False, "status": 404, "error": f"unknown session {req['args'].get('session_id')}"}
+        with query:
+            query.reply(query.key_expr, json.dumps(reply))
 
     def release(self):
         with self.lock:
@@ -239,6 +288,7 @@ class HeldService:
     def close(self):
         self.release()
         self.queryable.undeclare()
+        self.token.undeclare()
 
 
 def test_no_request_waits_behind_another(tmp_path):
@@ -257,7 +307,7 @@ def test_no_request_waits_behind_another(tmp_path):
                 t.start()
             wait_until(lambda: len(fake.held) == n, 30, message=f"{n} RPCs held by the service")
             r = httpx.get(f"{st.api_url}/api/sessions/other/role", timeout=30)
-            assert r.status_code == 404 and "unknown session" in r.json()["detail"]
+            assert r.status_code == 404 and "unknown session" in r.json()["detail"], r.text
             assert results == []  # answered while all 50 were still waiting
             fake.release()
             for t in threads:
