@@ -95,7 +95,10 @@ def test_a_coached_session_downloads_as_mcap_with_every_channel(tmp_path):
         # more happens; a second download while recording goes on holds it, and later states
         assert c.post(f"/api/sessions/{sid}/undo").status_code == 200
         assert c.post(f"/api/sessions/{sid}/pattern", json={"pattern": "original"}).status_code == 200
-        _, second = _download(c, sid)
+        r2, second = _download(c, sid)
+        span = (second["/robot/state"][-1][0] - second["/robot/state"][0][0]) / 1e9
+        print(f"recording: {len(r2.content)} bytes for {span:.1f} s of session "
+              f"({len(r2.content) / span * 30 / 1e6:.2f} MB per 30 s)")
         kinds = [body["kind"] for _, body in second["/events"]]
         assert "undo" in kinds and "pattern" in kinds
         assert second["/robot/state"][-1][0] > first["/robot/state"][-1][0]
@@ -170,7 +173,8 @@ def test_a_replayed_skeleton_recording_changes_the_talos_path_as_eq_18_21_say(tm
         stop = c.post(f"/api/sessions/{sid}/coaching/stop")
         assert stop.status_code == 200, stop.text
         summary = stop.json()["step"]["summary"]
-        assert summary["gesture_count"] >= n + 1, summary
+        # every skeleton was read with the right hand active (nearer the end-effector: eq. 18, 20)
+        assert summary["gestures"].get("rest:right") == n, summary
 
         after = np.array(c.get(f"/api/sessions/{sid}/path").json()["current"])
         change = after - before  # at equal phase
@@ -178,7 +182,8 @@ def test_a_replayed_skeleton_recording_changes_the_talos_path_as_eq_18_21_say(tm
         k_far = int(np.argmin(before[:, 1]))  # the opposite side of the circle, 0.2 m from o's side
         far = float(np.linalg.norm(change[k_far]))
         shift = float(near @ d)
-        print(f"replay: path moved {shift * 1000:.1f} mm along d near o, {far * 1000:.1f} mm on the far side")
+        print(f"replay: path moved {shift * 1000:.1f} mm along d near o ({near.round(4).tolist()}), "
+              f"{far * 1000:.1f} mm on the far side; {summary['learning_ticks']} learning ticks")
         assert shift > 0.01, f"the path near o moved only {shift:.4f} m along d\n{stack.logs()}"
         assert shift > 0.8 * np.linalg.norm(near), f"the change near o is not along d: {near}"
         assert far < 0.3 * shift, f"far side moved {far:.4f} m vs {shift:.4f} m near o"
