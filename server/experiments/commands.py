@@ -193,25 +193,18 @@ def bench_tick(
 
 @bench_app.command("latency")
 def bench_latency(
-    gestures: Annotated[int, typer.Option(min=100, help="number of gestures")] = 2000,
+    gestures: Annotated[int, typer.Option(min=100, max=100000, help="number of gestures (one every 10 ms)")] = 2000,
     json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
 ) -> None:
-    """Gesture on Zenoh -> first joint command reflecting it, p50/p99, beside zenoh's raw round trip."""
-    from server.service.benchmarks import latency_benchmark
+    """Gesture on Zenoh -> first joint command reflecting it, p50/p99, beside zenoh's raw round trip,
+    on the deployment of `up` with one robot (`bench scale --robots 1` with a gesture count)."""
+    from server.service.bench_scale import GESTURE_PERIOD_S, BenchError, scale_benchmark
 
-    write_json(latency_benchmark(gestures), json_out)
-
-
-@bench_app.command("late-ticks")
-def bench_late_ticks(
-    duration: Annotated[float, typer.Option(min=1.0, help="seconds")] = 60.0,
-    robots: Annotated[int, typer.Option(min=1, help="simulated robots (sessions)")] = 2,
-    json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
-) -> None:
-    """Share of late control ticks of the service over a run."""
-    from server.service.benchmarks import late_ticks_benchmark
-
-    write_json(late_ticks_benchmark(duration, robots), json_out)
+    try:
+        result = scale_benchmark([1], gestures * GESTURE_PERIOD_S)
+    except BenchError as error:
+        fail(str(error))
+    write_json({"benchmark": "latency", **result["runs"][0]}, json_out)
 
 
 @bench_app.command("scale")

@@ -1,21 +1,16 @@
-"""Benchmarks of the service on the real fabric (figures printed, never asserted).
+"""Latency measurements on the real fabric, shared by ``bench latency``, ``bench scale`` and
+``bench api`` (figures printed, never asserted).
 
-``latency_benchmark``: an in-process router, sessions host and simulated robot on free loopback
-ports; point gestures with a sequence number are published on ``coach/robot/<rid>/gesture`` and
-the time to the first ``coach/robot/<rid>/command`` whose ``gesture_seq`` reflects each one is
-measured, beside the raw zenoh-python round trip (pub -> sub echo -> sub) in the same run,
-and the service's internal share (receipt of the gesture -> publication of the first command
-reflecting it, measured inside the service: waiting for the next tick boundary plus the tick).
-
-``late_ticks_benchmark``: ``n_robots`` sessions stepped for ``duration_s``, the share of ticks
-that completed after the next deadline.
+``gesture_latencies``: point gestures with a sequence number are published on
+``coach/robot/<rid>/gesture``; the time to the first ``coach/robot/<rid>/command`` whose
+``gesture_seq`` reflects each one is measured. ``zenoh_round_trips``: the raw zenoh-python
+round trip (pub -> sub echo -> sub) in the same run, as the baseline.
 """
 
 from __future__ import annotations
 
 import json
 import socket
-import tempfile
 import threading
 import time
 
@@ -40,56 +35,6 @@ def _percentiles(samples_s) -> dict:
         "max_ms": float(a.max()),
         "mean_ms": float(a.mean()),
     }
-
-
-class _Fabric:
-    """Router + host + sims in this process (closed by ``close``)."""
-
-    def __init__(self, robots: list[tuple[str, str]], data_dir: str):
-        from robot_sim.robots import load_robot
-        from robot_sim.sim import RobotSimulator
-        from server.wire.fabric import open_router, open_session
-        from server.service.host import SessionsHost
-
-        self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
-        self.router = open_router(self.endpoint)
-        self.sims = []
-        self.sim_threads = []
-        self.sim_sessions = []
-        for model, rid in robots:
-            zs = open_session(self.endpoint)
-            sim = RobotSimulator(load_robot(model), rid, zs)
-            t = threading.Thread(target=sim.run, name=f"sim-{rid}", daemon=True)
-            t.start()
-            self.sims.append(sim)
-            self.sim_threads.append(t)
-            self.sim_sessions.append(zs)
-        self.host = SessionsHost(self.endpoint, data_dir, service_id="bench", meshcat=False)
-        self.host.start()
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline and not all(rid in self.host.alive for _, rid in robots):
-            time.sleep(0.05)
-        self.sessions = {}
-        for model, rid in robots:
-            reply = json.loads(self.host.call("session.create", {"body": {"robot_id": rid}}))
-            if not reply["ok"]:
-                raise RuntimeError(f"cannot create a session for {rid}: {reply['error']}")
-            self.sessions[rid] = reply["result"]
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline:
-            if all(self.host.by_robot[rid].commanding for _, rid in robots):
-                break
-            time.sleep(0.05)
-
-    def close(self) -> None:
-        self.host.close()
-        for sim in self.sims:
-            sim.stop()
-        for t in self.sim_threads:
-            t.join(timeout=2)
-        for zs in self.sim_sessions:
-            zs.close()
-        self.router.close()
 
 
 def gesture_latencies(client, rid: str, o, d, n_gestures: int, period_s: float, *, first_seq: int = 0) -> list[float]:
@@ -200,90 +145,3 @@ def latency_figures(service: list[float], raw: list[float], n_gestures: int) -> 
         "service_added_p99_ms": svc.get("p99_ms", float("nan")) - rt.get("p99_ms", float("nan")),
         "lost": n_gestures - svc.get("n", 0),
     }
-
-
-def latency_benchmark(n_gestures: int = 2000, *, period_s: float = 0.01, robot: str = "planar3") -> dict:
-    """Gesture on zenoh -> first joint command reflecting it, and the raw zenoh round trip."""
-    from server.wire.fabric import open_session
-
-    rid = "bench1"
-    with tempfile.TemporaryDirectory(prefix="dmp-coach-bench-") as data_dir:
-        fab = _Fabric([(robot, rid)], data_dir)
-        client = open_session(fab.endpoint)
-        echo = open_session(fab.endpoint)
-        try:
-            s = fab.host.by_robot[rid]
-            x = s.robot.ee_position(s.loop.dmp.y)
-            o = [float(x[0]), float(x[1] - 0.2)] + ([float(x[2])] if s.task_dim == 3 else [])
-            dvec = [0.0, 1.0] + ([0.0] if s.task_dim == 3 else [])
-            service = gesture_latencies(client, rid, o, dvec, n_gestures, period_s)
-            raw = zenoh_round_trips(client, echo, n_gestures, period_s)
-            internal = list(s.gesture_latencies)
-            state = s.state()
-        finally:
-            client.close()
-            echo.close()
-            fab.close()
-    figures = latency_figures(service, raw, n_gestures)
-    return {
-        "benchmark": "latency",
-        "robot": robot,
-        "n_gestures": n_gestures,
-        "gesture_period_s": period_s,
-        "control_period_ms": 1000.0 * s.dt,
-        "gesture_to_command": figures["gesture_to_command"],
-        "zenoh_round_trip": figures["zenoh_round_trip"],
-        "service_internal": _percentiles(internal),
-        "service_added_p50_ms": figures["service_added_p50_ms"],
-        "service_added_p99_ms": figures["service_added_p99_ms"],
-        "lost": figures["lost"],
-        "late_ticks": state["late_ticks"],
-        "ticks": state["ticks"],
-    }
-
-
-def late_ticks_benchmark(duration_s: float = 60.0, n_robots: int = 2, *, robots: list[str] | None = None) -> dict:
-    """Share of late ticks with ``n_robots`` sessions running for ``duration_s``."""
-    models = robots or [("planar3", "talos_left_arm")[i % 2] for i in range(n_robots)]
-    pairs = [(m, f"bench{i + 1}") for i, m in enumerate(models)]
-    with tempfile.TemporaryDirectory(prefix="dmp-coach-bench-") as data_dir:
-        fab = _Fabric(pairs, data_dir)
-        try:
-            start = {rid: (fab.host.by_robot[rid].ticks, fab.host.by_robot[rid].late_ticks) for _, rid in pairs}
-            time.sleep(duration_s)
-            per = {}
-            for model, rid in pairs:
-                s = fab.host.by_robot[rid]
-                ticks = s.ticks - start[rid][0]
-                late = s.late_ticks - start[rid][1]
-                per[rid] = {
-                    "model": model,
-                    "ticks": ticks,
-                    "late_ticks": late,
-                    "late_share": late / max(ticks, 1),
-                    "max_lateness_ms": 1000.0 * s.max_lateness,
-                    "expected_ticks": int(round(duration_s / s.dt)),
-                }
-        finally:
-            fab.close()
-    total = sum(p["ticks"] for p in per.values())
-    late = sum(p["late_ticks"] for p in per.values())
-    return {
-        "benchmark": "late_ticks",
-        "duration_s": duration_s,
-        "n_robots": len(pairs),
-        "ticks": total,
-        "late_ticks": late,
-        "late_share": late / max(total, 1),
-        "sessions": per,
-    }
-
-
-if __name__ == "__main__":  # pragma: no cover
-    import sys
-
-    which = sys.argv[1] if len(sys.argv) > 1 else "latency"
-    if which == "latency":
-        print(json.dumps(latency_benchmark(int(sys.argv[2]) if len(sys.argv) > 2 else 2000), indent=2))
-    else:
-        print(json.dumps(late_ticks_benchmark(float(sys.argv[2]) if len(sys.argv) > 2 else 60.0), indent=2))
