@@ -102,10 +102,11 @@ def _tls(config: zenoh.Config, tls: Tls | None, *, listening: bool) -> None:
     if tls is None:
         return
     config.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(tls.root_ca))
+    # both sides: the listener then requires a client certificate, the connector sends its own
+    config.insert_json5("transport/link/tls/enable_mtls", "true")
     if listening:
         config.insert_json5("transport/link/tls/listen_certificate", json.dumps(tls.certificate))
         config.insert_json5("transport/link/tls/listen_private_key", json.dumps(tls.private_key))
-        config.insert_json5("transport/link/tls/enable_mtls", "true")
     # a router connecting to another router is a TLS client as well
     config.insert_json5("transport/link/tls/connect_certificate", json.dumps(tls.certificate))
     config.insert_json5("transport/link/tls/connect_private_key", json.dumps(tls.private_key))
