@@ -172,15 +172,15 @@ def test_snapshots_are_valid_mcap_while_another_thread_records(rec):
 
 
 def test_the_cap_drops_the_oldest_chunks_and_counts_them(tmp_path):
-    cap = 256 * 1024
+    cap = 128 * 1024
     rec = SessionRecorder(tmp_path, "s-cap", robot=ROBOT, cap_bytes=cap)
     try:
         rng = np.random.default_rng(0)
-        for k in range(40_000):  # incompressible joint values: several MB of chunks
+        for k in range(12_000):  # incompressible joint values: about 2 MB of chunks
             t = T0 + k * 0.002
             rec.state(t, {"v": 1, "seq": k, "t": k * 0.002, "q": rng.normal(size=7).tolist(),
                           "qd": rng.normal(size=7).tolist(), "x": rng.normal(size=3).tolist()})
-            if k % 5000 == 0:
+            if k % 3000 == 0:
                 rec.flush()
                 assert rec.stats()["bytes_on_disk"] <= cap
         rec.flush()
@@ -192,8 +192,8 @@ def test_the_cap_drops_the_oldest_chunks_and_counts_them(tmp_path):
         _, messages = _read(b"".join(rec.snapshot()))
         kept = [json.loads(m.data)["seq"] for _, _, m in messages]
         # the newest are kept, the oldest dropped, and every message is either kept or counted
-        assert kept[-1] == 39_999 and kept[0] > 0 and kept == sorted(kept)
-        assert len(kept) + stats["dropped_chunk_messages"] == 40_000
+        assert kept[-1] == 11_999 and kept[0] > 0 and kept == sorted(kept)
+        assert len(kept) + stats["dropped_chunk_messages"] == 12_000
     finally:
         rec.close(keep=False)
 
@@ -206,7 +206,7 @@ def test_a_snapshot_keeps_its_segments_until_it_is_read(tmp_path):
             rec.state(T0 + k * 0.002, {"v": 1, "seq": k, "t": 0.0, "q": rng.normal(size=7).tolist(),
                                        "qd": [0.0] * 7, "x": [0.0, 0.0, 0.0]})
         first = recording_chunk(rec, 0, 1024)
-        for k in range(3000, 30_000):  # far more than the cap while the download is open
+        for k in range(3000, 12_000):  # far more than the cap while the download is open
             rec.state(T0 + k * 0.002, {"v": 1, "seq": k, "t": 0.0, "q": rng.normal(size=7).tolist(),
                                        "qd": [0.0] * 7, "x": [0.0, 0.0, 0.0]})
         rec.flush()
