@@ -19,7 +19,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect as ws_connect
 
 from server.wire import keys
-from tests.support.stack import Stack, auth, commanding_session, wait_until
+from tests.support.stack import Stack, StateRecorder, auth, commanding_session, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -41,9 +41,18 @@ def _weights(c, sid):
 
 
 def _assert_untouched(st, c, sid, w0):
-    time.sleep(0.3)  # a gesture that slipped through would be applied by now
+    # A gesture that slipped through was queued before its refusal came back, so the control
+    # tick after it applies it: wait on the loop's tick numbers, 25 ticks past the first
+    # telemetry seen from now, and look at that tick's field.
+    tel = StateRecorder(st, "r1", key=keys.robot_telemetry("r1"))
+    try:
+        first = wait_until(lambda: tel.samples and tel.samples[0][3]["tick"], 10, 0.002, message="telemetry")
+        later = wait_until(lambda: next((m for *_, m in list(tel.samples) if m["tick"] >= first + 25), None),
+                           10, 0.002, message="25 more control ticks")
+    finally:
+        tel.close()
+    assert not later["gesture_active"], "a bad gesture switched the field on"
     s = c.get(f"/api/sessions/{sid}").json()
-    assert not s["gesture_active"], "a bad gesture switched the field on"
     np.testing.assert_array_equal(_weights(c, sid), w0)
     assert st.procs["service"].alive() and st.procs["api"].alive()
     assert s["robot"] == "alive" and s["commanding"]
