@@ -188,9 +188,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        from server.wire.fabric import open_session
+        from server.wire.fabric import Tls, open_session
 
-        zsession = open_session(settings.zenoh_connect, user=settings.zenoh_user, password=settings.zenoh_password)
+        zsession = open_session(settings.zenoh_connect, user=settings.zenoh_user, password=settings.zenoh_password,
+                                tls=Tls.from_settings(settings))
         app.state.gateway = Gateway(zsession, settings.service_id)
         app.state.hub = TelemetryHub(zsession, app.state.gateway, app.state.counters)
         try:
