@@ -127,8 +127,8 @@ def estimate_frequency(time: np.ndarray, positions: np.ndarray, n_harmonics: int
 
     The fit's residual is minimised over Omega within +-0.3 spectral bins (1/T each) of the
     spectral estimate: first on a grid of 31 points, then by golden-section search around
-    the best, on at most :data:`FIT_SAMPLES` of the samples. With 2 or more periods this gives Omega within 0.1 % on clean and on noisy
-    planar circles (``tests/unit/test_recordings.py``).
+    the best, on at most :data:`FIT_SAMPLES` of the samples. With 2 or more periods this gives
+    Omega within 0.01 % on clean and noisy planar circles (``tests/unit/test_recordings.py``).
     """
     duration = float(time[-1] - time[0]) + float(time[1] - time[0])
     coarse = TWO_PI * spectral_frequency(time, positions)

@@ -15,11 +15,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from robot_sim.demos import Demonstration, DemonstrationError, default_demonstration, load_demonstration, save_demonstration
+from robot_sim.demos import (Demonstration, DemonstrationError, default_demonstration, load_demonstration,
+                             save_demonstration)
 from robot_sim.robots import load_robot
 from server.cli import app
 from server.coaching.imitation import MAX_PASSES, estimate_frequency, imitate
-from server.coaching.parameters import EngineParameters, paper_coupling
+from server.coaching.parameters import EngineParameters
 from server.coaching.session import CoachingLoop
 from server.experiments.metrics import figures
 from server.experiments.scenarios import demonstration_path, named_cases, run_case
