@@ -29,11 +29,11 @@ import threading
 import time
 from pathlib import Path
 
+from server.service.bench_scale import _cpu_seconds
 from server.service.benchmarks import _free_port, _percentiles
 
 HOST = "127.0.0.1"
 _GESTURE_SEQ = re.compile(rb'"gesture_seq":\s*(\d+)')
-_CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
 
 #: Where the processes' log of a failed run is kept.
@@ -45,22 +45,12 @@ class BenchError(RuntimeError):
 
 
 def _rss_mb(pid: int) -> float | None:
-    """Resident set size of ``pid`` in MiB (Linux ``/proc``), None if unknown."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except (OSError, ValueError, IndexError):
-        pass
-    return None
+    """Resident set size of ``pid`` in MiB, None if unknown."""
+    import psutil
 
-
-def _cpu_s(pid: int) -> float | None:
-    """User + system CPU seconds of ``pid`` (Linux ``/proc``), None if unknown."""
     try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / _CLK_TCK
-    except (OSError, ValueError, IndexError):
+        return psutil.Process(pid).memory_info().rss / 2**20
+    except psutil.Error:
         return None
 
 
@@ -71,15 +61,13 @@ class _CpuMeter:
         self.pids = pids
 
     def start(self):
-        self.t0, self.c0 = time.monotonic(), {n: _cpu_s(p) for n, p in self.pids.items()}
+        self.t0, self.c0 = time.monotonic(), _cpu_seconds(self.pids)
 
     def stop(self) -> dict[str, float | None]:
         wall = max(time.monotonic() - self.t0, 1e-9)
-        out = {}
-        for name, pid in self.pids.items():
-            c1 = _cpu_s(pid)
-            out[name] = None if c1 is None or self.c0[name] is None else round((c1 - self.c0[name]) / wall, 3)
-        return out
+        c1 = _cpu_seconds(self.pids)
+        return {n: None if c1[n] is None or self.c0[n] is None else round((c1[n] - self.c0[n]) / wall, 3)
+                for n in self.pids}
 
 
 class _Http:
@@ -101,7 +89,10 @@ class _Http:
         head = (f"{method} {path} HTTP/1.1\r\nHost: {HOST}:{self.port}\r\n{self.extra}"
                 f"Content-Type: application/json\r\nContent-Length: {len(data)}\r\n\r\n")
         self.writer.write(head.encode() + data)
-        status = int((await self.reader.readline()).split()[1])
+        line = await self.reader.readline()
+        if not line:
+            raise ConnectionResetError(f"{method} {path}: the API closed the connection")
+        status = int(line.split()[1])
         length = None
         while True:
             line = await self.reader.readline()
@@ -223,13 +214,23 @@ async def _rest_phase(api_port: int, sid: str, token: str, clients: int, count: 
     statuses: dict[int, int] = {}
     path = f"/api/sessions/{sid}/gestures"
 
+    reconnects = [0]
+
     async def client(n: int, base: int):
-        async with _Http(api_port, {"Authorization": f"Bearer {token}"}) as http:
-            for i in range(n):
-                t = time.perf_counter()
-                status, _ = await http.request("POST", path, {"gestures": [_gesture(10_000_000 + base + i)]})
-                latencies.append(time.perf_counter() - t)
-                statuses[status] = statuses.get(status, 0) + 1
+        i = 0
+        while i < n:
+            async with _Http(api_port, {"Authorization": f"Bearer {token}"}) as http:
+                try:
+                    while i < n:
+                        t = time.perf_counter()
+                        status, _ = await http.request("POST", path, {"gestures": [_gesture(10_000_000 + base + i)]})
+                        latencies.append(time.perf_counter() - t)
+                        statuses[status] = statuses.get(status, 0) + 1
+                        i += 1
+                except ConnectionResetError:  # closed by the server: counted, a new connection
+                    reconnects[0] += 1
+                    if reconnects[0] > 10 * clients:
+                        raise BenchError("the API keeps closing the REST connections") from None
 
     t0 = time.perf_counter()
     await asyncio.gather(*(client(n, sum(per[:i])) for i, n in enumerate(per)))
@@ -240,6 +241,7 @@ async def _rest_phase(api_port: int, sid: str, token: str, clients: int, count: 
         "statuses": {str(k): v for k, v in sorted(statuses.items())},
         "wall_s": round(wall, 3),
         "requests_per_s": round(count / wall, 1),
+        "reconnects": reconnects[0],
         "latency": _percentiles(latencies),
     }
 
@@ -311,10 +313,10 @@ def api_benchmark(watchers: int = 50, rate_hz: float = 50.0, duration_s: float =
     load_start = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="dmp-coach-bench-api-") as tmp:
         data = Path(tmp) / "data"
-        creds = ensure_credentials(data)
+        creds = ensure_credentials(data)  # as `up` does at its first start
         zport, aport = _free_port(), _free_port()
         plan = build_plan(data_dir=data, api_port=aport, zenoh_port=zport, robots=[robot], meshcat=False,
-                          meshcat_port=0, credentials=creds)
+                          meshcat_port=7000)
         log_path = Path(tmp) / "stack.log"
         with open(log_path, "w") as log:
             sup = Supervisor(out=log)
@@ -328,7 +330,7 @@ def api_benchmark(watchers: int = 50, rate_hz: float = 50.0, duration_s: float =
                 figures = asyncio.run(asyncio.wait_for(
                     _bench(aport, zsession, robot, {k: pids[k] for k in ("api", "service", "sim", "router")},
                            watchers, rate_hz, duration_s, rest_clients, rest_count), timeout_s))
-            except (ChildDied, TimeoutError, asyncio.TimeoutError, OSError, BenchError) as exc:
+            except (ChildDied, TimeoutError, asyncio.TimeoutError, OSError, BenchError, ValueError) as exc:
                 log.flush()
                 import shutil
 
