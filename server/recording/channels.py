@@ -57,6 +57,8 @@ SCHEMA_ENCODING = "jsonschema"
 #: Metadata records of a session recording.
 METADATA_ROBOT = "robot"
 METADATA_SESSION = "session"
+#: Written into each snapshot: the recorder's counters when it was taken (dropped chunks ...).
+METADATA_RECORDING = "recording"
 #: The MCAP header's profile (empty: no ROS profile) and library name.
 PROFILE = ""
 LIBRARY = "dmp-coach recorder v1"

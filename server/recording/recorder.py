@@ -466,6 +466,11 @@ class SessionRecorder:
     def _summary(self, data_end: int, refs: list[tuple[int, _ChunkRef]]) -> bytes:
         """DataEnd, the summary section, footer and magic for chunks at the given file offsets."""
         rb = RecordBuilder()
+        # the recorder's counters when the snapshot was taken: what the cap dropped before it
+        counters = {k: str(v) for k, v in self._stats_locked().items() if k != "queued"}
+        Metadata(name=channels.METADATA_RECORDING, metadata=counters).write(rb)
+        metadata_index = [*self._metadata_index,
+                          MetadataIndex(offset=data_end, length=rb.count, name=channels.METADATA_RECORDING)]
         DataEnd(data_section_crc=0).write(rb)
         summary_start = data_end + rb.count
         offsets = []
@@ -486,7 +491,7 @@ class SessionRecorder:
             chunk_count=len(refs), message_count=sum(counts.values()),
             message_end_time=max((r.end for _, r in refs), default=0),
             message_start_time=min((r.start for _, r in refs), default=0),
-            metadata_count=len(self._metadata_index), schema_count=len(self._schema_records))
+            metadata_count=len(metadata_index), schema_count=len(self._schema_records))
         chunk_indexes = [
             ChunkIndex(message_start_time=r.start, message_end_time=r.end, chunk_start_offset=off,
                        chunk_length=r.chunk_length,
@@ -499,7 +504,7 @@ class SessionRecorder:
         group(Opcode.CHANNEL, self._channel_records)
         group(Opcode.STATISTICS, [stats])
         group(Opcode.CHUNK_INDEX, chunk_indexes)
-        group(Opcode.METADATA_INDEX, self._metadata_index)
+        group(Opcode.METADATA_INDEX, metadata_index)
         summary_offset_start = data_end + rb.count
         for o in offsets:
             o.write(rb)
@@ -601,19 +606,22 @@ class SessionRecorder:
         ``invalid_messages`` (not encodable), ``dropped_chunks`` / ``dropped_chunk_messages``
         (deleted by the cap or lost to a write error), ``queued``, ``cap_bytes``."""
         with self._lock:
-            return {
-                "bytes_on_disk": sum(s.size for s in self._segments),
-                "messages": self._messages,
-                "dropped_messages": self._dropped_messages,
-                "invalid_messages": self._invalid,
-                "dropped_chunks": self._dropped_chunks,
-                "dropped_chunk_messages": self._dropped_chunk_messages,
-                "chunks": sum(len(s.chunks) for s in self._segments),
-                "segments": len(self._segments),
-                "queued": len(self._queue),
-                "cap_bytes": self.cap_bytes,
-                "write_errors": self._write_errors,
-            }
+            return self._stats_locked()
+
+    def _stats_locked(self) -> dict:
+        return {
+            "bytes_on_disk": sum(s.size for s in self._segments),
+            "messages": self._messages,
+            "dropped_messages": self._dropped_messages,
+            "invalid_messages": self._invalid,
+            "dropped_chunks": self._dropped_chunks,
+            "dropped_chunk_messages": self._dropped_chunk_messages,
+            "chunks": sum(len(s.chunks) for s in self._segments),
+            "segments": len(self._segments),
+            "queued": len(self._queue),
+            "cap_bytes": self.cap_bytes,
+            "write_errors": self._write_errors,
+        }
 
     def flush(self) -> None:
         """Write everything queued so far and finish the chunk in progress."""

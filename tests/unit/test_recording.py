@@ -189,8 +189,12 @@ def test_the_cap_drops_the_oldest_chunks_and_counts_them(tmp_path):
         on_disk = sum(p.stat().st_size for p in (tmp_path / "s-cap").iterdir())
         assert on_disk == stats["bytes_on_disk"]
         assert stats["dropped_chunks"] > 0 and stats["dropped_messages"] == 0
-        _, messages = _read(b"".join(rec.snapshot()))
+        reader, messages = _read(b"".join(rec.snapshot()))
         kept = [json.loads(m.data)["seq"] for _, _, m in messages]
+        # the file itself says what the cap dropped before it
+        counters = {m.name: m.metadata for m in reader.iter_metadata()}["recording"]
+        assert int(counters["dropped_chunks"]) == stats["dropped_chunks"]
+        assert int(counters["dropped_chunk_messages"]) == stats["dropped_chunk_messages"]
         # the newest are kept, the oldest dropped, and every message is either kept or counted
         assert kept[-1] == 11_999 and kept[0] > 0 and kept == sorted(kept)
         assert len(kept) + stats["dropped_chunk_messages"] == 12_000
