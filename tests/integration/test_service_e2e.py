@@ -91,7 +91,10 @@ def test_push_in_over_rest_moves_the_robot_then_undo_and_switch_back(stack, r1):
     assert states_before, "no robot state before the first command"
     np.testing.assert_allclose(first["q"], states_before[-1][1], atol=1e-9)
     q = np.array([s[1] for s in cmd.samples[:500]])
-    assert np.abs(np.diff(q, axis=0)).max() < 0.03  # < 15 rad/s: never a jump
+    seq = np.array([s[3]["seq"] for s in cmd.samples[:500]], dtype=float)
+    assert np.all(np.diff(seq) > 0), "commands out of order"
+    per_tick = np.abs(np.diff(q, axis=0)) / np.diff(seq)[:, None]  # a sample lost on a loaded machine is no jump
+    assert per_tick.max() < 0.03  # < 15 rad/s: never a jump
 
     # let the robot settle on the pattern (two periods of control ticks)
     wait_until(lambda: c.get(f"/api/sessions/{sid}").json()["commanding"], 10, message="commanding")
