@@ -236,9 +236,13 @@ class TelemetryHub:
             if channel is not None:
                 channel.stop()
             channel = SessionChannel(self, sid, robot_id)
-            self.channels[sid] = channel
             channel.outboxes.add(box)
-            channel.start()
+            try:
+                channel.start()
+            except Exception:
+                channel.stop()
+                raise
+            self.channels[sid] = channel
         else:
             channel.outboxes.add(box)
         return channel

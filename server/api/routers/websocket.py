@@ -114,9 +114,14 @@ async def session_socket(ws: WebSocket, sid: str):
         box.control.append(first_error)
     box.session_state(json.dumps(session, allow_nan=False, separators=(",", ":")))
     forwarder = GestureForwarder(gw, sid, token, box, counters) if token else None
+    try:
+        hub.join(sid, session["robot_id"], box)
+    except Exception as exc:  # the fabric refused the subscription: say so, close
+        log.warning("session %s: no telemetry subscription: %s", sid, exc)
+        await _refuse(ws, 503, f"cannot watch the telemetry of session {sid}: {exc}", 1011)
+        return
     counters.sockets_open[role] += 1
     counters.sockets_opened[role] += 1
-    hub.join(sid, session["robot_id"], box)
 
     async def sender():
         while True:
@@ -153,6 +158,8 @@ async def session_socket(ws: WebSocket, sid: str):
         pass
     finally:
         for t in tasks:
+            if t.done() and not t.cancelled():
+                t.exception()  # retrieved: a send to a client that has gone is expected
             t.cancel()
         hub.leave(sid, box)
         box.close()
