@@ -85,6 +85,34 @@ def test_plan_uses_explicit_loopback_endpoints(tmp_path):
     off = build_plan(data_dir=tmp_path, api_port=8123, zenoh_port=7999, robots=["planar3"], meshcat=False,
                      meshcat_port=7100)
     assert "--no-meshcat" in off[1].argv
+    # every child takes its zenoh identity from the data dir; the router its users and ACL
+    assert all(f"--data-dir {tmp_path}" in t for t in text)
+    assert "--open" not in text[0] and "--zenoh-user" not in " ".join(text)
+
+
+def test_a_port_left_in_time_wait_is_free(tmp_path):
+    """A server that closed its connections first leaves them in TIME_WAIT on its port: a
+    restart can listen there again (SO_REUSEADDR), so the free-port check must agree."""
+    server = socket.socket()
+    server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    server.bind(("127.0.0.1", 0))
+    server.listen()
+    port = server.getsockname()[1]
+    client = socket.create_connection(("127.0.0.1", port))
+    conn, _ = server.accept()
+    conn.close()  # the server side closes first: its end goes to TIME_WAIT
+    client.recv(1)
+    client.close()
+    server.close()
+    assert port_free("127.0.0.1", port)
+    plain = socket.socket()
+    try:  # what the old check did: without SO_REUSEADDR the port looks taken
+        plain.bind(("127.0.0.1", port))
+        pytest.skip("this kernel let a plain bind through: no TIME_WAIT to check against")
+    except OSError:
+        pass
+    finally:
+        plain.close()
 
 
 def run_up(*args, timeout=60):
