@@ -3,7 +3,8 @@
 1. Recording: a short coached planar3 session (gestures over REST, the WebSocket and Zenoh;
    coaching start / stop, undo, pattern switch) is downloaded from
    ``GET /api/sessions/{sid}/recording.mcap`` twice while it goes on; the ``mcap`` reader
-   opens each file and finds every channel, every door's gestures and every event; the
+   opens each file and finds every channel (messages valid against their JSON schemas),
+   every door's gestures and every event; the
    second download holds later states than the first.
 2. Replay: a plain skeleton recording (``/coach/skeleton``, the coach's right hand pushing,
    wrist and elbow placed so that eq. 18-21 give o just off the Talos circle and d = -x,
@@ -22,6 +23,7 @@ import sys
 from pathlib import Path
 
 import httpx
+import jsonschema
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -44,8 +46,11 @@ def _download(c: httpx.Client, sid: str) -> tuple[httpx.Response, dict]:
     summary = reader.get_summary()
     topics = {ch.id: ch.topic for ch in summary.channels.values()}
     messages: dict[str, list] = {t: [] for t in topics.values()}
-    for _, channel, message in reader.iter_messages():
-        messages[channel.topic].append((message.log_time, json.loads(message.data)))
+    for schema, channel, message in reader.iter_messages():
+        body = json.loads(message.data)
+        if len(messages[channel.topic]) < 20 or channel.topic in ("/coach/gesture", "/events"):
+            jsonschema.validate(body, json.loads(schema.data))  # the service's payloads fit their schemas
+        messages[channel.topic].append((message.log_time, body))
     return r, messages
 
 
