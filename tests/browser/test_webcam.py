@@ -24,9 +24,10 @@ from tests.browser.conftest import CHROMIUM, CHROMIUM_ARGS, VIEWPORT, _unavailab
 from tests.support.stack import create_session, get_json, wait_until
 
 RID = "r1"
-# MediaPipe needs WebGL 2: without --disable-gpu headless Chromium gives it on its software
-# rasteriser (SwiftShader), no GPU needed.
-CAMERA_ARGS = [a for a in CHROMIUM_ARGS if a != "--disable-gpu"] + [
+# MediaPipe needs WebGL 2: with the GPU off (software compositing, as the other browser tests)
+# WebGL runs on Chromium's software rasteriser SwiftShader, which this flag allows.
+CAMERA_ARGS = CHROMIUM_ARGS + [
+    "--enable-unsafe-swiftshader",
     "--use-fake-device-for-media-stream",
     "--use-fake-ui-for-media-stream",
 ]
@@ -58,19 +59,15 @@ def person_video(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def camera_browser(person_video):
-    """Chromium whose camera shows the photo (permission granted by the fake UI)."""
-    if not Path(CHROMIUM).exists():
-        _unavailable(f"Chromium not found at {CHROMIUM} (apt-get install chromium)")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=CHROMIUM, headless=True,
-                               args=CAMERA_ARGS + [f"--use-file-for-fake-video-capture={person_video}"])
-        try:
-            yield b
-        finally:
-            b.close()
+def camera_browser(browser, person_video):
+    """A second Chromium (of the same Playwright as ``browser``) whose camera shows the photo,
+    the permission granted by the fake UI."""
+    b = browser.browser_type.launch(executable_path=CHROMIUM, headless=True,
+                                    args=CAMERA_ARGS + [f"--use-file-for-fake-video-capture={person_video}"])
+    try:
+        yield b
+    finally:
+        b.close()
 
 
 @pytest.fixture(scope="module")
