@@ -191,3 +191,20 @@ def test_to_task_space_keeps_the_active_hand_and_same_dimension():
 def test_to_task_space_errors(gesture, task_dim, match):
     with pytest.raises(GestureError, match=match):
         to_task_space(gesture, task_dim)
+
+
+def test_the_default_transform_is_a_proper_rotation_at_the_stated_distance():
+    from server.coaching.calibration import DEFAULT_COACH_DISTANCE, CalibrationError
+
+    cal = default_calibration()
+    assert DEFAULT_COACH_DISTANCE == 2.0
+    np.testing.assert_allclose(cal.rotation @ cal.rotation.T, np.eye(3), atol=1e-15)
+    assert np.linalg.det(cal.rotation) == pytest.approx(1.0)
+    # forward (sensor +z) is towards the robot (-x), up is up, the coach's left is the robot's right
+    np.testing.assert_allclose(cal.rotation @ [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0])
+    np.testing.assert_allclose(cal.rotation @ [0.0, 1.0, 0.0], [0.0, 0.0, 1.0])
+    np.testing.assert_allclose(cal.rotation @ [1.0, 0.0, 0.0], [0.0, -1.0, 0.0])
+    np.testing.assert_allclose(default_calibration(1.5).translation, [1.5, 0.0, 0.0])
+    for bad in (-1.0, math.nan, "2"):
+        with pytest.raises(CalibrationError, match="distance"):
+            default_calibration(bad)
