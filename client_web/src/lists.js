@@ -65,9 +65,11 @@ export function renderBehaviourChoice() {
   const sel = $('#f-behaviour');
   const prev = sel.value;
   const fits = state.behaviours.filter((b) => !robot || b.robot_model === robot.model);
-  sel.innerHTML =
-    '<option value="">its demonstration (learned)</option>' +
+  const html = '<option value="">its demonstration (learned)</option>' +
     fits.map((b) => `<option value="${esc(b.id)}">saved: ${esc(b.name)}</option>`).join('');
+  if (sel.dataset.html === html) return; // unchanged: an open choice stays open
+  sel.dataset.html = html;
+  sel.innerHTML = html;
   if (fits.some((b) => b.id === prev)) sel.value = prev;
 }
 
@@ -76,14 +78,18 @@ export function behaviourName(bid) {
   return b ? b.name : bid;
 }
 
+let behavioursHtml = null; // what the behaviour list shows now
+
+/** Re-render the behaviour list only when its content changed (a click on Load lands). */
 export function renderBehaviours() {
   const ul = $('#behaviour-list');
+  let html;
   if (!state.behaviours.length) {
-    ul.innerHTML = '<li class="empty">None saved yet.</li>';
+    html = '<li class="empty">None saved yet.</li>';
   } else {
     const model = state.session && state.session.model;
     const coach = isCoach();
-    ul.innerHTML = state.behaviours
+    html = state.behaviours
       .map((b) => {
         const fits = !model || b.robot_model === model;
         const why = !state.sid ? 'Open a session first' : !fits ? `Made for ${b.robot_model}, not ${model}` : !coach ? READ_ONLY : 'Load these weights into the open session (undoable)';
@@ -96,6 +102,10 @@ export function renderBehaviours() {
           </div></li>`;
       })
       .join('');
+  }
+  if (html !== behavioursHtml) {
+    behavioursHtml = html;
+    ul.innerHTML = html;
   }
   renderBehaviourChoice();
 }

@@ -45,6 +45,7 @@ export function installShortcuts({ startOrPause, release }) {
     const hit = SHORTCUTS.find(([key]) => key === (e.key.length === 1 ? e.key.toLowerCase() : e.key) || key === e.key);
     if (!hit) return;
     e.preventDefault();
+    if (e.target && e.target.tagName === 'BUTTON') e.target.blur(); // its own activation must not follow
     const how = hit[3];
     if (how === 'help') toggleHelp();
     else if (how === 'start-or-pause') startOrPause();
