@@ -231,6 +231,7 @@ class Session:
             )
         cal = fields.pop("calibration")
         stats = scheduler_stats or {}
+        recording = rt.recorder.stats() if rt.recorder is not None else None
         st = SessionState(
             session_id=self.id,
             robot_id=self.robot_id,
@@ -254,6 +255,7 @@ class Session:
                            "acceleration": self.limits.acceleration.tolist(), "jerk": self.limits.jerk.tolist()},
             },
             meshcat_url=self.meshcat_url,
+            recording=recording,
             **fields,
         )
         return st.model_dump()

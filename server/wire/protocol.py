@@ -307,6 +307,8 @@ class SessionState(_Model):
     calibration: dict[str, Any] | None
     parameters: dict[str, Any]
     meshcat_url: str | None
+    recording: dict[str, Any] | None = Field(None, description="the session's MCAP recording: bytes on disk, "
+                                             "messages, dropped messages and chunks, cap (null when not recorded)")
 
 
 # =============================================================================================
