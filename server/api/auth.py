@@ -13,7 +13,7 @@ from server.wire.protocol import Token  # noqa: F401  (documented type of a toke
 MAX_TOKEN_LENGTH = 512
 
 
-def bearer_token(request: Request) -> str | None:
+async def bearer_token(request: Request) -> str | None:
     """The token of ``Authorization: Bearer <token>``; None without the header.
 
     A header in another scheme, or an oversize token, is refused with 401.

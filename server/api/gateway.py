@@ -93,7 +93,8 @@ class Gateway:
                 pass
 
         try:
-            self.zsession.get(self.key, _callback(on_reply, on_done), payload=payload, timeout=timeout)
+            self.zsession.get(self.key, _callback(on_reply, on_done), payload=payload, timeout=timeout,
+                              express=True)  # sent at once, not batched with other traffic
         except Exception as exc:
             log.warning("RPC %s failed: %s", op, exc)
             return self._unreachable(f"not reachable: {exc}")

@@ -14,7 +14,7 @@ SessionId = Annotated[str, Path(description="session id")]
 BehaviourId = Annotated[str, Path(description="behaviour id")]
 
 
-def gateway(request: Request) -> Gateway:
+async def gateway(request: Request) -> Gateway:  # async: no thread-pool hop per request
     return request.app.state.gateway
 
 
