@@ -302,13 +302,16 @@ def serve(app: FastAPI, host: str, port: int, log_level: str = "info") -> None:
     """Run ``app`` with uvicorn on ``host:port`` until SIGINT / SIGTERM.
 
     WebSocket frames over 1 MiB close the socket (1009); no per-message compression (telemetry
-    frames are small, and compressing each one per socket would cost CPU per watcher).
+    frames are small, and compressing each one per socket would cost CPU per watcher). One
+    access-log line per request only at ``debug`` (a coach's REST stream is hundreds a second;
+    ``/metrics`` counts them).
     """
     import uvicorn
 
     sock = listening_socket(host, port)
     config = uvicorn.Config(app, log_level=log_level.lower(), ws_max_size=MAX_PAYLOAD_BYTES, ws="websockets-sansio",
-                            ws_per_message_deflate=False, timeout_graceful_shutdown=3)
+                            ws_per_message_deflate=False, timeout_graceful_shutdown=3,
+                            access_log=log_level.lower() in ("debug", "trace"))
     try:
         uvicorn.Server(config).run(sockets=[sock])
     finally:
