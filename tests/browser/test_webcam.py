@@ -100,8 +100,16 @@ def open_coach_page(browser, stack, sid, token, camera: bool):
     page.set_default_timeout(60_000)  # a loaded machine: events are waited for, not timed
     page.requests = Requests(page)
     page.goto(f"{stack.api_url}/", wait_until="domcontentloaded")
-    page.wait_for_function("window.dmpCoachWebcam && window.dmpCoach.state.session && window.dmpCoach.stats.gestureRole === 'coach'")
+    page.wait_for_function("window.dmpCoachWebcam && window.dmpCoach.state.session && window.dmpCoach.state.sid"
+                           f" === {json.dumps(sid)} && window.dmpCoach.store.getToken({json.dumps(sid)})",
+                           timeout=POSE_TIMEOUT_MS)
     return ctx, page
+
+
+def press(page, testid: str):
+    """Click a panel button from the page itself: a page busy with the pose model answers
+    late, and its layout shifts when the first camera image arrives."""
+    page.get_by_test_id(testid).dispatch_event("click", timeout=POSE_TIMEOUT_MS)
 
 
 def wait_js(page, expression: str, what: str, timeout: float = POSE_TIMEOUT_MS):
@@ -132,7 +140,7 @@ def test_mediapipe_finds_the_pose_and_skeleton_gestures_reach_the_session(camera
     ctx, page = open_coach_page(camera_browser, stack, sid, token, camera=True)
     try:
         before = session_state(stack, sid)["gestures_received"]
-        page.get_by_test_id("webcam-start").click()
+        press(page, "webcam-start")
         # MediaPipe finds the person's shoulders and at least one arm ...
         wait_js(page, "window.dmpCoachWebcam.stats.poses > 0", "MediaPipe to find the pose")
         # ... the page streams skeleton gestures ...
@@ -171,11 +179,10 @@ def test_calibration_in_the_page_posts_the_held_points_and_shows_the_residual(ca
     ctx, page = open_coach_page(camera_browser, stack, sid, token, camera=True)
     try:
         page.wait_for_function("window.dmpCoach.state.paths && window.dmpCoach.state.paths.current.length > 10")
-        page.get_by_test_id("webcam-start").click()
+        press(page, "webcam-start")
         wait_js(page, "window.dmpCoachWebcam.stats.poses > 0", "MediaPipe to find the pose")
-        cal = page.get_by_test_id("webcam-calibrate")
         wait_js(page, "!document.querySelector('[data-testid=webcam-calibrate]').disabled", "Calibrate to be enabled")
-        cal.click()
+        press(page, "webcam-calibrate")
         # The targets are marked on the path view and listed (robot frame).
         assert page.locator("[data-testid=calibration-targets] li").count() == 5
         page.wait_for_function("document.querySelectorAll('[data-testid=pose-overlay] .target').length === 5")
@@ -201,7 +208,7 @@ def test_without_a_camera_the_page_says_so_and_the_pointer_still_coaches(browser
     sid, token = coach_session
     ctx, page = open_coach_page(browser, stack, sid, token, camera=False)
     try:
-        page.get_by_test_id("webcam-start").click()
+        press(page, "webcam-start")
         status = page.get_by_test_id("webcam-status")
         page.wait_for_function("document.querySelector('[data-testid=webcam-status]').dataset.state === 'error'")
         assert "Pointer coaching still works" in status.inner_text()
@@ -216,7 +223,7 @@ def test_a_pose_model_that_fails_to_load_is_reported_and_the_pointer_still_coach
     ctx, page = open_coach_page(camera_browser, stack, sid, token, camera=True)
     try:
         page.route("**/mediapipe/pose/*.wasm", lambda route: route.abort())
-        page.get_by_test_id("webcam-start").click()
+        press(page, "webcam-start")
         wait_js(page, "document.querySelector('[data-testid=webcam-status]').dataset.state === 'error'",
                 "the model failure message")
         assert "pose model failed to load" in page.get_by_test_id("webcam-status").inner_text()
