@@ -233,10 +233,14 @@ class SessionRuntime:
         try:
             if data is None:
                 raise ProtocolError("empty payload")
-            self.submit_gestures([decode_gesture(data)], "zenoh")
+            gesture = decode_gesture(data)
         except ProtocolError as exc:
             with self.lock:
                 self.drops["zenoh_gesture_invalid"] += 1
+            raise ProtocolError(f"session {self.session_id}: dropped a zenoh gesture: {exc}") from None
+        try:
+            self.submit_gestures([gesture], "zenoh")  # counts its own refusals
+        except ProtocolError as exc:
             raise ProtocolError(f"session {self.session_id}: dropped a zenoh gesture: {exc}") from None
 
     def gesture_rate(self, now: float | None = None) -> float:
