@@ -8,6 +8,10 @@ gestures the same drag delivers idle. Counts, not times: each drag is held for 3
 clock (the mouse moving all along), then the test waits until every gesture the page reports
 sent was answered, and compares the session's ``gestures_received`` deltas.
 
+Clicks do not wait for Playwright's "scheduled navigations" check (``no_wait_after``): with
+Meshcat drawing in the same renderer process that round trip alone can take longer than a
+test timeout on a loaded machine, which is the starvation this module is about.
+
 Also here because it needs Meshcat: the 3-D view switch (off removes the viewer, remembered by
 the browser) and the seven-joint legend inside its card.
 """
@@ -29,6 +33,8 @@ RID = "t1"
 DRAG_S = 3.0
 LOAD_PROCESSES = 2  # one busy loop per core of the 2-core reference machine
 TARGET = 0.8
+LOAD_MAX_S = 120
+SLOW_MS = 90_000  # expectations on a page that Meshcat and the load starve  # the load never outlives this, whatever happens to the test
 
 
 @pytest.fixture(scope="module")
@@ -48,13 +54,13 @@ def coach(browser, talos_stack):
     ctx = browser.new_context(viewport=VIEWPORT)
     page = ctx.new_page()
     page.console_log = ConsoleLog(page)
-    page.set_default_timeout(30_000)
+    page.set_default_timeout(90_000)  # a page starved by Meshcat on a loaded machine answers slowly
     page.goto(f"{talos_stack.api_url}/")
-    expect(page.locator(f'#robot-list [data-robot="{RID}"]')).to_be_visible()
-    page.get_by_test_id("start-session").click()
-    expect(page.get_by_test_id("role")).to_have_attribute("data-role", "coach", timeout=60_000)
-    expect(page.get_by_test_id("meshcat")).to_be_visible()
-    expect(page.frame_locator('[data-testid="meshcat"]').locator("canvas").first).to_be_attached()
+    expect(page.locator(f'#robot-list [data-robot="{RID}"]')).to_be_visible(timeout=SLOW_MS)
+    page.get_by_test_id("start-session").click(no_wait_after=True)
+    expect(page.get_by_test_id("role")).to_have_attribute("data-role", "coach", timeout=2 * SLOW_MS)
+    expect(page.get_by_test_id("meshcat")).to_be_visible(timeout=SLOW_MS)
+    expect(page.frame_locator('[data-testid="meshcat"]').locator("canvas").first).to_be_attached(timeout=SLOW_MS)
     page.wait_for_function("window.dmpCoach.pathView.current.length > 10")
     page.wait_for_function("window.dmpCoach.stats.gestureWs === 'open' && window.dmpCoach.stats.gestureRole === 'coach'")
     yield page
@@ -88,9 +94,9 @@ def drag(page, stack, seconds: float = DRAG_S) -> tuple[int, int]:
         page.mouse.move(x + 10 + 5 * (k % 8), y - 20 - 3 * (k % 5))
     page.mouse.up()
     # Released (the worker counted its release), then every gesture answered by the API.
-    page.wait_for_function(f"window.dmpCoach.stats.gestureReleases > {s0['gestureReleases']}")
+    page.wait_for_function(f"window.dmpCoach.stats.gestureReleases > {s0['gestureReleases']}", polling=100)
     page.wait_for_function("(() => { const s = window.dmpCoach.stats;"
-                           " return !s.gestureHeld && s.gesturesAccepted + s.gesturesDropped >= s.gesturesSent; })()")
+                           " return !s.gestureHeld && s.gesturesAccepted + s.gesturesDropped >= s.gesturesSent; })()", polling=100)
     s1 = stats(page)
     sent = s1["gesturesSent"] - s0["gesturesSent"]
     assert s1["gesturesDropped"] == s0["gesturesDropped"], f"the API dropped gestures: {s1}"
@@ -101,12 +107,14 @@ def drag(page, stack, seconds: float = DRAG_S) -> tuple[int, int]:
 
 def test_a_drag_under_cpu_load_with_meshcat_open_delivers_80_percent_of_the_idle_drag(coach, talos_stack):
     page = coach
-    page.get_by_test_id("btn-start").click()
-    expect(page.get_by_test_id("chip-coaching")).to_have_attribute("data-value", "on")
+    page.get_by_test_id("btn-start").click(no_wait_after=True)
+    expect(page.get_by_test_id("chip-coaching")).to_have_attribute("data-value", "on", timeout=SLOW_MS)
     assert page.get_by_test_id("meshcat").get_attribute("src")  # the 3-D view draws all along
 
     idle_sent, idle_received = drag(page, talos_stack)
-    load = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(LOAD_PROCESSES)]
+    # Busy loops that end by themselves after LOAD_MAX_S even if this test were killed.
+    busy = f"import time\nend = time.monotonic() + {LOAD_MAX_S}\nwhile time.monotonic() < end: pass"
+    load = [subprocess.Popen([sys.executable, "-c", busy]) for _ in range(LOAD_PROCESSES)]
     try:
         loaded_sent, loaded_received = drag(page, talos_stack)
     finally:
@@ -114,8 +122,8 @@ def test_a_drag_under_cpu_load_with_meshcat_open_delivers_80_percent_of_the_idle
             p.kill()
         for p in load:
             p.wait(timeout=10)
-    page.get_by_test_id("btn-stop").click()
-    expect(page.get_by_test_id("chip-coaching")).to_have_attribute("data-value", "off")
+    page.get_by_test_id("btn-stop").click(no_wait_after=True)
+    expect(page.get_by_test_id("chip-coaching")).to_have_attribute("data-value", "off", timeout=SLOW_MS)
 
     # What the page reports sent is what the service received (nothing lost on the way) ...
     assert idle_received == idle_sent and loaded_received == loaded_sent, \
@@ -132,22 +140,22 @@ def test_the_3d_switch_removes_the_viewer_and_the_browser_remembers_it(coach, ta
     page = coach
     frame = page.get_by_test_id("meshcat")
     url = session(talos_stack, page)["meshcat_url"]
-    expect(frame).to_have_attribute("src", url)
-    page.get_by_test_id("meshcat-toggle").uncheck()
+    expect(frame).to_have_attribute("src", url, timeout=SLOW_MS)
+    page.get_by_test_id("meshcat-toggle").uncheck(no_wait_after=True)
     # Off: no document in the iframe (nothing renders), a line says why.
-    expect(frame).to_be_hidden()
+    expect(frame).to_be_hidden(timeout=SLOW_MS)
     assert frame.get_attribute("src") is None
-    expect(page.locator("#meshcat-placeholder")).to_contain_text("3-D view off")
+    expect(page.locator("#meshcat-placeholder")).to_contain_text("3-D view off", timeout=SLOW_MS)
     assert json.loads(page.evaluate("localStorage.getItem('dmpCoach.prefs')"))["meshcat"] is False
     # Remembered per browser: a reload keeps it off.
     page.reload()
     page.wait_for_function("window.dmpCoach.state.session !== null")
-    expect(page.get_by_test_id("meshcat-toggle")).not_to_be_checked()
-    expect(page.locator("#meshcat-placeholder")).to_contain_text("3-D view off")
+    expect(page.get_by_test_id("meshcat-toggle")).not_to_be_checked(timeout=SLOW_MS)
+    expect(page.locator("#meshcat-placeholder")).to_contain_text("3-D view off", timeout=SLOW_MS)
     assert page.get_by_test_id("meshcat").get_attribute("src") is None
-    page.get_by_test_id("meshcat-toggle").check()
-    expect(page.get_by_test_id("meshcat")).to_have_attribute("src", url)
-    expect(page.get_by_test_id("meshcat")).to_be_visible()
+    page.get_by_test_id("meshcat-toggle").check(no_wait_after=True)
+    expect(page.get_by_test_id("meshcat")).to_have_attribute("src", url, timeout=SLOW_MS)
+    expect(page.get_by_test_id("meshcat")).to_be_visible(timeout=SLOW_MS)
 
 
 def test_the_seven_joint_legend_fits_its_card(coach):
