@@ -255,8 +255,8 @@ def test_slow_watcher_drops_only_its_own_frames(setup):
 
 class HeldService:
     """A stand-in coaching service on the fabric (a real zenoh queryable, with the service's
-    instance token) that answers ``health`` at once and holds every ``session.get`` of
-    session ``held`` until released."""
+    instance token) that answers ``health`` at once and holds every ``session.create`` (the
+    op with the longest timeout, 60 s) until released, then refuses it (409)."""
 
     def __init__(self, zsession, service_id: str):
         self.held: list = []
@@ -266,7 +266,7 @@ class HeldService:
 
     def _on_query(self, query) -> None:  # zenoh thread: hold, or answer at once
         req = json.loads(query.payload.to_bytes())
-        if req["op"] == "session.get" and req["args"].get("session_id") == "held":
+        if req["op"] == "session.create":
             with self.lock:
                 self.held.append(query)
             return
@@ -282,8 +282,7 @@ class HeldService:
             held, self.held = self.held, []
         for query in held:
             with query:
-                query.reply(query.key_expr, json.dumps({"v": 1, "ok": True, "status": 200,
-                                                        "result": {"session_id": "held"}}))
+                query.reply(query.key_expr, json.dumps({"v": 1, "ok": False, "status": 409, "error": "released"}))
 
     def close(self):
         self.release()
@@ -299,19 +298,20 @@ def test_no_request_waits_behind_another(tmp_path):
             n = 50  # more than a thread pool's 40 workers
             results: list = []
 
-            def slow_get():
-                results.append(httpx.get(f"{st.api_url}/api/sessions/held/role", timeout=60).status_code)
+            def slow_request():
+                results.append(httpx.post(f"{st.api_url}/api/sessions", json={"robot_id": "held"},
+                                          timeout=120).status_code)
 
-            threads = [threading.Thread(target=slow_get) for _ in range(n)]
+            threads = [threading.Thread(target=slow_request) for _ in range(n)]
             for t in threads:
                 t.start()
-            wait_until(lambda: len(fake.held) == n, 30, message=f"{n} RPCs held by the service")
+            wait_until(lambda: len(fake.held) == n, 50, message=f"{n} RPCs held by the service")
             r = httpx.get(f"{st.api_url}/api/sessions/other/role", timeout=30)
             assert r.status_code == 404 and "unknown session" in r.json()["detail"], r.text
             assert results == []  # answered while all 50 were still waiting
             fake.release()
             for t in threads:
                 t.join(timeout=30)
-            assert results == [200] * n
+            assert results == [409] * n
         finally:
             fake.close()
