@@ -10,8 +10,8 @@ builds them from the store at start, and serves
 - the robots' liveliness tokens (a robot's session stops commanding while it is gone).
 
 Per session it declares the command and telemetry publishers and a subscriber on the robot's
-state key with a ``RingChannel(1)``: the newest state waits in zenoh until the scheduler takes
-it, so no Python callback runs per state sample.
+state key with a ``RingChannel``: states wait in zenoh until the scheduler takes them at its
+next tick, so no Python callback runs per state sample.
 
 Threads and the zenoh API: zenoh callbacks never call the zenoh API (the gesture callback
 queues, the liveliness callback hands an event to the events thread); queries arrive through
@@ -39,6 +39,7 @@ from server.coaching.parameters import paper_coupling
 from server.coaching.session import compile_kernels
 from server.service import rpc
 from server.service.behaviours import Behaviours, new_id
+from server.service.runtime import STATE_RING
 from server.service.scheduler import Scheduler
 from server.service.session import Session, engine_parameters, hash_token
 from server.service.steps import StepError
@@ -246,7 +247,7 @@ class SessionsHost:
         z, rt = self.zsession, s.runtime
         rt.cmd_pub = z.declare_publisher(keys.robot_command(s.robot_id), express=True)
         rt.tel_pub = z.declare_publisher(keys.robot_telemetry(s.robot_id))
-        rt.state_sub = z.declare_subscriber(keys.robot_state(s.robot_id), zenoh.handlers.RingChannel(1))
+        rt.state_sub = z.declare_subscriber(keys.robot_state(s.robot_id), zenoh.handlers.RingChannel(STATE_RING))
         rt.cmd_source = source_info_of(rt.cmd_pub)
         rt.robot_zid = self.robot_zids.get(s.robot_id)
         self._session_entities[s.id] = [rt.cmd_pub, rt.tel_pub, rt.state_sub]

@@ -4,7 +4,7 @@ A :class:`SessionRuntime` is stepped by the service's single scheduler thread
 (:mod:`server.service.scheduler`) in two halves around the batched engine step:
 
 - :meth:`prepare` (under the engine lock): take the gesture inbox (only the latest gesture
-  acts; all are counted), switch a stale gesture off, take the robot's latest state from its
+  acts; all are counted), switch a stale gesture off, take the robot's states from its
   ring channel (decoded only when it is needed: to start or restart commanding), and say what
   this tick does: nothing (robot waiting or gone), a reset (the first command is exactly the
   robot's last state) or an engine tick (the batch row's flags set);
@@ -50,6 +50,8 @@ INBOX_LIMIT = 4096
 TELEMETRY_DECIMATION = 10
 #: Telemetry while no command goes out (robot waiting or gone): every this many ticks (20 Hz).
 IDLE_TELEMETRY_TICKS = 25
+#: States a session's subscriber keeps between two ticks (zenoh RingChannel: the oldest go first).
+STATE_RING = 16
 #: Window of the received gesture rate, seconds.
 GESTURE_RATE_WINDOW_S = 1.0
 
@@ -135,7 +137,7 @@ class SessionRuntime:
 
         # robot link
         self.robot_status = "waiting"  # waiting (for a state), alive, gone
-        self.state_sub = None  # zenoh subscriber with a RingChannel(1) handler (set by the host)
+        self.state_sub = None  # zenoh subscriber with a RingChannel(STATE_RING) handler (set by the host)
         #: zenoh id of the session that answered the robot's info query: only its states count
         self.robot_zid: str | None = None
         self.cmd_source = None  # zenoh.SourceInfo put with every command (set by the host)
@@ -306,33 +308,31 @@ class SessionRuntime:
                 self.need_reset = True
 
     def _take_state(self) -> None:
-        """The robot's newest state sample, if one arrived since the last tick.
-
-        Every sample gets a cheap check (JSON object, ``q`` and ``qd`` of ``n_joints`` finite
-        numbers); one that fails is dropped and counted. The full schema is checked when the
-        state is used (:meth:`_decoded_state`, to start commanding).
+        """The robot's states that arrived since the last tick (at most ``STATE_RING`` kept by
+        zenoh): every sample gets a cheap check (JSON object, ``q`` and ``qd`` of ``n_joints``
+        finite numbers, from the robot's own session); one that fails is dropped and counted.
+        The newest valid one is kept; its full schema is checked when it is used
+        (:meth:`_decoded_state`, to start commanding).
         """
         sub = self.state_sub
         if sub is None:
             return
-        sample = sub.try_recv()
-        if sample is None:
-            return
-        data = sample.payload.to_bytes()
-        reason = _state_problem(data, self.n_joints)
-        if reason is not None:
-            self.drops[reason] += 1
-            return
-        if source_zid(sample) != self.robot_zid:  # not from the session that answered the robot's info
-            if self.robot_zid is None:
-                self.counters["states_before_info"] += 1  # the robot's info is still being asked for
-            else:
-                self.drops["state_source"] += 1
-            return
-        self.latest_state_bytes = data
-        self.state_count += 1
-        if self.recorder is not None:
-            self.recorder.state(time.time(), data)
+        while (sample := sub.try_recv()) is not None:
+            data = sample.payload.to_bytes()
+            reason = _state_problem(data, self.n_joints)
+            if reason is not None:
+                self.drops[reason] += 1
+                continue
+            if source_zid(sample) != self.robot_zid:  # not from the session that answered the robot's info
+                if self.robot_zid is None:
+                    self.counters["states_before_info"] += 1  # the robot's info is still being asked for
+                else:
+                    self.drops["state_source"] += 1
+                continue
+            self.latest_state_bytes = data
+            self.state_count += 1
+            if self.recorder is not None:
+                self.recorder.state(time.time(), data)
 
     def _decoded_state(self) -> StatePayload | None:
         """The latest state, decoded and checked (None, counted, when it is unusable)."""

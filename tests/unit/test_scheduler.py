@@ -57,7 +57,7 @@ def world(fabric, tmp_path):
         rt = s.runtime
         rt.cmd_pub = fabric.declare_publisher(keys.robot_command(rid))
         rt.tel_pub = fabric.declare_publisher(keys.robot_telemetry(rid))
-        rt.state_sub = fabric.declare_subscriber(keys.robot_state(rid), zenoh.handlers.RingChannel(1))
+        rt.state_sub = fabric.declare_subscriber(keys.robot_state(rid), zenoh.handlers.RingChannel(16))
         subs[rid] = fabric.declare_subscriber(keys.robot_command(rid), zenoh.handlers.FifoChannel(100000))
         scheduler.add(rt)
         sessions.append(s)
