@@ -102,7 +102,7 @@ def open_coach_page(browser, stack, sid, token, camera: bool):
     page.goto(f"{stack.api_url}/", wait_until="domcontentloaded")
     page.wait_for_function("window.dmpCoachWebcam && window.dmpCoach.state.session && window.dmpCoach.state.sid"
                            f" === {json.dumps(sid)} && window.dmpCoach.store.getToken({json.dumps(sid)})",
-                           timeout=POSE_TIMEOUT_MS)
+                           timeout=POSE_TIMEOUT_MS, polling=100)
     return ctx, page
 
 
@@ -117,7 +117,7 @@ def wait_js(page, expression: str, what: str, timeout: float = POSE_TIMEOUT_MS):
     from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
     try:
-        page.wait_for_function(expression, timeout=timeout)
+        page.wait_for_function(expression, timeout=timeout, polling=100)  # not rAF: a busy page paints rarely
     except PlaywrightTimeout:
         try:
             state = page.evaluate("({status: document.querySelector('[data-testid=webcam-status]').textContent,"
@@ -155,7 +155,7 @@ def test_mediapipe_finds_the_pose_and_skeleton_gestures_reach_the_session(camera
         # The latency, frame -> telemetry of the tick that applied its gesture, back in the page:
         # reported, not asserted (a loaded machine may starve the page of telemetry).
         try:
-            page.wait_for_function("window.dmpCoachWebcam.stats.latencyMs.length >= 3", timeout=POSE_TIMEOUT_MS / 2)
+            page.wait_for_function("window.dmpCoachWebcam.stats.latencyMs.length >= 3", timeout=POSE_TIMEOUT_MS / 2, polling=100)
         except Exception:
             pass
         stats = webcam_stats(page)
@@ -178,27 +178,34 @@ def test_calibration_in_the_page_posts_the_held_points_and_shows_the_residual(ca
     sid, token = coach_session
     ctx, page = open_coach_page(camera_browser, stack, sid, token, camera=True)
     try:
-        page.wait_for_function("window.dmpCoach.state.paths && window.dmpCoach.state.paths.current.length > 10")
+        wait_js(page, "window.dmpCoach.state.paths && window.dmpCoach.state.paths.current.length > 10", "the paths")
         press(page, "webcam-start")
         wait_js(page, "window.dmpCoachWebcam.stats.poses > 0", "MediaPipe to find the pose")
         wait_js(page, "!document.querySelector('[data-testid=webcam-calibrate]').disabled", "Calibrate to be enabled")
-        press(page, "webcam-calibrate")
-        # The targets are marked on the path view and listed (robot frame).
-        assert page.locator("[data-testid=calibration-targets] li").count() == 5
-        page.wait_for_function("document.querySelectorAll('[data-testid=pose-overlay] .target').length === 5")
-        # The photo holds still: every point is taken after a 1 s hold, then the pairs are posted.
+        with page.expect_response(lambda r: r.url.endswith(f"/api/sessions/{sid}/calibration"),
+                                  timeout=POSE_TIMEOUT_MS) as posted:
+            press(page, "webcam-calibrate")
+            # The targets are marked on the path view and listed (robot frame).
+            wait_js(page, "document.querySelectorAll('[data-testid=calibration-targets] li').length === 5", "5 targets listed")
+            wait_js(page, "document.querySelectorAll('[data-testid=pose-overlay] .target').length === 5", "5 targets drawn")
+            # The photo holds still: every point is taken after a 1 s hold, then the pairs are posted.
+        response = posted.value
+        body = response.request.post_data_json
+        assert len(body["sensor_points"]) == len(body["robot_points"]) == 5
         wait_js(page, "document.querySelector('[data-testid=calibration-result]').dataset.state !== ''",
                 "the calibration's result")
         result = page.get_by_test_id("calibration-result")
         text = result.inner_text()
-        if result.get_attribute("data-state") == "ok":
-            # a still hand at five path points: the fit is poor, and the page says by how much
-            s = session_state(stack, sid)
-            assert s["calibration"]["n_points"] == 5
-            assert f"{100 * s['calibration']['rms_residual']:.1f} cm" in text
+        answer = response.json()
+        if response.ok:
+            # a still hand at five path points: the page shows the fit's residual
+            assert result.get_attribute("data-state") == "ok"
+            assert f"{100 * answer['rms_residual']:.1f} cm" in text and f"{100 * answer['max_residual']:.1f} cm" in text
+            assert session_state(stack, sid)["calibration"]["n_points"] == 5
         else:
-            # the API's refusal text, e.g. the held points are degenerate
-            assert "Calibration refused:" in text and "degenerate" in text
+            # the API's refusal, in its words (a still hand cannot match five path points)
+            assert result.get_attribute("data-state") == "error"
+            assert text == f"Calibration refused: {answer['detail']} (HTTP {response.status})"
     finally:
         ctx.close()
 
@@ -210,7 +217,7 @@ def test_without_a_camera_the_page_says_so_and_the_pointer_still_coaches(browser
     try:
         press(page, "webcam-start")
         status = page.get_by_test_id("webcam-status")
-        page.wait_for_function("document.querySelector('[data-testid=webcam-status]').dataset.state === 'error'")
+        wait_js(page, "document.querySelector('[data-testid=webcam-status]').dataset.state === 'error'", "the no-camera message")
         assert "Pointer coaching still works" in status.inner_text()
         assert webcam_stats(page)["lastError"]["kind"] in ("no-camera", "refused")
         assert_pointer_still_coaches(page, stack, sid)
@@ -235,7 +242,7 @@ def test_a_pose_model_that_fails_to_load_is_reported_and_the_pointer_still_coach
 
 def assert_pointer_still_coaches(page, stack, sid):
     """A pointer drag on the path view streams point gestures that the service applies."""
-    page.wait_for_function("window.dmpCoach.pathView.current.length > 10")
+    wait_js(page, "window.dmpCoach.pathView.current.length > 10", "the paths")
     before = session_state(stack, sid)["gestures_received"]
     start = page.evaluate("window.dmpCoach.pathView.clientPoint([1.8, -0.6, 0.0])")
     sent0 = page.evaluate("window.dmpCoach.stats.gesturesSent")
@@ -243,7 +250,7 @@ def assert_pointer_still_coaches(page, stack, sid):
     page.mouse.down()
     page.mouse.move(start["x"], start["y"] - 60, steps=8)
     try:
-        page.wait_for_function(f"window.dmpCoach.stats.gesturesSent > {sent0 + 5}")
+        wait_js(page, f"window.dmpCoach.stats.gesturesSent > {sent0 + 5}", "the pointer's gestures to stream")
         wait_until(lambda: (s := session_state(stack, sid))["gestures_received"] > before and s["active_hand"] == "point",
                    15, message="the pointer's gestures to reach the session")
     finally:
