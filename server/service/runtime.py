@@ -224,7 +224,7 @@ class SessionRuntime:
             self.inbox.append(item)
             self.counters["gestures"] += len(gestures)
             self.counters[f"gestures_{source}"] += len(gestures)
-            self.gesture_times.append(now)
+            self.gesture_times.extend((now,) * len(gestures))  # the rate counts gestures, not batches
         if self.recorder is not None:
             for g in gestures:
                 self.recorder.gesture(time.time(), g.model_dump(mode="json"), source)
