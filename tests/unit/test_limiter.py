@@ -283,7 +283,8 @@ def test_weights_inside_the_bound_keep_the_limit_cycle_inside_the_limits(name, d
     robot, limits = ROBOTS[name], LIMITS[name]
     k = robot.n_joints
     where = data.draw(st.lists(st.floats(0.0, 1.0), min_size=k, max_size=k))
-    goal = limits.lower + np.array(where) * (limits.upper - limits.lower)
+    # lower + 1.0 * (upper - lower) can round past upper: clip onto the closed interval
+    goal = np.clip(limits.lower + np.array(where) * (limits.upper - limits.lower), limits.lower, limits.upper)
     params = DMPParameters(amplitude=data.draw(st.floats(0.2, 5.0)))
     dmp = PeriodicDMP(k, params, goal)
     w_lo, w_hi = limits.weight_bounds(goal, params)
