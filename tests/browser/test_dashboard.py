@@ -240,8 +240,12 @@ def test_touch_drag_works_like_the_mouse_and_pull_reverses_d(browser, coach, sta
         touch("touchStart", [{"x": p["x"], "y": p["y"] - 48}])
         for k in range(1, 9):  # drag down onto the circle (o follows): pull gives d = up (+y)
             touch("touchMove", [{"x": p["x"], "y": p["y"] - 48 + 6 * k}])
-        wait_until(lambda: (telemetry(page) or {}).get("gesture_active"), 5, message="the touch gesture at the service")
-        tel = telemetry(page)
+        # o follows the finger: wait for the service's telemetry of the last touch position
+        def at_last_point():
+            t = telemetry(page) or {}
+            o = t.get("gesture_o") if t.get("gesture_active") else None
+            return o is not None and abs(o[0] - 1.8) <= 0.02 and abs(o[1] - 0.8) <= 0.02 and t
+        tel = wait_until(at_last_point, 5, message="the touch gesture at the service, at the last touch point")
         assert tel["gesture_o"][:2] == pytest.approx([1.8, 0.8], abs=0.02)
         assert tel["gesture_d"][:2] == pytest.approx([0.0, 1.0], abs=0.05)
         assert page.evaluate("window.dmpCoach.pathView.sent") > 5

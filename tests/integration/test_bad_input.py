@@ -32,8 +32,7 @@ def setup(tmp_path_factory):
         st.start_sim("planar3", "r1")
         sid, token, c = commanding_session(st, "r1")
         assert c.post(f"/api/sessions/{sid}/coaching/start").status_code == 200
-        w0 = np.array(c.get(f"/api/sessions/{sid}/weights").json()["weights"])
-        yield st, sid, token, c, w0
+        yield st, sid, token, c
 
 
 def _weights(c, sid):
@@ -90,7 +89,8 @@ REST_CASES = [
 
 @pytest.mark.parametrize("name,body,status,fragment", REST_CASES, ids=[c[0] for c in REST_CASES])
 def test_rest_gestures_refused(setup, name, body, status, fragment):
-    st, sid, token, c, w0 = setup
+    st, sid, token, c = setup
+    w0 = _weights(c, sid)  # this test's own start: tests run in any order
     r = c.post(f"/api/sessions/{sid}/gestures", content=body, headers={"content-type": "application/json"})
     assert r.status_code == status, (r.status_code, r.text)
     detail = r.json()["detail"]
@@ -99,7 +99,8 @@ def test_rest_gestures_refused(setup, name, body, status, fragment):
 
 
 def test_rest_other_refusals(setup):
-    st, sid, token, c, w0 = setup
+    st, sid, token, c = setup
+    w0 = _weights(c, sid)  # this test's own start: tests run in any order
     api = st.api_url
     body = {"gestures": [GOOD]}
     cases = [
@@ -149,7 +150,8 @@ def _next(ws, kind="error", timeout=5.0):
 
 
 def test_websocket_refusals(setup):
-    st, sid, token, c, w0 = setup
+    st, sid, token, c = setup
+    w0 = _weights(c, sid)  # this test's own start: tests run in any order
     # unknown session
     with _ws(st, "s-0000000000") as ws:
         ws.send(json.dumps({"token": None}))
@@ -208,7 +210,8 @@ def test_websocket_refusals(setup):
 
 
 def test_zenoh_refusals_are_counted_drops(setup):
-    st, sid, token, c, w0 = setup
+    st, sid, token, c = setup
+    w0 = _weights(c, sid)  # this test's own start: tests run in any order
     z = st.zenoh()
     before = c.get(f"/api/sessions/{sid}").json()["drops"]
     bad_gestures = [
@@ -253,3 +256,7 @@ def test_zenoh_refusals_are_counted_drops(setup):
     # and a valid gesture still works afterwards (the field comes on)
     z.put(keys.robot_gesture("r1"), json.dumps({"v": 1, **GOOD, "seq": 7}))
     wait_until(lambda: c.get(f"/api/sessions/{sid}").json()["gesture_seq"] == 7, 5, message="valid gesture applied")
+    # released again, so the module's other tests start with the field off
+    z.put(keys.robot_gesture("r1"), json.dumps({"v": 1, "kind": "release", "seq": 8}))
+    wait_until(lambda: (s := c.get(f"/api/sessions/{sid}").json())["gesture_seq"] == 8 and not s["gesture_active"], 5,
+               message="the gesture released")

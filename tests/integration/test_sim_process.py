@@ -73,14 +73,16 @@ def start_sim(endpoint: str, robot: str, rid: str, *extra: str) -> subprocess.Po
 
 
 def stop(proc: subprocess.Popen, sig=signal.SIGTERM) -> int:
+    """Signal the sim and wait for it, draining its pipes (a full pipe must not hold its exit
+    up); its stderr is kept in ``proc.stderr_text`` for the asserts."""
     if proc.poll() is None:
         proc.send_signal(sig)
-        try:
-            return proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-            pytest.fail("the sim did not stop on a signal")
+    try:
+        proc.stderr_text = proc.communicate(timeout=20)[1] or ""
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        pytest.fail("the sim did not stop on a signal")
     return proc.returncode
 
 
@@ -174,7 +176,7 @@ def test_sim_publishes_answers_and_goes_away(endpoint, client):
         rc = stop(proc, signal.SIGTERM)
         states.close()
     assert rc == 0
-    err = proc.stderr.read()
+    err = proc.stderr_text
     assert "dropped a command" in err and "Traceback" not in err
     # The token disappears with the process.
     assert wait_for(lambda: keys.alive_robot(rid) not in alive_robots(client), timeout=10)
@@ -206,7 +208,7 @@ def test_sigint_is_a_clean_exit(endpoint, client):
         rc = stop(proc, signal.SIGINT)
         states.close()
     assert rc == 0
-    assert "Traceback" not in proc.stderr.read()
+    assert "Traceback" not in proc.stderr_text
 
 
 @pytest.mark.parametrize("args, message", [
@@ -289,5 +291,5 @@ def test_one_process_hosts_many_robots_each_its_own(endpoint, client):
         rc = stop(proc, signal.SIGTERM)
         for st in states.values():
             st.close()
-    assert rc == 0, proc.stderr.read()
+    assert rc == 0, proc.stderr_text
     assert wait_for(lambda: not set(map(keys.alive_robot, ids)) & alive_robots(client), timeout=10)
