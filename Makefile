@@ -21,7 +21,7 @@ $(WEB_DEPS): client_web/package.json client_web/package-lock.json
 	cd client_web && npm ci --no-audit --no-fund
 	touch $(WEB_DEPS)
 
-$(WEB_DIST): $(WEB_DEPS) client_web/index.html client_web/vite.config.js $(wildcard client_web/src/*)
+$(WEB_DIST): $(WEB_DEPS) client_web/index.html client_web/vite.config.js $(wildcard client_web/src/*) $(wildcard client_web/src/pose/*)
 	cd client_web && npm run build
 
 web: $(WEB_DIST)
