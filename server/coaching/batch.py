@@ -201,11 +201,24 @@ class LoopBatch:
         self.phase[s] = phase
         self.loops[s].phase_source.phase = float(phase)
 
+    def arm(self, s: int) -> None:
+        """Ready row ``s`` for this tick as ``CoachingLoop.tick`` would: a blend step, the
+        gesture's o and d, and whether it learns (coaching, and no blend running)."""
+        loop = self.loops[s]
+        if loop.blending:
+            loop._blend_step()
+        self.ticking[s] = True
+        g = loop.gesture
+        self.gesture[s] = g is not None
+        if g is not None:
+            self.origin[s] = g.origin
+            self.direction[s] = g.direction
+        self.learn[s] = loop.coaching and not loop.blending
+
     def step(self) -> None:
         """One control period of every loop whose ``ticking`` flag is set (steps 1-3 above).
 
-        The caller sets ``ticking``, ``gesture`` (with ``origin``/``direction``) and ``learn``
-        first; a learning loop whose learner is not the per-kernel RLS is updated here with its
+        The caller arms the rows that tick first (:meth:`arm`); a learning loop whose learner is not the per-kernel RLS is updated here with its
         own learner, after the batched field.
         """
         batch_dmp_step(self.ticking, self.phase, self.omega, self.dt, self.weights, self.centers, self.width,

@@ -394,17 +394,8 @@ class SessionRuntime:
             self.need_reset = False
             self.commanding = True
             return RESET, q, qd
-        loop = self.loop
-        if loop.blending:
-            loop._blend_step()
-        batch.ticking[s] = True
-        g = loop.gesture
-        batch.gesture[s] = g is not None
-        if g is not None:
-            batch.origin[s] = g.origin
-            batch.direction[s] = g.direction
-        batch.learn[s] = loop.coaching and not loop.blending
-        loop.state.t += loop.dt
+        batch.arm(s)
+        self.loop.state.t += self.loop.dt
         return TICK, None, None
 
     def finish(self, now: float, q, qd, learned: bool, ticked: bool, x_task=None) -> tuple:

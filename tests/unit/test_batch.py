@@ -28,17 +28,9 @@ def _clone(loop, robot_name):
 
 
 def _prepare(batch: LoopBatch) -> None:
-    """What the service's scheduler does before ``batch.step()``, loop by loop."""
-    for s, loop in enumerate(batch.loops):
-        if loop.blending:
-            loop._blend_step()
-        batch.ticking[s] = True
-        g = loop.gesture
-        batch.gesture[s] = g is not None
-        if g is not None:
-            batch.origin[s] = g.origin
-            batch.direction[s] = g.direction
-        batch.learn[s] = loop.coaching and not loop.blending
+    """What the service's scheduler does before ``batch.step()``: every row ticks."""
+    for s in range(batch.size):
+        batch.arm(s)
 
 
 def test_batched_ticks_equal_loop_ticks_bit_for_bit(planar_loop):
