@@ -193,8 +193,12 @@ def test_pointer_drag_streams_gestures_and_moves_the_path_along_the_drag(coach, 
     # While held, the gesture streams (its rate is the benchmarks' business, not a test's) ...
     page.wait_for_function(f"window.dmpCoach.stats.gesturesSent > {sent0 + 10}", timeout=10_000)
     # ... and reaches the service: the field is on, at o, along d.
-    wait_until(lambda: (telemetry(page) or {}).get("gesture_active"), 5, message="the field to switch on")
-    tel = telemetry(page)
+    # (o follows the pointer: wait for the service's telemetry of the pointer's last position)
+    def at_end():
+        t = telemetry(page) or {}
+        o = t.get("gesture_o") if t.get("gesture_active") else None
+        return o is not None and abs(o[0] - PUSH_O[0]) <= 0.02 and abs(o[1] - PUSH_O[1]) <= 0.02 and t
+    tel = wait_until(at_end, 5, message="the field to switch on at the pointer's last position")
     assert tel["gesture_o"][:2] == pytest.approx(PUSH_O[:2], abs=0.02)
     assert tel["gesture_d"][:2] == pytest.approx(PUSH_D[:2], abs=0.05)
     screenshot(page, "03-dragging")
