@@ -38,11 +38,11 @@ from server.coaching.limiter import compile_kernels as compile_limiter_kernels
 from server.coaching.parameters import paper_coupling
 from server.coaching.session import compile_kernels
 from server.service import rpc
+from server.service.rpc import RpcError
 from server.service.behaviours import Behaviours, new_id
 from server.service.runtime import STATE_RING
 from server.service.scheduler import Scheduler
 from server.service.session import Session, engine_parameters, hash_token
-from server.service.steps import StepError
 from server.store import SessionRow, Store
 from server.wire import keys
 from server.wire.fabric import payload_bytes, replier_zid, source_info_of
@@ -55,7 +55,6 @@ MESHCAT_PORTS = 10
 #: Worker threads answering queries (RPC and session state).
 QUERY_WORKERS = 8
 
-RpcError = StepError
 
 
 class SessionsHost:
