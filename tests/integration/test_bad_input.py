@@ -201,8 +201,9 @@ def test_websocket_refusals(setup):
     with _ws(st, sid) as ws:
         ws.send(json.dumps({"token": token}))
         _next(ws, "state")
-        ws.send("x" * (2 * 1024 * 1024))
+        # the API may close while the frame is still being sent: the send or a later recv raises
         with pytest.raises(ConnectionClosed) as info:
+            ws.send("x" * (2 * 1024 * 1024))
             for _ in range(200):
                 ws.recv(timeout=5)
         assert info.value.rcvd is None or info.value.rcvd.code == 1009

@@ -18,6 +18,7 @@ import time
 import httpx
 import numpy as np
 import pytest
+import zenoh
 from websockets.sync.client import connect as ws_connect
 
 from server.wire import keys
@@ -52,7 +53,8 @@ class Doors:
         self._stop = threading.Event()
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
-        self.pub = st.zenoh().declare_publisher(keys.robot_gesture("r1"))
+        # BLOCK: zenoh's default for put drops under congestion, and each gesture must arrive
+        self.pub = st.zenoh().declare_publisher(keys.robot_gesture("r1"), congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _read(self):
         while not self._stop.is_set():
@@ -93,8 +95,13 @@ def _applied(tel: StateRecorder, doors: Doors, door: str, gesture: dict, first_s
     and active (a gesture older than the 200 ms watchdog shows applied but off: sent again)."""
     for seq in range(first_seq, first_seq + 20):
         doors.send(door, {**gesture, "seq": seq})
-        message = wait_until(lambda: next((m for *_, m in list(tel.samples) if m.get("gesture_seq") == seq), None),
-                             10, 0.002, message=f"gesture {seq} in the telemetry")
+        try:
+            message = wait_until(lambda: next((m for *_, m in list(tel.samples) if m.get("gesture_seq") == seq), None),
+                                 10, 0.002, message=f"gesture {seq} in the telemetry")
+        except TimeoutError:
+            state = doors.c.get(f"/api/sessions/{doors.sid}").json()
+            pytest.fail(f"{door} gesture {seq} never reached the telemetry; session counters {state['counters']}, "
+                        f"drops {state['drops']}, last telemetry {tel.samples[-1][3] if tel.samples else None}")
         if message["gesture_active"]:
             return message
     pytest.fail(f"no {door} gesture was ever active in the telemetry")
