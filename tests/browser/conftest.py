@@ -41,25 +41,15 @@ def _unavailable(message: str):
     pytest.skip(message)
 
 
-@pytest.hookimpl(trylast=True)  # after pytest-randomly has shuffled the items
 def pytest_collection_modifyitems(config, items):
-    """Mark the browser tests, and run each browser module's tests in file order, together.
-
-    Each module runs on its own stack (the ``stack`` fixture is module-scoped), so modules run
-    in any order; inside a module the tests follow a coach's steps on one page (load, start a
-    session, coach, undo, ...), so they keep the order of the file.
-    """
+    """Mark the browser tests. Each module runs on its own stack (the ``stack`` fixture is
+    module-scoped, and pytest-randomly keeps a module's tests together); inside a module every
+    test makes the state it needs, so the tests run alone and in any order."""
     here = Path(__file__).parent
-    by_module: dict[str, list] = {}
     for item in items:
         if Path(str(item.fspath)).is_relative_to(here):
             item.add_marker(pytest.mark.browser)
             item.add_marker(pytest.mark.integration)
-            by_module.setdefault(str(item.fspath), []).append(item)
-    if not by_module:
-        return
-    ordered = {m: iter(sorted(group, key=lambda it: it.location[1])) for m, group in by_module.items()}
-    items[:] = [next(ordered[str(it.fspath)]) if str(it.fspath) in ordered else it for it in items]
 
 
 def _newest_source() -> float:

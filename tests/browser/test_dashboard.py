@@ -1,9 +1,10 @@
 """The dashboard in real Chromium against a real stack (issue 4, "Tests").
 
-The tests of this module share one stack and one coach page and build on one another, in
-order: load -> session -> plots -> coaching by pointer (mouse, then touch) -> switch back /
-undo -> save, export, load -> a watcher's controls are off -> the sim is killed and restarted -> the
-API is killed and restarted (the page reconnects by itself).
+The tests of this module share one stack (router, service, API, a simulated planar3 ``r1``);
+each makes its own session of ``r1`` and its own page (the session before is deleted), so they
+run alone and in any order: load, start a session and see the plots, coach by pointer (mouse,
+touch), switch back and undo, save / export / load, a watcher's controls, the sim killed and
+restarted, the API killed and restarted (the page reconnects by itself).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from playwright.sync_api import TimeoutError as PlaywrightTimeout
 from playwright.sync_api import expect
 
 from tests.browser.conftest import VIEWPORT, ConsoleLog
-from tests.support.stack import get_json, wait_until
+from tests.support.stack import auth, commanding_session, get_json, wait_until
 
 RID = "r1"
 # The paper's push-in (Fig. 2): o just below the circle centred (1.8, 0.1), radius 0.6; d up.
@@ -98,29 +99,94 @@ def telemetry(page):
 
 
 # ----------------------------------------------------------------------------- fixtures
+# Each test makes the session it needs (one session per robot: the one before it is deleted).
 
 @pytest.fixture(scope="module")
-def context(browser):
-    ctx = browser.new_context(viewport=VIEWPORT, accept_downloads=True)
-    yield ctx
-    ctx.close()
+def made_sessions() -> dict[str, str]:
+    """The sessions this module made, ``{session_id: coach_token}``."""
+    return {}
 
 
-@pytest.fixture(scope="module")
-def coach(context, stack):
-    """The coach's page (its console is recorded)."""
-    page = context.new_page()
+@pytest.fixture
+def free_robot(stack, made_sessions):
+    """``r1`` without a session (the sessions of the tests before are deleted)."""
+    for sid, token in list(made_sessions.items()):
+        r = httpx.delete(f"{stack.api_url}/api/sessions/{sid}", headers=auth(token), timeout=30)
+        assert r.status_code in (200, 404), r.text
+        del made_sessions[sid]
+    wait_until(lambda: session_of(stack) is None, 10, message="r1 without a session")
+
+
+@pytest.fixture
+def coach_session(stack, made_sessions, free_robot) -> tuple[str, str]:
+    """(session_id, coach_token) of a new session on r1 that commands it (made over REST)."""
+    sid, token, client = commanding_session(stack, RID)
+    client.close()
+    made_sessions[sid] = token
+    return sid, token
+
+
+def open_page(browser, stack, sid: str | None = None, token: str | None = None, **context_args):
+    """A fresh browser context (its own storage) and page; with ``sid``, showing that session,
+    and with ``token`` too, as its coach."""
+    ctx = browser.new_context(viewport=VIEWPORT, accept_downloads=True, **context_args)
+    init = ""
+    if sid:
+        init += f"sessionStorage.setItem('dmpCoach.view', JSON.stringify({json.dumps({'sessionId': sid})}));"
+    if sid and token:
+        init += f"localStorage.setItem('dmpCoach.tokens', JSON.stringify({json.dumps({sid: token})}));"
+    if init:
+        ctx.add_init_script(init)
+    page = ctx.new_page()
     page.console_log = ConsoleLog(page)
     page.set_default_timeout(15_000)
     page.goto(f"{stack.api_url}/")
-    yield page
-    page.close()
+    return ctx, page
+
+
+@pytest.fixture
+def page(browser, stack):
+    """A fresh page on the dashboard, no session chosen."""
+    ctx, pg = open_page(browser, stack)
+    yield pg
+    ctx.close()
+
+
+@pytest.fixture
+def coach(browser, stack, coach_session):
+    """The coach's page on a new session of r1 (its token in the page's storage), streaming."""
+    sid, token = coach_session
+    ctx, pg = open_page(browser, stack, sid, token)
+    expect(pg.get_by_test_id("role")).to_have_attribute("data-role", "coach")
+    pg.wait_for_function("window.dmpCoach.pathView.current.length > 10")
+    pg.wait_for_function("window.dmpCoach.stats.ws === 'open'")
+    pg.wait_for_function("window.dmpCoach.stats.gestureWs === 'open' && window.dmpCoach.stats.gestureRole === 'coach'")
+    pg.sid, pg.token = sid, token
+    yield pg
+    ctx.close()
+
+
+def coach_a_step_over_rest(stack, sid: str, token: str) -> dict:
+    """One finished coaching step over REST: the push-in streamed (a REST gesture lasts 200 ms,
+    so it is renewed) until the path has moved along d at o, then stopped. Returns the path."""
+    with httpx.Client(base_url=stack.api_url, headers=auth(token), timeout=30) as c:
+        assert c.post(f"/api/sessions/{sid}/coaching/start").status_code == 200
+        gesture = {"kind": "point", "o": list(PUSH_O[:2]), "d": list(PUSH_D[:2])}
+
+        def pushed():
+            assert c.post(f"/api/sessions/{sid}/gestures", json={"gestures": [gesture]}).status_code == 200
+            return displacement_along(c.get(f"/api/sessions/{sid}/path").json(), PUSH_O, PUSH_D) > 0.02
+
+        wait_until(pushed, 60, 0.05, message="the REST push-in to move the path")
+        c.post(f"/api/sessions/{sid}/gestures", json={"gestures": [{"kind": "release"}]})
+        r = c.post(f"/api/sessions/{sid}/coaching/stop")
+        assert r.status_code == 200, r.text
+        return c.get(f"/api/sessions/{sid}/path").json()
 
 
 # ----------------------------------------------------------------------------- tests
 
-def test_page_loads_without_console_errors_and_lists_the_live_robot(coach, stack, screenshot):
-    page = coach
+def test_page_loads_without_console_errors_and_lists_the_live_robot(page, stack, screenshot):
     expect(page).to_have_title("dmp-coach · dashboard")
     expect(page.get_by_test_id("robot-list").locator(f'[data-robot="{RID}"]')).to_be_visible()
     expect(page.get_by_test_id("api-status")).to_have_attribute("data-state", "ok")
@@ -139,8 +205,8 @@ def test_page_loads_without_console_errors_and_lists_the_live_robot(coach, stack
     screenshot(page, "01-loaded")
 
 
-def test_a_session_starts_and_the_plots_receive_data(coach, stack, screenshot):
-    page = coach
+def test_a_session_starts_and_the_plots_receive_data(free_robot, page, stack, screenshot, made_sessions):
+    expect(page.locator(f'#robot-list [data-robot="{RID}"]')).to_be_visible()
     click_expecting(page, "start-session", "ok", "Session started")
     expect(page.get_by_test_id("role")).to_have_attribute("data-role", "coach")
     sess = session_of(stack)
@@ -149,6 +215,7 @@ def test_a_session_starts_and_the_plots_receive_data(coach, stack, screenshot):
     # The coach token is kept for the session (survives a reload of the page).
     tokens = json.loads(page.evaluate("localStorage.getItem('dmpCoach.tokens')"))
     assert tokens.get(sid)
+    made_sessions[sid] = tokens[sid]
     expect(page.locator(f'#session-list li[data-sid="{sid}"]')).to_have_class("session selected")
 
     # Plots: what the charts hold, not that a canvas exists (how fast telemetry comes is for
@@ -178,6 +245,7 @@ def test_a_session_starts_and_the_plots_receive_data(coach, stack, screenshot):
 def test_pointer_drag_streams_gestures_and_moves_the_path_along_the_drag(coach, stack, screenshot):
     page = coach
     sess = session_of(stack)
+    assert sess["session_id"] == page.sid
     before = api_json(stack, f"/api/sessions/{sess['session_id']}/path")
     assert max_difference(before) < 1e-6, "current path should start as the original"
 
@@ -222,10 +290,9 @@ def test_pointer_drag_streams_gestures_and_moves_the_path_along_the_drag(coach, 
     screenshot(page, "04-coached")
 
 
-def test_touch_drag_works_like_the_mouse_and_pull_reverses_d(browser, coach, stack):
+def test_touch_drag_works_like_the_mouse_and_pull_reverses_d(browser, stack, coach_session):
     """A touch on a touch-enabled page (the coach's token in storage): pull mode, coaching off."""
-    sid = session_of(stack)["session_id"]
-    token = json.loads(coach.evaluate("localStorage.getItem('dmpCoach.tokens')"))[sid]
+    sid, token = coach_session
     ctx = browser.new_context(viewport=VIEWPORT, has_touch=True, is_mobile=False)
     try:
         ctx.add_init_script(
@@ -260,10 +327,9 @@ def test_touch_drag_works_like_the_mouse_and_pull_reverses_d(browser, coach, sta
 
 
 def test_switch_back_and_undo_change_the_path_back(coach, stack, screenshot):
-    page = coach
-    sid = session_of(stack)["session_id"]
+    page, sid = coach, coach.sid
     url = f"/api/sessions/{sid}/path"
-    coached = api_json(stack, url)
+    coached = coach_a_step_over_rest(stack, sid, coach.token)
     assert displacement_along(coached, PUSH_O, PUSH_D) > 0.01
 
     click_expecting(page, "btn-original", "ok", "original pattern")
@@ -274,12 +340,6 @@ def test_switch_back_and_undo_change_the_path_back(coach, stack, screenshot):
     click_expecting(page, "btn-coached", "ok", "coached pattern")
     wait_until(lambda: displacement_along(api_json(stack, url), PUSH_O, PUSH_D) > 0.01, 5,
                message="the coached path again")
-
-    # Save it before undoing (the save must appear in the behaviour list).
-    page.get_by_test_id("save-name").fill("pushed in")
-    click_expecting(page, "btn-save", "ok", "Saved")
-    expect(page.locator('#behaviour-list li[data-name="pushed in"]')).to_be_visible()
-    assert any(b["name"] == "pushed in" for b in api_json(stack, "/api/behaviours"))
 
     click_expecting(page, "btn-undo", "ok", "undone")
     wait_until(lambda: max_difference(api_json(stack, url)) < 1e-3, 5, message="undo to restore the path")
@@ -292,28 +352,37 @@ def test_switch_back_and_undo_change_the_path_back(coach, stack, screenshot):
 
 
 def test_saved_behaviour_exports_and_loads(coach, stack, screenshot):
-    page = coach
-    item = page.locator('#behaviour-list li[data-name="pushed in"]')
+    page, sid = coach, coach.sid
+    coach_a_step_over_rest(stack, sid, coach.token)
+    # saved (it appears in the behaviour list), then undone: loading it must bring it back
+    name = f"pushed in {sid}"
+    page.get_by_test_id("save-name").fill(name)
+    click_expecting(page, "btn-save", "ok", "Saved")
+    item = page.locator(f'#behaviour-list li[data-name="{name}"]')
+    expect(item).to_be_visible()
+    assert any(b["name"] == name for b in api_json(stack, "/api/behaviours"))
+    click_expecting(page, "btn-undo", "ok", "undone")
+    wait_until(lambda: max_difference(api_json(stack, f"/api/sessions/{sid}/path")) < 1e-3, 5,
+               message="undo to restore the path")
     since = feedback_count(page)
     with page.expect_download() as dl:
         item.get_by_role("button", name="Export").click()
     exported = json.loads(open(dl.value.path()).read())
     assert exported, "empty export"
-    assert "pushed in" in json.dumps(exported)
+    assert name in json.dumps(exported)
     expect_feedback(page, since, "ok", "Exported")
 
-    sid = session_of(stack)["session_id"]
     click_expecting(page, item.get_by_role("button", name="Load"), "ok", "Loaded")
     wait_until(lambda: displacement_along(api_json(stack, f"/api/sessions/{sid}/path"), PUSH_O, PUSH_D) > 0.01, 5,
                message="the loaded behaviour's path")
     screenshot(page, "07-loaded")
 
 
-def test_a_watcher_sees_the_session_but_its_controls_are_off(browser, coach, stack, screenshot):
+def test_a_watcher_sees_the_session_but_its_controls_are_off(browser, stack, coach_session, screenshot):
     """A fresh browser (no token) watches: the plots stream; the controls are disabled with the
     reason (tests/browser/test_tokens.py has the details) and a drag sends nothing."""
+    sid = coach_session[0]
     sess = session_of(stack)
-    sid = sess["session_id"]
     ctx = browser.new_context(viewport=VIEWPORT)  # fresh storage: no token
     try:
         page = ctx.new_page()
@@ -365,7 +434,7 @@ def test_the_stream_reconnects_by_itself_and_keeps_the_coach_in_control(coach, s
     page = coach
     ws = page.get_by_test_id("ws-status")
     expect(ws).to_have_attribute("data-state", "ok")
-    sid = session_of(stack)["session_id"]
+    sid = page.sid
     stack.kill_api()
     expect(ws).to_have_attribute("data-state", "down", timeout=10_000)
     expect(page.get_by_test_id("api-status")).to_have_attribute("data-state", "down", timeout=10_000)
@@ -381,7 +450,10 @@ def test_the_stream_reconnects_by_itself_and_keeps_the_coach_in_control(coach, s
     expect(page.get_by_test_id("chip-coaching")).to_have_attribute("data-value", "paused")
     n = page.evaluate("window.dmpCoach.stats.telemetry")
     page.wait_for_function(f"window.dmpCoach.stats.telemetry > {n + 25}")
-    # The plots kept their buffers and never hold more than their fixed capacity.
+    # The plots kept their buffers and never hold more than their fixed capacity; once they hold
+    # more than 10 s of samples they show the newest 10 s.
+    page.wait_for_function("(() => { const t = window.dmpCoach.charts.joints.data[0];"
+                           " return t.length > 1 && t[t.length - 1] - t[0] > 10.2; })()", timeout=30_000)
     assert page.evaluate("window.dmpCoach.charts.joints.data[0].length") <= 1024
     span = page.evaluate("(() => { const s = window.dmpCoach.charts.joints.plot.scales.x; return s.max - s.min; })()")
     assert span == pytest.approx(10.0, abs=0.05)
@@ -456,17 +528,12 @@ def mocked_stream(browser, stack):
         ctx.close()
 
 
-def test_a_stalled_stream_does_not_hide_what_a_control_changed(coach, stack, mocked_stream):
+def test_a_stalled_stream_does_not_hide_what_a_control_changed(stack, coach_session, mocked_stream):
     """The chips show the telemetry only while it is fresh; once the stream stalls they show the
     session state from the API, so a successful Start shows "on" at once."""
-    sid = session_of(stack)["session_id"]
-    token = json.loads(coach.evaluate("localStorage.getItem('dmpCoach.tokens')"))[sid]
-    # coaching paused, whatever the tests before left (REST, the coach's token)
-    headers = {"Authorization": f"Bearer {token}"}
-    if session_of(stack)["coaching"] == "off":
-        assert httpx.post(f"{stack.api_url}/api/sessions/{sid}/coaching/start", headers=headers).status_code == 200
-    if session_of(stack)["coaching"] == "on":
-        assert httpx.post(f"{stack.api_url}/api/sessions/{sid}/coaching/pause", headers=headers).status_code == 200
+    sid, token = coach_session
+    for action in ("start", "pause"):  # coaching paused (REST, the coach's token)
+        assert httpx.post(f"{stack.api_url}/api/sessions/{sid}/coaching/{action}", headers=auth(token)).status_code == 200
     page, sockets = mocked_stream(sid, token)
     expect(page.get_by_test_id("role")).to_have_attribute("data-role", "coach")
     session = page.evaluate("window.dmpCoach.state.session")
@@ -486,13 +553,12 @@ def test_a_stalled_stream_does_not_hide_what_a_control_changed(coach, stack, moc
     expect(chip).to_have_attribute("data-value", "paused")
 
 
-def test_an_hour_of_telemetry_through_the_socket_handler_keeps_the_plots_memory_flat(stack, mocked_stream):
+def test_an_hour_of_telemetry_through_the_socket_handler_keeps_the_plots_memory_flat(stack, coach_session, mocked_stream):
     """180 000 telemetry messages (an hour at 50 Hz) through the page's socket message handler
     (``dmpCoach.receive``, what the WebSocket calls) on a page showing the session: the charts
     keep fixed buffers and are redrawn up to the newest sample, the readout follows, and the JS
     heap does not grow."""
-    sid = session_of(stack)["session_id"]
-    page, _ = mocked_stream(sid)  # a watcher; the test is the stream
+    page, _ = mocked_stream(coach_session[0])  # a watcher; the test is the stream
     session = page.evaluate("window.dmpCoach.state.session")
     template = synthetic_telemetry(session, 0.0)
     cdp = page.context.new_cdp_session(page)
