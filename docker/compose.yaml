@@ -46,6 +46,8 @@ services:
     environment:
       DMP_COACH_ZENOH_USER: service
       DMP_COACH_ZENOH_PASSWORD: ${DMP_COACH_SERVICE_PASSWORD:-change-me-service}
+    # lets the scheduler thread take SCHED_FIFO priority (README, "Control loop")
+    cap_add: [SYS_NICE]
     volumes:
       - coach-data:/data
     ports:

@@ -42,6 +42,7 @@ def sim(
     zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help="zenoh usrpwd user [DMP_COACH_ZENOH_USER; default: the 'robot' user of --data-dir, if it has credentials]"),
     zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help="zenoh usrpwd password [DMP_COACH_ZENOH_PASSWORD]"),
     zenoh_password_file: Optional[Path] = typer.Option(None, "--zenoh-password-file", help="file whose first line is the zenoh password [DMP_COACH_ZENOH_PASSWORD_FILE]"),
+    realtime_priority: int = typer.Option(0, "--realtime-priority", min=0, max=99, help="SCHED_FIFO priority of the simulation loop if allowed (root / CAP_SYS_NICE); 0 = normal, the default: a simulated robot must not take the CPU from the service that commands it (docs/architecture.md)"),
     log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING, ERROR"),
 ) -> None:
     """Run simulated robots (one, or --count of one model): each follows its joint commands within its limits and publishes its joint states."""
@@ -96,6 +97,10 @@ def sim(
         names = rids[0] if count == 1 else f"{rids[0]} ... {rids[-1]}"
         typer.echo(f"robot {names} ({model.name}, {model.n_joints} joints) on {settings.zenoh_connect} at {rate:g} Hz",
                    err=True)
+        if realtime_priority:  # the loop runs in this thread
+            from server.realtime import set_realtime_priority
+
+            set_realtime_priority(realtime_priority)
         simulator.run()
     finally:
         try:

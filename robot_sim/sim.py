@@ -17,7 +17,7 @@ robot id it
 
 The per-sample Python cost is kept low: commands wait in a zenoh ``RingChannel(1)`` per robot
 (no Python callback per sample; a newer command replaces an unread one) and are read with
-``try_recv`` at the start of each tick; they are checked by ``parse_command`` (plain ``json``
+``try_recv`` at the start of each tick; they are checked by ``parse_command`` (``orjson``
 and one numpy conversion, no schema object); the tracking model runs on ``(count, n_joints)``
 arrays; states are formatted straight to JSON bytes (``state_format``).
 
@@ -58,6 +58,7 @@ import time
 from typing import Sequence
 
 import numpy as np
+import orjson
 
 from server.realtime import DeadlineLoop
 from server.wire import keys
@@ -98,7 +99,8 @@ def _non_finite_literal(name: str):
     raise CommandRejected("non_finite", f"{name} is not a finite number")
 
 
-# One decoder for every command: json.loads(..., parse_constant=...) would build one per call.
+# The decoder that says why orjson refused a command: json.loads(..., parse_constant=...)
+# would build one per call.
 _DECODE = json.JSONDecoder(parse_constant=_non_finite_literal).decode
 _NUMBER_TYPES = frozenset((int, float))
 
@@ -127,11 +129,14 @@ def parse_command(data, n_joints: int) -> tuple[list, list, int]:
     if len(data) > MAX_COMMAND_BYTES:
         raise CommandRejected("size", f"payload of {len(data)} bytes exceeds {MAX_COMMAND_BYTES}")
     try:
-        obj = _DECODE(data if isinstance(data, str) else bytes(data).decode("utf-8"))
-    except CommandRejected:
-        raise
-    except (ValueError, RecursionError, TypeError) as exc:  # UnicodeDecodeError is a ValueError
-        raise CommandRejected("schema", f"malformed JSON: {str(exc)[:100]}") from None
+        obj = orjson.loads(data)  # fast; refuses NaN / Infinity literals and non-UTF-8
+    except (ValueError, TypeError):
+        try:  # a refused payload: the plain decoder says why (a non-finite literal, or malformed)
+            obj = _DECODE(data if isinstance(data, str) else bytes(data).decode("utf-8"))
+        except CommandRejected:
+            raise
+        except (ValueError, RecursionError, TypeError) as exc:  # UnicodeDecodeError is a ValueError
+            raise CommandRejected("schema", f"malformed JSON: {str(exc)[:100]}") from None
     if type(obj) is not dict:
         raise CommandRejected("schema", f"expected a JSON object, got {type(obj).__name__}")
     if not COMMAND_FIELDS.issuperset(obj):

@@ -34,8 +34,9 @@ class Settings(BaseSettings):
     control_period_s: float = 0.002
     telemetry_period_s: float = 0.02
     gesture_timeout_s: float = 0.2
-    #: SCHED_FIFO priority of the service's scheduler thread when the process may set it; 0: never
-    realtime_priority: int = Field(0, ge=0, le=99)
+    #: SCHED_FIFO priority of the service's scheduler thread when the process may set it (root or
+    #: CAP_SYS_NICE; otherwise it runs at normal priority, logged); 0: never
+    realtime_priority: int = Field(50, ge=0, le=99)
     #: record every session to MCAP in DATA_DIR/recordings
     record_sessions: bool = True
 

@@ -197,6 +197,11 @@ class LoopBatch:
         """Write row s's phase back to its loop's phase source (what ``state()`` reports)."""
         self.loops[s].phase_source.phase = float(self.phase[s])
 
+    def sync_phases(self) -> None:
+        """:meth:`sync_phase` of every row (rows that did not tick keep their phase)."""
+        for loop, phase in zip(self.loops, self.phase.tolist()):
+            loop.phase_source.phase = phase
+
     def set_phase(self, s: int, phase: float) -> None:
         self.phase[s] = phase
         self.loops[s].phase_source.phase = float(phase)

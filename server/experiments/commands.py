@@ -194,13 +194,19 @@ def bench_tick(
 @bench_app.command("latency")
 def bench_latency(
     gestures: Annotated[int, typer.Option(min=100, max=100000, help="number of gestures (one every 10 ms)")] = 2000,
+    compare_open: Annotated[int, typer.Option("--compare-open", min=0, max=20, help="also N pairs of runs, closed fabric then open (router --open), for the cost of authentication and access control")] = 0,
     json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
 ) -> None:
     """Gesture on Zenoh -> first joint command reflecting it, p50/p99, beside zenoh's raw round trip,
     on the deployment of `up` with one robot (`bench scale --robots 1` with a gesture count)."""
-    from server.service.bench_scale import GESTURE_PERIOD_S, BenchError, scale_benchmark
+    from server.service.bench_scale import GESTURE_PERIOD_S, BenchError, compare_fabrics, scale_benchmark
 
     try:
+        if compare_open:
+            result = scale_benchmark([], gestures * GESTURE_PERIOD_S, runs=[(1, o) for _ in range(compare_open)
+                                                                             for o in (False, True)])
+            write_json({"benchmark": "latency", "compare_open": compare_fabrics(result["runs"]), **result}, json_out)
+            return
         result = scale_benchmark([1], gestures * GESTURE_PERIOD_S)
     except BenchError as error:
         fail(str(error))

@@ -119,6 +119,8 @@ class DeadlineLoop:
         self.late = 0
         self.skipped = 0
         self.tick_errors = 0
+        self.late_started = 0  # ticks whose step began more than half a period after its deadline
+        self.overran = 0  # ticks whose step took longer than a period
         self.max_lateness = 0.0
         self.busy = 0.0
         self.max_step = 0.0
@@ -171,6 +173,8 @@ class DeadlineLoop:
                         break
                     continue  # re-read the clock: a wait may end early
                 lag = now - deadline
+                if lag > 0.5 * period:
+                    self.late_started += 1
                 if lag > limit:
                     missed = int(lag // period)
                     self.skipped += missed
@@ -184,6 +188,8 @@ class DeadlineLoop:
                 done = clock()
                 busy = done - now
                 self.busy += busy
+                if busy > period:
+                    self.overran += 1
                 if busy > self.max_step:
                     self.max_step = busy
                 self.ticks += 1
@@ -211,7 +217,9 @@ class DeadlineLoop:
         dict
             ``period_s``; ``ticks`` (steps run); ``late`` (ticks that finished after the next
             deadline, skipped ones included); ``skipped``; ``tick_errors``; ``late_share``
-            (``late / (ticks + skipped)``); ``max_lateness_s``; ``lateness_p99_s``;
+            (``late / (ticks + skipped)``); ``late_started`` (steps that began more than half a
+            period after their deadline: the thread woke late) and ``overran`` (steps longer
+            than a period), the two causes of a late tick; ``max_lateness_s``; ``lateness_p99_s``;
             ``busy_s`` (seconds spent in ``step``); ``step_mean_us``; ``step_max_us``;
             ``elapsed_s`` (since ``run`` began, to the last tick); ``running``.
         """
@@ -226,6 +234,8 @@ class DeadlineLoop:
             "skipped": skipped,
             "tick_errors": self.tick_errors,
             "late_share": self.late / max(ticks + skipped, 1),
+            "late_started": self.late_started,
+            "overran": self.overran,
             "max_lateness_s": self.max_lateness,
             "lateness_p99_s": self.lateness_quantile(0.99),
             "busy_s": self.busy,

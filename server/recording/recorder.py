@@ -2,10 +2,13 @@
 
 The control thread calls :class:`SessionRecorder`'s ``state`` / ``command`` / ``telemetry`` /
 ``gesture`` / ``event`` at up to 500 Hz; each call only appends a tuple to a bounded queue
-(O(1), never blocks, never raises: a full queue drops the message and counts it). A writer
-thread encodes the messages as JSON, packs them into zstd-compressed MCAP chunks of about
-``CHUNK_BYTES`` (or ``CHUNK_SECONDS`` of data) and appends each finished chunk, with its
-message indexes, to the current *segment* file of the session's directory.
+(O(1), never blocks, never raises: a full queue drops the message and counts it). The queued
+messages are encoded as JSON into MCAP chunks of about ``CHUNK_BYTES`` (or ``CHUNK_SECONDS`` of
+data); a writer thread compresses each finished chunk (zstd) and appends it, with its message
+indexes, to the current *segment* file of the session's directory. Who encodes: the writer
+thread by default; in the service, the scheduler, in the slack after each tick
+(``encode_in_writer=False``, :meth:`SessionRecorder.encode_pending`), so that no other Python
+thread holds the interpreter lock while the control thread needs it.
 
 Bounded on disk: a segment is closed at ``cap_bytes / SEGMENTS_PER_CAP``; when the segments
 together exceed ``cap_bytes`` the oldest are deleted, and their chunks and messages counted
@@ -41,6 +44,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
+import orjson
 import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
@@ -51,7 +55,6 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
-    MessageIndex,
     Metadata,
     MetadataIndex,
     Schema,
@@ -81,7 +84,9 @@ QUEUE_LIMIT = 20_000
 #: Messages the writer encodes per turn before letting a snapshot in.
 DRAIN_BATCH = 2_000
 #: The writer's poll period when the queue is empty, seconds.
-POLL_S = 0.02
+POLL_S = 0.1
+#: Without ``encode_in_writer``, the writer wakes at least this often (time-based chunk ends), s.
+WRITER_WAKE_S = 1.0
 #: A snapshot nobody read for this long is released, seconds.
 SNAPSHOT_TTL_S = 120.0
 #: Snapshots alive at once (the oldest is released when another is opened).
@@ -167,13 +172,22 @@ def _json_default(value):
     raise TypeError(f"{type(value).__name__} is not JSON serialisable")
 
 
+def _message_index(channel_id: int, flat: list[int]) -> bytes:
+    """A MessageIndex record (``mcap.records.MessageIndex.write``'s bytes) from the flat list
+    ``[log time, offset, ...]``, packed in one call (the chunk's index is built under the
+    interpreter lock: one ``struct.pack`` per entry held it for milliseconds)."""
+    body = struct.pack(f"<HI{len(flat)}Q", channel_id, 8 * len(flat), *flat)
+    return struct.pack("<BQ", Opcode.MESSAGE_INDEX, len(body)) + body
+
+
 def _dumps(obj) -> bytes:
+    # json, not orjson: a NaN must be refused (counted), not written as null
     return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_json_default).encode("utf-8")
 
 
 def _as_dict(payload) -> dict:
     if isinstance(payload, (bytes, bytearray, memoryview)):
-        return json.loads(bytes(payload))
+        return orjson.loads(payload)
     if hasattr(payload, "model_dump"):
         return payload.model_dump(mode="json", exclude_none=True)
     return dict(payload)
@@ -236,7 +250,8 @@ class SessionRecorder:
     not changed after the call, or the JSON bytes already published (cheapest: no encoding).
     """
 
-    def __init__(self, directory: Path, session_id: str, *, robot: dict, cap_bytes: int = DEFAULT_CAP_BYTES):
+    def __init__(self, directory: Path, session_id: str, *, robot: dict, cap_bytes: int = DEFAULT_CAP_BYTES,
+                 encode_in_writer: bool = True):
         if not valid_id(session_id):
             raise ValueError(f"invalid session id {session_id!r}")
         cap_bytes = int(cap_bytes)
@@ -268,7 +283,7 @@ class SessionRecorder:
         self._segments: list[_Segment] = []
         self._next_segment = 1
         self._chunk = bytearray()  # the records of the chunk in progress
-        self._indices: dict[int, list[tuple[int, int]]] = {}
+        self._indices: dict[int, list[int]] = {}  # channel id -> [log time, offset, log time, ...]
         self._chunk_start = self._chunk_end = 0
         self._chunk_messages = 0
         self._chunk_opened = 0.0
@@ -281,6 +296,10 @@ class SessionRecorder:
         self._write_errors = 0
         self._open_segment()
 
+        # False: the owner encodes the queue (``encode_pending``, the service's scheduler in the
+        # slack of its ticks) and the writer thread only compresses and writes finished chunks
+        self.encode_in_writer = bool(encode_in_writer)
+        self._chunk_full = threading.Event()
         self._closed = False
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"recorder-{session_id}", daemon=True)
@@ -315,14 +334,37 @@ class SessionRecorder:
         self._put(5, t, (kind, detail))
 
     # ------------------------------------------------------------------ writer thread
+    def encode_pending(self, limit: int) -> int:
+        """Encode up to ``limit`` queued messages into the chunk in progress, if that can be done
+        at once: never waits for the lock, never compresses (a full chunk is left to the writer
+        thread). Returns how many were encoded (0: nothing to do now)."""
+        if not self._queue or len(self._chunk) >= self.chunk_bytes:
+            return 0
+        if not self._lock.acquire(blocking=False):
+            return 0
+        try:
+            n = self._drain(limit, finish=False)
+        finally:
+            self._lock.release()
+        if len(self._chunk) >= self.chunk_bytes:
+            self._chunk_full.set()  # the writer finishes it
+        return n
+
     def _run(self) -> None:
         while not self._stop.is_set():
             try:
-                if self._queue:
+                if self.encode_in_writer and self._queue:
                     with self._lock:
                         self._drain(DRAIN_BATCH)
-                else:
+                elif len(self._chunk) >= self.chunk_bytes:  # filled by ``encode_pending``
+                    with self._lock:
+                        self._finish_chunk()
+                elif self.encode_in_writer:
                     time.sleep(POLL_S)
+                    self._expire_snapshots()
+                else:  # woken when a chunk is full: no polling (no thread waking for the GIL)
+                    self._chunk_full.wait(WRITER_WAKE_S)
+                    self._chunk_full.clear()
                     self._expire_snapshots()
                 if self._chunk_messages and time.monotonic() - self._chunk_opened > CHUNK_SECONDS:
                     with self._lock:
@@ -331,22 +373,26 @@ class SessionRecorder:
                 log.exception("recording %s: writer error", self.session_id)
                 time.sleep(1.0)
 
-    def _drain(self, limit: int | None = None) -> None:
-        """Encode queued messages into the current chunk (caller holds the lock)."""
+    def _drain(self, limit: int | None = None, finish: bool = True) -> int:
+        """Encode queued messages into the current chunk (caller holds the lock); with
+        ``finish`` False, stop when the chunk is full instead of finishing it. Returns how many."""
         n = 0
         queue = self._queue
         while queue and (limit is None or n < limit):
+            if not finish and len(self._chunk) >= self.chunk_bytes:
+                break
             channel_id, t, payload = queue.popleft()
             n += 1
             try:
-                self._add(channel_id, t, payload)
+                self._add(channel_id, t, payload, finish)
             except Exception as exc:  # bad payload: counted, never raised to anyone
                 self._invalid += 1
                 if self._invalid <= 5 or self._invalid % 1000 == 0:
                     log.warning("recording %s: %s message not recorded (%d so far): %s",
                                 self.session_id, self._topics[channel_id - 1], self._invalid, exc)
+        return n
 
-    def _add(self, channel_id: int, t: float, payload) -> None:
+    def _add(self, channel_id: int, t: float, payload, finish: bool = True) -> None:
         t = float(t)
         if not (math.isfinite(t) and t >= 0.0):
             raise ValueError(f"log time {t!r} is not a finite time >= 0")
@@ -357,7 +403,7 @@ class SessionRecorder:
             self._chunk_start = self._chunk_end = log_time
             self._chunk_opened = time.monotonic()
         seq = self._sequence[channel_id] = (self._sequence[channel_id] + 1) & 0xFFFFFFFF
-        self._indices.setdefault(channel_id, []).append((log_time, len(buf)))
+        self._indices.setdefault(channel_id, []).extend((log_time, len(buf)))
         # one Message record (opcode, length, channel, sequence, log and publish time, data)
         buf += _MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, seq, log_time, log_time)
         buf += data
@@ -367,7 +413,7 @@ class SessionRecorder:
             self._chunk_end = log_time
         self._chunk_messages += 1
         self._messages += 1
-        if len(buf) >= self.chunk_bytes:
+        if finish and len(buf) >= self.chunk_bytes:
             self._finish_chunk()
 
     def _open_segment(self) -> None:
@@ -391,10 +437,10 @@ class SessionRecorder:
         index_offsets = {}
         counts = {}
         for cid in sorted(self._indices):
-            records = self._indices[cid]
+            flat = self._indices[cid]
             index_offsets[cid] = rb.count
-            counts[cid] = len(records)
-            MessageIndex(channel_id=cid, records=records).write(rb)
+            counts[cid] = len(flat) // 2
+            rb.write(_message_index(cid, flat))
         blob = rb.end()
         ref = _ChunkRef(offset=0, chunk_length=chunk_length, index_offsets=index_offsets,
                         index_length=len(blob) - chunk_length, start=self._chunk_start, end=self._chunk_end,
@@ -640,6 +686,7 @@ class SessionRecorder:
             return None
         self._closed = True
         self._stop.set()
+        self._chunk_full.set()  # a writer waiting for a full chunk wakes now
         self._thread.join(timeout=10)
         kept = None
         try:

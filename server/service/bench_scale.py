@@ -105,10 +105,11 @@ def _say(text: str) -> None:
 class Deployment:
     """Router, service and sim hosts for ``n`` robots, as separate processes (``close`` stops them)."""
 
-    def __init__(self, n: int, work_dir: Path):
+    def __init__(self, n: int, work_dir: Path, open_fabric: bool = False):
         from server.stack.supervisor import Supervisor
 
         self.n = n
+        self.open_fabric = bool(open_fabric)
         self.work_dir = Path(work_dir)
         self.data_dir = self.work_dir / "data"
         self.data_dir.mkdir(parents=True, exist_ok=True)
@@ -129,9 +130,11 @@ class Deployment:
         from server.stack.commands import build_plan
         from server.wire.credentials import ensure_credentials
 
-        self.credentials = ensure_credentials(self.data_dir)  # as `up` does at its first start
+        if not self.open_fabric:
+            self.credentials = ensure_credentials(self.data_dir)  # as `up` does at its first start
         plan = build_plan(data_dir=self.data_dir, api_port=_free_port(), zenoh_port=self.zenoh_port,
-                          robots=["planar3"], meshcat=False, meshcat_port=7000, service_id=SERVICE_ID)
+                          robots=["planar3"], meshcat=False, meshcat_port=7000, service_id=SERVICE_ID,
+                          open_fabric=self.open_fabric)
         specs = {spec.name.split(" ")[0]: spec for spec in plan}
         return specs["router"], specs["service"], specs["sim"]
 
@@ -164,12 +167,13 @@ class Deployment:
         from server.wire.credentials import COMMAND_IDENTITY
         from server.wire.fabric import open_session
 
-        cred = self.credentials.of(COMMAND_IDENTITY["bench"])
+        cred = None if self.open_fabric else self.credentials.of(COMMAND_IDENTITY["bench"])
         give_up = threading.Event()
         timer = threading.Timer(30.0, give_up.set)  # the router is up: this is only a bound
         timer.start()
         try:
-            self.client, self.echo = (open_session(self.endpoint, user=cred.user, password=cred.password,
+            self.client, self.echo = (open_session(self.endpoint, user=cred.user if cred else None,
+                                                   password=cred.password if cred else None,
                                                    wait=True, stop=give_up) for _ in range(2))
         except Exception as exc:
             raise BenchError(f"cannot open a zenoh session to {self.endpoint}: {str(exc).splitlines()[0]}") from None
@@ -297,10 +301,11 @@ def _window(before: dict[str, dict], after: dict[str, dict]) -> dict:
             "late_share": late / due if due else None, "lateness_p99_ms": p99, "max_lateness_ms": worst}
 
 
-def run_count(n: int, duration_s: float) -> dict:
-    """Measure one robot count (see the module docstring)."""
+def run_count(n: int, duration_s: float, open_fabric: bool = False) -> dict:
+    """Measure one robot count (see the module docstring); ``open_fabric``: on a router without
+    authentication and access control (the comparison of ``bench latency --compare-open``)."""
     with tempfile.TemporaryDirectory(prefix="dmp-coach-scale-") as tmp:
-        dep = Deployment(n, Path(tmp))
+        dep = Deployment(n, Path(tmp), open_fabric=open_fabric)
         try:
             _say(f"{n} robot(s): starting router, service and {len(dep.hosts)} sim host(s)")
             dep.start()
@@ -336,6 +341,7 @@ def run_count(n: int, duration_s: float) -> dict:
     figures = _window(before, after)
     return {
         "robots": n,
+        "fabric": "open" if open_fabric else "closed",
         "sim_hosts": {f"{model} --id {prefix}": count for model, prefix, count in split_robots(n)},
         "window_s": round(wall, 3),
         **figures,
@@ -343,13 +349,20 @@ def run_count(n: int, duration_s: float) -> dict:
         "session_tick_rate_hz": round(figures["session_ticks"] / wall / n, 1),
         "cpu_cores": cores,
         "service_us_per_session_tick": scheduler.get("us_per_session_tick"),
+        # the same, stage by stage (server/service/scheduler.py STAGES), wall time in the tick
+        "service_stage_us_per_session_tick": {k: round(v, 1) for k, v in
+                                              (scheduler.get("stage_us_per_session_tick") or {}).items()},
+        # the service loop's own counts of the two causes of a late tick (DeadlineLoop.stats)
+        "service_loop": {**{k: scheduler.get(k) for k in ("ticks", "late", "late_started", "overran", "step_max_us")},
+                         "stage_max_us": {k: round(v) for k, v in (scheduler.get("stage_max_us") or {}).items()}},
         "coached_robot": coached,
         **latency,
     }
 
 
-def scale_benchmark(counts: list[int], duration_s: float) -> dict:
-    """``run_count`` for every count, one after the other, each on a fresh stack."""
+def scale_benchmark(counts: list[int], duration_s: float, runs=None) -> dict:
+    """``run_count`` for every count, one after the other, each on a fresh stack (or the
+    ``runs`` given: ``(count, open_fabric)`` pairs)."""
     previous = signal.getsignal(signal.SIGTERM)
 
     def terminate(*_):  # a SIGTERM tears the processes down like Ctrl-C
@@ -359,7 +372,8 @@ def scale_benchmark(counts: list[int], duration_s: float) -> dict:
     if in_main:
         signal.signal(signal.SIGTERM, terminate)
     try:
-        runs = [run_count(n, duration_s) for n in counts]
+        plan = runs if runs is not None else [(n, False) for n in counts]
+        runs = [run_count(n, duration_s, open_fabric) for n, open_fabric in plan]
     finally:
         if in_main:
             signal.signal(signal.SIGTERM, previous)
@@ -370,3 +384,21 @@ def scale_benchmark(counts: list[int], duration_s: float) -> dict:
         "cpu_count": os.cpu_count(),
         "runs": runs,
     }
+
+
+def compare_fabrics(runs: list[dict]) -> dict:
+    """Medians over paired runs of the closed and the open fabric: gesture-to-command p50 and
+    p99 and what the closed one adds (the cost of authentication and access control)."""
+    import statistics
+
+    def median(fabric: str, key: str) -> float | None:
+        values = [r["gesture_to_command"][key] for r in runs if r.get("fabric") == fabric
+                  and r.get("gesture_to_command", {}).get(key) is not None]
+        return statistics.median(values) if values else None
+
+    out = {"pairs": sum(1 for r in runs if r.get("fabric") == "open")}
+    for key in ("p50_ms", "p99_ms"):
+        closed, opened = median("closed", key), median("open", key)
+        out[f"closed_{key}"], out[f"open_{key}"] = closed, opened
+        out[f"closed_minus_open_{key}"] = None if closed is None or opened is None else closed - opened
+    return out

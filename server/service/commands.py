@@ -117,7 +117,7 @@ def service(
     zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help=_S["user"]),
     zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help=_S["password"]),
     zenoh_password_file: Optional[Path] = typer.Option(None, "--zenoh-password-file", help=_S["password_file"]),
-    realtime_priority: Optional[int] = typer.Option(None, "--realtime-priority", min=0, max=99, help="SCHED_FIFO priority of the control thread if allowed (root / CAP_SYS_NICE), 0 = normal [DMP_COACH_REALTIME_PRIORITY, 0]"),
+    realtime_priority: Optional[int] = typer.Option(None, "--realtime-priority", min=0, max=99, help="SCHED_FIFO priority of the control thread if allowed (root / CAP_SYS_NICE), 0 = normal [DMP_COACH_REALTIME_PRIORITY, 50]"),
     record: Optional[bool] = typer.Option(None, "--record/--no-record", help="record every session to MCAP in DATA_DIR/recordings [DMP_COACH_RECORD_SESSIONS, on]"),
     log_level: str = typer.Option("INFO", "--log-level"),
 ) -> None:

@@ -20,6 +20,7 @@ FIFO channels and are answered by a pool of worker threads.
 
 from __future__ import annotations
 
+import gc
 import logging
 import queue
 import secrets
@@ -199,6 +200,10 @@ class SessionsHost:
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
+        # the objects alive now (models, kernels, sessions) are never garbage: out of the
+        # collector's sight, so that a full collection in the scheduler thread stays short
+        gc.collect()
+        gc.freeze()
         self.scheduler.start()
         self._token = z.liveliness().declare_token(keys.alive_service(self.service_id))
         # robots take commands and the API RPC answers only from the zenoh id named here
@@ -244,7 +249,9 @@ class SessionsHost:
         import zenoh
 
         z, rt = self.zsession, s.runtime
-        rt.cmd_pub = z.declare_publisher(keys.robot_command(s.robot_id), express=True)
+        # not express: an express put is a synchronous send (about 25 us of the scheduler thread
+        # per command, measured); zenoh's transmit task sends queued commands as fast (docs/architecture.md)
+        rt.cmd_pub = z.declare_publisher(keys.robot_command(s.robot_id), express=False)
         rt.tel_pub = z.declare_publisher(keys.robot_telemetry(s.robot_id))
         rt.state_sub = z.declare_subscriber(keys.robot_state(s.robot_id), zenoh.handlers.RingChannel(STATE_RING))
         rt.cmd_source = source_info_of(rt.cmd_pub)
@@ -258,12 +265,14 @@ class SessionsHost:
                     self.data_dir / "recordings", s.id,
                     robot={"robot_id": s.robot_id, "model": s.model, "n_joints": s.n_joints,
                            "joint_names": list(s.robot.joint_names), "task_dim": s.task_dim},
+                    encode_in_writer=False,  # the scheduler encodes in its slack (scheduler.py)
                 )  # fmt: skip
             except Exception as exc:
                 log.warning("session %s: recording unavailable, going on without it: %s", s.id, exc)
         if self.meshcat:
             # before the session is stepped: loading meshes holds the GIL
             s.open_viewer(self.meshcat_host, self.claim_meshcat_port())
+        gc.freeze()  # the session's objects too (see ``start``)
         self.scheduler.add(rt)
 
     def _detach(self, s: Session) -> None:

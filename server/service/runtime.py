@@ -17,7 +17,6 @@ validated and converted once, queued as one batch; the next tick applies the bat
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -25,6 +24,7 @@ from collections import Counter, deque
 from dataclasses import dataclass
 
 import numpy as np
+import orjson
 from pydantic_core import to_json
 
 from server.coaching.limiter import hit_counts
@@ -67,7 +67,7 @@ def _state_problem(data: bytes, n_joints: int) -> str | None:
     if len(data) > MAX_PAYLOAD_BYTES:
         return "state_invalid"
     try:
-        msg = json.loads(data)
+        msg = orjson.loads(data)  # refuses NaN / Infinity literals and non-UTF-8 (ValueError)
         q, qd = msg["q"], msg["qd"]
         if len(q) != n_joints or len(qd) != n_joints:
             return "state_dimension"
@@ -401,8 +401,8 @@ class SessionRuntime:
     def finish(self, now: float, q, qd, learned: bool, ticked: bool, x_task=None) -> tuple:
         """Under the lock, after the engine step: count, and encode what goes out.
 
-        ``q``/``qd`` are the limited command (None when nothing is commanded this tick);
-        ``x_task`` the engine's end-effector position when it computed one. Returns
+        ``q``/``qd`` are the limited command as lists (None when nothing is commanded this
+        tick); ``x_task`` the engine's end-effector position when it computed one. Returns
         ``(command_bytes or None, telemetry_bytes or None)``.
         """
         if learned:
@@ -410,10 +410,10 @@ class SessionRuntime:
         command = telemetry = None
         if q is not None:
             self.cmd_seq += 1
-            q_list = q.tolist()
+            q_list = q
             # the fields of CommandPayload, in its order
             command = to_json({"v": 1, "seq": self.cmd_seq, "t": now - self.t_start, "q": q_list,
-                               "qd": qd.tolist(), "gesture_seq": self.gesture_seq})  # fmt: skip
+                               "qd": qd, "gesture_seq": self.gesture_seq})  # fmt: skip
             self.last_q[:] = q
             if self.cmd_seq % TELEMETRY_DECIMATION == 1:
                 if ticked and x_task is not None:  # the loop's x (task_dim entries): the rest does not move

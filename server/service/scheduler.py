@@ -10,7 +10,8 @@ Each control period (2 ms at 500 Hz) the scheduler thread, under the engine lock
    batch's command limiter (:mod:`server.coaching.limiter`) into the commands;
 4. runs :meth:`SessionRuntime.finish` (counters, encoding),
 
-then, without the lock, publishes every command and telemetry sample. The loop is a
+then, without the lock, publishes every command and telemetry sample, and in the time left
+before the next tick encodes the sessions' recordings (:mod:`server.recording.recorder`). The loop is a
 :class:`~server.realtime.deadline.DeadlineLoop` (absolute deadlines, late and skipped ticks
 counted, lateness histogram); its clock is injected so the scheduler runs on a fake clock in
 the unit tests. No thread per session.
@@ -19,7 +20,6 @@ the unit tests. No thread per session.
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import time
 from time import perf_counter
@@ -29,15 +29,22 @@ import numpy as np
 
 from server.coaching.batch import LoopBatch
 from server.coaching.limiter import JointLimits, LimiterState, bound_weights_batch
-from server.realtime.deadline import DeadlineLoop
+from server.realtime import DeadlineLoop, set_realtime_priority
 from server.service.runtime import IDLE, RESET, TICK, SessionRuntime
 
 log = logging.getLogger(__name__)
 
 #: Stages of a tick whose time ``stats()`` reports per session-tick: gestures, robot state and
 #: reset (``prepare``); the batched engine (``engine``); weight bound and command limiter
-#: (``limit``); counters and JSON encoding (``finish``); zenoh puts (``publish``).
-STAGES = ("prepare", "engine", "limit", "finish", "publish")
+#: (``limit``); counters and JSON encoding (``finish``); zenoh puts (``publish``); encoding
+#: the recordings in the slack after the puts (``record``, not part of the tick's cost).
+STAGES = ("prepare", "engine", "limit", "finish", "publish", "record")
+#: Recording messages encoded per recorder and turn; the time kept free before the next tick,
+#: and the most spent on recordings per tick (the rest of the core is left to the other
+#: processes and threads: a starved thread holding the interpreter lock stalls the next tick).
+RECORD_BATCH = 16
+RECORD_MARGIN_S = 0.0006
+RECORD_BUDGET_S = 0.0003
 
 
 @dataclass(eq=False)
@@ -127,6 +134,9 @@ class Scheduler:
         self.tick_busy_s = 0.0
         #: seconds spent per stage of the tick, summed over every tick (see ``stats()``)
         self.stage_s = dict.fromkeys(STAGES, 0.0)
+        #: the longest time of each stage in one tick (all its sessions), seconds
+        self.stage_max_s = dict.fromkeys(STAGES, 0.0)
+        self._record_cursor = 0
 
     # ------------------------------------------------------------------ membership
     def add(self, runtime: SessionRuntime) -> None:
@@ -194,7 +204,10 @@ class Scheduler:
         t = perf_counter()
         for rt, command, telemetry in out:
             rt.publish(command, telemetry)
-        self.stage_s["publish"] += perf_counter() - t
+        dt = perf_counter() - t
+        self.stage_s["publish"] += dt
+        if dt > self.stage_max_s["publish"]:
+            self.stage_max_s["publish"] = dt
         done = clock()
         self.session_ticks += len(out)
         self.tick_busy_s += done - started
@@ -206,6 +219,28 @@ class Scheduler:
                 rt.late_ticks += int(late) + skipped
                 if skipped:
                     rt.counters["skipped_ticks"] += skipped
+        self._encode_recordings(out, min(deadline + self.period - RECORD_MARGIN_S, clock() + RECORD_BUDGET_S))
+
+    def _encode_recordings(self, out: list, until: float) -> None:
+        """Encode the sessions' queued recording messages until the clock reaches ``until``, a
+        batch per recorder in turn (so no other Python thread competes for the interpreter lock
+        during the ticks; with no slack, a recording's queue fills and drops, counted)."""
+        recorders = [rt.recorder for rt, _, _ in out if rt.recorder is not None]
+        if not recorders:
+            return
+        clock, n = self.clock, len(recorders)
+        start = self._record_cursor % n
+        t = perf_counter()
+        idle_round = 0
+        i = start
+        while idle_round < n and clock() < until:
+            if recorders[i % n].encode_pending(RECORD_BATCH):
+                idle_round = 0
+            else:
+                idle_round += 1
+            i += 1
+        self._record_cursor = i
+        self.stage_s["record"] += perf_counter() - t
 
     def _tick_group(self, group: ModelGroup, now: float) -> list:
         batch, limiter, modes = group.batch, group.limiter, group.modes
@@ -233,7 +268,13 @@ class Scheduler:
         for s, q, qd in resets:  # the first command is the robot's measured state (clamped)
             limiter.reset(s, group.limits, q, qd)
         t3 = perf_counter()
-        finite = np.isfinite(limiter.q).all(axis=1) & np.isfinite(limiter.qd).all(axis=1)
+        finite = (np.isfinite(limiter.q).all(axis=1) & np.isfinite(limiter.qd).all(axis=1)).tolist()
+        # the per-session half reads plain lists, taken from the batch's arrays once per tick
+        # (indexing numpy arrays one scalar at a time costs more than the engine)
+        q_rows, qd_rows = limiter.q.tolist(), limiter.qd.tolist()
+        phases, omegas, gates = batch.tick_phase.tolist(), batch.omega.tolist(), batch.gate.tolist()
+        gestures, learned = batch.gesture.tolist(), batch.learned.tolist()
+        batch.sync_phases()
         out = []
         for s, rt in enumerate(runtimes):
             mode = modes[s]
@@ -242,17 +283,16 @@ class Scheduler:
                 ticked = mode == TICK
                 if ticked:
                     st = rt.loop.state
-                    st.phase, st.omega = float(batch.tick_phase[s]), float(batch.omega[s])
-                    st.gate = float(batch.gate[s]) if batch.gesture[s] else 0.0
-                    st.learned = bool(batch.learned[s])
-                    batch.sync_phase(s)
+                    st.phase, st.omega = phases[s], omegas[s]
+                    st.gate = gates[s] if gestures[s] else 0.0
+                    st.learned = learned[s]
                 if mode != IDLE:
                     if finite[s]:
-                        q, qd = limiter.q[s], limiter.qd[s]
+                        q, qd = q_rows[s], qd_rows[s]
                     else:  # cannot happen (the limiter holds on non-finite input): never published
                         rt.counters["nonfinite_commands"] += 1
-                command, telemetry = rt.finish(now, q, qd, ticked and bool(batch.learned[s]), ticked,
-                                               batch.x[s] if ticked and batch.gesture[s] else None)  # fmt: skip
+                x_task = batch.x[s] if ticked and gestures[s] else None
+                command, telemetry = rt.finish(now, q, qd, ticked and learned[s], ticked, x_task)
             except Exception as exc:
                 _count_error(rt, exc)
                 continue
@@ -262,6 +302,10 @@ class Scheduler:
         stage["engine"] += t2 - t1
         stage["limit"] += t3 - t2
         stage["finish"] += t4 - t3
+        worst = self.stage_max_s
+        for name, dt in (("prepare", t1 - t0), ("engine", t2 - t1), ("limit", t3 - t2), ("finish", t4 - t3)):
+            if dt > worst[name]:
+                worst[name] = dt
         return out
 
     # ------------------------------------------------------------------ reading
@@ -272,7 +316,8 @@ class Scheduler:
         s.update(sessions=sum(len(g.runtimes) for g in self.groups.values()), groups=len(self.groups),
                  session_ticks=self.session_ticks,
                  us_per_session_tick=1e6 * self.tick_busy_s / n if self.session_ticks else None,
-                 stage_us_per_session_tick={k: 1e6 * v / n for k, v in self.stage_s.items()})  # fmt: skip
+                 stage_us_per_session_tick={k: 1e6 * v / n for k, v in self.stage_s.items()},
+                 stage_max_us={k: 1e6 * v for k, v in self.stage_max_s.items()})  # fmt: skip
         return s
 
 
@@ -282,16 +327,3 @@ def _count_error(rt: SessionRuntime, exc: Exception) -> None:
     if n <= 5 or n % 1000 == 0:
         log.error("session %s: tick failed (%d so far): %s: %s", rt.session_id, n, type(exc).__name__, exc,
                   exc_info=n == 1)  # fmt: skip
-
-
-def set_realtime_priority(priority: int) -> bool:
-    """Give the calling thread SCHED_FIFO ``priority`` if the process may (root or
-    CAP_SYS_NICE); log and go on without it otherwise. Returns whether it was set."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
-    except (AttributeError, OSError, ValueError) as exc:
-        log.info("real-time priority %d not available (%s): the control thread runs at normal priority",
-                 priority, exc)  # fmt: skip
-        return False
-    log.info("control thread at SCHED_FIFO priority %d", priority)
-    return True

@@ -24,11 +24,13 @@ def _dmp_coach(*args: str) -> list[str]:
 
 
 def build_plan(*, data_dir: Path, api_port: int, zenoh_port: int, robots: list[str], meshcat: bool,
-               meshcat_port: int, service_id: str = "main"):
+               meshcat_port: int, service_id: str = "main", open_fabric: bool = False):
     """The children of ``up``, in start order (a list of ``ChildSpec``).
 
     Every child takes its zenoh identity from the credentials in ``data_dir`` (the router its
-    dictionary and access control list).
+    dictionary and access control list). ``open_fabric``: the router runs ``--open`` (no
+    authentication, no access control; the benchmarks' comparison only, ``data_dir`` must
+    then hold no credentials).
     """
     from server.stack.supervisor import ChildSpec, http_json, port_open
 
@@ -48,7 +50,8 @@ def build_plan(*, data_dir: Path, api_port: int, zenoh_port: int, robots: list[s
     clean = {"DMP_COACH_ZENOH_USER": "", "DMP_COACH_ZENOH_PASSWORD": "", "DMP_COACH_ZENOH_PASSWORD_FILE": "",
              "DMP_COACH_DATA_DIR": str(data_dir)}
     plan = [
-        ChildSpec("router", _dmp_coach("router", "--listen", endpoint, "--data-dir", str(data_dir)), env=clean,
+        ChildSpec("router", _dmp_coach("router", "--listen", endpoint, "--data-dir", str(data_dir),
+                                       *(["--open"] if open_fabric else [])), env=clean,
                   ready=lambda: port_open(HOST, zenoh_port), ready_timeout=30),
         ChildSpec("service", _dmp_coach(*service), env=clean),
     ]

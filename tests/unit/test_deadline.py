@@ -158,8 +158,9 @@ def test_duration_ends_the_run_and_stats_report_the_elapsed_time():
     assert s["ticks"] == 501  # ticks at 0, P, ..., 1.0 s
     assert s["elapsed_s"] == pytest.approx(1.0)
     assert not s["running"]
-    assert set(s) == {"period_s", "ticks", "late", "skipped", "tick_errors", "late_share", "max_lateness_s",
-                      "lateness_p99_s", "busy_s", "step_mean_us", "step_max_us", "elapsed_s", "running"}
+    assert set(s) == {"period_s", "ticks", "late", "skipped", "tick_errors", "late_share", "late_started", "overran",
+                      "max_lateness_s", "lateness_p99_s", "busy_s", "step_mean_us", "step_max_us", "elapsed_s",
+                      "running"}
 
 
 def test_a_wait_that_reports_stop_ends_the_loop():
@@ -191,3 +192,17 @@ def test_the_default_wait_is_the_stop_event():
 def test_bad_periods_are_refused(bad):
     with pytest.raises(ValueError, match="period"):
         DeadlineLoop(bad, lambda k, d: None)
+
+
+def test_a_late_tick_is_told_apart_by_its_cause_a_long_step_or_a_late_start():
+    # step 10 takes 1.2 periods: it overran; step 11 then starts 0.2 periods late (under half a
+    # period: not a late start). Step 20 takes 2.7 periods: step 21 starts 1.7 periods late and
+    # step 22 0.7 periods late (both late starts); step 23 is on time again.
+    loop, ft, stop, calls = make(costs={10: 1.2, 20: 2.7}, n=40)
+    loop.run(stop)
+    s = loop.stats()
+    assert s["overran"] == 2
+    assert s["late_started"] == 2
+    starts = {k: (started - deadline) / P for k, deadline, started in calls}
+    assert starts[11] == pytest.approx(0.2) and starts[21] == pytest.approx(1.7) and starts[22] == pytest.approx(0.7)
+    assert starts[23] == pytest.approx(0.0)

@@ -153,3 +153,31 @@ def test_no_weights_drive_a_command_out_of_the_limits(world):
         hits = s.runtime.limiter_hits()
         assert sum(hits["weight"]) > 0  # the bound clipped the weights, counted per joint
         assert np.all(s.loop.weights <= s.runtime.weight_bounds[1][:, None] + 1e-12)
+
+
+def test_recordings_are_encoded_by_the_scheduler_in_the_slack_of_its_ticks(world, tmp_path):
+    from server.recording.recorder import SessionRecorder
+
+    clock, scheduler, sessions, subs, z = world
+    s = sessions[0]
+    rec = SessionRecorder(tmp_path / "rec", s.id, robot={"robot_id": s.robot_id, "model": "planar3"},
+                          encode_in_writer=False)
+    try:
+        s.runtime.recorder = rec
+        s.runtime.robot_status = "waiting"
+        _publish_state(z, s, np.array(s.loop.dmp.y))
+        _wait_state_taken(s, clock, scheduler)
+        # a tick that began a period late has no slack: what it queued waits
+        encoded = rec.stats()["messages"]
+        assert len(rec._queue) == 0
+        scheduler.tick(0, clock.t - DT)
+        assert rec.stats()["messages"] == encoded and len(rec._queue) > 0
+        for _ in range(20):  # ticks on time: the fake clock never reaches the next deadline
+            clock.t += DT
+            scheduler.tick(0, clock.t)
+        stats = rec.stats()
+        assert len(rec._queue) == 0 and stats["messages"] >= encoded + 21  # 21 commands, states, telemetry
+        assert scheduler.stats()["stage_us_per_session_tick"]["record"] >= 0.0
+    finally:
+        s.runtime.recorder = None
+        rec.close()

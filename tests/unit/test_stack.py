@@ -88,6 +88,10 @@ def test_plan_uses_explicit_loopback_endpoints(tmp_path):
     # every child takes its zenoh identity from the data dir; the router its users and ACL
     assert all(f"--data-dir {tmp_path}" in t for t in text)
     assert "--open" not in text[0] and "--zenoh-user" not in " ".join(text)
+    # the benchmarks' comparison only: an open router
+    opened = build_plan(data_dir=tmp_path, api_port=8123, zenoh_port=7999, robots=["planar3"], meshcat=False,
+                        meshcat_port=7100, open_fabric=True)
+    assert opened[0].argv[-1] == "--open" and all("--open" not in s.argv for s in opened[1:])
 
 
 def test_a_port_left_in_time_wait_is_free(tmp_path):
