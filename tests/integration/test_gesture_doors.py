@@ -131,7 +131,11 @@ def test_skeleton_gesture_interpreted_identically_over_each_door(setup, doors):
         for base, door in ((100, "rest"), (200, "ws"), (300, "zenoh")):
             m = _applied(tel, doors, door, skeleton, base)
             seen[door] = (m["gesture_o"], m["gesture_d"], m["active_hand"])
-            doors.send(door, {"kind": "release", "seq": base + 50})  # the next door starts from no gesture
+            # the next door starts from no gesture: its release applied first (the doors' paths
+            # differ in speed, so a zenoh gesture could overtake a WebSocket release)
+            doors.send(door, {"kind": "release", "seq": base + 50})
+            wait_until(lambda: any(m.get("gesture_seq") == base + 50 for *_, m in list(tel.samples)), 10, 0.002,
+                       message=f"the {door} release in the telemetry")
     finally:
         tel.close()
     assert seen["rest"] == seen["ws"] == seen["zenoh"], seen
