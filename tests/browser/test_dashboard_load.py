@@ -3,10 +3,12 @@ view open, on the 7-joint humanoid arm, with and without a bounded CPU load besi
 
 The page streams from a Worker (``client_web/src/gesture-worker.js``) that renews the held
 gesture at 50 Hz over its own WebSocket, so a busy main thread (Meshcat drawing, a loaded
-machine) does not stop it. The target: a 3 s drag under load delivers at least 80 % of the
-gestures the same drag delivers idle. Counts, not times: each drag is held for 3 s of wall
-clock (the mouse moving all along), then the test waits until every gesture the page reports
-sent was answered, and compares the session's ``gestures_received`` deltas.
+machine) does not stop it. Each drag is held for 3 s of wall clock (the mouse moving at a
+coach's pace; a move can take most of a second on a page Meshcat keeps busy, so a drag may be
+held longer), then the test waits until every gesture the page reports sent was answered and
+compares the session's ``gestures_received`` deltas per second held. Asserted: nothing lost and
+the stream renews; the target (xfail, not met reliably yet): under load at least 80 % of the
+idle rate, and the held gesture never goes stale.
 
 Clicks do not wait for Playwright's "scheduled navigations" check (``no_wait_after``): with
 Meshcat drawing in the same renderer process that round trip alone can take longer than a
@@ -31,6 +33,7 @@ from tests.support.stack import START_TIMEOUT_S, Stack, free_port, get_json, wai
 
 RID = "t1"
 DRAG_S = 3.0
+MOVE_EVERY_S = 0.1  # the hand moves ten times a second; the page renews the gesture at 50 Hz
 LOAD_PROCESSES = 2  # one busy loop per core of the 2-core reference machine
 TARGET = 0.8
 LOAD_MAX_S = 120
@@ -76,10 +79,13 @@ def stats(page) -> dict:
     return page.evaluate("window.dmpCoach.stats")
 
 
-def drag(page, stack, seconds: float = DRAG_S) -> tuple[int, int]:
-    """Hold a drag on the path for ``seconds`` of wall clock, the mouse moving all along;
-    returns (gestures the page reports sent, the session's gestures_received delta), counted
-    once every gesture sent has been answered by the API."""
+def drag(page, stack, seconds: float = DRAG_S) -> tuple[int, int, float]:
+    """Hold a drag on the path for ``seconds`` of wall clock, the mouse moving at a coach's
+    pace (a move every ``MOVE_EVERY_S``, so that the count measures the page's stream, not how
+    fast this process can drive the mouse); returns (gestures the page reports sent, the
+    session's gestures_received delta, seconds held), counted once every gesture sent has been
+    answered. On a page that Meshcat keeps busy one mouse move can take most of a second, so a
+    drag may be held longer than ``seconds``: the test compares gestures per second held."""
     received0 = session(stack, page)["gestures_received"]
     s0 = stats(page)
     path = page.evaluate("window.dmpCoach.pathView.current")
@@ -87,12 +93,14 @@ def drag(page, stack, seconds: float = DRAG_S) -> tuple[int, int]:
                          " return [p.x, p.y]; })()")
     page.mouse.move(x, y)
     page.mouse.down()
-    end = time.monotonic() + seconds
-    k = 0
-    while time.monotonic() < end:  # the drag itself: 3 s of pointer moves
+    start = time.monotonic()
+    end, k = start + seconds, 0
+    while time.monotonic() < end:  # the drag itself: 3 s of pointer moves (a move may take long on a starved page)
         k += 1
         page.mouse.move(x + 10 + 5 * (k % 8), y - 20 - 3 * (k % 5))
+        time.sleep(max(0.0, min(end, start + k * MOVE_EVERY_S) - time.monotonic()))  # the coach's pace, not a wait for a result
     page.mouse.up()
+    held = time.monotonic() - start
     # Released (the worker counted its release), then every gesture answered by the API.
     page.wait_for_function(f"window.dmpCoach.stats.gestureReleases > {s0['gestureReleases']}", polling=100)
     page.wait_for_function("(() => { const s = window.dmpCoach.stats;"
@@ -102,24 +110,29 @@ def drag(page, stack, seconds: float = DRAG_S) -> tuple[int, int]:
     assert s1["gesturesDropped"] == s0["gesturesDropped"], f"the API dropped gestures: {s1}"
     received = wait_until(lambda: (r := session(stack, page)["gestures_received"] - received0) >= sent and r,
                           10, 0.1, message=f"the service to count the {sent} gestures the page sent")
-    return sent, received
+    return sent, received, held
 
 
-@pytest.mark.xfail(strict=False, reason="issue 8's target is not met yet on the 2-core machine: with two busy "
-                   "loops beside it the Worker's 50 Hz stream delivered 55 % of the idle drag's gestures (192 idle, "
-                   "105 loaded); no gesture was lost (sent == received), the stream is starved")
-def test_a_drag_under_cpu_load_with_meshcat_open_delivers_80_percent_of_the_idle_drag(coach, talos_stack):
+@pytest.fixture(scope="module")
+def drags(coach, talos_stack) -> dict:
+    """The same 3 s drag on the coaching page, idle and then beside ``LOAD_PROCESSES`` busy
+    loops: for each, (sent, received, seconds held, stale-gesture expiries during it)."""
     page = coach
     page.get_by_test_id("btn-start").click(no_wait_after=True)
     expect(page.get_by_test_id("chip-coaching")).to_have_attribute("data-value", "on", timeout=SLOW_MS)
     assert page.get_by_test_id("meshcat").get_attribute("src")  # the 3-D view draws all along
 
-    idle_sent, idle_received = drag(page, talos_stack)
+    def measured_drag():
+        stale0 = session(talos_stack, page)["counters"].get("gestures_stale", 0)
+        sent, received, held = drag(page, talos_stack)
+        return sent, received, held, session(talos_stack, page)["counters"].get("gestures_stale", 0) - stale0
+
+    out = {"idle": measured_drag()}
     # Busy loops that end by themselves after LOAD_MAX_S even if this test were killed.
     busy = f"import time\nend = time.monotonic() + {LOAD_MAX_S}\nwhile time.monotonic() < end: pass"
     load = [subprocess.Popen([sys.executable, "-c", busy]) for _ in range(LOAD_PROCESSES)]
     try:
-        loaded_sent, loaded_received = drag(page, talos_stack)
+        out["loaded"] = measured_drag()
     finally:
         for p in load:
             p.kill()
@@ -127,16 +140,28 @@ def test_a_drag_under_cpu_load_with_meshcat_open_delivers_80_percent_of_the_idle
             p.wait(timeout=10)
     page.get_by_test_id("btn-stop").click(no_wait_after=True)
     expect(page.get_by_test_id("chip-coaching")).to_have_attribute("data-value", "off", timeout=SLOW_MS)
+    (i_sent, i_recv, i_held, _), (l_sent, l_recv, l_held, _) = out["idle"], out["loaded"]
+    print(f"\ngestures delivered in a {DRAG_S:.0f} s drag: idle {i_recv} in {i_held:.1f} s ({i_recv / i_held:.0f}/s), "
+          f"loaded {l_recv} in {l_held:.1f} s ({l_recv / l_held:.0f}/s): {(l_recv / l_held) / (i_recv / i_held):.0%}")
+    return out
 
-    # What the page reports sent is what the service received (nothing lost on the way) ...
-    assert idle_received == idle_sent and loaded_received == loaded_sent, \
-        (idle_sent, idle_received, loaded_sent, loaded_received)
-    # ... a drag of 3 s streams (50 Hz renewal: about 150, not one per handful of moves) ...
-    assert idle_received > 60, idle_received
-    # ... and the loaded page keeps up.
-    print(f"\ngestures delivered in a {DRAG_S:.0f} s drag: idle {idle_received}, loaded {loaded_received}"
-          f" ({loaded_received / idle_received:.0%})")
-    assert loaded_received >= TARGET * idle_received, (idle_received, loaded_received)
+
+def test_under_cpu_load_with_meshcat_open_a_held_drag_streams_and_loses_nothing(drags):
+    for name, (sent, received, held, stale) in drags.items():
+        # what the page reports sent is what the service received (nothing lost on the way) ...
+        assert received == sent, (name, sent, received)
+        # ... and the stream renews the held gesture (50 Hz: not one per handful of moves)
+        assert received / held > 10, (name, received, held)
+
+
+@pytest.mark.xfail(strict=False, reason="issue 8's target is not met reliably on the 2-core machine: beside two busy "
+                   "loops the Worker's 50 Hz renewals reached 54-112 % of the idle rate in repeated runs, and in some "
+                   "runs the held gesture went stale once or twice (a renewal gap over 200 ms)")
+def test_under_cpu_load_with_meshcat_open_a_drag_delivers_80_percent_of_the_idle_rate_and_never_goes_stale(drags):
+    (_, idle_received, idle_held, idle_stale), (_, loaded_received, loaded_held, loaded_stale) = \
+        drags["idle"], drags["loaded"]
+    assert idle_stale == 0 and loaded_stale == 0, drags  # the field stayed on while held (200 ms watchdog)
+    assert loaded_received / loaded_held >= TARGET * idle_received / idle_held, drags
 
 
 def test_the_3d_switch_removes_the_viewer_and_the_browser_remembers_it(coach, talos_stack, browser):
