@@ -379,20 +379,22 @@ class SessionRecorder:
         n = 0
         queue = self._queue
         while queue and (limit is None or n < limit):
-            if not finish and len(self._chunk) >= self.chunk_bytes:
-                break
             channel_id, t, payload = queue.popleft()
             n += 1
             try:
-                self._add(channel_id, t, payload, finish)
+                self._add(channel_id, t, payload)
             except Exception as exc:  # bad payload: counted, never raised to anyone
                 self._invalid += 1
                 if self._invalid <= 5 or self._invalid % 1000 == 0:
                     log.warning("recording %s: %s message not recorded (%d so far): %s",
                                 self.session_id, self._topics[channel_id - 1], self._invalid, exc)
+            if len(self._chunk) >= self.chunk_bytes:
+                if not finish:
+                    break
+                self._finish_chunk()
         return n
 
-    def _add(self, channel_id: int, t: float, payload, finish: bool = True) -> None:
+    def _add(self, channel_id: int, t: float, payload) -> None:
         t = float(t)
         if not (math.isfinite(t) and t >= 0.0):
             raise ValueError(f"log time {t!r} is not a finite time >= 0")
@@ -413,8 +415,6 @@ class SessionRecorder:
             self._chunk_end = log_time
         self._chunk_messages += 1
         self._messages += 1
-        if finish and len(buf) >= self.chunk_bytes:
-            self._finish_chunk()
 
     def _open_segment(self) -> None:
         seg = _Segment(self._next_segment, self.directory / f"segment-{self._next_segment:06d}.chunks")

@@ -20,7 +20,6 @@ FIFO channels and are answered by a pool of worker threads.
 
 from __future__ import annotations
 
-import gc
 import logging
 import queue
 import secrets
@@ -200,10 +199,6 @@ class SessionsHost:
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
-        # the objects alive now (models, kernels, sessions) are never garbage: out of the
-        # collector's sight, so that a full collection in the scheduler thread stays short
-        gc.collect()
-        gc.freeze()
         self.scheduler.start()
         self._token = z.liveliness().declare_token(keys.alive_service(self.service_id))
         # robots take commands and the API RPC answers only from the zenoh id named here
@@ -272,7 +267,6 @@ class SessionsHost:
         if self.meshcat:
             # before the session is stepped: loading meshes holds the GIL
             s.open_viewer(self.meshcat_host, self.claim_meshcat_port())
-        gc.freeze()  # the session's objects too (see ``start``)
         self.scheduler.add(rt)
 
     def _detach(self, s: Session) -> None:

@@ -410,9 +410,8 @@ class SessionRuntime:
         command = telemetry = None
         if q is not None:
             self.cmd_seq += 1
-            q_list = q
             # the fields of CommandPayload, in its order
-            command = to_json({"v": 1, "seq": self.cmd_seq, "t": now - self.t_start, "q": q_list,
+            command = to_json({"v": 1, "seq": self.cmd_seq, "t": now - self.t_start, "q": q,
                                "qd": qd, "gesture_seq": self.gesture_seq})  # fmt: skip
             self.last_q[:] = q
             if self.cmd_seq % TELEMETRY_DECIMATION == 1:
@@ -421,7 +420,7 @@ class SessionRuntime:
                 else:
                     x = np.asarray(self.robot.ee_position(self.last_q), dtype=float)
                 self.last_x = x  # replaced, never changed in place: other threads read it
-                telemetry = self._telemetry(now, q_list)
+                telemetry = self._telemetry(now, q)
         elif self.ticks % IDLE_TELEMETRY_TICKS == 0:  # keep watchers informed (robot gone / waiting)
             telemetry = self._telemetry(now, _finite_list(self.last_q))
         return command, telemetry

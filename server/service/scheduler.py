@@ -134,7 +134,7 @@ class Scheduler:
         self.tick_busy_s = 0.0
         #: seconds spent per stage of the tick, summed over every tick (see ``stats()``)
         self.stage_s = dict.fromkeys(STAGES, 0.0)
-        #: the longest time of each stage in one tick (all its sessions), seconds
+        #: the longest time of each stage in one tick (of one model group for the engine stages), seconds
         self.stage_max_s = dict.fromkeys(STAGES, 0.0)
         self._record_cursor = 0
 
@@ -204,10 +204,7 @@ class Scheduler:
         t = perf_counter()
         for rt, command, telemetry in out:
             rt.publish(command, telemetry)
-        dt = perf_counter() - t
-        self.stage_s["publish"] += dt
-        if dt > self.stage_max_s["publish"]:
-            self.stage_max_s["publish"] = dt
+        self._account("publish", perf_counter() - t)
         done = clock()
         self.session_ticks += len(out)
         self.tick_busy_s += done - started
@@ -229,10 +226,9 @@ class Scheduler:
         if not recorders:
             return
         clock, n = self.clock, len(recorders)
-        start = self._record_cursor % n
         t = perf_counter()
         idle_round = 0
-        i = start
+        i = self._record_cursor % n
         while idle_round < n and clock() < until:
             if recorders[i % n].encode_pending(RECORD_BATCH):
                 idle_round = 0
@@ -240,7 +236,13 @@ class Scheduler:
                 idle_round += 1
             i += 1
         self._record_cursor = i
-        self.stage_s["record"] += perf_counter() - t
+        self._account("record", perf_counter() - t)
+
+    def _account(self, stage: str, seconds: float) -> None:
+        """Add one tick's time of ``stage`` to its total and its worst case."""
+        self.stage_s[stage] += seconds
+        if seconds > self.stage_max_s[stage]:
+            self.stage_max_s[stage] = seconds
 
     def _tick_group(self, group: ModelGroup, now: float) -> list:
         batch, limiter, modes = group.batch, group.limiter, group.modes
@@ -249,7 +251,6 @@ class Scheduler:
         batch.learn[:] = False
         runtimes = group.runtimes
         resets = []
-        stage = self.stage_s
         t0 = perf_counter()
         for s, rt in enumerate(runtimes):
             try:
@@ -298,14 +299,11 @@ class Scheduler:
                 continue
             out.append((rt, command, telemetry))
         t4 = perf_counter()
-        stage["prepare"] += t1 - t0
-        stage["engine"] += t2 - t1
-        stage["limit"] += t3 - t2
-        stage["finish"] += t4 - t3
-        worst = self.stage_max_s
-        for name, dt in (("prepare", t1 - t0), ("engine", t2 - t1), ("limit", t3 - t2), ("finish", t4 - t3)):
-            if dt > worst[name]:
-                worst[name] = dt
+        account = self._account
+        account("prepare", t1 - t0)
+        account("engine", t2 - t1)
+        account("limit", t3 - t2)
+        account("finish", t4 - t3)
         return out
 
     # ------------------------------------------------------------------ reading
