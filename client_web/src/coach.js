@@ -10,9 +10,8 @@ import { PathView, PLANES } from './pathview.js';
 import * as store from './store.js';
 import { $, isCoach, state, token, view } from './state.js';
 
-// A gesture goes stale at the service 200 ms after it arrived; below 20 Hz a single late or
-// lost message already leaves the field off for a while, and the field lags the pointer by
-// more than a telemetry period: coaching needs at least this rate.
+// Below 20 Hz the field lags the pointer by more than a telemetry period (and a held gesture
+// lives on its 500 ms lease, gesture-worker.js): coaching needs at least this rate.
 export const MIN_GESTURE_HZ = 20;
 const RATE_GRACE_MS = 1500; // the rate is measured over the last second: judge it after this
 
@@ -100,7 +99,7 @@ export function renderRate() {
   el.dataset.rate = rate === null ? '' : String(rate);
   const r = rate === null ? '?' : rate.toFixed(0);
   el.textContent = low
-    ? `⚠ The service receives only ${r} gestures/s: coaching needs ${MIN_GESTURE_HZ}/s (a gesture goes stale after 200 ms). ` +
+    ? `⚠ The service receives only ${r} gestures/s: coaching needs ${MIN_GESTURE_HZ}/s to follow the pointer. ` +
       'Close other tabs, hide the 3-D view, or use the typed gesture.'
     : `Gestures received: ${r}/s (coaching needs ${MIN_GESTURE_HZ}/s)`;
 }

@@ -1,8 +1,10 @@
 // The gesture stream, in a dedicated Worker: its own WebSocket to the session (first message
 // the coach token), and its own 50 Hz timer sending the latest gesture while one is held. The
 // page's main thread only posts pointer updates here, so a starved main thread (a busy Meshcat
-// view, a loaded laptop) does not stop the stream: the service drops a gesture after 200 ms,
-// and this timer keeps renewing it.
+// view, a loaded laptop) does not stop the stream. Each held gesture asks for a lease of
+// LEASE_MS (the service's default is 200 ms): a renewal that a loaded machine delays by less
+// than that does not switch the field off. Letting go sends a release (it ends the lease at
+// once), and so does the API when this socket closes while a gesture holds.
 //
 // main -> worker: {type: 'open', url, restUrl, token} | {type: 'hold', gesture}
 //                 | {type: 'release'} | {type: 'close'}
@@ -13,6 +15,7 @@ const PERIOD_MS = 20; // 50 Hz, the telemetry rate
 const MIN_GAP_MS = 15; // a pointer update sends at once unless the last send was this recent
 const REST_GAP_MS = 100; // over REST (socket down) at 10 Hz, one request in flight
 const COUNTS_EVERY_MS = 100;
+const LEASE_MS = 500; // how long a held gesture lasts without a renewal (protocol: 10-1000 ms)
 
 let conf = null; // {url, restUrl, token}
 let ws = null;
@@ -108,8 +111,9 @@ function disconnect() {
 
 /** One gesture to the service: over the socket when it is open (and authenticated), else
  * over REST at most at 10 Hz (a release at once). */
-function send(g) {
+function send(held) {
   if (!conf) return;
+  const g = held.kind === 'release' ? held : { ...held, lease_ms: LEASE_MS };
   lastSend = performance.now();
   if (ws && wsState === 'open' && ws.readyState === WebSocket.OPEN) {
     ws.send(JSON.stringify({ type: 'gesture', gesture: g }));

@@ -276,6 +276,8 @@ class GestureForwarder:
         self.dropped = 0  # superseded since the last answer
         self._wake = asyncio.Event()
         self._closing = False
+        self._last_kind_sent: str | None = None  # kind of the last gesture forwarded
+        self._release_at_close = False
 
     def offer(self, gesture: dict, seq: int | None) -> None:
         """Queue one validated gesture for the next RPC (never waits)."""
@@ -287,7 +289,11 @@ class GestureForwarder:
         self._wake.set()
 
     def close(self) -> None:
-        """Forward what is waiting, then stop (the socket is gone: answers go nowhere)."""
+        """Forward what is waiting, then stop (the socket is gone: answers go nowhere). If the
+        socket's last gesture still holds the field, a release follows it: a coach who has gone
+        does not keep pushing for the rest of a lease."""
+        last_kind = self.pending[-1][0].get("kind") if self.pending else self._last_kind_sent
+        self._release_at_close = last_kind not in (None, "release")
         self._closing = True
         self._wake.set()
 
@@ -295,12 +301,21 @@ class GestureForwarder:
         while True:
             if not self.pending:
                 if self._closing:
+                    if self._release_at_close:  # the API's own release: counted apart from the client's
+                        r = await self.gateway.call("gestures", {"session_id": self.sid, "source": "ws",
+                                                                 "body": {"gestures": [{"v": 1, "kind": "release"}]}},
+                                                    self.token)  # fmt: skip
+                        if r.ok:
+                            self.counters.gestures["ws", "released_at_close"] += 1
+                        else:  # the service said no (session gone): nothing holds a field there
+                            log.warning("session %s: release after the socket closed refused: %s", self.sid, r.error)
                     return
                 self._wake.clear()
                 await self._wake.wait()
                 continue
             batch = list(self.pending)
             self.pending.clear()
+            self._last_kind_sent = batch[-1][0].get("kind")
             dropped, self.dropped = self.dropped, 0
             await self._forward(batch, dropped)
 

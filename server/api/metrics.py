@@ -159,10 +159,13 @@ class ApiCollector:
         yield dropped
         g = CounterMetricFamily("dmp_coach_api_gestures",
                                 "Gestures per door and outcome: forwarded (accepted by the service), refused "
-                                "(answered with an error), dropped (superseded in a full batch, answered)",
+                                "(answered with an error), dropped (superseded in a full batch, answered); "
+                                "released_at_close: the API's release for a coach socket that closed while "
+                                "its gesture held",
                                 labels=["door", "outcome"])
-        for door in ("rest", "ws"):
-            for outcome in ("forwarded", "refused", "dropped"):
+        for door, outcomes in (("rest", ("forwarded", "refused", "dropped")),
+                               ("ws", ("forwarded", "refused", "dropped", "released_at_close"))):
+            for outcome in outcomes:
                 g.add_metric([door, outcome], c.gestures[door, outcome])
         yield g
         rpcs = CounterMetricFamily("dmp_coach_api_gesture_rpcs", "Gesture RPCs sent for WebSockets (batches)")

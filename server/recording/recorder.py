@@ -204,7 +204,14 @@ def _encode_plain(payload) -> bytes:
 def _encode_telemetry(payload) -> bytes:
     msg = _as_dict(payload)
     c_y = msg.get("c_y") or []
-    msg["c_y_norm"] = math.sqrt(sum(float(c) * float(c) for c in c_y))
+    norm = math.hypot(*map(float, c_y))
+    if not math.isfinite(norm):
+        raise ValueError(f"|C_y| is not finite: {norm!r}")
+    msg["c_y_norm"] = norm
+    if isinstance(payload, (bytes, bytearray, memoryview)):
+        # parsed by orjson, which refuses NaN and infinity: every number is finite, so the fast
+        # encoder cannot write one as null (it is 5x faster than json.dumps, per sample at 50 Hz)
+        return orjson.dumps(msg)
     return _dumps(msg)
 
 

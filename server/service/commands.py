@@ -21,6 +21,8 @@ def setup_logging(level: str) -> None:
 
 
 PORT = dict(min=1, max=65535)
+#: SCHED_FIFO priority of the service's other threads when its control thread runs at a real-time one
+HELPER_PRIORITY = 1
 
 
 def zenoh_options(identity: str):
@@ -117,7 +119,7 @@ def service(
     zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help=_S["user"]),
     zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help=_S["password"]),
     zenoh_password_file: Optional[Path] = typer.Option(None, "--zenoh-password-file", help=_S["password_file"]),
-    realtime_priority: Optional[int] = typer.Option(None, "--realtime-priority", min=0, max=99, help="SCHED_FIFO priority of the control thread if allowed (root / CAP_SYS_NICE), 0 = normal [DMP_COACH_REALTIME_PRIORITY, 50]"),
+    realtime_priority: Optional[int] = typer.Option(None, "--realtime-priority", min=0, max=99, help="SCHED_FIFO priority of the control thread if allowed (root / CAP_SYS_NICE; the service's other threads then run at SCHED_FIFO 1), 0 = normal [DMP_COACH_REALTIME_PRIORITY, 50]"),
     record: Optional[bool] = typer.Option(None, "--record/--no-record", help="record every session to MCAP in DATA_DIR/recordings [DMP_COACH_RECORD_SESSIONS, on]"),
     log_level: str = typer.Option("INFO", "--log-level"),
 ) -> None:
@@ -174,6 +176,11 @@ def service(
         raise typer.Exit(1)
     try:
         host.start()
+        if settings.realtime_priority > 0:
+            from server.realtime.priority import raise_process_threads
+
+            # the threads the control thread waits on (interpreter lock, zenoh queues) below it
+            raise_process_threads(HELPER_PRIORITY)
         print(f"service {settings.service_id} ready (data in {settings.data_dir})", flush=True)
         while not stop.wait(0.5):
             pass

@@ -4,7 +4,7 @@ A :class:`SessionRuntime` is stepped by the service's single scheduler thread
 (:mod:`server.service.scheduler`) in two halves around the batched engine step:
 
 - :meth:`prepare` (under the engine lock): take the gesture inbox (only the latest gesture
-  acts; all are counted), switch a stale gesture off, take the robot's states from its
+  acts; all are counted), switch a gesture off whose lease ran out (stale), take the robot's states from its
   ring channel (decoded only when it is needed: to start or restart commanding), and say what
   this tick does: nothing (robot waiting or gone), a reset (the first command is exactly the
   robot's last state) or an engine tick (the batch row's flags set);
@@ -95,6 +95,7 @@ class QueuedGestures:
     source: str
     n: int
     hands: Counter
+    lease: float | None = None  # seconds the last gesture holds unrenewed (None: gesture_timeout)
 
 
 class SessionRuntime:
@@ -112,7 +113,8 @@ class SessionRuntime:
     lock : threading.RLock
         The engine lock (held by the scheduler during a tick).
     gesture_timeout : float
-        A gesture older than this (seconds) switches the field off (stale-gesture watchdog).
+        A gesture older than this (seconds) switches the field off (stale-gesture watchdog),
+        unless it asked for another lease (``lease_ms``, up to 1 s).
     """
 
     def __init__(self, session_id: str, robot_id: str, robot, loop, steps, lock, *, gesture_timeout: float,
@@ -150,6 +152,7 @@ class SessionRuntime:
         # gesture
         self.gesture_active = False
         self.gesture_time = 0.0
+        self.gesture_lease = self.gesture_timeout  # of the active gesture (its ``lease_ms``)
         self.gesture_seq: int | None = None
         self.active_hand: str | None = None
         self.gesture_o: list[float] | None = None
@@ -199,7 +202,7 @@ class SessionRuntime:
     def submit_gestures(self, gestures: list, source: str) -> int:
         """Validate and convert every gesture, then queue them as one batch (none if one is
         invalid: the whole batch is refused and counted). The next tick applies the last."""
-        last, seq, hands = None, None, Counter()
+        last, seq, hands, lease = None, None, Counter(), None
         for i, g in enumerate(gestures):
             try:
                 pg, hand = self.convert_gesture(g)
@@ -212,11 +215,13 @@ class SessionRuntime:
             if g.seq is not None:
                 seq = int(g.seq)
             last = (pg, hand)
+            lease_ms = getattr(g, "lease_ms", None)
+            lease = None if lease_ms is None else lease_ms / 1000.0
         pg, hand = last
         now = time.monotonic()
         item = QueuedGestures(pg=pg, hand=hand, o=None if pg is None else [float(v) for v in pg.origin],
                               d=None if pg is None else [float(v) for v in pg.direction], seq=seq, received=now,
-                              source=source, n=len(gestures), hands=hands)  # fmt: skip
+                              source=source, n=len(gestures), hands=hands, lease=lease)  # fmt: skip
         with self.lock:
             if len(self.inbox) == self.inbox.maxlen:  # the oldest batch makes room (dropped)
                 old = self.inbox[0]
@@ -288,6 +293,7 @@ class SessionRuntime:
         else:
             self.gesture_active = True
             self.gesture_time = last.received
+            self.gesture_lease = self.gesture_timeout if last.lease is None else last.lease
             self.active_hand, self.gesture_o, self.gesture_d = last.hand, last.o, last.d
 
     # ------------------------------------------------------------------ robot link
@@ -369,7 +375,7 @@ class SessionRuntime:
         """
         if self.inbox:
             self._apply_inbox()
-        if self.gesture_active and now - self.gesture_time > self.gesture_timeout:
+        if self.gesture_active and now - self.gesture_time > self.gesture_lease:
             self.loop.set_gesture(None)
             self.gesture_active = False
             self.active_hand = None

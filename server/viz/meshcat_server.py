@@ -55,6 +55,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--zmq-port", type=int, default=None, help="ZMQ port (default: first free from 6000)")
     parser.add_argument("--zmq-host", default="127.0.0.1", help="ZMQ bind address (the viewer's owner only)")
     args = parser.parse_args(argv)
+    from server.realtime.priority import reset_priority
+
+    reset_priority()  # started by a service thread at real-time priority: do not keep it
 
     import asyncio
 

@@ -61,6 +61,13 @@ JointVector = Annotated[list[Finite], Field(min_length=1, max_length=MAX_JOINTS)
 Point = Annotated[list[Finite], Field(min_length=2, max_length=3)]  # x-y or x-y-z, metres
 Point3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
 SeqNo = Annotated[int, Field(ge=0, le=2**63 - 1)]
+#: A gesture's lease: how long it holds without being renewed, milliseconds (default: the
+#: service's stale-gesture timeout, 200 ms). A client whose sends may stall (a starved browser
+#: page) asks for more, up to ``MAX_LEASE_MS``; a release ends it at once.
+MIN_LEASE_MS, MAX_LEASE_MS = 10, 1000
+LeaseMs = Annotated[int, Field(ge=MIN_LEASE_MS, le=MAX_LEASE_MS, description=(
+    f"how long this gesture holds without a renewal, ms ({MIN_LEASE_MS}-{MAX_LEASE_MS}; default: the "
+    "service's stale-gesture timeout, 200 ms); a release ends it at once"))]
 
 
 class ProtocolError(ValueError):
@@ -180,6 +187,7 @@ class PointGesture(_Input):
     o: Point
     d: Point
     seq: SeqNo | None = Field(None, description="client sequence number, echoed in commands / telemetry")
+    lease_ms: LeaseMs | None = None
 
     @model_validator(mode="after")
     def _check(self):
@@ -207,6 +215,7 @@ class SkeletonGesture(_Input):
     left: Hand | None = None
     right: Hand | None = None
     seq: SeqNo | None = None
+    lease_ms: LeaseMs | None = None
 
     @model_validator(mode="after")
     def _one_hand(self):

@@ -6,9 +6,10 @@ gesture at 50 Hz over its own WebSocket, so a busy main thread (Meshcat drawing,
 machine) does not stop it. Each drag is held for 3 s of wall clock (the mouse moving at a
 coach's pace; a move can take most of a second on a page Meshcat keeps busy, so a drag may be
 held longer), then the test waits until every gesture the page reports sent was answered and
-compares the session's ``gestures_received`` deltas per second held. Asserted: nothing lost and
-the stream renews; the target (xfail, not met reliably yet): under load at least 80 % of the
-idle rate, and the held gesture never goes stale.
+compares the session's ``gestures_received`` deltas per second held. Asserted: nothing lost, the
+stream renews, and the held gesture never goes stale (each renewal asks for a 500 ms lease, so
+a renewal the load delays does not switch the field off); the target (xfail, not met reliably
+yet): under load at least 80 % of the idle rate.
 
 Clicks do not wait for Playwright's "scheduled navigations" check (``no_wait_after``): with
 Meshcat drawing in the same renderer process that round trip alone can take longer than a
@@ -146,21 +147,20 @@ def drags(coach, talos_stack) -> dict:
     return out
 
 
-def test_under_cpu_load_with_meshcat_open_a_held_drag_streams_and_loses_nothing(drags):
+def test_under_cpu_load_with_meshcat_open_a_held_drag_streams_loses_nothing_and_never_goes_stale(drags):
     for name, (sent, received, held, stale) in drags.items():
         # what the page reports sent is what the service received (nothing lost on the way) ...
         assert received == sent, (name, sent, received)
-        # ... and the stream renews the held gesture (50 Hz: not one per handful of moves)
+        # ... the stream renews the held gesture (50 Hz: not one per handful of moves) ...
         assert received / held > 10, (name, received, held)
+        # ... and the field stays on while held (the Worker's 500 ms lease outlasts its gaps)
+        assert stale == 0, (name, stale)
 
 
 @pytest.mark.xfail(strict=False, reason="issue 8's target is not met reliably on the 2-core machine: beside two busy "
-                   "loops the Worker's 50 Hz renewals reached 54-112 % of the idle rate in repeated runs, and in some "
-                   "runs the held gesture went stale once or twice (a renewal gap over 200 ms)")
-def test_under_cpu_load_with_meshcat_open_a_drag_delivers_80_percent_of_the_idle_rate_and_never_goes_stale(drags):
-    (_, idle_received, idle_held, idle_stale), (_, loaded_received, loaded_held, loaded_stale) = \
-        drags["idle"], drags["loaded"]
-    assert idle_stale == 0 and loaded_stale == 0, drags  # the field stayed on while held (200 ms watchdog)
+                   "loops the Worker's 50 Hz renewals reached 54-112 % of the idle rate in repeated runs")
+def test_under_cpu_load_with_meshcat_open_a_drag_delivers_80_percent_of_the_idle_rate(drags):
+    (_, idle_received, idle_held, _), (_, loaded_received, loaded_held, _) = drags["idle"], drags["loaded"]
     assert loaded_received / loaded_held >= TARGET * idle_received / idle_held, drags
 
 

@@ -78,9 +78,14 @@ def _first(ws, kind: str, timeout: float = 10.0) -> dict:
             return msg
 
 
+def _released(st) -> float:
+    """The API's releases for coach sockets that closed while their gesture held."""
+    return metrics(st)['dmp_coach_api_gestures_total{door="ws",outcome="released_at_close"}']
+
+
 def test_burst_of_gestures_is_answered_and_counted(setup):
     st, sid, token, c = setup
-    before = _received(st, sid)
+    before, released_before = _received(st, sid), _released(st)
     accepted = dropped = refused = 0
     with _ws(st, sid) as ws:
         ws.send(json.dumps({"token": token}))
@@ -99,14 +104,16 @@ def test_burst_of_gestures_is_answered_and_counted(setup):
                 dropped += msg.get("dropped", 0)
     assert accepted + dropped + refused == N_BURST
     assert accepted > 0 and last_seq == N_BURST - 1  # the newest gesture always goes through
-    wait_until(lambda: _received(st, sid) - before == accepted, 20,
-               message=f"the service to count the {accepted} accepted gestures")
-    assert _received(st, sid) - before == accepted
+    # the socket closed holding a point gesture: the API's release follows it
+    wait_until(lambda: _released(st) - released_before == 1, 20, message="the release for the closed socket")
+    wait_until(lambda: _received(st, sid) - before == accepted + 1, 20,
+               message=f"the service to count the {accepted} accepted gestures and the release")
 
 
 def test_burst_then_close_loses_nothing(setup):
     st, sid, token, c = setup
     before, counted = _received(st, sid), _ws_gestures(st)
+    released_before = _released(st)
     with _ws(st, sid) as ws:
         ws.send(json.dumps({"token": token}))
         assert _first(ws, "state")["role"] == "coach"
@@ -121,7 +128,9 @@ def test_burst_then_close_loses_nothing(setup):
     wait_until(lambda: sum(delta().values()) == N_BURST, 30, message="every gesture of the closed socket counted")
     d = delta()
     assert d["forwarded"] > 0
-    wait_until(lambda: _received(st, sid) - before == d["forwarded"], 20, message="the service's count")
+    # ... and the API's own release follows (the socket's last gesture held the field)
+    wait_until(lambda: _released(st) - released_before == 1, 20, message="the release for the closed socket")
+    wait_until(lambda: _received(st, sid) - before == d["forwarded"] + 1, 20, message="the service's count")
 
 
 def _subscriptions(st) -> float:

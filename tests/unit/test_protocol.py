@@ -141,3 +141,18 @@ def test_no_coercion_in_requests():
         decode(WsHello, {"token": 12345})
     with pytest.raises(ProtocolError):
         decode(RpcRequest, {"v": 1, "op": "health", "args": [], "token": None})
+
+
+@pytest.mark.parametrize("lease_ms", [0, 9, 1001, 500.0, "500", True, -1])
+def test_a_lease_outside_10_to_1000_ms_or_not_an_integer_is_refused(lease_ms):
+    with pytest.raises(ProtocolError, match="lease_ms") as exc:
+        decode_gesture({**POINT, "lease_ms": lease_ms})
+    assert exc.value.status == 422
+
+
+def test_a_lease_is_taken_on_point_and_skeleton_gestures_not_on_a_release():
+    assert decode_gesture({**POINT, "lease_ms": 10}).lease_ms == 10
+    assert decode_gesture({"v": 1, "kind": "skeleton", "right": HAND, "lease_ms": 1000}).lease_ms == 1000
+    assert decode_gesture(POINT).lease_ms is None
+    with pytest.raises(ProtocolError, match="lease_ms"):
+        decode_gesture({"v": 1, "kind": "release", "lease_ms": 500})

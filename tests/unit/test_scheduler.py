@@ -181,3 +181,19 @@ def test_recordings_are_encoded_by_the_scheduler_in_the_slack_of_its_ticks(world
     finally:
         s.runtime.recorder = None
         rec.close()
+
+
+@pytest.mark.parametrize("lease_ms, holds_s, stale_s", [(None, 0.15, 0.25), (600, 0.5, 0.65)])
+def test_a_gesture_holds_for_its_lease_then_goes_stale(world, lease_ms, holds_s, stale_s):
+    from server.wire.protocol import PointGesture
+
+    clock, scheduler, sessions, _, _ = world
+    rt = sessions[0].runtime
+    rt.submit_gestures([PointGesture(o=[1.8, -0.6], d=[0.0, 1.0], lease_ms=lease_ms)], "rest")
+    received = rt.inbox[-1].received
+    stale = rt.counters["gestures_stale"]
+    for at, active in ((0.001, True), (holds_s, True), (stale_s, False)):
+        clock.t = received + at
+        scheduler.tick()
+        assert rt.gesture_active is active, f"{at * 1e3:.0f} ms after a gesture with lease_ms={lease_ms}"
+    assert rt.counters["gestures_stale"] == stale + 1

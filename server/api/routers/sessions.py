@@ -64,7 +64,8 @@ async def coaching(sid: SessionId, gw: GatewayDep, token: TokenDep,
 @router.post("/{sid}/gestures", response_model=Accepted)
 async def post_gestures(request: Request, sid: SessionId, body: GestureBatch, gw: GatewayDep, token: TokenDep):
     """Gestures applied in order at the next control tick. The last one stays active for 200 ms
-    only (stale-gesture watchdog): a client holding a gesture re-sends it faster than that."""
+    (stale-gesture watchdog), or for its ``lease_ms`` (10-1000): a client holding a gesture
+    re-sends it faster than that; ``{"kind": "release"}`` ends it at once."""
     counters = request.app.state.counters
     try:
         result = await gw.result("gestures", {"session_id": sid, "source": "rest",
