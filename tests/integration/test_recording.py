@@ -73,6 +73,9 @@ def test_a_coached_session_downloads_as_mcap_with_every_channel(tmp_path):
             ws.send(json.dumps({"type": "gesture", "gesture": {**point, "seq": 12}}))
             # the WebSocket gesture has reached the loop when the session's gesture_seq says so
             wait_until(lambda: c.get(f"/api/sessions/{sid}").json()["gesture_seq"] == 12, 20, message="ws gesture")
+        # closed holding gesture 12: the API releases it; wait for that before the next door
+        wait_until(lambda: c.get(f"/api/sessions/{sid}").json()["counters"].get("gestures_ws") == 2, 20,
+                   message="the release for the closed socket")
         pub = stack.zenoh().declare_publisher(keys.robot_gesture("r1"))
         pub.put(json.dumps({"v": 1, **point, "seq": 13}))
         wait_until(lambda: c.get(f"/api/sessions/{sid}").json()["gesture_seq"] == 13, 20, message="zenoh gesture")
@@ -88,7 +91,9 @@ def test_a_coached_session_downloads_as_mcap_with_every_channel(tmp_path):
             assert first[topic], f"no message on {topic}"
         gestures = [body for _, body in first["/coach/gesture"]]
         assert {g["source"] for g in gestures} == {"rest", "ws", "zenoh"}
-        assert [g.get("seq") for g in gestures] == list(range(1, 15))
+        # the socket closed holding gesture 12: the API's release for it follows (no seq)
+        assert [g.get("seq") for g in gestures] == [*range(1, 13), None, 13, 14]
+        assert gestures[12]["kind"] == "release" and gestures[12]["source"] == "ws"
         assert [g["kind"] for g in gestures].count("skeleton") == 1 and gestures[-1]["kind"] == "release"
         kinds = [body["kind"] for _, body in first["/events"]]
         assert "coaching_start" in kinds and "coaching_stop" in kinds
