@@ -10,9 +10,12 @@ let count = 0; // activity lines ever written
 
 export const feedbackCount = () => count;
 
-export function feedback(text, kind = 'ok') {
+/** A toast and an Activity line. An equal message within 2 s is dropped (no storm of equal
+ * warnings), except with `dedupe: false`: the outcome of each action the user took is always
+ * written (two quick Undos are two lines). */
+export function feedback(text, kind = 'ok', { dedupe = true } = {}) {
   const now = performance.now();
-  if (text === lastToast.text && now - lastToast.at < 2000) return; // no storm of equal messages
+  if (dedupe && text === lastToast.text && now - lastToast.at < 2000) return;
   lastToast = { text, at: now };
   const toast = $('#toast');
   toast.textContent = text;
@@ -46,10 +49,10 @@ export async function act(label, button, fn, { ok, done } = {}) {
   }
   try {
     const result = await fn();
-    feedback(typeof ok === 'function' ? ok(result) : ok || `${label}: done`, 'ok');
+    feedback(typeof ok === 'function' ? ok(result) : ok || `${label}: done`, 'ok', { dedupe: false });
     return result;
   } catch (err) {
-    feedback(`${label} refused: ${errorText(err)}`, 'error');
+    feedback(`${label} refused: ${errorText(err)}`, 'error', { dedupe: false });
     return undefined;
   } finally {
     if (button) {

@@ -4,10 +4,11 @@ A :class:`SessionRuntime` is stepped by the service's single scheduler thread
 (:mod:`server.service.scheduler`) in two halves around the batched engine step:
 
 - :meth:`prepare` (under the engine lock): take the gesture inbox (only the latest gesture
-  acts; all are counted), switch a gesture off whose lease ran out (stale), take the robot's states from its
-  ring channel (decoded only when it is needed: to start or restart commanding), and say what
-  this tick does: nothing (robot waiting or gone), a reset (the first command is exactly the
-  robot's last state) or an engine tick (the batch row's flags set);
+  acts; all are counted), switch a gesture off whose lease ran out (stale), take the robot's
+  states from its ring channel (decoded only when it is needed: to start or restart
+  commanding), and say what this tick does: nothing (robot waiting or gone), a reset (the
+  first command is exactly the robot's last state) or an engine tick (the batch row's flags
+  set);
 - :meth:`finish` (under the lock): count what the engine did, encode the command (and the
   telemetry every ``TELEMETRY_DECIMATION``-th command) for publication after the lock.
 

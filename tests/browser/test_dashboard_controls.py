@@ -174,6 +174,26 @@ def test_coached_after_an_undo_offers_redo_and_redo_brings_the_step_back(coach, 
     assert get_json(url) == w1, "redo did not bring back the undone step's weights"
 
 
+def test_each_undo_writes_its_own_activity_line_even_right_after_an_equal_one(coach, stack):
+    page = coach
+    if session(stack, page)["coaching"] != "off":
+        press(page, "s", "ok", "Coaching stopped")
+    while session(stack, page)["steps"] < 2:
+        press(page, " ", "ok", "Coaching on")
+        press(page, "s", "ok", "Coaching stopped")
+    steps = session(stack, page)["steps"]
+    since = feedback_count(page)
+    undo = page.get_by_test_id("btn-undo")
+    undo.click()
+    expect_new_line(page, since, "ok", "undone")
+    undo.click()  # within 2 s of the first: the same text, a second line all the same
+    page.wait_for_function(
+        """(since) => [...document.querySelectorAll('#activity li')].filter((li) =>
+            Number(li.dataset.seq) > since && li.dataset.kind === 'ok' && li.textContent.includes('undone')).length === 2""",
+        arg=since)
+    assert session(stack, page)["steps"] == steps - 2
+
+
 def test_the_from_behaviour_chip_goes_when_the_load_is_undone(coach, stack):
     page = coach
     sid, token = sid_of(page), token_of(page)

@@ -41,8 +41,9 @@ def test_a_rest_gesture_holds_for_its_lease_without_renewal(setup):
     first = wait_until(lambda: [m for m in _telemetry_with(telemetry, seq) if m["gesture_active"]], 10,
                        message="the gesture in the telemetry")[0]
     # the telemetry HOLD_TICKS control ticks later, with no renewal sent: the field is still on
-    later = wait_until(lambda: [m for m in _telemetry_with(telemetry, seq) if m["tick"] >= first["tick"] + HOLD_TICKS],
-                       10, message=f"telemetry {HOLD_TICKS} ticks after the gesture")[0]
+    later = wait_until(
+        lambda: [m for m in _telemetry_with(telemetry, seq) if m["tick"] >= first["tick"] + HOLD_TICKS],
+        10, message=f"telemetry {HOLD_TICKS} ticks after the gesture")[0]
     assert later["gesture_active"], "a gesture with a 1000 ms lease went off after 300 ms"
     r = client.post(f"/api/sessions/{sid}/gestures", json={"gestures": [{"kind": "release"}]})
     assert r.status_code == 200, r.text
