@@ -158,7 +158,7 @@ def test_under_cpu_load_with_meshcat_open_a_held_drag_streams_loses_nothing_and_
 
 
 @pytest.mark.xfail(strict=False, reason="issue 8's target is not met reliably on the 2-core machine: beside two busy "
-                   "loops the Worker's 50 Hz renewals reached 54-112 % of the idle rate in repeated runs")
+                   "loops the Worker's 50 Hz renewals reached 44-112 % of the idle rate in repeated runs")
 def test_under_cpu_load_with_meshcat_open_a_drag_delivers_80_percent_of_the_idle_rate(drags):
     (_, idle_received, idle_held, _), (_, loaded_received, loaded_held, _) = drags["idle"], drags["loaded"]
     assert loaded_received / loaded_held >= TARGET * idle_received / idle_held, drags
