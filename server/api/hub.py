@@ -276,8 +276,7 @@ class GestureForwarder:
         self.dropped = 0  # superseded since the last answer
         self._wake = asyncio.Event()
         self._closing = False
-        self._last_kind_sent: str | None = None  # kind of the last gesture forwarded
-        self._release_at_close = False
+        self._holding = False  # the last gesture offered holds the field (not a release)
 
     def offer(self, gesture: dict, seq: int | None) -> None:
         """Queue one validated gesture for the next RPC (never waits)."""
@@ -286,14 +285,13 @@ class GestureForwarder:
             self.dropped += 1
             self.counters.gestures["ws", "dropped"] += 1
         self.pending.append((gesture, seq))
+        self._holding = gesture.get("kind") != "release"
         self._wake.set()
 
     def close(self) -> None:
         """Forward what is waiting, then stop (the socket is gone: answers go nowhere). If the
         socket's last gesture still holds the field, a release follows it: a coach who has gone
         does not keep pushing for the rest of a lease."""
-        last_kind = self.pending[-1][0].get("kind") if self.pending else self._last_kind_sent
-        self._release_at_close = last_kind not in (None, "release")
         self._closing = True
         self._wake.set()
 
@@ -301,10 +299,8 @@ class GestureForwarder:
         while True:
             if not self.pending:
                 if self._closing:
-                    if self._release_at_close:  # the API's own release: counted apart from the client's
-                        r = await self.gateway.call("gestures", {"session_id": self.sid, "source": "ws",
-                                                                 "body": {"gestures": [{"v": 1, "kind": "release"}]}},
-                                                    self.token)  # fmt: skip
+                    if self._holding:  # the API's own release: counted apart from the client's
+                        r = await self._call([{"v": 1, "kind": "release"}])
                         if r.ok:
                             self.counters.gestures["ws", "released_at_close"] += 1
                         else:  # the service said no (session gone): nothing holds a field there
@@ -315,16 +311,19 @@ class GestureForwarder:
                 continue
             batch = list(self.pending)
             self.pending.clear()
-            self._last_kind_sent = batch[-1][0].get("kind")
             dropped, self.dropped = self.dropped, 0
             await self._forward(batch, dropped)
+
+    async def _call(self, gestures: list[dict]):
+        """One ``gestures`` RPC for this socket's session (its reply)."""
+        return await self.gateway.call("gestures", {"session_id": self.sid, "source": "ws",
+                                                    "body": {"gestures": gestures}}, self.token)
 
     async def _forward(self, batch: list[tuple[dict, int | None]], dropped: int) -> None:
         seqs = [s for _, s in batch if s is not None]
         seq = seqs[-1] if seqs else None
         self.counters.gesture_rpcs += 1
-        r = await self.gateway.call("gestures", {"session_id": self.sid, "source": "ws",
-                                                 "body": {"gestures": [g for g, _ in batch]}}, self.token)
+        r = await self._call([g for g, _ in batch])
         if r.ok:
             accepted = r.result.get("accepted", len(batch)) if isinstance(r.result, dict) else len(batch)
             self.counters.gestures["ws", "forwarded"] += accepted

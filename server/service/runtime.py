@@ -203,7 +203,7 @@ class SessionRuntime:
     def submit_gestures(self, gestures: list, source: str) -> int:
         """Validate and convert every gesture, then queue them as one batch (none if one is
         invalid: the whole batch is refused and counted). The next tick applies the last."""
-        last, seq, hands, lease = None, None, Counter(), None
+        last, seq, hands = None, None, Counter()
         for i, g in enumerate(gestures):
             try:
                 pg, hand = self.convert_gesture(g)
@@ -216,9 +216,9 @@ class SessionRuntime:
             if g.seq is not None:
                 seq = int(g.seq)
             last = (pg, hand)
-            lease_ms = getattr(g, "lease_ms", None)
-            lease = None if lease_ms is None else lease_ms / 1000.0
         pg, hand = last
+        lease_ms = getattr(gestures[-1], "lease_ms", None)  # the last acts (a release has none)
+        lease = None if lease_ms is None else lease_ms / 1000.0
         now = time.monotonic()
         item = QueuedGestures(pg=pg, hand=hand, o=None if pg is None else [float(v) for v in pg.origin],
                               d=None if pg is None else [float(v) for v in pg.direction], seq=seq, received=now,
