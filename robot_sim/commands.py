@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import logging
 import re
 import signal
-import sys
 import threading
 from pathlib import Path
 from typing import Optional
@@ -46,8 +44,9 @@ def sim(
     log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING, ERROR"),
 ) -> None:
     """Run simulated robots (one, or --count of one model): each follows its joint commands within its limits and publishes its joint states."""
-    logging.basicConfig(level=getattr(logging, log_level.upper(), logging.INFO),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    from server.service.commands import setup_logging
+
+    setup_logging(log_level)
     from robot_sim.robots import RobotError, load_robot
     from server.settings import get_settings
 

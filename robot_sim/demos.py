@@ -454,8 +454,10 @@ def _read_npz(path: str, n_joints: int) -> tuple[np.ndarray, np.ndarray]:
     except Exception as exc:  # bad zip, pickled objects, truncated file
         reason = f"{type(exc).__name__}: {exc}".splitlines()[0]
         raise DemonstrationError(f"{path}: unreadable NPZ file ({reason})") from None
-    if not (np.issubdtype(t.dtype, np.number) and np.issubdtype(q.dtype, np.number)):
-        raise DemonstrationError(f"{path}: time and positions must be numeric arrays")
+    # real numbers only: a complex array would lose its imaginary part in astype(float)
+    if not (np.issubdtype(t.dtype, np.number) and np.issubdtype(q.dtype, np.number)) or \
+            np.iscomplexobj(t) or np.iscomplexobj(q):
+        raise DemonstrationError(f"{path}: time and positions must be arrays of real numbers")
     t = t.astype(float)
     q = q.astype(float)
     if t.ndim == 2 and 1 in t.shape:

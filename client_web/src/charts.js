@@ -1,15 +1,18 @@
 // Live plots of the session's telemetry, drawn with uPlot. Each chart reads its data from a
 // fixed-size ring buffer (ring.js) as zero-copy typed-array views, so the page's memory stays
-// flat however long the stream runs. Redraws are throttled to the display (at most ~25 fps);
-// samples arrive at ~50 Hz.
+// flat however long the stream runs. Redraws happen in an animation frame at most every
+// DRAW_MS (~25 fps) and only after new samples (frames.js); samples arrive at ~50 Hz.
 
 import uPlot from 'uplot';
 import 'uplot/dist/uPlot.min.css';
+import { throttledDraw } from './frames.js';
 import { RingSeries } from './ring.js';
 
 export const WINDOW_S = 10;
 // 50 Hz x 10 s = 500 samples; room for a faster stream or jitter without growing.
 export const CAPACITY = 1024;
+// Shortest time between two redraws of the charts, ms.
+const DRAW_MS = 40;
 
 // A pause in the stream longer than this is drawn as a gap, not a straight line across it.
 const GAP_S = 0.5;
@@ -147,15 +150,7 @@ export class Charts {
     );
     this.ro = new ResizeObserver(() => this.resize());
     for (const el of Object.values(els)) this.ro.observe(el);
-    this.raf = 0;
-    this.lastDraw = 0;
-    const loop = (now) => {
-      this.raf = requestAnimationFrame(loop);
-      if (now - this.lastDraw < 40) return;
-      this.lastDraw = now;
-      this.draw();
-    };
-    this.raf = requestAnimationFrame(loop);
+    this.requestDraw = throttledDraw(() => this.draw(), DRAW_MS);
     // Background tabs get no animation frames: keep the buffers drawn at a low rate anyway.
     this.fallback = setInterval(() => {
       if (document.hidden) this.draw();
@@ -195,6 +190,7 @@ export class Charts {
     this.coupling.clear();
     this.omega.clear();
     this.lastT = -Infinity;
+    this.requestDraw();
   }
 
   /** One telemetry message (TelemetryPayload): {t, q, c_y, s, omega, ...}. */
@@ -211,6 +207,7 @@ export class Charts {
     this.joints.push(row);
     this.coupling.push([t, couplingNorm(msg.c_y), msg.s]);
     this.omega.push([t, msg.omega]);
+    this.requestDraw();
   }
 
   draw() {

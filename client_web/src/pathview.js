@@ -7,8 +7,12 @@
 // streams it: gesturestream.js renews it at 50 Hz); on release onRelease fires.
 // Pointer events with touch-action: none, so touch and pen work exactly like the mouse.
 
+import { throttledDraw } from './frames.js';
+
 const SVG_NS = 'http://www.w3.org/2000/svg';
 const DRAG_THRESHOLD_PX = 6;
+// Shortest time between two redraws of the end-effector marker, ms (the charts' rate).
+const EE_DRAW_MS = 40;
 
 export const PLANES = {
   xy: { axes: [0, 1], labels: ['x', 'y'] },
@@ -54,6 +58,7 @@ export class PathView {
     this.original = [];
     this.current = [];
     this.ee = null;
+    this.requestEE = throttledDraw(() => this.renderEE(), EE_DRAW_MS);
     this.bounds = null; // world bounds of the view [xmin, xmax, ymin, ymax] (in-plane)
     this.pointer = null; // {id, press: [px, py], at: [px, py], o: [3], d: [3] | null, mode}
     this.sent = 0; // gestures handed to onGesture (pointer events)
@@ -113,9 +118,10 @@ export class PathView {
     this.render();
   }
 
+  /** The end-effector from the telemetry (~50 Hz): drawn at most every EE_DRAW_MS. */
   setEndEffector(x) {
     this.ee = x;
-    this.renderEE();
+    this.requestEE();
   }
 
   reset() {

@@ -10,7 +10,9 @@ data dir, under a ``Supervisor`` that always stops them. Then, in this process:
    ``coach/robot/<rid>/command`` (a zenoh subscriber here, observer identity) whose
    ``gesture_seq`` is ``k``.
 2. ``rest_clients`` concurrent HTTP/1.1 keep-alive clients post ``rest_count`` single
-   gestures in all (watchers still connected): requests/s and latency percentiles.
+   gestures in all (watchers still connected): requests/s and latency percentiles, and how
+   many RPCs the API sent for them (``requests_per_rpc``: requests of one event-loop turn
+   are joined, ``server.api.gateway.GestureCoalescer``).
 3. The API's resident memory at the start, between the phases and at the end; CPU cores
    used per process per phase; the machine's load average.
 
@@ -34,6 +36,7 @@ from server.service.benchmarks import _free_port, _percentiles
 
 HOST = "127.0.0.1"
 _GESTURE_SEQ = re.compile(rb'"gesture_seq":\s*(\d+)')
+_REST_RPCS = re.compile(rb'^dmp_coach_api_gesture_rpcs_total\{door="rest"\} (\S+)$', re.M)
 
 
 #: Where the processes' log of a failed run is kept.
@@ -112,6 +115,14 @@ async def _json(port: int, method: str, path: str, body=None, token: str | None 
     if status >= 300:
         raise BenchError(f"{method} {path}: {status} {data[:200].decode(errors='replace')}")
     return json.loads(data)
+
+
+async def _rest_rpcs(port: int) -> float | None:
+    """The API's count of REST gesture RPCs (``/metrics``), None if not there."""
+    async with _Http(port) as http:
+        status, data = await http.request("GET", "/metrics")
+    m = _REST_RPCS.search(data) if status == 200 else None
+    return float(m.group(1)) if m else None
 
 
 async def _until(predicate, timeout: float, what: str, period: float = 0.2):
@@ -279,9 +290,14 @@ async def _bench(api_port: int, zsession, robot_id: str, pids: dict[str, int], w
         ws, watcher_tasks = await _websocket_phase(api_port, sid, token, commands, watchers, rate_hz, duration_s)
         ws["cpu_cores"] = cpu.stop()
         rss["middle"] = _rss_mb(pids["api"])
+        rpcs0 = await _rest_rpcs(api_port)
         cpu.start()
         rest = await _rest_phase(api_port, sid, token, rest_clients, rest_count)
         rest["cpu_cores"] = cpu.stop()
+        rpcs1 = await _rest_rpcs(api_port)
+        # concurrent requests of one session joined into one RPC by the API (GestureCoalescer)
+        rest["rpcs"] = None if rpcs0 is None or rpcs1 is None else int(rpcs1 - rpcs0)
+        rest["requests_per_rpc"] = round(rest_count / rest["rpcs"], 2) if rest["rpcs"] else None
         rest["watchers_connected"] = sum(1 for w in watcher_tasks if not w.done())
         rss["end"] = _rss_mb(pids["api"])
         for w in watcher_tasks:

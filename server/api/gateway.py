@@ -10,6 +10,10 @@ round trip.
 An answer counts only if it comes from a running instance of the service (its zenoh id holds
 a ``coach/alive/service/<sid>/<zid>`` token, which only the service identity may declare);
 any other answer is dropped and counted (``foreign_replies``), docs/security.md.
+
+REST gesture batches go through ``GestureCoalescer``: the batches of one session and token
+that reach the API in the same event-loop turn become one ``gestures`` RPC (docs/protocol.md,
+"REST gestures").
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from fastapi import HTTPException
 from server.wire import keys
 from server.wire.fabric import ServiceInstances, replier_zid
 from server.wire.operations import timeout_of
-from server.wire.protocol import ProtocolError, RpcReply, decode
+from server.wire.protocol import MAX_PAYLOAD_BYTES, ProtocolError, RpcReply, decode
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +66,10 @@ class Gateway:
                                  allow_nan=False, separators=(",", ":"))
         except ValueError as exc:  # a non-finite number in args: never sent
             return RpcReply(ok=False, status=422, error=f"request not encodable: {exc}")
+        if len(payload) > MAX_PAYLOAD_BYTES:  # the service would refuse it with the size of its own message
+            return RpcReply(ok=False, status=413, error=(
+                f"request too large: {len(payload)} bytes as sent to the service, with its numbers written out in "
+                f"full (1e5 as 100000.0); the limit is {MAX_PAYLOAD_BYTES} bytes"))
         loop = asyncio.get_running_loop()
         fut: asyncio.Future = loop.create_future()
 
@@ -125,6 +133,77 @@ class Gateway:
         if not reply.ok:
             raise HTTPException(http_status(reply.status), reply.error or "error")
         return reply.result
+
+
+class GestureCoalescer:
+    """REST gesture batches of one (session, token) that arrive in the same event-loop turn:
+    one ``gestures`` RPC, each request answered with its own count.
+
+    No request waits for another's round trip: the first batch of a turn schedules the RPC
+    for the end of that turn (``call_soon``) and the batches that arrive before it ride along.
+    The service applies a batch in order and only its last gesture acts, so the joined batch
+    does at the next tick what the batches one after the other would do. A joined batch that
+    the service refuses as invalid (422: one of its gestures does not fit the robot; nothing
+    applied, a batch is all or nothing) is sent again batch by batch, so every request gets its
+    own refusal and the others still go through. Any other refusal (token, session, state) or
+    failure (unreachable, timeout: never re-sent, it may have been applied) concerns the key
+    that every joined batch shares and is every request's answer.
+    """
+
+    def __init__(self, gateway: Gateway, counters, max_gestures: int):
+        self.gateway = gateway
+        self.counters = counters  # ``ApiCounters``: the RPCs sent are counted per door
+        self.max_gestures = max_gestures
+        self._open: dict[tuple[str, str | None], list] = {}  # (sid, token) -> [(gestures, future)]
+        self._sending: set[asyncio.Task] = set()  # the loop keeps only weak references to tasks
+
+    async def submit(self, sid: str, token: str | None, gestures: list[dict]) -> RpcReply:
+        """The service's answer to this batch (``result.accepted``: this batch's count)."""
+        key = (sid, token)
+        joined = self._open.get(key)
+        if joined is not None and sum(len(g) for g, _ in joined) + len(gestures) > self.max_gestures:
+            self._flush(key, joined)  # full: it leaves now, this batch starts the next one
+            joined = None
+        loop = asyncio.get_running_loop()
+        if joined is None:
+            joined = self._open[key] = []
+            loop.call_soon(self._flush, key, joined)
+        fut = loop.create_future()
+        joined.append((gestures, fut))
+        return await fut
+
+    def _flush(self, key, joined: list) -> None:
+        if self._open.get(key) is joined:  # not yet sent (a full one leaves before its turn ends)
+            del self._open[key]
+            task = asyncio.ensure_future(self._send(key, joined))
+            self._sending.add(task)
+            task.add_done_callback(self._sending.discard)
+
+    async def _call(self, key, gestures: list[dict]) -> RpcReply:
+        self.counters.gesture_rpcs["rest"] += 1
+        sid, token = key
+        return await self.gateway.call("gestures", {"session_id": sid, "source": "rest",
+                                                    "body": {"gestures": gestures}}, token)
+
+    async def _send(self, key, joined: list) -> None:
+        try:
+            if len(joined) == 1:
+                replies = [await self._call(key, joined[0][0])]
+            else:
+                reply = await self._call(key, [g for gestures, _ in joined for g in gestures])
+                if reply.ok:
+                    replies = [RpcReply(ok=True, status=reply.status, result={"accepted": len(gestures)})
+                               for gestures, _ in joined]
+                elif reply.status == 422:  # one batch does not fit, nothing applied: each on its own
+                    replies = await asyncio.gather(*(self._call(key, gestures) for gestures, _ in joined))
+                else:
+                    replies = [reply] * len(joined)
+        except Exception as exc:  # never leave a request waiting
+            log.exception("REST gestures of session %s failed", key[0])
+            replies = [RpcReply(ok=False, status=503, error=f"gestures not forwarded: {exc}")] * len(joined)
+        for (_, fut), reply in zip(joined, replies):
+            if not fut.done():  # a request whose client went away is cancelled: nobody to answer
+                fut.set_result(reply)
 
 
 def http_status(status: int) -> int:

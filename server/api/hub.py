@@ -57,7 +57,7 @@ class ApiCounters:
         self.telemetry_sent = 0
         self.telemetry_dropped = 0
         self.gestures: Counter = Counter()          # (door, outcome): forwarded / refused / dropped
-        self.gesture_rpcs = 0
+        self.gesture_rpcs: Counter = Counter()      # door: gesture RPCs sent (batches)
 
 
 class Outbox:
@@ -322,7 +322,7 @@ class GestureForwarder:
     async def _forward(self, batch: list[tuple[dict, int | None]], dropped: int) -> None:
         seqs = [s for _, s in batch if s is not None]
         seq = seqs[-1] if seqs else None
-        self.counters.gesture_rpcs += 1
+        self.counters.gesture_rpcs["ws"] += 1
         r = await self._call([g for g, _ in batch])
         if r.ok:
             accepted = r.result.get("accepted", len(batch)) if isinstance(r.result, dict) else len(batch)

@@ -19,11 +19,12 @@ from pathlib import Path
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from server.api import metrics
-from server.api.gateway import Gateway
+from server.api.gateway import Gateway, GestureCoalescer
 from server.api.hub import ApiCounters, TelemetryHub
 from server.api.routers import behaviours, recordings, robots, sessions, websocket
 from server.api.schemas import Config, Health
@@ -119,6 +120,22 @@ class BodyLimitMiddleware:
         await send({"type": "http.response.body", "body": body})
 
 
+class DashboardFiles(StaticFiles):
+    """The built dashboard, each response with ``Origin-Agent-Cluster: ?1``.
+
+    The Meshcat view is an iframe from the same host on another port: the same site, so
+    Chromium runs it on the dashboard's own main thread unless one of the two origins asks to
+    be origin-keyed. With the header, Meshcat draws in its own renderer process and cannot
+    starve the dashboard's pointer events (measured: a drag's moves reached the page ~1 s late
+    with Meshcat drawing, at once with the header; docs/architecture.md).
+    """
+
+    async def get_response(self, path: str, scope):
+        response = await super().get_response(path, scope)
+        response.headers["Origin-Agent-Cluster"] = "?1"
+        return response
+
+
 def route_template(routes, scope) -> str | None:
     """The path template of the route ``scope`` goes to (``"static"`` for a mount), or None."""
     from starlette.routing import Match
@@ -193,6 +210,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         zsession = open_session(settings.zenoh_connect, user=settings.zenoh_user, password=settings.zenoh_password,
                                 tls=Tls.from_settings(settings))
         app.state.gateway = Gateway(zsession, settings.service_id)
+        app.state.rest_gestures = GestureCoalescer(app.state.gateway, app.state.counters, MAX_GESTURES)
         app.state.hub = TelemetryHub(zsession, app.state.gateway, app.state.counters)
         try:
             yield
@@ -264,9 +282,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(recordings.router)
 
     if (DASHBOARD_DIST / "index.html").exists():
-        from fastapi.staticfiles import StaticFiles
-
-        app.mount("/", StaticFiles(directory=str(DASHBOARD_DIST), html=True), name="dashboard")
+        app.mount("/", DashboardFiles(directory=str(DASHBOARD_DIST), html=True), name="dashboard")
     else:
 
         @app.get("/", response_class=HTMLResponse, include_in_schema=False)

@@ -168,8 +168,11 @@ class ApiCollector:
             for outcome in outcomes:
                 g.add_metric([door, outcome], c.gestures[door, outcome])
         yield g
-        rpcs = CounterMetricFamily("dmp_coach_api_gesture_rpcs", "Gesture RPCs sent for WebSockets (batches)")
-        rpcs.add_metric([], c.gesture_rpcs)
+        rpcs = CounterMetricFamily("dmp_coach_api_gesture_rpcs",
+                                   "Gesture RPCs sent per door: one per batch of a WebSocket, one per REST "
+                                   "batches of a session joined in one event-loop turn", labels=["door"])
+        for door in ("rest", "ws"):
+            rpcs.add_metric([door], c.gesture_rpcs[door])
         yield rpcs
 
 

@@ -11,6 +11,8 @@ from typing import Annotated, Optional
 import typer
 
 LEARNERS = ("per_kernel", "global")
+#: Longest simulated run, seconds (its records are held in memory: 1 h is 1.8 M ticks).
+MAX_DURATION_S = 3600.0
 
 
 class CommandError(Exception):
@@ -32,6 +34,10 @@ def parse_vector(text: str | None, name: str) -> tuple[float, ...] | None:
         raise CommandError(f"--{name} must be comma-separated numbers like 1.8,-0.6, got {text!r}") from None
     if not all(math.isfinite(v) for v in values):
         raise CommandError(f"--{name} must be finite numbers, got {text!r}")
+    from server.wire.protocol import MAX_ABS  # the bound of every number on the wire
+
+    if not all(abs(v) <= MAX_ABS for v in values):
+        raise CommandError(f"--{name} must be numbers within +-{MAX_ABS:g}, got {text!r}")
     return values
 
 
@@ -46,7 +52,10 @@ def write_json(figures: dict, target: str) -> None:
     if target == "-":
         typer.echo(text)
     else:
-        Path(target).write_text(text + "\n")
+        try:
+            Path(target).write_text(text + "\n")
+        except OSError as error:
+            fail(f"cannot write --json {target}: {error.strerror or error}")
 
 
 def simulate(
@@ -60,10 +69,10 @@ def simulate(
     eta: Annotated[Optional[float], typer.Option(help="gate steepness eta (eq. 16)")] = None,
     r_m: Annotated[Optional[float], typer.Option("--r-m", help="field radius r_m (eq. 16) [m]")] = None,
     beta: Annotated[Optional[float], typer.Option(help="angular factor beta (A = exp(-|beta| phi_x))")] = None,
-    coach_from: Annotated[Optional[float], typer.Option(help="coaching on at [s]")] = None,
-    coach_until: Annotated[Optional[float], typer.Option(help="coaching off at [s] (default: the end)")] = None,
-    switch_back_at: Annotated[Optional[float], typer.Option(help="switch back to the original pattern at [s]")] = None,
-    duration: Annotated[Optional[float], typer.Option(help="length of the run [s]")] = None,
+    coach_from: Annotated[Optional[float], typer.Option(help="coaching on at this time, seconds")] = None,
+    coach_until: Annotated[Optional[float], typer.Option(help="coaching off at this time, seconds (default: the end)")] = None,
+    switch_back_at: Annotated[Optional[float], typer.Option(help="switch back to the original pattern at this time, seconds")] = None,
+    duration: Annotated[Optional[float], typer.Option(help="length of the run in seconds, at most 3600 (held in memory)")] = None,
     learner: Annotated[str, typer.Option(help="per_kernel (the paper's) or global")] = "per_kernel",
     demo: Annotated[Optional[Path], typer.Option(help="recorded demonstration (CSV or NPZ: time, one column per joint; at least 2 periods, see README)")] = None,
     frequency: Annotated[Optional[float], typer.Option(help="frequency of --demo [Hz]; omitted: the oscillator extracts it")] = None,
@@ -87,10 +96,11 @@ def _simulate(robot, scenario, o, d, follow, follow_distance, gamma, eta, r_m, b
     from robot_sim.demos import DemonstrationError, load_demonstration
     from robot_sim.robots import RobotError, load_robot
     from server.coaching.gestures import GestureError
-    from server.coaching.parameters import EngineParameters, LearningParameters, paper_coupling
+    from server.coaching.parameters import COUPLING_RANGES, EngineParameters, LearningParameters, paper_coupling
     from server.experiments.metrics import figures
     from server.experiments.plots import run_figure
     from server.experiments.scenarios import CoachingCase, named_cases, run_case
+    from server.wire.protocol import MAX_ABS
 
     if learner not in LEARNERS:
         raise CommandError(f"--learner must be one of {', '.join(LEARNERS)}, got {learner!r}")
@@ -98,6 +108,12 @@ def _simulate(robot, scenario, o, d, follow, follow_distance, gamma, eta, r_m, b
                         ("coach-until", coach_until), ("duration", duration), ("follow-distance", follow_distance),
                         ("frequency", frequency), ("switch-back-at", switch_back_at)):  # fmt: skip
         finite(value, name)
+    for name, value in (("gamma", gamma), ("eta", eta), ("r_m", r_m), ("beta", beta)):
+        lo, hi = COUPLING_RANGES[name]
+        if value is not None and not lo <= value <= hi:
+            raise CommandError(f"--{name.replace('_', '-')} must be within [{lo:g}, {hi:g}], got {value!r}")
+    if not abs(follow_distance) <= MAX_ABS:
+        raise CommandError(f"--follow-distance must be within +-{MAX_ABS:g} m, got {follow_distance!r}")
     try:
         model = load_robot(robot)
     except RobotError as error:
@@ -134,6 +150,10 @@ def _simulate(robot, scenario, o, d, follow, follow_distance, gamma, eta, r_m, b
         raise CommandError("--d must not be zero")
     if not case.duration > 0 or case.coach_from < 0:
         raise CommandError("--duration must be positive and --coach-from not negative")
+    if case.duration > MAX_DURATION_S:
+        raise CommandError(f"--duration must be at most {MAX_DURATION_S:g} s, got {case.duration:g}")
+    if case.coach_until is not None and case.coach_until <= case.coach_from:
+        raise CommandError(f"--coach-until ({case.coach_until:g} s) must be after --coach-from ({case.coach_from:g} s)")
     if case.duration < case.coach_from + 2 * (1 / (frequency or 0.5)):
         raise CommandError("--duration must leave at least two periods of coaching after --coach-from")
     coupling = paper_coupling(model.name)

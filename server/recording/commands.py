@@ -9,6 +9,10 @@ from typing import Optional
 
 import typer
 
+#: Accepted ``--speed`` (slower than 1/1000 a gesture's wait overflows the clock for a long
+#: recording; faster than 1000 every gesture is due at once).
+MIN_SPEED, MAX_SPEED = 1e-3, 1e3
+
 gestures_app = typer.Typer(name="gestures", help="Gestures from files: replay a recording into a session.",
                            no_args_is_help=True)
 
@@ -20,7 +24,7 @@ def replay_command(
     session: str = typer.Option(..., "--session", help="session id to coach"),
     token: str = typer.Option(..., "--token", help="the session's coach token"),
     api: Optional[str] = typer.Option(None, "--api", help="API base URL (default: http://127.0.0.1:8000, from DMP_COACH_API_HOST / DMP_COACH_API_PORT)"),
-    speed: float = typer.Option(1.0, "--speed", help="time scale: 2 replays twice as fast (> 0)"),
+    speed: float = typer.Option(1.0, "--speed", help=f"time scale: 2 replays twice as fast ({MIN_SPEED:g}-{MAX_SPEED:g})"),
     quiet: bool = typer.Option(False, "--quiet", help="print nothing on success"),
 ) -> None:
     """Stream the gestures of a recording to a session at their recorded times (REST).
@@ -29,8 +33,8 @@ def replay_command(
     """
     from server.recording.replay import ReplayError, RestSender, read_gestures, replay
 
-    if not (math.isfinite(speed) and speed > 0):
-        typer.echo(f"error: --speed must be > 0, got {speed}", err=True)
+    if not (math.isfinite(speed) and MIN_SPEED <= speed <= MAX_SPEED):
+        typer.echo(f"error: --speed must be within [{MIN_SPEED:g}, {MAX_SPEED:g}], got {speed}", err=True)
         raise typer.Exit(2)
     if api is None:
         from server.settings import get_settings

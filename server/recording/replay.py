@@ -210,11 +210,19 @@ class RestSender:
     """Posts gesture batches to ``POST /api/sessions/{sid}/gestures`` over one keep-alive connection."""
 
     def __init__(self, api: str, session_id: str, token: str, timeout: float = 10.0):
-        url = urllib.parse.urlsplit(api)
+        try:
+            url = urllib.parse.urlsplit(api)
+            port = url.port  # raises for a port out of 0-65535
+        except ValueError as exc:
+            raise ReplayError(f"--api must be an http(s) URL like http://127.0.0.1:8000, got {api!r}: {exc}") from None
         if url.scheme not in ("http", "https") or not url.hostname:
             raise ReplayError(f"--api must be an http(s) URL like http://127.0.0.1:8000, got {api!r}")
+        # it goes into a header: visible ASCII only (a coach token is URL-safe base64); not echoed
+        if not token or not all("!" <= ch <= "~" for ch in token):
+            raise ReplayError("--token must be the session's coach token: visible ASCII characters, no spaces or "
+                              "line breaks")
         self.api = api.rstrip("/")
-        self._conn_args = (url.hostname, url.port, timeout)
+        self._conn_args = (url.hostname, port, timeout)
         self._https = url.scheme == "https"
         self._base = url.path.rstrip("/")
         self.session_id = session_id

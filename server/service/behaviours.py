@@ -18,7 +18,7 @@ from pydantic import ValidationError
 from server.service.steps import StepError
 from server.store import BehaviourRow
 from server.wire import keys
-from server.wire.protocol import BehaviourDocument, validation_message
+from server.wire.protocol import MAX_PAYLOAD_BYTES, BehaviourDocument, RpcReply, encode, validation_message
 
 DOCUMENT_FORMAT = "dmp-coach.behaviour"
 
@@ -107,5 +107,13 @@ class Behaviours:
                            n_kernels=doc.n_kernels, weights=[list(r) for r in doc.weights],
                            parameters=dict(doc.parameters or {}), provenance=provenance,
                            created_at=time.time())  # fmt: skip
+        # Stored, it must still fit a reply: its export and its details (``behaviour.get``) are
+        # larger than the document imported (a new id, ``imported_from``, numbers re-encoded).
+        size = max(len(encode(RpcReply(ok=True, status=200, result=form))) for form in (
+            self.document(row),
+            {**row.summary(), "weights": row.weights, "parameters": row.parameters, "provenance": row.provenance}))
+        if size > MAX_PAYLOAD_BYTES:
+            raise StepError(413, f"the imported behaviour would be {size} bytes when exported, above the limit of "
+                                 f"{MAX_PAYLOAD_BYTES} bytes: make its provenance or parameters smaller")
         self.store.add_behaviour(row)
         return {**row.summary(), "provenance": row.provenance}

@@ -11,10 +11,18 @@ from typing import Optional
 import typer
 
 
+#: The values of ``--log-level`` (uvicorn knows these too).
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+
 def setup_logging(level: str) -> None:
-    """Log to stderr at ``level`` (every dmp-coach process command shares this format)."""
+    """Log to stderr at ``level`` (every dmp-coach process command shares this format); another
+    level is a one-line error, exit code 2."""
+    if level.upper() not in LOG_LEVELS:
+        typer.echo(f"error: --log-level must be one of {', '.join(LOG_LEVELS)}, got {level!r}", err=True)
+        raise typer.Exit(2)
     logging.basicConfig(
-        level=getattr(logging, level.upper(), logging.INFO),
+        level=getattr(logging, level.upper()),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
@@ -97,7 +105,10 @@ def router(
         if single is not None:
             kwargs = {"user": single.user, "password": single.password}
         elif not open_fabric:
-            creds = ensure_credentials(settings.data_dir)
+            try:
+                creds = ensure_credentials(settings.data_dir)
+            except OSError as exc:
+                raise CredentialsError(f"cannot set up the zenoh credentials in {settings.data_dir}: {exc}") from None
             kwargs = {"dictionary_file": creds.dictionary_file, "access_control": access_control(creds.usernames())}
     except (CredentialsError, ValueError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)

@@ -423,16 +423,17 @@ class BehaviourSave(_Request):
 MAX_KERNELS = 1000
 
 
-class BehaviourRobot(_Model):
+class BehaviourRobot(_Input):
     model: Name = Field(description='robot model name, e.g. "planar3"')
     n_joints: int = Field(ge=1, le=MAX_JOINTS)
 
 
-class BehaviourDocument(_Model):
+class BehaviourDocument(_Request):
     """An exported behaviour (``GET /api/behaviours/{bid}/export``), the body of an import.
 
     ``weights`` is ``n_joints`` rows of ``n_kernels`` finite numbers; ``id`` and ``created_at``
-    of the export are accepted and ignored (an import is a new behaviour).
+    of the export are accepted and ignored (an import is a new behaviour). A request like any
+    other: an unknown field, a string or boolean for a number, a float for an integer are refused.
     """
 
     format: Literal["dmp-coach.behaviour"]

@@ -3,17 +3,17 @@ view open, on the 7-joint humanoid arm, with and without a bounded CPU load besi
 
 The page streams from a Worker (``client_web/src/gesture-worker.js``) that renews the held
 gesture at 50 Hz over its own WebSocket, so a busy main thread (Meshcat drawing, a loaded
-machine) does not stop it. Each drag is held for 3 s of wall clock (the mouse moving at a
-coach's pace; a move can take most of a second on a page Meshcat keeps busy, so a drag may be
-held longer), then the test waits until every gesture the page reports sent was answered and
-compares the session's ``gestures_received`` deltas per second held. Asserted: nothing lost, the
-stream renews, and the held gesture never goes stale (each renewal asks for a 500 ms lease, so
-a renewal the load delays does not switch the field off); the target (xfail, not met reliably
-yet): under load at least 80 % of the idle rate.
+machine) does not stop it, and Meshcat draws in a renderer process of its own (the dashboard
+is sent with ``Origin-Agent-Cluster: ?1``), so the pointer events reach the page at once. Each
+drag is held for 3 s of wall clock (the mouse moving at a coach's pace; a move that the load
+delays makes a drag held longer), then the test waits until every gesture the page reports
+sent was answered and compares the session's ``gestures_received`` deltas per second held.
+Asserted: nothing lost, the stream renews, the held gesture never goes stale (each renewal asks
+for a 500 ms lease, so a renewal the load delays does not switch the field off), and under load
+the drag delivers at least 80 % of the idle rate (issue 8's target).
 
-Clicks do not wait for Playwright's "scheduled navigations" check (``no_wait_after``): with
-Meshcat drawing in the same renderer process that round trip alone can take longer than a
-test timeout on a loaded machine, which is the starvation this module is about.
+Clicks do not wait for Playwright's "scheduled navigations" check (``no_wait_after``): on a
+loaded machine that round trip alone can take longer than a test timeout.
 
 Also here because it needs Meshcat: the 3-D view switch (off removes the viewer, remembered by
 the browser) and the seven-joint legend inside its card.
@@ -26,6 +26,7 @@ import subprocess
 import sys
 import time
 
+import httpx
 import pytest
 from playwright.sync_api import expect
 
@@ -157,11 +158,26 @@ def test_under_cpu_load_with_meshcat_open_a_held_drag_streams_loses_nothing_and_
         assert stale == 0, (name, stale)
 
 
-@pytest.mark.xfail(strict=False, reason="issue 8's target is not met reliably on the 2-core machine: beside two busy "
-                   "loops the Worker's 50 Hz renewals reached 44-112 % of the idle rate in repeated runs")
 def test_under_cpu_load_with_meshcat_open_a_drag_delivers_80_percent_of_the_idle_rate(drags):
     (_, idle_received, idle_held, _), (_, loaded_received, loaded_held, _) = drags["idle"], drags["loaded"]
     assert loaded_received / loaded_held >= TARGET * idle_received / idle_held, drags
+
+
+def test_the_3d_view_draws_in_its_own_renderer_process(coach, talos_stack, browser):
+    """Meshcat's iframe is the same site as the dashboard (same host, another port); the
+    dashboard's ``Origin-Agent-Cluster: ?1`` makes Chromium run it out of process (an
+    ``iframe`` target of its own), so its drawing does not hold the page's main thread."""
+    url = session(talos_stack, coach)["meshcat_url"]
+    expect(coach.get_by_test_id("meshcat")).to_have_attribute("src", url, timeout=SLOW_MS)
+    r = httpx.get(f"{talos_stack.api_url}/")
+    assert r.headers.get("origin-agent-cluster") == "?1", r.headers
+    cdp = browser.new_browser_cdp_session()
+    try:
+        targets = cdp.send("Target.getTargets")["targetInfos"]
+    finally:
+        cdp.detach()
+    frames = [t["url"] for t in targets if t["type"] == "iframe"]
+    assert any(u.startswith(url.split("/static")[0]) for u in frames), (url, targets)
 
 
 def test_the_3d_switch_removes_the_viewer_and_the_browser_remembers_it(coach, talos_stack, browser):

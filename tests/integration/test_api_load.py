@@ -324,3 +324,20 @@ def test_no_request_waits_behind_another(tmp_path):
             assert results == [409] * n
         finally:
             fake.close()
+
+
+def test_bench_api_runs_the_deployment_and_reports_each_door():
+    """``dmp-coach bench api`` at a small size: every figure is there and consistent (the
+    figures themselves are reported, never asserted)."""
+    from server.api.bench import api_benchmark
+
+    out = api_benchmark(watchers=2, rate_hz=50.0, duration_s=1.0, rest_clients=4, rest_count=200)
+    ws, rest = out["websocket"], out["rest"]
+    assert ws["answers"]["accepted"] + ws["answers"]["dropped"] + ws["answers"]["refused"] == ws["gestures_sent"]
+    assert ws["commands_matched"] > 0 and ws["gesture_to_command"]["n"] == ws["commands_matched"]
+    assert rest["statuses"] == {"200": 200}
+    # the API sent at most one RPC per request (fewer when concurrent requests were joined)
+    assert 1 <= rest["rpcs"] <= 200 and rest["requests_per_rpc"] == round(200 / rest["rpcs"], 2)
+    assert set(out["targets"]) == {"ws_gesture_to_command_p99_below_20ms", "rest_at_least_500_per_s",
+                                   "rest_p99_below_50ms"}
+    assert all(v is not None for v in out["api_rss_mib"].values())

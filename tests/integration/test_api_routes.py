@@ -92,6 +92,14 @@ def test_refused_imports_name_the_problem_and_add_nothing(setup):
         ("huge weight", {**doc, "weights": [[1e7] * kernels] * rows}, 422, "less than or equal"),
         ("no name", {k: v for k, v in doc.items() if k != "name"}, 422, "name"),
         ("not an object", [doc], 422, ""),
+        # strict, as every request: no string or boolean for a number, no float for an integer,
+        # no unknown field
+        ("weights as strings", {**doc, "weights": [[str(w) for w in r] for r in doc["weights"]]}, 422, "valid number"),
+        ("weights as booleans", {**doc, "weights": [[True] * kernels] * rows}, 422, "valid number"),
+        ("n_joints as a string", {**doc, "robot": {**doc["robot"], "n_joints": str(rows)}}, 422, "valid integer"),
+        ("n_kernels as a float", {**doc, "n_kernels": float(kernels)}, 422, "valid integer"),
+        ("unknown field", {**doc, "extra": 1}, 422, "extra"),
+        ("unknown robot field", {**doc, "robot": {**doc["robot"], "urdf": "x"}}, 422, "robot.urdf"),
     ]
     before = httpx.get(f"{st.api_url}/api/behaviours", timeout=10).json()
     for name, body, status, fragment in cases:
@@ -103,4 +111,17 @@ def test_refused_imports_name_the_problem_and_add_nothing(setup):
     big = json.dumps({**doc, "provenance": {"pad": "x" * (1 << 20)}}).encode()
     r = httpx.post(f"{st.api_url}/api/behaviours", content=big, timeout=30)
     assert r.status_code == 413 and "too large" in r.json()["detail"]
+    # under the limit as sent, over it with the numbers written out in full (1e5 is 100000.0)
+    short = json.dumps({**doc, "provenance": {"x": []}}).encode()
+    short = short.replace(b'"x": []', b'"x": [' + b",".join([b"1e5"] * 250_000) + b"]")
+    assert len(short) < (1 << 20)
+    r = httpx.post(f"{st.api_url}/api/behaviours", content=short, timeout=30)
+    assert r.status_code == 413 and "1e5 as 100000.0" in r.json()["detail"], r.text[:300]
+    # accepted as sent, but its export would not fit a reply: refused, not stored unreadable
+    # (the export and the details carry a new id and ``imported_from`` besides the document)
+    pad = (1 << 20) - len(json.dumps({**doc, "id": "x" * 64, "provenance": {"x": ""}}, separators=(",", ":"))) - 80
+    near = json.dumps({**doc, "id": "x" * 64, "provenance": {"x": "a" * pad}}, separators=(",", ":")).encode()
+    assert len(near) < (1 << 20)
+    r = httpx.post(f"{st.api_url}/api/behaviours", content=near, timeout=30)
+    assert r.status_code == 413 and "when exported" in r.json()["detail"], r.text[:300]
     assert httpx.get(f"{st.api_url}/api/behaviours", timeout=10).json() == before

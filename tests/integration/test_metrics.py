@@ -74,6 +74,7 @@ def test_families_and_labels(setup):
                for s in f["dmp_coach_api_requests"])
     assert any(s.labels == {"door": "rest", "outcome": "forwarded"} and s.value >= 1
                for s in f["dmp_coach_api_gestures"])
+    assert any(s.labels == {"door": "rest"} and s.value >= 1 for s in f["dmp_coach_api_gesture_rpcs"])
     assert api
     for name in ("dmp_coach_api_websockets", "dmp_coach_api_telemetry_frames_dropped",
                  "dmp_coach_api_telemetry_subscriptions"):

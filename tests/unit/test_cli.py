@@ -48,12 +48,44 @@ def test_every_parameter_is_a_flag():
         (["--scenario", "nope"], "unknown scenario"),
         (["--scenario", "push-in", "--gamma", "inf"], "finite"),
         (["--scenario", "push-in", "--learner", "magic"], "--learner"),
+        # finite but out of range: refused before a run (no overflow, no NaN in the figures, no
+        # array of terabytes)
+        (["--scenario", "push-in", "--duration", "1e308"], "at most 3600 s"),
+        (["--scenario", "push-in", "--duration", "1e9"], "at most 3600 s"),
+        (["--scenario", "push-in", "--gamma", "1e308"], "--gamma must be within [0, 1000]"),
+        (["--scenario", "push-in", "--r-m", "11"], "--r-m must be within [0, 10]"),
+        (["--o", "1e308,0", "--d", "0,1"], "--o must be numbers within"),
+        (["--follow", "--follow-distance", "1e308"], "--follow-distance must be within"),
+        (["--scenario", "push-in", "--coach-from", "5", "--coach-until", "1"], "must be after --coach-from"),
+        (["--scenario", "push-in", "--json", "/nonexistent-dir/figures.json"], "cannot write --json"),
     ],
 )
 def test_bad_input_is_one_line_and_non_zero(args, message):
     result = run("simulate", *args, check=False)
     assert result.returncode == 2
     assert message in result.stderr
+    assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("command, level", [("api", "warn"), ("api", "basic_format"), ("service", "basic_format"),
+                                            ("sim", "basic_format"), ("router", "basic_format")])
+def test_an_unknown_log_level_is_one_line_before_anything_starts(command, level):
+    # a level uvicorn does not know ("warn") used to end the API with a traceback once the router
+    # answered; a name of the logging module that is no level ("basic_format") at once
+    connect = [] if command == "router" else ["--connect", "tcp/127.0.0.1:1"]  # nothing listens there
+    result = subprocess.run(DMP_COACH + [command, *connect, "--log-level", level], capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 2, result.stderr
+    assert "--log-level must be one of DEBUG, INFO, WARNING, ERROR, CRITICAL" in result.stderr
+    assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_router_names_a_data_dir_that_is_a_file(tmp_path):
+    not_a_dir = tmp_path / "data"
+    not_a_dir.write_text("")
+    result = run("router", "--listen", "tcp/127.0.0.1:1", "--data-dir", str(not_a_dir), check=False)
+    assert result.returncode == 2
+    assert f"cannot set up the zenoh credentials in {not_a_dir}" in result.stderr
     assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
 
 

@@ -200,6 +200,8 @@ def _bad_cases(tmp_path):
     np.savez(tmp_path / "wrongjoints.npz", time=np.arange(20.0), positions=np.zeros((20, 5)))
     np.savez(tmp_path / "nan.npz", time=np.arange(20.0), positions=np.where(np.arange(40).reshape(20, 2) == 25, np.nan, 0.0))
     (tmp_path / "binary.csv").write_bytes(b"\xff\xfe\x00\x01\x80\x81")
+    good = np.array(GOOD, dtype=float)
+    np.savez(tmp_path / "complex.npz", time=good[:, 0] + 1j, positions=good[:, 1:])  # + 1j was dropped silently
     return {
         "missing": (tmp_path / "nope.csv", "not found"),
         "extension": (tmp_path / "demo.json", "unknown demonstration file type '.json'"),
@@ -219,13 +221,14 @@ def _bad_cases(tmp_path):
         "npz keys": (tmp_path / "keys.npz", "needs arrays 'time' and 'positions'"),
         "npz joints": (tmp_path / "wrongjoints.npz", r"shape \(20, 2\), got \(20, 5\)|expected 2 joints, got 5"),
         "npz nan": (tmp_path / "nan.npz", "non-finite positions at sample 12"),
+        "npz complex": (tmp_path / "complex.npz", "arrays of real numbers"),
     }
 
 
 CASES = [
     "missing", "extension", "empty", "header only", "text in data", "joint count", "header count",
     "ragged", "non-finite", "too few", "not increasing", "gap", "still joint", "binary", "garbage npz", "npz keys",
-    "npz joints", "npz nan",
+    "npz joints", "npz nan", "npz complex",
 ]
 
 

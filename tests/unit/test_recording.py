@@ -538,7 +538,8 @@ def test_cli_replays_every_gesture_in_order_then_releases(tmp_path, api):
     assert {auth for auth, _ in handler.posts} == {"Bearer tok"}
 
 
-@pytest.mark.parametrize("problem", ["malformed", "speed", "unknown-session", "refused"])
+@pytest.mark.parametrize("problem", ["malformed", "speed", "unknown-session", "refused", "speed-tiny", "token-newline",
+                                     "token-unicode", "api-port", "api-ipv6"])
 def test_cli_errors_are_one_line_non_zero_and_send_nothing_for_a_bad_file(tmp_path, api, problem):
     url, handler = api
     good = write_skeleton_file(tmp_path / "good.mcap", [(1.0, _joints()), (1.1, _joints())])
@@ -549,6 +550,16 @@ def test_cli_errors_are_one_line_non_zero_and_send_nothing_for_a_bad_file(tmp_pa
         args[0] = str(bad)
     elif problem == "speed":
         args += ["--speed", "0"]
+    elif problem == "speed-tiny":  # the second gesture's wait overflowed time.sleep
+        args += ["--speed", "1e-300"]
+    elif problem == "token-newline":  # not a header value
+        args[4] = "tok\r\nX-Injected: 1"
+    elif problem == "token-unicode":  # not latin-1
+        args[4] = "tok\u20ac"
+    elif problem == "api-port":
+        args[6] = "http://127.0.0.1:99999"
+    elif problem == "api-ipv6":
+        args[6] = "http://[::1"
     elif problem == "unknown-session":
         args[2] = "s-unknown"
     else:

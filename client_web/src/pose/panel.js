@@ -15,6 +15,7 @@ import { PoseTracker } from './tracker.js';
 
 const LATENCY_KEEP = 200; // latency samples kept (frame -> applied, ms)
 const PREVIEW_STALE_MS = 500;
+const IDLE_UPDATE_MS = 100; // the panel's refresh while the webcam is off
 
 const fmt3 = (p) => p.map((v) => v.toFixed(2)).join(', ');
 
@@ -81,11 +82,15 @@ export class WebcamPanel {
     this.stats = { frames: 0, poses: 0, skeletons: 0, releases: 0, latencyMs: [], lastError: null, calibrations: 0, lastHand: null };
     this.el.start.addEventListener('click', () => (this.tracker ? this.stop() : this.start()));
     this.el.calibrate.addEventListener('click', () => (this.calibration ? this.cancelCalibration() : this.startCalibration()));
+    // Every animation frame while the webcam runs (the preview follows the camera), else ten
+    // times a second: a loop that asks for every frame makes the browser run a frame at each
+    // display refresh for nothing, on the main thread the coach's pointer events wait for.
     const tick = () => {
       this.update();
-      requestAnimationFrame(tick);
+      if (this.tracker) requestAnimationFrame(tick);
+      else setTimeout(tick, IDLE_UPDATE_MS);
     };
-    requestAnimationFrame(tick);
+    tick();
   }
 
   setStatus(state, text) {

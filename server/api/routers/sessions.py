@@ -8,6 +8,7 @@ from typing import Any
 
 from fastapi import APIRouter, HTTPException, Path, Request
 
+from server.api.gateway import http_status
 from server.api.routers.common import ERRORS, BehaviourId, GatewayDep, SessionId, TokenDep
 from server.api.schemas import (
     Accepted,
@@ -62,19 +63,17 @@ async def coaching(sid: SessionId, gw: GatewayDep, token: TokenDep,
 
 
 @router.post("/{sid}/gestures", response_model=Accepted)
-async def post_gestures(request: Request, sid: SessionId, body: GestureBatch, gw: GatewayDep, token: TokenDep):
+async def post_gestures(request: Request, sid: SessionId, body: GestureBatch, token: TokenDep):
     """Gestures applied in order at the next control tick. The last one stays active for 200 ms
     (stale-gesture watchdog), or for its ``lease_ms`` (10-1000): a client holding a gesture
     re-sends it faster than that; ``{"kind": "release"}`` ends it at once."""
     counters = request.app.state.counters
-    try:
-        result = await gw.result("gestures", {"session_id": sid, "source": "rest",
-                                              "body": body.model_dump(mode="json")}, token)
-    except HTTPException:
+    reply = await request.app.state.rest_gestures.submit(sid, token, body.model_dump(mode="json")["gestures"])
+    if not reply.ok:
         counters.gestures["rest", "refused"] += len(body.gestures)
-        raise
+        raise HTTPException(http_status(reply.status), reply.error or "error")
     counters.gestures["rest", "forwarded"] += len(body.gestures)
-    return result
+    return reply.result
 
 
 @router.post("/{sid}/pattern", response_model=SessionState)
