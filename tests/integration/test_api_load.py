@@ -27,7 +27,7 @@ import zenoh
 from websockets.sync.client import connect as ws_connect
 
 from server.wire import keys
-from tests.support.stack import Stack, commanding_session, wait_until
+from tests.support.stack import Stack, commanding_session, in_own_thread, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -331,7 +331,7 @@ def test_bench_api_runs_the_deployment_and_reports_each_door():
     figures themselves are reported, never asserted)."""
     from server.api.bench import api_benchmark
 
-    out = api_benchmark(watchers=2, rate_hz=50.0, duration_s=1.0, rest_clients=4, rest_count=200)
+    out = in_own_thread(api_benchmark, watchers=2, rate_hz=50.0, duration_s=1.0, rest_clients=4, rest_count=200)
     ws, rest = out["websocket"], out["rest"]
     assert ws["answers"]["accepted"] + ws["answers"]["dropped"] + ws["answers"]["refused"] == ws["gestures_sent"]
     assert ws["commands_matched"] > 0 and ws["gesture_to_command"]["n"] == ws["commands_matched"]

@@ -15,7 +15,7 @@ import pytest
 
 from server.api.gateway import Gateway, GestureCoalescer
 from server.api.hub import ApiCounters
-from tests.support.stack import Stack, commanding_session, wait_until
+from tests.support.stack import Stack, commanding_session, in_own_thread, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -51,7 +51,7 @@ def run(gw: Gateway, batches: list[tuple[str, str | None, list[dict]]], max_gest
     async def main():
         return await asyncio.gather(*(coalescer.submit(sid, token, gestures) for sid, token, gestures in batches))
 
-    replies = asyncio.run(main())
+    replies = in_own_thread(asyncio.run, main())
     return replies, counters.gesture_rpcs["rest"]
 
 

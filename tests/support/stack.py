@@ -86,6 +86,18 @@ def get_json(url: str, timeout: float = 5.0):
         return json.loads(resp.read())
 
 
+def in_own_thread(fn: Callable, *args, **kwargs):
+    """``fn(*args, **kwargs)`` in a new thread: its result, or its exception raised here.
+
+    For code that calls ``asyncio.run``: Playwright's sync API (the browser tests, which can run
+    before in the same process in any order) keeps an event loop running in the main thread,
+    where ``asyncio.run`` refuses to start another."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        return pool.submit(fn, *args, **kwargs).result()
+
+
 def wait_until(predicate: Callable[[], object], timeout: float = 30.0, interval: float = 0.05,
                message: str = "condition") -> object:
     """Call ``predicate`` until it returns a truthy value (returned) or ``timeout`` passes.
