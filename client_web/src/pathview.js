@@ -4,7 +4,8 @@
 // and the coach's gesture. While the pointer is held, the field origin o follows the pointer
 // and the direction d is the drag's: from the press point to the pointer (reversed in Pull),
 // once the pointer is 6 px away. Every pointer event hands the gesture to onGesture (the page
-// streams it: gesturestream.js renews it at 50 Hz); on release onRelease fires.
+// streams it: gesturestream.js hands it to the Worker, which renews it at 50 Hz); on release
+// onRelease fires.
 // Pointer events with touch-action: none, so touch and pen work exactly like the mouse.
 
 import { throttledDraw } from './frames.js';
