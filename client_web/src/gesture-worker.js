@@ -111,9 +111,9 @@ function disconnect() {
 
 /** One gesture to the service: over the socket when it is open (and authenticated), else
  * over REST at most at 10 Hz (a release at once). */
-function send(held) {
+function send(gesture) {
   if (!conf) return;
-  const g = held.kind === 'release' ? held : { ...held, lease_ms: LEASE_MS };
+  const g = gesture.kind === 'release' ? gesture : { ...gesture, lease_ms: LEASE_MS };
   lastSend = performance.now();
   if (ws && wsState === 'open' && ws.readyState === WebSocket.OPEN) {
     ws.send(JSON.stringify({ type: 'gesture', gesture: g }));

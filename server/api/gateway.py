@@ -126,6 +126,11 @@ class Gateway:
             log.warning("invalid RPC reply from the service: %s", exc)
             return RpcReply(ok=False, status=502, error=f"invalid reply from the service: {exc}")
 
+    async def gestures(self, sid: str, token: str | None, gestures: list[dict], source: str) -> RpcReply:
+        """One ``gestures`` RPC: the batch applied in order at the session's next tick."""
+        return await self.call("gestures", {"session_id": sid, "source": source, "body": {"gestures": gestures}},
+                               token)
+
     async def result(self, op: str, args: dict | None = None, token: str | None = None,
                      timeout: float | None = None):
         """The RPC's result, or an HTTPException with the reply's status and message."""
@@ -182,8 +187,7 @@ class GestureCoalescer:
     async def _call(self, key, gestures: list[dict]) -> RpcReply:
         self.counters.gesture_rpcs["rest"] += 1
         sid, token = key
-        return await self.gateway.call("gestures", {"session_id": sid, "source": "rest",
-                                                    "body": {"gestures": gestures}}, token)
+        return await self.gateway.gestures(sid, token, gestures, "rest")
 
     async def _send(self, key, joined: list) -> None:
         try:

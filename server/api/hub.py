@@ -300,7 +300,7 @@ class GestureForwarder:
             if not self.pending:
                 if self._closing:
                     if self._holding:  # the API's own release: counted apart from the client's
-                        r = await self._call([{"v": 1, "kind": "release"}])
+                        r = await self.gateway.gestures(self.sid, self.token, [{"v": 1, "kind": "release"}], "ws")
                         if r.ok:
                             self.counters.gestures["ws", "released_at_close"] += 1
                         else:  # the service said no (session gone): nothing holds a field there
@@ -314,16 +314,11 @@ class GestureForwarder:
             dropped, self.dropped = self.dropped, 0
             await self._forward(batch, dropped)
 
-    async def _call(self, gestures: list[dict]):
-        """One ``gestures`` RPC for this socket's session (its reply)."""
-        return await self.gateway.call("gestures", {"session_id": self.sid, "source": "ws",
-                                                    "body": {"gestures": gestures}}, self.token)
-
     async def _forward(self, batch: list[tuple[dict, int | None]], dropped: int) -> None:
         seqs = [s for _, s in batch if s is not None]
         seq = seqs[-1] if seqs else None
         self.counters.gesture_rpcs["ws"] += 1
-        r = await self._call([g for g, _ in batch])
+        r = await self.gateway.gestures(self.sid, self.token, [g for g, _ in batch], "ws")
         if r.ok:
             accepted = r.result.get("accepted", len(batch)) if isinstance(r.result, dict) else len(batch)
             self.counters.gestures["ws", "forwarded"] += accepted

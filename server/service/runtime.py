@@ -96,7 +96,7 @@ class QueuedGestures:
     source: str
     n: int
     hands: Counter
-    lease: float | None = None  # seconds the last gesture holds unrenewed (None: gesture_timeout)
+    lease: float  # seconds the last gesture holds unrenewed (its lease_ms, else gesture_timeout)
 
 
 class SessionRuntime:
@@ -218,7 +218,7 @@ class SessionRuntime:
             last = (pg, hand)
         pg, hand = last
         lease_ms = getattr(gestures[-1], "lease_ms", None)  # the last acts (a release has none)
-        lease = None if lease_ms is None else lease_ms / 1000.0
+        lease = self.gesture_timeout if lease_ms is None else lease_ms / 1000.0
         now = time.monotonic()
         item = QueuedGestures(pg=pg, hand=hand, o=None if pg is None else [float(v) for v in pg.origin],
                               d=None if pg is None else [float(v) for v in pg.direction], seq=seq, received=now,
@@ -294,7 +294,7 @@ class SessionRuntime:
         else:
             self.gesture_active = True
             self.gesture_time = last.received
-            self.gesture_lease = self.gesture_timeout if last.lease is None else last.lease
+            self.gesture_lease = last.lease
             self.active_hand, self.gesture_o, self.gesture_d = last.hand, last.o, last.d
 
     # ------------------------------------------------------------------ robot link
