@@ -70,7 +70,26 @@ class ServiceCollector:
                 if _number(value) is not None:
                     drops.add_metric([str(reason)], _number(value))
             yield drops
+            yield from self._collector(h.get("gc"))
         yield from self._sessions()
+
+    @staticmethod
+    def _collector(gc):
+        """The service's garbage collections since start-up and their longest pause, per generation."""
+        if not isinstance(gc, dict):
+            return
+        runs = CounterMetricFamily("dmp_coach_service_gc_collections",
+                                   "Garbage collections in the service since its start-up, per generation",
+                                   labels=["generation"])
+        longest = GaugeMetricFamily("dmp_coach_service_gc_pause_max_seconds",
+                                    "The longest garbage collection pause since start-up, per generation",
+                                    labels=["generation"])
+        for g, (n, ms) in enumerate(zip(gc.get("collections") or [], gc.get("pause_ms_max") or [])):
+            if _number(n) is not None and _number(ms) is not None:
+                runs.add_metric([str(g)], _number(n))
+                longest.add_metric([str(g)], _number(ms) / 1000.0)
+        yield runs
+        yield longest
 
     def _sessions(self):
         families: dict[str, CounterMetricFamily | GaugeMetricFamily] = {}

@@ -221,7 +221,9 @@ class DeadlineLoop:
             period after their deadline: the thread woke late) and ``overran`` (steps longer
             than a period), the two causes of a late tick; ``max_lateness_s``; ``lateness_p99_s``;
             ``busy_s`` (seconds spent in ``step``); ``step_mean_us``; ``step_max_us``;
-            ``elapsed_s`` (since ``run`` began, to the last tick); ``running``.
+            ``elapsed_s`` (since ``run`` began, to the last tick); ``running``;
+            ``lateness_histogram`` (the counts of :func:`histogram_quantile`, bins
+            ``LATENESS_EDGES_S``: two readings give the figures of the time between them).
         """
         ticks, skipped = self.ticks, self.skipped
         elapsed = 0.0
@@ -243,4 +245,5 @@ class DeadlineLoop:
             "step_max_us": 1e6 * self.max_step,
             "elapsed_s": elapsed,
             "running": self.running,
+            "lateness_histogram": list(self._hist),
         }

@@ -70,6 +70,7 @@ log = logging.getLogger(__name__)
 
 MAGIC = struct.pack("<8B", 137, 77, 67, 65, 80, 48, 13, 10)
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+_OP_MESSAGE = int(Opcode.MESSAGE)
 
 #: Disk cap of one session's recording (segments together), bytes.
 DEFAULT_CAP_BYTES = 64 * 1024 * 1024
@@ -295,6 +296,7 @@ class SessionRecorder:
         self._chunk_messages = 0
         self._chunk_opened = 0.0
         self._sequence = [0] * (len(self._topics) + 1)
+        self._encoders = [None] + [_ENCODERS[topic] for topic in self._topics]  # by channel id
         self._messages = 0
         self._invalid = 0
         self._dropped_chunks = 0
@@ -402,11 +404,12 @@ class SessionRecorder:
         return n
 
     def _add(self, channel_id: int, t: float, payload) -> None:
-        t = float(t)
-        if not (math.isfinite(t) and t >= 0.0):
+        if not 0.0 <= t < math.inf:  # False for NaN too; a non-number raises (counted invalid)
             raise ValueError(f"log time {t!r} is not a finite time >= 0")
-        data = _ENCODERS[self._topics[channel_id - 1]](payload)
-        log_time = int(round(t * 1e9))
+        encode = self._encoders[channel_id]
+        # the JSON bytes as published (states, commands) are written as they are
+        data = payload if encode is _encode_plain and type(payload) is bytes else encode(payload)
+        log_time = round(t * 1e9)
         buf = self._chunk
         if self._chunk_messages == 0:
             self._chunk_start = self._chunk_end = log_time
@@ -414,11 +417,11 @@ class SessionRecorder:
         seq = self._sequence[channel_id] = (self._sequence[channel_id] + 1) & 0xFFFFFFFF
         self._indices.setdefault(channel_id, []).extend((log_time, len(buf)))
         # one Message record (opcode, length, channel, sequence, log and publish time, data)
-        buf += _MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, seq, log_time, log_time)
+        buf += _MESSAGE_HEAD.pack(_OP_MESSAGE, 22 + len(data), channel_id, seq, log_time, log_time)
         buf += data
         if log_time < self._chunk_start:
             self._chunk_start = log_time
-        if log_time > self._chunk_end:
+        elif log_time > self._chunk_end:
             self._chunk_end = log_time
         self._chunk_messages += 1
         self._messages += 1

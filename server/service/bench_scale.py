@@ -16,11 +16,15 @@ time to the first joint command reflecting each one (``gesture_seq``) is taken
 
 - ``late_share``: late ticks / ticks due (run or skipped) of every session over the window,
   and the mean rate of the session ticks run (below the control rate when ticks were skipped);
-- ``lateness_p99_ms`` and ``max_lateness_ms``: the sessions' own figures (since their start,
-  so they include the creation of the later sessions);
+- ``lateness_p99_ms`` and ``max_lateness_ms``: over the window, from the service loop's
+  lateness histogram (read before and after it): the upper edge of the bin holding the 99th
+  percentile, and of the highest bin reached (never above the largest lateness seen);
 - ``cpu_cores``: CPU seconds per wall second over the window of each process (router,
   service, each sim host) and their total;
-- ``service_us_per_session_tick``: the service's scheduler figure (``health``), or null;
+- ``service_us_per_session_tick``: the service scheduler's time per session-tick over the
+  window (``health`` before and after it), its CPU share (``service_cpu_us_per_session_tick``)
+  and its stages (``service_stage_us_per_session_tick``), the loop's counts of late starts and
+  overruns (``service_loop``) and the collector's runs in the service (``service_gc``);
 - the gesture-to-command latency, the raw round trip and their difference.
 
 Every process is stopped when a count is done, also on Ctrl-C or an error.
@@ -38,6 +42,7 @@ import threading
 import time
 from pathlib import Path
 
+from server.realtime.deadline import LATENESS_EDGES_S, histogram_quantile
 from server.service.benchmarks import _free_port, gesture_latencies, latency_figures, zenoh_round_trips
 
 #: Most robots of one count: two sim hosts of at most 100 robots each.
@@ -301,6 +306,46 @@ def _window(before: dict[str, dict], after: dict[str, dict]) -> dict:
             "late_share": late / due if due else None, "lateness_p99_ms": p99, "max_lateness_ms": worst}
 
 
+def _scheduler_window(before: dict | None, after: dict | None) -> dict:
+    """The service scheduler's figures over the window between two ``health`` readings: the
+    time per session-tick (wall and the scheduler thread's CPU) and per stage, the loop's counts
+    of late starts and overruns, and the lateness p99 and worst bin from its histogram. Empty
+    when the service did not answer."""
+    if not isinstance(before, dict) or not isinstance(after, dict):
+        return {}
+    n = after.get("session_ticks", 0) - before.get("session_ticks", 0)
+
+    def per_tick(a, b) -> float | None:  # a mean per session-tick over the window
+        if a is None or b is None or n <= 0:
+            return None
+        return (a * after["session_ticks"] - b * before["session_ticks"]) / n
+
+    stages_a, stages_b = after.get("stage_us_per_session_tick") or {}, before.get("stage_us_per_session_tick") or {}
+    loop = {k: after.get(k, 0) - before.get(k, 0) for k in ("ticks", "late", "late_started", "overran")}
+    out = {
+        "service_us_per_session_tick": per_tick(after.get("us_per_session_tick"), before.get("us_per_session_tick")),
+        # the scheduler thread's CPU time of it (the rest: waiting for the interpreter lock, preempted)
+        "service_cpu_us_per_session_tick": per_tick(after.get("cpu_us_per_session_tick"),
+                                                    before.get("cpu_us_per_session_tick")),
+        # the same, stage by stage (server/service/scheduler.py STAGES), wall time in the tick
+        "service_stage_us_per_session_tick": {k: round(v, 1) for k in stages_a
+                                              if (v := per_tick(stages_a[k], stages_b.get(k, 0.0))) is not None},
+        # the service loop's own counts of the two causes of a late tick (DeadlineLoop.stats), and
+        # its longest step and stages since start-up
+        "service_loop": {**loop, "step_max_us": after.get("step_max_us"),
+                         "stage_max_us": {k: round(v) for k, v in (after.get("stage_max_us") or {}).items()}},
+    }
+    hist_a, hist_b = after.get("lateness_histogram"), before.get("lateness_histogram")
+    if hist_a and hist_b and len(hist_a) == len(hist_b):
+        hist = [x - y for x, y in zip(hist_a, hist_b)]
+        out["lateness_p99_ms"] = 1e3 * histogram_quantile(hist, LATENESS_EDGES_S, 0.99)
+        top = max((i for i, c in enumerate(hist) if c > 0), default=0)  # the highest bin reached
+        out["max_lateness_ms"] = 0.0 if top == 0 else 1e3 * min(
+            LATENESS_EDGES_S[top - 1] if top <= len(LATENESS_EDGES_S) else math.inf,
+            float(after.get("max_lateness_s", math.inf)))
+    return out
+
+
 def run_count(n: int, duration_s: float, open_fabric: bool = False) -> dict:
     """Measure one robot count (see the module docstring); ``open_fabric``: on a router without
     authentication and access control (the comparison of ``bench latency --compare-open``)."""
@@ -319,6 +364,7 @@ def run_count(n: int, duration_s: float, open_fabric: bool = False) -> dict:
             dep.check()
             _say(f"{n} robot(s): measuring for {duration_s:g} s")
             pids = dep.pids()
+            health0 = dep.health()
             before, cpu0, t0 = dep.states(), _cpu_seconds(pids), time.monotonic()
             n_gestures = max(1, int(duration_s / GESTURE_PERIOD_S))
             service = gesture_latencies(dep.client, coached, o, d, n_gestures, GESTURE_PERIOD_S)
@@ -336,9 +382,12 @@ def run_count(n: int, duration_s: float, open_fabric: bool = False) -> dict:
     cores = {name: (None if cpu0[name] is None or cpu1[name] is None else round((cpu1[name] - cpu0[name]) / wall, 3))
              for name in pids}
     cores["total"] = round(sum(v for v in cores.values() if v is not None), 3)
-    scheduler = health.get("scheduler") if isinstance(health.get("scheduler"), dict) else {}
+    scheduler = _scheduler_window(health0.get("scheduler"), health.get("scheduler"))
     latency = latency_figures(service, raw, n_gestures)
     figures = _window(before, after)
+    if scheduler.get("lateness_p99_ms") is not None:  # the window's, from the loop's histogram
+        figures["lateness_p99_ms"] = scheduler.pop("lateness_p99_ms")
+        figures["max_lateness_ms"] = scheduler.pop("max_lateness_ms")
     return {
         "robots": n,
         "fabric": "open" if open_fabric else "closed",
@@ -348,13 +397,10 @@ def run_count(n: int, duration_s: float, open_fabric: bool = False) -> dict:
         # below the control rate when ticks were skipped
         "session_tick_rate_hz": round(figures["session_ticks"] / wall / n, 1),
         "cpu_cores": cores,
-        "service_us_per_session_tick": scheduler.get("us_per_session_tick"),
-        # the same, stage by stage (server/service/scheduler.py STAGES), wall time in the tick
-        "service_stage_us_per_session_tick": {k: round(v, 1) for k, v in
-                                              (scheduler.get("stage_us_per_session_tick") or {}).items()},
-        # the service loop's own counts of the two causes of a late tick (DeadlineLoop.stats)
-        "service_loop": {**{k: scheduler.get(k) for k in ("ticks", "late", "late_started", "overran", "step_max_us")},
-                         "stage_max_us": {k: round(v) for k, v in (scheduler.get("stage_max_us") or {}).items()}},
+        **scheduler,
+        # the collector's runs in the service since its start-up, per generation
+        # (server/realtime/collector.py)
+        "service_gc": health.get("gc"),
         "coached_robot": coached,
         **latency,
     }

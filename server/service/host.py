@@ -37,6 +37,7 @@ from server.coaching.batch import compile_batch_kernels
 from server.coaching.limiter import compile_kernels as compile_limiter_kernels
 from server.coaching.parameters import paper_coupling
 from server.coaching.session import compile_kernels
+from server.realtime.collector import GcPauses, freeze_start_up
 from server.service import rpc
 from server.service.rpc import RpcError
 from server.service.behaviours import Behaviours, new_id
@@ -90,6 +91,7 @@ class SessionsHost:
         self.store = Store(self.data_dir)
         self.behaviours = Behaviours(self.store, self.service_id)
         self.scheduler = Scheduler(self.control_period, clock=clock, realtime_priority=realtime_priority)
+        self.gc_pauses = GcPauses()
         self._own_zsession = zsession is None
         self.zsession = zsession if zsession is not None else open_session(connect, mode=mode, user=user,
                                                                             password=password)  # fmt: skip
@@ -199,6 +201,9 @@ class SessionsHost:
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
+        # start-up objects out of every later collection (a full one paused a tick for 60-100 ms)
+        log.info("%d start-up objects frozen out of the garbage collector", freeze_start_up())
+        self.gc_pauses.install()  # the collections of the running service, not of its start-up
         self.scheduler.start()
         self._token = z.liveliness().declare_token(keys.alive_service(self.service_id))
         # robots take commands and the API RPC answers only from the zenoh id named here
@@ -232,6 +237,7 @@ class SessionsHost:
             except Exception:
                 pass
         self.store.close()
+        self.gc_pauses.uninstall()
 
     # ------------------------------------------------------------------ sessions on the fabric
     def _build(self, row: SessionRow, steps: list, undone: list = (), robot=None) -> Session:
@@ -468,6 +474,7 @@ class SessionsHost:
             "drops": dict(self.drops),
             "uptime_s": time.time() - self.started_at,
             "scheduler": self.scheduler.stats(),
+            "gc": self.gc_pauses.stats(),
         }
 
     # ------------------------------------------------------------------ queries

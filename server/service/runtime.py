@@ -4,13 +4,15 @@ A :class:`SessionRuntime` is stepped by the service's single scheduler thread
 (:mod:`server.service.scheduler`) in two halves around the batched engine step:
 
 - :meth:`prepare` (under the engine lock): take the gesture inbox (only the latest gesture
-  acts; all are counted), switch a gesture off whose lease ran out (stale), take the robot's
-  states from its ring channel (decoded only when it is needed: to start or restart
-  commanding), and say what this tick does: nothing (robot waiting or gone), a reset (the
-  first command is exactly the robot's last state) or an engine tick (the batch row's flags
-  set);
+  acts; all are counted), switch a gesture off whose lease ran out (stale), and say what this
+  tick does: nothing (robot waiting or gone), a reset (the first command is exactly the
+  robot's last state) or an engine tick (the batch row's flags set). Until it commands, it
+  takes the robot's states here (:meth:`take_states`; decoded only when one is needed, to
+  start or restart commanding);
 - :meth:`finish` (under the lock): count what the engine did, encode the command (and the
-  telemetry every ``TELEMETRY_DECIMATION``-th command) for publication after the lock.
+  telemetry every ``TELEMETRY_DECIMATION``-th command) for publication after the lock;
+- :meth:`take_states` of a commanding session: after the puts (its engine tick commands the
+  DMP's output and does not read the state).
 
 One gesture path: Zenoh, REST and WebSocket gestures all go through :meth:`submit_gestures`,
 validated and converted once, queued as one batch; the next tick applies the batch's last.
@@ -167,7 +169,7 @@ class SessionRuntime:
         self.ticks = 0
         self.late_ticks = 0
         self.cmd_seq = 0
-        self.last_q = np.array(loop.dmp.y, dtype=float)
+        self._last_q = [float(v) for v in loop.dmp.y]  # the last command's q (a list, replaced)
         #: end-effector position (3,), replaced (never changed in place) by the scheduler
         self.last_x = np.asarray(robot.ee_position(self.last_q), dtype=float)
         self.cmd_pub = None
@@ -177,6 +179,11 @@ class SessionRuntime:
         self.limits = None  # JointLimits of the robot model
         self.weight_bounds = None  # (w_lo, w_hi), (k,) each
         self.limiter_row = None  # (ModelGroup, row) while the scheduler steps this session
+
+    @property
+    def last_q(self) -> np.ndarray:
+        """The joint positions last commanded (the DMP's start before the first command)."""
+        return np.array(self._last_q, dtype=float)
 
     # ------------------------------------------------------------------ gestures (one path)
     def convert_gesture(self, g):
@@ -314,32 +321,40 @@ class SessionRuntime:
                 self.commanding = False
                 self.need_reset = True
 
-    def _take_state(self) -> None:
-        """The robot's states that arrived since the last tick (at most ``STATE_RING`` kept by
-        zenoh): every sample gets a cheap check (JSON object, ``q`` and ``qd`` of ``n_joints``
-        finite numbers, from the robot's own session); one that fails is dropped and counted.
-        The newest valid one is kept; its full schema is checked when it is used
-        (:meth:`_decoded_state`, to start commanding).
+    def take_states(self) -> None:
+        """Under the lock: the robot's states that arrived since the last call (at most
+        ``STATE_RING`` kept by zenoh). Every sample gets a cheap check (JSON object, ``q`` and
+        ``qd`` of ``n_joints`` finite numbers, from the robot's own session); one that fails is
+        dropped and counted. The newest valid one is kept; its full schema is checked when it is
+        used (:meth:`_decoded_state`, to start commanding).
+
+        A session that is commanding does not use them in its tick: the scheduler calls this
+        after the commands are out (in the slack of the tick); the others in :meth:`prepare`.
         """
         sub = self.state_sub
         if sub is None:
             return
-        while (sample := sub.try_recv()) is not None:
+        sample = sub.try_recv()
+        if sample is None:
+            return
+        recorder, n_joints, drops = self.recorder, self.n_joints, self.drops
+        wall = time.time()  # one log time for the states taken together
+        while sample is not None:
             data = sample.payload.to_bytes()
-            reason = _state_problem(data, self.n_joints)
+            reason = _state_problem(data, n_joints)
             if reason is not None:
-                self.drops[reason] += 1
-                continue
-            if source_zid(sample) != self.robot_zid:  # not from the session that answered the robot's info
+                drops[reason] += 1
+            elif source_zid(sample) != self.robot_zid:  # not from the session that answered the robot's info
                 if self.robot_zid is None:
                     self.counters["states_before_info"] += 1  # the robot's info is still being asked for
                 else:
-                    self.drops["state_source"] += 1
-                continue
-            self.latest_state_bytes = data
-            self.state_count += 1
-            if self.recorder is not None:
-                self.recorder.state(time.time(), data)
+                    drops["state_source"] += 1
+            else:
+                self.latest_state_bytes = data
+                self.state_count += 1
+                if recorder is not None:
+                    recorder.state(wall, data)
+            sample = sub.try_recv()
 
     def _decoded_state(self) -> StatePayload | None:
         """The latest state, decoded and checked (None, counted, when it is unusable)."""
@@ -382,7 +397,8 @@ class SessionRuntime:
             self.active_hand = None
             self.counters["gestures_stale"] += 1
         self.ticks += 1
-        self._take_state()
+        if self.robot_status != "alive" or self.need_reset:  # to start commanding it needs a state
+            self.take_states()
         if self.robot_status == "waiting" and self.state_count > self.state_count_at_wait:
             if self._decoded_state() is not None:
                 self.robot_status = "alive"
@@ -418,9 +434,10 @@ class SessionRuntime:
         if q is not None:
             self.cmd_seq += 1
             # the fields of CommandPayload, in its order
-            command = to_json({"v": 1, "seq": self.cmd_seq, "t": now - self.t_start, "q": q,
-                               "qd": qd, "gesture_seq": self.gesture_seq})  # fmt: skip
-            self.last_q[:] = q
+            # (orjson: the lists are the limiter's finite Python floats; a third faster than pydantic's)
+            command = orjson.dumps({"v": 1, "seq": self.cmd_seq, "t": now - self.t_start, "q": q,
+                                    "qd": qd, "gesture_seq": self.gesture_seq})  # fmt: skip
+            self._last_q = q
             if self.cmd_seq % TELEMETRY_DECIMATION == 1:
                 if ticked and x_task is not None:  # the loop's x (task_dim entries): the rest does not move
                     x = np.concatenate([x_task, self.last_x[len(x_task):]])

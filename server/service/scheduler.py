@@ -10,8 +10,11 @@ Each control period (2 ms at 500 Hz) the scheduler thread, under the engine lock
    batch's command limiter (:mod:`server.coaching.limiter`) into the commands;
 4. runs :meth:`SessionRuntime.finish` (counters, encoding),
 
-then, without the lock, publishes every command and telemetry sample, and in the time left
-before the next tick encodes the sessions' recordings (:mod:`server.recording.recorder`). The loop is a
+then, without the lock, publishes every command and telemetry sample; after that, under the
+lock again, it takes the robot states that arrived (:meth:`SessionRuntime.take_states`: a
+commanding session's tick does not use them, so they wait until its command is out), and in the
+time left before the next tick encodes the sessions' recordings
+(:mod:`server.recording.recorder`). The loop is a
 :class:`~server.realtime.deadline.DeadlineLoop` (absolute deadlines, late and skipped ticks
 counted, lateness histogram); its clock is injected so the scheduler runs on a fake clock in
 the unit tests. No thread per session.
@@ -34,17 +37,21 @@ from server.service.runtime import IDLE, RESET, TICK, SessionRuntime
 
 log = logging.getLogger(__name__)
 
-#: Stages of a tick whose time ``stats()`` reports per session-tick: gestures, robot state and
-#: reset (``prepare``); the batched engine (``engine``); weight bound and command limiter
-#: (``limit``); counters and JSON encoding (``finish``); zenoh puts (``publish``); encoding
-#: the recordings in the slack after the puts (``record``, not part of the tick's cost).
-STAGES = ("prepare", "engine", "limit", "finish", "publish", "record")
+#: Stages of a tick whose time ``stats()`` reports per session-tick: gestures, reset, and the
+#: robot states of sessions not commanding yet (``prepare``); the batched engine (``engine``); weight bound and command limiter
+#: (``limit``); counters and JSON encoding (``finish``); zenoh puts (``publish``); then, after
+#: the commands are out, the robot states (``states``) and encoding the recordings in the slack
+#: (``record``); these two are not part of the tick's cost (``us_per_session_tick``).
+STAGES = ("prepare", "engine", "limit", "finish", "publish", "states", "record")
 #: Recording messages encoded per recorder and turn; the time kept free before the next tick,
 #: and the most spent on recordings per tick (the rest of the core is left to the other
 #: processes and threads: a starved thread holding the interpreter lock stalls the next tick).
 RECORD_BATCH = 16
 RECORD_MARGIN_S = 0.0006
 RECORD_BUDGET_S = 0.0003
+#: Ticks in which every session's states are taken at the least (a robot at the control rate
+#: then has at most this many waiting, half of STATE_RING), however short the slack.
+STATE_TURNS = 8
 
 
 @dataclass(eq=False)
@@ -132,11 +139,13 @@ class Scheduler:
         self._skipped_seen = 0
         self.session_ticks = 0
         self.tick_busy_s = 0.0
+        self.tick_cpu_s = 0.0  # the scheduler thread's CPU time in the ticks (busy_s less waiting)
         #: seconds spent per stage of the tick, summed over every tick (see ``stats()``)
         self.stage_s = dict.fromkeys(STAGES, 0.0)
         #: the longest time of each stage in one tick (of one model group for the engine stages), seconds
         self.stage_max_s = dict.fromkeys(STAGES, 0.0)
         self._record_cursor = 0
+        self._state_cursor = 0
 
     # ------------------------------------------------------------------ membership
     def add(self, runtime: SessionRuntime) -> None:
@@ -193,6 +202,7 @@ class Scheduler:
     def tick(self, k: int = 0, deadline: float | None = None) -> None:
         """One control period of every session (steps 1-4 of the module docstring), then the puts."""
         clock = self.clock
+        cpu = time.thread_time()
         started = clock()
         deadline = started if deadline is None else deadline
         out = []
@@ -216,7 +226,33 @@ class Scheduler:
                 rt.late_ticks += int(late) + skipped
                 if skipped:
                     rt.counters["skipped_ticks"] += skipped
-        self._encode_recordings(out, min(deadline + self.period - RECORD_MARGIN_S, clock() + RECORD_BUDGET_S))
+        self.tick_cpu_s += time.thread_time() - cpu
+        slack_ends = deadline + self.period - RECORD_MARGIN_S
+        self._take_states(slack_ends)
+        self._encode_recordings(out, min(slack_ends, clock() + RECORD_BUDGET_S))
+
+    def _take_states(self, until: float) -> None:
+        """Every session's robot states that arrived (:meth:`SessionRuntime.take_states`), from
+        where the last tick stopped, until the clock reaches ``until``: a burst of states may take
+        more than the slack, the rest waits in zenoh's ring for the next tick. At least one
+        session in ``STATE_TURNS`` is served each tick, so every ring is emptied before it fills."""
+        t = perf_counter()
+        with self.lock:
+            runtimes = [rt for g in self.groups.values() for rt in g.runtimes]
+            n, clock = len(runtimes), self.clock
+            i = self._state_cursor % n if n else 0
+            at_least = -(-n // STATE_TURNS)
+            for done in range(1, n + 1):
+                rt = runtimes[i]
+                i = (i + 1) % n
+                try:
+                    rt.take_states()
+                except Exception as exc:
+                    _count_error(rt, exc)
+                if done >= at_least and clock() >= until:
+                    break
+            self._state_cursor = i
+        self._account("states", perf_counter() - t)
 
     def _encode_recordings(self, out: list, until: float) -> None:
         """Encode the sessions' queued recording messages until the clock reaches ``until``, a
@@ -251,6 +287,7 @@ class Scheduler:
         batch.learn[:] = False
         runtimes = group.runtimes
         resets = []
+        mode_list = []  # Python ints: a numpy scalar per session costs more than its compare
         t0 = perf_counter()
         for s, rt in enumerate(runtimes):
             try:
@@ -259,9 +296,10 @@ class Scheduler:
                 mode = IDLE
                 batch.ticking[s] = False
                 _count_error(rt, exc)
-            modes[s] = mode
+            mode_list.append(mode)
             if mode == RESET:
                 resets.append((s, q, qd))
+        modes[:] = mode_list
         t1 = perf_counter()
         batch.step()
         t2 = perf_counter()
@@ -278,7 +316,7 @@ class Scheduler:
         batch.sync_phases()
         out = []
         for s, rt in enumerate(runtimes):
-            mode = modes[s]
+            mode = mode_list[s]
             try:
                 q = qd = None
                 ticked = mode == TICK
@@ -314,6 +352,7 @@ class Scheduler:
         s.update(sessions=sum(len(g.runtimes) for g in self.groups.values()), groups=len(self.groups),
                  session_ticks=self.session_ticks,
                  us_per_session_tick=1e6 * self.tick_busy_s / n if self.session_ticks else None,
+                 cpu_us_per_session_tick=1e6 * self.tick_cpu_s / n if self.session_ticks else None,
                  stage_us_per_session_tick={k: 1e6 * v / n for k, v in self.stage_s.items()},
                  stage_max_us={k: 1e6 * v for k, v in self.stage_max_s.items()})  # fmt: skip
         return s

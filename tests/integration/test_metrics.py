@@ -68,6 +68,9 @@ def test_families_and_labels(setup):
         assert _session_value(f, "dmp_coach_session_lateness_p99_seconds", sid) is not None
     assert _session_value(f, "dmp_coach_session_gestures_received", sid) >= 1
     assert f["dmp_coach_service_up"][0].value == 1
+    # the service's garbage collections since start-up and their longest pause, per generation
+    for name in ("dmp_coach_service_gc_collections", "dmp_coach_service_gc_pause_max_seconds"):
+        assert sorted(s.labels["generation"] for s in f[name] if not s.name.endswith("_created")) == ["0", "1", "2"]
     # the API's own
     api = {s.name: s for fam in ("dmp_coach_api_requests", "dmp_coach_api_gestures") for s in f[fam]}
     assert any(s.labels == {"method": "POST", "route": "/api/sessions/{sid}/gestures", "status": "200"}

@@ -243,3 +243,11 @@ def test_pause_suspends_learning_within_one_step(stack):
         np.testing.assert_array_equal(weights(), w0)
     finally:
         tel.close()
+
+
+def test_the_service_freezes_its_start_up_objects_and_reports_its_collections(stack):
+    gc = stack.rpc("health")["result"]["gc"]
+    # numba, Pinocchio and pydantic alone leave far more than this alive after start-up
+    assert gc["frozen"] > 10_000
+    assert len(gc["collections"]) == len(gc["pause_ms_total"]) == len(gc["pause_ms_max"]) == 3
+    assert all(m <= t for m, t in zip(gc["pause_ms_max"], gc["pause_ms_total"]))  # since start-up

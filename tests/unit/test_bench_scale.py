@@ -50,3 +50,31 @@ def test_the_open_fabric_comparison_takes_medians_of_each_fabric():
     assert (out["closed_p50_ms"], out["open_p50_ms"], out["closed_minus_open_p50_ms"]) == (4.0, 3.5, 0.5)
     assert (out["closed_p99_ms"], out["open_p99_ms"], out["closed_minus_open_p99_ms"]) == (7.0, 6.0, 1.0)
     assert compare_fabrics([run("closed", 1.0, 2.0)])["closed_minus_open_p50_ms"] is None
+
+
+def test_the_scheduler_figures_are_those_of_the_window_between_two_readings():
+    from server.realtime.deadline import LATENESS_EDGES_S
+    from server.service.bench_scale import _scheduler_window
+
+    bins = len(LATENESS_EDGES_S) + 2
+    start_up = [0] * bins
+    start_up[0], start_up[-1] = 100, 50  # 50 ticks in the overflow while sessions were created
+    window = [0] * bins
+    window[0], window[20] = 980, 20  # 2 % late, all in bin 20 (upper edge LATENESS_EDGES_S[19])
+    before = {"session_ticks": 1000, "us_per_session_tick": 100.0, "cpu_us_per_session_tick": 90.0,
+              "stage_us_per_session_tick": {"prepare": 50.0}, "ticks": 150, "late": 50, "late_started": 40,
+              "overran": 10, "lateness_histogram": start_up}
+    after = {"session_ticks": 3000, "us_per_session_tick": 40.0, "cpu_us_per_session_tick": 35.0,
+             "stage_us_per_session_tick": {"prepare": 20.0}, "ticks": 1150, "late": 70, "late_started": 45,
+             "overran": 12, "step_max_us": 9000.0, "max_lateness_s": 1.0,
+             "lateness_histogram": [a + b for a, b in zip(start_up, window)]}
+    w = _scheduler_window(before, after)
+    assert w["service_us_per_session_tick"] == pytest.approx((40.0 * 3000 - 100.0 * 1000) / 2000)
+    assert w["service_cpu_us_per_session_tick"] == pytest.approx((35.0 * 3000 - 90.0 * 1000) / 2000)
+    assert w["service_stage_us_per_session_tick"] == {"prepare": 5.0}
+    assert w["service_loop"]["ticks"] == 1000 and w["service_loop"]["late"] == 20
+    assert w["service_loop"]["late_started"] == 5 and w["service_loop"]["overran"] == 2
+    # the start-up's overflow does not count: the window's p99 and worst are bin 20's upper edge
+    assert w["lateness_p99_ms"] == pytest.approx(1e3 * LATENESS_EDGES_S[19])
+    assert w["max_lateness_ms"] == pytest.approx(1e3 * LATENESS_EDGES_S[19])
+    assert _scheduler_window(None, after) == {}

@@ -160,7 +160,9 @@ def test_duration_ends_the_run_and_stats_report_the_elapsed_time():
     assert not s["running"]
     assert set(s) == {"period_s", "ticks", "late", "skipped", "tick_errors", "late_share", "late_started", "overran",
                       "max_lateness_s", "lateness_p99_s", "busy_s", "step_mean_us", "step_max_us", "elapsed_s",
-                      "running"}
+                      "running", "lateness_histogram"}
+    # every tick run or skipped is in the histogram once (two readings give a window's figures)
+    assert sum(s["lateness_histogram"]) == s["ticks"] + s["skipped"]
 
 
 def test_a_wait_that_reports_stop_ends_the_loop():

@@ -197,3 +197,63 @@ def test_a_gesture_holds_for_its_lease_then_goes_stale(world, lease_ms, holds_s,
         scheduler.tick()
         assert rt.gesture_active is active, f"{at * 1e3:.0f} ms after a gesture with lease_ms={lease_ms}"
     assert rt.counters["gestures_stale"] == stale + 1
+
+
+def _calls(rt, log):
+    """Log when ``rt`` takes its robot's states and when its tick's output is published."""
+    take, publish = rt.take_states, rt.publish
+    rt.take_states = lambda: (log.append((rt.session_id, "states")), take())[1]
+    rt.publish = lambda command, telemetry: (log.append((rt.session_id, "publish")), publish(command, telemetry))[1]
+
+
+def test_a_commanding_session_takes_its_robot_states_after_its_command_is_out(world):
+    clock, scheduler, sessions, subs, z = world
+    for s in sessions:
+        _publish_state(z, s, s.loop.dmp.y)
+    for s in sessions:
+        _wait_state_taken(s, clock, scheduler)
+    log = []
+    for s in sessions:
+        _calls(s.runtime, log)
+    waiting = sessions[2].runtime
+    waiting.robot_alive(False)
+    waiting.robot_alive(True)  # back: waits for a state to start commanding again
+    clock.t += DT
+    scheduler.tick(0, clock.t)
+    for s in sessions[:2]:
+        assert s.runtime.commanding
+        mine = [what for sid, what in log if sid == s.id]
+        assert mine == ["publish", "states"], mine
+    mine = [what for sid, what in log if sid == waiting.session_id]
+    assert mine[0] == "states", mine  # it needs one to start: taken before its (idle) tick
+    # a state that arrives while commanding is taken (after the next command), still counted
+    s = sessions[0]
+    count = s.runtime.state_count
+    _publish_state(z, s, s.loop.dmp.y, seq=2)
+    for _ in range(2000):
+        if s.runtime.state_count > count:
+            break
+        clock.t += DT
+        scheduler.tick(0, clock.t)
+        time.sleep(0.001)  # let zenoh deliver; the loop exits on the event
+    assert s.runtime.state_count == count + 1
+
+
+def test_without_slack_every_session_still_takes_its_states_within_state_turns_ticks(world):
+    from server.service.scheduler import STATE_TURNS
+
+    clock, scheduler, sessions, subs, z = world
+    for s in sessions:
+        _publish_state(z, s, s.loop.dmp.y)
+    for s in sessions:
+        _wait_state_taken(s, clock, scheduler)
+    log = []
+    for s in sessions:
+        _calls(s.runtime, log)
+    n = len(sessions)
+    assert n <= STATE_TURNS  # one session per tick at the least
+    for _ in range(n):
+        clock.t += DT
+        scheduler.tick(0, clock.t - DT)  # a period late: no slack at all
+    served = [sid for sid, what in log if what == "states"]
+    assert sorted(served) == sorted(s.id for s in sessions)  # each once, in turn
