@@ -183,11 +183,13 @@ def test_the_default_wait_is_the_stop_event():
 
     def step(k, deadline):
         seen.append(k)
-        if k == 2:
+        if len(seen) == 3:
             stop.set()
 
-    DeadlineLoop(1e-4, step).run(stop)  # real clock, tiny period: returns right after tick 2
-    assert seen == [0, 1, 2]
+    # real clock, tiny period: returns right after the third step (on a loaded machine a stall
+    # of 25 periods skips ticks, so the third step's k may be more than 2)
+    DeadlineLoop(1e-4, step).run(stop)
+    assert len(seen) == 3 and seen == sorted(set(seen))
 
 
 @pytest.mark.parametrize("bad", [0.0, -1.0, math.nan, math.inf, "1"])
