@@ -195,7 +195,9 @@ def _as_dict(payload) -> dict:
 
 
 def _encode_plain(payload) -> bytes:
-    if isinstance(payload, (bytes, bytearray, memoryview)):
+    if type(payload) is bytes:  # the JSON bytes as published (states, commands): written as they are
+        return payload
+    if isinstance(payload, (bytearray, memoryview)):
         return bytes(payload)
     if hasattr(payload, "model_dump_json"):
         return payload.model_dump_json(exclude_none=True).encode("utf-8")
@@ -406,9 +408,7 @@ class SessionRecorder:
     def _add(self, channel_id: int, t: float, payload) -> None:
         if not 0.0 <= t < math.inf:  # False for NaN too; a non-number raises (counted invalid)
             raise ValueError(f"log time {t!r} is not a finite time >= 0")
-        encode = self._encoders[channel_id]
-        # the JSON bytes as published (states, commands) are written as they are
-        data = payload if encode is _encode_plain and type(payload) is bytes else encode(payload)
+        data = self._encoders[channel_id](payload)
         log_time = round(t * 1e9)
         buf = self._chunk
         if self._chunk_messages == 0:

@@ -238,7 +238,7 @@ class Scheduler:
         session in ``STATE_TURNS`` is served each tick, so every ring is emptied before it fills."""
         t = perf_counter()
         with self.lock:
-            runtimes = [rt for g in self.groups.values() for rt in g.runtimes]
+            runtimes = self.runtimes
             n, clock = len(runtimes), self.clock
             i = self._state_cursor % n if n else 0
             at_least = -(-n // STATE_TURNS)

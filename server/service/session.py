@@ -159,7 +159,7 @@ class Session:
                     original, current = self.paths()
                     last_path_at = now
                 with self.lock:
-                    q = rt.last_q.copy()
+                    q = rt.last_q  # a new array each time
                     o = rt.gesture_o if rt.gesture_active else None
                     d = rt.gesture_d if rt.gesture_active else None
                 self._viewer.update(q, original, current, o, d, r_m if o else None)

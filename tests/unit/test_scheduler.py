@@ -72,10 +72,11 @@ def _publish_state(z, s, q, seq=1):
                                                     "qd": [0.0] * len(q), "x": [0.0, 0.0, 0.0]}))
 
 
-def _wait_state_taken(s, clock, scheduler):
-    """Tick until the scheduler took the robot's state (zenoh delivers asynchronously)."""
+def _wait_state_taken(s, clock, scheduler, after: int = 0):
+    """Tick until the scheduler took a robot state beyond the first ``after`` (zenoh delivers
+    asynchronously)."""
     for _ in range(2000):
-        if s.runtime.state_count > 0:
+        if s.runtime.state_count > after:
             return
         clock.t += DT
         scheduler.tick(0, clock.t)
@@ -199,22 +200,26 @@ def test_a_gesture_holds_for_its_lease_then_goes_stale(world, lease_ms, holds_s,
     assert rt.counters["gestures_stale"] == stale + 1
 
 
-def _calls(rt, log):
-    """Log when ``rt`` takes its robot's states and when its tick's output is published."""
-    take, publish = rt.take_states, rt.publish
-    rt.take_states = lambda: (log.append((rt.session_id, "states")), take())[1]
-    rt.publish = lambda command, telemetry: (log.append((rt.session_id, "publish")), publish(command, telemetry))[1]
-
-
-def test_a_commanding_session_takes_its_robot_states_after_its_command_is_out(world):
-    clock, scheduler, sessions, subs, z = world
+def _commanding_with_calls(world) -> list:
+    """Every session commanding; returns the log of when each takes its robot's states and when
+    its tick's output is published, ``(session_id, "states" | "publish")``."""
+    clock, scheduler, sessions, _, z = world
     for s in sessions:
         _publish_state(z, s, s.loop.dmp.y)
     for s in sessions:
         _wait_state_taken(s, clock, scheduler)
     log = []
     for s in sessions:
-        _calls(s.runtime, log)
+        rt = s.runtime
+        take, publish = rt.take_states, rt.publish
+        rt.take_states = lambda rt=rt, take=take: (log.append((rt.session_id, "states")), take())[1]
+        rt.publish = lambda c, t, rt=rt, publish=publish: (log.append((rt.session_id, "publish")), publish(c, t))[1]
+    return log
+
+
+def test_a_commanding_session_takes_its_robot_states_after_its_command_is_out(world):
+    clock, scheduler, sessions, subs, z = world
+    log = _commanding_with_calls(world)
     waiting = sessions[2].runtime
     waiting.robot_alive(False)
     waiting.robot_alive(True)  # back: waits for a state to start commanding again
@@ -230,12 +235,7 @@ def test_a_commanding_session_takes_its_robot_states_after_its_command_is_out(wo
     s = sessions[0]
     count = s.runtime.state_count
     _publish_state(z, s, s.loop.dmp.y, seq=2)
-    for _ in range(2000):
-        if s.runtime.state_count > count:
-            break
-        clock.t += DT
-        scheduler.tick(0, clock.t)
-        time.sleep(0.001)  # let zenoh deliver; the loop exits on the event
+    _wait_state_taken(s, clock, scheduler, after=count)
     assert s.runtime.state_count == count + 1
 
 
@@ -243,13 +243,7 @@ def test_without_slack_every_session_still_takes_its_states_within_state_turns_t
     from server.service.scheduler import STATE_TURNS
 
     clock, scheduler, sessions, subs, z = world
-    for s in sessions:
-        _publish_state(z, s, s.loop.dmp.y)
-    for s in sessions:
-        _wait_state_taken(s, clock, scheduler)
-    log = []
-    for s in sessions:
-        _calls(s.runtime, log)
+    log = _commanding_with_calls(world)
     n = len(sessions)
     assert n <= STATE_TURNS  # one session per tick at the least
     for _ in range(n):
