@@ -60,9 +60,11 @@ def test_a_closing_coach_socket_releases_its_held_gesture(setup):
         ws.send(json.dumps({"type": "gesture", "gesture": {**POINT, "seq": seq, "lease_ms": 1000}}))
         wait_until(lambda: [m for m in _telemetry_with(telemetry, seq) if m["gesture_active"]], 10,
                    message="the socket's gesture in the telemetry")
+    # applied, not only received: the next tick applies what the service queued (up to 2 ms later)
     after = wait_until(lambda: (s := client.get(f"/api/sessions/{sid}").json())
-                       and s["counters"].get("gestures_ws", 0) >= before["counters"].get("gestures_ws", 0) + 2 and s, 10,
-                       message="the release sent for the closed socket")
+                       and s["counters"].get("gestures_ws", 0) >= before["counters"].get("gestures_ws", 0) + 2
+                       and s["counters"].get("gestures_applied", 0) >= before["counters"].get("gestures_applied", 0) + 2
+                       and s, 10, message="the release sent for the closed socket, applied")
     assert not after["gesture_active"]
     assert after["counters"].get("gestures_stale", 0) == before["counters"].get("gestures_stale", 0), \
         "the field went off by running out its lease, not by a release"
