@@ -34,6 +34,7 @@ browser:
 	@command -v chromium >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq chromium fonts-liberation; }
 
 test: $(STAMP) $(WEB_DIST) browser
+	$(BIN)/lint-imports
 	cd client_web && npm test
 	$(BIN)/python -m pytest
 

@@ -1,1 +1,1 @@
-"""Robot models (Pinocchio), demonstrations and the simulated robot process."""
+"""The simulated robot process: a client of ``server``'s wire, models and real-time parts."""

@@ -44,10 +44,10 @@ def sim(
     log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING, ERROR"),
 ) -> None:
     """Run simulated robots (one, or --count of one model): each follows its joint commands within its limits and publishes its joint states."""
-    from server.service.commands import setup_logging
+    from server.process_setup import setup_logging
 
     setup_logging(log_level)
-    from robot_sim.robots import RobotError, load_robot
+    from server.models.robots import RobotError, load_robot
     from server.settings import get_settings
 
     settings = get_settings(zenoh_connect=connect, data_dir=data_dir, zenoh_user=zenoh_user,
@@ -57,7 +57,8 @@ def sim(
     except RobotError as exc:
         _fail(str(exc), 2)
     base = robot_id if robot_id is not None else re.sub(r"[^A-Za-z0-9_-]", "_", robot)[:64]
-    from robot_sim.sim import RobotSimulator, robot_ids
+    from robot_sim.sim import RobotSimulator
+    from server.wire.keys import robot_ids
     from server.wire.credentials import CredentialsError, login
     from server.wire.fabric import FabricAuthError, open_session, stop_on_signal
 

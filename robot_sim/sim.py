@@ -62,6 +62,7 @@ import orjson
 
 from server.realtime import DeadlineLoop
 from server.wire import keys
+from server.wire.keys import MAX_ROBOTS, robot_ids  # noqa: F401  (the simulator's id rule, re-exported)
 from server.wire.fabric import ServiceInstances, source_info_of, source_zid
 from server.wire.protocol import MAX_ABS, ProtocolError, RobotInfo, encode
 
@@ -70,8 +71,6 @@ log = logging.getLogger(__name__)
 DEFAULT_RATE_HZ = 500.0
 #: Accepted simulation rates, Hz.
 MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 2000.0
-#: Most robots one process hosts (``--count``).
-MAX_ROBOTS = 100
 DEFAULT_KP = 50.0  # 1/s: 20 ms time constant of the position error
 HOLD_AFTER_S = 0.1
 #: Commands are small (two vectors of at most 64 numbers); anything bigger is refused unparsed.
@@ -215,7 +214,7 @@ def default_q0(robot) -> np.ndarray:
     """First sample of the robot's default demonstration, else ``robot.neutral()``, in limits."""
     q0 = None
     try:
-        from robot_sim.demos import default_demonstration
+        from server.models.demos import default_demonstration
 
         demo = default_demonstration(robot)
         q0 = np.asarray(demo.positions[0], dtype=float)
@@ -228,31 +227,12 @@ def default_q0(robot) -> np.ndarray:
     return robot.clamp(q0)
 
 
-def robot_ids(base: str, count: int) -> list[str]:
-    """The ids of ``count`` robots of one process: ``base`` alone, or ``base-1 ... base-count``.
-
-    Raises ``ValueError`` for a count outside [1, ``MAX_ROBOTS``] or an id that is not a
-    valid robot id (``server.wire.keys``).
-    """
-    if type(count) is not int or not 1 <= count <= MAX_ROBOTS:
-        raise ValueError(f"count must be within [1, {MAX_ROBOTS}], got {count!r}")
-    if not keys.valid_id(base):
-        raise ValueError(f"invalid robot id {base!r}: expected 1-64 characters of [A-Za-z0-9_-]")
-    if count == 1:
-        return [base]
-    ids = [f"{base}-{i}" for i in range(1, count + 1)]
-    if not keys.valid_id(ids[-1]):
-        raise ValueError(f"invalid robot id {ids[-1]!r}: with --count {count} the id {base!r} is too long "
-                         "(ids are at most 64 characters)")
-    return ids
-
-
 class RobotSimulator:
     """``count`` simulated robots of one model (``session=None``: no Zenoh, for tests).
 
     Parameters
     ----------
-    robot : robot_sim.robots.Robot
+    robot : server.models.robots.Robot
         The model shared by every robot of this process.
     robot_ids : str or sequence of str
         One id, or one per robot (distinct, valid ids).

@@ -10,6 +10,7 @@ import typer
 
 from robot_sim import commands as robot_sim_commands
 from server.api import commands as api_commands
+from server.bench import commands as bench_commands
 from server.experiments import commands as experiment_commands
 from server.recording import commands as recording_commands
 from server.service import commands as service_commands
@@ -24,7 +25,7 @@ app = typer.Typer(
 )
 
 for module in (experiment_commands, robot_sim_commands, service_commands, api_commands, stack_commands,
-               recording_commands):
+               recording_commands, bench_commands):
     module.register(app)
 
 

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from server.service.commands import PORT, fabric_login, join_fabric, setup_logging, zenoh_options
+from server.process_setup import PORT, fabric_login, join_fabric, setup_logging, zenoh_options
 
 _Z = zenoh_options("api")
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robot_sim.demos import MIN_PERIODS, DemonstrationError
+from server.models.demos import MIN_PERIODS, DemonstrationError
 from server.coaching.dmp import imitation_target, periodic_derivatives
 from server.coaching.parameters import EngineParameters
 from server.coaching.phase import TWO_PI, AdaptiveFrequencyOscillator, FixedFrequency, require_omega

@@ -84,7 +84,7 @@ class CoachingLoop:
 
     Parameters
     ----------
-    robot : robot_sim.robots.Robot
+    robot : server.models.robots.Robot
         Kinematics: ``kinematics(q) -> (x, J)`` in task space, ``ee_position(q)``.
     dmp : PeriodicDMP
         The movement, with its learned weights.
@@ -137,7 +137,7 @@ class CoachingLoop:
         ------
         ValueError
             Wrong joint count or non-finite positions; a
-            :class:`~robot_sim.demos.DemonstrationError` for a recording shorter than two
+            :class:`~server.models.demos.DemonstrationError` for a recording shorter than two
             periods or one that does not move.
         """
         parameters = parameters or EngineParameters()

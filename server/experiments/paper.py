@@ -8,8 +8,8 @@ from pathlib import Path
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-from robot_sim.demos import default_demonstration
-from robot_sim.robots import load_robot
+from server.models.demos import default_demonstration
+from server.models.robots import load_robot
 from server.coaching.parameters import EngineParameters, LearningParameters, paper_coupling
 from server.experiments.metrics import figures
 from server.experiments.plots import cases_figure, coupling_figure, run_figure

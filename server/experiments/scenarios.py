@@ -14,8 +14,8 @@ from typing import Callable
 
 import numpy as np
 
-from robot_sim.demos import Demonstration, default_demonstration
-from robot_sim.robots import Robot
+from server.models.demos import Demonstration, default_demonstration
+from server.models.robots import Robot
 from server.coaching.calibration import Calibration, fit_rigid_transform
 from server.coaching.gestures import Hand, SkeletonGesture, interpret_skeleton, point_gesture
 from server.coaching.parameters import EngineParameters, paper_coupling

@@ -32,7 +32,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Callable
 
-from robot_sim.robots import RobotError, load_robot
+from server.models.robots import RobotError, load_robot
 from server.coaching.batch import compile_batch_kernels
 from server.coaching.limiter import compile_kernels as compile_limiter_kernels
 from server.coaching.parameters import paper_coupling

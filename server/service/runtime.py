@@ -107,7 +107,7 @@ class SessionRuntime:
     Parameters
     ----------
     session_id, robot_id : str
-    robot : robot_sim.robots.Robot
+    robot : server.models.robots.Robot
         The scheduler thread's own instance (Pinocchio data not shared with other threads).
     loop : CoachingLoop
         The engine (its arrays are rows of the scheduler's batch while it runs).

@@ -24,8 +24,8 @@ from dataclasses import asdict, replace
 
 import numpy as np
 
-from robot_sim.demos import default_demonstration
-from robot_sim.robots import load_robot
+from server.models.demos import default_demonstration
+from server.models.robots import load_robot
 from server.coaching.calibration import Calibration
 from server.coaching.limiter import JointLimits
 from server.coaching.parameters import EngineParameters, GestureParameters, LearningParameters, paper_coupling

@@ -74,7 +74,7 @@ def up(
     meshcat_port: Optional[int] = typer.Option(None, "--meshcat-port", help="first Meshcat port (one per session) [7000]", min=1, max=65535),
 ) -> None:
     """Start the embedded default (router, service, simulated robots, API) until Ctrl-C."""
-    from robot_sim.robots import ROBOT_NAMES
+    from server.models.robots import ROBOT_NAMES
     from server.settings import get_settings
     from server.stack.supervisor import ChildDied, Supervisor, port_free
 

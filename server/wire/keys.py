@@ -21,6 +21,29 @@ def valid_id(ident: str) -> bool:
     return isinstance(ident, str) and bool(_ID_RE.match(ident))
 
 
+#: Robots of one simulator process at most (``dmp-coach sim --count``).
+MAX_ROBOTS = 100
+
+
+def robot_ids(base: str, count: int) -> list[str]:
+    """The ids of ``count`` robots of one process: ``base`` alone, or ``base-1 ... base-count``.
+
+    Raises ``ValueError`` for a count outside [1, ``MAX_ROBOTS``] or an id that is not a
+    valid robot id.
+    """
+    if type(count) is not int or not 1 <= count <= MAX_ROBOTS:
+        raise ValueError(f"count must be within [1, {MAX_ROBOTS}], got {count!r}")
+    if not valid_id(base):
+        raise ValueError(f"invalid robot id {base!r}: expected 1-64 characters of [A-Za-z0-9_-]")
+    if count == 1:
+        return [base]
+    ids = [f"{base}-{i}" for i in range(1, count + 1)]
+    if not valid_id(ids[-1]):
+        raise ValueError(f"invalid robot id {ids[-1]!r}: with --count {count} the id {base!r} is too long "
+                         "(ids are at most 64 characters)")
+    return ids
+
+
 def check_id(ident: str) -> str:
     """Return ``ident`` or raise ``ValueError`` when it is not a valid id."""
     if not valid_id(ident):

@@ -329,7 +329,7 @@ def test_no_request_waits_behind_another(tmp_path):
 def test_bench_api_runs_the_deployment_and_reports_each_door():
     """``dmp-coach bench api`` at a small size: every figure is there and consistent (the
     figures themselves are reported, never asserted)."""
-    from server.api.bench import api_benchmark
+    from server.bench.api import api_benchmark
 
     out = in_own_thread(api_benchmark, watchers=2, rate_hz=50.0, duration_s=1.0, rest_clients=4, rest_count=200)
     ws, rest = out["websocket"], out["rest"]

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from server.service.bench_scale import run_count
+from server.bench.scale import run_count
 
 pytestmark = pytest.mark.integration
 

@@ -7,8 +7,8 @@ import copy
 import numpy as np
 import pytest
 
-from robot_sim.demos import default_demonstration
-from robot_sim.robots import load_robot
+from server.models.demos import default_demonstration
+from server.models.robots import load_robot
 from server.coaching.batch import LoopBatch, batchable
 from server.coaching.gestures import PointGesture
 from server.coaching.phase import AdaptiveFrequencyOscillator

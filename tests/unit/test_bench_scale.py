@@ -6,7 +6,7 @@ import pytest
 from typer.testing import CliRunner
 
 from server.cli import app
-from server.service.bench_scale import check_duration, compare_fabrics, host_robot_ids, parse_robot_counts, split_robots
+from server.bench.scale import check_duration, compare_fabrics, host_robot_ids, parse_robot_counts, split_robots
 
 
 @pytest.mark.parametrize("args, message", [
@@ -54,7 +54,7 @@ def test_the_open_fabric_comparison_takes_medians_of_each_fabric():
 
 def test_the_scheduler_figures_are_those_of_the_window_between_two_readings():
     from server.realtime.deadline import LATENESS_EDGES_S
-    from server.service.bench_scale import _scheduler_window
+    from server.bench.scale import _scheduler_window
 
     bins = len(LATENESS_EDGES_S) + 2
     start_up = [0] * bins

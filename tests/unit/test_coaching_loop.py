@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from robot_sim.demos import Demonstration, default_demonstration
-from robot_sim.robots import load_robot
+from server.models.demos import Demonstration, default_demonstration
+from server.models.robots import load_robot
 from server.coaching.coupling import GestureCouplingTerm
 from server.coaching.dmp import DiscreteDMP
 from server.coaching.gestures import GestureError, point_gesture

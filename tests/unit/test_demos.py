@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from robot_sim.demos import (
+from server.models.demos import (
     MIN_SAMPLES,
     Demonstration,
     DemonstrationError,
@@ -15,7 +15,7 @@ from robot_sim.demos import (
     save_demonstration,
     talos_circle,
 )
-from robot_sim.robots import load_robot
+from server.models.robots import load_robot
 
 Q_TALOS = np.array([-0.3, 0.5, 0.3, -1.5, 0.3, 0.0, 0.0])
 

@@ -15,8 +15,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from robot_sim.demos import default_demonstration
-from robot_sim.robots import load_robot
+from server.models.demos import default_demonstration
+from server.models.robots import load_robot
 from server.coaching.dmp import PeriodicDMP
 from server.coaching.gestures import PointGesture
 from server.coaching.limiter import (

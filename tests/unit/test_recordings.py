@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from robot_sim.demos import (Demonstration, DemonstrationError, default_demonstration, load_demonstration,
+from server.models.demos import (Demonstration, DemonstrationError, default_demonstration, load_demonstration,
                              save_demonstration)
-from robot_sim.robots import load_robot
+from server.models.robots import load_robot
 from server.cli import app
 from server.coaching.imitation import MAX_PASSES, estimate_frequency, imitate
 from server.coaching.parameters import EngineParameters

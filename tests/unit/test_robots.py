@@ -10,7 +10,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from robot_sim.robots import ROBOT_NAMES, Robot, RobotError, example_robot_data_dir, load_robot
+from server.models.robots import ROBOT_NAMES, Robot, RobotError, example_robot_data_dir, load_robot
 
 Q_TALOS = np.array([-0.3, 0.5, 0.3, -1.5, 0.3, 0.0, 0.0])
 

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from robot_sim.robots import load_robot
+from server.models.robots import load_robot
 from robot_sim.sim import (
     DROP_REASONS,
     MAX_COMMAND_BYTES,
@@ -73,7 +73,7 @@ def assert_safe(sim, states):
 
 
 def test_default_q0_is_first_demo_sample_inside_limits(robot):
-    from robot_sim.demos import default_demonstration
+    from server.models.demos import default_demonstration
 
     q0 = default_q0(robot)
     np.testing.assert_allclose(q0, np.clip(default_demonstration(robot).positions[0],

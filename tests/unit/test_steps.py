@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 
-from robot_sim.robots import load_robot
+from server.models.robots import load_robot
 from server.coaching.dmp import PeriodicDMP
 from server.coaching.phase import FixedFrequency
 from server.coaching.session import CoachingLoop

@@ -12,7 +12,7 @@ import numpy as np
 import psutil
 import pytest
 
-from robot_sim.robots import load_robot
+from server.models.robots import load_robot
 from server.viz import SessionViewer, start_meshcat_server
 from server.viz.viewer import _as_vector, read_startup_lines
 

@@ -11,8 +11,8 @@ import time
 
 import numpy as np
 
-from robot_sim.demos import default_demonstration
-from robot_sim.robots import load_robot
+from server.models.demos import default_demonstration
+from server.models.robots import load_robot
 from server.coaching.gestures import point_gesture
 from server.coaching.parameters import EngineParameters, LearningParameters, paper_coupling
 from server.coaching.session import CoachingLoop

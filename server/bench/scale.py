@@ -43,7 +43,8 @@ import time
 from pathlib import Path
 
 from server.realtime.deadline import LATENESS_EDGES_S, histogram_quantile
-from server.service.benchmarks import _free_port, gesture_latencies, latency_figures, zenoh_round_trips
+from server.bench.common import HOST, BenchError, cpu_seconds, free_port
+from server.bench.latency import gesture_latencies, latency_figures, zenoh_round_trips
 
 #: Most robots of one count: two sim hosts of at most 100 robots each.
 MAX_ROBOTS = 200
@@ -53,11 +54,6 @@ HOSTS = (("planar3", "p"), ("talos_left_arm", "t"))
 GESTURE_PERIOD_S = 0.01
 WARM_UP_S = 2.0
 SERVICE_ID = "bench"
-HOST = "127.0.0.1"
-
-
-class BenchError(RuntimeError):
-    """The benchmark could not run (a process died or did not come up): one line."""
 
 
 def parse_robot_counts(text: str) -> list[int]:
@@ -92,7 +88,7 @@ def split_robots(n: int) -> list[tuple[str, str, int]]:
 
 
 def host_robot_ids(prefix: str, count: int) -> list[str]:
-    from robot_sim.sim import robot_ids
+    from server.wire.keys import robot_ids
 
     return robot_ids(prefix, count)
 
@@ -121,7 +117,7 @@ class Deployment:
         self.log_path = self.work_dir / "processes.log"
         self._log = open(self.log_path, "w")
         self.sup = Supervisor(out=self._log, stop_timeout=10.0)
-        self.zenoh_port = _free_port()
+        self.zenoh_port = free_port()
         self.endpoint = f"tcp/{HOST}:{self.zenoh_port}"
         self.hosts = split_robots(n)
         self.robot_ids = [rid for _, prefix, c in self.hosts for rid in host_robot_ids(prefix, c)]
@@ -137,7 +133,7 @@ class Deployment:
 
         if not self.open_fabric:
             self.credentials = ensure_credentials(self.data_dir)  # as `up` does at its first start
-        plan = build_plan(data_dir=self.data_dir, api_port=_free_port(), zenoh_port=self.zenoh_port,
+        plan = build_plan(data_dir=self.data_dir, api_port=free_port(), zenoh_port=self.zenoh_port,
                           robots=["planar3"], meshcat=False, meshcat_port=7000, service_id=SERVICE_ID,
                           open_fabric=self.open_fabric)
         specs = {spec.name.split(" ")[0]: spec for spec in plan}
@@ -276,19 +272,6 @@ class Deployment:
         raise BenchError(f"no state from robot {rid} within {timeout:g} s")
 
 
-def _cpu_seconds(pids: dict[str, int]) -> dict[str, float | None]:
-    import psutil
-
-    out = {}
-    for name, pid in pids.items():
-        try:
-            t = psutil.Process(pid).cpu_times()
-            out[name] = t.user + t.system
-        except psutil.Error:
-            out[name] = None
-    return out
-
-
 def _window(before: dict[str, dict], after: dict[str, dict]) -> dict:
     ticks = late = skipped = 0
     p99 = worst = None
@@ -365,10 +348,10 @@ def run_count(n: int, duration_s: float, open_fabric: bool = False) -> dict:
             _say(f"{n} robot(s): measuring for {duration_s:g} s")
             pids = dep.pids()
             health0 = dep.health()
-            before, cpu0, t0 = dep.states(), _cpu_seconds(pids), time.monotonic()
+            before, cpu0, t0 = dep.states(), cpu_seconds(pids), time.monotonic()
             n_gestures = max(1, int(duration_s / GESTURE_PERIOD_S))
             service = gesture_latencies(dep.client, coached, o, d, n_gestures, GESTURE_PERIOD_S)
-            cpu1, t1 = _cpu_seconds(pids), time.monotonic()
+            cpu1, t1 = cpu_seconds(pids), time.monotonic()
             after, health = dep.states(), dep.health()
             dep.check()
             raw = zenoh_round_trips(dep.client, dep.echo, max(200, n_gestures // 4), GESTURE_PERIOD_S)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robot_sim.robots import Robot, load_robot
+from server.models.robots import Robot, load_robot
 
 __all__ = [
     "MAX_GAP",

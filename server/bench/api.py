@@ -31,20 +31,14 @@ import threading
 import time
 from pathlib import Path
 
-from server.service.bench_scale import _cpu_seconds
-from server.service.benchmarks import _free_port, _percentiles
+from server.bench.common import HOST, BenchError, cpu_seconds, free_port, percentiles
 
-HOST = "127.0.0.1"
 _GESTURE_SEQ = re.compile(rb'"gesture_seq":\s*(\d+)')
 _REST_RPCS = re.compile(rb'^dmp_coach_api_gesture_rpcs_total\{door="rest"\} (\S+)$', re.M)
 
 
 #: Where the processes' log of a failed run is kept.
 FAILED_LOG = Path(tempfile.gettempdir()) / "dmp-coach-bench-api.log"
-
-
-class BenchError(RuntimeError):
-    """The benchmark could not run (a process died, a step timed out): one line for the CLI."""
 
 
 def _rss_mb(pid: int) -> float | None:
@@ -64,11 +58,11 @@ class _CpuMeter:
         self.pids = pids
 
     def start(self):
-        self.t0, self.c0 = time.monotonic(), _cpu_seconds(self.pids)
+        self.t0, self.c0 = time.monotonic(), cpu_seconds(self.pids)
 
     def stop(self) -> dict[str, float | None]:
         wall = max(time.monotonic() - self.t0, 1e-9)
-        c1 = _cpu_seconds(self.pids)
+        c1 = cpu_seconds(self.pids)
         return {n: None if c1[n] is None or self.c0[n] is None else round((c1[n] - self.c0[n]) / wall, 3)
                 for n in self.pids}
 
@@ -209,7 +203,7 @@ async def _websocket_phase(api_port: int, sid: str, token: str, commands: dict, 
             "gestures_sent": len(sent),
             "answers": answers,
             "commands_matched": len(latencies),
-            "gesture_to_command": _percentiles(latencies),
+            "gesture_to_command": percentiles(latencies),
             "watcher_telemetry_frames": {"min": min(frames), "median": statistics.median(frames), "max": max(frames)},
             "watcher_frames_dropped_reported": sum(s["dropped"] for s in stats),
         }, watchers
@@ -253,7 +247,7 @@ async def _rest_phase(api_port: int, sid: str, token: str, clients: int, count: 
         "wall_s": round(wall, 3),
         "requests_per_s": round(count / wall, 1),
         "reconnects": reconnects[0],
-        "latency": _percentiles(latencies),
+        "latency": percentiles(latencies),
     }
 
 
@@ -330,7 +324,7 @@ def api_benchmark(watchers: int = 50, rate_hz: float = 50.0, duration_s: float =
     with tempfile.TemporaryDirectory(prefix="dmp-coach-bench-api-") as tmp:
         data = Path(tmp) / "data"
         creds = ensure_credentials(data)  # as `up` does at its first start
-        zport, aport = _free_port(), _free_port()
+        zport, aport = free_port(), free_port()
         plan = build_plan(data_dir=data, api_port=aport, zenoh_port=zport, robots=[robot], meshcat=False,
                           meshcat_port=7000)
         log_path = Path(tmp) / "stack.log"

@@ -10,31 +10,12 @@ round trip (pub -> sub echo -> sub) in the same run, as the baseline.
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 
 import numpy as np
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _percentiles(samples_s) -> dict:
-    a = np.asarray(samples_s, dtype=float) * 1000.0
-    if a.size == 0:
-        return {"n": 0}
-    return {
-        "n": int(a.size),
-        "p50_ms": float(np.percentile(a, 50)),
-        "p90_ms": float(np.percentile(a, 90)),
-        "p99_ms": float(np.percentile(a, 99)),
-        "max_ms": float(a.max()),
-        "mean_ms": float(a.mean()),
-    }
+from server.bench.common import percentiles
 
 
 def gesture_latencies(client, rid: str, o, d, n_gestures: int, period_s: float, *, first_seq: int = 0) -> list[float]:
@@ -136,8 +117,8 @@ def zenoh_round_trips(client, echo, n: int, period_s: float) -> list[float]:
 
 def latency_figures(service: list[float], raw: list[float], n_gestures: int) -> dict:
     """Percentiles of gesture-to-command and raw round trip, and what the service adds."""
-    svc = _percentiles(service)
-    rt = _percentiles(raw)
+    svc = percentiles(service)
+    rt = percentiles(raw)
     return {
         "gesture_to_command": svc,
         "zenoh_round_trip": rt,

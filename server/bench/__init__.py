@@ -1,0 +1,1 @@
+"""Benchmarks (`dmp-coach bench ...`): each prints JSON figures (medians), never asserts them."""
