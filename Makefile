@@ -26,14 +26,16 @@ $(WEB_DIST): $(WEB_DEPS) client_web/index.html client_web/vite.config.js $(wildc
 
 web: $(WEB_DIST)
 
+# ARGS go to `dmp-coach up`: make run ARGS="--api-port 8001 --zenoh-port 7448 --data-dir /tmp/dmp"
 run: $(STAMP) $(WEB_DIST)
-	$(BIN)/dmp-coach up
+	$(BIN)/dmp-coach up $(ARGS)
 
 # Debian's Chromium for the browser tests (Playwright's own browser download is not used).
 browser:
 	@command -v chromium >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq chromium fonts-liberation; }
 
 test: $(STAMP) $(WEB_DIST) browser
+	$(BIN)/ruff check server robot_sim tests
 	$(BIN)/lint-imports
 	cd client_web && npm test
 	$(BIN)/python -m pytest

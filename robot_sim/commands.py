@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 import threading
@@ -31,7 +32,7 @@ def sim(
     robot: str = typer.Option("planar3", "--robot", help="robot model: planar3, talos_left_arm, or urdf:<path>#<frame>"),
     robot_id: Optional[str] = typer.Option(None, "--id", help="robot id on the fabric ([A-Za-z0-9_-], default: the model name); with --count N the robots are <id>-1 ... <id>-N"),
     count: int = typer.Option(1, "--count", help="robots of this model in this process, 1-100 (stepped together)"),
-    connect: Optional[str] = typer.Option(None, "--connect", help="zenoh endpoint(s), comma-separated [DMP_COACH_ZENOH_CONNECT, tcp/127.0.0.1:7447]"),
+    connect: Optional[str] = typer.Option(None, "--connect", help="zenoh endpoint(s), comma-separated [DMP_COACH_ZENOH_CONNECT; else those of DATA_DIR/fabric-client.json5 if it exists; else tcp/127.0.0.1:7447]"),
     urdf: Optional[str] = typer.Option(None, "--urdf", help="URDF file (any fixed-base robot; --robot is then a label)"),
     ee_frame: Optional[str] = typer.Option(None, "--ee-frame", help="end-effector frame (default: the model's)"),
     rate: float = typer.Option(500.0, "--rate", help="state rate and simulation frequency, 1-2000 Hz"),
@@ -41,6 +42,13 @@ def sim(
     zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help="zenoh usrpwd password [DMP_COACH_ZENOH_PASSWORD]"),
     zenoh_password_file: Optional[Path] = typer.Option(None, "--zenoh-password-file", help="file whose first line is the zenoh password [DMP_COACH_ZENOH_PASSWORD_FILE]"),
     realtime_priority: int = typer.Option(0, "--realtime-priority", min=0, max=99, help="SCHED_FIFO priority of the simulation loop if allowed (root / CAP_SYS_NICE); 0 = normal, the default: a simulated robot must not take the CPU from the service that commands it (docs/architecture.md)"),
+    joints: Optional[str] = typer.Option(None, "--joints", help="the joints coaching moves, comma-separated names (announced in the robot's info; a session holds the others where they are, e.g. a gripper's fingers); default: all"),
+    ros2: bool = typer.Option(False, "--ros2", help="be a ros2_control arm on a ROS 2 zenoh router instead of a robot of the coach fabric (joint_states, <controller>/commands, robot_description; docs/ros2.md); connect it with `dmp-coach ros2`"),
+    ros_connect: str = typer.Option("tcp/127.0.0.1:7447", "--ros-connect", help="with --ros2: the ROS 2 zenoh router (rmw_zenohd)"),
+    namespace: str = typer.Option("", "--namespace", help="with --ros2: the arm's ROS 2 namespace"),
+    domain: int = typer.Option(0, "--domain", min=0, max=232, help="with --ros2: ROS 2 domain id"),
+    controller: str = typer.Option("forward_position_controller", "--controller", help="with --ros2: the forward_command_controller's name"),
+    replay: Optional[str] = typer.Option(None, "--replay", help="while no service commands it, follow this joint trajectory in a loop, as a hand moving the arm would: a CSV / NPZ demonstration file, or 'default' (the robot's default movement); for recording demonstrations"),
     log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING, ERROR"),
 ) -> None:
     """Run simulated robots (one, or --count of one model): each follows its joint commands within its limits and publishes its joint states."""
@@ -50,6 +58,11 @@ def sim(
     from server.models.robots import RobotError, load_robot
     from server.settings import get_settings
 
+    if connect is None and not os.environ.get("DMP_COACH_ZENOH_CONNECT"):
+        from server.process_setup import endpoints_of_data_dir
+
+        # a stack's data dir knows its router's port (up writes it in fabric-client.json5)
+        connect = endpoints_of_data_dir(data_dir or os.environ.get("DMP_COACH_DATA_DIR") or None)
     settings = get_settings(zenoh_connect=connect, data_dir=data_dir, zenoh_user=zenoh_user,
                             zenoh_password=zenoh_password, zenoh_password_file=zenoh_password_file)
     try:
@@ -66,9 +79,24 @@ def sim(
     # bad argument is reported at once, whether or not the router is reachable.
     try:
         rids = robot_ids(base, count)
-        simulator = RobotSimulator(model, rids, None, rate=rate, q0=_parse_q0(q0, model.n_joints))
+        active = [j for j in re.split(r"[,\s]+", joints.strip()) if j] if joints else None
+        from robot_sim.replay import Replay
+
+        played = Replay.load(replay, model) if replay else None
+        start = _parse_q0(q0, model.n_joints)
+        if start is None and played is not None:  # where the replay starts (and no second default movement)
+            start = played.positions[0]
+        simulator = RobotSimulator(model, rids, None, rate=rate, q0=start, active_joints=active, replay=played)
     except ValueError as exc:
         _fail(str(exc), 2)
+    if ros2:  # a ROS 2 arm: no coach fabric (its driver joins it)
+        if count != 1:
+            _fail("--ros2 runs one robot (--count 1); start one per namespace", 2)
+        from robot_sim.ros2_arm import run_ros2_arm
+
+        typer.echo(f"ROS 2 arm {rids[0]} ({model.name}, {model.n_joints} joints) on {ros_connect}, "
+                   f"namespace {namespace or '/'}, domain {domain}, at {rate:g} Hz", err=True)
+        raise typer.Exit(run_ros2_arm(simulator, ros_connect, namespace=namespace, domain=domain, controller=controller))
 
     try:
         cred, tls = login(settings, "robot")
@@ -103,10 +131,9 @@ def sim(
             set_realtime_priority(realtime_priority)
         simulator.run()
     finally:
-        try:
-            session.close()
-        except Exception:
-            pass
+        from server.process_setup import close_session_bounded
+
+        close_session_bounded(session)  # never blocks a stop for zenoh's 10 s (docs/simulator.md)
 
 
 def alive_robot_ids(session, timeout: float = 2.0) -> set[str]:

@@ -15,9 +15,9 @@ robot id it
   ``INFO_POLL_S`` (50 ms), the robots' polls spread over the ticks;
 - declares the liveliness token ``coach/alive/robot/<rid>`` while it runs.
 
-The per-sample Python cost is kept low: commands wait in a zenoh ``RingChannel(1)`` per robot
-(no Python callback per sample; a newer command replaces an unread one) and are read with
-``try_recv`` at the start of each tick; they are checked by ``parse_command`` (``orjson``
+The per-sample Python cost is kept low: commands wait in a zenoh ``RingChannel(COMMAND_RING)``
+per robot (no Python callback per sample) and are read with ``try_recv`` at the start of each
+tick; they are checked by ``parse_command`` (``orjson``
 and one numpy conversion, no schema object); the tracking model runs on ``(count, n_joints)``
 arrays; states are formatted straight to JSON bytes (``state_format``).
 
@@ -33,8 +33,17 @@ arrives, the state stays finite and inside the limits: the initial position, eve
 command, the gain and the velocity limits are finite (checked once, on receipt or at
 construction), so the control tick itself needs no check.
 
-When no valid command has arrived for ``hold_after_s`` (100 ms), a robot holds: its target
-becomes its position at that moment, with zero feed-forward velocity.
+Commands per tick (docs/simulator.md, "Commands per robot tick"): the service's 500 Hz loop
+and the robot's drift against each other, so a tick finds zero, one or several new commands
+(a ``RingChannel(COMMAND_RING)``). Every command of a tick is checked and counted; the newest
+valid one is followed (older ones of the same tick are superseded, counted). A tick without a
+new command steps on the command's own time: the target is the last command extrapolated by
+its velocity, ``q_cmd + qd_cmd * age`` (a first-order hold), until the brake below.
+
+When no valid command has arrived for ``hold_after_s`` (100 ms), a robot brakes: every joint's
+speed falls at most ``a_max dt`` per tick (``a_max`` the command limiter's acceleration bound,
+``v_max / 0.1 s``), so it stops within 0.1 s and ``v^2 / (2 a_max)`` of travel, and then holds
+that position (what a real driver's safe stop does; docs/simulator.md, "Braking").
 
 Tracking model (per joint, period dt): the position error decays exactly as the first-order
 system e' = -kp e over one period (not an Euler step of it, which oscillates once kp dt > 2,
@@ -52,19 +61,23 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import threading
 import time
 from typing import Sequence
 
 import numpy as np
-import orjson
 
+from server.coaching.parameters import LimitParameters
 from server.realtime import DeadlineLoop
 from server.wire import keys
-from server.wire.keys import MAX_ROBOTS, robot_ids  # noqa: F401  (the simulator's id rule, re-exported)
+from server.wire.keys import MAX_ROBOTS
 from server.wire.fabric import ServiceInstances, source_info_of, source_zid
-from server.wire.protocol import MAX_ABS, ProtocolError, RobotInfo, encode
+from server.wire.protocol import ProtocolError, RobotInfo, encode
+# the command check and the state encoding every robot process shares (re-exported here)
+from server.wire.robot_io import (  # noqa: F401
+    COMMAND_FIELDS, DROP_REASONS, FALLBACK_VELOCITY_LIMIT, MAX_COMMAND_BYTES, CommandRejected,
+    effective_velocity_limits, encode_state, parse_command, state_format,
+)
 
 log = logging.getLogger(__name__)
 
@@ -73,121 +86,15 @@ DEFAULT_RATE_HZ = 500.0
 MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 2000.0
 DEFAULT_KP = 50.0  # 1/s: 20 ms time constant of the position error
 HOLD_AFTER_S = 0.1
-#: Commands are small (two vectors of at most 64 numbers); anything bigger is refused unparsed.
-MAX_COMMAND_BYTES = 16 * 1024
-#: Speed used for joints whose model has no (or a non-positive) velocity limit.
-FALLBACK_VELOCITY_LIMIT = 2.0 * np.pi
+#: Commands a robot's subscriber keeps between two ticks (older ones are lost, counted as superseded).
+COMMAND_RING = 8
+#: Columns of ``commands_per_tick``: ticks with 0, 1, 2 and 3 or more new commands.
+PER_TICK_COLUMNS = ("0", "1", "2", "3+")
+#: How often the process logs its commands-per-tick figures (``sim stats`` line, JSON), s.
+STATS_LOG_S = 60.0
 DROP_LOG_PERIOD_S = 5.0
 #: How often each robot's info queryable is polled (the simulation thread answers it).
 INFO_POLL_S = 0.05
-#: Why a command was dropped (the keys of ``stats()["dropped"]``).
-DROP_REASONS = ("size", "schema", "non_finite", "n_joints", "error", "source")
-#: The fields of a ``CommandPayload`` (any other one is refused: strict inputs).
-COMMAND_FIELDS = frozenset(("v", "seq", "t", "q", "qd", "gesture_seq"))
-
-
-class CommandRejected(ProtocolError):
-    """A command that is not accepted; ``reason`` is one of ``DROP_REASONS``."""
-
-    def __init__(self, reason: str, message: str):
-        super().__init__(message)
-        self.reason = reason
-
-
-def _non_finite_literal(name: str):
-    raise CommandRejected("non_finite", f"{name} is not a finite number")
-
-
-# The decoder that says why orjson refused a command: json.loads(..., parse_constant=...)
-# would build one per call.
-_DECODE = json.JSONDecoder(parse_constant=_non_finite_literal).decode
-_NUMBER_TYPES = frozenset((int, float))
-
-
-def _check_numbers(name: str, values: list) -> None:
-    if not _NUMBER_TYPES.issuperset(map(type, values)):  # no strings, booleans, lists, null
-        raise CommandRejected("schema", f"{name} must be a list of numbers")
-    # NaN cannot occur (its literal is refused by the decoder); inf comes from e.g. 1e400.
-    if max(map(abs, values)) > MAX_ABS:
-        if any(type(v) is float and math.isinf(v) for v in values):
-            raise CommandRejected("non_finite", f"{name} has a non-finite value")
-        raise CommandRejected("schema", f"{name} has a value beyond {MAX_ABS:g} in magnitude")
-
-
-def parse_command(data, n_joints: int) -> tuple[list, list, int]:
-    """Check one raw ``CommandPayload``; return ``(q, qd, seq)`` or raise ``CommandRejected``.
-
-    The rules of the schema (version 1, ``seq`` a non-negative integer, ``t`` a finite
-    non-negative number, ``q`` and ``qd`` lists of finite numbers of magnitude at most
-    ``MAX_ABS``; a little stricter: no string or boolean is taken for a number), plus the
-    robot's joint count, checked with plain ``json`` and built-ins (no schema object: this
-    runs for every command of every robot). ``q`` and ``qd`` are returned as lists.
-    """
-    if data is None or len(data) == 0:
-        raise CommandRejected("size", "empty payload")
-    if len(data) > MAX_COMMAND_BYTES:
-        raise CommandRejected("size", f"payload of {len(data)} bytes exceeds {MAX_COMMAND_BYTES}")
-    try:
-        obj = orjson.loads(data)  # fast; refuses NaN / Infinity literals and non-UTF-8
-    except (ValueError, TypeError):
-        try:  # a refused payload: the plain decoder says why (a non-finite literal, or malformed)
-            obj = _DECODE(data if isinstance(data, str) else bytes(data).decode("utf-8"))
-        except CommandRejected:
-            raise
-        except (ValueError, RecursionError, TypeError) as exc:  # UnicodeDecodeError is a ValueError
-            raise CommandRejected("schema", f"malformed JSON: {str(exc)[:100]}") from None
-    if type(obj) is not dict:
-        raise CommandRejected("schema", f"expected a JSON object, got {type(obj).__name__}")
-    if not COMMAND_FIELDS.issuperset(obj):
-        raise CommandRejected("schema", f"unknown field(s) {sorted(set(obj) - COMMAND_FIELDS)[:5]}")
-    v = obj.get("v", 1)
-    if type(v) is not int or v != 1:
-        raise CommandRejected("schema", f"unsupported version v={v!r} (expected 1)")
-    seq = obj.get("seq")
-    if type(seq) is not int or not 0 <= seq < 2**63:
-        raise CommandRejected("schema", f"seq must be a non-negative integer, got {seq!r}")
-    t = obj.get("t")
-    if type(t) is not float and type(t) is not int:
-        raise CommandRejected("schema", f"t must be a number, got {t!r}")
-    if not math.isfinite(t):
-        raise CommandRejected("non_finite", "t is not finite")
-    if t < 0:
-        raise CommandRejected("schema", "t must not be negative")
-    q, qd = obj.get("q"), obj.get("qd")
-    if type(q) is not list or type(qd) is not list:
-        raise CommandRejected("schema", "q and qd must be lists of numbers")
-    if len(q) != n_joints or len(qd) != n_joints:
-        raise CommandRejected("n_joints", f"q/qd have {len(q)}/{len(qd)} entries, the robot has {n_joints} joints")
-    _check_numbers("q", q)
-    _check_numbers("qd", qd)
-    return q, qd, seq
-
-
-def state_format(n_joints: int) -> str:
-    """``%``-template of a ``StatePayload`` of ``n_joints`` joints, filled by ``encode_state``.
-
-    Values have 12 significant digits (a relative error below 5e-13, far below the tracking
-    model's own): ``%.12g`` costs under half of ``%.17g`` and a third of ``repr``, and this runs
-    for every state of every robot.
-    """
-    def floats(k: int) -> str:
-        return ",".join(["%.12g"] * k)
-
-    return ('{"v":1,"seq":%d,"t":%.17g,"q":[' + floats(n_joints) + '],"qd":[' + floats(n_joints)
-            + '],"x":[' + floats(3) + "]}")
-
-
-def encode_state(seq: int, t: float, q, qd, x, fmt: str | None = None) -> bytes:
-    """JSON bytes of a ``StatePayload`` from sequences of finite floats (no schema object)."""
-    fmt = fmt or state_format(len(q))
-    return (fmt % (seq, t, *q, *qd, *x)).encode()
-
-
-def effective_velocity_limits(robot) -> np.ndarray:
-    v = np.asarray(robot.velocity_limits, dtype=float).copy()
-    bad = ~np.isfinite(v) | (v <= 0)
-    v[bad] = FALLBACK_VELOCITY_LIMIT
-    return v
 
 
 def tracking_gain(kp: float, dt: float) -> float:
@@ -207,6 +114,18 @@ def track(q, q_cmd, qd_cmd, dt, kp, lower, upper, vmax, gain=None):
     qd_des = np.clip(qd_cmd + gain * (q_cmd - q), -vmax, vmax)
     q_next = np.clip(q + qd_des * dt, lower, upper)
     # Clipping q can only shrink |qd|, so |qd| <= vmax.
+    return q_next, (q_next - q) / dt
+
+
+def brake(q, qd, dv, dt, lower, upper):
+    """One tick of a safe stop; returns (q_next, qd). Pure, vectorised.
+
+    Each joint's speed falls by at most ``dv`` (``a_max dt``) towards zero, so the backward
+    differences a driver sees keep ``|qdd| <= a_max``; once at rest it stays there. A joint that
+    reaches its position limit stops there (clipped, as in ``track``).
+    """
+    v = np.sign(qd) * np.maximum(np.abs(qd) - dv, 0.0)
+    q_next = np.clip(q + v * dt, lower, upper)
     return q_next, (q_next - q) / dt
 
 
@@ -249,8 +168,12 @@ class RobotSimulator:
 
     def __init__(self, robot, robot_ids: str | Sequence[str], session=None, *,
                  rate: float = DEFAULT_RATE_HZ, q0=None, kp: float = DEFAULT_KP,
-                 hold_after_s: float = HOLD_AFTER_S, clock=time.monotonic):
+                 hold_after_s: float = HOLD_AFTER_S, clock=time.monotonic, active_joints=None, replay=None):
         ids = [robot_ids] if isinstance(robot_ids, str) else list(robot_ids)
+        unknown = [j for j in (active_joints or ()) if j not in robot.joint_names]
+        if unknown:  # announced in the info: the joints a session moves, the others it holds
+            raise ValueError(f"--joints: robot {robot.name} has no joint {', '.join(map(repr, unknown))}; its "
+                             f"joints: {', '.join(robot.joint_names)}")
         if not 1 <= len(ids) <= MAX_ROBOTS:
             raise ValueError(f"count must be within [1, {MAX_ROBOTS}], got {len(ids)}")
         for rid in ids:
@@ -262,6 +185,7 @@ class RobotSimulator:
         if not (np.isfinite(kp) and kp > 0):
             raise ValueError(f"kp must be a positive number, got {kp}")
         self.robot = robot
+        self.replay = replay  # robot_sim.replay.Replay: followed while no service commands
         self.robot_ids = ids
         self.count = m = len(ids)
         self._index = {rid: i for i, rid in enumerate(ids)}
@@ -295,11 +219,16 @@ class RobotSimulator:
         self.cmd_seq = np.zeros(m, dtype=np.int64)
         self.cmd_received = np.full(m, -np.inf)
         self.holding = np.ones(m, dtype=bool)
-        self._hold_q = self.q.copy()
+        #: the brake's deceleration: the command limiter's acceleration bound (docs/limits.md)
+        self.amax = self.vmax / LimitParameters().acceleration_time
         self.seq = 0
         self.t0 = clock()
         self.t = 0.0
         self.accepted = np.zeros(m, dtype=np.int64)
+        # ticks with 0, 1, 2, 3+ new valid commands, per robot; commands superseded in their tick
+        self.commands_per_tick = np.zeros((m, len(PER_TICK_COLUMNS)), dtype=np.int64)
+        self.superseded = np.zeros(m, dtype=np.int64)
+        self._stats_logged_at = self.t0
         self._drops = [dict.fromkeys(DROP_REASONS, 0) for _ in range(m)]
         self.publish_errors = 0
         self._drop_log_at = -np.inf
@@ -324,6 +253,7 @@ class RobotSimulator:
             lower=[float(v) for v in np.clip(self.lower, -1e6, 1e6)],
             upper=[float(v) for v in np.clip(self.upper, -1e6, 1e6)],
             velocity_limit=[float(v) for v in self.vmax],
+            active_joints=[j for j in robot.joint_names if j in active_joints] if active_joints else None,
         ) for rid in ids]
         self._info_bytes = [encode(info) for info in self.infos]
 
@@ -366,24 +296,52 @@ class RobotSimulator:
             self._drop_log_pending += 1
 
     def _take_commands(self, now: float) -> None:
+        """Every command that arrived since the last tick, oldest first: each is checked and
+        counted, the newest valid one is followed (``commands_per_tick``, ``superseded``)."""
+        last = len(PER_TICK_COLUMNS) - 1
         for i, sub in enumerate(self._subs):
-            try:
-                sample = sub.try_recv()
-            except Exception as exc:  # a closed session during shutdown
-                self._drop(i, "error", exc)
-                continue
-            if sample is not None:
-                services = self._services
-                if services is not None and source_zid(sample) not in services:
-                    self._drop(i, "source", ProtocolError(
-                        f"not from a running coaching service (source {source_zid(sample)})"))
-                    continue
+            taken = 0
+            for _ in range(COMMAND_RING):
                 try:
-                    data = sample.payload.to_bytes()
-                except Exception as exc:
+                    sample = sub.try_recv()
+                except Exception as exc:  # a closed session during shutdown
                     self._drop(i, "error", exc)
-                    continue
-                self.on_command(data, i, now)
+                    break
+                if sample is None:
+                    break
+                taken += self._take_sample(sample, i, now)
+            self.commands_per_tick[i, min(taken, last)] += 1
+            if taken > 1:
+                self.superseded[i] += taken - 1
+
+    def _take_sample(self, sample, i: int, now: float) -> bool:
+        services = self._services
+        if services is not None and source_zid(sample) not in services:
+            self._drop(i, "source", ProtocolError(
+                f"not from a running coaching service (source {source_zid(sample)})"))
+            return False
+        try:
+            data = sample.payload.to_bytes()
+        except Exception as exc:
+            self._drop(i, "error", exc)
+            return False
+        return self.on_command(data, i, now)
+
+    def command_figures(self) -> dict:
+        """Commands per robot tick since the start: ``ticks`` counted, ticks with 0, 1, 2, 3+ new
+        valid commands (``commands_per_tick``), ``fresh_share`` (ticks with at least one) and
+        ``superseded`` commands, for the process and per robot (``fresh_share`` by id)."""
+        per = self.commands_per_tick
+        total = per.sum(axis=0)
+        ticks = int(total.sum())
+
+        def share(row) -> float | None:
+            n = int(row.sum())
+            return round(1.0 - float(row[0]) / n, 6) if n else None
+
+        return {"ticks": ticks, "commands_per_tick": dict(zip(PER_TICK_COLUMNS, map(int, total))),
+                "fresh_share": share(total), "superseded": int(self.superseded.sum()),
+                "robots": {rid: share(per[i]) for i, rid in enumerate(self.robot_ids)}}
 
     # -- simulation --------------------------------------------------------------------------
     def step(self, now: float | None = None) -> list[bytes]:
@@ -391,21 +349,22 @@ class RobotSimulator:
         now = self._clock() if now is None else now
         np.clip(self._q_raw, self.lower, self.upper, out=self.q_cmd)
         np.clip(self._qd_raw, -self.vmax, self.vmax, out=self.qd_cmd)
-        fresh = (now - self.cmd_received) <= self.hold_after_s
-        if fresh.all():
-            self.holding[:] = False
-            target, ff = self.q_cmd, self.qd_cmd
-        else:
-            start_hold = ~fresh & ~self.holding  # the position to hold is taken once
-            if start_hold.any():
-                self._hold_q[start_hold] = self.q[start_hold]
-            self.holding = ~fresh
-            f = fresh[:, None]
-            target = np.where(f, self.q_cmd, self._hold_q)
-            ff = np.where(f, self.qd_cmd, 0.0)
+        age = now - self.cmd_received
+        fresh = age <= self.hold_after_s
+        # a tick without a new command steps on the command's own time (first-order hold)
+        lead = np.clip(age, 0.0, self.hold_after_s)[:, None]
+        target, ff = self.q_cmd + self.qd_cmd * lead, self.qd_cmd
+        if self.replay is not None and not fresh.all():  # --replay: uncommanded robots play it (robot_sim/replay.py)
+            ff, idle = ff.copy(), ~fresh
+            target[idle], ff[idle] = self.replay.at(now - self.t0)
+            fresh = np.ones_like(fresh)
         # Every input is finite (validated on receipt / at construction): no per-tick check.
-        q, qd = track(self.q, target, ff, self.period, self.kp, self.lower, self.upper, self.vmax,
-                      self._gain)
+        q, qd = track(self.q, target, ff, self.period, self.kp, self.lower, self.upper, self.vmax, self._gain)
+        self.holding = ~fresh
+        if not fresh.all():
+            b = self.holding
+            q[b], qd[b] = brake(self.q[b], self.qd[b], self.amax * self.period, self.period,
+                                self.lower, self.upper)
         self.q, self.qd = q, qd
         fk = self.robot.ee_position_unchecked
         x = self.x
@@ -429,6 +388,13 @@ class RobotSimulator:
                 if self.publish_errors == 1 or self.publish_errors % 5000 == 0:
                     log.warning("publishing states failed (%d times): %s", self.publish_errors, exc)
         self._answer_queries(k)
+        if now - self._stats_logged_at >= STATS_LOG_S:
+            self._stats_logged_at = now
+            self.log_command_figures()
+
+    def log_command_figures(self) -> None:
+        """One ``sim stats {JSON}`` log line: :meth:`command_figures` (read by the benchmarks)."""
+        log.info("sim stats %s", json.dumps(self.command_figures(), separators=(",", ":")))
 
     def stats(self, robot_id: str | None = None) -> dict:
         """Counters of one robot (``robot_id``), or of the process with ``robots`` per id."""
@@ -442,6 +408,8 @@ class RobotSimulator:
                 "dropped": drops,
                 "dropped_total": sum(drops.values()),
                 "holding": bool(self.holding[i]),
+                "commands_per_tick": dict(zip(PER_TICK_COLUMNS, map(int, self.commands_per_tick[i]))),
+                "superseded": int(self.superseded[i]),
             }
         loop = self.loop.stats()
         return {
@@ -472,7 +440,7 @@ class RobotSimulator:
             self._pubs.append(s.declare_publisher(keys.robot_state(rid), express=False,
                                                   congestion_control=zenoh.CongestionControl.DROP))
             self._sources.append(source_info_of(self._pubs[-1]))
-            self._subs.append(s.declare_subscriber(keys.robot_command(rid), zenoh.handlers.RingChannel(1)))
+            self._subs.append(s.declare_subscriber(keys.robot_command(rid), zenoh.handlers.RingChannel(COMMAND_RING)))
             self._queryables.append(s.declare_queryable(keys.robot_info(rid), zenoh.handlers.FifoChannel(64)))
             self._tokens.append(s.liveliness().declare_token(keys.alive_robot(rid)))
         self._declared = True
@@ -523,6 +491,7 @@ class RobotSimulator:
         self._tokens, self._queryables, self._subs, self._pubs, self._sources = [], [], [], [], []
         if self._services is not None:
             self._services.close()
+        self.log_command_figures()
         st = self.stats()
         dropped = sum(r["dropped_total"] for r in st["robots"].values())
         log.info("%d robot(s) stopped after %d ticks: %d late, %d skipped, max lateness %.2f ms, "

@@ -13,8 +13,10 @@ from server.api import commands as api_commands
 from server.bench import commands as bench_commands
 from server.experiments import commands as experiment_commands
 from server.recording import commands as recording_commands
+from server.ros2 import commands as ros2_commands
 from server.service import commands as service_commands
 from server.stack import commands as stack_commands
+from server.store import commands as store_commands
 
 app = typer.Typer(
     name="dmp-coach",
@@ -25,7 +27,7 @@ app = typer.Typer(
 )
 
 for module in (experiment_commands, robot_sim_commands, service_commands, api_commands, stack_commands,
-               recording_commands, bench_commands):
+               recording_commands, bench_commands, store_commands, ros2_commands):
     module.register(app)
 
 

@@ -68,3 +68,66 @@ def join_fabric(settings, cred, tls, stop) -> bool:
         typer.echo(f"error: cannot reach the zenoh router at {settings.zenoh_connect}: {str(exc).splitlines()[0]}",
                    err=True)
         raise typer.Exit(1)
+
+
+#: The zenoh client config `dmp-coach up` writes in its data dir (the observer's; its endpoints
+#: are the router's, whatever port `up` was given).
+CLIENT_CONFIG = "fabric-client.json5"
+
+
+def endpoints_of_data_dir(data_dir) -> str | None:
+    """The router endpoints (comma-separated) named in ``DATA_DIR/fabric-client.json5``, or None
+    when there is no such file or it names none. A command started with ``--data-dir`` and no
+    ``--connect`` (nor ``DMP_COACH_ZENOH_CONNECT``) connects there, not to the default port."""
+    import json
+    from pathlib import Path
+
+    if data_dir is None:
+        return None
+    try:
+        text = (Path(data_dir).expanduser() / CLIENT_CONFIG).read_text()
+        # the file is JSON after its `//` comment lines (written by server.wire.credentials)
+        config = json.loads("\n".join(ln for ln in text.splitlines() if not ln.lstrip().startswith("//")))
+        endpoints = [str(e) for e in config["connect"]["endpoints"] if str(e).strip()]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return ",".join(endpoints) or None
+
+
+#: Longest wait for a zenoh session to close when a process stops (zenoh's own limit is 10 s).
+CLOSE_TIMEOUT_S = 2.0
+
+
+def close_session_bounded(session, timeout: float = CLOSE_TIMEOUT_S, code: int = 0) -> None:
+    """Close a zenoh ``session`` within ``timeout`` seconds, else end the process (exit ``code``).
+
+    ``Session.close()`` waits for zenoh's tasks, up to 10 s, and blocks the calling thread in
+    native code meanwhile, where no Python signal handler runs: a robot stopped while the
+    fabric was delivering the undeclarations of a killed service (its liveliness tokens) ignored
+    SIGINT and SIGTERM until the supervisor killed it (docs/simulator.md, "Stopping"). Closed
+    in a helper thread, the main thread waits in Python (signals are handled) and gives up after
+    ``timeout``; everything of ours is already undeclared by then, and the router drops the rest
+    with the connection when the process exits.
+    """
+    import logging
+    import os
+    import threading
+
+    done = threading.Event()
+
+    def close() -> None:
+        try:
+            session.close()
+        except Exception:
+            pass
+        finally:
+            done.set()
+
+    threading.Thread(target=close, name="zenoh-close", daemon=True).start()
+    if not done.wait(timeout):
+        logging.getLogger(__name__).warning("the zenoh session did not close within %.1f s: exiting without it",
+                                            timeout)
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)

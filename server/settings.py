@@ -49,12 +49,17 @@ class Settings(BaseSettings):
     meshcat_host: str = "127.0.0.1"
     meshcat_port: int = 7000
     meshcat_enabled: bool = True
+    #: a request's headers / its body must arrive within these many seconds, or 408 and closed
+    api_header_timeout_s: float = Field(10.0, gt=0.0, le=3600.0)
+    api_body_timeout_s: float = Field(20.0, gt=0.0, le=3600.0)
 
     # Calibration: point sets that no rigid transform fits are refused
     calibration_max_rms_m: float = Field(0.05, gt=0.0, description="largest RMS residual of a calibration, metres")
 
     # Embedded default (`dmp-coach up`)
     default_robots: str = Field("planar3,talos_left_arm", description="robot models to simulate, comma-separated")
+    #: the supervisor's status file (restarts per child, last exits), set by `up` for the API's /api/health
+    supervisor_status: Path | None = Field(None, description="JSON status file written by dmp-coach up")
 
 
 def get_settings(**overrides) -> Settings:

@@ -26,7 +26,8 @@ function detailText(body, status) {
 
 export async function request(method, path, { body, token, timeoutMs = 8000 } = {}) {
   const headers = { Accept: 'application/json' };
-  if (body !== undefined) headers['Content-Type'] = 'application/json';
+  const form = typeof FormData !== 'undefined' && body instanceof FormData; // multipart: the browser sets its type
+  if (body !== undefined && !form) headers['Content-Type'] = 'application/json';
   if (token) headers.Authorization = `Bearer ${token}`;
   const ctrl = new AbortController();
   const timer = setTimeout(() => ctrl.abort(), timeoutMs);
@@ -35,7 +36,7 @@ export async function request(method, path, { body, token, timeoutMs = 8000 } = 
     res = await fetch(path, {
       method,
       headers,
-      body: body === undefined ? undefined : JSON.stringify(body),
+      body: body === undefined || form ? body : JSON.stringify(body),
       signal: ctrl.signal,
       cache: 'no-store',
     });
@@ -83,4 +84,25 @@ export const api = {
   // an exported behaviour document (GET .../export) saved again: 201 the saved behaviour
   importBehaviour: (doc) => request('POST', '/api/behaviours', { body: doc, timeoutMs: 20000 }),
   exportBehaviour: (bid) => request('GET', `/api/behaviours/${encodeURIComponent(bid)}/export`),
+  // issue 18: a robot's demonstrations (DemonstrationOut; one of them adds time, positions)
+  demonstrations: (rid) => request('GET', `${demos(rid)}`, { timeoutMs: 4000 }),
+  demonstration: (rid, did) => request('GET', `${demos(rid)}/${encodeURIComponent(did)}`),
+  // a CSV or NPZ file, multipart (field "file"; "joints": the ones that take part, the others
+  // may stay still): the frequency and periods are extracted
+  uploadDemonstration: (rid, file, joints) => {
+    const form = new FormData();
+    form.append('file', file, file.name);
+    if (joints) form.append('joints', joints.join(','));
+    return request('POST', demos(rid), { body: form, timeoutMs: 60000 });
+  },
+  // the request returns when the recording is done: its duration plus the extraction's time
+  recordDemonstration: (rid, seconds, joints) =>
+    request('POST', `${demos(rid)}/record`, {
+      body: joints ? { duration_s: seconds, joints } : { duration_s: seconds }, timeoutMs: seconds * 1000 + 60000,
+    }),
+  deleteDemonstration: (rid, did) => request('DELETE', `${demos(rid)}/${encodeURIComponent(did)}`),
 };
+
+function demos(rid) {
+  return `/api/robots/${encodeURIComponent(rid)}/demonstrations`;
+}

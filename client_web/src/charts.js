@@ -7,6 +7,7 @@ import uPlot from 'uplot';
 import 'uplot/dist/uPlot.min.css';
 import { throttledDraw } from './frames.js';
 import { RingSeries } from './ring.js';
+import { unitsText } from './demomodel.js';
 
 export const WINDOW_S = 10;
 // 50 Hz x 10 s = 500 samples; room for a faster stream or jitter without growing.
@@ -66,6 +67,28 @@ function baseOptions(el, title, series, extra = {}) {
   };
 }
 
+const padded = (least) => (u, min, max) => {
+  const pad = Math.max(least, (max - min) * 0.08);
+  return [min - pad, max + pad];
+};
+
+/** uPlot series, scales and axes of joint positions with their units: one axis for "rad"
+ * (left) and one for "m" (right) when a robot has both (a Panda's fingers), each joint's
+ * legend label carrying its unit. Shared by the live chart and the demonstration preview. */
+export function jointPlot(names, units) {
+  const u = names.map((_, i) => (units && units[i] === 'm' ? 'm' : 'rad'));
+  const kinds = [...new Set(u)].sort((a, b) => (a === 'rad' ? -1 : b === 'rad' ? 1 : 0));
+  const series = names.map((n, i) => ({
+    label: `${n} (${u[i]})`, stroke: JOINT_COLOURS[i % JOINT_COLOURS.length], width: 1.5, scale: u[i],
+  }));
+  const scales = Object.fromEntries(kinds.map((k) => [k, { range: padded(k === 'm' ? 0.005 : 0.05) }]));
+  const axes = kinds.map((k, i) => ({
+    scale: k, side: i === 0 ? 3 : 1, label: `q (${k})`, labelSize: 14, size: i === 0 ? 52 : 48,
+    grid: { show: i === 0, stroke: '#e5e7eb' }, ticks: { stroke: '#e5e7eb' },
+  }));
+  return { series, scales, axes };
+}
+
 class LiveChart {
   constructor(el, makeOptions, columns) {
     this.el = el;
@@ -111,8 +134,9 @@ export class Charts {
   constructor(els) {
     this.els = els;
     this.jointNames = [];
+    this.jointUnits = [];
     this.lastT = -Infinity;
-    this.joints = this.makeJoints(['q1']);
+    this.joints = this.makeJoints(['q1'], ['rad']);
     this.coupling = new LiveChart(
       els.coupling,
       (el) =>
@@ -157,32 +181,26 @@ export class Charts {
     }, 1000);
   }
 
-  makeJoints(names) {
-    const series = names.map((n, i) => ({ label: n, stroke: JOINT_COLOURS[i % JOINT_COLOURS.length], width: 1.5 }));
+  makeJoints(names, units) {
+    const { series, scales, axes } = jointPlot(names, units);
     return new LiveChart(
       this.els.joints,
-      (el) =>
-        baseOptions(el, 'Joint positions q (rad)', series, {
-          scales: {
-            y: {
-              range: (u, min, max) => {
-                const pad = Math.max(0.05, (max - min) * 0.08);
-                return [min - pad, max + pad];
-              },
-            },
-          },
-        }),
+      (el) => baseOptions(el, `Joint positions q (${unitsText(units)})`, series, { scales, axes }),
       1 + names.length,
     );
   }
 
-  /** Configure for a robot's joints (rebuilds the joint chart when the joint set changes). */
-  setJoints(names) {
+  /** Configure for a robot's joints and their units ("rad" / "m"; rebuilds the joint chart
+   * when either changes). */
+  setJoints(names, units) {
     const list = names && names.length ? names : ['q1'];
-    if (list.length === this.jointNames.length && list.every((n, i) => n === this.jointNames[i])) return;
+    const u = list.map((_, i) => (units && units[i] === 'm' ? 'm' : 'rad'));
+    if (list.length === this.jointNames.length && list.every((n, i) => n === this.jointNames[i]) &&
+        u.every((x, i) => x === this.jointUnits[i])) return;
     this.jointNames = list.slice();
+    this.jointUnits = u;
     this.joints.destroy();
-    this.joints = this.makeJoints(list);
+    this.joints = this.makeJoints(list, u);
   }
 
   clear() {
@@ -200,7 +218,7 @@ export class Charts {
     if (t === this.lastT) return;
     this.lastT = t;
     // Telemetry can come before the session state that names the joints.
-    if (q.length !== this.jointNames.length) this.setJoints(q.map((_, i) => `q${i + 1}`));
+    if (q.length !== this.jointNames.length) this.setJoints(q.map((_, i) => `q${i + 1}`), this.jointUnits);
     const row = new Array(1 + q.length);
     row[0] = t;
     for (let i = 0; i < q.length; i++) row[i + 1] = q[i];

@@ -3,6 +3,8 @@
 
 import * as store from './store.js';
 import { $, esc, isCoach, state } from './state.js';
+import { robotLabel } from './demomodel.js';
+import { renderMovementChoice } from './demonstrations.js';
 
 export const READ_ONLY = "Read-only: you are watching without this session's coach token (paste it in “Take control”)";
 
@@ -15,10 +17,11 @@ export function renderRobots() {
       .map((r) => {
         const rid = r.robot_id;
         const sess = r.session_id || state.sessions.find((s) => s.robot_id === rid);
-        const about = r.model ? `${esc(r.model)} · ${esc(r.n_joints)} joints` : 'model unknown (no answer yet)';
-        return `<li class="robot" data-robot="${esc(rid)}" data-testid="robot-${esc(rid)}">
-          <i class="dot ${r.alive ? 'ok' : 'down'}"></i><b>${esc(rid)}</b> <span class="muted">${about}</span>
-          ${sess ? `<span class="tag">in session</span>` : ''}</li>`;
+        const model = r.model && r.model !== rid ? `${esc(r.model)} · ` : '';
+        const about = r.model ? `${model}${esc(r.n_joints)} joints` : 'model unknown (no answer yet)';
+        return `<li class="robot" data-robot="${esc(rid)}" data-testid="robot-${esc(rid)}" title="${esc(robotLabel(rid, r.model))}">
+          ${sess ? `<span class="tag">in session</span>` : ''}
+          <i class="dot ${r.alive ? 'ok' : 'down'}"></i><b>${esc(rid)}</b> <span class="muted">${about}</span></li>`;
       })
       .join('');
   }
@@ -27,14 +30,19 @@ export function renderRobots() {
   const prev = sel.value;
   const ids = state.robots.map((r) => r.robot_id);
   const same = ids.length === sel.options.length && ids.every((id, i) => sel.options[i].value === id);
-  if (!same) {
-    sel.innerHTML = state.robots
-      .map((r) => `<option value="${esc(r.robot_id)}">${esc(r.robot_id)} (${esc(r.model)})</option>`)
-      .join('');
+  const labels = state.robots.map((r) => robotLabel(r.robot_id, r.model));
+  if (!same || labels.some((l, i) => sel.options[i].textContent !== l)) {
+    sel.innerHTML = state.robots.map((r, i) => `<option value="${esc(r.robot_id)}">${esc(labels[i])}</option>`).join('');
     if (ids.includes(prev)) sel.value = prev;
-    else if (ids.length) onRobotChosen();
   }
-  $('#f-submit').disabled = !ids.length;
+  // Until the user picks one, the form offers a robot that has no session yet.
+  const busy = (rid) => state.robots.some((r) => r.robot_id === rid && r.session_id) || state.sessions.some((s) => s.robot_id === rid);
+  if (!sel.dataset.picked && busy(sel.value)) {
+    const free = ids.find((id) => !busy(id));
+    if (free) sel.value = free;
+  }
+  if (sel.value !== prev || !same) onRobotChosen();
+  else renderMovementChoice(chosenRobot());
 }
 
 /** The robot chosen in the start form (undefined when none is listed). */
@@ -45,19 +53,23 @@ export function chosenRobot() {
 export function onRobotChosen() {
   fillCouplingDefaults(chosenRobot());
   renderBehaviourChoice();
+  renderMovementChoice(chosenRobot());
 }
 
 const round = (v) => (Number.isFinite(v) ? Number(v.toPrecision(6)) : '');
 
 export function fillCouplingDefaults(robot) {
-  const c = robot && robot.paper_coupling; // null while the robot's model is unknown
+  // null while the robot's model is unknown; a URDF robot's are scaled from its reach
+  const c = robot && (robot.coupling_defaults || robot.paper_coupling);
   if (!c) return;
   $('#f-gamma').value = round(c.gamma);
   $('#f-eta').value = round(c.eta);
   $('#f-rm').value = round(c.r_m);
   $('#f-beta').value = round(c.beta);
-  $('#f-paper').textContent = `The paper's values for ${robot.model}: γ ${round(c.gamma)}, η ${round(c.eta)} 1/m, ` +
-    `r_m ${round(c.r_m)} m, β ${round(c.beta)}.`;
+  const whose = robot.kind === 'urdf'
+    ? `The values for ${robot.robot_id}, scaled from its reach${Number.isFinite(robot.reach) ? ` (${round(robot.reach)} m)` : ''}`
+    : `The paper's values for ${robot.model}`;
+  $('#f-paper').textContent = `${whose}: γ ${round(c.gamma)}, η ${round(c.eta)} 1/m, r_m ${round(c.r_m)} m, β ${round(c.beta)}.`;
 }
 
 export function renderBehaviourChoice() {
@@ -65,7 +77,7 @@ export function renderBehaviourChoice() {
   const sel = $('#f-behaviour');
   const prev = sel.value;
   const fits = state.behaviours.filter((b) => !robot || b.robot_model === robot.model);
-  const html = '<option value="">its demonstration (learned)</option>' +
+  const html = '<option value="">the movement above (learned)</option>' +
     fits.map((b) => `<option value="${esc(b.id)}">saved: ${esc(b.name)}</option>`).join('');
   if (sel.dataset.html === html) return; // unchanged: an open choice stays open
   sel.dataset.html = html;
@@ -119,7 +131,7 @@ export function renderSessions() {
       const sid = s.session_id;
       const mine = !!store.getToken(sid);
       return `<li class="session ${sid === state.sid ? 'selected' : ''}" data-sid="${esc(sid)}" tabindex="0">
-        <div><b>${esc(s.robot_id)}</b> <span class="muted">${esc(s.model)}</span>
+        <div><b>${esc(s.robot_id)}</b> ${s.model && s.model !== s.robot_id ? `<span class="muted">${esc(s.model)}</span>` : ''}
         <span class="tag ${mine ? 'coach' : 'watch'}">${mine ? 'coach' : 'watch'}</span></div>
         <div class="chips small">
           <span class="chip coaching-${esc(s.coaching)}">coaching ${esc(s.coaching)}</span>

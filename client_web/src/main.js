@@ -18,6 +18,9 @@ import { $, $$, esc, isCoach, state, token, view } from './state.js';
 import { PLANES } from './pathview.js';
 import * as store from './store.js';
 import { initWebcam } from './pose/panel.js'; // issue 10: webcam coaching
+import { demonstrationState, initDemonstrations, movementRequest } from './demonstrations.js'; // issue 18
+import { jointUnits, robotLabel } from './demomodel.js';
+import { initShare, renderShare } from './share.js'; // issue 20, item 7
 
 const POLL_ROBOTS_MS = 2000;
 const POLL_SESSIONS_MS = 2000;
@@ -110,6 +113,7 @@ function renderRole() {
   }
   $('#claim-form').hidden = !watching;
   $('#readonly-reason').hidden = !watching;
+  renderShare();
   document.body.classList.toggle('watcher', watching);
   renderControls();
 }
@@ -145,7 +149,7 @@ function renderControls() {
 
 function renderSession() {
   const s = state.session;
-  $('#session-title').textContent = s ? `${s.robot_id} · ${s.model}` : state.sid ? 'Session…' : 'No session selected';
+  $('#session-title').textContent = s ? robotLabel(s.robot_id, s.model) : state.sid ? 'Session…' : 'No session selected';
   const chips = $('#session-chips');
   if (!s) {
     chips.innerHTML = '';
@@ -218,8 +222,10 @@ function applySession(s) {
   if (s.session_id !== state.sid) return;
   const first = !state.session;
   state.session = s;
+  // joint units ("rad" / "m"): the session's, else its robot's (a no-op while unchanged)
+  const robot = state.robots.find((r) => r.robot_id === s.robot_id);
+  charts.setJoints(s.joint_names, jointUnits(s.joint_units ? s : robot, s.joint_names.length));
   if (first) {
-    charts.setJoints(s.joint_names);
     setTypedDims(s.task_dim);
     if (!view.planes[state.sid]) setPlane(s.task_dim === 2 ? 'xy' : null, false);
   }
@@ -453,7 +459,12 @@ const charts = new Charts({ joints: $('#chart-joints'), coupling: $('#chart-coup
 
 // --- wiring: sidebar -------------------------------------------------------------------------
 
-$('#f-robot').addEventListener('change', onRobotChosen);
+$('#f-robot').addEventListener('change', (e) => {
+  e.target.dataset.picked = '1'; // the user's choice: no longer moved to a robot without a session
+  onRobotChosen();
+});
+initDemonstrations();
+initShare();
 $('#f-defaults').addEventListener('click', () => {
   fillCouplingDefaults(chosenRobot());
   feedback("Coaching field reset to the paper's values", 'ok');
@@ -473,6 +484,11 @@ $('#session-form').addEventListener('submit', async (e) => {
     },
   };
   if (f.behaviour_id.value) body.behaviour_id = f.behaviour_id.value;
+  try {
+    Object.assign(body, movementRequest()); // issue 18: demonstration_id, joints
+  } catch (err) {
+    return feedback(`Start session refused: ${err.message}`, 'error', { dedupe: false });
+  }
   const res = await act('Start session', $('#f-submit'), () => api.createSession(body), {
     ok: (r) => `Session started on ${r.session.robot_id}; you are its coach`,
   });
@@ -505,6 +521,7 @@ $('#robot-list').addEventListener('click', (e) => {
   if (sess) selectSession(sess.session_id);
   else {
     $('#f-robot').value = li.dataset.robot;
+    $('#f-robot').dataset.picked = '1';
     onRobotChosen();
   }
 });
@@ -645,7 +662,8 @@ $('#claim-form').addEventListener('submit', async (e) => {
       : `Could not check the token (${errorText(err)}): not stored; you are still watching.`;
     msg.dataset.kind = 'error';
     $('#claim-token').value = '';
-    feedback(wrong ? `Take control refused: wrong coach token (${errorText(err)})` : `Take control refused: ${errorText(err)}`, 'error');
+    // the service's words say it once ("wrong coach token for this session (HTTP 403)")
+    feedback(`Take control refused: ${errorText(err)}`, 'error');
     return;
   }
   if (sid !== state.sid) return;
@@ -734,6 +752,9 @@ window.dmpCoach = {
   pathView,
   stream,
   state,
+  get demonstrations() {
+    return demonstrationState();
+  },
   store,
   /** Hand one message to the page as if the session's WebSocket had delivered it. */
   receive: (msg) => onSocketMessage(msg),

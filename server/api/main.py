@@ -10,9 +10,11 @@ before they are parsed. ``/docs`` and ``/redoc`` are served from local files (fa
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import socket
+from collections import Counter
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -26,8 +28,9 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from server.api import metrics
 from server.api.gateway import Gateway, GestureCoalescer
 from server.api.hub import ApiCounters, TelemetryHub
-from server.api.routers import behaviours, recordings, robots, sessions, websocket
+from server.api.routers import behaviours, demonstrations, recordings, robots, sessions, websocket
 from server.api.schemas import Config, Health
+from server.api.timeouts import BODY_TIMEOUT_S, timed_protocol
 from server.wire.protocol import (
     MAX_CALIBRATION_POINTS,
     MAX_GESTURES,
@@ -62,13 +65,18 @@ class BodyLimitMiddleware:
     malformed JSON is a 400 with the parser's message) and handed on as ``application/json``.
     """
 
-    def __init__(self, app, limit: int = MAX_PAYLOAD_BYTES):
+    def __init__(self, app, limit: int = MAX_PAYLOAD_BYTES, timeout: float = BODY_TIMEOUT_S,
+                 timeouts: Counter | None = None):
         self.app = app
         self.limit = limit
+        self.timeout = timeout  # the whole body within this many seconds (server.api.timeouts)
+        self.timeouts = timeouts if timeouts is not None else Counter()
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http" or scope.get("method") in ("GET", "HEAD", "OPTIONS", "DELETE"):
             return await self.app(scope, receive, send)
+        upload = demonstrations.is_upload(scope)  # a file, not JSON: its own limit, parsed by its route
+        limit = demonstrations.UPLOAD_LIMIT_BYTES if upload else self.limit
         for name, value in scope.get("headers", []):
             if name == b"content-length":
                 try:
@@ -77,21 +85,31 @@ class BodyLimitMiddleware:
                     declared = -1
                 if declared < 0:
                     return await self._reply(send, 400, "invalid Content-Length")
-                if declared > self.limit:
-                    return await self._reply(send, 413, f"request body too large: the limit is {self.limit} bytes")
+                if declared > limit:
+                    return await self._reply(send, 413, f"request body too large: the limit is {limit} bytes")
         chunks, size = [], 0
+        deadline = asyncio.get_running_loop().time() + self.timeout
         while True:
-            message = await receive()
+            try:
+                message = await asyncio.wait_for(receive(), deadline - asyncio.get_running_loop().time())
+            except (asyncio.TimeoutError, ValueError):
+                self.timeouts["body"] += 1
+                return await self._reply(send, 408, f"request body not received within {self.timeout:g} s",
+                                         close=True)  # fmt: skip
             if message["type"] == "http.disconnect":
-                return
+                return  # the client went away: counted as 499 by RequestCounter
             chunk = message.get("body", b"")
             size += len(chunk)
-            if size > self.limit:
-                return await self._reply(send, 413, f"request body too large: the limit is {self.limit} bytes")
+            if size > limit:
+                return await self._reply(send, 413, f"request body too large: the limit is {limit} bytes")
             chunks.append(chunk)
             if not message.get("more_body", False):
                 break
         body = b"".join(chunks)
+        if upload:
+            headers = [(k, v) for k, v in scope.get("headers", []) if k != b"content-length"]
+            scope["headers"] = headers + [(b"content-length", str(len(body)).encode())]
+            return await self.app(scope, _replay_once(body, receive), send)
         headers = [(k, v) for k, v in scope.get("headers", []) if k not in (b"content-type", b"content-length")]
         if body:
             try:
@@ -113,11 +131,27 @@ class BodyLimitMiddleware:
         await self.app(scope, replay, send)
 
     @staticmethod
-    async def _reply(send, status: int, detail: str) -> None:
+    async def _reply(send, status: int, detail: str, close: bool = False) -> None:
         body = json.dumps({"detail": detail}).encode()
-        await send({"type": "http.response.start", "status": status,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+        headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+        if close:  # the rest of an unread body must not be taken for the next request
+            headers.append((b"connection", b"close"))
+        await send({"type": "http.response.start", "status": status, "headers": headers})
         await send({"type": "http.response.body", "body": body})
+
+
+def _replay_once(body: bytes, receive):
+    """An ASGI ``receive`` that gives ``body`` once, then the connection's own messages."""
+    sent = False
+
+    async def replay():
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+        return await receive()
+
+    return replay
 
 
 class DashboardFiles(StaticFiles):
@@ -158,6 +192,9 @@ class RequestCounter:
 
     A request refused before routing (413, 400 of ``BodyLimitMiddleware``) is looked up in
     ``router``; a path no route serves is counted as ``unmatched`` (no raw paths as labels).
+    A request whose client went away before any answer was sent is counted with status 499
+    (nginx's "client closed request"), not as a 500: only an answer not sent while the client
+    was still there is a 500.
     """
 
     def __init__(self, app, counters: ApiCounters, router):
@@ -169,20 +206,46 @@ class RequestCounter:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         status = [500]
+        gone = [False]
 
         async def send_counted(message):
             if message["type"] == "http.response.start":
                 status[0] = message["status"]
+                gone[0] = False  # an answer was sent: its status counts
             await send(message)
 
+        async def receive_watched():
+            message = await receive()
+            if message["type"] == "http.disconnect" and status[0] == 500:
+                gone[0] = True
+            return message
+
         try:
-            await self.app(scope, receive, send_counted)
+            await self.app(scope, receive_watched, send_counted)
         finally:
+            if gone[0]:
+                status[0] = CLIENT_CLOSED
             route = scope.get("route")
             name = getattr(route, "path", None) or ("static" if route is not None else None)
             if name is None:
                 name = route_template(self.router.routes, scope) or "unmatched"
             self.counters.requests[scope.get("method", "?"), name, status[0]] += 1
+
+
+#: Status label of a request whose client went away before it was answered (nginx's 499).
+CLIENT_CLOSED = 499
+
+
+def supervisor_status(path: Path | None) -> dict | None:
+    """What ``dmp-coach up`` reports of its children (restarts per process, last exit), or None
+    when the API does not run under ``up`` (or the file cannot be read)."""
+    if path is None:
+        return None
+    try:
+        body = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    return body if isinstance(body, dict) else None
 
 
 def _validation_detail(exc: RequestValidationError) -> tuple[str, list]:
@@ -231,7 +294,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.counters = ApiCounters()
-    app.add_middleware(BodyLimitMiddleware, limit=MAX_PAYLOAD_BYTES)
+    app.state.read_timeouts = Counter()  # requests closed for slow headers / body (server.api.timeouts)
+    app.add_middleware(BodyLimitMiddleware, limit=MAX_PAYLOAD_BYTES, timeout=settings.api_body_timeout_s,
+                       timeouts=app.state.read_timeouts)
     app.add_middleware(RequestCounter, counters=app.state.counters, router=app.router)  # outermost: counts refusals too
 
     @app.exception_handler(RequestValidationError)
@@ -254,7 +319,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         """The API is up; ``service`` is the coaching service's health (null if unreachable)."""
         reply = await request.app.state.gateway.call("health", timeout=2.0)
         return {"status": "ok", "service": reply.result if reply.ok else None,
-                "service_error": None if reply.ok else reply.error}
+                "service_error": None if reply.ok else reply.error,
+                "supervisor": supervisor_status(settings.supervisor_status)}
 
     @app.get("/api/config", response_model=Config, tags=["service"])
     async def config(request: Request):
@@ -280,6 +346,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(websocket.router)
     app.include_router(metrics.router)
     app.include_router(recordings.router)
+    app.include_router(demonstrations.router)
 
     if (DASHBOARD_DIST / "index.html").exists():
         app.mount("/", DashboardFiles(directory=str(DASHBOARD_DIST), html=True), name="dashboard")
@@ -325,7 +392,10 @@ def serve(app: FastAPI, host: str, port: int, log_level: str = "info") -> None:
     import uvicorn
 
     sock = listening_socket(host, port)
+    settings = getattr(app.state, "settings", None) or get_settings()
+    http = timed_protocol(settings.api_header_timeout_s, app.state.read_timeouts)
     config = uvicorn.Config(app, log_level=log_level.lower(), ws_max_size=MAX_PAYLOAD_BYTES, ws="websockets-sansio",
+                            http=http,
                             ws_per_message_deflate=False, timeout_graceful_shutdown=3,
                             access_log=log_level.lower() in ("debug", "trace"))
     try:

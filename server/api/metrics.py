@@ -1,6 +1,7 @@
 """``GET /metrics``: the service's per-session counters and the API's own, in Prometheus text.
 
-Every scrape asks the service for ``session.list`` and ``health`` (two concurrent RPCs) and
+Every scrape asks the service for ``session.list``, ``health`` and ``robots.list`` (three
+concurrent RPCs; the last for the ROS 2 robots' links) and
 renders them, with the API's ``ApiCounters``, through custom collectors into a registry made
 for that scrape: no global registry state is shared between app instances or scrapes.
 Fields the service does not (yet) report are left out, never invented.
@@ -143,20 +144,56 @@ class ServiceCollector:
         yield from families.values()
 
 
+class RobotLinkCollector:
+    """The links of the driven (ROS 2) robots from one ``robots.list`` answer (docs/ros2.md)."""
+
+    def __init__(self, robots: list | None):
+        self.links = [(str(r.get("robot_id")), r["link"]) for r in (robots or [])
+                      if isinstance(r, dict) and isinstance(r.get("link"), dict)]
+
+    def collect(self):
+        labels = ["robot_id", "kind", "namespace"]
+        rate = GaugeMetricFamily("dmp_coach_robot_link_state_rate_hz", "Joint states per second the driver receives",
+                                 labels=labels)
+        age = GaugeMetricFamily("dmp_coach_robot_link_state_age_seconds", "Seconds since the last valid joint state",
+                                labels=labels)
+        states = CounterMetricFamily("dmp_coach_robot_link_states", "Valid joint states received", labels=labels)
+        sent = CounterMetricFamily("dmp_coach_robot_link_commands_sent", "Commands published to the robot",
+                                   labels=labels)
+        dropped = CounterMetricFamily("dmp_coach_robot_link_dropped", "Messages the driver dropped, per cause",
+                                      labels=labels + ["cause"])
+        for rid, link in self.links:
+            lab = [rid, str(link.get("kind")), str(link.get("namespace") or "/")]
+            for fam, field in ((rate, "state_rate_hz"), (age, "state_age_s"), (states, "states"),
+                               (sent, "commands_sent")):
+                if _number(link.get(field)) is not None:
+                    fam.add_metric(lab, _number(link[field]))
+            for cause, value in sorted((link.get("dropped") or {}).items()):
+                if _number(value) is not None:
+                    dropped.add_metric(lab + [str(cause)], _number(value))
+        yield from (rate, age, states, sent, dropped)
+
+
 class ApiCollector:
     """The API's own counters."""
 
-    def __init__(self, counters: ApiCounters, channels: int):
+    def __init__(self, counters: ApiCounters, channels: int, read_timeouts: dict | None = None):
         self.c = counters
         self.channels = channels
+        self.read_timeouts = read_timeouts or {}
 
     def collect(self):
         c = self.c
-        req = CounterMetricFamily("dmp_coach_api_requests", "HTTP requests answered",
-                                  labels=["method", "route", "status"])
+        req = CounterMetricFamily("dmp_coach_api_requests", "HTTP requests answered (status 499: the client "
+                                  "went away before the answer)", labels=["method", "route", "status"])
         for (method, route, status), n in sorted(c.requests.items()):
             req.add_metric([method, route, str(status)], n)
         yield req
+        slow = CounterMetricFamily("dmp_coach_api_read_timeouts", "Requests answered 408 and closed because their "
+                                   "headers or body did not arrive in time", labels=["phase"])
+        for phase in ("headers", "body"):
+            slow.add_metric([phase], self.read_timeouts.get(phase, 0))
+        yield slow
         open_ = GaugeMetricFamily("dmp_coach_api_websockets", "WebSockets open, per role", labels=["role"])
         opened = CounterMetricFamily("dmp_coach_api_websockets_opened", "WebSockets accepted, per role",
                                      labels=["role"])
@@ -201,8 +238,12 @@ async def metrics(request: Request) -> Response:
     """Every counter of the service, per session, and the API's own, in Prometheus text format."""
     app = request.app
     gw = app.state.gateway
-    sessions, health = await asyncio.gather(gw.call("session.list", timeout=2.0), gw.call("health", timeout=2.0))
+    sessions, health, robots = await asyncio.gather(gw.call("session.list", timeout=2.0),
+                                                    gw.call("health", timeout=2.0),
+                                                    gw.call("robots.list", timeout=2.0))
     registry = CollectorRegistry(auto_describe=False)
     registry.register(ServiceCollector(sessions.result if sessions.ok else None, health.result if health.ok else None))
-    registry.register(ApiCollector(app.state.counters, len(app.state.hub.channels)))
+    registry.register(RobotLinkCollector(robots.result if robots.ok else None))
+    registry.register(ApiCollector(app.state.counters, len(app.state.hub.channels),
+                                   getattr(app.state, "read_timeouts", None)))
     return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)

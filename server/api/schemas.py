@@ -6,11 +6,11 @@ permissive about extra fields so that a newer service never breaks an older API.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
-from server.wire.protocol import SessionState
+from server.wire.protocol import RobotLink, SessionState
 
 
 class _Out(BaseModel):
@@ -32,10 +32,43 @@ class RobotOut(_Out):
     robot_id: str
     alive: bool
     model: str | None = None
+    kind: Literal["builtin", "urdf"] | None = None
     n_joints: int | None = None
     joint_names: list[str] | None = None
-    paper_coupling: dict[str, float] | None = None
+    joint_kinds: list[str] | None = Field(None, description='"revolute" or "prismatic" per joint')
+    joint_units: list[str] | None = Field(None, description='"rad" or "m" per joint (positions; velocities per s)')
+    active_joints: list[str] | None = Field(None, description="the joints coaching moves, if the robot names them")
+    reach: float | None = Field(None, description="m: upper bound of the end effector's distance from the base")
+    paper_coupling: dict[str, float] | None = Field(None, description="the coupling defaults for this robot "
+                                                    "(the paper's for planar3 and talos_left_arm)")
+    coupling_defaults: dict[str, float] | None = None
     session_id: str | None = None
+    link: RobotLink | None = Field(None, description="a ROS 2 robot's driver link (namespace, topics, state rate, "
+                                   "age of the last state, drops by cause; docs/ros2.md); null: a simulated robot")
+
+
+class DemonstrationOut(_Out):
+    demonstration_id: str
+    robot_id: str
+    model: str
+    name: str | None = None
+    joint_names: list[str]
+    joint_units: list[str]
+    active_joints: list[str] | None = Field(None, description="the joints that take part (null: all)")
+    n_samples: int
+    duration_s: float
+    frequency_hz: float = Field(description="given, or extracted from the samples")
+    frequency_given: bool = False
+    periods: float = Field(description="periods the samples span (at least 2)")
+    source: Literal["upload", "recorded"]
+    decimated: int = Field(1, description="samples averaged into one to fit the fabric (uploads)")
+    created: float
+
+
+class DemonstrationDetail(DemonstrationOut):
+    plot_step: int = Field(description="every plot_step-th stored sample is in time and positions")
+    time: list[float]
+    positions: list[list[float]]
 
 
 class SessionCreated(_Out):

@@ -34,6 +34,7 @@ def bench_tick(
 def bench_latency(
     gestures: Annotated[int, typer.Option(min=100, max=100000, help="number of gestures (one every 10 ms)")] = 2000,
     compare_open: Annotated[int, typer.Option("--compare-open", min=0, max=20, help="also N pairs of runs, closed fabric then open (router --open), for the cost of authentication and access control")] = 0,
+    ros2: Annotated[bool, typer.Option("--ros2", help="also the robot ROS 2-style (up --ros2: sim --ros2 + dmp-coach ros2): gesture -> command on the ROS 2 topic, what it adds over the native robot, the driver's CPU (docs/ros2.md)")] = False,
     json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
 ) -> None:
     """Gesture on Zenoh -> first joint command reflecting it, p50/p99, beside zenoh's raw round trip,
@@ -42,6 +43,11 @@ def bench_latency(
     from server.bench.scale import GESTURE_PERIOD_S, compare_fabrics, scale_benchmark
 
     try:
+        if ros2:
+            from server.bench.ros2 import ros2_latency_benchmark
+
+            write_json(ros2_latency_benchmark(gestures * GESTURE_PERIOD_S), json_out)
+            return
         if compare_open:
             result = scale_benchmark([], gestures * GESTURE_PERIOD_S, runs=[(1, o) for _ in range(compare_open)
                                                                              for o in (False, True)])
@@ -99,6 +105,47 @@ def bench_api(
     try:
         result = api_benchmark(watchers, rate, duration, rest_clients, rest_count)
     except BenchError as error:
+        fail(str(error))
+    write_json(result, json_out)
+
+
+@bench_app.command("soak")
+def bench_soak(
+    minutes: Annotated[float, typer.Option(min=0.05, max=600.0, help="how long to coach, minutes")] = 10.0,
+    watchers: Annotated[int, typer.Option(min=0, max=1000, help="WebSocket watchers, spread over the sessions")] = 20,
+    rate: Annotated[float, typer.Option(min=1.0, max=200.0, help="REST gestures per second per session")] = 50.0,
+    step_every: Annotated[float, typer.Option(min=1.0, max=3600.0, help="seconds between the ends of steps")] = 60.0,
+    cap_mb: Annotated[float | None, typer.Option(min=0.07, max=1e5, help="recording cap per session, MB (default 64 MiB)")] = None,
+    json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
+) -> None:
+    """The stack of `up` (planar3, talos_left_arm) coached over REST with watchers: per minute latency,
+    memory and descriptors per process, late ticks, stalls over 100 ms; commands per robot tick."""
+    from server.bench.common import BenchError
+    from server.bench.soak import soak_benchmark
+
+    try:
+        result = soak_benchmark(minutes, watchers, rate, step_every, cap_mb=cap_mb)
+    except BenchError as error:
+        fail(str(error))
+    except KeyboardInterrupt:
+        fail("interrupted (every process stopped)")
+    write_json(result, json_out)
+
+
+@bench_app.command("ros2-codec")
+def bench_ros2_codec(
+    joints: Annotated[int, typer.Option(min=1, max=1000, help="joints of the JointState and the command")] = 7,
+    iterations: Annotated[int, typer.Option(min=10, max=1_000_000, help="calls per batch (rosbags: a tenth)")] = 2000,
+    batches: Annotated[int, typer.Option(min=1, max=1000, help="batches; the median is printed")] = 15,
+    json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
+) -> None:
+    """Median us of one ROS 2 driver tick's codec work, decode JointState + encode Float64MultiArray,
+    ours (server/rmw_zenoh) against rosbags' in the same process."""
+    from server.bench.ros2_codec import ros2_codec_benchmark
+
+    try:
+        result = ros2_codec_benchmark(joints, iterations, batches)
+    except ValueError as error:
         fail(str(error))
     write_json(result, json_out)
 

@@ -13,8 +13,6 @@ import json
 import threading
 import time
 
-import numpy as np
-
 from server.bench.common import percentiles
 
 

@@ -25,7 +25,9 @@ time to the first joint command reflecting each one (``gesture_seq``) is taken
   window (``health`` before and after it), its CPU share (``service_cpu_us_per_session_tick``)
   and its stages (``service_stage_us_per_session_tick``), the loop's counts of late starts and
   overruns (``service_loop``) and the collector's runs in the service (``service_gc``);
-- the gesture-to-command latency, the raw round trip and their difference.
+- the gesture-to-command latency, the raw round trip and their difference;
+- ``sim_commands_per_tick``: the robots' ticks with 0, 1, 2, 3+ new commands since their sims
+  started (their ``sim stats`` log lines), the share with at least one, superseded commands.
 
 Every process is stopped when a count is done, also on Ctrl-C or an error.
 """
@@ -45,6 +47,7 @@ from pathlib import Path
 from server.realtime.deadline import LATENESS_EDGES_S, histogram_quantile
 from server.bench.common import HOST, BenchError, cpu_seconds, free_port
 from server.bench.latency import gesture_latencies, latency_figures, zenoh_round_trips
+from server.bench.soak import command_summary, sim_command_figures
 
 #: Most robots of one count: two sim hosts of at most 100 robots each.
 MAX_ROBOTS = 200
@@ -106,11 +109,13 @@ def _say(text: str) -> None:
 class Deployment:
     """Router, service and sim hosts for ``n`` robots, as separate processes (``close`` stops them)."""
 
-    def __init__(self, n: int, work_dir: Path, open_fabric: bool = False):
+    def __init__(self, n: int, work_dir: Path, open_fabric: bool = False, ros2: bool = False):
         from server.stack.supervisor import Supervisor
 
         self.n = n
         self.open_fabric = bool(open_fabric)
+        # ``up --ros2``'s robots (one): the ROS 2 router, sim --ros2 and its driver (server/bench/ros2.py)
+        self.ros2, self.ros2_port, self.ros = bool(ros2), free_port(), None
         self.work_dir = Path(work_dir)
         self.data_dir = self.work_dir / "data"
         self.data_dir.mkdir(parents=True, exist_ok=True)
@@ -121,6 +126,8 @@ class Deployment:
         self.endpoint = f"tcp/{HOST}:{self.zenoh_port}"
         self.hosts = split_robots(n)
         self.robot_ids = [rid for _, prefix, c in self.hosts for rid in host_robot_ids(prefix, c)]
+        if self.ros2:
+            self.hosts, self.robot_ids = [], ["planar3"]
         self.client = self.echo = None
         self.credentials = None
         self.sessions: dict[str, dict] = {}  # robot id -> {"session_id", "coach_token"}
@@ -135,8 +142,9 @@ class Deployment:
             self.credentials = ensure_credentials(self.data_dir)  # as `up` does at its first start
         plan = build_plan(data_dir=self.data_dir, api_port=free_port(), zenoh_port=self.zenoh_port,
                           robots=["planar3"], meshcat=False, meshcat_port=7000, service_id=SERVICE_ID,
-                          open_fabric=self.open_fabric)
+                          open_fabric=self.open_fabric, ros2_port=self.ros2_port if self.ros2 else None)
         specs = {spec.name.split(" ")[0]: spec for spec in plan}
+        self.ros2_children = [spec for spec in plan if self.ros2 and spec.name.split(" ")[0] in ("ros2", "sim")]
         return specs["router"], specs["service"], specs["sim"]
 
     def start(self) -> None:
@@ -157,6 +165,15 @@ class Deployment:
         service.ready = lambda: self.rpc("health", timeout=1.0).get("ok")
         service.ready_timeout = 90.0
         self.sup.start(service)
+        for spec in self.ros2_children:  # the ROS 2 router, the arm, its driver (ready: the robot is alive)
+            if spec.name.startswith("ros2 planar3"):
+                spec.ready = lambda: "planar3" in set(self.health().get("robots_alive") or [])
+            spec.ready_timeout = 90.0
+            self.sup.start(spec)
+        if self.ros2:
+            from server.wire.fabric import open_session
+
+            self.ros = open_session(f"tcp/{HOST}:{self.ros2_port}")
         for model, prefix, count in self.hosts:
             ids = set(host_robot_ids(prefix, count))
             # up's sim command with this host's model, id prefix and count
@@ -203,13 +220,13 @@ class Deployment:
             return ""
 
     def close(self) -> None:
-        for s in (self.client, self.echo):
+        for s in (self.client, self.echo, self.ros):
             if s is not None:
                 try:
                     s.close()
                 except Exception:
                     pass
-        self.client = self.echo = None
+        self.client = self.echo = self.ros = None
         self.sup.stop_all()
         self._log.close()
 
@@ -329,11 +346,13 @@ def _scheduler_window(before: dict | None, after: dict | None) -> dict:
     return out
 
 
-def run_count(n: int, duration_s: float, open_fabric: bool = False) -> dict:
+def run_count(n: int, duration_s: float, open_fabric: bool = False, ros2: bool = False) -> dict:
     """Measure one robot count (see the module docstring); ``open_fabric``: on a router without
-    authentication and access control (the comparison of ``bench latency --compare-open``)."""
+    authentication and access control (the comparison of ``bench latency --compare-open``);
+    ``ros2``: one robot, ROS 2-style (``bench latency --ros2``, ``server.bench.ros2``)."""
+    tap = None
     with tempfile.TemporaryDirectory(prefix="dmp-coach-scale-") as tmp:
-        dep = Deployment(n, Path(tmp), open_fabric=open_fabric)
+        dep = Deployment(n, Path(tmp), open_fabric=open_fabric, ros2=ros2)
         try:
             _say(f"{n} robot(s): starting router, service and {len(dep.hosts)} sim host(s)")
             dep.start()
@@ -350,7 +369,13 @@ def run_count(n: int, duration_s: float, open_fabric: bool = False) -> dict:
             health0 = dep.health()
             before, cpu0, t0 = dep.states(), cpu_seconds(pids), time.monotonic()
             n_gestures = max(1, int(duration_s / GESTURE_PERIOD_S))
+            if ros2:
+                from server.bench.ros2 import ros_command_key, RosCommandTap
+
+                tap = RosCommandTap(dep.client, dep.ros, coached, ros_command_key(coached))
             service = gesture_latencies(dep.client, coached, o, d, n_gestures, GESTURE_PERIOD_S)
+            if tap is not None:
+                tap.close()
             cpu1, t1 = cpu_seconds(pids), time.monotonic()
             after, health = dep.states(), dep.health()
             dep.check()
@@ -361,6 +386,7 @@ def run_count(n: int, duration_s: float, open_fabric: bool = False) -> dict:
             raise
         finally:
             dep.close()
+            sim_log = dep.log_path.read_text(errors="replace") if dep.log_path.exists() else ""
     wall = t1 - t0
     cores = {name: (None if cpu0[name] is None or cpu1[name] is None else round((cpu1[name] - cpu0[name]) / wall, 3))
              for name in pids}
@@ -374,7 +400,8 @@ def run_count(n: int, duration_s: float, open_fabric: bool = False) -> dict:
     return {
         "robots": n,
         "fabric": "open" if open_fabric else "closed",
-        "sim_hosts": {f"{model} --id {prefix}": count for model, prefix, count in split_robots(n)},
+        "sim_hosts": ({"planar3 (sim --ros2 + dmp-coach ros2)": 1} if ros2 else
+                      {f"{model} --id {prefix}": count for model, prefix, count in split_robots(n)}),
         "window_s": round(wall, 3),
         **figures,
         # below the control rate when ticks were skipped
@@ -386,6 +413,10 @@ def run_count(n: int, duration_s: float, open_fabric: bool = False) -> dict:
         "service_gc": health.get("gc"),
         "coached_robot": coached,
         **latency,
+        # each robot's ticks with 0, 1, 2, 3+ new commands since its sim started (its ``sim stats``
+        # line when it stopped; docs/simulator.md, "Commands per robot tick")
+        "sim_commands_per_tick": command_summary(sim_command_figures(sim_log)),
+        **({"ros2": tap.figures()} if tap is not None else {}),
     }
 
 

@@ -116,9 +116,72 @@ PAPER_COUPLING: dict[str, CouplingParameters] = {
 }
 
 
+#: Reach (m) of the paper's robots, ``Robot.reach``: the sum of the link lengths from the first
+#: joint to the end-effector frame (planar3: three 1 m links; Talos' arm to gripper_left_base_link).
+PAPER_REACH: dict[str, float] = {"planar3": 3.0, "talos_left_arm": 0.7756}
+
+# How each coupling parameter scales with the robot's size outside the paper robots' span
+# (similarity: the gate's radius with the robot, its steepness with 1/size, gamma with the
+# size so that J# C_y, in rad, stays the same; beta is an angle's factor, dimensionless).
+_SIZE_EXPONENT = {"gamma": 1.0, "eta": -1.0, "r_m": 1.0, "beta": 0.0}
+
+
 def paper_coupling(robot_name: str) -> CouplingParameters:
-    """The paper's coaching parameters for ``robot_name`` (the humanoid's for other URDFs)."""
-    return PAPER_COUPLING.get(robot_name, PAPER_COUPLING["talos_left_arm"])
+    """The paper's coaching parameters for ``robot_name`` (the humanoid's for other URDFs).
+
+    Kept for callers that have no robot; :func:`coupling_defaults` scales them to any robot.
+    """
+    return PAPER_COUPLING.get(paper_robot(robot_name) or "", PAPER_COUPLING["talos_left_arm"])
+
+
+def paper_robot(robot_name: str) -> str | None:
+    """The paper robot ``robot_name`` is (another frame or a subset of its joints), or None."""
+    base = robot_name.partition("#")[0].partition("[")[0]
+    return base if base in PAPER_COUPLING else None
+
+
+def coupling_defaults(robot_name: str, reach: float | None = None) -> CouplingParameters:
+    """Coupling parameters (eq. 14-16) that fit a robot of size ``reach``.
+
+    The paper's values for planar3 and talos_left_arm (whatever ``reach``). Any other robot:
+    each parameter p follows the power law through the two paper robots, ``p = p_T (R /
+    R_T)^k`` with ``k = log(p_P / p_T) / log(R_P / R_T)`` (T: the humanoid arm, P: the planar
+    robot), for a reach R between theirs (0.78 m to 3 m); beyond them it scales by similarity
+    from the nearer one (gamma and r_m with R, eta with 1/R, beta constant), so the field keeps
+    its size relative to the robot and J# C_y its size in rad. Clamped into
+    :data:`COUPLING_RANGES`. README, "Decisions": coupling defaults per robot.
+
+    Parameters
+    ----------
+    robot_name : str
+        ``Robot.name``.
+    reach : float, optional
+        ``Robot.reach`` in metres; None (or not finite and positive): the humanoid arm's values.
+
+    Returns
+    -------
+    CouplingParameters
+    """
+    paper = paper_robot(robot_name)
+    if paper is not None:
+        return PAPER_COUPLING[paper]
+    if reach is None or not (math.isfinite(reach) and reach > 0):
+        return PAPER_COUPLING["talos_left_arm"]
+    small, large = PAPER_COUPLING["talos_left_arm"], PAPER_COUPLING["planar3"]
+    r_small, r_large = PAPER_REACH["talos_left_arm"], PAPER_REACH["planar3"]
+    values = {}
+    for name in ("gamma", "eta", "r_m", "beta"):
+        p_small, p_large = getattr(small, name), getattr(large, name)
+        if reach <= r_small:
+            value = p_small * (reach / r_small) ** _SIZE_EXPONENT[name]
+        elif reach >= r_large:
+            value = p_large * (reach / r_large) ** _SIZE_EXPONENT[name]
+        else:
+            k = math.log(p_large / p_small) / math.log(r_large / r_small)
+            value = p_small * (reach / r_small) ** k
+        values[name] = value
+    clamped, _ = clamp_to_range(values, COUPLING_RANGES)
+    return CouplingParameters(**clamped)
 
 
 # --------------------------------------------------------------------------- accepted ranges

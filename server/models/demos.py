@@ -1,113 +1,49 @@
 """Demonstrations: the joint trajectories a DMP imitates before coaching starts.
 
-The reference demonstrations (README, "Decisions": the experiments) are generated here (a circle per robot,
-exactly one period of an exactly periodic joint path); recorded ones are read from CSV or
-NPZ files by :func:`load_demonstration` and written by :func:`save_demonstration`.
+The reference demonstrations of the paper's robots (README, "Decisions": the experiments)
+are generated here (a circle per robot, exactly one period of an exactly periodic joint
+path); any other arm gets its default movement (``server/models/default_movement.py``).
+Recorded ones are read from CSV or NPZ files (``server/models/demo_files.py``) and checked,
+like uploads and live recordings, by :func:`demonstration_from_samples`
+(``server/models/demonstration.py``). This module is the one to import from.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import threading
-from dataclasses import dataclass
 
 import numpy as np
 
+from server.models.default_movement import default_movement
+from server.models.demo_files import load_demonstration, save_demonstration
+from server.models.demonstration import (
+    MAX_GAP,
+    MIN_PERIODS,
+    MIN_SAMPLES,
+    STILL_JOINT,
+    Demonstration,
+    DemonstrationError,
+    demonstration_from_samples,
+    sample_times,
+)
 from server.models.robots import Robot, load_robot
 
 __all__ = [
     "MAX_GAP",
     "MIN_PERIODS",
     "MIN_SAMPLES",
+    "STILL_JOINT",
     "Demonstration",
     "DemonstrationError",
     "default_demonstration",
+    "default_movement",
+    "demonstration_from_samples",
     "load_demonstration",
     "planar_circle",
     "save_demonstration",
     "talos_circle",
 ]
-
-MIN_SAMPLES = 10
-"""Fewest samples a loaded demonstration may have."""
-
-MIN_PERIODS = 2.0
-"""Fewest periods a recording must span (its frequency and its pattern need two)."""
-
-MAX_GAP = 3.0
-"""A recorded time step longer than this many median steps is a gap."""
-
-STILL_JOINT = 1e-9
-"""A joint whose recorded range is below this (relative to its value, rad) never moves."""
-
-# Relative spread of the time steps below which a recording counts as uniformly sampled.
-_UNIFORM_RTOL = 1e-6
-
-
-class DemonstrationError(ValueError):
-    """A demonstration cannot be made or read (one-line message naming the problem)."""
-
-
-@dataclass(frozen=True)
-class Demonstration:
-    """A demonstrated joint trajectory.
-
-    Attributes
-    ----------
-    time : numpy.ndarray, shape (T,)
-        Sample times in seconds, strictly increasing and uniformly spaced.
-    positions : numpy.ndarray, shape (T, n_joints)
-        Joint positions at ``time``.
-    frequency_hz : float or None
-        Known fundamental frequency; None lets the adaptive oscillator find it.
-    periodic : bool
-        True: ``positions`` is exactly one period, sample ``T`` would equal sample 0.
-    name : str
-        A label (generator name or file stem).
-    """
-
-    time: np.ndarray
-    positions: np.ndarray
-    frequency_hz: float | None = None
-    periodic: bool = False
-    name: str = ""
-
-    def __post_init__(self) -> None:
-        t = np.asarray(self.time, dtype=float)
-        q = np.asarray(self.positions, dtype=float)
-        if t.ndim != 1 or q.ndim != 2 or q.shape[0] != t.shape[0]:
-            raise DemonstrationError(
-                f"demonstration needs time (T,) and positions (T, n_joints), got "
-                f"{t.shape} and {q.shape}"
-            )
-        if t.shape[0] < 2:
-            raise DemonstrationError(f"demonstration has {t.shape[0]} samples, needs at least 2")
-        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
-            raise DemonstrationError("demonstration has non-finite values")
-        if np.any(np.diff(t) <= 0):
-            raise DemonstrationError("demonstration time is not strictly increasing")
-        if self.frequency_hz is not None and not (
-            math.isfinite(self.frequency_hz) and self.frequency_hz > 0
-        ):
-            raise DemonstrationError(f"frequency_hz must be positive, got {self.frequency_hz}")
-        object.__setattr__(self, "time", t)
-        object.__setattr__(self, "positions", q)
-
-    @property
-    def n_samples(self) -> int:
-        """Number of samples T."""
-        return int(self.time.shape[0])
-
-    @property
-    def n_joints(self) -> int:
-        """Number of joints."""
-        return int(self.positions.shape[1])
-
-    @property
-    def dt(self) -> float:
-        """Sampling period in seconds."""
-        return float((self.time[-1] - self.time[0]) / (self.n_samples - 1))
 
 
 # --------------------------------------------------------------------------------------
@@ -119,20 +55,6 @@ class Demonstration:
 # position Jacobian's smallest singular value >= 0.5 (far from the stretched singularity).
 _PLANAR_PHI = math.pi / 4
 _PLANAR_ELBOW = 1.0  # +1: q2 > 0 (q2 spans about 45..142 degrees)
-
-
-def _samples(frequency_hz: float, dt: float) -> np.ndarray:
-    if not (frequency_hz > 0 and dt > 0):
-        raise DemonstrationError(f"need frequency_hz > 0 and dt > 0, got {frequency_hz}, {dt}")
-    n = 1.0 / (frequency_hz * dt)
-    T = int(round(n))
-    # Exactly one period: t_k = k*dt, k = 0..T-1, T*dt = 1/f.
-    if T < MIN_SAMPLES or abs(n - T) > 1e-9 * n:
-        raise DemonstrationError(
-            f"one period (1/{frequency_hz} s) must be a whole number (>= {MIN_SAMPLES}) "
-            f"of steps dt = {dt}"
-        )
-    return np.arange(T) * dt
 
 
 def planar_circle(
@@ -173,7 +95,7 @@ def planar_circle(
     """
     if robot.n_joints != 3 or robot.task_dim != 2:
         raise DemonstrationError(f"planar_circle needs the planar3 robot, got {robot.name!r}")
-    t = _samples(frequency_hz, dt)
+    t = sample_times(frequency_hz, dt)
     theta = 2.0 * np.pi * frequency_hz * t
     p = np.asarray(center, dtype=float)[None, :] + radius * np.c_[np.cos(theta), np.sin(theta)]
     # Wrist (joint 3) position with link 3 at angle phi, then two-link IK for it.
@@ -263,7 +185,7 @@ def talos_circle(
 def _talos_circle(name, radius, frequency_hz, q_ref, dt):
     # A private robot: never touch the caller's data (its loop may be running).
     robot = load_robot(name)
-    t = _samples(frequency_hz, dt)
+    t = sample_times(frequency_hz, dt)
     T = t.shape[0]
     theta = 2.0 * np.pi * frequency_hz * t
     center = robot.ee_position(q_ref)
@@ -321,252 +243,22 @@ def _talos_circle(name, radius, frequency_hz, q_ref, dt):
 
 
 def default_demonstration(robot: Robot) -> Demonstration:
-    """The reference demonstration of a built-in robot (one period of a circle).
+    """The demonstration a robot gets when none is given (one period of a circle).
 
-    ``planar3``: :func:`planar_circle`; ``talos_left_arm``: :func:`talos_circle`.
+    ``planar3``: :func:`planar_circle`; ``talos_left_arm``: :func:`talos_circle` (the paper's
+    experiments, whatever the end-effector frame); any other robot, or a paper robot
+    narrowed to some of its joints: :func:`default_movement` around its neutral posture.
 
     Raises
     ------
     DemonstrationError
-        For any other robot (a URDF robot needs a recorded file, see
-        :func:`load_demonstration`).
+        No default movement fits the robot (see :func:`default_movement`).
     """
     base = robot.name.partition("#")[0]
+    if robot.name.endswith("]"):  # narrowed to some joints (with_active_joints)
+        return default_movement(robot)
     if base == "planar3":
         return planar_circle(robot)
     if base == "talos_left_arm":
         return talos_circle(robot)
-    raise DemonstrationError(
-        f"robot {robot.name!r} has no default demonstration; record one and load it "
-        "(CSV or NPZ)"
-    )
-
-
-# --------------------------------------------------------------------------------------
-# Files
-# --------------------------------------------------------------------------------------
-
-
-def load_demonstration(path, n_joints: int, frequency_hz: float | None = None) -> Demonstration:
-    """Read a recorded demonstration from a CSV or NPZ file.
-
-    CSV: one row per sample, columns ``time, q_1, ..., q_n`` separated by commas,
-    semicolons or whitespace; an optional header line; blank lines and lines starting
-    with ``#`` are skipped. NPZ: arrays ``time`` and ``positions`` (or ``t`` and ``q``),
-    positions of shape (T, n_joints).
-
-    The time is shifted to start at 0. A non-uniformly sampled recording is resampled,
-    by linear interpolation per joint, onto a uniform grid whose step is the median of
-    the recorded steps (spanning the recorded duration, the last partial step dropped);
-    a step longer than :data:`MAX_GAP` median steps is a gap and refused (interpolating
-    across it would invent motion).
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-        ``.csv`` (or ``.txt``) or ``.npz`` file.
-    n_joints : int
-        Number of joints the robot has.
-    frequency_hz : float, optional
-        The recording's frequency, if known: it must then span at least
-        :data:`MIN_PERIODS` periods. Without it the imitation extracts the frequency and
-        counts the periods itself.
-
-    Returns
-    -------
-    Demonstration
-        ``frequency_hz`` as given (None: the imitation extracts it), ``periodic=False``.
-
-    Raises
-    ------
-    DemonstrationError
-        Missing file, unknown extension, unreadable or malformed content, wrong joint
-        count, non-finite values, fewer than ``MIN_SAMPLES`` samples, time not strictly
-        increasing, a gap, a joint that never moves, fewer than two periods of
-        ``frequency_hz``.
-    """
-    path = os.fspath(path)
-    ext = os.path.splitext(path)[1].lower()
-    if ext not in (".csv", ".txt", ".npz"):
-        raise DemonstrationError(_unknown_type(ext))
-    if not os.path.isfile(path):
-        raise DemonstrationError(f"demonstration file not found: {path}")
-    if ext == ".npz":
-        t, q = _read_npz(path, n_joints)
-    else:
-        t, q = _read_csv(path, n_joints)
-    if t.shape[0] < MIN_SAMPLES:
-        raise DemonstrationError(f"{path}: {t.shape[0]} samples, need at least {MIN_SAMPLES}")
-    steps = np.diff(t)
-    bad = np.flatnonzero(steps <= 0)
-    if bad.size:
-        raise DemonstrationError(
-            f"{path}: time not strictly increasing at sample {bad[0] + 1} "
-            f"({float(t[bad[0]]):.6g} s then {float(t[bad[0] + 1]):.6g} s)"
-        )
-    median = float(np.median(steps))
-    gap = int(np.argmax(steps))
-    if steps[gap] > MAX_GAP * median:
-        raise DemonstrationError(
-            f"{path}: gap of {steps[gap]:.4g} s at t = {t[gap] - t[0]:.4g} s (sample {gap + 1}), "
-            f"the recording's step is {median:.4g} s: record without interruption"
-        )
-    still = np.flatnonzero(np.ptp(q, axis=0) <= STILL_JOINT * np.maximum(1.0, np.abs(q).max(axis=0)))
-    if still.size:
-        raise DemonstrationError(
-            f"{path}: joint {still[0] + 1} never moves (constant {q[0, still[0]]:.6g}): "
-            "a dead channel or a wrong column? every joint must be recorded"
-        )
-    t, q = _uniform(t, q)
-    if frequency_hz is not None:
-        if not (math.isfinite(frequency_hz) and frequency_hz > 0):
-            raise DemonstrationError(f"frequency must be a positive number of Hz, got {frequency_hz!r}")
-        periods = (t[-1] - t[0] + median) * frequency_hz
-        if periods < MIN_PERIODS:
-            raise DemonstrationError(
-                f"{path}: {periods:.2f} periods of {frequency_hz:g} Hz; record at least {MIN_PERIODS:g} "
-                f"({MIN_PERIODS / frequency_hz:.3g} s; 3 or more is better)"
-            )
-    stem = os.path.splitext(os.path.basename(path))[0]
-    return Demonstration(t - t[0], q, None if frequency_hz is None else float(frequency_hz), False, stem)
-
-
-def _unknown_type(ext: str) -> str:
-    return f"unknown demonstration file type {ext or '(none)'!r} (use .csv or .npz)"
-
-
-def _read_npz(path: str, n_joints: int) -> tuple[np.ndarray, np.ndarray]:
-    try:
-        with np.load(path, allow_pickle=False) as archive:
-            keys = set(archive.files)
-            for tk, qk in (("time", "positions"), ("t", "q")):
-                if tk in keys and qk in keys:
-                    t = np.array(archive[tk])
-                    q = np.array(archive[qk])
-                    break
-            else:
-                raise DemonstrationError(
-                    f"{path}: NPZ needs arrays 'time' and 'positions' (or 't' and 'q'), "
-                    f"has {sorted(keys)}"
-                )
-    except DemonstrationError:
-        raise
-    except Exception as exc:  # bad zip, pickled objects, truncated file
-        reason = f"{type(exc).__name__}: {exc}".splitlines()[0]
-        raise DemonstrationError(f"{path}: unreadable NPZ file ({reason})") from None
-    # real numbers only: a complex array would lose its imaginary part in astype(float)
-    if not (np.issubdtype(t.dtype, np.number) and np.issubdtype(q.dtype, np.number)) or \
-            np.iscomplexobj(t) or np.iscomplexobj(q):
-        raise DemonstrationError(f"{path}: time and positions must be arrays of real numbers")
-    t = t.astype(float)
-    q = q.astype(float)
-    if t.ndim == 2 and 1 in t.shape:
-        t = t.ravel()
-    if q.ndim == 1 and n_joints == 1:
-        q = q[:, None]
-    if t.ndim != 1:
-        raise DemonstrationError(f"{path}: time must be 1-D, got shape {t.shape}")
-    if q.ndim != 2 or q.shape[0] != t.shape[0]:
-        raise DemonstrationError(
-            f"{path}: positions must have shape ({t.shape[0]}, {n_joints}), got {q.shape}"
-        )
-    if q.shape[1] != n_joints:
-        raise DemonstrationError(f"{path}: expected {n_joints} joints, got {q.shape[1]}")
-    for label, arr in (("time", t), ("positions", q)):
-        rows = np.flatnonzero(~np.all(np.isfinite(arr.reshape(arr.shape[0], -1)), axis=1))
-        if rows.size:
-            raise DemonstrationError(f"{path}: non-finite {label} at sample {rows[0]} (0-based)")
-    return t, q
-
-
-def _read_csv(path: str, n_joints: int) -> tuple[np.ndarray, np.ndarray]:
-    try:
-        with open(path, encoding="utf-8-sig") as f:
-            text = f.read()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DemonstrationError(f"{path}: unreadable CSV file ({type(exc).__name__})") from None
-    lines = [
-        (i + 1, line.strip())
-        for i, line in enumerate(text.splitlines())
-        if line.strip() and not line.lstrip().startswith("#")
-    ]
-    if not lines:
-        raise DemonstrationError(f"{path}: empty CSV file")
-    first = lines[0][1]
-    sep = "," if "," in first else (";" if ";" in first else None)
-    expected = 1 + n_joints
-    rows = []
-    for idx, (lineno, line) in enumerate(lines):
-        cells = [c.strip() for c in line.split(sep)]
-        try:
-            values = [float(c) for c in cells]
-        except ValueError:
-            if idx == 0:  # a header line
-                if len(cells) != expected:
-                    raise DemonstrationError(
-                        f"{path}: expected {n_joints} joints (time + {n_joints} columns), "
-                        f"header has {len(cells) - 1}"
-                    ) from None
-                continue
-            raise DemonstrationError(
-                f"{path}: line {lineno}: not a number in {line[:60]!r}"
-            ) from None
-        if len(values) != expected:
-            raise DemonstrationError(
-                f"{path}: line {lineno}: expected {n_joints} joints (time + {n_joints} "
-                f"columns), got {len(values) - 1}"
-            )
-        if not all(math.isfinite(v) for v in values):
-            raise DemonstrationError(f"{path}: line {lineno}: non-finite value")
-        rows.append(values)
-    if not rows:
-        raise DemonstrationError(f"{path}: no data rows")
-    data = np.array(rows, dtype=float)
-    return data[:, 0], data[:, 1:]
-
-
-def _uniform(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Keep a uniformly sampled recording; resample a non-uniform one (median step)."""
-    steps = np.diff(t)
-    dt = float(np.median(steps))
-    if np.max(np.abs(steps - dt)) <= _UNIFORM_RTOL * dt:
-        return t, q
-    n = int(math.floor((t[-1] - t[0]) / dt * (1 + 1e-12))) + 1
-    grid = t[0] + dt * np.arange(n)
-    resampled = np.column_stack([np.interp(grid, t, q[:, j]) for j in range(q.shape[1])])
-    return grid, resampled
-
-
-def save_demonstration(path, demo: Demonstration) -> None:
-    """Write a demonstration as CSV (header ``time,q1..qn``, 17 digits) or NPZ.
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-        ``.csv`` or ``.npz``.
-    demo : Demonstration
-
-    Raises
-    ------
-    DemonstrationError
-        Unknown extension or the file cannot be written.
-    """
-    path = os.fspath(path)
-    ext = os.path.splitext(path)[1].lower()
-    try:
-        if ext in (".csv", ".txt"):
-            header = ",".join(["time"] + [f"q{j + 1}" for j in range(demo.n_joints)])
-            np.savetxt(
-                path,
-                np.column_stack([demo.time, demo.positions]),
-                delimiter=",",
-                header=header,
-                comments="",
-                fmt="%.17g",
-            )
-        elif ext == ".npz":
-            np.savez(path, time=demo.time, positions=demo.positions)
-        else:
-            raise DemonstrationError(_unknown_type(ext))
-    except OSError as exc:
-        raise DemonstrationError(f"cannot write {path}: {exc.strerror or exc}") from None
+    return default_movement(robot)

@@ -16,47 +16,101 @@ Three kinds of robot share the :class:`Robot` interface (``docs/architecture.md`
 ``urdf:<path>#<frame>``
     Any fixed-base URDF, all of its joints, end-effector ``<frame>``, ``task_dim = 3``.
 
-Parsed models are cached per process; every :class:`Robot` gets its own copy of the model
-and its own ``data``, so robots never share mutable state. The geometry models (for a
-Meshcat visualizer) are loaded on first access, since parsing Talos' meshes takes about a
-second, and are shared read-only between robots of the same kind.
+Any of them can be narrowed to the joints that take part in a movement
+(:meth:`Robot.with_active_joints`, e.g. a Panda without its two finger joints): the others
+are locked where they are held.
+
+Parsed models are cached per process (``server/models/builders.py``); every :class:`Robot`
+gets its own copy of the model and its own ``data``, so robots never share mutable state.
+The geometry models (for a Meshcat visualizer) are loaded on first access, since parsing
+Talos' meshes takes about a second, and are shared read-only between robots of the same kind.
 """
 
 from __future__ import annotations
 
 import os
-import site
-import sys
-import threading
-import warnings
-from functools import lru_cache
-from typing import Callable
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import pinocchio as pin
 
+from server.models.builders import (
+    PLANAR_EE,
+    TALOS_EE_CANDIDATES,
+    RobotError,
+    example_robot_data_dir,
+    planar3_model,
+    talos_left_arm_model,
+    urdf_model,
+)
+
+if TYPE_CHECKING:
+    from server.models.active_joints import ActiveJointsRobot
+
 __all__ = [
+    "JOINT_UNITS",
     "ROBOT_NAMES",
     "Robot",
     "RobotError",
     "example_robot_data_dir",
+    "joint_kind",
     "load_robot",
 ]
 
 ROBOT_NAMES = ("planar3", "talos_left_arm")
 """Names of the built-in robots (``load_robot`` also takes ``urdf:<path>#<frame>``)."""
 
+JOINT_UNITS = {"revolute": "rad", "continuous": "rad", "prismatic": "m"}
+"""Unit of a joint's position per kind (velocities: the same per second)."""
+
 _URDF_PREFIX = "urdf:"
-_PLANAR_EE = "ee"
-_TALOS_URDF = "talos_data/robots/talos_reduced.urdf"
-_TALOS_ARM_JOINTS = tuple(f"arm_left_{i}_joint" for i in range(1, 8))
-_TALOS_EE_CANDIDATES = ("gripper_left_base_link", "wrist_left_ft_tool_link")
-_ERD_SUFFIX = os.path.join("cmeel.prefix", "share", "example-robot-data", "robots")
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
-class RobotError(ValueError):
-    """A robot cannot be loaded or was given bad input (one-line message)."""
+# --------------------------------------------------------------------------------------
+# Stateless helpers
+# --------------------------------------------------------------------------------------
+
+
+def joint_kind(joint: pin.JointModel) -> str:
+    """``"revolute"`` or ``"prismatic"`` for a 1-DOF Pinocchio joint model.
+
+    Raises
+    ------
+    RobotError
+        Any other joint (helical, universal, ...): the engine moves revolute and prismatic
+        joints only. (A URDF ``continuous`` joint is a 2-coordinate joint in Pinocchio and is
+        refused earlier, by the ``nq != nv`` check.)
+    """
+    short = joint.shortname()
+    if short.startswith("JointModelR") and joint.nq == 1:  # RX, RY, RZ, RevoluteUnaligned
+        return "revolute"
+    if short.startswith("JointModelP") and joint.nq == 1:  # PX, PY, PZ, PrismaticUnaligned
+        return "prismatic"
+    raise RobotError(f"joint type {short} is not supported (only revolute and prismatic joints)")
+
+
+def chain_reach(model: pin.Model, frame_id: int) -> float:
+    """Upper bound of the distance from the first joint of the frame's chain to the frame.
+
+    The sum of the link lengths along the chain: the norm of every joint placement after the
+    first (each relative to its parent joint), of the frame's placement in its joint, and the
+    largest travel of each prismatic joint on the chain. By the triangle inequality no
+    configuration puts the frame farther from the first joint's origin.
+    """
+    frame = model.frames[frame_id]
+    total = float(np.linalg.norm(frame.placement.translation))
+    joint = int(frame.parentJoint)
+    while joint > 0:
+        if model.parents[joint] > 0:
+            total += float(np.linalg.norm(model.jointPlacements[joint].translation))
+        if model.joints[joint].nq == 1 and joint_kind(model.joints[joint]) == "prismatic":
+            i = model.joints[joint].idx_q
+            travel = max(abs(model.lowerPositionLimit[i]), abs(model.upperPositionLimit[i]))
+            total += float(travel) if np.isfinite(travel) else 0.0
+        joint = int(model.parents[joint])
+    return total
 
 
 # --------------------------------------------------------------------------------------
@@ -88,6 +142,17 @@ class Robot:
         read-only between robots of the same kind.
     ee_frame : str
         Name of the end-effector frame; ``ee_frame_id`` is its index in ``model.frames``.
+    joint_kinds : tuple of str
+        ``"revolute"`` or ``"prismatic"`` per joint (model order).
+    joint_units : tuple of str
+        ``"rad"`` (revolute) or ``"m"`` (prismatic) per joint.
+    reach : float
+        Metres: an upper bound of the end-effector's distance from the first joint, the sum
+        of the link lengths along its chain (:func:`chain_reach`). planar3: 3.0.
+    parent_joint_names, active_indices, q_hold
+        For a robot narrowed by :meth:`with_active_joints`; here every joint takes part:
+        ``parent_joint_names == joint_names``, ``active_indices == arange(n_joints)``,
+        ``q_hold == neutral()``, and :meth:`expand` / :meth:`restrict` only check the shape.
     """
 
     def __init__(
@@ -117,6 +182,9 @@ class Robot:
         self.ee_frame = ee_frame
         self.ee_frame_id = int(model.getFrameId(ee_frame))
         self._geometry = geometry
+        self.joint_kinds = tuple(joint_kind(model.joints[j]) for j in range(1, model.njoints))
+        self.joint_units = tuple(JOINT_UNITS[kind] for kind in self.joint_kinds)
+        self.reach = chain_reach(model, self.ee_frame_id)
 
     def __repr__(self) -> str:
         return (
@@ -237,6 +305,75 @@ class Robot:
         q = self._check_q(q)
         return bool(np.all(q >= self.lower_limits - tol) and np.all(q <= self.upper_limits + tol))
 
+    # ---------------------------------------------------------------- active joints
+    @property
+    def parent_joint_names(self) -> list[str]:
+        """Every joint of the robot this one was narrowed from (here: its own joints)."""
+        return list(self.joint_names)
+
+    @property
+    def active_indices(self) -> np.ndarray:
+        """Indices of this robot's joints among ``parent_joint_names`` (here: all)."""
+        return np.arange(self.n_joints)
+
+    @property
+    def q_hold(self) -> np.ndarray:
+        """Full-length configuration the held joints are locked at (here: ``neutral()``)."""
+        return self.neutral()
+
+    def expand(self, q_active) -> np.ndarray:
+        """Full configuration(s) of the parent from this robot's joints (here: a checked copy).
+
+        ``q_active`` may have leading axes, ``(..., n_joints)``.
+        """
+        return trailing_axis(q_active, self.n_joints, self.name).copy()
+
+    def restrict(self, q_full) -> np.ndarray:
+        """This robot's joints of full configuration(s) ``(..., n_parent)`` (here: a copy)."""
+        return trailing_axis(q_full, len(self.parent_joint_names), self.name).copy()
+
+    def with_active_joints(self, names: Sequence[str], q_hold=None) -> "ActiveJointsRobot":
+        """This robot over only the joints ``names``, the others locked at ``q_hold``.
+
+        The kinematic model is reduced with ``pinocchio.buildReducedModel`` (the locked
+        joints become fixed placements), so the Jacobian, the limits and every check of the
+        result concern the active joints only. The active joints keep the model's order,
+        whatever the order of ``names``.
+
+        Parameters
+        ----------
+        names : sequence of str
+            Joints that take part (at least one, no duplicates, all of this robot's).
+        q_hold : array_like, shape (n_joints,), optional
+            Full configuration the other joints are held at (their values only are used;
+            clipped into the limits). Default: :meth:`neutral`.
+
+        Returns
+        -------
+        ActiveJointsRobot
+            Named ``"<this name>[<active joints, comma-separated>]"``, with ``; held
+            <values>`` before the ``]`` when joints are held, so robots held differently
+            never share a name. ``load_robot`` does not rebuild it (the held values are the
+            caller's): load the parent and call this method again.
+
+        Raises
+        ------
+        RobotError
+            Not a list of names, empty, duplicates, unknown joints, a ``q_hold`` of the
+            wrong length or not finite.
+        """
+        from server.models.active_joints import ActiveJointsRobot  # it subclasses Robot
+
+        return ActiveJointsRobot(self, names, q_hold)
+
+
+def trailing_axis(q, n: int, name: str) -> np.ndarray:
+    """``q`` as floats, checked to have ``n`` entries on its last axis."""
+    q = np.asarray(q, dtype=float)
+    if q.ndim == 0 or q.shape[-1] != n:
+        raise RobotError(f"robot {name!r} expects {n} joint positions (last axis), got shape {q.shape}")
+    return q
+
 
 # --------------------------------------------------------------------------------------
 # Loading
@@ -273,6 +410,11 @@ def load_robot(name: str, *, urdf: str | None = None, ee_frame: str | None = Non
     """
     if not isinstance(name, str):
         raise RobotError(f"robot name must be a string, got {type(name).__name__}")
+    if name.endswith("]") and "[" in name:
+        raise RobotError(
+            f"robot {name!r} is narrowed to some of its joints (Robot.with_active_joints): "
+            "load the robot it was narrowed from and name its active joints again"
+        )
     if urdf is None and name.startswith(_URDF_PREFIX):
         urdf = name[len(_URDF_PREFIX):]
         if "#" in urdf:
@@ -288,11 +430,11 @@ def load_robot(name: str, *, urdf: str | None = None, ee_frame: str | None = Non
             )
         ee_frame = ee_frame or frame_in_name or None
         if base == "planar3":
-            return _make(base, _planar3(), ee_frame, _PLANAR_EE, 2)
-        model, geometry = _talos_left_arm()
-        default = next((f for f in _TALOS_EE_CANDIDATES if model.existFrame(f)), None)
+            return _make(base, planar3_model(), ee_frame, PLANAR_EE, 2)
+        model, geometry = talos_left_arm_model()
+        default = next((f for f in TALOS_EE_CANDIDATES if model.existFrame(f)), None)
         if default is None:
-            frames = ", ".join(_TALOS_EE_CANDIDATES)
+            frames = ", ".join(TALOS_EE_CANDIDATES)
             raise RobotError(f"Talos model has none of the frames {frames}")
         return _make(base, (model, geometry), ee_frame, default, 3)
     elif name.partition("#")[0] in ROBOT_NAMES:
@@ -301,7 +443,7 @@ def load_robot(name: str, *, urdf: str | None = None, ee_frame: str | None = Non
     path = os.path.abspath(os.path.expanduser(urdf))
     if not os.path.isfile(path):
         raise RobotError(f"URDF file not found: {path}")
-    model, geometry = _urdf_model(path, os.path.getmtime(path))
+    model, geometry = urdf_model(path, os.path.getmtime(path))
     default = _last_body_frame(model)
     frame = ee_frame or default
     if not model.existFrame(frame):
@@ -323,198 +465,3 @@ def _last_body_frame(model: pin.Model) -> str:
         if frame.type == pin.FrameType.BODY:
             return str(frame.name)
     return str(model.frames[len(model.frames) - 1].name)
-
-
-class _LazyGeometry:
-    """Builds (visual_model, collision_model) once, on first call, thread-safely."""
-
-    def __init__(self, build: Callable[[], tuple[pin.GeometryModel, pin.GeometryModel]]):
-        self._build = build
-        self._value: tuple[pin.GeometryModel, pin.GeometryModel] | None = None
-        self._lock = threading.Lock()
-
-    def __call__(self) -> tuple[pin.GeometryModel, pin.GeometryModel]:
-        if self._value is None:
-            with self._lock:
-                if self._value is None:
-                    self._value = self._build()
-        return self._value
-
-
-# --------------------------------------------------------------------------------------
-# planar3
-# --------------------------------------------------------------------------------------
-
-_LINK_LENGTH = 1.0
-
-
-@lru_cache(maxsize=None)
-def _planar3() -> tuple[pin.Model, _LazyGeometry]:
-    """The paper's planar 3R robot: joints about z, 1 m links along x."""
-    model = pin.Model()
-    model.name = "planar3"
-    n = 3
-    parent, frame = 0, 0
-    # A uniform 1 kg rod per link; the kinematics does not need it, a model does.
-    rod = pin.Inertia.FromCylinder(1.0, 0.03, _LINK_LENGTH)
-    rod_placement = pin.SE3(pin.utils.rotate("y", np.pi / 2), np.array([0.5 * _LINK_LENGTH, 0, 0]))
-    link_frames = []
-    for i in range(n):
-        placement = pin.SE3(np.eye(3), np.array([_LINK_LENGTH if i else 0.0, 0.0, 0.0]))
-        jid = model.addJoint(
-            parent,
-            pin.JointModelRZ(),
-            placement,
-            f"joint{i + 1}",
-            np.array([50.0]),  # effort limit (N m), unused by the kinematics
-            np.array([10.0]),  # velocity limit (rad/s)
-            np.array([-np.pi]),
-            np.array([np.pi]),
-        )
-        frame = model.addJointFrame(jid, frame)
-        model.appendBodyToJoint(jid, rod, rod_placement)
-        frame = model.addBodyFrame(f"link{i + 1}", jid, pin.SE3.Identity(), frame)
-        link_frames.append(frame)
-        parent = jid
-    tip = pin.SE3(np.eye(3), np.array([_LINK_LENGTH, 0.0, 0.0]))
-    model.addFrame(pin.Frame(_PLANAR_EE, parent, frame, tip, pin.FrameType.OP_FRAME))
-    return model, _LazyGeometry(lambda: _planar3_geometry(model, link_frames))
-
-
-def _planar3_geometry(model: pin.Model, link_frames: list[int]):
-    import coal  # Pinocchio's collision library (hpp-fcl renamed)
-
-    visual = pin.GeometryModel()
-    along_x = pin.utils.rotate("y", np.pi / 2)  # capsule/cylinder axis z -> link axis x
-    colors = (np.array([0.2, 0.4, 0.8, 1.0]), np.array([0.9, 0.5, 0.1, 1.0]))
-    for i, frame_id in enumerate(link_frames):
-        jid = i + 1
-        link = pin.GeometryObject(
-            f"link{jid}_capsule",
-            jid,
-            frame_id,
-            pin.SE3(along_x, np.array([0.5 * _LINK_LENGTH, 0.0, 0.0])),
-            coal.Capsule(0.04, _LINK_LENGTH),
-        )
-        link.meshColor = colors[0]
-        visual.addGeometryObject(link)
-        axis = pin.GeometryObject(
-            f"joint{jid}_cylinder", jid, frame_id, pin.SE3.Identity(), coal.Cylinder(0.07, 0.12)
-        )
-        axis.meshColor = colors[1]
-        visual.addGeometryObject(axis)
-    ee_id = model.getFrameId(_PLANAR_EE)
-    tip = pin.GeometryObject(
-        "ee_sphere", len(link_frames), ee_id, model.frames[ee_id].placement, coal.Sphere(0.06)
-    )
-    tip.meshColor = np.array([0.8, 0.1, 0.1, 1.0])
-    visual.addGeometryObject(tip)
-    collision = visual.copy()
-    return visual, collision
-
-
-# --------------------------------------------------------------------------------------
-# talos_left_arm
-# --------------------------------------------------------------------------------------
-
-
-def example_robot_data_dir() -> str:
-    """Folder holding example-robot-data's robots (``.../example-robot-data/robots``).
-
-    The PyPI package ships data files only (under ``<site-packages>/cmeel.prefix/share``),
-    no importable module, so the folder is looked for on the site-packages and ``sys.path``.
-
-    Raises
-    ------
-    RobotError
-        If example-robot-data is not installed.
-    """
-    return _erd_dir()
-
-
-@lru_cache(maxsize=1)
-def _erd_dir() -> str:
-    candidates = []
-    try:
-        candidates += site.getsitepackages()
-    except AttributeError:  # some embedded interpreters have no getsitepackages
-        pass
-    try:
-        candidates.append(site.getusersitepackages())
-    except AttributeError:
-        pass
-    candidates += sys.path
-    candidates.append(sys.prefix)
-    for base in candidates:
-        for sub in (_ERD_SUFFIX, os.path.join("share", "example-robot-data", "robots")):
-            path = os.path.join(base or ".", sub)
-            if os.path.isfile(os.path.join(path, _TALOS_URDF)):
-                return os.path.abspath(path)
-    raise RobotError("example-robot-data not found (pip install example-robot-data)")
-
-
-def _package_dirs(robots_dir: str) -> list[str]:
-    # The Talos URDF names its meshes package://example-robot-data/robots/talos_data/...,
-    # other files use package://talos_data/...: offer both roots.
-    return [os.path.dirname(os.path.dirname(robots_dir)), robots_dir]
-
-
-@lru_cache(maxsize=None)
-def _talos_left_arm() -> tuple[pin.Model, _LazyGeometry]:
-    robots_dir = _erd_dir()
-    urdf = os.path.join(robots_dir, _TALOS_URDF)
-    full = pin.buildModelFromUrdf(urdf)
-    missing = [j for j in _TALOS_ARM_JOINTS if not full.existJointName(j)]
-    if missing:
-        raise RobotError(f"Talos model lacks joints {', '.join(missing)}")
-    locked = [
-        jid for jid in range(1, full.njoints) if full.names[jid] not in _TALOS_ARM_JOINTS
-    ]
-    q_lock = pin.neutral(full)
-    model = pin.buildReducedModel(full, locked, q_lock)
-    model.name = "talos_left_arm"
-
-    def geometry():
-        # Same reduction as above, so joint and frame indices match the kinematic model.
-        full_m, collision, visual = pin.buildModelsFromUrdf(
-            urdf, package_dirs=_package_dirs(robots_dir)
-        )
-        _, (visual_r, collision_r) = pin.buildReducedModel(
-            full_m, [visual, collision], locked, q_lock
-        )
-        return visual_r, collision_r
-
-    return model, _LazyGeometry(geometry)
-
-
-# --------------------------------------------------------------------------------------
-# Any URDF
-# --------------------------------------------------------------------------------------
-
-
-@lru_cache(maxsize=16)
-def _urdf_model(path: str, mtime: float) -> tuple[pin.Model, _LazyGeometry]:
-    """Parse a URDF (cached per path and modification time)."""
-    try:
-        model = pin.buildModelFromUrdf(path)
-    except Exception as exc:  # Pinocchio raises ValueError / RuntimeError on bad files
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise RobotError(f"cannot parse URDF {path}: {first}") from None
-    if model.nq == 0:
-        raise RobotError(f"URDF {path} has no movable joints")
-
-    def geometry():
-        dirs = [os.path.dirname(path)]
-        try:
-            dirs += _package_dirs(_erd_dir())
-        except RobotError:
-            pass
-        try:
-            _, collision, visual = pin.buildModelsFromUrdf(path, package_dirs=dirs)
-        except Exception as exc:
-            # Missing meshes should not stop the kinematics: draw nothing instead.
-            warnings.warn(f"URDF {path}: geometry not loaded ({exc})", stacklevel=3)
-            return pin.GeometryModel(), pin.GeometryModel()
-        return visual, collision
-
-    return model, _LazyGeometry(geometry)

@@ -15,7 +15,16 @@ Session recording channels
 ``/telemetry``      ``TelemetryPayload`` plus ``c_y_norm`` = |C_y| (~50 Hz)
 ``/coach/gesture``  every gesture (point, skeleton, release) as received, plus ``source``
 ``/events``         ``{"kind": ..., "detail": {...}}``: coaching, steps, undo, pattern, ...
+``/robot/state_missed``  states missing between two recorded ones, by the robot's ``seq``
+``/session/configuration``  coaching parameters, learner, weights: at start, at each step
 =================  ====================================================================
+
+Log time: every channel's log time is the service's wall clock (ns since the Unix epoch) when
+it received (states, gestures) or published (commands, telemetry) the message, or when the
+event happened; a payload's own ``t`` is its publisher's clock and is kept as it is (a
+state's ``t``: seconds since its sim started; a command's and telemetry's: the session's
+clock). The message ``sequence`` of a state or command is its publisher's ``seq`` (mod 2^32),
+so a viewer sees the gaps that ``/robot/state_missed`` lists.
 
 Plain skeleton recordings (made by the dashboard's "record my gestures" or any tool) have one
 channel ``/coach/skeleton`` with ``{"joints": {"left_shoulder": [x, y, z], ...}}`` in the
@@ -38,8 +47,13 @@ EVENTS = "/events"
 #: The channel of a plain skeleton recording (read by the replay; the recorder does not write it).
 SKELETON = "/coach/skeleton"
 
+STATE_MISSED = "/robot/state_missed"
+CONFIGURATION = "/session/configuration"
+
 #: Channels of a session recording, in the order they are registered.
-SESSION_CHANNELS = (STATE, COMMAND, TELEMETRY, GESTURE, EVENTS)
+SESSION_CHANNELS = (STATE, COMMAND, TELEMETRY, GESTURE, EVENTS, STATE_MISSED, CONFIGURATION)
+#: Channel id of each topic in a session recording (MCAP ids start at 1).
+CHANNEL_IDS = {topic: i for i, topic in enumerate(SESSION_CHANNELS, start=1)}
 #: Channels the replay takes gestures from.
 GESTURE_CHANNELS = (GESTURE, SKELETON)
 
@@ -57,6 +71,8 @@ SCHEMA_ENCODING = "jsonschema"
 #: Metadata records of a session recording.
 METADATA_ROBOT = "robot"
 METADATA_SESSION = "session"
+#: The session's configuration when recording began (also the first ``/session/configuration``).
+METADATA_CONFIGURATION = "configuration"
 #: Written into each snapshot: the recorder's counters when it was taken (dropped chunks ...).
 METADATA_RECORDING = "recording"
 #: The MCAP header's profile (empty: no ROS profile) and library name.
@@ -126,7 +142,31 @@ def channel_schemas() -> dict[str, tuple[str, dict]]:
             "type": "object", "required": ["kind", "detail"],
             "properties": {"kind": {"type": "string", "examples": list(EVENT_KINDS)},
                            "detail": {"type": "object"}}}),
+        STATE_MISSED: ("dmp_coach.StatesMissed", _STATES_MISSED),
+        CONFIGURATION: ("dmp_coach.Configuration", _CONFIGURATION),
     }
+
+
+_STATES_MISSED = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema", "title": "dmp_coach.StatesMissed",
+    "description": "Robot states that are not in the recording, between two that are (by the robot's seq): "
+                   "lost on the way (the service keeps a bounded backlog) or dropped by a full recorder queue.",
+    "type": "object", "required": ["first_seq", "last_seq", "missed"],
+    "properties": {"first_seq": {"type": "integer", "minimum": 0, "description": "first missing seq"},
+                   "last_seq": {"type": "integer", "minimum": 0, "description": "last missing seq"},
+                   "missed": {"type": "integer", "minimum": 1},
+                   "missed_total": {"type": "integer", "minimum": 1, "description": "in the recording so far"}}}
+
+_CONFIGURATION = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema", "title": "dmp_coach.Configuration",
+    "description": "What a session needs to be reproduced from its recording: the coaching parameters, the "
+                   "learner and the weights (rows: joints, columns: kernels), when recording began and after "
+                   "every change of the weights.",
+    "type": "object", "required": ["reason"],
+    "properties": {"reason": {"type": "string", "examples": ["start", "step", "undo", "redo", "load"]},
+                   "learner": {"type": "string"}, "coupling": {"type": "object"}, "gesture": {"type": "object"},
+                   "weights": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
+                   "behaviour_version": {"type": "integer"}, "step": {"type": ["object", "null"]}}}
 
 
 def skeleton_schema() -> dict:

@@ -10,6 +10,15 @@ thread by default; in the service, the scheduler, in the slack after each tick
 (``encode_in_writer=False``, :meth:`SessionRecorder.encode_pending`), so that no other Python
 thread holds the interpreter lock while the control thread needs it.
 
+Missed states: a state whose robot ``seq`` is not the one after the last recorded state's
+adds a ``/robot/state_missed`` message (first and last missing seq) and counts them
+(``missed_states``, ``state_gaps``; a ``seq`` that goes back, a restarted robot, counts as a
+``state_seq_restarts``). :meth:`SessionRecorder.configuration` writes the session's coaching
+parameters, learner and weights (``/session/configuration``; the first also as metadata).
+
+The parts: chunk encoding (:mod:`server.recording.chunks`), the segment files with the disk
+cap (:mod:`server.recording.segments`), snapshots (:mod:`server.recording.snapshots`).
+
 Bounded on disk: a segment is closed at ``cap_bytes / SEGMENTS_PER_CAP``; when the segments
 together exceed ``cap_bytes`` the oldest are deleted, and their chunks and messages counted
 (``dropped_chunks``, ``dropped_chunk_messages``).
@@ -22,58 +31,46 @@ indexes, footer) computed for exactly those chunks. Segments a snapshot uses are
 until it is released (its last byte read, or idle for ``SNAPSHOT_TTL_S``). :func:`recording_chunk`
 serves one byte range of a snapshot to the service's RPC (``recording.get``).
 
-Log time of every message is the wall-clock time ``t`` given by the caller (ns since the Unix
-epoch); the payload's own ``t`` (session / robot clock) is kept inside the message.
+Log time of every message, on every channel, is the wall-clock time ``t`` given by the caller
+(ns since the Unix epoch); the payload's own ``t`` (robot / session clock) is kept inside the
+message, and a state's or command's MCAP ``sequence`` is its publisher's ``seq``.
 """
 
 from __future__ import annotations
 
-import base64
 import collections
-import json
 import logging
 import math
 import os
 import shutil
-import struct
 import threading
 import time
 import uuid
-import zlib
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Iterator
 
-import orjson
 import zstandard
-from mcap.data_stream import RecordBuilder
-from mcap.opcode import Opcode
-from mcap.records import (
-    Channel,
-    Chunk,
-    ChunkIndex,
-    DataEnd,
-    Footer,
-    Header,
-    Metadata,
-    MetadataIndex,
-    Schema,
-    Statistics,
-    SummaryOffset,
-)
 
 from server.recording import channels
+from server.recording.chunks import ENCODERS, ChunkBuilder, publisher_seq
+from server.recording.segments import Segments
+from server.recording.snapshots import (  # noqa: F401  (re-exported: the recorder's API)
+    MAX_RANGE_BYTES,
+    RecordingClosed,
+    Snapshot,
+    build_layout,
+    build_summary,
+    recording_chunk,
+    snapshot_parts,
+)
 from server.wire.keys import valid_id
-from server.wire.protocol import ProtocolError
 
 log = logging.getLogger(__name__)
 
-MAGIC = struct.pack("<8B", 137, 77, 67, 65, 80, 48, 13, 10)
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
-_OP_MESSAGE = int(Opcode.MESSAGE)
-
 #: Disk cap of one session's recording (segments together), bytes.
 DEFAULT_CAP_BYTES = 64 * 1024 * 1024
+#: Environment variable: another cap, MB (e.g. to reach it sooner in ``bench soak --cap-mb``).
+CAP_ENV = "DMP_COACH_RECORDING_CAP_MB"
 #: Segments per cap: the granularity of what is dropped when the cap is reached.
 SEGMENTS_PER_CAP = 8
 #: A chunk is finished at this many uncompressed bytes ...
@@ -92,149 +89,44 @@ WRITER_WAKE_S = 1.0
 SNAPSHOT_TTL_S = 120.0
 #: Snapshots alive at once (the oldest is released when another is opened).
 MAX_SNAPSHOTS = 4
-#: Largest byte range one ``recording.get`` returns (base64 of it fits a 1 MiB RPC reply).
-MAX_RANGE_BYTES = 512 * 1024
 ZSTD_LEVEL = 3
 
-
-class RecordingClosed(RuntimeError):
-    """The recorder was closed."""
-
-
-@dataclass
-class _ChunkRef:
-    """Where one finished chunk (Chunk record + its MessageIndex records) lies in a segment."""
-
-    offset: int
-    chunk_length: int
-    index_offsets: dict[int, int]  # channel id -> offset of its MessageIndex, from the chunk start
-    index_length: int
-    start: int
-    end: int
-    compressed_size: int
-    uncompressed_size: int
-    counts: dict[int, int]
-
-    @property
-    def length(self) -> int:
-        return self.chunk_length + self.index_length
+_ID = channels.CHANNEL_IDS
+_STATE, _COMMAND, _TELEMETRY = _ID[channels.STATE], _ID[channels.COMMAND], _ID[channels.TELEMETRY]
+_GESTURE, _EVENTS = _ID[channels.GESTURE], _ID[channels.EVENTS]
+_MISSED, _CONFIGURATION = _ID[channels.STATE_MISSED], _ID[channels.CONFIGURATION]
 
 
-@dataclass
-class _Segment:
-    number: int
-    path: Path
-    size: int = 0
-    chunks: list[_ChunkRef] = field(default_factory=list)
-    pins: int = 0
-    file: Any = None
+def default_cap_bytes() -> int:
+    """``DEFAULT_CAP_BYTES``, or ``CAP_ENV`` MB when set (``ValueError`` when not a number)."""
+    text = os.environ.get(CAP_ENV, "").strip()
+    if not text:
+        return DEFAULT_CAP_BYTES
+    try:
+        return int(float(text) * 1e6)
+    except ValueError:
+        raise ValueError(f"{CAP_ENV} must be a number of MB, got {text!r}") from None
 
 
-@dataclass
-class _Snapshot:
-    id: str
-    parts: list  # bytes, or (path, offset, length)
-    size: int
-    segments: list[_Segment]
-    last_access: float
-    released: bool = False
+class StateGaps:
+    """Missed robot states by ``seq``: :meth:`check` returns the ``/robot/state_missed``
+    message for a state that does not follow the last one (None otherwise)."""
 
-    def read(self, offset: int, length: int) -> bytes:
-        out = []
-        pos = 0
-        end = min(self.size, offset + length)
-        for part in self.parts:
-            n = len(part) if isinstance(part, bytes) else part[2]
-            lo, hi = max(offset, pos), min(end, pos + n)
-            if lo < hi:
-                if isinstance(part, bytes):
-                    out.append(part[lo - pos:hi - pos])
-                else:
-                    path, base, _ = part
-                    with open(path, "rb") as f:
-                        f.seek(base + lo - pos)
-                        data = f.read(hi - lo)
-                    if len(data) != hi - lo:
-                        raise OSError(f"segment {path.name} is shorter than recorded")
-                    out.append(data)
-            pos += n
-            if pos >= end:
-                break
-        return b"".join(out)
+    def __init__(self):
+        self.last: int | None = None
+        self.missed = self.gaps = self.restarts = 0
 
-
-def _json_default(value):
-    tolist = getattr(value, "tolist", None)  # numpy arrays and scalars
-    if tolist is not None:
-        return tolist()
-    dump = getattr(value, "model_dump", None)  # pydantic models
-    if dump is not None:
-        return dump(mode="json", exclude_none=True)
-    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
-
-
-def _message_index(channel_id: int, flat: list[int]) -> bytes:
-    """A MessageIndex record (``mcap.records.MessageIndex.write``'s bytes) from the flat list
-    ``[log time, offset, ...]``, packed in one call (the chunk's index is built under the
-    interpreter lock: one ``struct.pack`` per entry held it for milliseconds)."""
-    body = struct.pack(f"<HI{len(flat)}Q", channel_id, 8 * len(flat), *flat)
-    return struct.pack("<BQ", Opcode.MESSAGE_INDEX, len(body)) + body
-
-
-def _dumps(obj) -> bytes:
-    # json, not orjson: a NaN must be refused (counted), not written as null
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_json_default).encode("utf-8")
-
-
-def _as_dict(payload) -> dict:
-    if isinstance(payload, (bytes, bytearray, memoryview)):
-        return orjson.loads(payload)
-    if hasattr(payload, "model_dump"):
-        return payload.model_dump(mode="json", exclude_none=True)
-    return dict(payload)
-
-
-def _encode_plain(payload) -> bytes:
-    if type(payload) is bytes:  # the JSON bytes as published (states, commands): written as they are
-        return payload
-    if isinstance(payload, (bytearray, memoryview)):
-        return bytes(payload)
-    if hasattr(payload, "model_dump_json"):
-        return payload.model_dump_json(exclude_none=True).encode("utf-8")
-    return _dumps(payload)
-
-
-def _encode_telemetry(payload) -> bytes:
-    msg = _as_dict(payload)
-    c_y = msg.get("c_y") or []
-    norm = math.hypot(*map(float, c_y))
-    if not math.isfinite(norm):
-        raise ValueError(f"|C_y| is not finite: {norm!r}")
-    msg["c_y_norm"] = norm
-    if isinstance(payload, (bytes, bytearray, memoryview)):
-        # parsed by orjson, which refuses NaN and infinity: every number is finite, so the fast
-        # encoder cannot write one as null (it is 5x faster than json.dumps, per sample at 50 Hz)
-        return orjson.dumps(msg)
-    return _dumps(msg)
-
-
-def _encode_gesture(payload) -> bytes:
-    gesture, source = payload
-    return _dumps({**_as_dict(gesture), "source": source})
-
-
-def _encode_event(payload) -> bytes:
-    kind, detail = payload
-    return _dumps({"kind": str(kind), "detail": detail if detail is not None else {}})
-
-
-_ENCODERS = {
-    channels.STATE: _encode_plain,
-    channels.COMMAND: _encode_plain,
-    channels.TELEMETRY: _encode_telemetry,
-    channels.GESTURE: _encode_gesture,
-    channels.EVENTS: _encode_event,
-}
+    def check(self, seq: int | None) -> dict | None:
+        last, self.last = self.last, seq if seq is not None else self.last
+        if seq is None or last is None or seq == last + 1:
+            return None
+        if seq <= last:  # the robot restarted (or a duplicate): a new count from here
+            self.restarts += 1
+            return None
+        n = seq - last - 1
+        self.missed += n
+        self.gaps += 1
+        return {"first_seq": last + 1, "last_seq": seq - 1, "missed": n, "missed_total": self.missed}
 
 
 class SessionRecorder:
@@ -251,8 +143,12 @@ class SessionRecorder:
     robot : dict
         ``robot_id``, ``model``, ``n_joints``, ``joint_names``, ``task_dim``: written as the
         ``robot`` metadata record.
-    cap_bytes : int
-        Disk cap of the segments, bytes (at least 64 KiB).
+    cap_bytes : int, optional
+        Disk cap of the segments, bytes (at least 64 KiB; default :func:`default_cap_bytes`).
+    configuration : dict, optional
+        The session's configuration when recording begins (``learner``, ``coupling``,
+        ``gesture``, ``weights``, ...): the ``configuration`` metadata record and the first
+        ``/session/configuration`` message (``reason`` "start").
 
     Notes
     -----
@@ -260,11 +156,11 @@ class SessionRecorder:
     not changed after the call, or the JSON bytes already published (cheapest: no encoding).
     """
 
-    def __init__(self, directory: Path, session_id: str, *, robot: dict, cap_bytes: int = DEFAULT_CAP_BYTES,
-                 encode_in_writer: bool = True):
+    def __init__(self, directory: Path, session_id: str, *, robot: dict, cap_bytes: int | None = None,
+                 encode_in_writer: bool = True, configuration: dict | None = None):
         if not valid_id(session_id):
             raise ValueError(f"invalid session id {session_id!r}")
-        cap_bytes = int(cap_bytes)
+        cap_bytes = default_cap_bytes() if cap_bytes is None else int(cap_bytes)
         if cap_bytes < 64 * 1024:
             raise ValueError(f"cap_bytes must be at least 65536, got {cap_bytes}")
         self.session_id = session_id
@@ -276,11 +172,8 @@ class SessionRecorder:
             shutil.rmtree(self.directory)
         self.directory.mkdir(parents=True)
         self.started_at = time.time()
-
         self._topics = channels.SESSION_CHANNELS
-        self._schemas = channels.channel_schemas()
-        self._prefix, self._metadata_index, self._schema_records, self._channel_records = \
-            self._build_prefix(robot)
+        self._layout = build_layout(self._topics, self._metadata(robot, configuration))
 
         # producer side: lock-free appends (deque.append is atomic); the lock only for drops
         self._queue: collections.deque = collections.deque()
@@ -290,31 +183,34 @@ class SessionRecorder:
         # writer side, guarded by self._lock
         self._lock = threading.Lock()
         self._compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
-        self._segments: list[_Segment] = []
-        self._next_segment = 1
-        self._chunk = bytearray()  # the records of the chunk in progress
-        self._indices: dict[int, list[int]] = {}  # channel id -> [log time, offset, log time, ...]
-        self._chunk_start = self._chunk_end = 0
-        self._chunk_messages = 0
-        self._chunk_opened = 0.0
-        self._sequence = [0] * (len(self._topics) + 1)
-        self._encoders = [None] + [_ENCODERS[topic] for topic in self._topics]  # by channel id
-        self._messages = 0
-        self._invalid = 0
-        self._dropped_chunks = 0
-        self._dropped_chunk_messages = 0
-        self._snapshots: dict[str, _Snapshot] = {}
-        self._write_errors = 0
-        self._open_segment()
+        self._segments = Segments(self.directory, cap_bytes, self.segment_bytes, session_id)
+        self._chunk = ChunkBuilder(len(self._topics))
+        self._encoders = [None] + [ENCODERS[topic] for topic in self._topics]  # by channel id
+        self._gaps = StateGaps()
+        self._messages = self._invalid = 0
+        self._snapshots: dict[str, Snapshot] = {}
+        self._stats: dict = {}
+        self._publish_stats()
 
         # False: the owner encodes the queue (``encode_pending``, the service's scheduler in the
         # slack of its ticks) and the writer thread only compresses and writes finished chunks
         self.encode_in_writer = bool(encode_in_writer)
         self._chunk_full = threading.Event()
         self._closed = False
+        if configuration is not None:
+            self.configuration(self.started_at, {"reason": "start", **configuration})
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"recorder-{session_id}", daemon=True)
         self._thread.start()
+
+    def _metadata(self, robot: dict, configuration: dict | None) -> list[tuple[str, dict]]:
+        session = {"session_id": self.session_id, "started_at": repr(self.started_at),
+                   "log_time": "wall clock of the service, ns since the Unix epoch, on every channel",
+                   "cap_bytes": str(self.cap_bytes), "recorder": channels.LIBRARY}
+        out = [(channels.METADATA_ROBOT, robot or {}), (channels.METADATA_SESSION, session)]
+        if configuration is not None:
+            out.append((channels.METADATA_CONFIGURATION, configuration))
+        return out
 
     # ------------------------------------------------------------------ producer (any thread)
     def _put(self, channel_id: int, t: float, payload) -> None:
@@ -326,25 +222,31 @@ class SessionRecorder:
 
     def state(self, t: float, payload: dict) -> None:
         """A robot state (``StatePayload`` fields, a dict, model or its JSON bytes) at wall time ``t``."""
-        self._put(1, t, payload)
+        self._put(_STATE, t, payload)
 
     def command(self, t: float, payload: dict) -> None:
         """A command (``CommandPayload`` fields) at wall time ``t``."""
-        self._put(2, t, payload)
+        self._put(_COMMAND, t, payload)
 
     def telemetry(self, t: float, payload: dict) -> None:
         """A telemetry sample (``TelemetryPayload`` fields; |C_y| is added as ``c_y_norm``)."""
-        self._put(3, t, payload)
+        self._put(_TELEMETRY, t, payload)
 
     def gesture(self, t: float, gesture: dict, source: str) -> None:
         """A gesture as received (point / skeleton / release) and its door: rest, ws or zenoh."""
-        self._put(4, t, (gesture, source))
+        self._put(_GESTURE, t, (gesture, source))
 
     def event(self, t: float, kind: str, detail: dict) -> None:
         """A session event (coaching_start, coaching_pause, coaching_stop, step, undo, pattern, load, calibration)."""
-        self._put(5, t, (kind, detail))
+        self._put(_EVENTS, t, (kind, detail))
 
-    # ------------------------------------------------------------------ writer thread
+    def configuration(self, t: float, configuration: dict) -> None:
+        """The session's configuration (``reason``: start, step, undo, redo, load; ``learner``,
+        ``coupling``, ``gesture``, ``weights``, ``behaviour_version``, ``step``): at start and
+        after every change of the weights, so the recording alone reproduces the session."""
+        self._put(_CONFIGURATION, t, configuration)
+
+    # ------------------------------------------------------------------ encoding, writer thread
     def encode_pending(self, limit: int) -> int:
         """Encode up to ``limit`` queued messages into the chunk in progress, if that can be done
         at once: never waits for the lock, never compresses (a full chunk is left to the writer
@@ -377,9 +279,10 @@ class SessionRecorder:
                     self._chunk_full.wait(WRITER_WAKE_S)
                     self._chunk_full.clear()
                     self._expire_snapshots()
-                if self._chunk_messages and time.monotonic() - self._chunk_opened > CHUNK_SECONDS:
+                if self._chunk.messages and time.monotonic() - self._chunk.opened > CHUNK_SECONDS:
                     with self._lock:
                         self._finish_chunk()
+                self._segments.delete_dropped()
             except Exception:  # never let the writer die: the recording would silently stop
                 log.exception("recording %s: writer error", self.session_id)
                 time.sleep(1.0)
@@ -410,167 +313,23 @@ class SessionRecorder:
             raise ValueError(f"log time {t!r} is not a finite time >= 0")
         data = self._encoders[channel_id](payload)
         log_time = round(t * 1e9)
-        buf = self._chunk
-        if self._chunk_messages == 0:
-            self._chunk_start = self._chunk_end = log_time
-            self._chunk_opened = time.monotonic()
-        seq = self._sequence[channel_id] = (self._sequence[channel_id] + 1) & 0xFFFFFFFF
-        self._indices.setdefault(channel_id, []).extend((log_time, len(buf)))
-        # one Message record (opcode, length, channel, sequence, log and publish time, data)
-        buf += _MESSAGE_HEAD.pack(_OP_MESSAGE, 22 + len(data), channel_id, seq, log_time, log_time)
-        buf += data
-        if log_time < self._chunk_start:
-            self._chunk_start = log_time
-        elif log_time > self._chunk_end:
-            self._chunk_end = log_time
-        self._chunk_messages += 1
+        seq = None
+        if channel_id == _STATE or channel_id == _COMMAND:
+            seq = publisher_seq(payload)
+            if channel_id == _STATE:
+                gap = self._gaps.check(seq)
+                if gap is not None:  # recorded before the state that ends it, at its log time
+                    self._chunk.add(_MISSED, log_time, self._encoders[_MISSED](gap))
+                    self._messages += 1
+        self._chunk.add(channel_id, log_time, data, seq)
         self._messages += 1
-
-    def _open_segment(self) -> None:
-        seg = _Segment(self._next_segment, self.directory / f"segment-{self._next_segment:06d}.chunks")
-        self._next_segment += 1
-        seg.file = open(seg.path, "wb")
-        self._segments.append(seg)
 
     def _finish_chunk(self) -> None:
         """Compress the chunk in progress and append it to the current segment (lock held)."""
-        if self._chunk_messages == 0:
-            return
-        data = bytes(self._chunk)
-        self._chunk = bytearray()
-        compressed = self._compressor.compress(data)
-        rb = RecordBuilder()
-        Chunk(compression="zstd", data=compressed, message_start_time=self._chunk_start,
-              message_end_time=self._chunk_end, uncompressed_crc=zlib.crc32(data),
-              uncompressed_size=len(data)).write(rb)
-        chunk_length = rb.count
-        index_offsets = {}
-        counts = {}
-        for cid in sorted(self._indices):
-            flat = self._indices[cid]
-            index_offsets[cid] = rb.count
-            counts[cid] = len(flat) // 2
-            rb.write(_message_index(cid, flat))
-        blob = rb.end()
-        ref = _ChunkRef(offset=0, chunk_length=chunk_length, index_offsets=index_offsets,
-                        index_length=len(blob) - chunk_length, start=self._chunk_start, end=self._chunk_end,
-                        compressed_size=len(compressed), uncompressed_size=len(data), counts=counts)
-        self._indices = {}
-        self._chunk_messages = 0
-        seg = self._segments[-1]
-        try:
-            seg.file.write(blob)
-            seg.file.flush()
-        except OSError as exc:  # disk full or gone: the chunk is lost, counted, recording goes on
-            try:  # keep the segment's chunks contiguous: cut off what was partly written
-                seg.file.seek(seg.size)
-                seg.file.truncate()
-            except OSError:
-                pass
-            self._write_errors += 1
-            self._dropped_chunks += 1
-            self._dropped_chunk_messages += sum(counts.values())
-            log.warning("recording %s: chunk not written: %s", self.session_id, exc)
-            return
-        ref.offset = seg.size
-        seg.size += len(blob)
-        seg.chunks.append(ref)
-        if seg.size >= self.segment_bytes:
-            seg.file.close()
-            seg.file = None
-            self._open_segment()
-        self._enforce_cap()
-
-    def _enforce_cap(self) -> None:
-        """Delete the oldest closed segments while the recording is over its cap (lock held)."""
-        total = sum(s.size for s in self._segments)
-        while total > self.cap_bytes and len(self._segments) > 1 and self._segments[0].pins == 0:
-            seg = self._segments.pop(0)
-            total -= seg.size
-            self._dropped_chunks += len(seg.chunks)
-            self._dropped_chunk_messages += sum(sum(c.counts.values()) for c in seg.chunks)
-            try:
-                seg.path.unlink()
-            except OSError as exc:
-                log.warning("recording %s: could not delete %s: %s", self.session_id, seg.path, exc)
-
-    # ------------------------------------------------------------------ the file layout
-    def _build_prefix(self, robot: dict):
-        rb = RecordBuilder()
-        Header(profile=channels.PROFILE, library=channels.LIBRARY).write(rb)
-        schema_records, channel_records = [], []
-        for i, topic in enumerate(self._topics, start=1):
-            name, schema = self._schemas[topic]
-            rec = Schema(id=i, data=channels.schema_bytes(schema), encoding=channels.SCHEMA_ENCODING, name=name)
-            rec.write(rb)
-            schema_records.append(rec)
-        for i, topic in enumerate(self._topics, start=1):
-            rec = Channel(id=i, topic=topic, message_encoding=channels.MESSAGE_ENCODING, schema_id=i, metadata={})
-            rec.write(rb)
-            channel_records.append(rec)
-        robot_meta = {k: v if isinstance(v, str) else json.dumps(v) for k, v in (robot or {}).items()}
-        session_meta = {"session_id": self.session_id, "started_at": repr(self.started_at),
-                        "log_time": "wall clock, ns since the Unix epoch", "cap_bytes": str(self.cap_bytes),
-                        "recorder": channels.LIBRARY}
-        metadata_index = []
-        for name, data in ((channels.METADATA_ROBOT, robot_meta), (channels.METADATA_SESSION, session_meta)):
-            start = len(MAGIC) + rb.count
-            Metadata(name=name, metadata=data).write(rb)
-            metadata_index.append(MetadataIndex(offset=start, length=len(MAGIC) + rb.count - start, name=name))
-        return MAGIC + rb.end(), metadata_index, schema_records, channel_records
-
-    def _summary(self, data_end: int, refs: list[tuple[int, _ChunkRef]]) -> bytes:
-        """DataEnd, the summary section, footer and magic for chunks at the given file offsets."""
-        rb = RecordBuilder()
-        # the recorder's counters when the snapshot was taken: what the cap dropped before it
-        counters = {k: str(v) for k, v in self._stats_locked().items() if k != "queued"}
-        Metadata(name=channels.METADATA_RECORDING, metadata=counters).write(rb)
-        metadata_index = [*self._metadata_index,
-                          MetadataIndex(offset=data_end, length=rb.count, name=channels.METADATA_RECORDING)]
-        DataEnd(data_section_crc=0).write(rb)
-        summary_start = data_end + rb.count
-        offsets = []
-
-        def group(opcode, records):
-            start = rb.count
-            for r in records:
-                r.write(rb)
-            offsets.append(SummaryOffset(group_opcode=opcode, group_start=data_end + start,
-                                         group_length=rb.count - start))
-
-        counts: dict[int, int] = collections.defaultdict(int)
-        for _, ref in refs:
-            for cid, n in ref.counts.items():
-                counts[cid] += n
-        stats = Statistics(
-            attachment_count=0, channel_count=len(self._channel_records), channel_message_counts=dict(counts),
-            chunk_count=len(refs), message_count=sum(counts.values()),
-            message_end_time=max((r.end for _, r in refs), default=0),
-            message_start_time=min((r.start for _, r in refs), default=0),
-            metadata_count=len(metadata_index), schema_count=len(self._schema_records))
-        chunk_indexes = [
-            ChunkIndex(message_start_time=r.start, message_end_time=r.end, chunk_start_offset=off,
-                       chunk_length=r.chunk_length,
-                       message_index_offsets={cid: off + rel for cid, rel in r.index_offsets.items()},
-                       message_index_length=r.index_length, compression="zstd",
-                       compressed_size=r.compressed_size, uncompressed_size=r.uncompressed_size)
-            for off, r in refs
-        ]
-        group(Opcode.SCHEMA, self._schema_records)
-        group(Opcode.CHANNEL, self._channel_records)
-        group(Opcode.STATISTICS, [stats])
-        group(Opcode.CHUNK_INDEX, chunk_indexes)
-        group(Opcode.METADATA_INDEX, metadata_index)
-        summary_offset_start = data_end + rb.count
-        for o in offsets:
-            o.write(rb)
-        body = rb.end()
-        summary = body[summary_start - data_end:]
-        crc = zlib.crc32(summary)
-        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start), crc)
-        rb2 = RecordBuilder()
-        Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=crc).write(rb2)
-        return body + rb2.end() + MAGIC
+        finished = self._chunk.finish(self._compressor)
+        if finished is not None:
+            self._segments.append(*finished)
+        self._publish_stats()
 
     # ------------------------------------------------------------------ snapshots
     def open_snapshot(self) -> tuple[str, int]:
@@ -582,32 +341,27 @@ class SessionRecorder:
         """
         self._expire_snapshots()
         with self._lock:
-            if self._closed and not self._segments:
+            if self._closed and not self._segments.items:
                 raise RecordingClosed(f"the recording of {self.session_id} is closed")
             self._drain()
             self._finish_chunk()
-            parts: list = [self._prefix]
-            refs = []
-            pos = len(self._prefix)
-            used = []
-            for seg in self._segments:
-                if not seg.chunks:
-                    continue
+            used = [seg for seg in self._segments.items if seg.chunks]
+            for seg in used:
                 seg.pins += 1
-                used.append(seg)
-                first = seg.chunks[0].offset
-                last = seg.chunks[-1]
-                parts.append((seg.path, first, last.offset + last.length - first))
-                for ref in seg.chunks:
-                    refs.append((pos + ref.offset - first, ref))
-                pos += last.offset + last.length - first
-            parts.append(self._summary(pos, refs))
-            size = pos + len(parts[-1])
-            snap = _Snapshot(uuid.uuid4().hex[:16], parts, size, used, time.monotonic())
+            parts, refs, data_end = snapshot_parts(self._layout, used)
+            counters = {k: v for k, v in self._stats_locked().items() if k != "queued"}
+            parts.append(build_summary(self._layout, data_end, refs, counters))
+            snap = Snapshot(uuid.uuid4().hex[:16], parts, data_end + len(parts[-1]), used, time.monotonic())
             self._snapshots[snap.id] = snap
             while len(self._snapshots) > MAX_SNAPSHOTS:
                 self._release_locked(next(iter(self._snapshots)))
-        return snap.id, size
+        return snap.id, snap.size
+
+    def snapshot_size(self, snapshot_id: str) -> int | None:
+        """The size of an open snapshot, None if unknown or released."""
+        with self._lock:
+            snap = self._snapshots.get(snapshot_id)
+            return None if snap is None else snap.size
 
     def read_snapshot(self, snapshot_id: str, offset: int, length: int) -> bytes:
         """Bytes ``[offset, offset + length)`` of a snapshot (``KeyError`` if unknown or released)."""
@@ -622,6 +376,7 @@ class SessionRecorder:
     def release_snapshot(self, snapshot_id: str) -> None:
         with self._lock:
             self._release_locked(snapshot_id)
+        self._segments.delete_dropped()
 
     def _release_locked(self, snapshot_id: str) -> None:
         snap = self._snapshots.pop(snapshot_id, None)
@@ -630,7 +385,8 @@ class SessionRecorder:
         snap.released = True
         for seg in snap.segments:
             seg.pins -= 1
-        self._enforce_cap()
+        self._segments.enforce_cap()
+        self._publish_stats()
 
     def _expire_snapshots(self) -> None:
         now = time.monotonic()
@@ -639,6 +395,7 @@ class SessionRecorder:
         with self._lock:
             for sid in [s.id for s in self._snapshots.values() if now - s.last_access > SNAPSHOT_TTL_S]:
                 self._release_locked(sid)
+        self._segments.delete_dropped()
 
     def snapshot(self, piece_bytes: int = 1 << 20) -> Iterator[bytes]:
         """A complete, valid MCAP of what is kept now, as an iterator of byte pieces."""
@@ -658,25 +415,41 @@ class SessionRecorder:
 
     # ------------------------------------------------------------------ stats, close
     def stats(self) -> dict:
-        """``bytes_on_disk``, ``messages`` (written), ``dropped_messages`` (queue full or closed),
+        """The counters, without waiting for the writer (a write or an unlink can wait for the
+        disk for seconds while the kernel writes back; the service's RPC threads call this): as
+        of the last chunk written, with ``messages`` / ``queued`` / ``dropped_messages`` of now.
+
+        ``bytes_on_disk``, ``messages`` (written), ``dropped_messages`` (queue full or closed),
         ``invalid_messages`` (not encodable), ``dropped_chunks`` / ``dropped_chunk_messages``
-        (deleted by the cap or lost to a write error), ``queued``, ``cap_bytes``."""
-        with self._lock:
-            return self._stats_locked()
+        (deleted by the cap or lost to a write error), ``missed_states`` / ``state_gaps`` (robot
+        states not in the recording, by ``seq``) and ``state_seq_restarts``, ``queued``,
+        ``cap_bytes``, ``segments`` (kept) and ``segments_opened``."""
+        return {**self._stats, "messages": self._messages, "dropped_messages": self._dropped_messages,
+                "invalid_messages": self._invalid, "missed_states": self._gaps.missed,
+                "state_gaps": self._gaps.gaps, "state_seq_restarts": self._gaps.restarts,
+                "queued": len(self._queue)}
+
+    def _publish_stats(self) -> None:
+        self._stats = self._stats_locked()  # one reference assignment: readers see old or new
 
     def _stats_locked(self) -> dict:
+        seg = self._segments
         return {
-            "bytes_on_disk": sum(s.size for s in self._segments),
+            "bytes_on_disk": seg.bytes_on_disk,
             "messages": self._messages,
             "dropped_messages": self._dropped_messages,
             "invalid_messages": self._invalid,
-            "dropped_chunks": self._dropped_chunks,
-            "dropped_chunk_messages": self._dropped_chunk_messages,
-            "chunks": sum(len(s.chunks) for s in self._segments),
-            "segments": len(self._segments),
+            "dropped_chunks": seg.dropped_chunks,
+            "dropped_chunk_messages": seg.dropped_chunk_messages,
+            "missed_states": self._gaps.missed,
+            "state_gaps": self._gaps.gaps,
+            "state_seq_restarts": self._gaps.restarts,
+            "chunks": seg.chunks,
+            "segments": len(seg.items),
+            "segments_opened": seg.opened,
             "queued": len(self._queue),
             "cap_bytes": self.cap_bytes,
-            "write_errors": self._write_errors,
+            "write_errors": seg.write_errors,
         }
 
     def flush(self) -> None:
@@ -684,6 +457,7 @@ class SessionRecorder:
         with self._lock:
             self._drain()
             self._finish_chunk()
+        self._segments.delete_dropped()
 
     def close(self, keep: bool | Path = True) -> Path | None:
         """Stop recording (everything queued is written first) and delete the segments.
@@ -715,52 +489,7 @@ class SessionRecorder:
         with self._lock:
             for sid in list(self._snapshots):
                 self._release_locked(sid)
-            for seg in self._segments:
-                if seg.file is not None:
-                    seg.file.close()
-                    seg.file = None
-            self._segments = []
+            self._segments.close()
+            self._publish_stats()
         shutil.rmtree(self.directory, ignore_errors=True)
         return kept
-
-
-def recording_chunk(recorder: SessionRecorder, offset: int = 0, length: int = MAX_RANGE_BYTES,
-                    snapshot: str | None = None) -> dict:
-    """One byte range of a recording snapshot, for the service's RPC ``recording.get``.
-
-    Without ``snapshot`` a new snapshot of what is kept now is opened. The reply is JSON: ``{"snapshot", "size", "offset",
-    "length", "data" (base64), "done"}``; a client asks again with the snapshot id and
-    ``offset + length`` until ``done``.
-
-    Raises
-    ------
-    ProtocolError
-        422 for a bad offset / length, 404 for an unknown or expired snapshot, 410 when the
-        recording is closed.
-    """
-    if isinstance(offset, bool) or not isinstance(offset, int) or offset < 0:
-        raise ProtocolError(f"offset must be an integer >= 0, got {offset!r}")
-    if isinstance(length, bool) or not isinstance(length, int) or not 0 < length <= MAX_RANGE_BYTES:
-        raise ProtocolError(f"length must be an integer in 1..{MAX_RANGE_BYTES}, got {length!r}")
-    if snapshot is None:
-        try:
-            snapshot, _ = recorder.open_snapshot()
-        except RecordingClosed as exc:
-            raise ProtocolError(str(exc), 410) from None
-    elif not isinstance(snapshot, str):
-        raise ProtocolError(f"snapshot must be a string, got {snapshot!r}")
-    with recorder._lock:
-        snap = recorder._snapshots.get(snapshot)
-        size = snap.size if snap is not None else None
-    if size is None:
-        raise ProtocolError(f"unknown or expired recording snapshot {snapshot!r}: download it again", 404)
-    if offset > size:
-        raise ProtocolError(f"offset {offset} is past the end of the snapshot ({size} bytes)")
-    try:
-        data = recorder.read_snapshot(snapshot, offset, length) if offset < size else b""
-    except KeyError:
-        raise ProtocolError(f"unknown or expired recording snapshot {snapshot!r}: download it again", 404) from None
-    except OSError as exc:  # the recording was closed (session deleted) during the download
-        raise ProtocolError(f"the recording is no longer available: {exc}", 410) from None
-    return {"snapshot": snapshot, "size": size, "offset": offset, "length": len(data),
-            "data": base64.b64encode(data).decode("ascii"), "done": offset + len(data) >= size}

@@ -38,7 +38,7 @@ from server.coaching.limiter import compile_kernels as compile_limiter_kernels
 from server.coaching.parameters import paper_coupling
 from server.coaching.session import compile_kernels
 from server.realtime.collector import GcPauses, freeze_start_up
-from server.service import rpc
+from server.service import demonstrations, rpc
 from server.service.rpc import RpcError
 from server.service.behaviours import Behaviours, new_id
 from server.service.runtime import STATE_RING
@@ -97,6 +97,8 @@ class SessionsHost:
                                                                             password=password)  # fmt: skip
         self.sessions: dict[str, Session] = {}  # by session id
         self.by_robot: dict[str, Session] = {}
+        #: stored sessions that could not be restored, by id (health, API; their robot stays theirs)
+        self.unrestored: dict[str, dict] = {}
         self.alive: set[str] = set()
         self.infos: dict[str, RobotInfo] = {}
         #: robot id -> zenoh id of the session that answered its info query (its states' source)
@@ -189,6 +191,9 @@ class SessionsHost:
             self._events.put(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
 
         self._entities.append(z.declare_subscriber(keys.ALL_GESTURES, on_gesture))
+        # robots take commands and the API RPC answers only from the zenoh id named here: declared
+        # before the first answer can leave (else the API drops it as "not a running instance")
+        self._instance_token = z.liveliness().declare_token(keys.alive_service_instance(self.service_id, str(z.zid())))
         self._rpc_q = z.declare_queryable(keys.service_rpc(self.service_id), zenoh.handlers.FifoChannel(256))
         self._session_q = z.declare_queryable(keys.ALL_SESSIONS, zenoh.handlers.FifoChannel(256))
         self._entities += [self._rpc_q, self._session_q]
@@ -206,8 +211,6 @@ class SessionsHost:
         self.gc_pauses.install()  # the collections of the running service, not of its start-up
         self.scheduler.start()
         self._token = z.liveliness().declare_token(keys.alive_service(self.service_id))
-        # robots take commands and the API RPC answers only from the zenoh id named here
-        self._instance_token = z.liveliness().declare_token(keys.alive_service_instance(self.service_id, str(z.zid())))
         log.info("service %s up: %d session(s) restored, data in %s", self.service_id, len(self.sessions),
                  self.data_dir)  # fmt: skip
 
@@ -264,8 +267,9 @@ class SessionsHost:
 
                 rt.recorder = SessionRecorder(
                     self.data_dir / "recordings", s.id,
-                    robot={"robot_id": s.robot_id, "model": s.model, "n_joints": s.n_joints,
-                           "joint_names": list(s.robot.joint_names), "task_dim": s.task_dim},
+                    robot={"robot_id": s.robot_id, "model": s.model, "n_joints": len(s.joint_names),
+                           "joint_names": list(s.joint_names), "active_joints": s.active_joints,
+                           "task_dim": s.task_dim},
                     encode_in_writer=False,  # the scheduler encodes in its slack (scheduler.py)
                 )  # fmt: skip
             except Exception as exc:
@@ -288,22 +292,47 @@ class SessionsHost:
             s.runtime.recorder.close()
 
     def _restore(self) -> None:
-        for row in self.store.sessions():
+        rows, unreadable = self.store.readable_sessions()
+        for entry in unreadable:
+            self._not_restored(entry)
+        for row in rows:
             try:
                 s = self._build(row, self.store.steps(row.id), self.store.redo_stack(row.id))
             except Exception as exc:
-                log.error("session %s (robot %s) could not be restored: %s", row.id, row.robot_id, exc)
+                self._not_restored({"session_id": row.id, "robot_id": row.robot_id, "model": row.model,
+                                    "token_hash": row.token_hash, "error": f"{type(exc).__name__}: {exc}"})
                 continue
             s.runtime.robot_status = "gone"  # until its liveliness token is seen
             self.sessions[s.id] = s
             self.by_robot[s.robot_id] = s
             self._attach(s)
 
+    def _not_restored(self, entry: dict) -> None:
+        """Keep a stored session that cannot run: shown in health and by the API, and its robot
+        refused to new sessions until it is deleted (docs/store.md)."""
+        entry["error"] = str(entry["error"])[:300]
+        log.error("session %s (robot %s) could not be restored: %s", entry["session_id"], entry["robot_id"],
+                  entry["error"])  # fmt: skip
+        self.unrestored[entry["session_id"]] = entry
+
+    def unrestored_public(self) -> list[dict]:
+        return [{k: v for k, v in e.items() if k != "token_hash"} for e in self.unrestored.values()]
+
+    def delete_unrestored(self, sid: str) -> None:
+        self.store.delete_session(sid)
+        self.unrestored.pop(sid, None)
+        log.info("unrestorable session %s deleted", sid)
+
     def create_session(self, req: SessionCreate) -> dict:
         rid = req.robot_id
         with self._create_lock:
             if rid in self.by_robot:
                 raise RpcError(409, f"robot {rid} already has a session ({self.by_robot[rid].id})")
+            for e in list(self.unrestored.values()):
+                if e["robot_id"] == rid:
+                    raise RpcError(409, f"robot {rid} has a stored session ({e['session_id']}) that could not be "
+                                        f"restored ({e['error']}); delete it with its coach token, or restore the "
+                                        f"database (docs/store.md)")  # fmt: skip
             if rid not in self.alive:
                 raise RpcError(404, f"robot {rid} is not on the fabric (no liveliness token)")
             info = self.robot_info(rid)
@@ -318,12 +347,15 @@ class SessionsHost:
                 "learner": req.learner,
                 "coupling": req.coupling.model_dump(exclude_none=True) if req.coupling else {},
                 "gesture": req.gesture.model_dump(exclude_none=True) if req.gesture else {},
+                # the joints that take part, where the others are held, what it learns from
+                **demonstrations.session_plan(self, rid, info, robot, req),
             }
             coached, behaviour_id = [], None
             if req.behaviour_id is not None:
                 b = self.behaviours.get(req.behaviour_id)
                 n_kernels = engine_parameters(info.model, params, self.control_period).dmp.n_kernels
-                coached = self.behaviours.weights_for(b, info.model, (robot.n_joints, n_kernels)).tolist()
+                n_active = len(params["joints"]) if params.get("joints") else robot.n_joints
+                coached = self.behaviours.weights_for(b, info.model, (n_active, n_kernels)).tolist()
                 behaviour_id = b.id
             token = secrets.token_urlsafe(24)
             now = time.time()
@@ -334,6 +366,11 @@ class SessionsHost:
                 s = self._build(row, [], robot=robot)
             except ValueError as exc:  # e.g. a model whose limits the limiter cannot work with
                 raise RpcError(422, f"robot {rid} ({info.model}) cannot be coached: {exc}") from None
+            except RpcError:
+                raise
+            except Exception as exc:  # e.g. Pinocchio refusing a narrowed model: never a 500
+                raise RpcError(422, f"robot {rid} ({info.model}) cannot be coached: {type(exc).__name__}: "
+                                    f"{exc}") from None
             row.coached_weights = s.steps.coached_weights.tolist()
             self.store.save_session(row)
             s.runtime.robot_status = "waiting" if rid in self.alive else "gone"
@@ -457,17 +494,22 @@ class SessionsHost:
                 out.append(entry)
                 continue
             entry.update(model=info.model, n_joints=info.n_joints, joint_names=info.joint_names, lower=info.lower,
-                         upper=info.upper, velocity_limit=info.velocity_limit,
-                         paper_coupling=asdict(paper_coupling(info.model)))  # fmt: skip
+                         upper=info.upper, velocity_limit=info.velocity_limit, active_joints=info.active_joints,
+                         **demonstrations.robot_entry(info.model))  # fmt: skip
+            if info.link is not None:  # a driven (ROS 2) robot: its link as of the last info query
+                entry["link"] = info.link.model_dump()
+                self._refresh_info(rid)  # in the background: fresh figures for the next listing
             out.append(entry)
         return out
 
     def health(self) -> dict:
         return {
-            "status": "ok",
+            "status": "degraded" if self.unrestored else "ok",  # a stored session does not run
             "service_id": self.service_id,
             "sessions": len(self.sessions),
+            "unrestored_sessions": self.unrestored_public(),
             "robots_alive": sorted(self.alive),
+            "demonstration_recordings": demonstrations.recording_now(),
             "meshcat": {"enabled": self.meshcat, "host": self.meshcat_host, "port": self.meshcat_port},
             "control_period": self.control_period,
             "gesture_timeout": self.gesture_timeout,

@@ -18,6 +18,8 @@ from server.wire.operations import OPERATIONS
 from server.wire.protocol import (
     BehaviourSave,
     CalibrationRequest,
+    DemonstrationRecord,
+    DemonstrationUpload,
     GestureBatch,
     PatternSwitch,
     SessionCreate,
@@ -48,8 +50,27 @@ def _session(host: SessionsHost, args: dict) -> Session:
         raise RpcError(404, f"unknown session {sid!r}")
     s = host.sessions.get(sid)
     if s is None:
+        lost = host.unrestored.get(sid)
+        if lost is not None:  # stored, not running: say why instead of "unknown"
+            raise RpcError(409, f"session {sid} (robot {lost['robot_id']}) could not be restored at the service's "
+                                f"start: {lost['error']}; only deleting it is possible (docs/store.md)")  # fmt: skip
         raise RpcError(404, f"unknown session {sid}")
     return s
+
+
+def _delete_unrestored(host: SessionsHost, args: dict, token: str | None) -> tuple[int, object]:
+    """``session.delete`` of a session that could not be restored: its stored token decides."""
+    import hmac
+
+    from server.service.session import hash_token
+
+    lost = host.unrestored[args["session_id"]]
+    if not token:
+        raise RpcError(401, "this operation needs the session's coach token (Authorization: Bearer <token>)")
+    if not hmac.compare_digest(hash_token(token), lost["token_hash"]):
+        raise RpcError(403, "wrong coach token for this session")
+    host.delete_unrestored(lost["session_id"])
+    return 200, {"deleted": lost["session_id"]}
 
 
 # ----------------------------------------------------------------------- service-wide
@@ -169,6 +190,26 @@ def _behaviour_load(host, s, args, token):
     return 200, {"step": step, "session": s.state(host.scheduler.stats())}
 
 
+def _demonstration(action: str) -> Callable:
+    """Handler of ``demonstration.<action>``: args ``robot_id``, ``demonstration_id``, ``body``."""
+    from server.service import demonstrations
+
+    def handler(host, args, token):
+        rid, did = args.get("robot_id"), args.get("demonstration_id")
+        if action == "create":
+            return 201, demonstrations.create(host, rid, _validated(DemonstrationUpload, args.get("body")),
+                                              decimated=int(args.get("decimated") or 1))  # fmt: skip
+        if action == "record":
+            return 201, demonstrations.record(host, rid, _validated(DemonstrationRecord, args.get("body")))
+        if action == "list":
+            return 200, demonstrations.listing(host, rid)
+        if action == "get":
+            return 200, demonstrations.details(host, rid, did)
+        return 200, demonstrations.delete(host, rid, did)
+
+    return handler
+
+
 def _recording_get(host, s, args, token):
     from server.recording.recorder import recording_chunk
 
@@ -206,6 +247,7 @@ HANDLERS: dict[str, Callable] = {
     "behaviour.save": _behaviour_save,
     "behaviour.load": _behaviour_load,
     "recording.get": _recording_get,
+    **{f"demonstration.{a}": _demonstration(a) for a in ("create", "record", "list", "get", "delete")},
 }
 
 
@@ -217,6 +259,8 @@ def dispatch(host: SessionsHost, op: str, args: dict, token: str | None) -> tupl
         raise RpcError(400, f"unknown operation {op!r}")
     if not operation.session:
         return handler(host, args, token)
+    if op == "session.delete" and isinstance(args.get("session_id"), str) and args["session_id"] in host.unrestored:
+        return _delete_unrestored(host, args, token)
     s = _session(host, args)
     if operation.token:
         s.check_token(token)

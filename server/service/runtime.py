@@ -34,16 +34,8 @@ from server.coaching.limiter import hit_counts
 from server.coaching.gestures import GestureError, Hand, interpret_skeleton, point_gesture, to_task_space
 from server.coaching.gestures import SkeletonGesture as EngineSkeleton
 from server.wire.fabric import source_zid
-from server.wire.protocol import (
-    MAX_PAYLOAD_BYTES,
-    PointGesture,
-    ProtocolError,
-    SkeletonGesture,
-    StatePayload,
-    check_task_vector,
-    decode,
-    decode_gesture,
-)
+from server.wire.protocol import MAX_PAYLOAD_BYTES, PointGesture, ProtocolError, SkeletonGesture, StatePayload
+from server.wire.protocol import check_task_vector, decode, decode_gesture
 
 log = logging.getLogger(__name__)
 
@@ -132,6 +124,12 @@ class SessionRuntime:
         self.gesture_parameters = gesture_parameters
         self.calibration = calibration
         self.n_joints, self.task_dim = robot.n_joints, robot.task_dim
+        # The robot's own joints (its states and commands): the engine moves those at ``_active``,
+        # the others are held at ``_hold`` (robot.with_active_joints); None: every joint moves.
+        self.n_robot_joints = len(robot.parent_joint_names)
+        narrowed = self.n_robot_joints != robot.n_joints
+        self._active = [int(i) for i in robot.active_indices] if narrowed else None
+        self._hold = [float(v) for v in robot.q_hold] if narrowed else None
         self.t_start = time.monotonic()
 
         self.inbox: deque[QueuedGestures] = deque(maxlen=INBOX_LIMIT)
@@ -337,7 +335,7 @@ class SessionRuntime:
         sample = sub.try_recv()
         if sample is None:
             return
-        recorder, n_joints, drops = self.recorder, self.n_joints, self.drops
+        recorder, n_joints, drops = self.recorder, self.n_robot_joints, self.drops
         wall = time.time()  # one log time for the states taken together
         while sample is not None:
             data = sample.payload.to_bytes()
@@ -367,7 +365,7 @@ class SessionRuntime:
             self.drops["state_invalid"] += 1
             self.latest_state_bytes = None
             return None
-        if len(state.q) != self.n_joints or len(state.qd) != self.n_joints:
+        if len(state.q) != self.n_robot_joints or len(state.qd) != self.n_robot_joints:
             self.drops["state_dimension"] += 1
             self.latest_state_bytes = None
             return None
@@ -410,6 +408,8 @@ class SessionRuntime:
             if state is None:
                 return IDLE, None, None
             q, qd = np.asarray(state.q, dtype=float), np.asarray(state.qd, dtype=float)
+            if self._active is not None:  # the engine's joints of the robot's state
+                q, qd = q[self._active], qd[self._active]
             if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
                 self.drops["state_nonfinite"] += 1
                 return IDLE, None, None
@@ -435,8 +435,9 @@ class SessionRuntime:
             self.cmd_seq += 1
             # the fields of CommandPayload, in its order
             # (orjson: the lists are the limiter's finite Python floats; a third faster than pydantic's)
-            command = orjson.dumps({"v": 1, "seq": self.cmd_seq, "t": now - self.t_start, "q": q,
-                                    "qd": qd, "gesture_seq": self.gesture_seq})  # fmt: skip
+            q_out, qd_out = (q, qd) if self._active is None else self._expand(q, qd)
+            command = orjson.dumps({"v": 1, "seq": self.cmd_seq, "t": now - self.t_start, "q": q_out,
+                                    "qd": qd_out, "gesture_seq": self.gesture_seq})  # fmt: skip
             self._last_q = q
             if self.cmd_seq % TELEMETRY_DECIMATION == 1:
                 if ticked and x_task is not None:  # the loop's x (task_dim entries): the rest does not move
@@ -444,36 +445,35 @@ class SessionRuntime:
                 else:
                     x = np.asarray(self.robot.ee_position(self.last_q), dtype=float)
                 self.last_x = x  # replaced, never changed in place: other threads read it
-                telemetry = self._telemetry(now, q)
+                telemetry = self._telemetry(now, q_out)
         elif self.ticks % IDLE_TELEMETRY_TICKS == 0:  # keep watchers informed (robot gone / waiting)
-            telemetry = self._telemetry(now, _finite_list(self.last_q))
+            q_last = _finite_list(self.last_q)
+            telemetry = self._telemetry(now, q_last if self._active is None else self._expand(q_last, q_last)[0])
         return command, telemetry
+
+    def _expand(self, q: list, qd: list) -> tuple[list, list]:
+        """The robot's full command from the engine's joints: the held joints at rest where held."""
+        q_full, qd_full = list(self._hold), [0.0] * self.n_robot_joints
+        for k, i in enumerate(self._active):
+            q_full[i] = q[k]
+            qd_full[i] = qd[k]
+        return q_full, qd_full
 
     def _telemetry(self, now: float, q_list: list) -> bytes:
         """The encoded TelemetryPayload (fields in its order; checked by the protocol tests)."""
         st, steps, active = self.loop.state, self.steps, self.gesture_active
         return to_json({
-            "v": 1,
-            "session_id": self.session_id,
-            "t": now - self.t_start,
-            "tick": self.ticks,
-            "phase": float(st.phase),
-            "omega": float(st.omega),
+            "v": 1, "session_id": self.session_id, "t": now - self.t_start, "tick": self.ticks,
+            "phase": float(st.phase), "omega": float(st.omega),
             "c_y": _finite_list(st.coupling) if active else [0.0] * self.task_dim,
             "s": float(st.gate) if active and math.isfinite(st.gate) else 0.0,
-            "active_hand": self.active_hand if active else None,
-            "gesture_active": active,
-            "gesture_o": self.gesture_o if active else None,
-            "gesture_d": self.gesture_d if active else None,
-            "gesture_seq": self.gesture_seq,
-            "behaviour_version": steps.behaviour_version,
-            "q": q_list,
-            "x": _finite_list(self.last_x),
-            "coaching": steps.coaching,
-            "pattern": steps.pattern,
-            "robot": self.robot_status,
-            "late_ticks": self.late_ticks,
-        })
+            "active_hand": self.active_hand if active else None, "gesture_active": active,
+            "gesture_o": self.gesture_o if active else None, "gesture_d": self.gesture_d if active else None,
+            "gesture_seq": self.gesture_seq, "behaviour_version": steps.behaviour_version,
+            "q": q_list,  # the robot's joints (held ones too)
+            "x": _finite_list(self.last_x), "coaching": steps.coaching, "pattern": steps.pattern,
+            "robot": self.robot_status, "late_ticks": self.late_ticks,
+        })  # fmt: skip
 
     def publish(self, command: bytes | None, telemetry: bytes | None) -> None:
         """Scheduler thread, without the lock: put what :meth:`finish` encoded."""

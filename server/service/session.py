@@ -4,7 +4,8 @@ A :class:`Session` is built from its stored :class:`~server.store.SessionRow` (a
 when the service restarts) and owns
 
 - ``loop``: the :class:`~server.coaching.session.CoachingLoop` (imitation learned from the
-  robot's default demonstration), stepped by the service's scheduler in its model's batch;
+  session's demonstration: :func:`~server.service.demonstrations.session_demonstration`), on
+  the robot narrowed to the joints that take part, stepped by the scheduler in its model's batch;
 - ``steps``: the :class:`~server.service.steps.StepMachine` (coaching, undo / redo, pattern,
   loading);
 - ``runtime``: the :class:`~server.service.runtime.SessionRuntime` (gestures, robot link,
@@ -24,12 +25,12 @@ from dataclasses import asdict, replace
 
 import numpy as np
 
-from server.models.demos import default_demonstration
 from server.models.robots import load_robot
 from server.coaching.calibration import Calibration
 from server.coaching.limiter import JointLimits
-from server.coaching.parameters import EngineParameters, GestureParameters, LearningParameters, paper_coupling
+from server.coaching.parameters import EngineParameters, GestureParameters, LearningParameters, coupling_defaults
 from server.coaching.session import CoachingLoop
+from server.service.demonstrations import narrowed, session_demonstration
 from server.service.runtime import SessionRuntime
 from server.service.steps import StepError, StepMachine
 from server.store import SessionRow
@@ -47,9 +48,10 @@ def hash_token(token: str) -> str:
     return hashlib.sha256(token.encode("utf-8")).hexdigest()
 
 
-def engine_parameters(model: str, params: dict, control_period: float) -> EngineParameters:
-    """EngineParameters for a robot ``model`` from a session's stored ``params`` dict."""
-    coupling = paper_coupling(model)
+def engine_parameters(model: str, params: dict, control_period: float, reach: float | None = None) -> EngineParameters:
+    """EngineParameters for a robot ``model`` (of ``reach`` metres) from a session's stored ``params``
+    dict; the coupling parameters not given are ``coupling_defaults(model, reach)``."""
+    coupling = coupling_defaults(model, reach)
     c = {k: v for k, v in (params.get("coupling") or {}).items() if v is not None}
     if c:
         coupling = replace(coupling, **c)
@@ -85,11 +87,16 @@ class Session:
         self.created_at = row.created_at
         self.token_hash = row.token_hash
         self.lock = lock
-        self.engine_parameters = engine_parameters(row.model, row.params, control_period)
-        self.robot = robot if robot is not None else load_robot(row.model)  # the scheduler's
-        self.path_robot = load_robot(row.model)  # own Pinocchio data for the RPC / viewer threads
-        self.loop = CoachingLoop.from_demonstration(self.robot, default_demonstration(self.robot),
-                                                    self.engine_parameters)  # fmt: skip
+        full = robot if robot is not None else load_robot(row.model)
+        self.engine_parameters = engine_parameters(row.model, row.params, control_period, full.reach)
+        #: every joint of the robot (states and commands); the engine's robot has the active ones
+        self.joint_names, self.joint_units = list(full.joint_names), list(full.joint_units)
+        self.robot = narrowed(full, row.params)  # the scheduler's
+        self.path_robot = narrowed(load_robot(row.model), row.params)  # own Pinocchio data (RPC, viewer)
+        self.active_joints = list(self.robot.joint_names) if row.params.get("joints") else None
+        self.demonstration_id = row.params.get("demonstration_id")
+        demo = session_demonstration(store, row.model, row.params, self.robot)
+        self.loop = CoachingLoop.from_demonstration(self.robot, demo, self.engine_parameters)
         self.n_joints, self.task_dim = self.robot.n_joints, self.robot.task_dim
         self.dt = float(self.engine_parameters.control_period)
         self.original_weights = self.loop.original_weights.copy()
@@ -236,8 +243,11 @@ class Session:
             session_id=self.id,
             robot_id=self.robot_id,
             model=self.model,
-            n_joints=self.n_joints,
-            joint_names=list(self.robot.joint_names),
+            n_joints=len(self.joint_names),
+            joint_names=list(self.joint_names),
+            active_joints=self.active_joints,
+            joint_units=self.joint_units,
+            demonstration_id=self.demonstration_id,
             task_dim=self.task_dim,
             created_at=self.created_at,
             late_tick_share=fields["late_ticks"] / max(fields["ticks"], 1),

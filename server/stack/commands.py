@@ -16,6 +16,8 @@ from typing import Optional
 import typer
 
 HOST = "127.0.0.1"
+#: The supervisor's view of its children (restarts, last exits), in the data dir; /api/health shows it.
+STATUS_FILE = "stack-status.json"
 
 
 def _dmp_coach(*args: str) -> list[str]:
@@ -23,9 +25,46 @@ def _dmp_coach(*args: str) -> list[str]:
     return [sys.executable, "-m", "server.cli", *args]
 
 
+def parse_robots(text: str) -> dict[str, str]:
+    """Robot id -> model of ``up --robots``: a built-in name (its own id), ``urdf:PATH#FRAME``
+    (id: the URDF file's stem) or ``ID=MODEL``. Raises ``ValueError`` with a one-line message."""
+    import re
+
+    from server.models.robots import ROBOT_NAMES, RobotError, load_robot
+    from server.wire import keys
+
+    robots: dict[str, str] = {}
+    for item in (r.strip() for r in text.split(",")):
+        if not item:
+            continue
+        rid, _, model = item.partition("=") if "=" in item.partition("urdf:")[0] else ("", "", item)
+        if not rid:
+            stem = model[len("urdf:"):].partition("#")[0] if model.startswith("urdf:") else model
+            rid = re.sub(r"[^A-Za-z0-9_-]", "_", Path(stem).stem if model.startswith("urdf:") else stem)[:64]
+        if model.partition("#")[0] not in ROBOT_NAMES and not model.startswith("urdf:"):
+            raise ValueError(f"unknown robot {model!r}; known: {', '.join(ROBOT_NAMES)}, or urdf:PATH#FRAME")
+        if not keys.valid_id(rid):
+            raise ValueError(f"robot id {rid!r} is not valid ([A-Za-z0-9_-]); give one as ID=MODEL")
+        if rid in robots:
+            raise ValueError(f"--robots lists robot {rid} twice (give another id as ID=MODEL)")
+        try:
+            load_robot(model)  # a missing file or frame is said now, not by a sim that dies
+        except RobotError as exc:
+            raise ValueError(str(exc)) from None
+        robots[rid] = model
+    if not robots:
+        raise ValueError("--robots names no robot")
+    return robots
+
+
 def build_plan(*, data_dir: Path, api_port: int, zenoh_port: int, robots: list[str], meshcat: bool,
-               meshcat_port: int, service_id: str = "main", open_fabric: bool = False):
+               meshcat_port: int, service_id: str = "main", open_fabric: bool = False,
+               models: dict[str, str] | None = None, ros2_port: int | None = None):
     """The children of ``up``, in start order (a list of ``ChildSpec``).
+
+    ``ros2_port`` (``up --ros2``): an open zenoh router on that port plays rmw_zenohd, each
+    robot is a simulated ROS 2 arm there (``sim --ros2``, namespace ``/<id>``) and a driver
+    (``dmp-coach ros2``) brings it onto the coach fabric (docs/ros2.md).
 
     Every child takes its zenoh identity from the credentials in ``data_dir`` (the router its
     dictionary and access control list). ``open_fabric``: the router runs ``--open`` (no
@@ -52,45 +91,78 @@ def build_plan(*, data_dir: Path, api_port: int, zenoh_port: int, robots: list[s
     plan = [
         ChildSpec("router", _dmp_coach("router", "--listen", endpoint, "--data-dir", str(data_dir),
                                        *(["--open"] if open_fabric else [])), env=clean,
-                  ready=lambda: port_open(HOST, zenoh_port), ready_timeout=30),
-        ChildSpec("service", _dmp_coach(*service), env=clean),
+                  ready=lambda: port_open(HOST, zenoh_port), ready_timeout=30, ready_line="zenoh router listening"),
+        ChildSpec("service", _dmp_coach(*service), env=clean, ready_line=f"service {service_id} ready"),
     ]
-    for name in robots:
-        plan.append(ChildSpec(f"sim {name}", _dmp_coach("sim", "--robot", name, "--id", name,
-                                                         "--connect", endpoint, "--data-dir", str(data_dir)), env=clean))
+    if ros2_port is not None:
+        plan += _ros2_children(robots, models or {}, endpoint, data_dir, ros2_port, clean)
+        robots_simulated: list[str] = []
+    else:
+        robots_simulated = robots
+    for name in robots_simulated:  # robot ids; their model is ``models[name]`` (default: the id, a built-in name)
+        plan.append(ChildSpec(f"sim {name}", _dmp_coach("sim", "--robot", (models or {}).get(name, name), "--id", name,
+                                                         "--connect", endpoint, "--data-dir", str(data_dir)), env=clean,
+                              ready_line=f"robot {name} ("))
     plan.append(ChildSpec("api", _dmp_coach("api", "--connect", endpoint, "--host", HOST,
                                             "--port", str(api_port), "--service-id", service_id,
-                                            "--data-dir", str(data_dir)), env=clean,
-                          ready=everything_up, ready_timeout=180))
+                                            "--data-dir", str(data_dir)),
+                          env={**clean, "DMP_COACH_SUPERVISOR_STATUS": str(data_dir / STATUS_FILE)},
+                          ready=everything_up, ready_timeout=180, ready_line="Application startup complete"))
     return plan
+
+
+def ros2_namespace(robot_id: str) -> str:
+    """The ROS 2 namespace of a robot of ``up --ros2``: ``/<id>`` with ``-`` as ``_``."""
+    import re
+
+    ns = re.sub(r"[^A-Za-z0-9_]", "_", robot_id)
+    return "/" + (ns if not ns[0].isdigit() else f"r_{ns}")
+
+
+def _ros2_children(robots: list[str], models: dict[str, str], endpoint: str, data_dir: Path, port: int,
+                   env: dict) -> list:
+    """``up --ros2``: the ROS 2 router, then per robot its simulated arm and its driver."""
+    from server.stack.supervisor import ChildSpec, port_open
+
+    ros_ep = f"tcp/{HOST}:{port}"
+    children = [ChildSpec("ros2 router", _dmp_coach("router", "--open", "--listen", ros_ep), env=env,
+                          ready=lambda: port_open(HOST, port), ready_timeout=30, ready_line="zenoh router listening")]
+    for name in robots:
+        ns = ros2_namespace(name)
+        children.append(ChildSpec(f"sim {name}", _dmp_coach("sim", "--ros2", "--robot", models.get(name, name), "--id", name,
+                                                             "--ros-connect", ros_ep, "--namespace", ns), env=env,
+                                  ready_line=f"ROS 2 arm {name} ("))
+        children.append(ChildSpec(f"ros2 {name}", _dmp_coach("ros2", "--robot-id", name, "--ros-connect", ros_ep,
+                                                              "--namespace", ns, "--connect", endpoint,
+                                                              "--data-dir", str(data_dir)), env=env,
+                                  ready_line=f"robot {name} ("))
+    return children
 
 
 def up(
     data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="behaviours database and zenoh credentials (created at the first start) [DMP_COACH_DATA_DIR]"),
     api_port: Optional[int] = typer.Option(None, "--api-port", help="API and dashboard port [8000]", min=1, max=65535),
     zenoh_port: Optional[int] = typer.Option(None, "--zenoh-port", help="zenoh router port [7447]", min=1, max=65535),
-    robots: Optional[str] = typer.Option(None, "--robots", help="robot models to simulate, comma-separated [planar3,talos_left_arm]"),
+    robots: Optional[str] = typer.Option(None, "--robots", help="robots to simulate, comma-separated: built-in names, urdf:PATH#FRAME (id: the file's stem) or ID=MODEL \\[planar3,talos_left_arm]"),
     no_meshcat: bool = typer.Option(False, "--no-meshcat", help="do not start Meshcat viewers"),
     meshcat_port: Optional[int] = typer.Option(None, "--meshcat-port", help="first Meshcat port (one per session) [7000]", min=1, max=65535),
+    ros2: bool = typer.Option(False, "--ros2", help="the robots ROS 2-style: a ROS 2 zenoh router, each robot a simulated ros2_control arm on it and a `dmp-coach ros2` driver (docs/ros2.md)"),
+    ros2_port: int = typer.Option(7448, "--ros2-port", help="with --ros2: the ROS 2 router's port (rmw_zenohd's default 7447 is the coach router's)", min=1, max=65535),
 ) -> None:
     """Start the embedded default (router, service, simulated robots, API) until Ctrl-C."""
-    from server.models.robots import ROBOT_NAMES
     from server.settings import get_settings
     from server.stack.supervisor import ChildDied, Supervisor, port_free
 
     settings = get_settings(data_dir=data_dir, api_port=api_port, meshcat_port=meshcat_port,
                             default_robots=robots)
     zport = zenoh_port if zenoh_port is not None else int(settings.zenoh_listen.rsplit(":", 1)[-1])
-    names = [r.strip() for r in settings.default_robots.split(",") if r.strip()]
-    bad = [r for r in names if r not in ROBOT_NAMES]  # a built-in name is also a valid robot id
-    if bad or not names:
-        typer.echo(f"error: unknown robot(s) {', '.join(bad) or '(none given)'}; known: {', '.join(ROBOT_NAMES)}",
-                   err=True)
+    try:
+        models = parse_robots(settings.default_robots)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2)
-    if len(set(names)) != len(names):
-        typer.echo("error: --robots lists a robot twice", err=True)
-        raise typer.Exit(2)
-    for what, port in (("zenoh", zport), ("API", settings.api_port)):
+    names = list(models)
+    for what, port in (("zenoh", zport), ("API", settings.api_port), *((("ros2", ros2_port),) if ros2 else ())):
         if not port_free(HOST, port):
             typer.echo(f"error: {HOST}:{port} ({what}) is in use - is dmp-coach already running? "
                        f"(choose another with --{what.lower()}-port)", err=True)
@@ -105,13 +177,23 @@ def up(
         typer.echo(f"error: cannot set up the zenoh credentials in {data}: {exc}", err=True)
         raise typer.Exit(1)
     meshcat = settings.meshcat_enabled and not no_meshcat
+    from server.store.db import DB_NAME
+    from server.store.integrity import StoreDamaged, check_or_raise
 
-    sup = Supervisor(name_width=max(len(f"sim {n}") for n in names + ["service"]))
+    if (data / DB_NAME).exists():  # the service would refuse it: say so before starting anything
+        try:
+            check_or_raise(data / DB_NAME)
+        except StoreDamaged as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(1)
+
+    sup = Supervisor(name_width=max(len(f"ros2 {n}") for n in names + ["service"]), status_file=data / STATUS_FILE)
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: sup.request_stop())
     plan = build_plan(data_dir=data, api_port=settings.api_port, zenoh_port=zport, robots=names,
-                      meshcat=meshcat, meshcat_port=settings.meshcat_port, service_id=settings.service_id)
+                      meshcat=meshcat, meshcat_port=settings.meshcat_port, service_id=settings.service_id,
+                      models=models, ros2_port=ros2_port if ros2 else None)
     code = 0
     try:
         for spec in plan:
@@ -127,7 +209,8 @@ def up(
                 f"  API docs   {base}/docs",
                 f"  zenoh      tcp/{HOST}:{zport} (authenticated, access control on)",
                 f"  observer   {client_config} (read-only zenoh client config)",
-                f"  robots     {', '.join(names)}",
+                f"  robots     {', '.join(names)}" + (f" (ROS 2 arms on tcp/{HOST}:{ros2_port}, namespaces "
+                                                       f"{', '.join(ros2_namespace(n) for n in names)})" if ros2 else ""),
                 f"  data       {data}",
             ]
             if meshcat:

@@ -11,12 +11,15 @@ structured field is JSON text as well. The store is thread-safe (one connection,
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from server.store.integrity import check_or_raise
 
 SCHEMA_VERSION = 1
 DB_NAME = "dmp-coach.sqlite3"
@@ -61,6 +64,15 @@ CREATE TABLE IF NOT EXISTS behaviours (
     weights TEXT NOT NULL,
     parameters TEXT NOT NULL,
     provenance TEXT NOT NULL,
+    created_at REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS demonstrations (
+    id TEXT PRIMARY KEY,
+    robot_id TEXT NOT NULL,
+    model TEXT NOT NULL,
+    meta TEXT NOT NULL,
+    time BLOB NOT NULL,
+    positions BLOB NOT NULL,
     created_at REAL NOT NULL
 );
 """
@@ -135,6 +147,20 @@ def _j(obj) -> str:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False)
 
 
+def _create(path: Path) -> None:
+    """A new database with the schema, made under another name and renamed into place: a file
+    named ``path`` always holds the schema, so one without it was emptied (refused at start)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.new")
+    tmp.unlink(missing_ok=True)
+    db = sqlite3.connect(tmp, isolation_level=None)
+    try:
+        db.executescript(_SCHEMA)
+        db.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+    finally:
+        db.close()
+    os.replace(tmp, path)
+
+
 class Store:
     """The service's database (``Store(data_dir)``; ``close()`` when done)."""
 
@@ -143,6 +169,10 @@ class Store:
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.data_dir / DB_NAME
         self._lock = threading.RLock()
+        if self.path.exists():  # never start on a damaged or emptied database (docs/store.md)
+            check_or_raise(self.path)
+        else:
+            _create(self.path)
         self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=30.0)
         self._db.row_factory = sqlite3.Row
         mode = self._db.execute("PRAGMA journal_mode=WAL").fetchone()[0]
@@ -238,6 +268,21 @@ class Store:
         with self._lock:
             rows = self._db.execute("SELECT * FROM sessions ORDER BY created_at").fetchall()
         return [self._session(r) for r in rows]
+
+    def readable_sessions(self) -> tuple[list[SessionRow], list[dict]]:
+        """The sessions whose row can be read, and for every other one what is known of it
+        (``session_id``, ``robot_id``, ``model``, ``token_hash``, ``error``): the service
+        restores the first and shows the second (health, API) instead of forgetting them."""
+        with self._lock:
+            rows = self._db.execute("SELECT * FROM sessions ORDER BY created_at").fetchall()
+        good, bad = [], []
+        for r in rows:
+            try:
+                good.append(self._session(r))
+            except (ValueError, TypeError, KeyError) as exc:
+                bad.append({"session_id": str(r["id"]), "robot_id": str(r["robot_id"]), "model": str(r["model"]),
+                            "token_hash": str(r["token_hash"]), "error": f"its stored row is unreadable: {exc}"})
+        return good, bad
 
     @staticmethod
     def _session(r) -> SessionRow:

@@ -33,6 +33,7 @@ class Operation:
 
 
 _S = "/api/sessions/{sid}"
+_D = "/api/robots/{rid}/demonstrations"
 
 OPERATIONS: dict[str, Operation] = {
     op.name: op
@@ -67,6 +68,16 @@ OPERATIONS: dict[str, Operation] = {
                   summary="save an exported behaviour document"),
         Operation("recording.get", "GET", f"{_S}/recording.mcap", timeout_s=20.0,
                   summary="a chunk of the session's MCAP recording"),
+        Operation("demonstration.create", "POST", _D, session=False, timeout_s=60.0,
+                  summary="store a demonstration (samples) for a robot, its frequency and periods extracted"),
+        # the recording itself lasts up to MAX_RECORD_S (120 s), then the extraction
+        Operation("demonstration.record", "POST", f"{_D}/record", session=False, timeout_s=200.0,
+                  summary="record the live robot's joint states and store them as a demonstration"),
+        Operation("demonstration.list", "GET", _D, session=False, summary="the demonstrations for a robot"),
+        Operation("demonstration.get", "GET", f"{_D}/{{did}}", session=False,
+                  summary="one demonstration with its samples (decimated for plotting)"),
+        Operation("demonstration.delete", "DELETE", f"{_D}/{{did}}", session=False,
+                  summary="delete a demonstration no session learns from"),
     )
 }
 

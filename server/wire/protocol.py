@@ -150,8 +150,35 @@ class CommandPayload(_Input):
         return self
 
 
+#: Why a ROS 2 robot's driver dropped a message (``RobotLink.dropped``; docs/ros2.md, "Faults").
+LINK_DROP_CAUSES = ("cdr", "type_hash", "non_finite", "length", "missing_joint", "other_publisher",
+                    "attachment", "description", "command")
+
+
+class RobotLink(_Input):
+    """How a robot that is not simulated reaches the fabric: a ROS 2 robot's driver (``dmp-coach
+    ros2``, docs/ros2.md) reports its ROS 2 side and the link's figures at the time of the query."""
+
+    kind: Literal["ros2"] = "ros2"
+    domain: int = Field(0, ge=0, le=232)
+    namespace: Annotated[str, StringConstraints(max_length=200)] = ""
+    node: Annotated[str, StringConstraints(max_length=200)] = ""
+    joint_states: Annotated[str, StringConstraints(max_length=400)] = Field(description="JointState topic")
+    commands: Annotated[str, StringConstraints(max_length=400)] = Field(description="Float64MultiArray topic")
+    description: Annotated[str, StringConstraints(max_length=400)] = Field(
+        "", description="where the model came from: the robot_description topic or a URDF file")
+    state_rate_hz: Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=MAX_ABS)] | None = None
+    state_age_s: Annotated[float, Field(allow_inf_nan=False, ge=0.0)] | None = Field(
+        None, description="seconds since the last valid joint state (None: none yet)")
+    states: SeqNo = 0
+    commands_sent: SeqNo = 0
+    dropped: dict[Annotated[str, StringConstraints(max_length=40)], SeqNo] = Field(
+        default_factory=dict, max_length=32, description="dropped messages by cause (LINK_DROP_CAUSES)")
+
+
 class RobotInfo(_Input):
-    """``coach/robot/<rid>/info`` (queryable of the robot): its model and limits."""
+    """``coach/robot/<rid>/info`` (queryable of the robot): its model and limits; ``link`` only
+    for a robot reached through a driver (ROS 2), None for a simulated one."""
 
     v: Literal[1] = _version_field()
     robot_id: Identifier
@@ -161,12 +188,18 @@ class RobotInfo(_Input):
     lower: JointVector
     upper: JointVector
     velocity_limit: JointVector
+    active_joints: list[Name] | None = Field(None, max_length=MAX_JOINTS, description=(
+        "the joints coaching moves (`sim --joints`); the others are held; null: every joint"))
+    link: RobotLink | None = None
 
     @model_validator(mode="after")
     def _dimensions(self):
         for name in ("joint_names", "lower", "upper", "velocity_limit"):
             if len(getattr(self, name)) != self.n_joints:
                 raise ValueError(f"{name} has {len(getattr(self, name))} entries, expected n_joints={self.n_joints}")
+        unknown = sorted(set(self.active_joints or ()) - set(self.joint_names))
+        if unknown:
+            raise ValueError(f"active_joints names joints the robot does not have: {', '.join(unknown)}")
         return self
 
 
@@ -281,6 +314,11 @@ class SessionState(_Model):
     joint_names: list[str]
     task_dim: int
     created_at: float
+    active_joints: list[str] | None = Field(None, description="the joints coaching moves (weights, limits and "
+                                            "limiter hits are of these, in this order); null: every joint")
+    joint_units: list[str] = Field(default_factory=list, description='"rad" or "m" per joint of joint_names')
+    demonstration_id: str | None = Field(None, description="the stored demonstration learned (null: built-in "
+                                         "or default movement)")
     robot: RobotStatus
     commanding: bool
     coaching: CoachingStatus
@@ -386,6 +424,12 @@ class SessionCreate(_Request):
     robot_id: Identifier
     learner: Literal["per_kernel", "global"] | None = None
     behaviour_id: Identifier | None = Field(None, description="start from a saved behaviour's weights")
+    demonstration_id: Identifier | None = Field(None, description=(
+        "learn from this stored demonstration (default: the robot's built-in one, or a small circle "
+        "around its measured pose)"))
+    joints: list[Name] | None = Field(None, min_length=1, max_length=MAX_JOINTS, description=(
+        "the joints the coaching moves; the others are held where the robot is (default: the robot's "
+        "active joints, else all)"))
     coupling: CouplingSettings | None = None
     gesture: GestureSettings | None = None
 
@@ -417,6 +461,36 @@ class CalibrationRequest(_Request):
 
 class BehaviourSave(_Request):
     name: Name
+
+
+#: Largest number of samples of a demonstration sent through the fabric (an upload's arrays
+#: must fit one RPC: ``server.api.routers.demonstrations`` averages longer ones down to it).
+MAX_DEMO_SAMPLES = 20_000
+#: ... and at most this many numbers (time and positions; about 800 kB of JSON at 6 decimals).
+MAX_DEMO_VALUES = 80_000
+#: Shortest and longest recording of a live robot, seconds.
+MIN_RECORD_S, MAX_RECORD_S = 2.0, 120.0
+
+
+class DemonstrationUpload(_Request):
+    """A demonstration given as samples: ``time`` (s) and ``positions`` (one row per sample, one
+    column per joint of the robot, rad or m); ``joints`` names the joints that take part (the
+    others may stay still); ``frequency_hz`` null: extracted."""
+
+    time: list[Finite] = Field(min_length=2, max_length=MAX_DEMO_SAMPLES)
+    positions: list[JointVector] = Field(min_length=2, max_length=MAX_DEMO_SAMPLES)
+    frequency_hz: Positive | None = None
+    joints: list[Name] | None = Field(None, min_length=1, max_length=MAX_JOINTS)
+    name: Name | None = None
+
+
+class DemonstrationRecord(_Request):
+    """Record the live robot's joint states for ``duration_s`` and learn from them."""
+
+    duration_s: Annotated[float, Field(allow_inf_nan=False, ge=MIN_RECORD_S, le=MAX_RECORD_S)]
+    frequency_hz: Positive | None = None
+    joints: list[Name] | None = Field(None, min_length=1, max_length=MAX_JOINTS)
+    name: Name | None = None
 
 
 #: Largest number of kernels per joint in a behaviour document.

@@ -142,7 +142,7 @@ def drags(coach, talos_stack) -> dict:
             p.wait(timeout=10)
     page.get_by_test_id("btn-stop").click(no_wait_after=True)
     expect(page.get_by_test_id("chip-coaching")).to_have_attribute("data-value", "off", timeout=SLOW_MS)
-    (i_sent, i_recv, i_held, _), (l_sent, l_recv, l_held, _) = out["idle"], out["loaded"]
+    (_, i_recv, i_held, _), (_, l_recv, l_held, _) = out["idle"], out["loaded"]
     print(f"\ngestures delivered in a {DRAG_S:.0f} s drag: idle {i_recv} in {i_held:.1f} s ({i_recv / i_held:.0f}/s), "
           f"loaded {l_recv} in {l_held:.1f} s ({l_recv / l_held:.0f}/s): {(l_recv / l_held) / (i_recv / i_held):.0%}")
     return out

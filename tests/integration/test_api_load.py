@@ -23,7 +23,6 @@ import time
 
 import httpx
 import pytest
-import zenoh
 from websockets.sync.client import connect as ws_connect
 
 from server.wire import keys

@@ -36,7 +36,7 @@ from tests.support.stack import Stack, commanding_session, wait_until
 pytestmark = pytest.mark.integration
 
 DMP_COACH = str(Path(sys.executable).with_name("dmp-coach"))
-CHANNELS = {"/robot/state", "/robot/command", "/telemetry", "/coach/gesture", "/events"}
+CHANNELS = {"/robot/state", "/robot/command", "/telemetry", "/coach/gesture", "/events"}  # with messages here
 
 
 def _download(c: httpx.Client, sid: str) -> tuple[httpx.Response, dict]:
@@ -52,6 +52,25 @@ def _download(c: httpx.Client, sid: str) -> tuple[httpx.Response, dict]:
             jsonschema.validate(body, json.loads(schema.data))  # the service's payloads fit their schemas
         messages[channel.topic].append((message.log_time, body))
     return r, messages
+
+
+def _check_states_accounted_for(content: bytes, recording: dict) -> None:
+    """Every state between the first and the last recorded one is in the file or listed as missed
+    (by the robot's seq, which is also each state's MCAP sequence)."""
+    reader = make_reader(io.BytesIO(content))
+    seqs, gaps = [], {}
+    for _, channel, message in reader.iter_messages(topics=["/robot/state", "/robot/state_missed"]):
+        body = json.loads(message.data)
+        if channel.topic == "/robot/state":
+            assert message.sequence == body["seq"] & 0xFFFFFFFF
+            seqs.append(body["seq"])
+        else:
+            gaps[body["first_seq"]] = body["last_seq"]
+    for before, after in zip(seqs, seqs[1:]):
+        assert after == before + 1 or gaps.get(before + 1) == after - 1, (before, after)
+    missed = sum(last - first + 1 for first, last in gaps.items())
+    counters = {m.name: m.metadata for m in reader.iter_metadata()}["recording"]
+    assert int(counters["missed_states"]) == missed <= recording["missed_states"]
 
 
 def test_a_coached_session_downloads_as_mcap_with_every_channel(tmp_path):
@@ -87,6 +106,7 @@ def test_a_coached_session_downloads_as_mcap_with_every_channel(tmp_path):
         assert f'filename="{sid}.mcap"' in r.headers["content-disposition"]
         assert int(r.headers["content-length"]) == len(r.content)
         assert set(first) >= CHANNELS
+        _check_states_accounted_for(r.content, c.get(f"/api/sessions/{sid}").json()["recording"])
         for topic in CHANNELS:
             assert first[topic], f"no message on {topic}"
         gestures = [body for _, body in first["/coach/gesture"]]

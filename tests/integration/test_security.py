@@ -13,9 +13,7 @@ import json
 import subprocess
 import threading
 import time
-from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 import zenoh
@@ -23,7 +21,7 @@ import zenoh
 from server.wire import keys
 from server.wire.credentials import Credential
 from server.wire.fabric import FabricAuthError, open_session
-from tests.support.stack import DMP_COACH, ROOT, Stack, auth, commanding_session, wait_until
+from tests.support.stack import DMP_COACH, ROOT, Stack, commanding_session, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -256,7 +254,7 @@ def test_strict_inputs_on_every_door(fabric):
                  {"gestures": [{**GOOD, "o": [True, -0.6]}]}, {"gestures": [GOOD], "extra": 1}):
         r = client.post(f"/api/sessions/{sid}/gestures", json=body)
         assert r.status_code == 422, (body, r.text)
-    r = client.post(f"/api/sessions", json={"robot_id": "r1", "force": 99})
+    r = client.post("/api/sessions", json={"robot_id": "r1", "force": 99})
     assert r.status_code == 422 and "force" in r.json()["detail"]
     pts = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]]
     r = client.post(f"/api/sessions/{sid}/calibration",

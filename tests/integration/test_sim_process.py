@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -127,19 +128,33 @@ def alive_robots(session) -> set[str]:
     return {str(r.ok.key_expr) for r in session.liveliness().get(keys.ALIVE_ROBOTS, timeout=2.0) if r.ok}
 
 
+#: The sim's last log line: "... N commands accepted, M dropped".
+FINAL_COUNTS = re.compile(r"(\d+) commands accepted, (\d+) dropped")
+
+
+def hostile(put, i: int) -> None:
+    """Invalid commands of every kind: garbage, NaN, wrong size, now and then a huge one."""
+    put(b"{not json")
+    put(b'{"v":1,"seq":1,"t":0,"q":[NaN,0,0],"qd":[0,0,0]}')
+    put(json.dumps({"v": 1, "seq": i, "t": 0.0, "q": [0.0] * 4, "qd": [0.0] * 4}))
+    if i % 50 == 0:
+        put(b"[" * 200_000)
+
+
 def test_sim_publishes_answers_and_goes_away(endpoint, client):
+    """What the sim promises, on its states and its counters (no timing): invalid commands never
+    move it; a valid one among invalid ones in the same tick is followed (docs/simulator.md,
+    "Commands per robot tick"); without commands it comes to rest; every drop is counted."""
     rid = "simtest1"
     states = States(client, rid)
     proc = start_sim(endpoint, "planar3", rid)
     try:
         assert wait_for(lambda: states.count() > 50), proc.stderr.read() if proc.poll() is not None else "no states"
-        # ~500 Hz, loosely.
-        n0, t0 = states.count(), time.monotonic()
-        time.sleep(2.0)
-        rate = (states.count() - n0) / (time.monotonic() - t0)
-        assert rate > 200, rate
+        seqs = [x.seq for x in states.all()]
+        assert all(b > a for a, b in zip(seqs, seqs[1:]))
         s = states.last()
         assert len(s.q) == 3 and np.all(np.isfinite(s.q))
+        q0 = np.array(s.q)
 
         # Info queryable.
         replies = [r.ok for r in client.get(keys.robot_info(rid), timeout=5.0) if r.ok]
@@ -150,30 +165,39 @@ def test_sim_publishes_answers_and_goes_away(endpoint, client):
         # Liveliness token.
         assert keys.alive_robot(rid) in wait_for(lambda: keys.alive_robot(rid) in alive_robots(client) and alive_robots(client))
 
-        # Hostile publishers: far targets, garbage, NaN, wrong size, huge payloads.
+        # Invalid commands only: the robot does not move.
         put = commander(client, rid)
-        for i in range(400):
+        for i in range(100):
+            hostile(put, i)
+        mark = states.count()
+        assert wait_for(lambda: states.count() > mark + 20)  # states published after all of them
+        for x in states.all():
+            np.testing.assert_array_equal(x.q, q0)
+            np.testing.assert_array_equal(x.qd, 0.0)
+
+        # Far targets (clamped to the limits) among invalid commands, the valid one last of each
+        # burst, until the robot has moved towards them.
+        target = np.array([np.pi, -np.pi, np.pi])
+        i = 0
+
+        def moved() -> bool:
+            nonlocal i
+            i += 1
+            hostile(put, i)
             put(json.dumps({"v": 1, "seq": i, "t": 0.0, "q": [100.0, -100.0, 100.0], "qd": [1e5, -1e5, 1e5]}))
-            put(b"{not json")
-            put(b'{"v":1,"seq":1,"t":0,"q":[NaN,0,0],"qd":[0,0,0]}')
-            put(json.dumps({"v": 1, "seq": i, "t": 0.0, "q": [0.0] * 4, "qd": [0.0] * 4}))
-            if i % 50 == 0:
-                put(b"[" * 200_000)
-            time.sleep(0.002)
+            q = np.array(states.last().q)
+            return bool(np.all(np.sign(q - q0) == np.sign(target - q0)) and np.all(np.abs(q - q0) > 0.05))
+
+        assert wait_for(moved, timeout=60, step=0.002), (q0, states.last().q)
         put.undeclare()
-        # commands stopped: the robot holds (100 ms after the last valid one)
-        wait_for(lambda: (last := states.all()) and np.allclose(last[-1].qd, 0.0, atol=1e-9))
+        # commands stopped: the robot comes to rest (it brakes 100 ms after the last valid one)
+        assert wait_for(lambda: np.allclose(states.last().qd, 0.0, atol=1e-9), timeout=30)
         seen = states.all()
         q = np.array([x.q for x in seen])
         qd = np.array([x.qd for x in seen])
         assert np.all(np.isfinite(q)) and np.all(np.isfinite(qd))
         assert np.all(np.abs(q) <= np.pi + 1e-9)
         assert np.all(np.abs(qd) <= 10.0 + 1e-9)
-        # It moved towards the (clamped) limits the commands asked for, and holds now that they
-        # stopped (how far it got in the time it had is the tracking model's business).
-        target = np.array([np.pi, -np.pi, np.pi])
-        assert np.all(np.sign(np.array(seen[-1].q) - seen[0].q) == np.sign(target - seen[0].q)), (seen[0].q, seen[-1].q)
-        np.testing.assert_allclose(seen[-1].qd, 0.0, atol=1e-9)
         assert proc.poll() is None, "the sim crashed"
     finally:
         rc = stop(proc, signal.SIGTERM)
@@ -181,6 +205,10 @@ def test_sim_publishes_answers_and_goes_away(endpoint, client):
     assert rc == 0
     err = proc.stderr_text
     assert "dropped a command" in err and "Traceback" not in err
+    counts = FINAL_COUNTS.search(err)
+    assert counts, err[-2000:]
+    accepted, dropped = map(int, counts.groups())
+    assert accepted >= 1 and dropped >= 1, counts.group(0)
     # The token disappears with the process.
     assert wait_for(lambda: keys.alive_robot(rid) not in alive_robots(client), timeout=10)
 

@@ -126,7 +126,7 @@ def test_the_router_enforces_the_list(router):
     assert list(service.get(keys.service_rpc("main"), payload=b"{}", timeout=1.0)) == []
     assert got["queries"] == []  # the observer's queryable was refused
     assert list(observer.get(keys.robot_session("a"), timeout=1.0)) == []  # the observer may not query
-    with pytest.raises(FabricAuthError, match=f"refused user 'robot'"):
+    with pytest.raises(FabricAuthError, match="refused user 'robot'"):
         open_session(ep, user="robot", password="wrong")
     with pytest.raises(FabricAuthError, match="without credentials"):
         open_session(ep)

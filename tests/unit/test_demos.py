@@ -10,6 +10,7 @@ from server.models.demos import (
     Demonstration,
     DemonstrationError,
     default_demonstration,
+    demonstration_from_samples,
     load_demonstration,
     planar_circle,
     save_demonstration,
@@ -128,7 +129,7 @@ def test_default_demonstrations(planar, talos, planar_demo, talos_demo, tmp_path
         '<joint name="j" type="revolute"><parent link="a"/><child link="b"/>'
         '<axis xyz="0 0 1"/><limit lower="-1" upper="1" velocity="1" effort="1"/></joint></robot>'
     )
-    with pytest.raises(DemonstrationError, match="no default demonstration"):
+    with pytest.raises(DemonstrationError, match="no default movement .*reach 0"):
         default_demonstration(load_robot(f"urdf:{urdf}#b"))
 
 
@@ -194,7 +195,7 @@ def _bad_cases(tmp_path):
     rows_back = [list(r) for r in GOOD]
     rows_back[7][0] = rows_back[6][0]
     rows_gap = [[r[0] + (0.05 if k >= 12 else 0.0)] + r[1:] for k, r in enumerate(GOOD)]
-    rows_still = [[r[0], r[1], 0.25] for r in GOOD]
+    rows_still = [[r[0], 0.5, 0.25] for r in GOOD]
     (tmp_path / "garbage.npz").write_bytes(b"not a zip file")
     np.savez(tmp_path / "keys.npz", a=np.zeros(3))
     np.savez(tmp_path / "wrongjoints.npz", time=np.arange(20.0), positions=np.zeros((20, 5)))
@@ -215,7 +216,7 @@ def _bad_cases(tmp_path):
         "too few": (_csv(tmp_path / "few.csv", GOOD[: MIN_SAMPLES - 1]), f"need at least {MIN_SAMPLES}"),
         "not increasing": (_csv(tmp_path / "back.csv", rows_back), "not strictly increasing at sample 7"),
         "gap": (_csv(tmp_path / "gap.csv", rows_gap), r"gap of 0\.06 s at t = 0\.11 s \(sample 12\)"),
-        "still joint": (_csv(tmp_path / "still.csv", rows_still), r"joint 2 never moves \(constant 0\.25\)"),
+        "frozen robot": (_csv(tmp_path / "still.csv", rows_still), r"the robot never moves \(no active joint changes: joint 1, joint 2\)"),
         "binary": (tmp_path / "binary.csv", "unreadable CSV"),
         "garbage npz": (tmp_path / "garbage.npz", "unreadable NPZ"),
         "npz keys": (tmp_path / "keys.npz", "needs arrays 'time' and 'positions'"),
@@ -227,7 +228,7 @@ def _bad_cases(tmp_path):
 
 CASES = [
     "missing", "extension", "empty", "header only", "text in data", "joint count", "header count",
-    "ragged", "non-finite", "too few", "not increasing", "gap", "still joint", "binary", "garbage npz", "npz keys",
+    "ragged", "non-finite", "too few", "not increasing", "gap", "frozen robot", "binary", "garbage npz", "npz keys",
     "npz joints", "npz nan", "npz complex",
 ]
 
@@ -272,3 +273,95 @@ def test_demonstration_validates():
         Demonstration(np.arange(5.0), np.zeros((4, 2)), None, False)
     with pytest.raises(DemonstrationError, match="strictly increasing"):
         Demonstration(np.array([0.0, 1.0, 1.0]), np.zeros((3, 2)), None, False)
+
+
+# ------------------------------------------------------------ the common check, joint names
+
+WAVE_T = np.arange(400) * 0.01  # 4 s at 100 Hz
+
+
+def _wave(n_joints=3, still=()):
+    q = np.column_stack([np.sin(2 * np.pi * 0.5 * WAVE_T + j) for j in range(n_joints)])
+    for j in still:
+        q[:, j] = 0.02
+    return q
+
+
+def test_samples_become_a_recording():
+    demo = demonstration_from_samples(WAVE_T + 3.0, _wave(), frequency_hz=0.5, name="rec")
+    np.testing.assert_allclose(demo.time, WAVE_T, atol=1e-12)
+    assert demo.frequency_hz == 0.5 and not demo.periodic and demo.name == "rec"
+
+
+def test_still_joints_outside_the_active_ones_and_single_still_joints_are_taken():
+    q = _wave(3, still=(2,))
+    assert demonstration_from_samples(WAVE_T, q, active=[0, 1]).n_joints == 3
+    assert demonstration_from_samples(WAVE_T, q).n_joints == 3  # a wrist that does not move the hand
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(positions=_wave(3, still=(0, 1, 2))), r"the robot never moves \(no active joint changes: joint 1 \(a\), joint 2 \(b\)"),
+        (dict(positions=_wave(3, still=(1,)), active=[1]), r"the robot never moves .*joint 2 \(b\)"),
+        (dict(active=[0, 3]), r"active joints must be distinct indices in 0\.\.2, got \[0, 3\]"),
+        (dict(active=[1, 1]), "distinct indices"),
+        (dict(active=[]), "distinct indices"),
+        (dict(active="ab"), "must be joint indices"),
+        (dict(time=np.r_[WAVE_T[:200], WAVE_T[200:] + 0.5]), r"gap of 0\.51 s at t = 1\.99 s \(sample 200\)"),
+        (dict(positions=np.where(np.arange(1200).reshape(400, 3) == 700, np.inf, _wave())), "non-finite positions at sample 233"),
+        (dict(positions=_wave()[:, :2]), "3 joint names"),
+        (dict(positions=_wave()[:300]), r"need time \(T,\) and positions \(T, n_joints\)"),
+        (dict(positions=[["a"] * 3] * 400), "arrays of real numbers"),
+        (dict(frequency_hz=0.2), r"0\.80 periods of 0\.2 Hz; record at least 2"),
+        (dict(frequency_hz=-1.0), "positive number of Hz"),
+    ],
+)
+def test_bad_samples_are_refused_with_what_to_do(kwargs, message):
+    args = dict(time=WAVE_T, positions=_wave(), joint_names=["a", "b", "c"]) | kwargs
+    time, positions = args.pop("time"), args.pop("positions")
+    with pytest.raises(DemonstrationError, match=message) as info:
+        demonstration_from_samples(time, positions, **args)
+    assert "\n" not in str(info.value)
+
+
+def test_a_file_naming_the_robots_joints_in_another_order_is_reordered(tmp_path):
+    demo = demonstration_from_samples(WAVE_T, _wave(), frequency_hz=0.5)
+    path = tmp_path / "named.csv"
+    save_demonstration(path, demo, joint_names=["c", "a", "b"])
+    assert path.read_text().splitlines()[0] == "time,c,a,b"
+    loaded = load_demonstration(path, 3, joint_names=["a", "b", "c"])
+    np.testing.assert_array_equal(loaded.positions, demo.positions[:, [1, 2, 0]])
+    # without the robot's names the columns are taken as they are
+    np.testing.assert_array_equal(load_demonstration(path, 3).positions, demo.positions)
+
+
+@pytest.mark.parametrize("ext", [".csv", ".npz"])
+def test_a_file_for_another_robot_is_refused_naming_the_mismatch(tmp_path, ext):
+    demo = demonstration_from_samples(WAVE_T, _wave(), frequency_hz=0.5)
+    path = tmp_path / f"ur5{ext}"
+    save_demonstration(path, demo, joint_names=["shoulder_pan_joint", "b", "c"])
+    with pytest.raises(DemonstrationError, match=r"for other joints .*names shoulder_pan_joint, lacks a; "
+                                                   r"this robot's joints are a, b, c"):  # fmt: skip
+        load_demonstration(path, 3, joint_names=["a", "b", "c"])
+    with pytest.raises(DemonstrationError, match="expected 2 joints"):
+        load_demonstration(path, 2, joint_names=["a", "b"])
+
+
+def test_npz_joint_names_round_trip_and_active_joints(tmp_path):
+    q = _wave(3, still=(2,))
+    demo = demonstration_from_samples(WAVE_T, q, active=[0, 1])
+    path = tmp_path / "fingers.npz"
+    save_demonstration(path, demo, joint_names=["a", "b", "finger"])
+    loaded = load_demonstration(path, 3, joint_names=["a", "b", "finger"], active=[0, 1])
+    np.testing.assert_array_equal(loaded.positions, q)
+    with pytest.raises(DemonstrationError, match="2 joint names for 3 joints"):
+        save_demonstration(tmp_path / "x.csv", demo, joint_names=["a", "b"])
+
+
+def test_numbered_headers_are_not_joint_names(tmp_path):
+    rows = np.column_stack([WAVE_T, _wave()])
+    for header in ("time,q1,q2,q3", "t,j_1,j_2,j_3", "time,joint1,joint2,joint3"):
+        path = tmp_path / "numbered.csv"
+        path.write_text(header + "\n" + "\n".join(",".join(repr(float(v)) for v in row) for row in rows) + "\n")
+        np.testing.assert_array_equal(load_demonstration(path, 3, joint_names=["x", "y", "z"]).positions, _wave())

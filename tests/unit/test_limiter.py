@@ -137,7 +137,7 @@ def test_reset_from_any_measured_state_recovers_inside_the_margin(name, data):
     target = limits.lower + np.array(target) * (limits.upper - limits.lower)
     limiter = CommandLimiter(limits)
     limiter.reset(q_meas, qd_meas)
-    q0, qd0 = limiter.state.q[0].copy(), limiter.state.qd[0].copy()
+    q0 = limiter.state.q[0].copy()
     assert np.all((limits.hard_lower <= q0) & (q0 <= limits.hard_upper))
     # The bounds in force start at the margin, widened to the reach of the start's own stop...
     low, high = limiter.state.low[0].copy(), limiter.state.high[0].copy()
@@ -296,7 +296,7 @@ def test_weights_inside_the_bound_keep_the_limit_cycle_inside_the_limits(name, d
 
 
 def test_the_bound_is_tight_weights_beyond_it_leave_the_limits():
-    robot, limits = ROBOTS["planar3"], LIMITS["planar3"]
+    limits = LIMITS["planar3"]
     goal = np.array([0.5, -1.0, 2.0])
     dmp = PeriodicDMP(3, DMPParameters(), goal)
     w_lo, w_hi = limits.weight_bounds(goal, dmp.parameters)

@@ -312,6 +312,70 @@ def test_a_30_s_coaching_session_records_to_under_10_mb(rec, capsys):
     assert size < 10_000_000
 
 
+def _sim_state(seq: int) -> bytes:
+    """A state as the sim publishes it (``robot_sim.sim.state_format``: seq right after v)."""
+    return (b'{"v":1,"seq":%d,"t":%.17g,"q":[0.1,0.2,0.3,0.4,0.5,0.6,0.7],"qd":[0,0,0,0,0,0,0],"x":[0.1,0.2,0.3]}'
+            % (seq, seq * 0.002))
+
+
+def test_missed_states_are_counted_and_recorded_by_the_robots_seq(rec):
+    recorded = [*range(100, 110), *range(113, 120), 250, 251, 5, 6]  # gaps of 3 and 130; a restart at 5
+    for i, seq in enumerate(recorded):
+        t = T0 + i * 0.002
+        rec.state(t, _sim_state(seq) if i % 2 else {**_state(seq), "seq": seq})  # bytes and dicts alike
+        rec.command(t, _command(seq))
+    reader, messages = _read(b"".join(rec.snapshot()))
+    states = [(m.sequence, json.loads(m.data)["seq"]) for _, c, m in messages if c.topic == channels.STATE]
+    assert states == [(seq, seq) for seq in recorded]  # the MCAP sequence is the robot's seq
+    assert [m.sequence for _, c, m in messages if c.topic == channels.COMMAND] == recorded
+    gaps = [(m.log_time, json.loads(m.data)) for _, c, m in messages if c.topic == channels.STATE_MISSED]
+    assert [g for _, g in gaps] == [{"first_seq": 110, "last_seq": 112, "missed": 3, "missed_total": 3},
+                                    {"first_seq": 120, "last_seq": 249, "missed": 130, "missed_total": 133}]
+    assert gaps[0][0] == round((T0 + 10 * 0.002) * 1e9)  # logged with the state that ends the gap
+    stats = rec.stats()
+    assert (stats["missed_states"], stats["state_gaps"], stats["state_seq_restarts"]) == (133, 2, 1)
+    counters = {m.name: m.metadata for m in reader.iter_metadata()}["recording"]
+    assert counters["missed_states"] == "133"  # the file itself says so
+    summary = reader.get_summary()
+    for channel in summary.channels.values():  # channel ids come from the channel list
+        assert channels.CHANNEL_IDS[channel.topic] == channel.id
+
+
+def test_the_configuration_is_written_at_start_and_at_each_step(tmp_path):
+    start = {"learner": "per_kernel", "coupling": {"gamma": 10.0, "eta": 10.0, "r_m": 0.15, "beta": -3.18},
+             "gesture": {"xi": 0.1}, "weights": np.arange(14.0).reshape(7, 2), "behaviour_version": 0}
+    rec = SessionRecorder(tmp_path, "s-conf", robot=ROBOT, configuration=start)
+    try:
+        rec.configuration(rec.started_at + 1.0, {**start, "reason": "step", "weights": np.ones((7, 2)), "behaviour_version": 1,
+                                     "step": {"id": 1, "kind": "coaching"}})
+        rec.configuration(rec.started_at + 2.0, {"reason": "step", "weights": [[float("nan")]]})  # refused, counted
+        reader, messages = _read(b"".join(rec.snapshot()))
+        bodies = [json.loads(m.data) for _, c, m in messages if c.topic == channels.CONFIGURATION]
+        schema = json.loads(reader.get_summary().schemas[channels.CHANNEL_IDS[channels.CONFIGURATION]].data)
+        for body in bodies:
+            jsonschema.validate(body, schema)
+        assert [b["reason"] for b in bodies] == ["start", "step"]
+        assert bodies[0]["weights"] == np.arange(14.0).reshape(7, 2).tolist() and bodies[1]["weights"][0] == [1.0, 1.0]
+        assert bodies[1]["coupling"]["gamma"] == 10.0 and bodies[1]["step"]["id"] == 1
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}["configuration"]
+        assert metadata["learner"] == "per_kernel" and json.loads(metadata["coupling"])["r_m"] == 0.15
+        assert rec.stats()["invalid_messages"] == 1
+    finally:
+        rec.close(keep=False)
+
+
+def test_the_default_cap_comes_from_the_environment(tmp_path, monkeypatch):
+    monkeypatch.setenv(recorder_module.CAP_ENV, "0.5")
+    rec = SessionRecorder(tmp_path, "s-env", robot=ROBOT)
+    assert rec.cap_bytes == 500_000
+    rec.close(keep=False)
+    monkeypatch.setenv(recorder_module.CAP_ENV, "lots")
+    with pytest.raises(ValueError, match=recorder_module.CAP_ENV):
+        SessionRecorder(tmp_path, "s-env2", robot=ROBOT)
+    monkeypatch.delenv(recorder_module.CAP_ENV)
+    assert recorder_module.default_cap_bytes() == recorder_module.DEFAULT_CAP_BYTES
+
+
 def test_recorder_refuses_a_bad_session_id_or_cap(tmp_path):
     with pytest.raises(ValueError):
         SessionRecorder(tmp_path, "../escape", robot=ROBOT)

@@ -279,3 +279,53 @@ def test_bad_urdf(tmp_path):
 def test_built_in_name_with_urdf(two_link):
     with pytest.raises(RobotError, match="built in"):
         load_robot("planar3", urdf=str(two_link))
+
+
+# --------------------------------------------------------------- joint kinds, units, reach
+
+SLIDER_URDF = TWO_LINK_URDF.replace(
+    '<joint name="j2" type="revolute">', '<joint name="j2" type="prismatic">'
+).replace('<limit lower="-1.5" upper="1.5" velocity="4"', '<limit lower="-0.1" upper="0.25" velocity="0.5"')
+
+
+def test_joint_kinds_and_units(planar, talos, tmp_path):
+    assert planar.joint_kinds == ("revolute",) * 3 and planar.joint_units == ("rad",) * 3
+    assert talos.joint_units == ("rad",) * 7
+    path = tmp_path / "slider.urdf"
+    path.write_text(SLIDER_URDF)
+    slider = load_robot(f"urdf:{path}#tip")
+    assert slider.joint_kinds == ("revolute", "prismatic") and slider.joint_units == ("rad", "m")
+    # reach: 0.4 m link, 0.3 m tip, 0.25 m of the slider's travel (the first joint's offset excluded)
+    assert slider.reach == pytest.approx(0.4 + 0.3 + 0.25)
+
+
+def test_a_continuous_joint_is_refused_with_a_clear_message(tmp_path):
+    path = tmp_path / "wheel.urdf"
+    path.write_text(TWO_LINK_URDF.replace('<joint name="j2" type="revolute">', '<joint name="j2" type="continuous">'))
+    with pytest.raises(RobotError, match="only 1-DOF revolute and prismatic joints"):
+        load_robot(f"urdf:{path}#tip")
+
+
+def _arms():
+    robots = example_robot_data_dir()
+    return [
+        load_robot("planar3"),
+        load_robot("talos_left_arm"),
+        load_robot(f"urdf:{os.path.join(robots, 'ur_description/urdf/ur5_robot.urdf')}#tool0"),
+        load_robot(f"urdf:{os.path.join(robots, 'panda_description/urdf/panda.urdf')}#panda_hand"),
+    ]
+
+
+def test_reach_bounds_the_end_effectors_distance_from_the_first_joint():
+    rng = np.random.default_rng(11)
+    for robot in _arms():
+        first = next(j for j in range(1, robot.model.njoints) if robot.model.parents[j] == 0)
+        farthest = 0.0
+        for _ in range(300):
+            q = rng.uniform(robot.lower_limits, robot.upper_limits)
+            pin.forwardKinematics(robot.model, robot.data, q)
+            origin = robot.data.oMi[first].translation
+            farthest = max(farthest, float(np.linalg.norm(robot.ee_position(q) - origin)))
+        assert farthest <= robot.reach + 1e-9
+        assert farthest > 0.6 * robot.reach  # a bound, not a wild one
+    assert load_robot("planar3").reach == pytest.approx(3.0)

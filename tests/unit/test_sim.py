@@ -16,9 +16,9 @@ from robot_sim.sim import (
     default_q0,
     encode_state,
     parse_command,
-    robot_ids,
     track,
 )
+from server.wire.keys import robot_ids
 from server.wire.protocol import CommandPayload, ProtocolError, RobotInfo, StatePayload, decode
 
 
@@ -215,8 +215,10 @@ def test_holds_position_when_commands_stop(robot):
     assert not np.allclose(held, moving_q)
     later = run(sim, clock, 500)
     q_later = np.array([s["q"] for s in later])
-    # Holding: at most a few ticks of deceleration-free stop, then no motion at all.
-    np.testing.assert_allclose(q_later[-1], q_later[1], atol=1e-12)
+    # Holding: a braking stop of at most v_max / a_max (0.1 s), then no motion at all
+    # (the brake itself: tests/unit/test_braking.py).
+    stopped = int(np.ceil(np.max(sim.vmax / sim.amax) / sim.period)) + 1
+    np.testing.assert_allclose(q_later[-1], q_later[stopped], atol=1e-12)
     assert np.allclose(later[-1]["qd"], 0.0)
     assert_safe(sim, states + later)
     # A new command resumes tracking.

@@ -1,4 +1,4 @@
-"""``/api/robots``: the live robots (liveliness), their models and the paper's coupling defaults."""
+"""``/api/robots``: the live robots (liveliness), their models, joint units and coupling defaults."""
 
 from __future__ import annotations
 
@@ -12,5 +12,7 @@ router = APIRouter(prefix="/api", tags=["robots"], responses=ERRORS)
 
 @router.get("/robots", response_model=list[RobotOut])
 async def list_robots(gw: GatewayDep):
-    """Robots whose liveliness token is up, with model info and ``paper_coupling(model)``."""
+    """Robots whose liveliness token is up, with model info (joint kinds and units: rad or m, the
+    joints that take part if the robot names them, reach) and the coupling defaults for the
+    robot (``coupling_defaults``; also as ``paper_coupling``, the paper's values for its robots)."""
     return await gw.result("robots.list")

@@ -1,0 +1,382 @@
+"""The ROS 2 robot driver: a ros2_control arm on rmw_zenoh as a robot of the coach fabric.
+
+On the coach fabric the driver is a robot like the simulator (``robot_sim.sim``): it publishes
+``coach/robot/<rid>/state`` (``StatePayload``, encoded by ``server.wire.robot_io``), takes
+``coach/robot/<rid>/command`` from a running coaching service only (checked by
+``parse_command``, as the simulator checks it), answers ``coach/robot/<rid>/info``
+(``RobotInfo`` with its ``link``) and holds ``coach/alive/robot/<rid>`` while its ROS 2 side
+is alive. On the ROS 2 side it is a node (``server.rmw_zenoh.node.Ros2Node``) that
+
+- subscribes ``sensor_msgs/msg/JointState`` on ``<ns>/joint_states``: joints matched by name
+  (any order, extra joints ignored), each accepted state becomes one coach state (``q`` in the
+  model's order, ``qd`` from the message's velocities when it has them, else 0, ``x`` from
+  Pinocchio);
+- publishes ``std_msgs/msg/Float64MultiArray`` on ``<ns>/<controller>/commands``: the
+  service's command ``q`` in the model's joint order, clamped to the URDF's limits, at the
+  state rate of the robot: a command goes out at once while it has a *credit*; each accepted
+  state gives one (at most ``MAX_CREDITS``), so a 100 Hz arm gets 100 commands a second (the
+  newest) and a 500 Hz arm each of the service's 500 without waiting.
+
+Faults (docs/ros2.md, "Faults"): every refused message is counted by cause
+(``LinkStats``) and never becomes a command. When no valid joint state came for
+``state_timeout`` the ROS 2 side is *silent*: the liveliness token is withdrawn (the service
+stops commanding and its session waits, as for a simulated robot that is gone) and nothing is
+sent. When states come back the token is declared again; commands are forwarded only after a
+service has asked for the robot's info since then, so the first one is the service's reset
+command, which equals the measured state.
+
+One thread (``run``) does all of it; the zenoh callbacks only put on its queue.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+
+import numpy as np
+
+from server.ros2.joints import JointMatcher, JointMatchError
+from server.ros2.link import LinkStats
+from server.wire import keys
+from server.wire.fabric import ServiceInstances, source_info_of, source_zid
+from server.wire.protocol import MAX_ABS, RobotInfo, RobotLink, encode
+from server.wire.robot_io import CommandRejected, effective_velocity_limits, parse_command, state_format
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CONTROLLER = "forward_position_controller"
+#: No valid joint state for this long: the ROS 2 side is silent (s).
+DEFAULT_STATE_TIMEOUT_S = 0.1
+#: Commands that may go out ahead of the states (absorbs the jitter of two unsynchronised clocks).
+MAX_CREDITS = 2
+#: How long ``run`` waits for a message before it checks for silence and info queries, s.
+POLL_S = 0.01
+_STATE, _COMMAND = 0, 1
+
+
+def topic_name(namespace: str, topic: str) -> str:
+    """``/<ns>/<topic>`` as rcl expands it (an absolute ``/x`` is kept); ``ValueError`` for a
+    name that is not a valid ROS name."""
+    from server.rmw_zenoh.graph import resolve_topic
+
+    return resolve_topic(topic, namespace, "dmp_coach")
+
+
+def robot_info(robot, robot_id: str, link: RobotLink | None = None) -> RobotInfo:
+    """The robot's ``RobotInfo`` (limits as the simulator announces them)."""
+    return RobotInfo(robot_id=robot_id, model=robot.name, n_joints=robot.n_joints,
+                     joint_names=list(robot.joint_names),
+                     lower=[float(v) for v in np.clip(robot.lower_limits, -MAX_ABS, MAX_ABS)],
+                     upper=[float(v) for v in np.clip(robot.upper_limits, -MAX_ABS, MAX_ABS)],
+                     velocity_limit=[float(v) for v in effective_velocity_limits(robot)], link=link)
+
+
+def _gid(attachment) -> bytes | None:
+    gid = getattr(attachment, "gid", None)
+    return None if gid is None else bytes(gid)
+
+
+class Ros2Driver:
+    """One ROS 2 robot on the coach fabric (see the module docstring).
+
+    Parameters
+    ----------
+    robot : server.models.robots.Robot
+        The model (its joints, limits and end-effector).
+    robot_id : str
+        Its id on the coach fabric.
+    session : zenoh.Session
+        The coach fabric's session (the ``robot`` identity).
+    node : server.rmw_zenoh.node.Ros2Node
+        The ROS 2 node (on the ROS 2 router's session).
+    namespace, joint_states, controller : str
+        Where the topics are: ``<namespace>/<joint_states>``, ``<namespace>/<controller>/commands``.
+    description : str
+        Where the model came from (reported in the link).
+    state_timeout : float
+        Seconds without a valid joint state after which the ROS 2 side is silent.
+    """
+
+    def __init__(self, robot, robot_id: str, session, node, *, ros_session=None, namespace: str = "",
+                 joint_states: str = "joint_states", controller: str = DEFAULT_CONTROLLER,
+                 description: str = "", domain: int = 0, state_timeout: float = DEFAULT_STATE_TIMEOUT_S,
+                 clock=time.monotonic):
+        keys.check_id(robot_id)
+        if not (math.isfinite(state_timeout) and 0.005 <= state_timeout <= 60.0):
+            raise ValueError(f"state timeout must be within [0.005, 60] s, got {state_timeout}")
+        self.robot, self.robot_id, self.session, self.node = robot, robot_id, session, node
+        self.joint_states_topic = topic_name(namespace, joint_states)
+        self.commands_topic = topic_name(namespace, f"{controller.strip('/')}/commands")
+        self.state_timeout = float(state_timeout)
+        self._clock = clock
+        self.stats = LinkStats(robot_id, clock)
+        self._link = dict(domain=int(domain), namespace=namespace, node=getattr(node, "name", ""),
+                          joint_states=self.joint_states_topic, commands=self.commands_topic,
+                          description=description)
+        self.lower = np.asarray(robot.lower_limits, dtype=float)
+        self.upper = np.asarray(robot.upper_limits, dtype=float)
+        self._matcher = JointMatcher(robot.joint_names)
+        self._fmt = state_format(robot.n_joints)
+        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._t0 = clock()
+        self.seq = 0
+        self.live = False  # the ROS 2 side sends valid states (the liveliness token is up)
+        self.armed = False  # a service asked for the info since the token came up
+        self._gid: bytes | None = None  # the joint-state publisher bound to
+        self._credits = 0
+        self._pending: list | None = None
+        self.held = 0  # commands not forwarded: ROS 2 side silent, or before the service's reset
+        self._token = self._state_pub = self._source = self._command_sub = self._info = None
+        self._services = self._ros_sub = self._ros_pub = None
+        self.domain, self._ros_session, self._hash_watch, self._state_key = int(domain), ros_session, None, ""
+
+    # -- the link's figures ----------------------------------------------------------------------
+    def info(self) -> RobotInfo:
+        return robot_info(self.robot, self.robot_id, RobotLink(**self._link, **self.stats.snapshot()))
+
+    def link_stats(self) -> dict:
+        return {**self._link, **self.stats.snapshot(), "live": self.live, "armed": self.armed,
+                "held": self.held}
+
+    # -- inputs (zenoh threads: queue only) ------------------------------------------------------
+    def _on_state(self, payload, attachment, error) -> None:
+        self._inbox.put((_STATE, payload, attachment, error, self._clock()))
+
+    def _on_any_state(self, sample) -> None:
+        """Every sample on the joint-state topic, of any type and hash: only those of another
+        type hash are reported (the node's subscription takes the right ones)."""
+        key = str(sample.key_expr)
+        if key != self._state_key:
+            self._inbox.put((_STATE, None, None, f"type hash {key.rsplit('/', 1)[-1][:80]} on "
+                             f"{self.joint_states_topic}, expected {self._state_key.rsplit('/', 1)[-1]} "
+                             "(another ROS 2 distribution or message definition?)", self._clock()))
+
+    def _on_command(self, sample) -> None:
+        try:
+            data = sample.payload.to_bytes()
+        except Exception:  # pragma: no cover - a payload zenoh cannot hand over
+            data = b""
+        self._inbox.put((_COMMAND, data, source_zid(sample), None, self._clock()))
+
+    # -- joint states ----------------------------------------------------------------------------
+    def on_state(self, payload, attachment, error, now: float) -> bool:
+        """Check one JointState; publish it as the robot's state if valid. Never raises."""
+        from server.rmw_zenoh.messages import CdrError, decode_joint_state
+
+        stats = self.stats
+        if error is not None:
+            stats.drop("type_hash" if "hash" in str(error).lower() else "attachment", error)
+            return False
+        if attachment is None:
+            stats.drop("attachment", "a joint state without rmw_zenoh's attachment")
+            return False
+        gid = _gid(attachment)
+        if self._gid is not None and gid != self._gid:
+            stats.drop("other_publisher", f"a second publisher on {self.joint_states_topic} (GID {gid.hex() if gid else None})")
+            return False
+        try:
+            msg = decode_joint_state(payload)
+        except CdrError as exc:
+            # the codec checks the message's own contract: one value per name, or none
+            stats.drop("length" if "per name" in str(exc) else "cdr", exc)
+            return False
+        names, position, velocity = msg.name, msg.position, msg.velocity
+        if len(names) != len(position):  # no positions at all (the codec lets an empty array pass)
+            stats.drop("length", f"{len(names)} names, {len(position)} positions")
+            return False
+        try:
+            idx = self._matcher.index(names)
+        except JointMatchError as exc:
+            stats.drop("missing_joint", exc)
+            return False
+        q = np.asarray(position, dtype=float)[idx]
+        if not np.all(np.abs(q) <= MAX_ABS):  # NaN fails the comparison too
+            stats.drop("non_finite", f"positions {q.tolist()[:8]}")
+            return False
+        qd = np.asarray(velocity, dtype=float)[idx] if len(velocity) else np.zeros(len(idx))
+        if not np.all(np.abs(qd) <= MAX_ABS):
+            qd = np.zeros(len(idx))  # unknown velocities: 0 (the service starts from q)
+        self._gid = gid
+        self._accept(q, qd, now)
+        return True
+
+    def _accept(self, q: np.ndarray, qd: np.ndarray, now: float) -> None:
+        self.stats.state(now)
+        if not self.live:
+            self._come_back()
+        x = self.robot.ee_position_unchecked(np.ascontiguousarray(q))
+        self.seq += 1
+        payload = (self._fmt % (self.seq, now - self._t0, *q.tolist(), *qd.tolist(), *x.tolist())).encode()
+        if self._state_pub is not None:
+            try:
+                self._state_pub.put(payload, source_info=self._source)
+            except Exception as exc:  # a closed session during shutdown
+                log.debug("publishing a state failed: %s", exc)
+        self._credits = min(MAX_CREDITS, self._credits + 1)
+        if self._pending is not None:
+            self._send(self._pending)
+
+    # -- commands --------------------------------------------------------------------------------
+    def on_command(self, data: bytes, source: str | None) -> bool:
+        """Check one service command; forward it (or keep it for the next credit). Never raises."""
+        services = self._services
+        if services is not None and source not in services:
+            self.stats.drop("command", f"not from a running coaching service (source {source})")
+            return False
+        try:
+            q, _, _ = parse_command(data, self.robot.n_joints)
+        except CommandRejected as exc:
+            self.stats.drop("command", f"{exc.reason}: {exc}")
+            return False
+        if not (self.live and self.armed):
+            self.held += 1
+            return False
+        q = np.clip(np.asarray(q, dtype=float), self.lower, self.upper).tolist()
+        if self._credits > 0:
+            self._send(q)
+        else:
+            self._pending = q
+        return True
+
+    def _send(self, q: list) -> None:
+        from server.rmw_zenoh.messages import encode_float64_multi_array
+
+        self._pending = None
+        self._credits -= 1
+        if self._ros_pub is None:
+            return
+        try:
+            self._ros_pub.put(encode_float64_multi_array(q))
+            self.stats.commands_sent += 1
+        except Exception as exc:  # a closed session during shutdown
+            log.debug("publishing a command failed: %s", exc)
+
+    # -- silence and return ----------------------------------------------------------------------
+    def _come_back(self) -> None:
+        self.live, self.armed = True, False
+        if self.session is not None and self._token is None:
+            self._token = self.session.liveliness().declare_token(keys.alive_robot(self.robot_id))
+        log.info("robot %s: joint states on %s: on the coach fabric", self.robot_id, self.joint_states_topic)
+
+    def _go_silent(self, now: float) -> None:
+        self.live = self.armed = False
+        self._gid, self._pending, self._credits = None, None, 0
+        self.stats.silent()
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception as exc:
+                log.debug("undeclaring the liveliness token failed: %s", exc)
+            self._token = None
+        age = self.stats.age(now)
+        log.warning("robot %s: no valid joint state on %s for %.0f ms: commands stopped, robot off the "
+                    "coach fabric until its states come back", self.robot_id, self.joint_states_topic,
+                    1000 * (age or 0.0))
+
+    def _answer_queries(self) -> None:
+        if self._info is None:
+            return
+        while True:
+            try:
+                query = self._info.try_recv()
+            except Exception:
+                return
+            if query is None:
+                return
+            try:
+                with query:
+                    query.reply(keys.robot_info(self.robot_id), encode(self.info()))
+                if self.live:
+                    self.armed = True  # the service's next command is its reset to our state
+            except Exception as exc:
+                log.debug("info reply failed: %s", exc)
+
+    # -- running ---------------------------------------------------------------------------------
+    def declare(self) -> None:
+        """The coach fabric's entities (the token waits for the first valid state) and the ROS 2
+        node's subscription and publisher."""
+        import zenoh
+
+        from server.rmw_zenoh.graph import COMMAND_QOS, SENSOR_QOS
+        from server.rmw_zenoh.messages import FLOAT64_MULTI_ARRAY, JOINT_STATE
+
+        s = self.session
+        if s is not None:
+            self._services = ServiceInstances(s)
+            self._state_pub = s.declare_publisher(keys.robot_state(self.robot_id), express=False,
+                                                  congestion_control=zenoh.CongestionControl.DROP)
+            self._source = source_info_of(self._state_pub)
+            self._command_sub = s.declare_subscriber(keys.robot_command(self.robot_id), self._on_command)
+            self._info = s.declare_queryable(keys.robot_info(self.robot_id), zenoh.handlers.FifoChannel(64))
+        if self.node is not None:
+            self._ros_pub = self.node.publisher(self.commands_topic, FLOAT64_MULTI_ARRAY, COMMAND_QOS)
+            self._ros_sub = self.node.subscription(self.joint_states_topic, JOINT_STATE, SENSOR_QOS, self._on_state)
+        if self._ros_session is not None:
+            from server.rmw_zenoh.graph import data_key
+
+            self._state_key = data_key(self.domain, self.joint_states_topic, JOINT_STATE)
+            any_type = self._state_key.rsplit("/", 2)[0] + "/*/*"
+            self._hash_watch = self._ros_session.declare_subscriber(any_type, self._on_any_state)
+
+    def stop(self) -> None:
+        """Ask ``run`` to return (thread- and signal-safe)."""
+        self._stop.set()
+
+    def run(self, duration: float | None = None) -> None:
+        """Serve until ``stop()`` (or ``duration`` seconds)."""
+        self.declare()
+        end = None if duration is None else self._clock() + duration
+        try:
+            while not self._stop.is_set() and (end is None or self._clock() < end):
+                self.step(POLL_S)
+        finally:
+            self.close()
+
+    def step(self, timeout: float) -> None:
+        """Handle the messages that came (waiting up to ``timeout`` for the first), then the
+        silence check and the info queries."""
+        inbox = self._inbox
+        try:
+            item = inbox.get(timeout=timeout)
+        except queue.Empty:
+            item = None
+        while item is not None:
+            kind, data, extra, error, at = item
+            try:
+                if kind == _STATE:
+                    self.on_state(data, extra, error, at)
+                else:
+                    self.on_command(data, extra)
+            except Exception as exc:  # never stop the driver on one message
+                self.stats.drop("cdr" if kind == _STATE else "command", f"unexpected: {exc!r}")
+            try:
+                item = inbox.get_nowait()
+            except queue.Empty:
+                item = None
+        now = self._clock()
+        if self.live and now - (self.stats.last_state_at or now) > self.state_timeout:
+            self._go_silent(now)
+        self._answer_queries()
+
+    def close(self) -> None:
+        """Undeclare everything (the sessions belong to the caller)."""
+        for ent in (self._token, self._info, self._command_sub, self._state_pub, self._hash_watch, self._ros_sub,
+                    self._ros_pub):
+            if ent is None:
+                continue
+            try:
+                (ent.undeclare if hasattr(ent, "undeclare") else ent.close)()
+            except Exception as exc:
+                log.debug("undeclare failed: %s", exc)
+        self._token = self._info = self._command_sub = self._state_pub = self._ros_sub = self._ros_pub = None
+        self._hash_watch = None
+        if self._services is not None:
+            self._services.close()
+            self._services = None
+        st = self.stats.snapshot()
+        log.info("robot %s stopped: %d states, %d commands sent, %d held, dropped %s", self.robot_id,
+                 st["states"], st["commands_sent"], self.held, {k: v for k, v in st["dropped"].items() if v})
