@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import os
 import re
-import signal
-import threading
 from pathlib import Path
 from typing import Optional
 
@@ -102,11 +100,14 @@ def sim(
         cred, tls = login(settings, "robot")
     except CredentialsError as exc:
         _fail(str(exc), 2)
+    # One stop event from here to the end: SIGINT / SIGTERM set the simulator's own, so a signal
+    # between joining the fabric and the loop's start is not lost (docs/simulator.md, "Stopping").
+    stop = stop_on_signal(simulator._stop)
     try:
         # a router that is not there yet is waited for; one that refuses us is an error
         session = open_session(settings.zenoh_connect, user=cred.user if cred else None,
                                password=cred.password if cred else None, tls=tls, wait=True,
-                               stop=stop_on_signal(), source=cred.source if cred else "")
+                               stop=stop, source=cred.source if cred else "")
     except FabricAuthError as exc:
         _fail(str(exc), 1)
     except Exception as exc:
@@ -119,9 +120,6 @@ def sim(
             more = f" (and {len(taken) - 1} more)" if len(taken) > 1 else ""
             _fail(f"robot id {taken[0]!r}{more} is already on the fabric (another sim runs it); choose another --id", 2)
         simulator.session = session
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: simulator.stop())
         names = rids[0] if count == 1 else f"{rids[0]} ... {rids[-1]}"
         typer.echo(f"robot {names} ({model.name}, {model.n_joints} joints) on {settings.zenoh_connect} at {rate:g} Hz",
                    err=True)

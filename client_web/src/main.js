@@ -167,7 +167,8 @@ function renderSession() {
       <span class="chip" data-testid="chip-version" data-value="${esc(version_)}" title="the behaviour's version: +1 after every finished step (stop, undo, redo, load, switch)">version ${esc(version_)}</span>
       <span class="chip" data-testid="chip-steps">${esc(s.steps)} step${s.steps === 1 ? '' : 's'} to undo</span>
       ${redo ? `<span class="chip" data-testid="chip-redo">${esc(redo)} to redo</span>` : ''}
-      ${s.behaviour_id ? `<span class="chip" data-testid="chip-behaviour">from “${esc(behaviourName(s.behaviour_id))}”</span>` : ''}`;
+      ${s.behaviour_id ? `<span class="chip" data-testid="chip-behaviour">from “${esc(behaviourName(s.behaviour_id))}”</span>` : ''}
+      ${movementChips(s)}`;
     for (const b of $$('#controls [data-action]')) {
       const a = b.dataset.action;
       b.classList.toggle('active', (a === 'start' && coaching === 'on') || (a === 'pause' && coaching === 'paused') ||
@@ -183,6 +184,13 @@ function renderSession() {
   renderRobotIndicator();
   renderWsIndicator();
   renderRate();
+}
+
+/** Issue 18: what the session learned (a stored demonstration) and the joints it holds. */
+function movementChips(s) {
+  const held = Array.isArray(s.active_joints) ? s.joint_names.filter((j) => !s.active_joints.includes(j)) : [];
+  return (s.demonstration_id ? `<span class="chip" data-testid="chip-demo" title="${esc(s.demonstration_id)}">learned a stored demonstration</span>` : '') +
+    (held.length ? `<span class="chip" data-testid="chip-held" title="held where they were: ${esc(held.join(', '))}">${held.length} joint${held.length === 1 ? '' : 's'} held</span>` : '');
 }
 
 /** The 3-D view: the session's Meshcat viewer in an iframe, unless switched off (remembered
@@ -224,7 +232,7 @@ function applySession(s) {
   state.session = s;
   // joint units ("rad" / "m"): the session's, else its robot's (a no-op while unchanged)
   const robot = state.robots.find((r) => r.robot_id === s.robot_id);
-  charts.setJoints(s.joint_names, jointUnits(s.joint_units ? s : robot, s.joint_names.length));
+  charts.setJoints(s.joint_names, jointUnits(s.joint_units && s.joint_units.length ? s : robot, s.joint_names.length));
   if (first) {
     setTypedDims(s.task_dim);
     if (!view.planes[state.sid]) setPlane(s.task_dim === 2 ? 'xy' : null, false);

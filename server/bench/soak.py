@@ -168,17 +168,23 @@ async def _coach(port: int, sid: str, token: str, rate_hz: float, until: float, 
     """Point gestures at ``rate_hz`` on absolute times, each request timed."""
     body = {"gestures": [{"kind": "point", "o": [1.8, -0.6], "d": [0.0, 1.0]}]}
     period, k, t_start = 1.0 / rate_hz, 0, time.monotonic()
-    async with _Http(port, {"Authorization": f"Bearer {token}"}) as http:
+    http = None
+    try:
         while time.monotonic() < until:
             t0 = time.monotonic()
             try:
+                if http is None:  # (again) after the API closed the connection: counted as 599
+                    http = await _Http(port, {"Authorization": f"Bearer {token}"}).__aenter__()
                 status, _ = await http.request("POST", f"/api/sessions/{sid}/gestures", body)
-            except (OSError, BenchError, ValueError):
-                status = 599
+            except (OSError, BenchError, ValueError, IndexError):
+                status, http = 599, None
             t1 = time.monotonic()
             minutes.request(t1, t1 - t0, status, sid)
             k = max(k + 1, int((t1 - t_start) / period))  # skip the slots a slow request missed
             await asyncio.sleep(max(0.0, t_start + k * period - time.monotonic()))
+    finally:
+        if http is not None:
+            await http.__aexit__(None, None, None)
 
 
 async def _watch(url: str, gaps: _Gaps) -> None:
@@ -226,13 +232,13 @@ async def _sample(port: int, sessions: dict[str, dict], pids: dict[str, int]) ->
 
 async def _sampler(port: int, sessions: dict[str, dict], pids: dict[str, int], minutes: Minutes,
                    until: float, samples: list) -> None:
-    """A sample at the start and at the end of every minute (and at the end)."""
-    samples.append(await _sample(port, sessions, pids))
-    k = 1
+    """A sample at the start and at the end of every minute (and at the end); a refused one is
+    taken again (that minute is then a little longer), at most 5 times."""
+    k = 0
     while True:
         wake = min(minutes.t0 + k * minutes.minute_s, until)
         await asyncio.sleep(max(0.0, wake - time.monotonic()))
-        for attempt in range(3):  # a refused sample is taken again (the minute is then a little longer)
+        for attempt in range(5):
             try:
                 samples.append(await _sample(port, sessions, pids))
                 break

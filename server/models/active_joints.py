@@ -67,7 +67,9 @@ class ActiveJointsRobot(Robot):
         model = pin.buildReducedModel(parent.model, locked, hold)
         held = [f"{hold[i]:.6g}" for i, j in enumerate(parent.joint_names) if j not in active]
         name = f"{parent.name}[{','.join(active)}{'; held ' + ','.join(held) if held else ''}]"
-        super().__init__(name, model, parent.ee_frame, parent.task_dim, _reduced_geometry(parent, locked, hold))
+        continuous = [j for j, kind in zip(parent.joint_names, parent.joint_kinds) if kind == "continuous"]
+        super().__init__(name, model, parent.ee_frame, parent.task_dim, _reduced_geometry(parent, locked, hold),
+                         continuous)  # fmt: skip
         self.parent = parent
         self._active = np.array([parent.joint_names.index(j) for j in active], dtype=int)
         self._hold = hold

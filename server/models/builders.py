@@ -196,9 +196,61 @@ def talos_left_arm_model() -> tuple[pin.Model, LazyGeometry]:
 # --------------------------------------------------------------------------------------
 
 
+CONTINUOUS_LIMIT = 2.0 * np.pi
+"""Position limits (+-, rad) given to a URDF ``continuous`` joint: one turn either way."""
+
+_UNBOUNDED = {"JointModelRUBX": pin.JointModelRX, "JointModelRUBY": pin.JointModelRY, "JointModelRUBZ": pin.JointModelRZ}
+
+
+def revolute_continuous_joints(model: pin.Model) -> tuple[pin.Model, tuple[str, ...]]:
+    """``model`` with every continuous joint (Pinocchio's 2-coordinate ``cos, sin`` joint) made a
+    1-coordinate revolute joint about the same axis, limited to +-:data:`CONTINUOUS_LIMIT`.
+
+    Joint and frame indices are kept (joints and frames are added in the same order), so the
+    URDF's geometry models fit the result. Returns the model and the converted joints' names.
+    """
+    converted = [str(model.names[j]) for j in range(1, model.njoints) if _is_unbounded(model.joints[j])]
+    if not converted:
+        return model, ()
+    out = pin.Model()
+    out.name = model.name
+    for j in range(1, model.njoints):
+        joint = model.joints[j]
+        iv = joint.idx_v
+        effort, velocity = model.effortLimit[iv : iv + joint.nv], model.velocityLimit[iv : iv + joint.nv]
+        if _is_unbounded(joint):
+            joint = _revolute_like(joint)
+            lower, upper = np.array([-CONTINUOUS_LIMIT]), np.array([CONTINUOUS_LIMIT])
+        else:
+            iq = joint.idx_q
+            lower = model.lowerPositionLimit[iq : iq + joint.nq]
+            upper = model.upperPositionLimit[iq : iq + joint.nq]
+        jid = out.addJoint(int(model.parents[j]), joint, model.jointPlacements[j], str(model.names[j]),
+                           np.array(effort), np.array(velocity), np.array(lower), np.array(upper))  # fmt: skip
+        out.appendBodyToJoint(jid, model.inertias[j], pin.SE3.Identity())
+    for frame in list(model.frames)[1:]:  # frame 0 is the universe, made by pin.Model()
+        out.addFrame(pin.Frame(frame.name, frame.parentJoint, frame.parentFrame, frame.placement, frame.type,
+                               frame.inertia), False)  # fmt: skip  (inertias were copied with the joints)
+    return out, tuple(converted)
+
+
+def _is_unbounded(joint) -> bool:
+    return joint.nq == 2 and joint.nv == 1 and ("RUB" in joint.shortname() or "Unbounded" in joint.shortname())
+
+
+def _revolute_like(joint):
+    short = joint.shortname()
+    if short in _UNBOUNDED:
+        return _UNBOUNDED[short]()
+    return pin.JointModelRevoluteUnaligned(np.array(joint.extract().axis, dtype=float))
+
+
 @lru_cache(maxsize=16)
-def urdf_model(path: str, mtime: float) -> tuple[pin.Model, LazyGeometry]:
-    """Parse a URDF (cached per path and modification time)."""
+def urdf_model(path: str, mtime: float) -> tuple[pin.Model, LazyGeometry, tuple[str, ...]]:
+    """Parse a URDF (cached per path and modification time); continuous joints made revolute.
+
+    Returns the model, its lazily loaded geometry and the names of its continuous joints.
+    """
     try:
         model = pin.buildModelFromUrdf(path)
     except Exception as exc:  # Pinocchio raises ValueError / RuntimeError on bad files
@@ -206,6 +258,7 @@ def urdf_model(path: str, mtime: float) -> tuple[pin.Model, LazyGeometry]:
         raise RobotError(f"cannot parse URDF {path}: {first}") from None
     if model.nq == 0:
         raise RobotError(f"URDF {path} has no movable joints")
+    model, continuous = revolute_continuous_joints(model)
 
     def geometry():
         dirs = [os.path.dirname(path)]
@@ -221,4 +274,4 @@ def urdf_model(path: str, mtime: float) -> tuple[pin.Model, LazyGeometry]:
             return pin.GeometryModel(), pin.GeometryModel()
         return visual, collision
 
-    return model, LazyGeometry(geometry)
+    return model, LazyGeometry(geometry), continuous

@@ -127,14 +127,18 @@ def default_movement(robot: Robot, q_current=None) -> Demonstration:
 def default_movement_plan(robot: Robot, q_current=None) -> DefaultMovement:
     """:func:`default_movement` with the circle it draws (:class:`DefaultMovement`)."""
     if q_current is not None:
-        q_current = np.asarray(q_current, dtype=float)
+        try:
+            q_current = np.asarray(q_current, dtype=float)
+        except (TypeError, ValueError):
+            q_current = np.full(0, np.nan)
         if q_current.shape != (robot.n_joints,) or not np.all(np.isfinite(q_current)):
             raise DemonstrationError(
                 f"robot {robot.name!r}: the current posture must be {robot.n_joints} finite joint "
                 f"positions, got shape {q_current.shape}"
             )
-    key = (robot.name, robot.lower_limits.tobytes(), robot.upper_limits.tobytes(),
-           robot.velocity_limits.tobytes(), None if q_current is None else q_current.tobytes())  # fmt: skip
+    # the name, the limits and the hand at the neutral posture: a URDF edited in place is another robot
+    key = (robot.name, robot.lower_limits.tobytes(), robot.upper_limits.tobytes(), robot.velocity_limits.tobytes(),
+           _Kinematics(robot)(robot.neutral())[0].tobytes(), None if q_current is None else q_current.tobytes())  # fmt: skip
     with _cache_lock:
         if key not in _cache:
             if len(_cache) >= _CACHE_SIZE:

@@ -9,6 +9,7 @@ default movement of any arm (``server/models/default_movement.py``) build a
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -189,7 +190,8 @@ def demonstration_from_samples(
     _require_motion(q, _active_indices(active, q.shape[1], where), labels, where)
     t, q = _uniform(t, q)
     if frequency_hz is not None:
-        if not (isinstance(frequency_hz, (int, float)) and math.isfinite(frequency_hz) and frequency_hz > 0):
+        if isinstance(frequency_hz, bool) or not isinstance(frequency_hz, numbers.Real) or \
+                not (math.isfinite(frequency_hz) and frequency_hz > 0):  # fmt: skip
             raise DemonstrationError(f"frequency must be a positive number of Hz, got {frequency_hz!r}")
         periods = (t[-1] - t[0] + median) * frequency_hz
         if periods < MIN_PERIODS:
@@ -202,6 +204,8 @@ def demonstration_from_samples(
 
 def _checked_arrays(time, positions, where: str) -> tuple[np.ndarray, np.ndarray]:
     try:
+        if np.iscomplexobj(time) or np.iscomplexobj(positions):  # astype(float) would drop the imaginary part
+            raise TypeError
         t = np.array(time, dtype=float)
         q = np.array(positions, dtype=float)
     except (TypeError, ValueError):

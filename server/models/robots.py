@@ -14,7 +14,8 @@ Three kinds of robot share the :class:`Robot` interface (``docs/architecture.md`
     other joint locked at the neutral configuration (all zeros). End-effector frame
     ``gripper_left_base_link``, past the wrist, so all seven joints move it.
 ``urdf:<path>#<frame>``
-    Any fixed-base URDF, all of its joints, end-effector ``<frame>``, ``task_dim = 3``.
+    Any fixed-base URDF, all of its joints, end-effector ``<frame>``, ``task_dim = 3``;
+    ``continuous`` joints become revolute joints limited to one turn either way.
 
 Any of them can be narrowed to the joints that take part in a movement
 (:meth:`Robot.with_active_joints`, e.g. a Panda without its two finger joints): the others
@@ -80,8 +81,8 @@ def joint_kind(joint: pin.JointModel) -> str:
     ------
     RobotError
         Any other joint (helical, universal, ...): the engine moves revolute and prismatic
-        joints only. (A URDF ``continuous`` joint is a 2-coordinate joint in Pinocchio and is
-        refused earlier, by the ``nq != nv`` check.)
+        joints only. (A URDF ``continuous`` joint is made revolute when the URDF is loaded,
+        ``builders.revolute_continuous_joints``; :class:`Robot` reports it ``"continuous"``.)
     """
     short = joint.shortname()
     if short.startswith("JointModelR") and joint.nq == 1:  # RX, RY, RZ, RevoluteUnaligned
@@ -143,9 +144,10 @@ class Robot:
     ee_frame : str
         Name of the end-effector frame; ``ee_frame_id`` is its index in ``model.frames``.
     joint_kinds : tuple of str
-        ``"revolute"`` or ``"prismatic"`` per joint (model order).
+        ``"revolute"``, ``"continuous"`` (a URDF continuous joint, limited to one turn either
+        way, ``builders.CONTINUOUS_LIMIT``) or ``"prismatic"`` per joint (model order).
     joint_units : tuple of str
-        ``"rad"`` (revolute) or ``"m"`` (prismatic) per joint.
+        ``"rad"`` (revolute, continuous) or ``"m"`` (prismatic) per joint.
     reach : float
         Metres: an upper bound of the end-effector's distance from the first joint, the sum
         of the link lengths along its chain (:func:`chain_reach`). planar3: 3.0.
@@ -162,11 +164,12 @@ class Robot:
         ee_frame: str,
         task_dim: int,
         geometry: Callable[[], tuple[pin.GeometryModel, pin.GeometryModel]],
+        continuous: Sequence[str] = (),
     ) -> None:
         if model.nq != model.nv:
             raise RobotError(
-                f"robot {name!r} has joints with nq != nv (continuous, spherical or free "
-                "joints); only 1-DOF revolute and prismatic joints are supported"
+                f"robot {name!r} has joints with nq != nv (spherical, planar or free "
+                "joints); only 1-DOF revolute, continuous and prismatic joints are supported"
             )
         if not model.existFrame(ee_frame):
             raise RobotError(f"robot {name!r} has no frame {ee_frame!r}")
@@ -182,7 +185,8 @@ class Robot:
         self.ee_frame = ee_frame
         self.ee_frame_id = int(model.getFrameId(ee_frame))
         self._geometry = geometry
-        self.joint_kinds = tuple(joint_kind(model.joints[j]) for j in range(1, model.njoints))
+        self.joint_kinds = tuple("continuous" if model.names[j] in continuous else joint_kind(model.joints[j])
+                                 for j in range(1, model.njoints))  # fmt: skip
         self.joint_units = tuple(JOINT_UNITS[kind] for kind in self.joint_kinds)
         self.reach = chain_reach(model, self.ee_frame_id)
 
@@ -443,12 +447,12 @@ def load_robot(name: str, *, urdf: str | None = None, ee_frame: str | None = Non
     path = os.path.abspath(os.path.expanduser(urdf))
     if not os.path.isfile(path):
         raise RobotError(f"URDF file not found: {path}")
-    model, geometry = urdf_model(path, os.path.getmtime(path))
+    model, geometry, continuous = urdf_model(path, os.path.getmtime(path))
     default = _last_body_frame(model)
     frame = ee_frame or default
     if not model.existFrame(frame):
         raise RobotError(f"URDF {path} has no frame {frame!r}")
-    return Robot(f"{_URDF_PREFIX}{path}#{frame}", pin.Model(model), frame, 3, geometry)
+    return Robot(f"{_URDF_PREFIX}{path}#{frame}", pin.Model(model), frame, 3, geometry, continuous)
 
 
 def _make(base: str, built, ee_frame: str | None, default: str, task_dim: int) -> Robot:

@@ -71,7 +71,7 @@ def ros2(
     controller: str = typer.Option("forward_position_controller", "--controller", help="forward_command_controller whose ~/commands take the positions"),
     urdf: Optional[Path] = typer.Option(None, "--urdf", help="URDF file of the robot (default: the <namespace>/robot_description topic)"),
     ee_frame: Optional[str] = typer.Option(None, "--ee-frame", help="end-effector frame (default: the URDF's last link)"),
-    state_timeout: float = typer.Option(0.1, "--state-timeout", help="seconds without a valid joint state after which commanding stops (0.005-60)"),
+    state_timeout: float = typer.Option(0.25, "--state-timeout", help="seconds without a valid joint state after which the robot leaves the fabric and its session waits (0.005-60; commands stop at once)"),
     description_timeout: float = typer.Option(60.0, "--description-timeout", help="seconds to wait for robot_description"),
     zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help=_Z["user"]),
     zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help=_Z["password"]),

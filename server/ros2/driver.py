@@ -48,8 +48,11 @@ from server.wire.robot_io import CommandRejected, effective_velocity_limits, par
 log = logging.getLogger(__name__)
 
 DEFAULT_CONTROLLER = "forward_position_controller"
-#: No valid joint state for this long: the ROS 2 side is silent (s).
-DEFAULT_STATE_TIMEOUT_S = 0.1
+#: No valid joint state for this long: the ROS 2 side is silent (s). Commands stop at once
+#: anyway (they need the states' credits); this is when the session is told to wait and reset.
+DEFAULT_STATE_TIMEOUT_S = 0.25
+#: A flapping link logs its silences at most this often (s).
+SILENCE_LOG_PERIOD_S = 5.0
 #: Commands that may go out ahead of the states (absorbs the jitter of two unsynchronised clocks).
 MAX_CREDITS = 2
 #: How long ``run`` waits for a message before it checks for silence and info queries, s.
@@ -130,6 +133,8 @@ class Ros2Driver:
         self._credits = 0
         self._pending: list | None = None
         self.held = 0  # commands not forwarded: ROS 2 side silent, or before the service's reset
+        self.silences = 0
+        self._silence_logged_at, self._silence_logged = -math.inf, 0
         self._token = self._state_pub = self._source = self._command_sub = self._info = None
         self._services = self._ros_sub = self._ros_pub = None
         self.domain, self._ros_session, self._hash_watch, self._state_key = int(domain), ros_session, None, ""
@@ -140,7 +145,7 @@ class Ros2Driver:
 
     def link_stats(self) -> dict:
         return {**self._link, **self.stats.snapshot(), "live": self.live, "armed": self.armed,
-                "held": self.held}
+                "held": self.held, "silences": self.silences}
 
     # -- inputs (zenoh threads: queue only) ------------------------------------------------------
     def _on_state(self, payload, attachment, error) -> None:
@@ -272,10 +277,13 @@ class Ros2Driver:
             except Exception as exc:
                 log.debug("undeclaring the liveliness token failed: %s", exc)
             self._token = None
-        age = self.stats.age(now)
-        log.warning("robot %s: no valid joint state on %s for %.0f ms: commands stopped, robot off the "
-                    "coach fabric until its states come back", self.robot_id, self.joint_states_topic,
-                    1000 * (age or 0.0))
+        self.silences += 1
+        if now - self._silence_logged_at >= SILENCE_LOG_PERIOD_S:
+            more = self.silences - self._silence_logged - 1
+            log.warning("robot %s: no valid joint state on %s for %.0f ms: commands stopped, robot off the "
+                        "coach fabric until its states come back%s", self.robot_id, self.joint_states_topic,
+                        1000 * (self.stats.age(now) or 0.0), f" ({more} more silences since the last report)" if more else "")
+            self._silence_logged_at, self._silence_logged = now, self.silences
 
     def _answer_queries(self) -> None:
         if self._info is None:
@@ -378,5 +386,6 @@ class Ros2Driver:
             self._services.close()
             self._services = None
         st = self.stats.snapshot()
-        log.info("robot %s stopped: %d states, %d commands sent, %d held, dropped %s", self.robot_id,
-                 st["states"], st["commands_sent"], self.held, {k: v for k, v in st["dropped"].items() if v})
+        log.info("robot %s stopped: %d states, %d commands sent, %d held, %d silences, dropped %s", self.robot_id,
+                 st["states"], st["commands_sent"], self.held, self.silences,
+                 {k: v for k, v in st["dropped"].items() if v})

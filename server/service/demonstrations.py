@@ -28,6 +28,7 @@ from server.coaching.imitation import fit_pattern
 from server.coaching.parameters import coupling_defaults
 from server.models.demos import (
     MAX_GAP,
+    STILL_JOINT,
     Demonstration,
     DemonstrationError,
     default_demonstration,
@@ -59,7 +60,7 @@ TAP_POLL_S = 0.05
 #: Recordings running at once in one service (each holds an RPC worker for its duration).
 MAX_RECORDINGS = 2
 #: Longest step without a state in a live recording that is jitter, not a gap, seconds.
-LIVE_GAP_S = 0.05
+LIVE_GAP_S = 0.1
 #: How long to wait for a robot's joint state (to hold joints, or to centre the default movement).
 STATE_WAIT_S = 2.0
 
@@ -168,8 +169,8 @@ def recording_now() -> list[str]:
         return sorted(_recording)
 
 
-def record_states(host, rid: str, info, duration_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Record robot ``rid``'s states for ``duration_s``: (time from 0 on the robot's clock, q)."""
+def record_states(host, rid: str, info, duration_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Record robot ``rid``'s states for ``duration_s``: its clock, q and sequence numbers."""
     with _recording_lock:
         if rid in _recording:
             raise RpcError(409, f"robot {rid} is being recorded already: wait for that recording to end")
@@ -194,8 +195,18 @@ def record_states(host, rid: str, info, duration_s: float) -> tuple[np.ndarray, 
     if len(states) < 2:
         raise RpcError(409, f"robot {rid} sent {len(states)} joint states in {duration_s:g} s: is it publishing?")
     states.sort(key=lambda s: s[3])  # by the robot's sequence number
-    return _regular(np.array([s[0] for s in states]), np.array([s[1] for s in states], dtype=float),
-                    np.array([s[3] for s in states]))  # fmt: skip
+    return (np.array([s[0] for s in states]), np.array([s[1] for s in states], dtype=float),
+            np.array([s[3] for s in states]))  # fmt: skip
+
+
+def _require_motion(q: np.ndarray, joint_names: list[str], active: list[str] | None) -> None:
+    """422 when no joint that takes part moved during the recording (a frozen robot)."""
+    cols = [joint_names.index(j) for j in active] if active else list(range(len(joint_names)))
+    span = np.ptp(q[:, cols], axis=0)
+    if np.all(span <= STILL_JOINT * np.maximum(1.0, np.abs(q[:, cols]).max(axis=0))):
+        raise RpcError(422, f"the robot never moves (no joint that takes part changed: "
+                            f"{', '.join(joint_names[c] for c in cols[:4])}{', ...' if len(cols) > 4 else ''}): "
+                            f"move the arm while it records, or check that its joint states arrive")  # fmt: skip
 
 
 def _regular(t: np.ndarray, q: np.ndarray, seq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -272,7 +283,9 @@ def record(host, rid: str, body: DemonstrationRecord) -> dict:
     """Record live robot ``rid`` for ``body.duration_s`` and store what it did as a demonstration."""
     info = _live_info(host, rid)
     active = active_joints(info.joint_names, body.joints or info.active_joints)
-    t, q = record_states(host, rid, info, body.duration_s)
+    t, q, seq = record_states(host, rid, info, body.duration_s)  # a frozen robot is said before a gap
+    _require_motion(q, info.joint_names, active)
+    t, q = _regular(t, q, seq)
     demo, frequency, periods = _extract(t, q, info.joint_names, active, body.frequency_hz)
     return _store(host, rid, info, demo, {"name": body.name or f"recorded {time.strftime('%Y-%m-%d %H:%M:%S')}",
                                           "active_joints": active, "frequency_hz": frequency,

@@ -106,6 +106,7 @@ class Child:
     start_failures: int = 0
     last_exit: dict | None = None
     restart_at: float | None = None  # monotonic time of the pending restart
+    pump: threading.Thread | None = None  # copies the current process's output
 
 
 def exit_description(code: int | None) -> str:
@@ -142,6 +143,7 @@ class Supervisor:
         self._stopping = threading.Event()
         self._pumps: list[threading.Thread] = []
         self._out_lock = threading.Lock()
+        self._status_lock = threading.Lock()  # the main thread and the pumps write the status
         self.started_at = time.time()
 
     @property
@@ -163,8 +165,9 @@ class Supervisor:
         marker = child.spec.ready_line
         try:
             for line in iter(stream.readline, ""):
-                if marker is not None and marker in line and child.proc is proc:
+                if marker is not None and marker in line and child.proc is proc and not child.ready.is_set():
                     child.ready.set()
+                    self.write_status()  # "starting" -> "running"
                 self.say(f"[{name:<{width}}] {line.rstrip()}")
         except Exception:
             pass
@@ -178,6 +181,10 @@ class Supervisor:
         """The children's state as JSON in ``status_file`` (replaced atomically; never raises)."""
         if self.status_file is None:
             return
+        with self._status_lock:
+            self._write_status()
+
+    def _write_status(self) -> None:
         now = time.monotonic()
         children = {}
         for c in self.members:
@@ -211,6 +218,7 @@ class Supervisor:
 
     def _pump_thread(self, child: Child) -> None:
         t = threading.Thread(target=self._pump, args=(child, child.proc), daemon=True, name=f"pump-{child.spec.name}")
+        child.pump = t
         t.start()
         self._pumps = [p for p in self._pumps if p.is_alive()] + [t]
 
@@ -271,6 +279,8 @@ class Supervisor:
 
     def _exited(self, c: Child, code: int, now: float) -> None:
         uptime = now - c.started_at
+        if c.pump is not None:  # its last lines (a ready line among them) are read first
+            c.pump.join(timeout=1.0)
         started = c.ready.is_set() if c.spec.ready_line is not None else uptime >= self.min_uptime
         c.last_exit = {"code": code, "what": exit_description(code), "at": time.time(), "uptime_s": round(uptime, 3),
                        "started": started}

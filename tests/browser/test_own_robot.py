@@ -70,7 +70,7 @@ def coach(browser, stack):
     page.console_log = ConsoleLog(page)
     page.set_default_timeout(120_000)  # generous: a loaded machine is slow, not wrong
     page.on("dialog", lambda d: d.accept())
-    page.goto(f"{stack.api_url}/", wait_until="domcontentloaded", timeout=60_000)
+    page.goto(f"{stack.api_url}/", wait_until="domcontentloaded", timeout=180_000)
     yield page
     for s in get_json(f"{stack.api_url}/api/sessions"):  # end what this test started
         tk = page.evaluate(f"window.dmpCoach.store.getToken({json.dumps(s['session_id'])})")

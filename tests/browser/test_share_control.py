@@ -71,7 +71,7 @@ def open_page(browser, stack):
         page = ctx.new_page()
         page.console_log = ConsoleLog(page)
         page.set_default_timeout(120_000)  # generous: a loaded machine is slow, not wrong
-        page.goto(f"{stack.api_url}/", wait_until="domcontentloaded", timeout=60_000)
+        page.goto(f"{stack.api_url}/", wait_until="domcontentloaded", timeout=180_000)
         expect(page.get_by_test_id(f"robot-{LONG}")).to_be_visible()
         if sid:
             page.wait_for_function(f"window.dmpCoach.state.session?.session_id === {json.dumps(sid)}")

@@ -147,3 +147,15 @@ def test_an_abandoned_request_is_counted_as_499_not_500(api):
     assert _value(_scrape(api), "dmp_coach_api_requests_total", status="500") == 0
     # the doors still answer normally
     assert httpx.get(f"{api.api_url}/api/config", timeout=10).status_code == 200
+
+
+def test_openapi_declares_the_coach_token_on_the_routes_that_change_a_session(api):
+    """/docs gets "Authorize": a bearer scheme, required by every route that takes the token."""
+    doc = httpx.get(f"{api.api_url}/openapi.json", timeout=10).json()
+    assert doc["components"]["securitySchemes"]["coachToken"] == {
+        **doc["components"]["securitySchemes"]["coachToken"], "type": "http", "scheme": "bearer"}
+    secured = {(m, p) for p, ops in doc["paths"].items() for m, op in ops.items() if op.get("security")}
+    for m, p in [("post", "/api/sessions/{sid}/gestures"), ("post", "/api/sessions/{sid}/coaching/{action}"),
+                 ("post", "/api/sessions/{sid}/undo"), ("delete", "/api/sessions/{sid}")]:
+        assert (m, p) in secured, (m, p)
+    assert ("post", "/api/sessions") not in secured and ("get", "/api/sessions/{sid}") not in secured

@@ -139,6 +139,8 @@ def link(tmp_path_factory):
 def _commanded(link, q, timeout=20.0) -> list:
     """Put commands ``q`` until the arm has received one equal to it; returns it."""
     def arrived():
+        if not link.driver.armed:  # back after a stall of the loaded machine: the service asks again
+            link.info()
         link.command(q)
         last = link.arm.last_command()
         return last if last is not None and np.allclose(last[1], q, atol=1e-12) else None
@@ -282,7 +284,7 @@ def stack(tmp_path_factory):
         with Stack(base) as st:
             proc = st._spawn("ros2-arm1", ["ros2", "--robot-id", "arm1", "--ros-connect", ros_ep,
                                            "--connect", st.zenoh_endpoint, "--data-dir", str(st.data_dir),
-                                           "--namespace", "/arm1"])
+                                           "--namespace", "/arm1", "--state-timeout", "2"])
             wait_until(lambda: st._check_alive(proc) and "dropped a message (description)" in proc.tail(200),
                        60, 0.1, message="the driver to refuse the description that is not a URDF")
             arm.publish_description(URDF)
@@ -346,3 +348,20 @@ def test_a_session_coaches_the_ros2_arm_end_to_end(stack):
     finally:
         c.delete(f"/api/sessions/{sid}")
         c.close()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--robot-id", "arm", "--namespace", "not a name"], "is not a valid ROS name"),
+    (["--robot-id", "arm", "--urdf", "/nonexistent/arm.urdf"], "URDF file not found"),
+    (["--robot-id", "arm", "--domain", "300"], "the ROS 2 domain must be within [0, 232]"),
+])
+def test_bad_driver_arguments_are_one_line_before_anything_connects(args, message):
+    import subprocess
+
+    from tests.support.stack import DMP_COACH
+
+    result = subprocess.run([DMP_COACH, "ros2", "--ros-connect", "tcp/127.0.0.1:1", *args], capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 2, result.stderr
+    assert message in result.stderr
+    assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1

@@ -42,9 +42,15 @@ def panda():
     return full.with_active_joints(PANDA_ARM, hold)
 
 
-@pytest.fixture(scope="module", params=["ur5", "panda"])
+def kinova():
+    """A Jaco arm whose joints 1, 4 and 6 are URDF continuous joints."""
+    path = os.path.join(example_robot_data_dir(), "kinova_description/robots/kinova.urdf")
+    return load_robot(f"urdf:{path}#j2s6s200_end_effector")
+
+
+@pytest.fixture(scope="module", params=["ur5", "panda", "kinova"])
 def arm(request):
-    robot = {"ur5": ur5, "panda": panda}[request.param]()
+    robot = {"ur5": ur5, "panda": panda, "kinova": kinova}[request.param]()
     return robot, default_movement_plan(robot)
 
 
@@ -157,7 +163,7 @@ def test_a_posture_at_a_limit_is_pulled_inside():
     assert all(robot.within_limits(q) for q in plan.demonstration.positions)
 
 
-@pytest.mark.parametrize("q", [np.full(7, np.nan), np.zeros(6), np.zeros((2, 7))])
+@pytest.mark.parametrize("q", [np.full(7, np.nan), np.zeros(6), np.zeros((2, 7)), ["a"] * 7, [None] * 7])
 def test_a_bad_posture_is_refused(q):
     with pytest.raises(DemonstrationError, match="7 finite joint positions"):
         default_movement(panda(), q)

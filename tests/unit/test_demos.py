@@ -365,3 +365,11 @@ def test_numbered_headers_are_not_joint_names(tmp_path):
         path = tmp_path / "numbered.csv"
         path.write_text(header + "\n" + "\n".join(",".join(repr(float(v)) for v in row) for row in rows) + "\n")
         np.testing.assert_array_equal(load_demonstration(path, 3, joint_names=["x", "y", "z"]).positions, _wave())
+
+
+def test_numpy_frequencies_are_numbers_and_complex_samples_are_refused():
+    assert demonstration_from_samples(WAVE_T, _wave(), frequency_hz=np.float32(0.5)).frequency_hz == 0.5
+    with pytest.raises(DemonstrationError, match="arrays of real numbers"):
+        demonstration_from_samples(WAVE_T, _wave() + 1j)
+    with pytest.raises(DemonstrationError, match="positive number of Hz"):
+        demonstration_from_samples(WAVE_T, _wave(), frequency_hz=True)

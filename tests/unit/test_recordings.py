@@ -133,7 +133,7 @@ def test_imitation_passes_are_bounded(planar):
     ("short-extracted", "1.50 periods of 0.5 Hz; record at least 2"),
     ("gap", "gap of 0.502 s at t = 1.998 s"),
     ("backwards", "time not strictly increasing at sample 1000 (1.998 s then 1.997 s)"),
-    ("still", "joint 2 never moves"),
+    ("still", "the robot never moves"),
 ])  # fmt: skip
 def test_bad_recordings_give_one_line_and_exit_2(planar, tmp_path, problem, message):
     demo = recording(planar, 1.5 if problem.startswith("short") else 3.0)
@@ -142,8 +142,8 @@ def test_bad_recordings_give_one_line_and_exit_2(planar, tmp_path, problem, mess
         t[1000:] += 0.5
     elif problem == "backwards":
         t[1000] = t[999] - 0.001
-    elif problem == "still":
-        q[:, 1] = 1.25
+    elif problem == "still":  # a frozen robot (a single still joint is taken: test_demos.py)
+        q[:] = 1.25
     path = tmp_path / f"{problem}.csv"
     path.write_text("time,q1,q2,q3\n" + "\n".join(",".join(repr(float(v)) for v in row) for row in np.c_[t, q]) + "\n")
     args = ["simulate", "--robot", "planar3", "--scenario", "push-in", "--demo", str(path)]

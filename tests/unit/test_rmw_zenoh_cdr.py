@@ -332,7 +332,7 @@ def test_bench_ros2_codec_prints_ours_and_rosbags_medians():
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     figures = json.loads(result.stdout)
-    assert figures["joints"] == 7 and figures["rosbags"]["same_bytes"] is True
+    assert figures["joints"] == 7 and figures["rosbags"]["same_bytes"] is True and figures["speedup"] > 0
     for side in ("ours", "rosbags"):
         assert figures[side]["tick_us"] == pytest.approx(
             figures[side]["decode_joint_state_us"] + figures[side]["encode_float64_multi_array_us"])

@@ -151,6 +151,23 @@ def test_parse_token_round_trips():
     assert rolling.topic == "/test_pub_removal_topic" and rolling.qos_text == "::,10:,:,:,"
 
 
+ros_tokens = st.from_regex(r"[A-Za-z_][A-Za-z0-9_]{0,8}", fullmatch=True)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(0, 232), st.lists(ros_tokens, max_size=3), ros_tokens, st.lists(ros_tokens, min_size=1, max_size=3),
+       st.sampled_from(["MP", "MS"]), st.booleans(), st.booleans(), st.integers(0, 5000))
+def test_tokens_round_trip_through_parse(domain, ns_parts, node, topic_parts, kind, reliable, latched, depth):
+    namespace = "/" + "/".join(ns_parts)
+    topic = resolve_topic("/".join(topic_parts), namespace, node)
+    qos = Qos(reliable=reliable, transient_local=latched, depth=depth)
+    key = endpoint_token(domain, "0123abcd", 3, 9, kind, "", namespace, node, topic, JOINT_STATE, qos)
+    t = parse_token(key)
+    assert (t.domain, t.kind, t.namespace, t.node_name, t.topic) == (domain, kind, namespace, node, topic)
+    assert t.qos_text == qos.token_text() and len(gid_of(key)) == 16
+    assert data_key(domain, topic, JOINT_STATE).split("/")[1:-2] == topic.strip("/").split("/")
+
+
 @pytest.mark.parametrize("key", [
     "", "@ros2_lv/0/z", "@other/0/z/0/0/NN/%/%/n", "@ros2_lv/x/z/0/0/NN/%/%/n", "@ros2_lv/0/z/0/0/XX/%/%/n",
     "@ros2_lv/0/z/0/0/MP/%/%/n", "@ros2_lv/0/z/0//NN/%/%/n",

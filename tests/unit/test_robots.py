@@ -299,11 +299,28 @@ def test_joint_kinds_and_units(planar, talos, tmp_path):
     assert slider.reach == pytest.approx(0.4 + 0.3 + 0.25)
 
 
-def test_a_continuous_joint_is_refused_with_a_clear_message(tmp_path):
+def test_a_continuous_joint_becomes_a_revolute_one_limited_to_a_turn_either_way(tmp_path, two_link):
     path = tmp_path / "wheel.urdf"
     path.write_text(TWO_LINK_URDF.replace('<joint name="j2" type="revolute">', '<joint name="j2" type="continuous">'))
-    with pytest.raises(RobotError, match="only 1-DOF revolute and prismatic joints"):
-        load_robot(f"urdf:{path}#tip")
+    wheel, plain = load_robot(f"urdf:{path}#tip"), load_robot(f"urdf:{two_link}#tip")
+    assert wheel.n_joints == 2 and wheel.model.nq == 2
+    assert wheel.joint_kinds == ("revolute", "continuous") and wheel.joint_units == ("rad", "rad")
+    np.testing.assert_allclose(wheel.lower_limits, [-2.0, -2 * np.pi])
+    np.testing.assert_allclose(wheel.upper_limits, [2.0, 2 * np.pi])
+    np.testing.assert_allclose(wheel.velocity_limits, [3.0, 4.0])
+    assert [f.name for f in wheel.model.frames] == [f.name for f in plain.model.frames]
+    for q in ([0.3, -0.7], [-1.2, 1.4]):  # same kinematics as the revolute version
+        np.testing.assert_allclose(wheel.ee_position(q), plain.ee_position(q), atol=1e-12)
+        np.testing.assert_allclose(wheel.kinematics(q)[1], plain.kinematics(q)[1], atol=1e-12)
+
+
+def test_kinova_arms_continuous_joints():
+    path = os.path.join(example_robot_data_dir(), "kinova_description/robots/kinova.urdf")
+    robot = load_robot(f"urdf:{path}#j2s6s200_end_effector")
+    assert robot.joint_kinds == ("continuous", "revolute", "revolute", "continuous", "revolute", "continuous")
+    narrowed = robot.with_active_joints(robot.joint_names[:4], robot.neutral())
+    assert narrowed.joint_kinds == ("continuous", "revolute", "revolute", "continuous")
+    assert robot.visual_model.ngeoms > 0  # the URDF's geometry fits the converted model
 
 
 def _arms():

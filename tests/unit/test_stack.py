@@ -281,3 +281,67 @@ def test_get_json(tmp_path):
     finally:
         server.shutdown()
         server.server_close()
+
+
+# -- healing: a crashed child is restarted, one failing at start stops the stack ----------------
+
+CRASH_ONCE = ("import os, sys, time\nflag = sys.argv[1]\nprint('up', flush=True)\n"
+              "if not os.path.exists(flag):\n    open(flag, 'w').close()\n    os._exit(9)\n"
+              "while True: time.sleep(0.05)")
+
+
+def test_a_crashed_child_is_restarted_and_the_status_file_says_so(tmp_path):
+    import json
+
+    out, status = io.StringIO(), tmp_path / "status.json"
+    sup = Supervisor(out=out, stop_timeout=2, status_file=status, backoff_s=0.05, min_uptime=30)
+    try:
+        sup.start(ChildSpec("ok", [PY, "-c", SLEEPER]))
+        sup.start(ChildSpec("flaky", [PY, "-c", CRASH_ONCE, str(tmp_path / "crashed")], ready_line="up"))
+
+        def healed() -> bool:
+            sup.heal()
+            child = json.loads(status.read_text())["children"]["flaky"]
+            return child["restarts"] == 1 and child["pid"] is not None and child["state"] == "running"
+
+        wait_until(healed, 60, 0.05, message="the crashed child restarted")
+        child = json.loads(status.read_text())["children"]["flaky"]
+        assert child["last_exit"]["code"] == 9 and child["last_exit"]["started"] is True
+        assert json.loads(status.read_text())["children"]["ok"]["restarts"] == 0
+        assert "flaky exited (code 9)" in out.getvalue() and "flaky restarted" in out.getvalue()
+    finally:
+        sup.stop_all()
+    assert json.loads(status.read_text())["children"]["flaky"]["state"] == "stopped"
+
+
+def test_a_child_that_keeps_failing_at_start_stops_the_stack(tmp_path):
+    sup = Supervisor(out=io.StringIO(), stop_timeout=2, backoff_s=0.01, max_start_failures=3)
+    try:
+        sup.start(ChildSpec("broken", [PY, "-c", "import sys; sys.exit(1)"], ready_line="never printed"))
+        with pytest.raises(ChildDied, match="keeps failing at start") as info:
+            sup.watch(period=0.02)
+        assert info.value.name == "broken" and info.value.code == 1
+        assert sup.members[0].restarts == 2  # started 3 times in all
+    finally:
+        sup.stop_all()
+
+
+def test_a_data_dirs_client_config_gives_the_endpoint(tmp_path):
+    from server.process_setup import endpoints_of_data_dir
+    from server.wire.credentials import ensure_credentials, write_client_config
+
+    assert endpoints_of_data_dir(tmp_path) is None  # no file: the default endpoint stays
+    write_client_config(ensure_credentials(tmp_path), ["tcp/127.0.0.1:7999"])
+    assert endpoints_of_data_dir(tmp_path) == "tcp/127.0.0.1:7999"
+    (tmp_path / "fabric-client.json5").write_text("// broken\n{")
+    assert endpoints_of_data_dir(tmp_path) is None
+
+
+def test_up_help_shows_the_default_robots():
+    from typer.testing import CliRunner
+
+    from server.cli import app
+
+    result = CliRunner().invoke(app, ["up", "--help"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0
+    assert "[planar3,talos_left_arm]" in result.output
