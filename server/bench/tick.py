@@ -14,7 +14,7 @@ import numpy as np
 from server.models.demos import default_demonstration
 from server.models.robots import load_robot
 from server.coaching.gestures import point_gesture
-from server.coaching.parameters import EngineParameters, LearningParameters, paper_coupling
+from server.coaching.parameters import EngineParameters, LearningParameters, coupling_defaults
 from server.coaching.session import CoachingLoop
 
 
@@ -37,7 +37,7 @@ def tick_benchmark(robot_name: str = "talos_left_arm", learner: str = "per_kerne
     the path so the field is active.
     """
     robot = load_robot(robot_name)
-    parameters = EngineParameters(coupling=paper_coupling(robot.name), learning=LearningParameters(learner=learner))
+    parameters = EngineParameters(coupling=coupling_defaults(robot.name, robot.reach), learning=LearningParameters(learner=learner))
     loop = CoachingLoop.from_demonstration(robot, default_demonstration(robot), parameters)
     path = loop.path(100)[:, : robot.task_dim]
     origin = path[0] + 0.05 * (path[0] - path.mean(axis=0)) / np.linalg.norm(path[0] - path.mean(axis=0))

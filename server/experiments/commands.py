@@ -96,7 +96,7 @@ def _simulate(robot, scenario, o, d, follow, follow_distance, gamma, eta, r_m, b
     from server.models.demos import DemonstrationError, load_demonstration
     from server.models.robots import RobotError, load_robot
     from server.coaching.gestures import GestureError
-    from server.coaching.parameters import COUPLING_RANGES, EngineParameters, LearningParameters, paper_coupling
+    from server.coaching.parameters import COUPLING_RANGES, EngineParameters, LearningParameters, coupling_defaults
     from server.experiments.metrics import figures
     from server.experiments.plots import run_figure
     from server.experiments.scenarios import CoachingCase, named_cases, run_case
@@ -156,7 +156,7 @@ def _simulate(robot, scenario, o, d, follow, follow_distance, gamma, eta, r_m, b
         raise CommandError(f"--coach-until ({case.coach_until:g} s) must be after --coach-from ({case.coach_from:g} s)")
     if case.duration < case.coach_from + 2 * (1 / (frequency or 0.5)):
         raise CommandError("--duration must leave at least two periods of coaching after --coach-from")
-    coupling = paper_coupling(model.name)
+    coupling = coupling_defaults(model.name, model.reach)
     coupling = replace(coupling, **{k: v for k, v in dict(gamma=gamma, eta=eta, r_m=r_m, beta=beta).items() if v is not None})
     if coupling.eta < 0 or coupling.r_m < 0:
         raise CommandError("--eta and --r-m must not be negative")

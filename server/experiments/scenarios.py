@@ -18,7 +18,7 @@ from server.models.demos import Demonstration, default_demonstration
 from server.models.robots import Robot
 from server.coaching.calibration import Calibration, fit_rigid_transform
 from server.coaching.gestures import Hand, SkeletonGesture, interpret_skeleton, point_gesture
-from server.coaching.parameters import EngineParameters, paper_coupling
+from server.coaching.parameters import EngineParameters, coupling_defaults
 from server.coaching.session import CoachingLoop
 
 
@@ -186,9 +186,9 @@ def run_case(robot: Robot, case: CoachingCase, parameters: EngineParameters | No
              progress: Callable[[float], None] | None = None) -> RunRecord:  # fmt: skip
     """Learn the demonstration, then run ``case`` for ``case.duration`` seconds of loop time.
 
-    ``parameters`` default to the paper's coupling parameters for the robot.
+    ``parameters`` default to the robot's coupling defaults (the paper's for its two robots).
     """
-    parameters = parameters or EngineParameters(coupling=paper_coupling(robot.name))
+    parameters = parameters or EngineParameters(coupling=coupling_defaults(robot.name, robot.reach))
     demonstration = demonstration or default_demonstration(robot)
     loop = CoachingLoop.from_demonstration(robot, demonstration, parameters)
     learned_path = loop.path(360)

@@ -373,7 +373,10 @@ class Robot:
 
 def trailing_axis(q, n: int, name: str) -> np.ndarray:
     """``q`` as floats, checked to have ``n`` entries on its last axis."""
-    q = np.asarray(q, dtype=float)
+    try:
+        q = np.asarray(q, dtype=float)
+    except (TypeError, ValueError):
+        raise RobotError(f"robot {name!r} expects {n} joint positions (numbers), got {type(q).__name__}") from None
     if q.ndim == 0 or q.shape[-1] != n:
         raise RobotError(f"robot {name!r} expects {n} joint positions (last axis), got shape {q.shape}")
     return q

@@ -149,6 +149,11 @@ def decode_joint_state(buf) -> JointState:
     if type(buf) is not bytes:
         buf = _as_bytes(buf)
     try:
+        layout = _last_layout
+        if len(buf) == layout[0] and buf.startswith(layout[1], 12) and buf[0] == 0 and buf[1] == 1:
+            msg = _decode_same_layout(buf, layout)
+            if msg is not None:
+                return msg
         msg = _decode_joint_state_fast(buf)
     except (_Slow, struct.error, IndexError, ValueError):
         # the careful decoder names what is wrong (or decodes what the fast path did not)
@@ -168,11 +173,26 @@ _EMPTY.flags.writeable = False  # one shared empty array: nothing to write into 
 # The last name block seen (its bytes from the count on) and its names: a robot sends the same
 # names in every state, so comparing bytes replaces decoding them. Swapped as one tuple.
 _last_names: tuple[bytes, tuple[str, ...]] = (b"", ())
+# The last usual state's layout: (payload length, its bytes from offset 12 up to the first
+# position value: frame_id, names, position count and padding; n; that offset; frame_id;
+# names). A state of the same length with the same bytes there and n velocities and efforts
+# has every field at the same place: only its stamp and values are read.
+_last_layout: tuple = (-1, b"", 0, 0, "", ())
+
+
+def _decode_same_layout(buf: bytes, layout: tuple) -> JointState | None:
+    """A state laid out as the last usual one (the caller compared length and prefix)."""
+    _, _, n, start, frame_id, names = layout
+    sec, nanosec = _STAMP.unpack_from(buf, 4)
+    if nanosec >= _NS or _u32_at(buf, start + 8 * n)[0] != n or _u32_at(buf, start + 16 * n + 8)[0] != n:
+        return None
+    rows = np.ndarray((3, n), _f64, bytearray(buf), start, (8 * (n + 1), 8))
+    return JointState(sec * _NS + nanosec, frame_id, list(names), rows[0], rows[1], rows[2])
 
 
 def _decode_joint_state_fast(buf: bytes) -> JointState:
     """The common case in few calls; raises on anything unusual, without judging it."""
-    global _last_names
+    global _last_names, _last_layout
     if buf[0] != 0 or buf[1] != 1:
         raise _Slow
     sec, nanosec, length = _HEAD.unpack_from(buf, 4)
@@ -212,6 +232,7 @@ def _decode_joint_state_fast(buf: bytes) -> JointState:
         # (its successor's count and padding) before the next: one strided view, three rows
         rows = np.ndarray((3, n), _f64, owned, start, (8 * (n + 1), 8))
         position, velocity, effort = rows[0], rows[1], rows[2]
+        _last_layout = (len(buf), buf[12:start], n, start, frame_id, tuple(names))
     else:
         position, p = _view(owned, p)
         velocity, p = _view(owned, p)

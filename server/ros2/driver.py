@@ -132,8 +132,11 @@ class Ros2Driver:
         self._gid: bytes | None = None  # the joint-state publisher bound to
         self._credits = 0
         self._pending: list | None = None
+        self._pending_is_reset = False
+        self._reset_due = False  # armed, and nothing sent since: the next command is the reset
         self.held = 0  # commands not forwarded: ROS 2 side silent, or before the service's reset
         self.silences = 0
+        self.superseded = 0  # valid commands a newer one of the same batch replaced (a backlog)
         self._silence_logged_at, self._silence_logged = -math.inf, 0
         self._token = self._state_pub = self._source = self._command_sub = self._info = None
         self._services = self._ros_sub = self._ros_pub = None
@@ -145,7 +148,7 @@ class Ros2Driver:
 
     def link_stats(self) -> dict:
         return {**self._link, **self.stats.snapshot(), "live": self.live, "armed": self.armed,
-                "held": self.held, "silences": self.silences}
+                "held": self.held, "silences": self.silences, "superseded": self.superseded}
 
     # -- inputs (zenoh threads: queue only) ------------------------------------------------------
     def _on_state(self, payload, attachment, error) -> None:
@@ -226,8 +229,9 @@ class Ros2Driver:
             self._send(self._pending)
 
     # -- commands --------------------------------------------------------------------------------
-    def on_command(self, data: bytes, source: str | None) -> bool:
-        """Check one service command; forward it (or keep it for the next credit). Never raises."""
+    def on_command(self, data: bytes, source: str | None, forward: bool = True) -> bool:
+        """Check one service command; forward it (or keep it for the next credit) unless a newer
+        one came with it (``forward=False``: checked and counted only). Never raises."""
         services = self._services
         if services is not None and source not in services:
             self.stats.drop("command", f"not from a running coaching service (source {source})")
@@ -240,17 +244,22 @@ class Ros2Driver:
         if not (self.live and self.armed):
             self.held += 1
             return False
+        # the first command after (re)arming is the service's reset to the measured state: it goes
+        # out before any newer one, whatever came with it
+        if (not forward and not self._reset_due) or (self._pending_is_reset and self._pending is not None):
+            self.superseded += 1
+            return True
         q = np.clip(np.asarray(q, dtype=float), self.lower, self.upper).tolist()
         if self._credits > 0:
             self._send(q)
         else:
-            self._pending = q
+            self._pending, self._pending_is_reset = q, self._reset_due
         return True
 
     def _send(self, q: list) -> None:
         from server.rmw_zenoh.messages import encode_float64_multi_array
 
-        self._pending = None
+        self._pending, self._pending_is_reset, self._reset_due = None, False, False
         self._credits -= 1
         if self._ros_pub is None:
             return
@@ -270,6 +279,7 @@ class Ros2Driver:
     def _go_silent(self, now: float) -> None:
         self.live = self.armed = False
         self._gid, self._pending, self._credits = None, None, 0
+        self._pending_is_reset = self._reset_due = False
         self.stats.silent()
         if self._token is not None:
             try:
@@ -298,8 +308,8 @@ class Ros2Driver:
             try:
                 with query:
                     query.reply(keys.robot_info(self.robot_id), encode(self.info()))
-                if self.live:
-                    self.armed = True  # the service's next command is its reset to our state
+                if self.live and not self.armed:
+                    self.armed = self._reset_due = True  # the service's next command is its reset to our state
             except Exception as exc:
                 log.debug("info reply failed: %s", exc)
 
@@ -347,24 +357,23 @@ class Ros2Driver:
     def step(self, timeout: float) -> None:
         """Handle the messages that came (waiting up to ``timeout`` for the first), then the
         silence check and the info queries."""
-        inbox = self._inbox
+        inbox, batch = self._inbox, []
         try:
-            item = inbox.get(timeout=timeout)
+            batch.append(inbox.get(timeout=timeout))
+            while True:
+                batch.append(inbox.get_nowait())
         except queue.Empty:
-            item = None
-        while item is not None:
-            kind, data, extra, error, at = item
+            pass
+        # after a stall only the newest command is worth sending: the older ones are checked only
+        last_command = max((i for i, item in enumerate(batch) if item[0] == _COMMAND), default=-1)
+        for i, (kind, data, extra, error, at) in enumerate(batch):
             try:
                 if kind == _STATE:
                     self.on_state(data, extra, error, at)
                 else:
-                    self.on_command(data, extra)
+                    self.on_command(data, extra, forward=i == last_command)
             except Exception as exc:  # never stop the driver on one message
                 self.stats.drop("cdr" if kind == _STATE else "command", f"unexpected: {exc!r}")
-            try:
-                item = inbox.get_nowait()
-            except queue.Empty:
-                item = None
         now = self._clock()
         if self.live and now - (self.stats.last_state_at or now) > self.state_timeout:
             self._go_silent(now)

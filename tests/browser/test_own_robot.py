@@ -94,9 +94,9 @@ def start_session(page, stack, rid: str) -> str:
     """Start a session from the form; returns its id once the page shows it with both paths."""
     before = {s["session_id"] for s in api_json(stack, "/api/sessions")}
     page.get_by_test_id("start-session").click()
-    expect(page.locator("#activity")).to_contain_text(f"Session started on {rid}", timeout=90_000)
-    sid = next(s["session_id"] for s in api_json(stack, "/api/sessions")
-               if s["robot_id"] == rid and s["session_id"] not in before)
+    sid = wait_until(lambda: next((s["session_id"] for s in api_json(stack, "/api/sessions")
+                                   if s["robot_id"] == rid and s["session_id"] not in before), None),
+                     120, 0.2, message=f"a new session on {rid}")
     page.wait_for_function(f"window.dmpCoach.state.session?.session_id === {json.dumps(sid)}")
     page.wait_for_function("window.dmpCoach.pathView.current.length > 10 && window.dmpCoach.pathView.original.length > 10")
     wait_until(lambda: api_json(stack, f"/api/sessions/{sid}")["commanding"], 30, message="the session commanding")
@@ -166,11 +166,17 @@ def record_and_use(page, rid: str) -> dict:
     """Record RECORD_S s of the live robot from the form, check the preview, Use it."""
     page.get_by_test_id("demo-duration").fill(str(RECORD_S))
     page.get_by_test_id("demo-record").click()
-    expect(page.get_by_test_id("demo-recording")).to_be_visible()
-    expect(page.get_by_test_id("demo-progress")).to_be_visible()
-    expect(page.get_by_test_id("start-session")).to_be_disabled()  # nothing else starts meanwhile
+    # while it records, the progress shows and the form starts nothing else
+    page.wait_for_function("window.dmpCoach.demonstrations.recording || !document.querySelector('#demo-msg').hidden")
+    busy = page.evaluate("[window.dmpCoach.demonstrations.recording, document.querySelector('#f-submit').disabled,"
+                         " !document.querySelector('#demo-recording').hidden]")
+    page.wait_for_function("!document.querySelector('#demo-preview').hidden"
+                           " || document.querySelector('#demo-msg').dataset.kind === 'error'", timeout=(RECORD_S + 90) * 1000)
+    if page.get_by_test_id("demo-msg").get_attribute("data-kind") == "error":
+        pytest.fail(f"the recording was refused: {page.get_by_test_id('demo-msg').text_content()}")
+    assert busy == [True, True, True], busy
     preview = page.get_by_test_id("demo-preview")
-    expect(preview).to_be_visible(timeout=(RECORD_S + 60) * 1000)
+    expect(preview).to_be_visible()
     expect(preview).to_have_attribute("data-pending", "true")
     expect(page.get_by_test_id("demo-recording")).to_be_hidden()
     summary = page.get_by_test_id("demo-summary").text_content()

@@ -151,7 +151,7 @@ def test_an_abandoned_request_is_counted_as_499_not_500(api):
 
 def test_openapi_declares_the_coach_token_on_the_routes_that_change_a_session(api):
     """/docs gets "Authorize": a bearer scheme, required by every route that takes the token."""
-    doc = httpx.get(f"{api.api_url}/openapi.json", timeout=10).json()
+    doc = httpx.get(f"{api.api_url}/openapi.json", timeout=120).json()  # built at the first request
     assert doc["components"]["securitySchemes"]["coachToken"] == {
         **doc["components"]["securitySchemes"]["coachToken"], "type": "http", "scheme": "bearer"}
     secured = {(m, p) for p, ops in doc["paths"].items() for m, op in ops.items() if op.get("security")}

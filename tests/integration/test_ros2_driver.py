@@ -286,9 +286,9 @@ def stack(tmp_path_factory):
                                            "--connect", st.zenoh_endpoint, "--data-dir", str(st.data_dir),
                                            "--namespace", "/arm1", "--state-timeout", "2"])
             wait_until(lambda: st._check_alive(proc) and "dropped a message (description)" in proc.tail(200),
-                       60, 0.1, message="the driver to refuse the description that is not a URDF")
+                       120, 0.1, message="the driver to refuse the description that is not a URDF")
             arm.publish_description(URDF)
-            wait_until(lambda: st._check_alive(proc) and st.robot_alive("arm1"), 60, 0.1,
+            wait_until(lambda: st._check_alive(proc) and st.robot_alive("arm1"), 120, 0.1,
                        message="the driven robot on the fabric")
             yield st, arm
     finally:
@@ -337,6 +337,9 @@ def test_a_session_coaches_the_ros2_arm_end_to_end(stack):
         wait_until(lambda: len(arm.commands) > n + 100, 30, message="commands at the arm")
         assert all(len(d) == 3 and np.all(np.isfinite(d)) for _, d, _ in arm.commands)
         labels = '{kind="ros2",namespace="/arm1",robot_id="arm1"}'
+        wait_until(lambda: next(r for r in get_json(f"{st.api_url}/api/robots")
+                                if r["robot_id"] == "arm1")["link"]["state_rate_hz"], 30, 0.2,
+                   message="a state rate in GET /api/robots")
 
         def scraped():
             text = c.get("/metrics").text

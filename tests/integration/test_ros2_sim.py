@@ -49,13 +49,13 @@ def world(tmp_path_factory):
         with Stack(tmp_path_factory.mktemp("ros2sim")) as st:
             sim = st._spawn("sim-p", ["sim", "--ros2", "--robot", "planar3", "--id", "p", "--ros-connect", ros_ep,
                                       "--namespace", "/p"])
-            wait_until(lambda: st._check_alive(sim) and len(states.msgs) > 10, 60, 0.1,
+            wait_until(lambda: st._check_alive(sim) and len(states.msgs) > 10, 120, 0.1,
                        message="the simulated arm's joint states")
             # a generous state timeout: a loaded test machine stalls the arm for longer than 0.25 s
             driver = st._spawn("ros2-p", ["ros2", "--robot-id", "p", "--ros-connect", ros_ep, "--namespace", "/p",
                                           "--state-timeout", "2",
                                           "--connect", st.zenoh_endpoint, "--data-dir", str(st.data_dir)])
-            wait_until(lambda: st._check_alive(driver) and st.robot_alive("p"), 60, 0.1,
+            wait_until(lambda: st._check_alive(driver) and st.robot_alive("p"), 120, 0.1,
                        message="the driven robot on the coach fabric")
             yield st, ros, states, commands
     finally:

@@ -115,7 +115,7 @@ def test_bad_joint_names_are_refused(panda_full, names, message):
     assert "\n" not in str(info.value)
 
 
-@pytest.mark.parametrize("hold", [np.zeros(7), np.full(9, np.nan), np.zeros((2, 9))])
+@pytest.mark.parametrize("hold", [np.zeros(7), np.full(9, np.nan), np.zeros((2, 9)), ["x"] * 9])
 def test_a_bad_hold_is_refused(panda_full, hold):
     with pytest.raises(RobotError, match="joint positions|finite numbers"):
         panda_full.with_active_joints(PANDA_ARM, hold)

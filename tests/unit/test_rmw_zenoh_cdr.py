@@ -166,6 +166,25 @@ def test_names_are_decoded_again_when_they_change():
     assert decode_joint_state(encode_joint_state(a)).name == list(a.name)
 
 
+def test_states_of_one_layout_are_read_afresh_and_checked():
+    # the decoder reuses the last state's layout (length, frame_id, names): stamps and values
+    # must still be read from every state, and counts that differ must still be refused
+    for k in range(5):
+        msg = seven_joints(stamp_ns=10**9 * k + k, position=np.full(7, float(k)), effort=np.arange(7.0) * k)
+        assert same(decode_joint_state(encode_joint_state(msg)), msg)
+    buf = _js()
+    decode_joint_state(buf)
+    start = len(buf) - 8 * (3 * 7 + 2)
+    for offset in (start + 8 * 7, start + 16 * 7 + 8):  # the velocity count, the effort count
+        with pytest.raises(CdrError):
+            decode_joint_state(_patch_u32(buf, offset, 6))
+    with pytest.raises(CdrError, match="nanosec"):
+        decode_joint_state(_patch_u32(buf, 8, 2_000_000_000))
+    other = seven_joints(frame_id="base_lin_")  # same length, another frame_id
+    assert decode_joint_state(encode_joint_state(other)).frame_id == "base_lin_"
+    assert decode_joint_state(buf).frame_id == "base_link"
+
+
 def test_empty_velocity_and_effort_and_nan_pass_through():
     msg = seven_joints(velocity=np.empty(0), effort=np.empty(0),
                        position=np.array([np.nan, np.inf, -np.inf, 0.0, -0.0, 1e308, 5e-324]))
