@@ -97,6 +97,7 @@ function renderJoints() {
   demo.jointsKey = key;
   demo.ticked = new Set(defaultJoints(r));
   box.hidden = !names.length;
+  box.classList.toggle('long', names.some((n) => n.length > 12)); // one column: names stay readable
   const units = jointUnits(r, names.length);
   const held = r && Array.isArray(r.active_joints) && r.active_joints.length ? 'The robot names its active joints; the others are held.' : '';
   $('#f-joints-list').innerHTML = names

@@ -53,6 +53,8 @@ log = logging.getLogger(__name__)
 
 #: Meshcat ports per service: session viewers get ``meshcat_port + i``, i < MESHCAT_PORTS.
 MESHCAT_PORTS = 10
+#: Recorded events after which the weights in force differ (their configuration is recorded too).
+WEIGHT_CHANGES = frozenset({"coaching_stop", "undo", "redo", "load"})
 #: Worker threads answering queries (RPC and session state).
 QUERY_WORKERS = 8
 
@@ -158,7 +160,10 @@ class SessionsHost:
     def record_event(self, s: Session, kind: str, detail: dict) -> None:
         recorder = s.runtime.recorder
         if recorder is not None:
-            recorder.event(time.time(), kind, detail)
+            now = time.time()
+            recorder.event(now, kind, detail)
+            if kind in WEIGHT_CHANGES:  # the weights in force changed: the recording keeps them
+                recorder.configuration(now, s.recording_configuration(kind, detail.get("step")))
 
     # ------------------------------------------------------------------ start / stop
     def start(self) -> None:
@@ -271,6 +276,7 @@ class SessionsHost:
                            "joint_names": list(s.joint_names), "active_joints": s.active_joints,
                            "task_dim": s.task_dim},
                     encode_in_writer=False,  # the scheduler encodes in its slack (scheduler.py)
+                    configuration=s.recording_configuration("start"),
                 )  # fmt: skip
             except Exception as exc:
                 log.warning("session %s: recording unavailable, going on without it: %s", s.id, exc)

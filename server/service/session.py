@@ -283,6 +283,23 @@ class Session:
             with self.lock:
                 self.runtime.calibration = cal
 
+    def recording_configuration(self, reason: str, step=None) -> dict:
+        """What a recording needs to reproduce the session from here: the coaching parameters,
+        the learner, the weights in force and the behaviour version (``reason``: start, or the
+        operation that changed the weights)."""
+        snapshot = self.weights_snapshot()
+        return {
+            "reason": reason,
+            "step": step,
+            "learner": self.engine_parameters.learning.learner,
+            "coupling": asdict(self.engine_parameters.coupling),
+            "gesture": asdict(self.engine_parameters.gesture),
+            "behaviour_version": self.steps.behaviour_version,
+            "weights": snapshot["weights"],
+            "original_weights": snapshot["original"],
+            "pattern": snapshot["pattern"],
+        }
+
     def weights_snapshot(self) -> dict:
         with self.lock:
             weights = self.loop.target_weights.copy()

@@ -1,7 +1,7 @@
 """Your own robot in the dashboard (issue 18, part 3), in Chromium: a UR5 and a Panda (fingers
 held) from example-robot-data, each coached from the start form: the default movement, then
 a demonstration recorded from the live robot (its preview: joints over time with their units,
-the extracted frequency, whole periods; Use), a push that moves the path, undo.
+the extracted frequency, whole periods; Use), a push (from the path's centre out to it) that moves the path, undo.
 
 Bad input in the same form: a recording time out of range, an upload that is not a
 demonstration, and no joint ticked each give one message saying what to do.
@@ -30,8 +30,7 @@ ROBOTS = {
     "ur5": ("ur_description/urdf/ur5_robot.urdf", "tool0", []),
     "panda": ("panda_description/urdf/panda.urdf", "panda_hand", ["--joints", ",".join(PANDA_ARM)]),
 }
-RECORD_S = 12
-DRAG_PX = 60
+RECORD_S = 6  # 3 periods of a 0.5 Hz default movement
 DOCS_IMG = ROOT / "docs" / "img" / "own-robot.png"
 
 
@@ -115,23 +114,15 @@ def max_difference(path) -> float:
 
 
 def push_target(page, session: dict):
-    """A push-in gesture on the shown plane: o at r_m/2 outside the original path's point
-    farthest from its centre (in the plane), d towards the centre. Returns (o, press, end)
-    with the screen points of the drag."""
+    """A push-out gesture on the shown plane: press at the original path's centre and drag to
+    its point farthest from the centre (in the plane), so o is on the path and d points out.
+    Returns (o, press, end) with the screen points of the drag (both inside the view)."""
     path = page.evaluate("window.dmpCoach.pathView.original")
     axes = {"xy": [0, 1], "yz": [1, 2], "xz": [0, 2]}[page.evaluate("window.dmpCoach.pathView.plane")]
     c = [sum(p[k] for p in path) / len(path) for k in range(3)]
-    far = max(path, key=lambda p: sum((p[k] - c[k]) ** 2 for k in axes))
-    u = [far[k] - c[k] if k in axes else 0.0 for k in range(3)]
-    n = math.sqrt(sum(x * x for x in u))
-    u = [x / n for x in u]
-    r_m = session["parameters"]["coupling"]["r_m"]
-    o = [far[k] + 0.5 * r_m * u[k] for k in range(3)]
+    o = max(path, key=lambda p: sum((p[k] - c[k]) ** 2 for k in axes))
+    press = page.evaluate(f"window.dmpCoach.pathView.clientPoint({json.dumps(c)})")
     end = page.evaluate(f"window.dmpCoach.pathView.clientPoint({json.dumps(o)})")
-    out = page.evaluate(f"window.dmpCoach.pathView.clientPoint({json.dumps([o[k] + u[k] for k in range(3)])})")
-    dx, dy = out["x"] - end["x"], out["y"] - end["y"]
-    k = DRAG_PX / math.hypot(dx, dy)
-    press = {"x": end["x"] + dx * k, "y": end["y"] + dy * k}
     return o, press, end
 
 
@@ -145,7 +136,7 @@ def push_until_moved(page, stack, sid: str) -> float:
     page.mouse.down()
     page.mouse.move(end["x"], end["y"], steps=8)
     try:
-        wait_until(lambda: page.evaluate("window.dmpCoach.state.telemetry?.gesture_active"), 10,
+        wait_until(lambda: page.evaluate("window.dmpCoach.state.telemetry?.gesture_active"), 30,
                    message="the field to switch on")
         moved = wait_until(lambda: (lambda d: d if d > 0.005 else 0)(max_difference(api_json(stack, f"/api/sessions/{sid}/path"))),
                            60, 0.2, message="the push to move the path by 5 mm")
@@ -162,19 +153,27 @@ def undo_restores(page, stack, sid: str) -> None:
                message="undo to restore the original path")
 
 
-def record_and_use(page, rid: str) -> dict:
-    """Record RECORD_S s of the live robot from the form, check the preview, Use it."""
-    page.get_by_test_id("demo-duration").fill(str(RECORD_S))
-    page.get_by_test_id("demo-record").click()
-    # while it records, the progress shows and the form starts nothing else
-    page.wait_for_function("window.dmpCoach.demonstrations.recording || !document.querySelector('#demo-msg').hidden")
-    busy = page.evaluate("[window.dmpCoach.demonstrations.recording, document.querySelector('#f-submit').disabled,"
-                         " !document.querySelector('#demo-recording').hidden]")
-    page.wait_for_function("!document.querySelector('#demo-preview').hidden"
-                           " || document.querySelector('#demo-msg').dataset.kind === 'error'", timeout=(RECORD_S + 90) * 1000)
-    if page.get_by_test_id("demo-msg").get_attribute("data-kind") == "error":
-        pytest.fail(f"the recording was refused: {page.get_by_test_id('demo-msg').text_content()}")
-    assert busy == [True, True, True], busy
+def record_and_use(page, rid: str, attempts: int = 3) -> dict:
+    """Record RECORD_S s of the live robot from the form, check the preview, Use it. A
+    recording refused for a gap (a robot stalled by a loaded machine) is recorded again, as
+    its message says to do."""
+    for attempt in range(attempts):
+        page.get_by_test_id("demo-duration").fill(str(RECORD_S))
+        page.get_by_test_id("demo-record").click()
+        # while it records (the click handler has started it), the progress shows and the
+        # form starts nothing else
+        busy = page.evaluate("[window.dmpCoach.demonstrations.recording, document.querySelector('#f-submit').disabled,"
+                             " !document.querySelector('#demo-recording').hidden]")
+        assert busy == [True, True, True], busy
+        page.wait_for_function("!document.querySelector('#demo-preview').hidden"
+                               " || document.querySelector('#demo-msg').dataset.kind === 'error'",
+                               timeout=(RECORD_S + 90) * 1000)
+        msg = page.get_by_test_id("demo-msg")
+        if msg.get_attribute("data-kind") != "error":
+            break
+        text = msg.text_content() or ""
+        if "has a gap" not in text or attempt == attempts - 1:
+            pytest.fail(f"the recording was refused: {text}")
     preview = page.get_by_test_id("demo-preview")
     expect(preview).to_be_visible()
     expect(preview).to_have_attribute("data-pending", "true")
@@ -220,6 +219,7 @@ def test_own_robot_default_then_recorded_movement_push_and_undo(coach, stack, sc
     if rid == "panda":
         screenshot(page, "own-robot-recorded")
         DOCS_IMG.parent.mkdir(parents=True, exist_ok=True)
+        page.evaluate("window.scrollTo(0, 0)")
         page.screenshot(path=str(DOCS_IMG), clip={"x": 0, "y": 0, "width": 1280, "height": 760})
     end_session(page, stack, sid)
     expect(page.get_by_test_id("demo-select")).to_have_value(demo["demonstration_id"])

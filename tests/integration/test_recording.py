@@ -117,6 +117,13 @@ def test_a_coached_session_downloads_as_mcap_with_every_channel(tmp_path):
         assert [g["kind"] for g in gestures].count("skeleton") == 1 and gestures[-1]["kind"] == "release"
         kinds = [body["kind"] for _, body in first["/events"]]
         assert "coaching_start" in kinds and "coaching_stop" in kinds
+        # the configuration at start and after the step: parameters, learner and the weights in force
+        configurations = [body for _, body in first["/session/configuration"]]
+        assert [c["reason"] for c in configurations] == ["start", "coaching_stop"]
+        state = c.get(f"/api/sessions/{sid}").json()
+        assert configurations[-1]["weights"] != configurations[0]["weights"]
+        assert configurations[-1]["learner"] == state["parameters"]["learner"]
+        assert configurations[-1]["coupling"] == state["parameters"]["coupling"]
         telemetry = first["/telemetry"][-1][1]
         assert {"c_y", "c_y_norm", "s", "omega", "phase"} <= set(telemetry)
         assert telemetry["c_y_norm"] == pytest.approx(math.hypot(*telemetry["c_y"]))
@@ -131,6 +138,8 @@ def test_a_coached_session_downloads_as_mcap_with_every_channel(tmp_path):
               f"({len(r2.content) / span * 30 / 1e6:.2f} MB per 30 s)")
         kinds = [body["kind"] for _, body in second["/events"]]
         assert "undo" in kinds and "pattern" in kinds
+        undone = [body for _, body in second["/session/configuration"]][-1]
+        assert undone["reason"] == "undo" and undone["weights"] == configurations[0]["weights"]
         assert second["/robot/state"][-1][0] > first["/robot/state"][-1][0]
         assert len(second["/robot/command"]) > len(first["/robot/command"])
 

@@ -98,7 +98,7 @@ def test_minute_figures_are_the_change_over_each_minute_and_the_recording_rate_i
 
 @pytest.mark.integration
 def test_a_short_soak_on_the_processes_of_up_reports_every_figure():
-    result = soak.soak_benchmark(minutes=0.2, watchers=2, rate_hz=20.0, step_s=4.0, cap_mb=1.0, minute_s=6.0)
+    result = soak.soak_benchmark(minutes=2.0, watchers=2, rate_hz=20.0, step_s=4.0, cap_mb=1.0, minute_s=6.0)
     assert result["benchmark"] == "soak" and result["errors"] == []
     assert result["steps_ended"] >= 2  # both sessions, at least once
     assert len(result["minutes"]) == 2
