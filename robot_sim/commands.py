@@ -69,6 +69,7 @@ def sim(
         _fail(str(exc), 2)
     base = robot_id if robot_id is not None else re.sub(r"[^A-Za-z0-9_-]", "_", robot)[:64]
     from robot_sim.sim import RobotSimulator
+    from server.wire.robot_io import parse_joint_names
     from server.wire.keys import robot_ids
     from server.wire.credentials import CredentialsError, login
     from server.wire.fabric import FabricAuthError, open_session, stop_on_signal
@@ -77,7 +78,7 @@ def sim(
     # bad argument is reported at once, whether or not the router is reachable.
     try:
         rids = robot_ids(base, count)
-        active = [j for j in re.split(r"[,\s]+", joints.strip()) if j] if joints else None
+        active = parse_joint_names(joints)
         from robot_sim.replay import Replay
 
         played = Replay.load(replay, model) if replay else None

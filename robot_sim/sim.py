@@ -78,6 +78,7 @@ from server.wire.robot_io import (  # noqa: F401
     COMMAND_FIELDS, DROP_REASONS, FALLBACK_VELOCITY_LIMIT, MAX_COMMAND_BYTES, CommandRejected,
     effective_velocity_limits, encode_state, parse_command, state_format,
 )
+from server.wire.robot_io import active_joints as announced_joints
 
 log = logging.getLogger(__name__)
 
@@ -170,10 +171,7 @@ class RobotSimulator:
                  rate: float = DEFAULT_RATE_HZ, q0=None, kp: float = DEFAULT_KP,
                  hold_after_s: float = HOLD_AFTER_S, clock=time.monotonic, active_joints=None, replay=None):
         ids = [robot_ids] if isinstance(robot_ids, str) else list(robot_ids)
-        unknown = [j for j in (active_joints or ()) if j not in robot.joint_names]
-        if unknown:  # announced in the info: the joints a session moves, the others it holds
-            raise ValueError(f"--joints: robot {robot.name} has no joint {', '.join(map(repr, unknown))}; its "
-                             f"joints: {', '.join(robot.joint_names)}")
+        active = announced_joints(robot, active_joints)
         if not 1 <= len(ids) <= MAX_ROBOTS:
             raise ValueError(f"count must be within [1, {MAX_ROBOTS}], got {len(ids)}")
         for rid in ids:
@@ -253,7 +251,7 @@ class RobotSimulator:
             lower=[float(v) for v in np.clip(self.lower, -1e6, 1e6)],
             upper=[float(v) for v in np.clip(self.upper, -1e6, 1e6)],
             velocity_limit=[float(v) for v in self.vmax],
-            active_joints=[j for j in robot.joint_names if j in active_joints] if active_joints else None,
+            active_joints=active,
         ) for rid in ids]
         self._info_bytes = [encode(info) for info in self.infos]
 

@@ -12,6 +12,7 @@ from typing import Optional
 import typer
 
 from server.process_setup import fabric_login, setup_logging, zenoh_options
+from server.wire.robot_io import parse_joint_names
 
 _Z = zenoh_options("robot")
 #: rmw_zenoh's router (``ros2 run rmw_zenoh_cpp rmw_zenohd``) listens here by default.
@@ -71,6 +72,7 @@ def ros2(
     controller: str = typer.Option("forward_position_controller", "--controller", help="forward_command_controller whose ~/commands take the positions"),
     urdf: Optional[Path] = typer.Option(None, "--urdf", help="URDF file of the robot (default: the <namespace>/robot_description topic)"),
     ee_frame: Optional[str] = typer.Option(None, "--ee-frame", help="end-effector frame (default: the URDF's last link)"),
+    joints: Optional[str] = typer.Option(None, "--joints", help="the joints coaching moves, comma-separated names (announced in the robot's info; a session holds the others where they are, e.g. a gripper's fingers); default: all"),
     state_timeout: float = typer.Option(0.25, "--state-timeout", help="seconds without a valid joint state after which the robot leaves the fabric and its session waits (0.005-60; commands stop at once)"),
     description_timeout: float = typer.Option(60.0, "--description-timeout", help="seconds to wait for robot_description"),
     zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help=_Z["user"]),
@@ -137,7 +139,7 @@ def ros2(
             driver = Ros2Driver(model, robot_id, coach, node, ros_session=ros_session, namespace=namespace,
                                 joint_states=joint_states,
                                 controller=controller, description=description, domain=ros_domain,
-                                state_timeout=state_timeout)
+                                state_timeout=state_timeout, active_joints=parse_joint_names(joints))
         except ValueError as exc:
             _fail(str(exc), 2)
         driver.stats.dropped.update({k: v for k, v in stats.dropped.items() if v})

@@ -44,6 +44,7 @@ from server.wire import keys
 from server.wire.fabric import ServiceInstances, source_info_of, source_zid
 from server.wire.protocol import MAX_ABS, RobotInfo, RobotLink, encode
 from server.wire.robot_io import CommandRejected, effective_velocity_limits, parse_command, state_format
+from server.wire.robot_io import active_joints as announced_joints
 
 log = logging.getLogger(__name__)
 
@@ -68,9 +69,10 @@ def topic_name(namespace: str, topic: str) -> str:
     return resolve_topic(topic, namespace, "dmp_coach")
 
 
-def robot_info(robot, robot_id: str, link: RobotLink | None = None) -> RobotInfo:
-    """The robot's ``RobotInfo`` (limits as the simulator announces them)."""
-    return RobotInfo(robot_id=robot_id, model=robot.name, n_joints=robot.n_joints,
+def robot_info(robot, robot_id: str, link: RobotLink | None = None, active_joints=None) -> RobotInfo:
+    """The robot's ``RobotInfo`` (limits as the simulator announces them; ``active_joints``: the
+    joints a session moves, None for all)."""
+    return RobotInfo(robot_id=robot_id, model=robot.name, n_joints=robot.n_joints, active_joints=active_joints,
                      joint_names=list(robot.joint_names),
                      lower=[float(v) for v in np.clip(robot.lower_limits, -MAX_ABS, MAX_ABS)],
                      upper=[float(v) for v in np.clip(robot.upper_limits, -MAX_ABS, MAX_ABS)],
@@ -101,13 +103,16 @@ class Ros2Driver:
         Where the model came from (reported in the link).
     state_timeout : float
         Seconds without a valid joint state after which the ROS 2 side is silent.
+    active_joints : sequence of str, optional
+        The joints a session moves (``--joints``, announced in the info); the others it holds.
     """
 
     def __init__(self, robot, robot_id: str, session, node, *, ros_session=None, namespace: str = "",
                  joint_states: str = "joint_states", controller: str = DEFAULT_CONTROLLER,
                  description: str = "", domain: int = 0, state_timeout: float = DEFAULT_STATE_TIMEOUT_S,
-                 clock=time.monotonic):
+                 clock=time.monotonic, active_joints=None):
         keys.check_id(robot_id)
+        self.active_joints = announced_joints(robot, active_joints)
         if not (math.isfinite(state_timeout) and 0.005 <= state_timeout <= 60.0):
             raise ValueError(f"state timeout must be within [0.005, 60] s, got {state_timeout}")
         self.robot, self.robot_id, self.session, self.node = robot, robot_id, session, node
@@ -144,7 +149,8 @@ class Ros2Driver:
 
     # -- the link's figures ----------------------------------------------------------------------
     def info(self) -> RobotInfo:
-        return robot_info(self.robot, self.robot_id, RobotLink(**self._link, **self.stats.snapshot()))
+        return robot_info(self.robot, self.robot_id, RobotLink(**self._link, **self.stats.snapshot()),
+                          self.active_joints)
 
     def link_stats(self) -> dict:
         return {**self._link, **self.stats.snapshot(), "live": self.live, "armed": self.armed,

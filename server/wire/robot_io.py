@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import orjson
@@ -23,6 +24,24 @@ FALLBACK_VELOCITY_LIMIT = 2.0 * np.pi
 DROP_REASONS = ("size", "schema", "non_finite", "n_joints", "error", "source")
 #: The fields of a ``CommandPayload`` (any other one is refused: strict inputs).
 COMMAND_FIELDS = frozenset(("v", "seq", "t", "q", "qd", "gesture_seq"))
+
+
+def active_joints(robot, names) -> list[str] | None:
+    """The joints a robot announces as coached (``--joints`` of ``sim`` and ``ros2``), in the
+    model's order; None for all. ``ValueError`` naming the joints the model lacks."""
+    if not names:
+        return None
+    unknown = [j for j in names if j not in robot.joint_names]
+    if unknown:  # announced in the info: the joints a session moves, the others it holds
+        raise ValueError(f"--joints: robot {robot.name} has no joint {', '.join(map(repr, unknown))}; its "
+                         f"joints: {', '.join(robot.joint_names)}")
+    return [j for j in robot.joint_names if j in names]
+
+
+def parse_joint_names(text: str | None) -> list[str] | None:
+    """``--joints`` as a list of names (comma or space separated), None when not given."""
+    names = [j for j in re.split(r"[,\s]+", text.strip()) if j] if text else []
+    return names or None
 
 
 class CommandRejected(ProtocolError):
