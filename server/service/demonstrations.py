@@ -212,15 +212,16 @@ def _require_motion(q: np.ndarray, joint_names: list[str], active: list[str] | N
 def _regular(t: np.ndarray, q: np.ndarray, seq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A live recording on a uniform grid of its median step (time from 0), or a 422 for a gap.
 
-    A live robot's time stamps jitter (a state published late, then two close together):
-    that is no interruption as long as no state is lost (its sequence numbers follow each
-    other) and no step is longer than ``LIVE_GAP_S`` or ``MAX_GAP`` median steps. The samples
-    are then put on a uniform grid by linear interpolation on the robot's own clock."""
+    A live robot's time stamps jitter (a state published late, then two close together) and
+    a loaded network loses a few states (their sequence numbers skip): neither is an
+    interruption as long as no step is longer than ``LIVE_GAP_S`` (or ``MAX_GAP`` median
+    steps, for a slow robot); such a step is interpolated over. The samples are then put on a
+    uniform grid by linear interpolation on the robot's own clock."""
     step = float(np.median(np.diff(t)))
     lost = np.diff(seq) - 1
     long = np.diff(t) > max(MAX_GAP * step, LIVE_GAP_S)
-    if np.any(lost > MAX_GAP - 1) or np.any(long) or np.any(np.diff(t) <= 0):
-        i = int(np.argmax((lost > MAX_GAP - 1) | long | (np.diff(t) <= 0)))
+    if np.any(long) or np.any(np.diff(t) <= 0):
+        i = int(np.argmax(long | (np.diff(t) <= 0)))
         raise RpcError(422, f"the recording has a gap at t = {t[i] - t[0]:.3f} s ({int(lost[i])} states lost, "
                             f"{t[i + 1] - t[i]:.3f} s without a state; the robot's step is {step:.4f} s): the robot "
                             f"or the network stalled; record again")  # fmt: skip

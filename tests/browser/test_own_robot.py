@@ -153,7 +153,7 @@ def undo_restores(page, stack, sid: str) -> None:
                message="undo to restore the original path")
 
 
-def record_and_use(page, rid: str, attempts: int = 3) -> dict:
+def record_and_use(page, rid: str, attempts: int = 5) -> dict:
     """Record RECORD_S s of the live robot from the form, check the preview, Use it. A
     recording refused for a gap (a robot stalled by a loaded machine) is recorded again, as
     its message says to do."""
