@@ -29,6 +29,7 @@ import orjson
 import pinocchio as pin
 
 from robot_sim.sim import RobotSimulator
+from server.rmw_zenoh.node import undeclare
 
 log = logging.getLogger(__name__)
 
@@ -200,13 +201,7 @@ class Ros2Arm:
             self.close()
 
     def close(self) -> None:
-        for ent in (self._sub, self._pub, self._description):
-            if ent is None:
-                continue
-            try:
-                (ent.undeclare if hasattr(ent, "undeclare") else ent.close)()
-            except Exception as exc:
-                log.debug("undeclare failed: %s", exc)
+        undeclare(self._sub, self._pub, self._description)
         self._sub = self._pub = self._description = None
         log.info("ROS 2 arm stopped: %d commands followed, dropped %s", self.accepted,
                  {k: v for k, v in self.dropped.items() if v})

@@ -91,12 +91,13 @@ def _next_id(zid: str) -> int:
         return next(counter)
 
 
-def _undeclare(*entities) -> None:
+def undeclare(*entities) -> None:
+    """Undeclare each zenoh entity (or close a ROS 2 endpoint), skipping None; errors only logged."""
     for entity in entities:
         if entity is None:
             continue
         try:
-            entity.undeclare()
+            (entity.undeclare if hasattr(entity, "undeclare") else entity.close)()
         except Exception as error:  # the session may be closed already: nothing left to undo
             log.debug("undeclare %r: %s", entity, error)
 
@@ -133,7 +134,7 @@ class Ros2Publisher:
         try:
             self._token = session.liveliness().declare_token(token_key)
         except zenoh.ZError as error:
-            _undeclare(self._publisher)
+            undeclare(self._publisher)
             raise Ros2NodeError(f"cannot declare the liveliness token {token_key}: {error}") from None
 
     @property
@@ -172,7 +173,7 @@ class Ros2Publisher:
             if self._closed:
                 return
             self._closed = True
-        _undeclare(self._token, self._publisher)
+        undeclare(self._token, self._publisher)
 
 
 class Ros2Subscription:
@@ -205,7 +206,7 @@ class Ros2Subscription:
                 self._subscriber = session.declare_subscriber(key, self._handle)
             self._token = session.liveliness().declare_token(token_key)
         except zenoh.ZError as error:
-            _undeclare(getattr(self, "_subscriber", None))
+            undeclare(getattr(self, "_subscriber", None))
             raise Ros2NodeError(f"cannot declare a subscription on {key}: {error}") from None
 
     def _handle(self, sample: zenoh.Sample) -> None:
@@ -236,7 +237,7 @@ class Ros2Subscription:
         if self._closed:
             return
         self._closed = True
-        _undeclare(self._token, self._subscriber)
+        undeclare(self._token, self._subscriber)
 
 
 class Ros2Node:
@@ -311,7 +312,7 @@ class Ros2Node:
             entities, self._entities = self._entities, []
         for entity in reversed(entities):
             entity.close()
-        _undeclare(self._token)
+        undeclare(self._token)
 
     def __enter__(self) -> "Ros2Node":
         return self

@@ -39,6 +39,7 @@ import time
 import numpy as np
 
 from server.ros2.joints import JointMatcher, JointMatchError
+from server.rmw_zenoh.node import undeclare
 from server.ros2.link import LinkStats
 from server.wire import keys
 from server.wire.fabric import ServiceInstances, source_info_of, source_zid
@@ -387,14 +388,8 @@ class Ros2Driver:
 
     def close(self) -> None:
         """Undeclare everything (the sessions belong to the caller)."""
-        for ent in (self._token, self._info, self._command_sub, self._state_pub, self._hash_watch, self._ros_sub,
-                    self._ros_pub):
-            if ent is None:
-                continue
-            try:
-                (ent.undeclare if hasattr(ent, "undeclare") else ent.close)()
-            except Exception as exc:
-                log.debug("undeclare failed: %s", exc)
+        undeclare(self._token, self._info, self._command_sub, self._state_pub, self._hash_watch, self._ros_sub,
+                  self._ros_pub)
         self._token = self._info = self._command_sub = self._state_pub = self._ros_sub = self._ros_pub = None
         self._hash_watch = None
         if self._services is not None:
