@@ -11,13 +11,12 @@ the URDF's joints; geometry that cannot be found is left out of the 3-D view
 from __future__ import annotations
 
 import logging
-import os
 import queue
-import tempfile
 import time
 from pathlib import Path
 
 from server.models.robots import Robot, RobotError, load_robot
+from server.wire.credentials import write_atomically
 
 log = logging.getLogger(__name__)
 
@@ -46,18 +45,7 @@ def robot_from_text(text: str, data_dir: Path, robot_id: str, ee_frame: str | No
     check_urdf_text(text)
     path = description_path(data_dir, robot_id)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{robot_id}-", suffix=".urdf")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    write_atomically(path, text, 0o644)
     return load_robot(f"urdf:{path}", ee_frame=ee_frame)
 
 

@@ -97,8 +97,14 @@ def _private_dir(path: Path) -> None:
 
 def _write_private(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` readable by the owner only (created 0600, replaced atomically)."""
+    write_atomically(path, text, stat.S_IRUSR | stat.S_IWUSR)
+
+
+def write_atomically(path: Path, text: str, mode: int) -> None:
+    """Write ``text`` to ``path`` through a temporary file created with ``mode``, then replace
+    ``path`` with it: a reader sees the old file or the new one, never a part."""
     tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, stat.S_IRUSR | stat.S_IWUSR)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
     try:
         with os.fdopen(fd, "w") as fh:
             fh.write(text)
