@@ -1,9 +1,10 @@
 // The gesture stream, in a dedicated Worker: its own WebSocket to the session (first message
 // the coach token), and its own 50 Hz timer sending the latest gesture while one is held. The
 // page's main thread only posts pointer updates here, so a starved main thread (a busy Meshcat
-// view, a loaded laptop) does not stop the stream. Each held gesture asks for a lease of
-// LEASE_MS (the service's default is 200 ms): a renewal that a loaded machine delays by less
-// than that does not switch the field off. Letting go sends a release (it ends the lease at
+// view, a loaded laptop) does not stop the stream. Each held gesture asks for a lease (the
+// service's default is 200 ms) of LEASE_MS, or of LEASE_GAPS times the longest gap between this
+// worker's recent sends when the machine delays its timer (at most MAX_LEASE_MS, the
+// protocol's bound): a renewal that a loaded machine delays does not switch the field off. Letting go sends a release (it ends the lease at
 // once), and so does the API when this socket closes while a gesture holds.
 //
 // main -> worker: {type: 'open', url, restUrl, token} | {type: 'hold', gesture}
@@ -16,6 +17,9 @@ const MIN_GAP_MS = 15; // a pointer update sends at once unless the last send wa
 const REST_GAP_MS = 100; // over REST (socket down) at 10 Hz, one request in flight
 const COUNTS_EVERY_MS = 100;
 const LEASE_MS = 500; // how long a held gesture lasts without a renewal (protocol: 10-1000 ms)
+const MAX_LEASE_MS = 1000; // the protocol's bound: a page that dies leaves the field on at most this long
+const LEASE_GAPS = 3; // the lease outlasts this many of the longest recent gap between sends
+const GAP_MEMORY_MS = 2000; // how long a long gap keeps the lease long
 
 let conf = null; // {url, restUrl, token}
 let ws = null;
@@ -26,6 +30,8 @@ let retryTimer = 0;
 let held = null; // the latest point gesture, while held
 let timer = 0;
 let lastSend = -Infinity;
+let holdStart = -Infinity; // when the current hold began (its first send has no gap before it)
+let longGap = { ms: 0, at: -Infinity }; // the longest recent gap between two sends while held
 let restBusy = false;
 let countsAt = -Infinity;
 const counts = { sent: 0, points: 0, releases: 0, viaRest: 0, accepted: 0, dropped: 0, refused: 0 };
@@ -113,8 +119,9 @@ function disconnect() {
  * over REST at most at 10 Hz (a release at once). */
 function send(gesture) {
   if (!conf) return;
-  const g = gesture.kind === 'release' ? gesture : { ...gesture, lease_ms: LEASE_MS };
-  lastSend = performance.now();
+  const now = performance.now();
+  const g = gesture.kind === 'release' ? gesture : { ...gesture, lease_ms: leaseMs(now) };
+  lastSend = now;
   if (ws && wsState === 'open' && ws.readyState === WebSocket.OPEN) {
     ws.send(JSON.stringify({ type: 'gesture', gesture: g }));
     count(g);
@@ -122,6 +129,14 @@ function send(gesture) {
   }
   if (g.kind !== 'release' && (restBusy || performance.now() - restAt < REST_GAP_MS)) return;
   restPost(g);
+}
+
+/** The lease for a renewal sent at ``now``: LEASE_MS, longer while the timer has lately been
+ * delayed (LEASE_GAPS times the longest gap of the last GAP_MEMORY_MS, up to MAX_LEASE_MS). */
+function leaseMs(now) {
+  const gap = held && lastSend >= holdStart ? now - lastSend : 0;
+  if (gap >= longGap.ms || now - longGap.at > GAP_MEMORY_MS) longGap = { ms: gap, at: now };
+  return Math.round(Math.min(MAX_LEASE_MS, Math.max(LEASE_MS, LEASE_GAPS * longGap.ms)));
 }
 
 let restAt = -Infinity;
@@ -173,6 +188,7 @@ onmessage = (e) => {
   } else if (m.type === 'hold') {
     const first = !held;
     held = m.gesture;
+    if (first) holdStart = performance.now();
     if (!timer) timer = setInterval(tick, PERIOD_MS);
     if (first || performance.now() - lastSend >= MIN_GAP_MS) send(held);
   } else if (m.type === 'release') {

@@ -31,7 +31,7 @@ import threading
 import time
 from pathlib import Path
 
-from server.bench.common import HOST, BenchError, cpu_seconds, free_port, percentiles
+from server.bench.common import HOST, BenchError, cpu_seconds, free_port, percentiles, run_coroutine
 
 _GESTURE_SEQ = re.compile(rb'"gesture_seq":\s*(\d+)')
 _REST_RPCS = re.compile(rb'^dmp_coach_api_gesture_rpcs_total\{door="rest"\} (\S+)$', re.M)
@@ -337,7 +337,7 @@ def api_benchmark(watchers: int = 50, rate_hz: float = 50.0, duration_s: float =
                 pids = {spec.name.split()[0]: proc.pid for spec, proc in sup.children}
                 observer = creds.of("observer")
                 zsession = open_session(f"tcp/{HOST}:{zport}", user=observer.user, password=observer.password)
-                figures = asyncio.run(asyncio.wait_for(
+                figures = run_coroutine(asyncio.wait_for(
                     _bench(aport, zsession, robot, {k: pids[k] for k in ("api", "service", "sim", "router")},
                            watchers, rate_hz, duration_s, rest_clients, rest_count), timeout_s))
             except (ChildDied, TimeoutError, asyncio.TimeoutError, OSError, BenchError, ValueError) as exc:

@@ -5,7 +5,9 @@ Figures are printed (JSON), never asserted; see the README's "Measured" figures.
 
 from __future__ import annotations
 
+import asyncio
 import socket
+import threading
 
 import numpy as np
 
@@ -50,3 +52,29 @@ def cpu_seconds(pids: dict[str, int]) -> dict[str, float | None]:
         except psutil.Error:
             out[name] = None
     return out
+
+
+def run_coroutine(coroutine):
+    """Run ``coroutine`` to its end on an event loop of its own, and return its result.
+
+    A thread of its own when the calling thread already runs a loop (Playwright's sync API
+    keeps one running in the main thread of a test session), where ``asyncio.run`` refuses.
+    """
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return asyncio.run(coroutine)
+    outcome: dict = {}
+
+    def run() -> None:
+        try:
+            outcome["result"] = asyncio.run(coroutine)
+        except BaseException as exc:  # re-raised in the caller's thread
+            outcome["error"] = exc
+
+    worker = threading.Thread(target=run, name="bench-loop")
+    worker.start()
+    worker.join()
+    if "error" in outcome:
+        raise outcome["error"]
+    return outcome["result"]

@@ -35,7 +35,7 @@ import time
 from pathlib import Path
 
 from server.bench.api import _Http, _json, _until
-from server.bench.common import HOST, BenchError, free_port, percentiles
+from server.bench.common import HOST, BenchError, free_port, percentiles, run_coroutine
 
 #: A request or a gap longer than this is a stall, s.
 STALL_S = 0.1
@@ -395,7 +395,7 @@ def soak_benchmark(minutes: float = 10.0, watchers: int = 20, rate_hz: float = 5
                 pids = {spec.name: proc.pid for spec, proc in sup.children}
                 observer = creds.of("observer")
                 zsession = open_session(f"tcp/{HOST}:{zport}", user=observer.user, password=observer.password)
-                figures = asyncio.run(_soak(aport, zsession, list(robots), pids, minutes, watchers, rate_hz,
+                figures = run_coroutine(_soak(aport, zsession, list(robots), pids, minutes, watchers, rate_hz,
                                             step_s, minute_s))
                 sup.check()
             except (ChildDied, TimeoutError, asyncio.TimeoutError, OSError, BenchError, ValueError) as exc:
