@@ -235,9 +235,9 @@ def test_own_robot_default_then_recorded_movement_push_and_undo(coach, stack, sc
     assert [e for e in page.console_log.errors() if "status of 404" not in e] == []
 
 
-# Issue #18's bad input in the form: the upload refusal passes; the last check (no joint
-# ticked) does not show its message in the Activity log yet. Open in #18.
-@pytest.mark.xfail(reason="issue #18: the no-joint-ticked refusal is not in the Activity log yet", strict=False)
+# Issue #18's bad input in the form: each refusal is one message saying what to do, and a bad
+# recording time left in its field does not stop the session form (the dashboard checks it,
+# not the browser's form validation, which would block Start session without a word).
 def test_bad_input_in_the_form_gets_one_message_saying_what_to_do(coach, stack, tmp_path):
     page = coach
     choose_robot(page, "ur5")
