@@ -106,3 +106,15 @@ export function demoColumns(d) {
   for (let j = 0; j < n; j++) cols.push(q.map((row) => (Number.isFinite(row[j]) ? row[j] : null)));
   return cols;
 }
+
+/** A ROS 2 robot's link in a few words: namespace, state rate, age of the last state, drops by
+ * cause (null for a simulated robot). */
+export function linkText(link) {
+  if (!link) return null;
+  const ns = link.namespace ? link.namespace : '/';
+  const rate = Number.isFinite(link.state_rate_hz) ? `${Math.round(link.state_rate_hz)} Hz` : 'no state yet';
+  const age = Number.isFinite(link.state_age_s) ? `, last state ${link.state_age_s < 1 ? `${Math.round(link.state_age_s * 1000)} ms` : `${link.state_age_s.toFixed(1)} s`} ago` : '';
+  const drops = Object.entries(link.dropped || {}).filter(([, n]) => n > 0);
+  const dropped = drops.length ? `, dropped ${drops.map(([cause, n]) => `${n} ${cause}`).join(', ')}` : '';
+  return `ROS 2 ${ns} · ${rate}${age}${dropped}`;
+}

@@ -3,27 +3,38 @@
 
 import * as store from './store.js';
 import { $, esc, isCoach, state } from './state.js';
-import { robotLabel } from './demomodel.js';
+import { linkText, robotLabel } from './demomodel.js';
 import { renderMovementChoice } from './demonstrations.js';
 
 export const READ_ONLY = "Read-only: you are watching without this session's coach token (paste it in “Take control”)";
 
+let robotsHtml = null; // what the robot list shows now
+
+/** Re-render the robot list only when its content changed (an element a user points at stays). */
 export function renderRobots() {
   const ul = $('#robot-list');
+  let html;
   if (!state.robots.length) {
-    ul.innerHTML = `<li class="empty">${state.apiOk === false ? 'API unreachable.' : 'No live robot. Start one with <code>dmp-coach sim</code>.'}</li>`;
+    html = `<li class="empty">${state.apiOk === false ? 'API unreachable.' : 'No live robot. Start one with <code>dmp-coach sim</code>.'}</li>`;
   } else {
-    ul.innerHTML = state.robots
+    html = state.robots
       .map((r) => {
         const rid = r.robot_id;
         const sess = r.session_id || state.sessions.find((s) => s.robot_id === rid);
         const model = r.model && r.model !== rid ? `${esc(r.model)} · ` : '';
         const about = r.model ? `${model}${esc(r.n_joints)} joints` : 'model unknown (no answer yet)';
+        const lt = linkText(r.link);
+        const link = lt ? `<div class="link small muted" data-testid="robot-link-${esc(rid)}"
+          title="${esc(`${r.link.joint_states} → ${r.link.commands}; model from ${r.link.description || 'its info'}`)}">${esc(lt)}</div>` : '';
         return `<li class="robot" data-robot="${esc(rid)}" data-testid="robot-${esc(rid)}" title="${esc(robotLabel(rid, r.model))}">
           ${sess ? `<span class="tag">in session</span>` : ''}
-          <i class="dot ${r.alive ? 'ok' : 'down'}"></i><b>${esc(rid)}</b> <span class="muted">${about}</span></li>`;
+          <i class="dot ${r.alive ? 'ok' : 'down'}"></i><b>${esc(rid)}</b> <span class="muted">${about}</span>${link}</li>`;
       })
       .join('');
+  }
+  if (html !== robotsHtml) {
+    robotsHtml = html;
+    ul.innerHTML = html;
   }
   // The form's robot choice, keeping the current selection.
   const sel = $('#f-robot');

@@ -4,7 +4,7 @@ import { test } from 'node:test';
 
 import {
   RECORD_MAX_S, RECORD_MIN_S, defaultJoints, demoColumns, demoSummary, jointUnits, jointsField, recordDuration,
-  refusalText, robotLabel, unitsText,
+  linkText, refusalText, robotLabel, unitsText,
 } from '../src/demomodel.js';
 
 const PANDA = {
@@ -80,4 +80,12 @@ test('the decimated recording becomes uPlot columns, a missing value a gap', () 
   const cols = demoColumns({ time: [0, 0.1], positions: [[1, 2], [3, NaN]] });
   assert.deepEqual(cols, [[0, 0.1], [1, 3], [2, null]]);
   assert.deepEqual(demoColumns({}), [[]]);
+});
+
+test("a ROS 2 robot's link says its namespace, state rate, last state and drops by cause", () => {
+  assert.equal(linkText(null), null);
+  const link = { kind: 'ros2', namespace: '/arm', state_rate_hz: 499.6, state_age_s: 0.004, dropped: { malformed_cdr: 3, nan: 0 } };
+  assert.equal(linkText(link), 'ROS 2 /arm · 500 Hz, last state 4 ms ago, dropped 3 malformed_cdr');
+  assert.equal(linkText({ namespace: '', state_rate_hz: null, state_age_s: null, dropped: {} }), 'ROS 2 / · no state yet');
+  assert.equal(linkText({ namespace: '/x', state_rate_hz: 0, state_age_s: 12.34 }), 'ROS 2 /x · 0 Hz, last state 12.3 s ago');
 });

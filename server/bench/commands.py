@@ -153,3 +153,19 @@ def bench_ros2_codec(
 def register(app: typer.Typer) -> None:
     """Add ``bench`` to the ``dmp-coach`` application."""
     app.add_typer(bench_app, name="bench")
+
+
+@bench_app.command("heal")
+def bench_heal(
+    kills: Annotated[int, typer.Option(min=1, max=1000, help="SIGKILLs of each child (rounds over service, sim, API, router)")] = 20,
+    json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
+) -> None:
+    """`up` heals: each child SIGKILLed KILLS times, restart and recovery times, steps kept."""
+    from server.bench.common import BenchError
+    from server.bench.heal import heal_benchmark
+
+    try:
+        result = heal_benchmark(kills)
+    except BenchError as error:
+        fail(str(error))
+    write_json(result, json_out)

@@ -82,6 +82,14 @@ def open_page(browser, stack):
         ctx.close()
 
 
+def box(locator) -> dict:
+    """The bounding box of a visible element (an element that is not shown has none)."""
+    expect(locator).to_be_visible()
+    b = locator.bounding_box()
+    assert b is not None, locator
+    return b
+
+
 def inside(inner: dict, outer: dict, slack: float = 1.0) -> bool:
     return (inner["x"] >= outer["x"] - slack and inner["y"] >= outer["y"] - slack
             and inner["x"] + inner["width"] <= outer["x"] + outer["width"] + slack
@@ -116,9 +124,6 @@ def test_share_control_shows_and_copies_the_token_and_another_browser_takes_cont
     assert coach.console_log.errors() == [] and other.console_log.errors() == []
 
 
-# Issue #20 item 11's layout checks: written, never passed yet (an element's bounding box is
-# None at both widths); open in #20, kept here to be fixed rather than lost.
-@pytest.mark.xfail(reason="issue #20 item 11: the layout checks do not pass yet (see the stop note)", strict=False)
 @pytest.mark.parametrize("width", WIDTHS)
 def test_dashboard_details_at_width(open_page, session, screenshot, width):
     sid, token = session
@@ -130,15 +135,15 @@ def test_dashboard_details_at_width(open_page, session, screenshot, width):
     assert RID in options and f"{RID} ({RID})" not in options, options
 
     # The long id stays inside the Live robots card.
-    card = page.locator("#robots-card").bounding_box()
-    item = page.get_by_test_id(f"robot-{LONG}").bounding_box()
+    card = box(page.locator("#robots-card"))
+    item = box(page.get_by_test_id(f"robot-{LONG}"))
     assert inside(item, card), (item, card)
-    name = page.get_by_test_id(f"robot-{LONG}").locator("b").bounding_box()
+    name = box(page.get_by_test_id(f"robot-{LONG}").locator("b"))
     assert inside(name, card), (name, card)
 
     # "End session" keeps one line: as tall as "Start".
-    end = page.get_by_test_id("btn-delete").bounding_box()
-    start = page.get_by_test_id("btn-start").bounding_box()
+    end = box(page.get_by_test_id("btn-delete"))
+    start = box(page.get_by_test_id("btn-start"))
     assert abs(end["height"] - start["height"]) < 2, (end, start)
 
     # The start form offers the robot without a session.
@@ -152,10 +157,10 @@ def test_dashboard_details_at_width(open_page, session, screenshot, width):
     page.get_by_test_id("webcam-start").scroll_into_view_if_needed()
     toast = page.get_by_test_id("toast")
     expect(toast).to_have_class("show error")
-    box = toast.bounding_box()
+    toast_box = box(toast)
     for testid in ("webcam-start", "webcam-calibrate"):
-        b = page.get_by_test_id(testid).bounding_box()
-        assert not overlap(box, b), (testid, box, b)
+        b = box(page.get_by_test_id(testid))
+        assert not overlap(toast_box, b), (testid, toast_box, b)
     screenshot(page, f"details-toast-{width}")
 
 

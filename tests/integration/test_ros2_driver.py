@@ -25,36 +25,12 @@ from server.wire import keys
 from server.wire.fabric import open_router, open_session, source_info_of
 from server.wire.protocol import RobotInfo
 from tests.support import ros2_robot
-from tests.support.ros2_robot import JOINT_STATE, Ros2Arm, attachment, joint_state_bytes
+from tests.support.ros2_robot import (ARM3_JOINTS as MODEL_JOINTS, ARM3_PUBLISHED as PUBLISHED, ARM3_Q0 as Q0,
+                                      ARM3_URDF as URDF, JOINT_STATE, Ros2Arm, attachment, joint_state_bytes)
 from tests.support.stack import Stack, commanding_session, free_port, get_json, wait_until
 
 pytestmark = pytest.mark.integration
 
-URDF = """<?xml version="1.0"?>
-<robot name="arm3">
-  <link name="base_link"/><link name="link1"/><link name="link2"/><link name="link3"/>
-  <link name="tool"><visual><geometry><mesh filename="package://arm3_description/meshes/tool.stl"/></geometry></visual></link>
-  <joint name="shoulder" type="revolute">
-    <parent link="base_link"/><child link="link1"/><origin xyz="0 0 0.1" rpy="0 0 0"/><axis xyz="0 0 1"/>
-    <limit lower="-2.5" upper="2.5" velocity="3.0" effort="10"/>
-  </joint>
-  <joint name="elbow" type="revolute">
-    <parent link="link1"/><child link="link2"/><origin xyz="0 0 0.4" rpy="0 0 0"/><axis xyz="0 1 0"/>
-    <limit lower="-2.0" upper="2.0" velocity="3.0" effort="10"/>
-  </joint>
-  <joint name="wrist" type="revolute">
-    <parent link="link2"/><child link="link3"/><origin xyz="0 0 0.4" rpy="0 0 0"/><axis xyz="0 1 0"/>
-    <limit lower="-2.0" upper="2.0" velocity="3.0" effort="10"/>
-  </joint>
-  <joint name="tool_fixed" type="fixed">
-    <parent link="link3"/><child link="tool"/><origin xyz="0 0 0.3" rpy="0 0 0"/>
-  </joint>
-</robot>
-"""
-MODEL_JOINTS = ["shoulder", "elbow", "wrist"]
-#: The broadcaster's order (not the model's) and an extra joint the model does not have.
-PUBLISHED = ["wrist", "finger", "shoulder", "elbow"]
-Q0 = [-0.4, 0.01, 0.1, 0.5]
 LOWER, UPPER = np.array([-2.5, -2.0, -2.0]), np.array([2.5, 2.0, 2.0])
 
 

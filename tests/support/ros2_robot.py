@@ -37,6 +37,33 @@ JOINT_STATE = "sensor_msgs/msg/JointState"
 FLOAT64_MULTI_ARRAY = "std_msgs/msg/Float64MultiArray"
 STRING = "std_msgs/msg/String"
 
+#: A three-joint arm with a mesh that cannot be found (the kinematics must not need it).
+ARM3_URDF = """<?xml version="1.0"?>
+<robot name="arm3">
+  <link name="base_link"/><link name="link1"/><link name="link2"/><link name="link3"/>
+  <link name="tool"><visual><geometry><mesh filename="package://arm3_description/meshes/tool.stl"/></geometry></visual></link>
+  <joint name="shoulder" type="revolute">
+    <parent link="base_link"/><child link="link1"/><origin xyz="0 0 0.1" rpy="0 0 0"/><axis xyz="0 0 1"/>
+    <limit lower="-2.5" upper="2.5" velocity="3.0" effort="10"/>
+  </joint>
+  <joint name="elbow" type="revolute">
+    <parent link="link1"/><child link="link2"/><origin xyz="0 0 0.4" rpy="0 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-2.0" upper="2.0" velocity="3.0" effort="10"/>
+  </joint>
+  <joint name="wrist" type="revolute">
+    <parent link="link2"/><child link="link3"/><origin xyz="0 0 0.4" rpy="0 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-2.0" upper="2.0" velocity="3.0" effort="10"/>
+  </joint>
+  <joint name="tool_fixed" type="fixed">
+    <parent link="link3"/><child link="tool"/><origin xyz="0 0 0.3" rpy="0 0 0"/>
+  </joint>
+</robot>
+"""
+ARM3_JOINTS = ["shoulder", "elbow", "wrist"]
+#: The broadcaster's order (not the model's) and an extra joint the model does not have.
+ARM3_PUBLISHED = ["wrist", "finger", "shoulder", "elbow"]
+ARM3_Q0 = [-0.4, 0.01, 0.1, 0.5]
+
 
 def type_key(msg_type: str) -> str:
     """``sensor_msgs/msg/JointState`` -> ``sensor_msgs::msg::dds_::JointState_/RIHS01_<hash>``."""
