@@ -42,6 +42,9 @@ class Settings(BaseSettings):
 
     # Storage
     data_dir: Path = Field(default_factory=default_data_dir)
+    #: the store (docs/store.md): unset or "sqlite" the SQLite file DATA_DIR/dmp-coach.sqlite3;
+    #: "postgresql://[user@]host[:port]/dbname" a PostgreSQL database (a fleet's shared store)
+    store: str | None = Field(None, description="sqlite (DATA_DIR/dmp-coach.sqlite3) or a postgresql:// URL")
 
     # API and viewer
     api_host: str = "127.0.0.1"

@@ -12,8 +12,9 @@ export const feedbackCount = () => count;
 
 /** A toast and an Activity line. An equal message within 2 s is dropped (no storm of equal
  * warnings), except with `dedupe: false`: the outcome of each action the user took is always
- * written (two quick Undos are two lines). */
-export function feedback(text, kind = 'ok', { dedupe = true } = {}) {
+ * written (two quick Undos are two lines). `link` ({href, text}) ends the Activity line with a
+ * download link (e.g. an ended session's kept recording). */
+export function feedback(text, kind = 'ok', { dedupe = true, link = null } = {}) {
   const now = performance.now();
   if (dedupe && text === lastToast.text && now - lastToast.at < 2000) return;
   lastToast = { text, at: now };
@@ -30,6 +31,14 @@ export function feedback(text, kind = 'ok', { dedupe = true } = {}) {
   const time = new Date().toLocaleTimeString();
   li.innerHTML = `<time>${time}</time> `;
   li.appendChild(document.createTextNode(text));
+  if (link) {
+    const a = document.createElement('a');
+    a.href = link.href;
+    a.download = '';
+    a.textContent = link.text;
+    li.appendChild(document.createTextNode(' '));
+    li.appendChild(a);
+  }
   const log = $('#activity');
   log.prepend(li);
   while (log.children.length > 60) log.lastChild.remove();
@@ -42,14 +51,14 @@ export function errorText(err) {
 
 /** Run one user action with a busy button, then report success or the API's refusal;
  * afterwards `done()` puts the controls back as the role allows. */
-export async function act(label, button, fn, { ok, done } = {}) {
+export async function act(label, button, fn, { ok, done, link } = {}) {
   if (button) {
     button.classList.add('busy');
     button.disabled = true;
   }
   try {
     const result = await fn();
-    feedback(typeof ok === 'function' ? ok(result) : ok || `${label}: done`, 'ok', { dedupe: false });
+    feedback(typeof ok === 'function' ? ok(result) : ok || `${label}: done`, 'ok', { dedupe: false, link });
     return result;
   } catch (err) {
     feedback(`${label} refused: ${errorText(err)}`, 'error', { dedupe: false });

@@ -551,14 +551,20 @@ const ACTIONS = {
   delete: { label: 'End session', run: (sid, tk) => api.deleteSession(sid, tk), session: null, ok: 'Session ended' },
 };
 
+/** Where an ended session's recording stays downloadable (GET /api/recordings lists them). */
+const keptRecordingUrl = (sid) => `/api/recordings/${encodeURIComponent(sid)}/recording.mcap`;
+
 async function runAction(name, button) {
   const sid = state.sid;
   if (!sid) return feedback('Select or start a session first', 'warn');
   if (!isCoach()) return feedback(`${ACTIONS[name].label} refused: ${READ_ONLY}`, 'error');
   const a = ACTIONS[name];
-  if (name === 'delete' && !confirm('End this session? Unsaved coaching is lost.')) return;
+  const recorded = name === 'delete' && !!(state.session && state.session.recording); // null: not recorded
+  const kept = recorded ? ` Its recording is kept: download it from ${location.origin}${keptRecordingUrl(sid)} (linked in Activity).` : '';
+  if (name === 'delete' && !confirm(`End this session? Unsaved coaching is lost.${kept}`)) return;
   const before = state.session;
-  const res = await act(a.label, button, () => a.run(sid, token()), { ok: a.ok, done: renderControls });
+  const opts = recorded ? { ok: `${a.ok}; its recording is kept`, link: { href: keptRecordingUrl(sid), text: '↓ Recording' } } : { ok: a.ok };
+  const res = await act(a.label, button, () => a.run(sid, token()), { ...opts, done: renderControls });
   if (res === undefined) return;
   if (name === 'delete') {
     sessionsEpoch++;

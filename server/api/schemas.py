@@ -150,5 +150,21 @@ class Deleted(_Out):
     deleted: str
 
 
+class KeptRecording(_Out):
+    """A session's recording kept on disk (``GET /api/recordings``)."""
+
+    session_id: str
+    robot_id: str | None = Field(None, description="from the recording's metadata (null: not readable)")
+    model: str | None = None
+    started_at: float | None = Field(None, description="s since the Unix epoch: when recording began")
+    ended_at: float | None = Field(None, description="s since the Unix epoch: the last recorded message")
+    size_bytes: int = Field(description="bytes on disk (the download, for a recording of one service run)")
+    runs: int = Field(1, description="service runs it spans (a restarted service records a session anew; "
+                      "the download joins them)")
+    messages: int = 0
+    session_live: bool = Field(description="the session has not ended (this is an earlier run's recording)")
+    damaged: str | None = Field(None, description="why the file cannot be downloaded (null: it can)")
+
+
 class Error(BaseModel):
     detail: str

@@ -53,6 +53,7 @@ import zstandard
 
 from server.recording import channels
 from server.recording.chunks import ENCODERS, ChunkBuilder, publisher_seq
+from server.recording.kept import kept_name
 from server.recording.segments import Segments
 from server.recording.snapshots import (  # noqa: F401  (re-exported: the recorder's API)
     MAX_RANGE_BYTES,
@@ -459,6 +460,15 @@ class SessionRecorder:
             self._finish_chunk()
         self._segments.delete_dropped()
 
+    def _kept_path(self) -> Path:
+        """``<directory>/<session_id>-<start, UTC>.mcap``, numbered when a run of the same
+        session that started in the same second is kept already (:mod:`server.recording.kept`)."""
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(self.started_at))
+        n = 0
+        while (path := self.directory.parent / kept_name(self.session_id, stamp, n)).exists():
+            n += 1
+        return path
+
     def close(self, keep: bool | Path = True) -> Path | None:
         """Stop recording (everything queued is written first) and delete the segments.
 
@@ -476,8 +486,7 @@ class SessionRecorder:
         try:
             self.flush()
             if keep:
-                kept = Path(keep) if not isinstance(keep, bool) else self.directory.parent / (
-                    f"{self.session_id}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime(self.started_at))}.mcap")
+                kept = Path(keep) if not isinstance(keep, bool) else self._kept_path()
                 tmp = kept.with_name(kept.name + ".partial")
                 with open(tmp, "wb") as f:
                     for piece in self.snapshot():

@@ -66,6 +66,7 @@ def router(
 def service(
     connect: Optional[str] = typer.Option(None, "--connect", help="zenoh endpoint(s), comma-separated [DMP_COACH_ZENOH_CONNECT]"),
     data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="directory of the SQLite database and of the stack's credentials [DMP_COACH_DATA_DIR]"),
+    store: Optional[str] = typer.Option(None, "--store", help="the store: 'sqlite' (DATA_DIR/dmp-coach.sqlite3) or a postgresql://[user@]host[:port]/dbname URL, a fleet's shared database (docs/store.md) [DMP_COACH_STORE, sqlite]"),
     service_id: Optional[str] = typer.Option(None, "--service-id", help="service id on the fabric [DMP_COACH_SERVICE_ID, main]"),
     meshcat: Optional[bool] = typer.Option(None, "--meshcat/--no-meshcat", help="draw each session in Meshcat [DMP_COACH_MESHCAT_ENABLED]"),
     meshcat_host: Optional[str] = typer.Option(None, "--meshcat-host", help="Meshcat bind address [127.0.0.1]"),
@@ -85,6 +86,7 @@ def service(
     settings = get_settings(
         zenoh_connect=connect,
         data_dir=data_dir,
+        store=store,
         service_id=service_id,
         meshcat_enabled=meshcat,
         meshcat_host=meshcat_host,
@@ -122,6 +124,7 @@ def service(
             zsession=zsession,
             record=settings.record_sessions,
             realtime_priority=settings.realtime_priority,
+            store=settings.store,
         )
     except Exception as exc:
         if zsession is not None:

@@ -44,7 +44,8 @@ from server.service.behaviours import Behaviours, new_id
 from server.service.runtime import STATE_RING
 from server.service.scheduler import Scheduler
 from server.service.session import Session, engine_parameters, hash_token
-from server.store import SessionRow, Store
+from server.store import SessionRow
+from server.store.location import open_store, parse as parse_store
 from server.wire import keys
 from server.wire.fabric import payload_bytes, replier_zid, source_info_of
 from server.wire.protocol import ProtocolError, RobotInfo, RpcReply, RpcRequest, SessionCreate, decode, encode
@@ -67,6 +68,8 @@ class SessionsHost:
     ----------
     connect : endpoints of the fabric (the router)
     data_dir : where the SQLite database (and the session recordings) live
+    store : the store (``--store``): None / ``sqlite`` the SQLite file in ``data_dir``, or a
+        ``postgresql://`` URL (docs/store.md)
     service_id : id on the fabric (``coach/service/<sid>/rpc``)
     meshcat : start a Meshcat viewer per session (never fatal if it fails)
     record : record every session to MCAP in ``data_dir/recordings``
@@ -77,7 +80,7 @@ class SessionsHost:
                  meshcat_host: str = "127.0.0.1", meshcat_port: int | None = None, user: str | None = None,
                  password: str | None = None, control_period: float = 0.002, gesture_timeout: float = 0.2,
                  mode: str = "client", zsession=None, record: bool = True, realtime_priority: int = 0,
-                 clock=time.monotonic):  # fmt: skip
+                 clock=time.monotonic, store: str | None = None):  # fmt: skip
         from server.wire.fabric import open_session
 
         self.service_id = keys.check_id(service_id)
@@ -90,7 +93,11 @@ class SessionsHost:
         self.control_period = float(control_period)
         self.gesture_timeout = float(gesture_timeout)
         self.record = bool(record)
-        self.store = Store(self.data_dir)
+        from server.recording.kept import KeptRecordings
+
+        #: the recordings sessions left when they ended (``kept_recording.*`` RPCs)
+        self.kept = KeptRecordings(self.data_dir / "recordings")
+        self.store = open_store(parse_store(store, self.data_dir))
         self.behaviours = Behaviours(self.store, self.service_id)
         self.scheduler = Scheduler(self.control_period, clock=clock, realtime_priority=realtime_priority)
         self.gc_pauses = GcPauses()
@@ -295,7 +302,11 @@ class SessionsHost:
             except Exception:
                 pass
         if s.runtime.recorder is not None:
-            s.runtime.recorder.close()
+            kept = s.runtime.recorder.close()
+            if kept is not None:  # deleting the kept recording needs the session's coach token
+                from server.recording.kept import write_owner
+
+                write_owner(kept.parent, s.id, s.token_hash)
 
     def _restore(self) -> None:
         rows, unreadable = self.store.readable_sessions()

@@ -2,7 +2,9 @@
 
 :func:`dispatch` looks the operation up in the table, finds its session when it addresses
 one (404 otherwise), checks the coach token when the table says so (401 / 403), validates the
-body against its schema (422) and calls the handler, which returns ``(status, result)``.
+body against its schema (422) and calls the handler, which returns ``(status, result)``. An
+operation that needs a token without addressing a live session (``kept_recording.delete``:
+the session may have ended) checks it in its handler.
 """
 
 from __future__ import annotations
@@ -220,6 +222,44 @@ def _recording_get(host, s, args, token):
     return 200, recording_chunk(recorder, **kwargs)
 
 
+def _live_ids(host: SessionsHost) -> set[str]:
+    """Sessions that have not ended: running, or stored and waiting to be deleted."""
+    return set(host.sessions) | set(host.unrestored)
+
+
+def _kept_recording_list(host, args, token):
+    return 200, host.kept.listing(_live_ids(host))
+
+
+def _kept_recording_get(host, args, token):
+    kwargs = {k: args[k] for k in ("offset", "length", "snapshot") if k in args}
+    return 200, host.kept.chunk(args.get("session_id"), **kwargs)
+
+
+def _kept_recording_delete(host, args, token):
+    """The token rule of ``session.delete``, with the token hash kept beside the recording (or
+    the live session's, for a recording kept by an earlier version without one)."""
+    import hmac
+
+    from server.service.session import hash_token
+
+    sid = args.get("session_id")
+    host.kept.files_of(sid)  # 404 first, as for an unknown session
+    expected = host.kept.owner(sid)
+    if expected is None:
+        live = host.sessions.get(sid)
+        expected = live.token_hash if live is not None else (host.unrestored.get(sid) or {}).get("token_hash")
+    if not token:
+        raise RpcError(401, "this operation needs the coach token of the recording's session "
+                            "(Authorization: Bearer <token>)")  # fmt: skip
+    if expected is None:
+        raise RpcError(403, f"no coach token is known for the kept recording of session {sid} (kept without "
+                            f"one): delete its files from the data dir's recordings/ by hand")  # fmt: skip
+    if not hmac.compare_digest(hash_token(token), expected):
+        raise RpcError(403, "wrong coach token for this recording's session")
+    return 200, host.kept.delete(sid)
+
+
 #: handler of every operation of the table: ``(host, args, token)`` for service-wide ones,
 #: ``(host, session, args, token)`` for those addressing a session
 HANDLERS: dict[str, Callable] = {
@@ -247,6 +287,9 @@ HANDLERS: dict[str, Callable] = {
     "behaviour.save": _behaviour_save,
     "behaviour.load": _behaviour_load,
     "recording.get": _recording_get,
+    "kept_recording.list": _kept_recording_list,
+    "kept_recording.get": _kept_recording_get,
+    "kept_recording.delete": _kept_recording_delete,
     **{f"demonstration.{a}": _demonstration(a) for a in ("create", "record", "list", "get", "delete")},
 }
 
@@ -261,7 +304,14 @@ def dispatch(host: SessionsHost, op: str, args: dict, token: str | None) -> tupl
         return handler(host, args, token)
     if op == "session.delete" and isinstance(args.get("session_id"), str) and args["session_id"] in host.unrestored:
         return _delete_unrestored(host, args, token)
-    s = _session(host, args)
+    try:
+        s = _session(host, args)
+    except RpcError as exc:
+        sid = args.get("session_id")
+        if op == "recording.get" and exc.status == 404 and isinstance(sid, str) and host.kept.has(sid):
+            raise RpcError(404, f"session {sid} has ended; its recording is kept: "
+                                f"GET /api/recordings/{sid}/recording.mcap") from None  # fmt: skip
+        raise
     if operation.token:
         s.check_token(token)
     return handler(host, s, args, token)

@@ -59,8 +59,12 @@ def parse_robots(text: str) -> dict[str, str]:
 
 def build_plan(*, data_dir: Path, api_port: int, zenoh_port: int, robots: list[str], meshcat: bool,
                meshcat_port: int, service_id: str = "main", open_fabric: bool = False,
-               models: dict[str, str] | None = None, ros2_port: int | None = None):
+               models: dict[str, str] | None = None, ros2_port: int | None = None, store: str | None = None):
     """The children of ``up``, in start order (a list of ``ChildSpec``).
+
+    ``store`` (``up --store``): the service's store, None for the SQLite file in ``data_dir``;
+    handed to the service in its environment (``DMP_COACH_STORE``), not on its command line,
+    where a password in the URL would show in ``ps``.
 
     ``ros2_port`` (``up --ros2``): an open zenoh router on that port plays rmw_zenohd, each
     robot is a simulated ROS 2 arm there (``sim --ros2``, namespace ``/<id>``) and a driver
@@ -92,7 +96,8 @@ def build_plan(*, data_dir: Path, api_port: int, zenoh_port: int, robots: list[s
         ChildSpec("router", _dmp_coach("router", "--listen", endpoint, "--data-dir", str(data_dir),
                                        *(["--open"] if open_fabric else [])), env=clean,
                   ready=lambda: port_open(HOST, zenoh_port), ready_timeout=30, ready_line="zenoh router listening"),
-        ChildSpec("service", _dmp_coach(*service), env=clean, ready_line=f"service {service_id} ready"),
+        ChildSpec("service", _dmp_coach(*service), env={**clean, "DMP_COACH_STORE": store or ""},
+                  ready_line=f"service {service_id} ready"),
     ]
     if ros2_port is not None:
         plan += _ros2_children(robots, models or {}, endpoint, data_dir, ros2_port, clean)
@@ -148,13 +153,14 @@ def up(
     meshcat_port: Optional[int] = typer.Option(None, "--meshcat-port", help="first Meshcat port (one per session) [7000]", min=1, max=65535),
     ros2: bool = typer.Option(False, "--ros2", help="the robots ROS 2-style: a ROS 2 zenoh router, each robot a simulated ros2_control arm on it and a `dmp-coach ros2` driver (docs/ros2.md)"),
     ros2_port: int = typer.Option(7448, "--ros2-port", help="with --ros2: the ROS 2 router's port (rmw_zenohd's default 7447 is the coach router's)", min=1, max=65535),
+    store: Optional[str] = typer.Option(None, "--store", help="the service's store: 'sqlite' (DATA_DIR/dmp-coach.sqlite3) or a postgresql://[user@]host[:port]/dbname URL (docs/store.md) [DMP_COACH_STORE, sqlite]"),
 ) -> None:
     """Start the embedded default (router, service, simulated robots, API) until Ctrl-C."""
     from server.settings import get_settings
     from server.stack.supervisor import ChildDied, Supervisor, port_free
 
     settings = get_settings(data_dir=data_dir, api_port=api_port, meshcat_port=meshcat_port,
-                            default_robots=robots)
+                            default_robots=robots, store=store)
     zport = zenoh_port if zenoh_port is not None else int(settings.zenoh_listen.rsplit(":", 1)[-1])
     try:
         models = parse_robots(settings.default_robots)
@@ -177,15 +183,20 @@ def up(
         typer.echo(f"error: cannot set up the zenoh credentials in {data}: {exc}", err=True)
         raise typer.Exit(1)
     meshcat = settings.meshcat_enabled and not no_meshcat
-    from server.store.db import DB_NAME
-    from server.store.integrity import StoreDamaged, check_or_raise
+    from server.store.integrity import StoreDamaged
+    from server.store.location import StoreUnavailable, check_at_start, parse as parse_store
+    from server.store.migrations import SchemaTooNew
 
-    if (data / DB_NAME).exists():  # the service would refuse it: say so before starting anything
-        try:
-            check_or_raise(data / DB_NAME)
-        except StoreDamaged as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(1)
+    try:
+        location = parse_store(settings.store, data)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    try:  # the service would refuse it: say so before starting anything
+        check_at_start(location)
+    except (StoreDamaged, SchemaTooNew, StoreUnavailable) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1)
 
     sup = Supervisor(name_width=max(len(f"ros2 {n}") for n in names + ["service"]), status_file=data / STATUS_FILE)
     if threading.current_thread() is threading.main_thread():
@@ -193,7 +204,8 @@ def up(
             signal.signal(sig, lambda *_: sup.request_stop())
     plan = build_plan(data_dir=data, api_port=settings.api_port, zenoh_port=zport, robots=names,
                       meshcat=meshcat, meshcat_port=settings.meshcat_port, service_id=settings.service_id,
-                      models=models, ros2_port=ros2_port if ros2 else None)
+                      models=models, ros2_port=ros2_port if ros2 else None,
+                      store=None if location.is_sqlite else location.url)
     code = 0
     try:
         for spec in plan:
@@ -213,6 +225,8 @@ def up(
                                                        f"{', '.join(ros2_namespace(n) for n in names)})" if ros2 else ""),
                 f"  data       {data}",
             ]
+            if not location.is_sqlite:
+                lines.append(f"  store      {location.where}")
             if meshcat:
                 lines.append(f"  Meshcat    one viewer per session on ports from {settings.meshcat_port} "
                              f"(http://{HOST}:<port>/static/; the session's URL is in GET /api/sessions/<id>)")

@@ -1,7 +1,8 @@
 """Command-line commands of this subsystem (registered by ``server.cli``): ``dmp-coach store ...``.
 
-``check`` (is the database sound?), ``backup FILE`` (SQLite's online backup, safe while the
-stack runs) and ``restore FILE`` (the stack stopped): docs/store.md.
+``check`` (is the database sound? SQLite or PostgreSQL), ``backup FILE`` (SQLite's online
+backup, safe while the stack runs) and ``restore FILE`` (the stack stopped): docs/store.md. A
+PostgreSQL store (``--store postgresql://...``) is backed up with ``pg_dump``, not here.
 """
 
 from __future__ import annotations
@@ -15,13 +16,28 @@ store_app = typer.Typer(name="store", help="Check, back up and restore the datab
                         no_args_is_help=True, add_completion=False)
 
 _DATA = "the stack's data dir [DMP_COACH_DATA_DIR]"
+STORE_HELP = ("the store: 'sqlite' (DATA_DIR/dmp-coach.sqlite3) or a postgresql://[user@]host[:port]/dbname URL "
+              "[DMP_COACH_STORE, sqlite]")
+_PG_BACKUP = ("backup and restore here are the SQLite store's; back up a PostgreSQL store with pg_dump and "
+              "restore it with pg_restore (docs/store.md)")
 
 
-def _database(data_dir: Path | None) -> Path:
+def _location(data_dir: Path | None, store: str | None):
     from server.settings import get_settings
-    from server.store.db import DB_NAME
+    from server.store.location import parse
 
-    return Path(get_settings(data_dir=data_dir).data_dir).expanduser() / DB_NAME
+    settings = get_settings(data_dir=data_dir, store=store)
+    try:
+        return parse(settings.store, settings.data_dir)
+    except ValueError as exc:
+        _fail(str(exc), 2)
+
+
+def _database(data_dir: Path | None, store: str | None = None) -> Path:
+    location = _location(data_dir, store)
+    if not location.is_sqlite:
+        _fail(_PG_BACKUP, 2)
+    return location.path
 
 
 def _fail(message: str, code: int = 1) -> None:
@@ -33,21 +49,53 @@ def _counts(s: dict) -> str:
     return f"{s['sessions']} session(s), {s['steps']} step(s), {s['behaviours']} behaviour(s)"
 
 
+def _check_postgresql(url: str) -> None:
+    from server.store.postgres import inspect
+
+    report = inspect(url)
+    if not report.reachable:
+        _fail(report.problems[0])
+    for note in report.notes:
+        typer.echo(f"note: {note}")
+    if report.problems:
+        for p in report.problems:
+            typer.echo(f"damaged: {report.where}: {p}", err=True)
+        _fail(f"{report.where} is not usable: restore a pg_dump of it or repair it by hand (docs/store.md)")
+    s = report.summary
+    typer.echo(f"ok: {report.where} ({s['server']}; schema {s['schema_version']}; {_counts(s)}, "
+               f"{s['demonstrations']} demonstration(s))")  # fmt: skip
+
+
 @store_app.command("check")
 def check(
     data_dir: Optional[Path] = typer.Option(None, "--data-dir", help=_DATA),
-    file: Optional[Path] = typer.Option(None, "--file", help="check this database file (a backup) instead"),
+    store: Optional[str] = typer.Option(None, "--store", help=STORE_HELP),
+    file: Optional[Path] = typer.Option(None, "--file", help="check this SQLite database file (a backup) instead"),
 ) -> None:
-    """Check the database (SQLite integrity check, schema): exit 0 when sound, 1 when damaged."""
+    """Check the store: SQLite's integrity check and schema, or PostgreSQL's connectivity, schema
+    version and consistency queries. Exit 0 when sound, 1 when damaged or unreachable."""
     from server.store.integrity import problems_of, summary
+    from server.store.migrations import SCHEMA_VERSION
 
-    path = file if file is not None else _database(data_dir)
+    if file is None:
+        location = _location(data_dir, store)
+        if not location.is_sqlite:
+            return _check_postgresql(location.url)
+        path = location.path
+    else:
+        path = file
     problems = problems_of(path)
     if problems:
         for p in problems:
             typer.echo(f"damaged: {path}: {p}", err=True)
         _fail(f"{path} is damaged: restore a backup (dmp-coach store restore BACKUP) or move it away (docs/store.md)")
     s = summary(path)
+    version = int(s["schema_version"])
+    if version > SCHEMA_VERSION:
+        _fail(f"{path} has schema version {version}, newer than this dmp-coach knows ({SCHEMA_VERSION}): it was "
+              f"written by a newer dmp-coach")  # fmt: skip
+    if version < SCHEMA_VERSION:
+        typer.echo(f"note: schema version {version}: the next start migrates it to {SCHEMA_VERSION}")
     typer.echo(f"ok: {path} (schema {s['schema_version']}; {_counts(s)})")
 
 
@@ -55,12 +103,13 @@ def check(
 def backup(
     file: Path = typer.Argument(..., help="the backup file to write (refused if it exists, unless --overwrite)"),
     data_dir: Optional[Path] = typer.Option(None, "--data-dir", help=_DATA),
+    store: Optional[str] = typer.Option(None, "--store", help=STORE_HELP + "; PostgreSQL: use pg_dump"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace FILE if it exists"),
 ) -> None:
-    """Copy the database to FILE with SQLite's online backup (safe while the stack runs), checked."""
+    """Copy the SQLite database to FILE with SQLite's online backup (safe while the stack runs), checked."""
     from server.store.integrity import StoreDamaged, backup as run_backup
 
-    path = _database(data_dir)
+    path = _database(data_dir, store)
     if not path.exists():
         _fail(f"no database at {path} (is --data-dir right?)")
     try:
@@ -74,11 +123,12 @@ def backup(
 def restore(
     file: Path = typer.Argument(..., help="a backup written by dmp-coach store backup"),
     data_dir: Optional[Path] = typer.Option(None, "--data-dir", help=_DATA),
+    store: Optional[str] = typer.Option(None, "--store", help=STORE_HELP + "; PostgreSQL: use pg_restore"),
 ) -> None:
-    """Put a checked backup in place of the database (stop the stack first); the old file is kept aside."""
+    """Put a checked backup in place of the SQLite database (stop the stack first); the old file is kept aside."""
     from server.store.integrity import StoreDamaged, restore as run_restore, summary
 
-    path = _database(data_dir)
+    path = _database(data_dir, store)
     if not file.exists():
         _fail(f"no backup at {file}")
     try:

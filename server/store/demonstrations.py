@@ -1,7 +1,7 @@
 """Stored demonstrations: the recorded or uploaded joint trajectories a session can learn from.
 
-One row per demonstration in the ``demonstrations`` table of the service's database
-(:mod:`server.store.db`): the robot it was made for (id and model), a JSON ``meta`` (name,
+One row per demonstration in the ``demonstrations`` table of the service's store (SQLite
+or PostgreSQL: the functions take either, :class:`~server.store.sql.SqlStore`): the robot it was made for (id and model), a JSON ``meta`` (name,
 joint names and units, the joints that take part, the extracted frequency and whole periods,
 its source) and the samples as little-endian float64 blobs (``time`` (T,), ``positions``
 (T, n_joints)): a two-minute recording at 500 Hz is 60 000 rows, which JSON would make ten
@@ -67,25 +67,20 @@ def add_demonstration(store, row: DemonstrationRow) -> None:
 
 def demonstration(store, demonstration_id: str) -> DemonstrationRow | None:
     """The stored demonstration ``demonstration_id``, None when there is none."""
-    with store._lock:
-        r = store._db.execute("SELECT * FROM demonstrations WHERE id = ?", (demonstration_id,)).fetchone()
+    r = store._fetchone("SELECT * FROM demonstrations WHERE id = ?", (demonstration_id,))
     return None if r is None else _row(r)
 
 
 def demonstrations(store, *, model: str | None = None, robot_id: str | None = None) -> list[DemonstrationRow]:
     """The demonstrations of robot ``model`` or made on ``robot_id`` (either matches), oldest first."""
-    with store._lock:
-        rows = store._db.execute(
-            "SELECT * FROM demonstrations WHERE model = ? OR robot_id = ? ORDER BY created_at", (model, robot_id)
-        ).fetchall()
+    rows = store._fetchall("SELECT * FROM demonstrations WHERE model = ? OR robot_id = ? ORDER BY created_at",
+                           (model, robot_id))  # fmt: skip
     return [_row(r) for r in rows]
 
 
 def delete_demonstration(store, demonstration_id: str) -> bool:
     """Delete one demonstration; False when there was none."""
-    with store._lock:
-        cur = store._db.execute("DELETE FROM demonstrations WHERE id = ?", (demonstration_id,))
-    return cur.rowcount > 0
+    return store._execute("DELETE FROM demonstrations WHERE id = ?", (demonstration_id,)) > 0
 
 
 def _row(r) -> DemonstrationRow:

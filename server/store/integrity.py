@@ -1,5 +1,8 @@
 """Checking, backing up and restoring the SQLite database (``dmp-coach store ...``, docs/store.md).
 
+(The PostgreSQL store's check is :func:`server.store.postgres.inspect`; its backups are
+``pg_dump``'s.)
+
 A damaged database must never start "healthy": the store refuses a file that SQLite's
 ``PRAGMA integrity_check`` finds damaged (b-tree pages, indexes that disagree with their table)
 or that holds no dmp-coach schema (an emptied file: ``truncate -s 0`` leaves a valid, empty
@@ -27,19 +30,19 @@ COUNTED_TABLES = ("sessions", "steps", "behaviours")
 class StoreDamaged(RuntimeError):
     """The database at ``path`` cannot be used: ``problems`` lists what SQLite found.
 
-    ``str()`` is one line naming the file, the first problem and what to do.
+    ``str()`` is one line naming the file, the first problem and what to do. A PostgreSQL
+    store passes its (password-free) URL as ``path`` and its own ``remedy``.
     """
 
-    def __init__(self, path: Path, problems: list[str]):
-        self.path = Path(path)
+    def __init__(self, path: Path | str, problems: list[str], *, remedy: str | None = None):
+        self.path = Path(path) if remedy is None else path
         self.problems = list(problems)
         more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
         first = (problems[0] if problems else "unknown problem").replace("\n", " ")[:200]
-        super().__init__(
-            f"the database {self.path} is damaged: {first}{more}; refusing to start on it. Restore a backup "
-            f"(dmp-coach store restore BACKUP --data-dir {self.path.parent}) or move the file away to start "
-            f"with an empty store (docs/store.md)"
-        )
+        if remedy is None:
+            remedy = (f"Restore a backup (dmp-coach store restore BACKUP --data-dir {self.path.parent}) or move the "
+                      f"file away to start with an empty store (docs/store.md)")
+        super().__init__(f"the database {self.path} is damaged: {first}{more}; refusing to start on it. {remedy}")
 
 
 def _connect_ro(path: Path) -> sqlite3.Connection:
@@ -72,6 +75,8 @@ def problems_of(path: str | Path) -> list[str]:
         version = db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
         if version is None:
             return ["no schema version in its meta table: it was emptied, or is not a dmp-coach database"]
+        if not str(version[0]).isdigit():
+            return [f"its schema version {version[0]!r} is not a number"]
         missing = [t for t in COUNTED_TABLES if t not in tables]
         if missing:
             return [f"tables missing: {', '.join(missing)}"]

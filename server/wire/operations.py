@@ -27,13 +27,14 @@ class Operation:
     method: str | None = None  # REST method and path in the API, None when it has no route
     path: str | None = None
     session: bool = True  # addresses the session ``args.session_id``
-    token: bool = False  # needs that session's coach token
+    token: bool = False  # needs that session's coach token (the handler checks it when not ``session``)
     timeout_s: float = DEFAULT_TIMEOUT_S
     summary: str = ""
 
 
 _S = "/api/sessions/{sid}"
 _D = "/api/robots/{rid}/demonstrations"
+_K = "/api/recordings"
 
 OPERATIONS: dict[str, Operation] = {
     op.name: op
@@ -68,6 +69,14 @@ OPERATIONS: dict[str, Operation] = {
                   summary="save an exported behaviour document"),
         Operation("recording.get", "GET", f"{_S}/recording.mcap", timeout_s=20.0,
                   summary="a chunk of the session's MCAP recording"),
+        # kept recordings outlive their session: args.session_id names one that may have ended
+        # (so not a ``session`` operation); deleting one checks the coach token its session had
+        Operation("kept_recording.list", "GET", _K, session=False,
+                  summary="the recordings kept on disk (of ended sessions too), newest first"),
+        Operation("kept_recording.get", "GET", f"{_K}/{{sid}}/recording.mcap", session=False, timeout_s=20.0,
+                  summary="a chunk of a session's kept recording, one MCAP file"),
+        Operation("kept_recording.delete", "DELETE", f"{_K}/{{sid}}", session=False, token=True,
+                  summary="delete a session's kept recording (its coach token)"),
         Operation("demonstration.create", "POST", _D, session=False, timeout_s=60.0,
                   summary="store a demonstration (samples) for a robot, its frequency and periods extracted"),
         # the recording itself lasts up to MAX_RECORD_S (120 s), then the extraction

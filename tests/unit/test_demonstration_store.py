@@ -1,12 +1,12 @@
-"""Stored demonstrations (server/store/demonstrations.py) on a real SQLite file, and the API's
-block averaging that fits an upload into one RPC."""
+"""Stored demonstrations (server/store/demonstrations.py) on both backends (a real SQLite file
+and a real PostgreSQL server: the ``backend`` fixture), and the API's block averaging that
+fits an upload into one RPC."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from server.api.routers.demonstrations import fit_for_rpc
-from server.store import Store
 from server.store.demonstrations import (
     DemonstrationRow,
     add_demonstration,
@@ -26,12 +26,12 @@ def _row(did: str, robot_id: str = "panda", model: str = "urdf:/x/panda.urdf#han
     return DemonstrationRow(id=did, robot_id=robot_id, model=model, time=t, positions=q, created_at=1.0, meta=meta)
 
 
-def test_a_demonstration_survives_a_reopen_exactly(tmp_path):
+def test_a_demonstration_survives_a_reopen_exactly(backend):
     row = _row("d-1")
-    store = Store(tmp_path)
+    store = backend.open()
     add_demonstration(store, row)
     store.close()
-    store = Store(tmp_path)
+    store = backend.open()
     try:
         back = demonstration(store, "d-1")
         np.testing.assert_array_equal(back.time, row.time)
@@ -45,8 +45,8 @@ def test_a_demonstration_survives_a_reopen_exactly(tmp_path):
         store.close()
 
 
-def test_listing_by_model_or_robot_and_delete(tmp_path):
-    store = Store(tmp_path)
+def test_listing_by_model_or_robot_and_delete(backend):
+    store = backend.open()
     try:
         add_demonstration(store, _row("d-1"))
         add_demonstration(store, _row("d-2", robot_id="panda2"))  # same model, another robot

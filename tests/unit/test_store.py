@@ -1,4 +1,6 @@
-"""The SQLite store: steps go with their session, a load step is one transaction."""
+"""The store: steps go with their session, a load step is one transaction (on both backends,
+SQLite and PostgreSQL: the ``backend`` fixture of tests/unit/conftest.py); SQLite's damage,
+check, backup and restore."""
 
 from __future__ import annotations
 
@@ -17,8 +19,8 @@ def _row(sid: str = "s-1") -> SessionRow:
                       calibration=None)
 
 
-def test_add_step_returns_the_id_and_updates_the_session_atomically(tmp_path):
-    store = Store(tmp_path)
+def test_add_step_returns_the_id_and_updates_the_session_atomically(backend):
+    store = backend.open()
     try:
         store.save_session(_row())
         a = store.add_step("s-1", "coaching", [[0.0]], [[1.0]], 1.0, 2.0, {"n": 1}, coached_weights=[[1.0]])
@@ -36,8 +38,8 @@ def test_add_step_returns_the_id_and_updates_the_session_atomically(tmp_path):
         store.close()
 
 
-def test_deleting_a_session_deletes_its_steps(tmp_path):
-    store = Store(tmp_path)
+def test_deleting_a_session_deletes_its_steps(backend):
+    store = backend.open()
     try:
         store.save_session(_row("s-1"))
         store.save_session(_row("s-2"))
@@ -50,17 +52,13 @@ def test_deleting_a_session_deletes_its_steps(tmp_path):
         store.close()
 
 
-def test_orphan_steps_of_an_older_database_are_removed(tmp_path):
-    store = Store(tmp_path)
+def test_orphan_steps_of_an_older_database_are_removed(backend):
+    store = backend.open()
     store.save_session(_row("s-1"))
     store.add_step("s-1", "coaching", [[0.0]], [[1.0]], 1.0, 2.0, {})
-    path = store.path
     store.close()
-    db = sqlite3.connect(path)  # what an older version's delete left behind
-    db.execute("DELETE FROM sessions WHERE id = 's-1'")
-    db.commit()
-    db.close()
-    store = Store(tmp_path)
+    backend.sql("DELETE FROM sessions WHERE id = 's-1'")  # what an older version's delete left behind
+    store = backend.open()
     try:
         assert store.steps("s-1", include_undone=True) == []
     finally:
@@ -165,17 +163,13 @@ def test_backup_while_open_is_a_checked_copy_and_restore_keeps_the_old_file_asid
         store.close()
 
 
-def test_an_unreadable_session_row_is_reported_not_dropped(tmp_path):
-    store = Store(tmp_path)
+def test_an_unreadable_session_row_is_reported_not_dropped(backend):
+    store = backend.open()
     store.save_session(_row("s-1"))
     store.save_session(_row("s-2"))
-    path = store.path
     store.close()
-    db = sqlite3.connect(path)
-    db.execute("UPDATE sessions SET params = '{not json' WHERE id = 's-2'")
-    db.commit()
-    db.close()
-    store = Store(tmp_path)
+    backend.sql("UPDATE sessions SET params = '{not json' WHERE id = 's-2'")
+    store = backend.open()
     try:
         good, bad = store.readable_sessions()
         assert [r.id for r in good] == ["s-1"]

@@ -1,0 +1,121 @@
+"""Where the store lives: ``--store`` / ``DMP_COACH_STORE`` (docs/store.md, "Two backends").
+
+* unset, empty or ``sqlite``: the SQLite file ``DATA_DIR/dmp-coach.sqlite3`` (the embedded
+  default, one host);
+* ``postgresql://[user[:password]@][host][:port][/dbname][?param=value...]`` (or
+  ``postgres://``): a PostgreSQL database shared by a fleet, any libpq connection URL. A
+  password is better kept out of the URL (and so out of ``ps``): libpq's ``PGPASSWORD`` /
+  ``PGPASSFILE`` / ``~/.pgpass`` apply.
+
+``open_store`` gives a store of either backend (:class:`~server.store.sql.StoreInterface`);
+``check_at_start`` refuses, before anything starts, what the store itself would refuse.
+Messages name the database by ``where``: the file, or the URL with its password replaced by
+``***``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
+
+SQLITE = "sqlite"
+POSTGRESQL = "postgresql"
+_PG_SCHEMES = ("postgresql://", "postgres://")
+
+
+class StoreUnavailable(RuntimeError):
+    """The store cannot be reached (a PostgreSQL server down, a login refused): one line naming
+    it (without its password) and what the server or libpq said."""
+
+
+def redact(url: str) -> str:
+    """``url`` with the password of its user part and any ``password=`` parameter as ``***``."""
+    try:
+        parts = urlsplit(url)
+    except ValueError:
+        return "<an unparsable URL>"
+    netloc = parts.netloc
+    if "@" in netloc:
+        user, host = netloc.rsplit("@", 1)
+        if ":" in user:
+            user = user.split(":", 1)[0] + ":***"
+        netloc = f"{user}@{host}"
+    query = parts.query
+    if query:
+        pairs = [(k, "***" if k.lower() == "password" else v) for k, v in parse_qsl(query, keep_blank_values=True)]
+        query = urlencode(pairs, safe="*/:")
+    return urlunsplit((parts.scheme, netloc, parts.path, query, parts.fragment))
+
+
+@dataclass(frozen=True)
+class StoreLocation:
+    """A parsed ``--store``: the backend, and the SQLite file or the PostgreSQL URL."""
+
+    backend: str
+    data_dir: Path
+    url: str | None = None
+
+    @property
+    def path(self) -> Path:
+        """The SQLite file (SQLite only)."""
+        from server.store.db import DB_NAME
+
+        if self.backend != SQLITE:
+            raise ValueError("a PostgreSQL store has no file")
+        return self.data_dir / DB_NAME
+
+    @property
+    def where(self) -> str:
+        return str(self.path) if self.backend == SQLITE else redact(self.url or "")
+
+    @property
+    def is_sqlite(self) -> bool:
+        return self.backend == SQLITE
+
+
+def parse(store: str | None, data_dir: str | Path) -> StoreLocation:
+    """The location ``--store`` names (``None`` or ``""``: the SQLite file in ``data_dir``)."""
+    text = (store or "").strip()
+    data_dir = Path(data_dir).expanduser()
+    if text in ("", SQLITE):
+        return StoreLocation(SQLITE, data_dir)
+    if text.lower().startswith(_PG_SCHEMES):
+        return StoreLocation(POSTGRESQL, data_dir, text)
+    raise ValueError(f"--store {redact(text)!r}: expected 'sqlite' (the file in the data dir) or a PostgreSQL "
+                     f"URL postgresql://[user@]host[:port]/dbname (docs/store.md)")  # fmt: skip
+
+
+def open_store(location: StoreLocation, **kwargs):
+    """The store at ``location`` (SQLite ``Store`` or ``PostgresStore``; ``close()`` when done).
+
+    Raises ``StoreDamaged`` (damaged or emptied), ``SchemaTooNew`` (written by a newer
+    dmp-coach) or ``StoreUnavailable`` (PostgreSQL cannot be reached).
+    """
+    if location.is_sqlite:
+        from server.store.db import Store
+
+        return Store(location.data_dir, **kwargs)
+    from server.store.postgres import PostgresStore
+
+    return PostgresStore(location.url, **kwargs)
+
+
+def check_at_start(location: StoreLocation) -> None:
+    """Raise what opening the store would (``StoreDamaged``, ``SchemaTooNew``,
+    ``StoreUnavailable``), without changing it: a missing SQLite file or an empty PostgreSQL
+    database is a first start and passes."""
+    from server.store.migrations import SCHEMA_VERSION, SchemaTooNew
+
+    if location.is_sqlite:
+        from server.store.integrity import check_or_raise, summary
+
+        if location.path.exists():
+            check_or_raise(location.path)
+            version = summary(location.path)["schema_version"]
+            if version is not None and int(version) > SCHEMA_VERSION:
+                raise SchemaTooNew(location.where, int(version), SCHEMA_VERSION)
+        return
+    from server.store.postgres import check_at_start as pg_check
+
+    pg_check(location.url)
