@@ -66,7 +66,9 @@ DMP_COACH = str(Path(sys.executable).with_name("dmp-coach"))
 if not Path(DMP_COACH).exists():  # pragma: no cover - fall back to the project venv
     DMP_COACH = str(ROOT / ".venv" / "bin" / "dmp-coach")
 
-START_TIMEOUT_S = 60.0
+# How long a process may take to start (it is waited for, not slept on): a loaded 2-core machine
+# compiling the service's numba kernels beside other stacks has taken over 60 s.
+START_TIMEOUT_S = 180.0
 
 
 def free_port() -> int:
