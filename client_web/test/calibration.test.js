@@ -2,7 +2,7 @@
 import assert from 'node:assert/strict';
 import { test } from 'node:test';
 
-import { CalibrationRun, HOLD_S, MOVE_S, N_TARGETS, STILL_M, calibrationTargets, calibrationWrist, meanPoint } from '../src/pose/calibration.js';
+import { CalibrationRun, HOLD_S, MOVE_S, N_TARGETS, STILL_M, calibrateBlocker, calibrationTargets, calibrationWrist, meanPoint } from '../src/pose/calibration.js';
 import { applyCalibration, DEFAULT_CALIBRATION } from '../src/pose/landmarks.js';
 
 const circle = Array.from({ length: 100 }, (_, i) => [1.8 + 0.6 * Math.cos((2 * Math.PI * i) / 100), 0.1 + 0.6 * Math.sin((2 * Math.PI * i) / 100)]);
@@ -65,4 +65,23 @@ test('the calibrating wrist is the raised one; the mean of points', () => {
   assert.deepEqual(calibrationWrist({ right_wrist: [0, 0.1, 0] }), [0, 0.1, 0]);
   assert.equal(calibrationWrist({}), null);
   assert.deepEqual(meanPoint([[0, 0, 0], [2, 4, 6]]), [1, 2, 3]);
+});
+
+test('the reason Calibrate is disabled: the first missing step, none when it can start', () => {
+  const ready = { session: true, coach: true, camera: 'tracking', path: true };
+  assert.equal(calibrateBlocker(ready), null);
+  const why = (change) => calibrateBlocker({ ...ready, ...change });
+  assert.match(why({ session: false, camera: 'off' }), /needs a session/);
+  assert.match(why({ coach: false, camera: 'off' }), /Only the coach calibrates/);
+  assert.match(why({ camera: 'off' }), /start it first/);
+  assert.match(why({ camera: 'error' }), /start it first/);
+  assert.match(why({ camera: 'starting' }), /camera to start/);
+  assert.match(why({ camera: 'loading' }), /pose model/);
+  assert.match(why({ camera: 'lost' }), /nobody is seen/);
+  assert.match(why({ camera: 'lost', seen: 'arms' }), /an arm in view/);
+  assert.match(why({ path: false }), /path/);
+  // each state has its own words
+  const all = [{ session: false }, { coach: false }, { camera: 'off' }, { camera: 'starting' }, { camera: 'loading' },
+    { camera: 'lost' }, { camera: 'lost', seen: 'arms' }, { path: false }].map(why);
+  assert.equal(new Set(all).size, all.length);
 });

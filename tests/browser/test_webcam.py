@@ -7,12 +7,26 @@ elsewhere) must find the pose and the page must stream skeleton gestures that re
 session (``gestures_received`` grows, telemetry ``active_hand`` is a hand). The latency from
 a camera frame to the telemetry of the tick that applied its gesture is printed (a report,
 not an assertion). Without a camera, or with the pose model failing to load, the page says so
-and pointer coaching still works.
+and pointer coaching still works. The hint over the camera view goes while a picture is live
+and comes back when the camera stops; a disabled Calibrate says why in a line under it. The
+first test writes the README's picture of the panel, ``docs/img/body-coaching.png``, when
+it is missing or ``DMP_COACH_DOCS_IMAGES=1``.
+
+Screenshots here wait up to ``POSE_TIMEOUT_MS``. MediaPipe runs on the page's main thread, on
+a software GPU here: with the load at 6-15 on the 2 cores each frame was one task of 13-15 s
+(its start one of 55 s; long tasks filled 89 % of 7 minutes), so any script Playwright runs in
+the page waits behind one, and a page screenshot took 47-83 s. Playwright's "waiting for
+fonts" step is the first such script of a screenshot (the page has no web fonts:
+``document.fonts.ready`` answers at once when it runs): that is where the former 60 s time-out
+expired.
 """
 
 from __future__ import annotations
 
+import io
 import json
+import os
+import re
 import statistics
 from pathlib import Path
 from urllib.parse import urlsplit
@@ -20,8 +34,10 @@ from urllib.parse import urlsplit
 import numpy as np
 import pytest
 
-from tests.browser.conftest import CHROMIUM, CHROMIUM_ARGS, VIEWPORT, _unavailable
-from tests.support.stack import create_session, get_json, wait_until
+from playwright.sync_api import expect
+
+from tests.browser.conftest import CHROMIUM, CHROMIUM_ARGS, SCREENSHOTS, VIEWPORT, _unavailable
+from tests.support.stack import ROOT, create_session, get_json, wait_until
 
 RID = "r1"
 # MediaPipe needs WebGL 2: with the GPU off (software compositing, as the other browser tests)
@@ -32,6 +48,28 @@ CAMERA_ARGS = CHROMIUM_ARGS + [
     "--use-fake-ui-for-media-stream",
 ]
 POSE_TIMEOUT_MS = 300_000  # first frame: wasm compile + model load on a software GPU, loaded machine
+UI_TIMEOUT_MS = 180_000  # the page answering at all: a loaded machine starves it for a minute or more
+DOCS_IMAGE = ROOT / "docs" / "img" / "body-coaching.png"  # docs/img: the committed images (.gitignore)
+HINT = re.compile(r"^Start the camera, stand facing it with both arms in view")
+# Calibrate's reason, per state (client_web/src/pose/calibration.js, calibrateBlocker)
+NEEDS_SESSION = re.compile(r"Calibrate needs a session")
+NEEDS_COACH = re.compile(r"Only the coach calibrates")
+NEEDS_CAMERA = re.compile(r"Calibrate needs the camera: start it first")
+NEEDS_PERSON = re.compile(r"nobody is seen")
+# A camera that sees nobody: getUserMedia answers a live stream of an empty grey room (a canvas
+# repainted 10 times a second), so the real pose model runs and finds no one.
+NOBODY_CAMERA = """
+navigator.mediaDevices.getUserMedia = async () => {
+  const c = document.createElement('canvas');
+  c.width = 320; c.height = 240;
+  const g = c.getContext('2d');
+  let k = 0;
+  const paint = () => { g.fillStyle = '#8a8f98'; g.fillRect(0, 0, 320, 240); g.fillStyle = '#7d828b'; g.fillRect((k++ * 7) % 320, 0, 4, 240); };
+  paint();
+  setInterval(paint, 100);
+  return c.captureStream(10);
+};
+"""
 
 
 def write_y4m(rgb: np.ndarray, path: Path) -> Path:
@@ -89,21 +127,56 @@ class Requests:
 
 
 def open_coach_page(browser, stack, sid, token, camera: bool):
-    """The dashboard with the session open and its coach token stored (as after a reload)."""
+    """The dashboard with the session open and its coach token stored (as after a reload);
+    ``token=None``: the session watched without it; ``sid=None``: no session open."""
     ctx = browser.new_context(viewport=VIEWPORT, permissions=["camera"] if camera else [])
-    ctx.add_init_script(
-        f"localStorage.setItem('dmpCoach.tokens', {json.dumps(json.dumps({sid: token}))});"
-        f"localStorage.setItem('dmpCoach.tokens.at', JSON.stringify({{[{json.dumps(sid)}]: Date.now()}}));"
-        f"sessionStorage.setItem('dmpCoach.view', {json.dumps(json.dumps({'sessionId': sid}))});"
-    )
+    if token is not None:
+        ctx.add_init_script(
+            f"localStorage.setItem('dmpCoach.tokens', {json.dumps(json.dumps({sid: token}))});"
+            f"localStorage.setItem('dmpCoach.tokens.at', JSON.stringify({{[{json.dumps(sid)}]: Date.now()}}));"
+        )
+    if sid is not None:
+        ctx.add_init_script(f"sessionStorage.setItem('dmpCoach.view', {json.dumps(json.dumps({'sessionId': sid}))});")
     page = ctx.new_page()
-    page.set_default_timeout(60_000)  # a loaded machine: events are waited for, not timed
+    page.set_default_timeout(UI_TIMEOUT_MS)  # a loaded machine: events are waited for, not timed
     page.requests = Requests(page)
     page.goto(f"{stack.api_url}/", wait_until="domcontentloaded")
-    page.wait_for_function("window.dmpCoachWebcam && window.dmpCoach.state.session && window.dmpCoach.state.sid"
-                           f" === {json.dumps(sid)} && window.dmpCoach.store.getToken({json.dumps(sid)})",
-                           timeout=POSE_TIMEOUT_MS, polling=100)
+    if sid is None:
+        ready = "window.dmpCoachWebcam && window.dmpCoach.state.sessions.length > 0 && !window.dmpCoach.state.sid"
+    else:
+        ready = f"window.dmpCoachWebcam && window.dmpCoach.state.session && window.dmpCoach.state.sid === {json.dumps(sid)}"
+        if token is not None:
+            ready += f" && window.dmpCoach.store.getToken({json.dumps(sid)})"
+    page.wait_for_function(ready, timeout=POSE_TIMEOUT_MS, polling=100)
     return ctx, page
+
+
+def shoot(page, name: str, testid: str | None = None, style: str | None = None) -> bytes:
+    """artifacts/screenshots/<name>.png of the page, or of the box of the element ``testid``
+    in the full page. Not an element screenshot, and the box read by a plain evaluate: those
+    wait for the element through animation frames, which a starved page may not paint for
+    minutes. Animations off, a generous time-out."""
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    clip = None
+    if testid is not None:
+        clip = page.evaluate("id => { const r = document.querySelector(`[data-testid=${id}]`).getBoundingClientRect();"
+                             " return {x: r.x + scrollX, y: r.y + scrollY, width: r.width, height: r.height}; }", testid)
+    png = page.screenshot(full_page=clip is not None, clip=clip, animations="disabled", style=style, timeout=POSE_TIMEOUT_MS)
+    (SCREENSHOTS / f"{name}.png").write_bytes(png)
+    return png
+
+
+def write_docs_image(png: bytes, path: Path = DOCS_IMAGE) -> None:
+    """The README's picture: written when missing or asked for (``DMP_COACH_DOCS_IMAGES=1``),
+    so a test run does not rewrite a committed file; 256 colours keep the photo small."""
+    if path.exists() and os.environ.get("DMP_COACH_DOCS_IMAGES") != "1":
+        return
+    from PIL import Image
+
+    img = Image.open(io.BytesIO(png)).convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img.save(path, optimize=True)
+    assert path.stat().st_size < 300_000, f"{path} is {path.stat().st_size} bytes"
 
 
 def press(page, testid: str):
@@ -135,14 +208,23 @@ def webcam_stats(page):
     return page.evaluate("JSON.parse(JSON.stringify(window.dmpCoachWebcam.stats))")
 
 
-def test_mediapipe_finds_the_pose_and_skeleton_gestures_reach_the_session(camera_browser, stack, coach_session, screenshot):
+def test_mediapipe_finds_the_pose_and_skeleton_gestures_reach_the_session(camera_browser, stack, coach_session):
     sid, token = coach_session
     ctx, page = open_coach_page(camera_browser, stack, sid, token, camera=True)
     try:
         before = session_state(stack, sid)["gestures_received"]
+        placeholder = page.get_by_test_id("webcam-placeholder")
+        expect(placeholder).to_be_visible()
+        expect(placeholder).to_have_text(HINT)
         press(page, "webcam-start")
+        # The camera's picture is live at once (the hint goes), the pose model's frames follow.
+        expect(page.get_by_test_id("webcam-view")).to_have_attribute("data-live", re.compile("^(video|canvas)$"),
+                                                                      timeout=POSE_TIMEOUT_MS)
+        expect(placeholder).to_be_hidden(timeout=UI_TIMEOUT_MS)
         # MediaPipe finds the person's shoulders and at least one arm ...
         wait_js(page, "window.dmpCoachWebcam.stats.poses > 0", "MediaPipe to find the pose")
+        expect(page.get_by_test_id("webcam-view")).to_have_attribute("data-live", "canvas", timeout=UI_TIMEOUT_MS)
+        expect(placeholder).to_be_hidden()
         # ... the page streams skeleton gestures ...
         wait_js(page, "window.dmpCoachWebcam.stats.skeletons >= 3", "skeleton gestures to be sent")
         # ... which the service counts and interprets (eq. 18-21): a hand, not the pointer, is
@@ -166,7 +248,14 @@ def test_mediapipe_finds_the_pose_and_skeleton_gestures_reach_the_session(camera
               f"{stats['frames']} frames processed, {stats['poses']} with a pose, {stats['skeletons']} skeletons sent; "
               f"active hand in the page {stats['lastHand']}")
         assert page.get_by_test_id("webcam-status").get_attribute("data-state") in ("tracking", "lost")
-        screenshot(page, "10-webcam")
+        expect(placeholder).to_be_hidden()  # nothing over the live picture while it runs
+        shoot(page, "10-webcam")
+        # The README's picture of the panel: the photo tracked, the arms drawn, the active hand.
+        expect(page.get_by_test_id("webcam-status")).to_have_attribute("data-state", "tracking", timeout=UI_TIMEOUT_MS)
+        expect(page.get_by_test_id("webcam-hand")).to_have_attribute("data-hand", re.compile("^(left|right)$"),
+                                                                     timeout=UI_TIMEOUT_MS)
+        # (Without the latency line: a loaded test machine's figure is none for the README.)
+        write_docs_image(shoot(page, "10-webcam-panel", "webcam", style="[data-testid=webcam-rate] { visibility: hidden; }"))
         # Everything (page, scripts, MediaPipe's wasm and models, API, sockets) from 127.0.0.1.
         assert any("/mediapipe/pose/" in u and u.endswith(".wasm") for u in page.requests.urls)
         assert page.requests.foreign() == []
@@ -179,9 +268,16 @@ def test_calibration_in_the_page_posts_the_held_points_and_shows_the_residual(ca
     ctx, page = open_coach_page(camera_browser, stack, sid, token, camera=True)
     try:
         wait_js(page, "window.dmpCoach.state.paths && window.dmpCoach.state.paths.current.length > 10", "the paths")
+        reason = page.get_by_test_id("webcam-calibrate-reason")
+        expect(page.get_by_test_id("webcam-calibrate")).to_be_disabled()
+        expect(reason).to_have_text(NEEDS_CAMERA, timeout=UI_TIMEOUT_MS)
         press(page, "webcam-start")
         wait_js(page, "window.dmpCoachWebcam.stats.poses > 0", "MediaPipe to find the pose")
-        wait_js(page, "!document.querySelector('[data-testid=webcam-calibrate]').disabled", "Calibrate to be enabled")
+        # Enabled: no reason line, the tooltip says what it does (read at one instant: the photo's
+        # arms may flicker out of MediaPipe's confidence, and Calibrate with them).
+        wait_js(page, "(b => !b.disabled && document.querySelector('[data-testid=webcam-calibrate-reason]').hidden"
+                      " && b.title.startsWith('Hold a hand still'))(document.querySelector('[data-testid=webcam-calibrate]'))",
+                "Calibrate to be enabled, without a reason line")
         with page.expect_response(lambda r: r.url.endswith(f"/api/sessions/{sid}/calibration"),
                                   timeout=POSE_TIMEOUT_MS) as posted:
             press(page, "webcam-calibrate")
@@ -220,6 +316,11 @@ def test_without_a_camera_the_page_says_so_and_the_pointer_still_coaches(browser
         wait_js(page, "document.querySelector('[data-testid=webcam-status]').dataset.state === 'error'", "the no-camera message")
         assert "Pointer coaching still works" in status.inner_text()
         assert webcam_stats(page)["lastError"]["kind"] in ("no-camera", "refused")
+        # what failed, over the (empty) view, and Calibrate still says it needs the camera
+        expect(page.get_by_test_id("webcam-placeholder")).to_have_text(status.inner_text())
+        expect(page.get_by_test_id("webcam-placeholder")).to_be_visible()
+        expect(page.get_by_test_id("webcam-calibrate")).to_be_disabled()
+        expect(page.get_by_test_id("webcam-calibrate-reason")).to_have_text(NEEDS_CAMERA, timeout=UI_TIMEOUT_MS)
         assert_pointer_still_coaches(page, stack, sid)
     finally:
         ctx.close()
@@ -238,6 +339,74 @@ def test_a_pose_model_that_fails_to_load_is_reported_and_the_pointer_still_coach
         assert_pointer_still_coaches(page, stack, sid)
     finally:
         ctx.close()
+
+
+def test_the_hint_leaves_the_live_picture_and_comes_back_when_the_camera_stops(camera_browser, stack, coach_session):
+    """A camera that sees nobody (a live stream of an empty room): the hint goes while the
+    picture is live, Calibrate says nobody is seen; Stop camera, or the camera ending by itself,
+    brings the text back over the emptied view."""
+    sid, token = coach_session
+    ctx, page = open_coach_page(camera_browser, stack, sid, token, camera=True)
+    try:
+        page.evaluate(NOBODY_CAMERA)
+        placeholder, view = page.get_by_test_id("webcam-placeholder"), page.get_by_test_id("webcam-view")
+        calibrate, reason = page.get_by_test_id("webcam-calibrate"), page.get_by_test_id("webcam-calibrate-reason")
+        status = page.get_by_test_id("webcam-status")
+        expect(placeholder).to_have_text(HINT)
+        expect(reason).to_have_text(NEEDS_CAMERA, timeout=UI_TIMEOUT_MS)
+        # The reason is text beside the button (not only its tooltip), and it is what the tooltip says.
+        expect(reason).to_be_visible()
+        expect(calibrate).to_have_attribute("title", reason.inner_text())
+        press(page, "webcam-start")
+        expect(view).to_have_attribute("data-live", re.compile("^(video|canvas)$"), timeout=POSE_TIMEOUT_MS)
+        expect(placeholder).to_be_hidden(timeout=UI_TIMEOUT_MS)
+        # The model runs and finds no one: the field is off, Calibrate says why.
+        wait_js(page, "window.dmpCoachWebcam.stats.frames > 0", "the pose model's first frame")
+        expect(status).to_have_text("Nobody seen: the field is off.", timeout=UI_TIMEOUT_MS)
+        expect(reason).to_have_text(NEEDS_PERSON, timeout=UI_TIMEOUT_MS)
+        expect(calibrate).to_be_disabled()
+        expect(calibrate).to_have_attribute("title", reason.inner_text())
+        expect(view).to_have_attribute("data-live", "canvas")
+        expect(placeholder).to_be_hidden()
+        # Stop camera: the hint is back over the emptied view, Calibrate needs the camera again.
+        press(page, "webcam-start")
+        expect(placeholder).to_be_visible(timeout=UI_TIMEOUT_MS)
+        expect(placeholder).to_have_text(HINT)
+        expect(view).to_have_attribute("data-live", "")
+        expect(reason).to_have_text(NEEDS_CAMERA, timeout=UI_TIMEOUT_MS)
+        assert webcam_stats(page)["lastError"] is None
+        # Again, and the camera ends by itself (unplugged): the page says so over the view.
+        press(page, "webcam-start")
+        expect(view).to_have_attribute("data-live", re.compile("^(video|canvas)$"), timeout=POSE_TIMEOUT_MS)
+        expect(placeholder).to_be_hidden(timeout=UI_TIMEOUT_MS)
+        page.evaluate("(() => { const t = window.dmpCoachWebcam.tracker.stream.getVideoTracks()[0];"
+                      " t.stop(); t.dispatchEvent(new Event('ended')); })()")  # stop() alone fires no 'ended'
+        expect(status).to_have_attribute("data-state", "error", timeout=UI_TIMEOUT_MS)
+        expect(status).to_have_text(re.compile("^The camera stopped"))
+        expect(placeholder).to_be_visible()
+        expect(placeholder).to_have_text(status.inner_text())
+        expect(view).to_have_attribute("data-live", "")
+        expect(page.get_by_test_id("webcam-start")).to_have_text("Start camera")
+        expect(reason).to_have_text(NEEDS_CAMERA, timeout=UI_TIMEOUT_MS)
+        assert webcam_stats(page)["lastError"]["kind"] == "camera"
+    finally:
+        ctx.close()
+
+
+def test_calibrate_says_it_needs_a_session_and_the_coach(browser, stack, coach_session):
+    """Without a session open, and watching one without its coach token: Calibrate is off and
+    says why, whatever the camera does."""
+    sid, _token = coach_session
+    for open_sid, why in ((None, NEEDS_SESSION), (sid, NEEDS_COACH)):
+        ctx, page = open_coach_page(browser, stack, open_sid, None, camera=False)
+        try:
+            expect(page.get_by_test_id("webcam-calibrate")).to_be_disabled()
+            reason = page.get_by_test_id("webcam-calibrate-reason")
+            expect(reason).to_have_text(why, timeout=UI_TIMEOUT_MS)
+            expect(reason).to_be_visible()
+            expect(page.get_by_test_id("webcam-calibrate")).to_have_attribute("title", reason.inner_text())
+        finally:
+            ctx.close()
 
 
 def assert_pointer_still_coaches(page, stack, sid):

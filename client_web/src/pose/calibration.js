@@ -103,3 +103,27 @@ export class CalibrationRun {
     return { sensor_points: this.sensor.map((p) => p.slice()), robot_points: this.targets.map((p) => p.slice()) };
   }
 }
+
+/**
+ * Why Calibrate cannot start now, as the line the panel shows beside the button; null when it
+ * can. The first missing step wins, in the order the coach takes them.
+ * @param {{ session: boolean, coach: boolean,
+ *           camera: 'off'|'error'|'starting'|'loading'|'lost'|'tracking',
+ *           seen?: 'nobody'|'arms', path: boolean }} s
+ *   camera: off or failed, starting (opening the camera), loading (the camera is on, the pose
+ *   model loads), lost (the model runs but sees no arm: seen says why), tracking (an arm seen).
+ */
+export function calibrateBlocker({ session, coach, camera, seen = 'nobody', path }) {
+  if (!session) return 'Calibrate needs a session: open or start one (its points are marked on its path).';
+  if (!coach) return 'Only the coach calibrates: you are watching (take control with the coach token).';
+  if (camera === 'off' || camera === 'error') return 'Calibrate needs the camera: start it first.';
+  if (camera === 'starting') return 'Calibrate waits for the camera to start…';
+  if (camera === 'loading') return 'Calibrate waits for the pose model to load…';
+  if (camera !== 'tracking') {
+    return seen === 'arms'
+      ? 'Calibrate needs an arm in view: keep your elbows and wrists in the picture.'
+      : 'Calibrate needs you in view: nobody is seen. Stand facing the camera, shoulders, elbows and wrists in the picture.';
+  }
+  if (!path) return "Calibrate waits for the session's path.";
+  return null;
+}

@@ -7,7 +7,7 @@
 
 import './panel.css';
 import { ApiError, request } from '../api.js';
-import { CalibrationRun, calibrationTargets, calibrationWrist, HOLD_S, N_TARGETS } from './calibration.js';
+import { CalibrationRun, calibrateBlocker, calibrationTargets, calibrationWrist, HOLD_S, N_TARGETS } from './calibration.js';
 import { ONE_EURO, PointsFilter } from './filter.js';
 import { BONES, DEFAULT_CALIBRATION, JOINTS, MIN_VISIBILITY, interpretSkeleton, nearestPerson, skeletonGesture, trackedArms } from './landmarks.js';
 import { PathOverlay } from './overlay.js';
@@ -19,18 +19,23 @@ const IDLE_UPDATE_MS = 100; // the panel's refresh while the webcam is off
 
 const fmt3 = (p) => p.map((v) => v.toFixed(2)).join(', ');
 
+/** Over the camera view while no image is live (camera off, starting, stopped). */
+export const HINT = 'Start the camera, stand facing it with both arms in view: your right hand pushes the path, your left hand pulls it.';
+const CALIBRATE_TITLE = `Hold a hand still at ${N_TARGETS} points marked on the path`;
+
 const HTML = `
   <div class="card-head">
     <h2>Coach with your body</h2>
     <div class="tools">
       <button type="button" data-testid="webcam-start">Start camera</button>
-      <button type="button" data-testid="webcam-calibrate" disabled title="Hold a hand still at ${N_TARGETS} points marked on the path">Calibrate</button>
+      <button type="button" data-testid="webcam-calibrate" disabled title="${CALIBRATE_TITLE}" aria-describedby="webcam-calibrate-reason">Calibrate</button>
     </div>
+    <p class="calibrate-reason" id="webcam-calibrate-reason" data-testid="webcam-calibrate-reason" aria-live="polite"></p>
   </div>
-  <div class="webcam-view">
+  <div class="webcam-view" data-testid="webcam-view" data-live="">
     <video muted playsinline></video>
     <canvas data-testid="webcam-canvas" width="640" height="480"></canvas>
-    <div class="webcam-placeholder" data-testid="webcam-placeholder">Start the camera, stand facing it with both arms in view: your right hand pushes the path, your left hand pulls it.</div>
+    <div class="webcam-placeholder" data-testid="webcam-placeholder">${HINT}</div>
   </div>
   <div class="webcam-info">
     <span data-testid="webcam-status" data-state="off">Camera off.</span>
@@ -65,12 +70,22 @@ export class WebcamPanel {
       placeholder: q('webcam-placeholder'), status: q('webcam-status'), hand: q('webcam-hand'),
       rate: q('webcam-rate'), calState: q('calibration-state'), targets: q('calibration-targets'),
       calResult: q('calibration-result'), video: container.querySelector('video'),
+      view: q('webcam-view'), calReason: q('webcam-calibrate-reason'),
     };
+    // The camera's own picture is shown as soon as it plays (the hint goes), until the pose
+    // model draws its first frame on the canvas above it.
+    this.el.video.addEventListener('playing', () => {
+      if (!this.tracker || !this.el.video.srcObject) return;
+      if (!this.el.view.dataset.live) this.el.view.dataset.live = 'video';
+      this.el.placeholder.hidden = true;
+      if (this.state === 'starting') this.setStatus('starting', 'Camera on: loading the pose model…');
+    });
     this.ctx = this.el.canvas.getContext('2d');
     this.overlay = new PathOverlay(opts.pathView);
     this.filter = new PointsFilter(ONE_EURO);
     this.tracker = null;
     this.state = 'off';
+    this.seen = 'nobody'; // while lost: 'nobody' seen, or a person but no 'arms' seen well enough
     this.sending = false; // the last gesture sent was a skeleton (a release is due on loss)
     this.sid = null;
     this.seq = 0;
@@ -102,6 +117,7 @@ export class WebcamPanel {
   async start() {
     if (this.tracker) return;
     this.stats.lastError = null;
+    this.showHint(HINT);
     this.setStatus('starting', 'Starting the camera and the pose model…');
     this.el.start.textContent = 'Stop camera';
     const tracker = new PoseTracker(this.el.video, {
@@ -121,8 +137,15 @@ export class WebcamPanel {
     this.stats.lastError = { kind: err.kind || 'camera', message: err.message };
     this.stop(false);
     this.setStatus('error', err.message);
+    this.showHint(err.message);
+  }
+
+  /** No live picture: the view is emptied and the text (the hint, or what failed) covers it. */
+  showHint(text) {
+    this.el.view.dataset.live = '';
+    this.ctx.clearRect(0, 0, this.el.canvas.width, this.el.canvas.height);
+    this.el.placeholder.textContent = text;
     this.el.placeholder.hidden = false;
-    this.el.placeholder.textContent = err.message;
   }
 
   stop(reset = true) {
@@ -133,7 +156,7 @@ export class WebcamPanel {
     this.lose();
     if (reset) {
       this.setStatus('off', 'Camera off.');
-      this.el.placeholder.hidden = false;
+      this.showHint(HINT);
     }
   }
 
@@ -149,6 +172,7 @@ export class WebcamPanel {
   }
 
   onResults(results, captureT) {
+    if (!this.tracker) return; // a frame still in the model when the camera stopped
     this.stats.frames++;
     const sid = this.opts.sessionId();
     if (sid !== this.sid) {
@@ -164,6 +188,7 @@ export class WebcamPanel {
     if (!tracked) {
       this.lose();
       if (this.calibration) this.calibration.feed(captureT / 1000, null);
+      this.seen = arms ? 'arms' : 'nobody';
       this.setStatus('lost', arms ? 'Arms not seen well enough: the field is off.' : 'Nobody seen: the field is off.');
       return;
     }
@@ -207,7 +232,10 @@ export class WebcamPanel {
     const ctx = this.ctx;
     ctx.clearRect(0, 0, c.width, c.height);
     if (img) ctx.drawImage(img, 0, 0, c.width, c.height);
-    this.el.placeholder.hidden = true;
+    if (img && this.tracker && this.el.view.dataset.live !== 'canvas') {
+      this.el.view.dataset.live = 'canvas'; // the processed frames from now on
+      this.el.placeholder.hidden = true;
+    }
     const lms = results.poseLandmarks;
     if (!lms) return;
     const tel = this.opts.telemetry();
@@ -263,8 +291,7 @@ export class WebcamPanel {
     const p = this.preview && performance.now() - this.preview.at < PREVIEW_STALE_MS ? this.preview : null;
     this.overlay.drawWrists(p && p.wrists, p && p.hand);
     this.overlay.drawTargets(this.calTargets, this.calibration ? this.calibration.index : Infinity);
-    const canCal = this.state === 'tracking' && !!this.opts.sessionId() && calibrationTargets(this.opts.path(), N_TARGETS).length > 0;
-    this.el.calibrate.disabled = !this.calibration && !canCal;
+    this.renderCalibrate();
     if (sess && sess.calibration && !this.calibration && this.el.calState.dataset.n !== String(sess.calibration.n_points)) {
       this.el.calState.dataset.n = String(sess.calibration.n_points);
       this.el.calState.textContent = `Calibrated from ${sess.calibration.n_points} points (RMS residual ${(100 * sess.calibration.rms_residual).toFixed(1)} cm).`;
@@ -272,6 +299,22 @@ export class WebcamPanel {
   }
 
   // --- calibration ---------------------------------------------------------------------------
+
+  /** Calibrate on or off; when off, why, as a line beside the button (and its tooltip). */
+  renderCalibrate() {
+    const camera = this.state === 'starting' && this.el.view.dataset.live ? 'loading' : this.state;
+    const why = this.calibration ? null : calibrateBlocker({
+      session: !!this.opts.sessionId(), coach: !!this.opts.token(), camera, seen: this.seen,
+      path: calibrationTargets(this.opts.path(), N_TARGETS).length > 0,
+    });
+    const b = this.el.calibrate;
+    if (b.disabled !== !!why) b.disabled = !!why;
+    const title = why || (this.calibration ? 'Stop calibrating; the transform in use stays' : CALIBRATE_TITLE);
+    if (b.title !== title) b.title = title;
+    const r = this.el.calReason;
+    if (r.textContent !== (why || '')) r.textContent = why || '';
+    if (r.hidden !== !why) r.hidden = !why;
+  }
 
   startCalibration() {
     const targets = calibrationTargets(this.opts.path(), N_TARGETS);

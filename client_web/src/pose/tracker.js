@@ -95,6 +95,15 @@ export class PoseTracker {
     } catch (err) {
       throw cameraError(err);
     }
+    // The camera going away by itself (unplugged, taken by another program, the permission
+    // revoked) ends its track: the panel says so, as for any failure while running.
+    for (const track of this.stream.getVideoTracks()) {
+      track.addEventListener('ended', () => {
+        if (!this.running || !this.stream || !this.stream.getVideoTracks().includes(track)) return;
+        this.stop();
+        this.onError(new TrackerError('camera', 'The camera stopped (unplugged, or taken by another program?): start it again. Pointer coaching still works.'));
+      });
+    }
     this.video.srcObject = this.stream;
     this.video.muted = true;
     this.video.playsInline = true;
