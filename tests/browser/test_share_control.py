@@ -125,9 +125,7 @@ def test_share_control_shows_and_copies_the_token_and_another_browser_takes_cont
 
 
 # Issue #20 item 11: at 1280 px a box was None (the robot list re-rendered at every poll and
-# detached the element measured; it now re-renders on change only). Not yet seen passing on a
-# quiet machine since: kept non-strict until it is.
-@pytest.mark.xfail(reason="issue #20 item 11: not yet seen passing at 1280 px since the robot list fix", strict=False)
+# detached the element measured; it now re-renders on change only).
 @pytest.mark.parametrize("width", WIDTHS)
 def test_dashboard_details_at_width(open_page, session, screenshot, width):
     sid, token = session

@@ -216,6 +216,12 @@ def test_mediapipe_finds_the_pose_and_skeleton_gestures_reach_the_session(camera
         placeholder = page.get_by_test_id("webcam-placeholder")
         expect(placeholder).to_be_visible()
         expect(placeholder).to_have_text(HINT)
+        # Every active hand the label shows, recorded as it changes: on a starved page a skeleton
+        # may outlast its lease between two slow frames, so the label is on only at moments
+        page.evaluate("""(() => { const el = document.querySelector('[data-testid=webcam-hand]');
+            window.handsShown = [];
+            new MutationObserver(() => window.handsShown.push(el.dataset.hand))
+              .observe(el, { attributes: true, attributeFilter: ['data-hand'] }); })()""")
         press(page, "webcam-start")
         # The camera's picture is live at once (the hint goes), the pose model's frames follow.
         expect(page.get_by_test_id("webcam-view")).to_have_attribute("data-live", re.compile("^(video|canvas)$"),
@@ -252,8 +258,8 @@ def test_mediapipe_finds_the_pose_and_skeleton_gestures_reach_the_session(camera
         shoot(page, "10-webcam")
         # The README's picture of the panel: the photo tracked, the arms drawn, the active hand.
         expect(page.get_by_test_id("webcam-status")).to_have_attribute("data-state", "tracking", timeout=UI_TIMEOUT_MS)
-        expect(page.get_by_test_id("webcam-hand")).to_have_attribute("data-hand", re.compile("^(left|right)$"),
-                                                                     timeout=UI_TIMEOUT_MS)
+        wait_js(page, "window.handsShown.some((h) => h === 'left' || h === 'right')",
+                "the panel to show the active hand of the telemetry", timeout=UI_TIMEOUT_MS)
         # (Without the latency line: a loaded test machine's figure is none for the README.)
         write_docs_image(shoot(page, "10-webcam-panel", "webcam", style="[data-testid=webcam-rate] { visibility: hidden; }"))
         # Everything (page, scripts, MediaPipe's wasm and models, API, sockets) from 127.0.0.1.

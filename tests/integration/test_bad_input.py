@@ -231,17 +231,35 @@ def test_zenoh_refusals_are_counted_drops(setup):
         z.put(keys.robot_gesture("r1"), payload, congestion_control=zenoh.CongestionControl.BLOCK)
     bad_states = [b"{oops", b'{"v":1,"seq":1,"t":0,"q":[NaN,0,0],"qd":[0,0,0],"x":[0,0,0]}',
                   b'{"v":1,"seq":1,"t":0,"q":[0,0],"qd":[0,0],"x":[0,0,0]}']
+
+    def state_drops():
+        drops = c.get(f"/api/sessions/{sid}").json()["drops"]
+        return drops.get("state_invalid", 0) + drops.get("state_dimension", 0)
+
+    # the service keeps the newest STATE_RING states of the robot's 500 Hz stream: a bad one
+    # may be pushed out before a stalled tick reads it (by design), so each is sent until counted
     for payload in bad_states:
-        z.put(keys.robot_state("r1"), payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        counted_before = state_drops()
+        for _ in range(10):
+            z.put(keys.robot_state("r1"), payload, congestion_control=zenoh.CongestionControl.BLOCK)
+            try:
+                wait_until(lambda: state_drops() > counted_before, 2, message=f"{payload[:20]!r} counted")
+                break
+            except TimeoutError:
+                continue
+        else:
+            pytest.fail(f"the bad state {payload[:30]!r} was never counted as a drop")
 
     def counted():
         drops = c.get(f"/api/sessions/{sid}").json()["drops"]
         g = drops.get("zenoh_gesture_invalid", 0) - before.get("zenoh_gesture_invalid", 0)
-        s = (drops.get("state_invalid", 0) + drops.get("state_dimension", 0)
-             - before.get("state_invalid", 0) - before.get("state_dimension", 0))
-        return g == len(bad_gestures) and s == len(bad_states) and drops
+        return g == len(bad_gestures) and drops
 
-    drops = wait_until(counted, 30, message="the drops to be counted")
+    try:
+        drops = wait_until(counted, 30, message="the bad gestures to be counted")
+    except TimeoutError:
+        drops = c.get(f"/api/sessions/{sid}").json()["drops"]
+        pytest.fail(f"{len(bad_gestures)} bad gestures sent, drops now {drops}, before {before}")
     assert drops
     # a gesture for a robot without a session, and malformed RPCs: refused, not fatal
     z.put(keys.robot_gesture("ghost"), json.dumps({"v": 1, **GOOD}))

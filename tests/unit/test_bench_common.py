@@ -1,6 +1,7 @@
 """The benchmarks' shared helpers."""
 
 import asyncio
+import threading
 
 import pytest
 
@@ -16,6 +17,25 @@ async def _fail():
     raise ValueError("the step timed out")
 
 
+def _run_in_a_loop_of_its_own(coroutine):
+    # a thread of its own: in a suite that ran a browser test first, this thread already runs
+    # Playwright's loop, and neither asyncio.run nor run_until_complete may start another here
+    outcome = {}
+
+    def run():
+        try:
+            outcome["result"] = asyncio.run(coroutine)
+        except BaseException as exc:
+            outcome["error"] = exc
+
+    caller = threading.Thread(target=run)
+    caller.start()
+    caller.join()
+    if "error" in outcome:
+        raise outcome["error"]
+    return outcome["result"]
+
+
 def test_run_coroutine_returns_the_result_without_a_running_loop():
     assert run_coroutine(_answer(42)) == 42
 
@@ -25,7 +45,7 @@ def test_run_coroutine_runs_beside_a_loop_that_already_runs_in_this_thread():
     async def caller():
         return run_coroutine(_answer("inner"))
 
-    assert asyncio.run(caller()) == "inner"
+    assert _run_in_a_loop_of_its_own(caller()) == "inner"
 
 
 def test_run_coroutine_raises_the_coroutine_s_error_in_the_caller():
@@ -33,4 +53,4 @@ def test_run_coroutine_raises_the_coroutine_s_error_in_the_caller():
         with pytest.raises(ValueError, match="timed out"):
             run_coroutine(_fail())
 
-    asyncio.run(caller())
+    _run_in_a_loop_of_its_own(caller())
