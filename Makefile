@@ -36,6 +36,7 @@ browser:
 
 test: $(STAMP) $(WEB_DIST) browser
 	$(BIN)/ruff check server robot_sim tests
+	$(BIN)/ruff format --check server robot_sim tests
 	$(BIN)/lint-imports
 	cd client_web && npm test
 	$(BIN)/python -m pytest

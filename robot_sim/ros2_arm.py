@@ -66,7 +66,7 @@ def urdf_text(robot) -> str:
     as a fixed link, the last body), so the model parsed back has the same joints, limits and
     forward kinematics."""
     if robot.name.startswith("urdf:"):
-        path = robot.name[len("urdf:"):].rsplit("#", 1)[0]
+        path = robot.name[len("urdf:") :].rsplit("#", 1)[0]
         with open(path, encoding="utf-8") as fh:
             return fh.read()
     model = robot.model
@@ -113,8 +113,7 @@ class Ros2Arm:
         ``<namespace>/robot_description``.
     """
 
-    def __init__(self, simulator: RobotSimulator, node, *, namespace: str = "",
-                 controller: str = DEFAULT_CONTROLLER):
+    def __init__(self, simulator: RobotSimulator, node, *, namespace: str = "", controller: str = DEFAULT_CONTROLLER):
         if simulator.count != 1:
             raise ValueError("a ROS 2 arm is one robot (--count 1)")
         self.sim, self.node = simulator, node
@@ -156,8 +155,9 @@ class Ros2Arm:
             return False
         self.accepted += 1
         # the simulator's own command check and hold logic, with zero feed-forward velocity
-        command = orjson.dumps({"v": 1, "seq": self.accepted, "t": max(0.0, now - self.sim.t0),
-                                "q": q.tolist(), "qd": [0.0] * len(q)})
+        command = orjson.dumps(
+            {"v": 1, "seq": self.accepted, "t": max(0.0, now - self.sim.t0), "q": q.tolist(), "qd": [0.0] * len(q)}
+        )
         return self.sim.on_command(command, 0, now)
 
     def tick(self, k: int, deadline: float) -> None:
@@ -183,8 +183,16 @@ class Ros2Arm:
         self._description.put(encode_string(urdf_text(self.sim.robot)))
         self._pub = self.node.publisher(self.joint_states_topic, JOINT_STATE, SENSOR_QOS)
         self._sub = self.node.subscription(self.commands_topic, FLOAT64_MULTI_ARRAY, COMMAND_QOS, self._on_command)
-        log.info("ROS 2 arm %s (%s, %d joints): %s, %s, %s at %.0f Hz", self.sim.robot_ids[0], self.sim.robot.name,
-                 len(self.names), self.joint_states_topic, self.commands_topic, self.description_topic, self.sim.rate)
+        log.info(
+            "ROS 2 arm %s (%s, %d joints): %s, %s, %s at %.0f Hz",
+            self.sim.robot_ids[0],
+            self.sim.robot.name,
+            len(self.names),
+            self.joint_states_topic,
+            self.commands_topic,
+            self.description_topic,
+            self.sim.rate,
+        )
 
     def stop(self) -> None:
         self._stop.set()
@@ -203,12 +211,16 @@ class Ros2Arm:
     def close(self) -> None:
         undeclare(self._sub, self._pub, self._description)
         self._sub = self._pub = self._description = None
-        log.info("ROS 2 arm stopped: %d commands followed, dropped %s", self.accepted,
-                 {k: v for k, v in self.dropped.items() if v})
+        log.info(
+            "ROS 2 arm stopped: %d commands followed, dropped %s",
+            self.accepted,
+            {k: v for k, v in self.dropped.items() if v},
+        )
 
 
-def run_ros2_arm(simulator: RobotSimulator, ros_connect: str, *, namespace: str, domain: int,
-                 controller: str = DEFAULT_CONTROLLER) -> int:
+def run_ros2_arm(
+    simulator: RobotSimulator, ros_connect: str, *, namespace: str, domain: int, controller: str = DEFAULT_CONTROLLER
+) -> int:
     """``sim --ros2``: run ``simulator`` as a ROS 2 arm on the router at ``ros_connect`` until
     SIGINT / SIGTERM; returns the exit code (1: the router refused or is unreachable)."""
     import re
@@ -221,8 +233,11 @@ def run_ros2_arm(simulator: RobotSimulator, ros_connect: str, *, namespace: str,
     try:
         session = open_ros_session(ros_connect, stop)
     except Exception as exc:
-        print(f"error: cannot open a zenoh session to the ROS 2 router at {ros_connect}: "
-              f"{str(exc).splitlines()[0] if str(exc) else exc}", flush=True)
+        print(
+            f"error: cannot open a zenoh session to the ROS 2 router at {ros_connect}: "
+            f"{str(exc).splitlines()[0] if str(exc) else exc}",
+            flush=True,
+        )
         return 1
     if session is None:
         return 0

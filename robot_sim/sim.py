@@ -73,10 +73,18 @@ from server.wire import keys
 from server.wire.keys import MAX_ROBOTS
 from server.wire.fabric import ServiceInstances, source_info_of, source_zid
 from server.wire.protocol import ProtocolError, RobotInfo, encode
+
 # the command check and the state encoding every robot process shares (re-exported here)
 from server.wire.robot_io import (  # noqa: F401
-    COMMAND_FIELDS, DROP_REASONS, FALLBACK_VELOCITY_LIMIT, MAX_COMMAND_BYTES, CommandRejected,
-    effective_velocity_limits, encode_state, parse_command, state_format,
+    COMMAND_FIELDS,
+    DROP_REASONS,
+    FALLBACK_VELOCITY_LIMIT,
+    MAX_COMMAND_BYTES,
+    CommandRejected,
+    effective_velocity_limits,
+    encode_state,
+    parse_command,
+    state_format,
 )
 from server.wire.robot_io import active_joints as announced_joints
 
@@ -167,9 +175,20 @@ class RobotSimulator:
         Monotonic clock of the loop and of command receipt.
     """
 
-    def __init__(self, robot, robot_ids: str | Sequence[str], session=None, *,
-                 rate: float = DEFAULT_RATE_HZ, q0=None, kp: float = DEFAULT_KP,
-                 hold_after_s: float = HOLD_AFTER_S, clock=time.monotonic, active_joints=None, replay=None):
+    def __init__(
+        self,
+        robot,
+        robot_ids: str | Sequence[str],
+        session=None,
+        *,
+        rate: float = DEFAULT_RATE_HZ,
+        q0=None,
+        kp: float = DEFAULT_KP,
+        hold_after_s: float = HOLD_AFTER_S,
+        clock=time.monotonic,
+        active_joints=None,
+        replay=None,
+    ):
         ids = [robot_ids] if isinstance(robot_ids, str) else list(robot_ids)
         active = announced_joints(robot, active_joints)
         if not 1 <= len(ids) <= MAX_ROBOTS:
@@ -243,16 +262,19 @@ class RobotSimulator:
         self._tokens: list = []
         self._state_format = state_format(n)
         self._info_every = max(1, int(round(self.rate * INFO_POLL_S)))
-        self.infos = [RobotInfo(
-            robot_id=rid,
-            model=robot.name,
-            n_joints=n,
-            joint_names=list(robot.joint_names),
-            lower=[float(v) for v in np.clip(self.lower, -1e6, 1e6)],
-            upper=[float(v) for v in np.clip(self.upper, -1e6, 1e6)],
-            velocity_limit=[float(v) for v in self.vmax],
-            active_joints=active,
-        ) for rid in ids]
+        self.infos = [
+            RobotInfo(
+                robot_id=rid,
+                model=robot.name,
+                n_joints=n,
+                joint_names=list(robot.joint_names),
+                lower=[float(v) for v in np.clip(self.lower, -1e6, 1e6)],
+                upper=[float(v) for v in np.clip(self.upper, -1e6, 1e6)],
+                velocity_limit=[float(v) for v in self.vmax],
+                active_joints=active,
+            )
+            for rid in ids
+        ]
         self._info_bytes = [encode(info) for info in self.infos]
 
     def index(self, robot_id: str) -> int:
@@ -288,8 +310,7 @@ class RobotSimulator:
             more = f" (+{self._drop_log_pending} more since the last report)" if self._drop_log_pending else ""
             self._drop_log_at = now
             self._drop_log_pending = 0
-            log.warning("robot %s: dropped a command (%s): %s%s", self.robot_ids[i], reason,
-                        str(exc)[:200], more)
+            log.warning("robot %s: dropped a command (%s): %s%s", self.robot_ids[i], reason, str(exc)[:200], more)
         else:
             self._drop_log_pending += 1
 
@@ -315,8 +336,7 @@ class RobotSimulator:
     def _take_sample(self, sample, i: int, now: float) -> bool:
         services = self._services
         if services is not None and source_zid(sample) not in services:
-            self._drop(i, "source", ProtocolError(
-                f"not from a running coaching service (source {source_zid(sample)})"))
+            self._drop(i, "source", ProtocolError(f"not from a running coaching service (source {source_zid(sample)})"))
             return False
         try:
             data = sample.payload.to_bytes()
@@ -337,9 +357,13 @@ class RobotSimulator:
             n = int(row.sum())
             return round(1.0 - float(row[0]) / n, 6) if n else None
 
-        return {"ticks": ticks, "commands_per_tick": dict(zip(PER_TICK_COLUMNS, map(int, total))),
-                "fresh_share": share(total), "superseded": int(self.superseded.sum()),
-                "robots": {rid: share(per[i]) for i, rid in enumerate(self.robot_ids)}}
+        return {
+            "ticks": ticks,
+            "commands_per_tick": dict(zip(PER_TICK_COLUMNS, map(int, total))),
+            "fresh_share": share(total),
+            "superseded": int(self.superseded.sum()),
+            "robots": {rid: share(per[i]) for i, rid in enumerate(self.robot_ids)},
+        }
 
     # -- simulation --------------------------------------------------------------------------
     def step(self, now: float | None = None) -> list[bytes]:
@@ -361,8 +385,7 @@ class RobotSimulator:
         self.holding = ~fresh
         if not fresh.all():
             b = self.holding
-            q[b], qd[b] = brake(self.q[b], self.qd[b], self.amax * self.period, self.period,
-                                self.lower, self.upper)
+            q[b], qd[b] = brake(self.q[b], self.qd[b], self.amax * self.period, self.period, self.lower, self.upper)
         self.q, self.qd = q, qd
         fk = self.robot.ee_position_unchecked
         x = self.x
@@ -435,16 +458,25 @@ class RobotSimulator:
         for rid in self.robot_ids:
             # Not express: the states of one tick leave in one batch (one write instead of one
             # per robot; express puts cost 4x as much CPU with 24 robots).
-            self._pubs.append(s.declare_publisher(keys.robot_state(rid), express=False,
-                                                  congestion_control=zenoh.CongestionControl.DROP))
+            self._pubs.append(
+                s.declare_publisher(
+                    keys.robot_state(rid), express=False, congestion_control=zenoh.CongestionControl.DROP
+                )
+            )
             self._sources.append(source_info_of(self._pubs[-1]))
             self._subs.append(s.declare_subscriber(keys.robot_command(rid), zenoh.handlers.RingChannel(COMMAND_RING)))
             self._queryables.append(s.declare_queryable(keys.robot_info(rid), zenoh.handlers.FifoChannel(64)))
             self._tokens.append(s.liveliness().declare_token(keys.alive_robot(rid)))
         self._declared = True
         names = self.robot_ids[0] if self.count == 1 else f"{self.robot_ids[0]} ... {self.robot_ids[-1]}"
-        log.info("%d robot(s) %s (%s) on the fabric, %d joints, %.0f Hz", self.count, names,
-                 self.robot.name, self.n_joints, self.rate)
+        log.info(
+            "%d robot(s) %s (%s) on the fabric, %d joints, %.0f Hz",
+            self.count,
+            names,
+            self.robot.name,
+            self.n_joints,
+            self.rate,
+        )
 
     def _answer_queries(self, k: int, budget: int = 64) -> None:
         """Poll the info queryables of the robots whose turn it is at tick ``k``."""
@@ -492,6 +524,14 @@ class RobotSimulator:
         self.log_command_figures()
         st = self.stats()
         dropped = sum(r["dropped_total"] for r in st["robots"].values())
-        log.info("%d robot(s) stopped after %d ticks: %d late, %d skipped, max lateness %.2f ms, "
-                 "%d commands accepted, %d dropped", self.count, st["seq"], st["late_ticks"],
-                 st["skipped_ticks"], st["max_lateness_ms"], int(self.accepted.sum()), dropped)
+        log.info(
+            "%d robot(s) stopped after %d ticks: %d late, %d skipped, max lateness %.2f ms, "
+            "%d commands accepted, %d dropped",
+            self.count,
+            st["seq"],
+            st["late_ticks"],
+            st["skipped_ticks"],
+            st["max_lateness_ms"],
+            int(self.accepted.sum()),
+            dropped,
+        )

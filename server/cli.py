@@ -26,8 +26,17 @@ app = typer.Typer(
     add_completion=False,
 )
 
-for module in (experiment_commands, robot_sim_commands, service_commands, api_commands, stack_commands,
-               recording_commands, bench_commands, store_commands, ros2_commands):
+for module in (
+    experiment_commands,
+    robot_sim_commands,
+    service_commands,
+    api_commands,
+    stack_commands,
+    recording_commands,
+    bench_commands,
+    store_commands,
+    ros2_commands,
+):
     module.register(app)
 
 

@@ -58,15 +58,21 @@ def join_fabric(settings, cred, tls, stop) -> bool:
     from server.wire.fabric import FabricAuthError, wait_for_router
 
     try:
-        return wait_for_router(settings.zenoh_connect, user=cred.user if cred else None,
-                               password=cred.password if cred else None, tls=tls, stop=stop,
-                               source=cred.source if cred else "")
+        return wait_for_router(
+            settings.zenoh_connect,
+            user=cred.user if cred else None,
+            password=cred.password if cred else None,
+            tls=tls,
+            stop=stop,
+            source=cred.source if cred else "",
+        )
     except FabricAuthError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1)
     except Exception as exc:
-        typer.echo(f"error: cannot reach the zenoh router at {settings.zenoh_connect}: {str(exc).splitlines()[0]}",
-                   err=True)
+        typer.echo(
+            f"error: cannot reach the zenoh router at {settings.zenoh_connect}: {str(exc).splitlines()[0]}", err=True
+        )
         raise typer.Exit(1)
 
 
@@ -125,8 +131,9 @@ def close_session_bounded(session, timeout: float = CLOSE_TIMEOUT_S, code: int =
 
     threading.Thread(target=close, name="zenoh-close", daemon=True).start()
     if not done.wait(timeout):
-        logging.getLogger(__name__).warning("the zenoh session did not close within %.1f s: exiting without it",
-                                            timeout)
+        logging.getLogger(__name__).warning(
+            "the zenoh session did not close within %.1f s: exiting without it", timeout
+        )
         logging.shutdown()
         sys.stdout.flush()
         sys.stderr.flush()

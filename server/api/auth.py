@@ -19,15 +19,18 @@ MAX_TOKEN_LENGTH = 512
 #: "Authorize" and sends the token with "Try it out". It does not check anything itself
 #: (``auto_error=False``); ``bearer_token`` parses the header and the service checks the token.
 COACH_TOKEN = HTTPBearer(
-    scheme_name="coachToken", auto_error=False, bearerFormat="opaque",
+    scheme_name="coachToken",
+    auto_error=False,
+    bearerFormat="opaque",
     description="The session's coach token, from the answer of POST /api/sessions (`coach_token`). "
-                "Routes that change a session need it; without it they answer 401, with another "
-                "session's token 403.",
+    "Routes that change a session need it; without it they answer 401, with another "
+    "session's token 403.",
 )
 
 
-async def bearer_token(request: Request,
-                       _: Annotated[HTTPAuthorizationCredentials | None, Depends(COACH_TOKEN)] = None) -> str | None:
+async def bearer_token(
+    request: Request, _: Annotated[HTTPAuthorizationCredentials | None, Depends(COACH_TOKEN)] = None
+) -> str | None:
     """The token of ``Authorization: Bearer <token>``; None without the header.
 
     A header in another scheme, or an oversize token, is refused with 401.

@@ -13,11 +13,15 @@ _Z = zenoh_options("api")
 
 
 def api(
-    connect: Optional[str] = typer.Option(None, "--connect", help="zenoh endpoint(s), comma-separated [DMP_COACH_ZENOH_CONNECT]"),
+    connect: Optional[str] = typer.Option(
+        None, "--connect", help="zenoh endpoint(s), comma-separated [DMP_COACH_ZENOH_CONNECT]"
+    ),
     host: Optional[str] = typer.Option(None, "--host", help="bind address [DMP_COACH_API_HOST, 127.0.0.1]"),
     port: Optional[int] = typer.Option(None, "--port", help="port [DMP_COACH_API_PORT, 8000]", **PORT),
     service_id: Optional[str] = typer.Option(None, "--service-id", help="coaching service to talk to [main]"),
-    data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="the stack's data dir, for its credentials [DMP_COACH_DATA_DIR]"),
+    data_dir: Optional[Path] = typer.Option(
+        None, "--data-dir", help="the stack's data dir, for its credentials [DMP_COACH_DATA_DIR]"
+    ),
     zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help=_Z["user"]),
     zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help=_Z["password"]),
     zenoh_password_file: Optional[Path] = typer.Option(None, "--zenoh-password-file", help=_Z["password_file"]),
@@ -29,9 +33,16 @@ def api(
     from server.wire import keys
     from server.settings import get_settings
 
-    settings = get_settings(zenoh_connect=connect, api_host=host, api_port=port, service_id=service_id,
-                            data_dir=data_dir, zenoh_user=zenoh_user, zenoh_password=zenoh_password,
-                            zenoh_password_file=zenoh_password_file)
+    settings = get_settings(
+        zenoh_connect=connect,
+        api_host=host,
+        api_port=port,
+        service_id=service_id,
+        data_dir=data_dir,
+        zenoh_user=zenoh_user,
+        zenoh_password=zenoh_password,
+        zenoh_password_file=zenoh_password_file,
+    )
     if not keys.valid_id(settings.service_id):
         typer.echo(f"error: invalid service id {settings.service_id!r}", err=True)
         raise typer.Exit(2)
@@ -41,8 +52,9 @@ def api(
     # wait for the router before uvicorn takes the signals over (its lifespan opens the session)
     if not join_fabric(settings, cred, tls, stop_on_signal()):
         return
-    settings = settings.model_copy(update={"zenoh_user": cred.user if cred else None,
-                                           "zenoh_password": cred.password if cred else None})
+    settings = settings.model_copy(
+        update={"zenoh_user": cred.user if cred else None, "zenoh_password": cred.password if cred else None}
+    )
     app = create_app(settings)
     print(f"API on http://{settings.api_host}:{settings.api_port} (service {settings.service_id})", flush=True)
     try:

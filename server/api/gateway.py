@@ -57,19 +57,26 @@ class Gateway:
     def _unreachable(self, why: str) -> RpcReply:
         return RpcReply(ok=False, status=503, error=f"coaching service {self.service_id} {why}")
 
-    async def call(self, op: str, args: dict | None = None, token: str | None = None,
-                   timeout: float | None = None) -> RpcReply:
+    async def call(
+        self, op: str, args: dict | None = None, token: str | None = None, timeout: float | None = None
+    ) -> RpcReply:
         """One RPC; the reply, or a 503 (unreachable, timeout) / 502 (invalid reply) ``RpcReply``."""
         timeout = timeout or timeout_of(op)
         try:
-            payload = json.dumps({"v": 1, "op": op, "token": token, "args": args or {}},
-                                 allow_nan=False, separators=(",", ":"))
+            payload = json.dumps(
+                {"v": 1, "op": op, "token": token, "args": args or {}}, allow_nan=False, separators=(",", ":")
+            )
         except ValueError as exc:  # a non-finite number in args: never sent
             return RpcReply(ok=False, status=422, error=f"request not encodable: {exc}")
         if len(payload) > MAX_PAYLOAD_BYTES:  # the service would refuse it with the size of its own message
-            return RpcReply(ok=False, status=413, error=(
-                f"request too large: {len(payload)} bytes as sent to the service, with its numbers written out in "
-                f"full (1e5 as 100000.0); the limit is {MAX_PAYLOAD_BYTES} bytes"))
+            return RpcReply(
+                ok=False,
+                status=413,
+                error=(
+                    f"request too large: {len(payload)} bytes as sent to the service, with its numbers written out in "
+                    f"full (1e5 as 100000.0); the limit is {MAX_PAYLOAD_BYTES} bytes"
+                ),
+            )
         loop = asyncio.get_running_loop()
         fut: asyncio.Future = loop.create_future()
 
@@ -101,8 +108,9 @@ class Gateway:
                 pass
 
         try:
-            self.zsession.get(self.key, _callback(on_reply, on_done), payload=payload, timeout=timeout,
-                              express=True)  # sent at once, not batched with other traffic
+            self.zsession.get(
+                self.key, _callback(on_reply, on_done), payload=payload, timeout=timeout, express=True
+            )  # sent at once, not batched with other traffic
         except Exception as exc:
             log.warning("RPC %s failed: %s", op, exc)
             return self._unreachable(f"not reachable: {exc}")
@@ -114,10 +122,14 @@ class Gateway:
             zid, data = data
             if zid is None or zid not in await asyncio.to_thread(self.instances.refresh):
                 self.foreign_replies += 1
-                log.warning("dropped an RPC answer from zenoh id %s: not a running instance of service %s",
-                            zid, self.service_id)
-                return RpcReply(ok=False, status=502, error=f"the answer did not come from coaching service "
-                                                            f"{self.service_id} (zenoh id {zid})")
+                log.warning(
+                    "dropped an RPC answer from zenoh id %s: not a running instance of service %s", zid, self.service_id
+                )
+                return RpcReply(
+                    ok=False,
+                    status=502,
+                    error=f"the answer did not come from coaching service {self.service_id} (zenoh id {zid})",
+                )
         if data is None:
             return self._unreachable("did not answer (not running, or timeout)")
         try:
@@ -128,11 +140,9 @@ class Gateway:
 
     async def gestures(self, sid: str, token: str | None, gestures: list[dict], source: str) -> RpcReply:
         """One ``gestures`` RPC: the batch applied in order at the session's next tick."""
-        return await self.call("gestures", {"session_id": sid, "source": source, "body": {"gestures": gestures}},
-                               token)
+        return await self.call("gestures", {"session_id": sid, "source": source, "body": {"gestures": gestures}}, token)
 
-    async def result(self, op: str, args: dict | None = None, token: str | None = None,
-                     timeout: float | None = None):
+    async def result(self, op: str, args: dict | None = None, token: str | None = None, timeout: float | None = None):
         """The RPC's result, or an HTTPException with the reply's status and message."""
         reply = await self.call(op, args, token, timeout)
         if not reply.ok:
@@ -196,8 +206,10 @@ class GestureCoalescer:
             else:
                 reply = await self._call(key, [g for gestures, _ in joined for g in gestures])
                 if reply.ok:
-                    replies = [RpcReply(ok=True, status=reply.status, result={"accepted": len(gestures)})
-                               for gestures, _ in joined]
+                    replies = [
+                        RpcReply(ok=True, status=reply.status, result={"accepted": len(gestures)})
+                        for gestures, _ in joined
+                    ]
                 elif reply.status == 422:  # one batch does not fit, nothing applied: each on its own
                     replies = await asyncio.gather(*(self._call(key, gestures) for gestures, _ in joined))
                 else:

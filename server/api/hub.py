@@ -51,20 +51,26 @@ class ApiCounters:
     """The API's own counters (event loop thread only), exported on ``/metrics``."""
 
     def __init__(self):
-        self.requests: Counter = Counter()          # (method, route, status)
-        self.sockets_open: Counter = Counter()      # role
-        self.sockets_opened: Counter = Counter()    # role
+        self.requests: Counter = Counter()  # (method, route, status)
+        self.sockets_open: Counter = Counter()  # role
+        self.sockets_opened: Counter = Counter()  # role
         self.telemetry_sent = 0
         self.telemetry_dropped = 0
-        self.gestures: Counter = Counter()          # (door, outcome): forwarded / refused / dropped
-        self.gesture_rpcs: Counter = Counter()      # door: gesture RPCs sent (batches)
+        self.gestures: Counter = Counter()  # (door, outcome): forwarded / refused / dropped
+        self.gesture_rpcs: Counter = Counter()  # door: gesture RPCs sent (batches)
 
 
 class Outbox:
     """The frames one socket still has to send (see the module docstring)."""
 
-    def __init__(self, role: str, counters: ApiCounters, *, telemetry_limit: int = TELEMETRY_QUEUE,
-                 control_limit: int = CONTROL_QUEUE):
+    def __init__(
+        self,
+        role: str,
+        counters: ApiCounters,
+        *,
+        telemetry_limit: int = TELEMETRY_QUEUE,
+        control_limit: int = CONTROL_QUEUE,
+    ):
         self.role = role
         self.counters = counters
         self.telemetry: deque[str] = deque()
@@ -72,7 +78,7 @@ class Outbox:
         self.control: deque = deque()
         self.control_limit = control_limit
         self.status: tuple[str, str] | None = None  # latest ("state", session JSON) or ("error", frame)
-        self.dropped = 0        # telemetry frames dropped since the last state frame
+        self.dropped = 0  # telemetry frames dropped since the last state frame
         self.dropped_total = 0
         self.closed = False
         self._wake = asyncio.Event()
@@ -122,8 +128,10 @@ class Outbox:
     # -- the socket's sender -----------------------------------------------------------------
     def _state_frame(self, session_json: str) -> str:
         n, self.dropped = self.dropped, 0
-        return (f'{{"type":"state","role":"{self.role}","telemetry_dropped":{n},'
-                f'"telemetry_dropped_total":{self.dropped_total},"session":{session_json}}}')
+        return (
+            f'{{"type":"state","role":"{self.role}","telemetry_dropped":{n},'
+            f'"telemetry_dropped_total":{self.dropped_total},"session":{session_json}}}'
+        )
 
     async def next(self):
         """The next frame to send (answers first, then the status, then telemetry); ``None``
@@ -170,8 +178,9 @@ class SessionChannel:
             except Exception:  # a closed loop or a payload that is not UTF-8: nothing to send
                 return
 
-        self.subscriber = self.hub.zsession.declare_subscriber(keys.robot_telemetry(self.robot_id),
-                                                               self.hub.callback(on_sample))
+        self.subscriber = self.hub.zsession.declare_subscriber(
+            keys.robot_telemetry(self.robot_id), self.hub.callback(on_sample)
+        )
         self.poll_task = asyncio.create_task(self._poll(), name=f"state-poll-{self.sid}")
 
     def fan_out(self, frame: str) -> None:  # event loop
@@ -215,8 +224,9 @@ class SessionChannel:
 class TelemetryHub:
     """Session id -> ``SessionChannel`` while the session has sockets."""
 
-    def __init__(self, zsession, gateway, counters: ApiCounters, *, state_period: float = STATE_PERIOD_S,
-                 callback=None):
+    def __init__(
+        self, zsession, gateway, counters: ApiCounters, *, state_period: float = STATE_PERIOD_S, callback=None
+    ):
         from server.api.gateway import _callback
 
         self.zsession = zsession
@@ -322,10 +332,17 @@ class GestureForwarder:
         if r.ok:
             accepted = r.result.get("accepted", len(batch)) if isinstance(r.result, dict) else len(batch)
             self.counters.gestures["ws", "forwarded"] += accepted
-            frame = json.dumps({"type": "gestures", "accepted": accepted, "dropped": dropped, "seq": seq},
-                               separators=(",", ":"))
+            frame = json.dumps(
+                {"type": "gestures", "accepted": accepted, "dropped": dropped, "seq": seq}, separators=(",", ":")
+            )
         else:
             self.counters.gestures["ws", "refused"] += len(batch)
-            frame = error_frame(http_status(r.status), r.error or "error", refused=len(batch), dropped=dropped,
-                                seq=seq, first_seq=seqs[0] if seqs else None)
+            frame = error_frame(
+                http_status(r.status),
+                r.error or "error",
+                refused=len(batch),
+                dropped=dropped,
+                seq=seq,
+                first_seq=seqs[0] if seqs else None,
+            )
         await self.box.answer(frame)

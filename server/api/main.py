@@ -65,8 +65,9 @@ class BodyLimitMiddleware:
     malformed JSON is a 400 with the parser's message) and handed on as ``application/json``.
     """
 
-    def __init__(self, app, limit: int = MAX_PAYLOAD_BYTES, timeout: float = BODY_TIMEOUT_S,
-                 timeouts: Counter | None = None):
+    def __init__(
+        self, app, limit: int = MAX_PAYLOAD_BYTES, timeout: float = BODY_TIMEOUT_S, timeouts: Counter | None = None
+    ):
         self.app = app
         self.limit = limit
         self.timeout = timeout  # the whole body within this many seconds (server.api.timeouts)
@@ -94,8 +95,7 @@ class BodyLimitMiddleware:
                 message = await asyncio.wait_for(receive(), deadline - asyncio.get_running_loop().time())
             except (asyncio.TimeoutError, ValueError):
                 self.timeouts["body"] += 1
-                return await self._reply(send, 408, f"request body not received within {self.timeout:g} s",
-                                         close=True)  # fmt: skip
+                return await self._reply(send, 408, f"request body not received within {self.timeout:g} s", close=True)
             if message["type"] == "http.disconnect":
                 return  # the client went away: counted as 499 by RequestCounter
             chunk = message.get("body", b"")
@@ -270,8 +270,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI):
         from server.wire.fabric import Tls, open_session
 
-        zsession = open_session(settings.zenoh_connect, user=settings.zenoh_user, password=settings.zenoh_password,
-                                tls=Tls.from_settings(settings))
+        zsession = open_session(
+            settings.zenoh_connect,
+            user=settings.zenoh_user,
+            password=settings.zenoh_password,
+            tls=Tls.from_settings(settings),
+        )
         app.state.gateway = Gateway(zsession, settings.service_id)
         app.state.rest_gestures = GestureCoalescer(app.state.gateway, app.state.counters, MAX_GESTURES)
         app.state.hub = TelemetryHub(zsession, app.state.gateway, app.state.counters)
@@ -288,15 +292,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="dmp-coach",
         version="0.1.0",
         description="Coach a robot's rhythmic movement online by pointing. Changing calls need the "
-                    "session's coach token: `Authorization: Bearer <coach_token>`.",
+        "session's coach token: `Authorization: Bearer <coach_token>`.",
         lifespan=lifespan,
         swagger_ui_parameters={"validatorUrl": None},  # no badge from an online validator
     )
     app.state.settings = settings
     app.state.counters = ApiCounters()
     app.state.read_timeouts = Counter()  # requests closed for slow headers / body (server.api.timeouts)
-    app.add_middleware(BodyLimitMiddleware, limit=MAX_PAYLOAD_BYTES, timeout=settings.api_body_timeout_s,
-                       timeouts=app.state.read_timeouts)
+    app.add_middleware(
+        BodyLimitMiddleware,
+        limit=MAX_PAYLOAD_BYTES,
+        timeout=settings.api_body_timeout_s,
+        timeouts=app.state.read_timeouts,
+    )
     app.add_middleware(RequestCounter, counters=app.state.counters, router=app.router)  # outermost: counts refusals too
 
     @app.exception_handler(RequestValidationError)
@@ -318,9 +326,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def health(request: Request):
         """The API is up; ``service`` is the coaching service's health (null if unreachable)."""
         reply = await request.app.state.gateway.call("health", timeout=2.0)
-        return {"status": "ok", "service": reply.result if reply.ok else None,
-                "service_error": None if reply.ok else reply.error,
-                "supervisor": supervisor_status(settings.supervisor_status)}
+        return {
+            "status": "ok",
+            "service": reply.result if reply.ok else None,
+            "service_error": None if reply.ok else reply.error,
+            "supervisor": supervisor_status(settings.supervisor_status),
+        }
 
     @app.get("/api/config", response_model=Config, tags=["service"])
     async def config(request: Request):
@@ -394,10 +405,16 @@ def serve(app: FastAPI, host: str, port: int, log_level: str = "info") -> None:
     sock = listening_socket(host, port)
     settings = getattr(app.state, "settings", None) or get_settings()
     http = timed_protocol(settings.api_header_timeout_s, app.state.read_timeouts)
-    config = uvicorn.Config(app, log_level=log_level.lower(), ws_max_size=MAX_PAYLOAD_BYTES, ws="websockets-sansio",
-                            http=http,
-                            ws_per_message_deflate=False, timeout_graceful_shutdown=3,
-                            access_log=log_level.lower() in ("debug", "trace"))
+    config = uvicorn.Config(
+        app,
+        log_level=log_level.lower(),
+        ws_max_size=MAX_PAYLOAD_BYTES,
+        ws="websockets-sansio",
+        http=http,
+        ws_per_message_deflate=False,
+        timeout_graceful_shutdown=3,
+        access_log=log_level.lower() in ("debug", "trace"),
+    )
     try:
         uvicorn.Server(config).run(sockets=[sock])
     finally:

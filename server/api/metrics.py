@@ -65,8 +65,9 @@ class ServiceCollector:
                 uptime = GaugeMetricFamily("dmp_coach_service_uptime_seconds", "Seconds since the service started")
                 uptime.add_metric([], _number(h["uptime_s"]))
                 yield uptime
-            drops = CounterMetricFamily("dmp_coach_service_drops", "Inputs the service dropped, per reason",
-                                        labels=["reason"])
+            drops = CounterMetricFamily(
+                "dmp_coach_service_drops", "Inputs the service dropped, per reason", labels=["reason"]
+            )
             for reason, value in sorted((h.get("drops") or {}).items()):
                 if _number(value) is not None:
                     drops.add_metric([str(reason)], _number(value))
@@ -79,12 +80,16 @@ class ServiceCollector:
         """The service's garbage collections since start-up and their longest pause, per generation."""
         if not isinstance(gc, dict):
             return
-        runs = CounterMetricFamily("dmp_coach_service_gc_collections",
-                                   "Garbage collections in the service since its start-up, per generation",
-                                   labels=["generation"])
-        longest = GaugeMetricFamily("dmp_coach_service_gc_pause_max_seconds",
-                                    "The longest garbage collection pause since start-up, per generation",
-                                    labels=["generation"])
+        runs = CounterMetricFamily(
+            "dmp_coach_service_gc_collections",
+            "Garbage collections in the service since its start-up, per generation",
+            labels=["generation"],
+        )
+        longest = GaugeMetricFamily(
+            "dmp_coach_service_gc_pause_max_seconds",
+            "The longest garbage collection pause since start-up, per generation",
+            labels=["generation"],
+        )
         for g, (n, ms) in enumerate(zip(gc.get("collections") or [], gc.get("pause_ms_max") or [])):
             if _number(n) is not None and _number(ms) is not None:
                 runs.add_metric([str(g)], _number(n))
@@ -102,8 +107,7 @@ class ServiceCollector:
 
         for s in self.sessions:
             labels = [str(s.get("session_id")), str(s.get("robot_id"))]
-            info = family(GaugeMetricFamily, "dmp_coach_session_commanding",
-                          "1 while the session commands its robot")
+            info = family(GaugeMetricFamily, "dmp_coach_session_commanding", "1 while the session commands its robot")
             info.add_metric(labels, 1.0 if s.get("commanding") else 0.0)
             for field, doc in _STATE_COUNTERS.items():
                 if _number(s.get(field)) is not None:
@@ -113,18 +117,27 @@ class ServiceCollector:
                 metric = _name(name)
                 if metric in _STATE_COUNTERS or _number(value) is None:
                     continue
-                family(CounterMetricFamily, f"dmp_coach_session_{metric}",
-                       f"Session counter {metric} of the service").add_metric(labels, _number(value))
-            drops = family(CounterMetricFamily, "dmp_coach_session_drops",
-                           "Inputs of the session dropped or refused, per reason", ("reason",))
+                family(
+                    CounterMetricFamily, f"dmp_coach_session_{metric}", f"Session counter {metric} of the service"
+                ).add_metric(labels, _number(value))
+            drops = family(
+                CounterMetricFamily,
+                "dmp_coach_session_drops",
+                "Inputs of the session dropped or refused, per reason",
+                ("reason",),
+            )
             for reason, value in sorted((s.get("drops") or {}).items()):
                 if _number(value) is not None:
                     drops.add_metric(labels + [str(reason)], _number(value))
             hits = s.get("limiter_hits")
             if isinstance(hits, dict):
                 joints = s.get("joint_names") or []
-                fam = family(CounterMetricFamily, "dmp_coach_session_limiter_hits",
-                             "Commands the limiter changed, per joint and bound", ("joint", "kind"))
+                fam = family(
+                    CounterMetricFamily,
+                    "dmp_coach_session_limiter_hits",
+                    "Commands the limiter changed, per joint and bound",
+                    ("joint", "kind"),
+                )
                 for kind, per_joint in sorted(hits.items()):
                     if not isinstance(per_joint, list):
                         continue
@@ -139,8 +152,9 @@ class ServiceCollector:
                 if _number(s.get(field)) is not None:
                     family(GaugeMetricFamily, name, doc).add_metric(labels, _number(s[field]) / 1000.0)
             if _number(s.get("gesture_rate_hz")) is not None:
-                family(GaugeMetricFamily, "dmp_coach_session_gesture_rate_hz",
-                       "Rate of gestures received, per second").add_metric(labels, _number(s["gesture_rate_hz"]))
+                family(
+                    GaugeMetricFamily, "dmp_coach_session_gesture_rate_hz", "Rate of gestures received, per second"
+                ).add_metric(labels, _number(s["gesture_rate_hz"]))
         yield from families.values()
 
 
@@ -148,24 +162,35 @@ class RobotLinkCollector:
     """The links of the driven (ROS 2) robots from one ``robots.list`` answer (docs/ros2.md)."""
 
     def __init__(self, robots: list | None):
-        self.links = [(str(r.get("robot_id")), r["link"]) for r in (robots or [])
-                      if isinstance(r, dict) and isinstance(r.get("link"), dict)]
+        self.links = [
+            (str(r.get("robot_id")), r["link"])
+            for r in (robots or [])
+            if isinstance(r, dict) and isinstance(r.get("link"), dict)
+        ]
 
     def collect(self):
         labels = ["robot_id", "kind", "namespace"]
-        rate = GaugeMetricFamily("dmp_coach_robot_link_state_rate_hz", "Joint states per second the driver receives",
-                                 labels=labels)
-        age = GaugeMetricFamily("dmp_coach_robot_link_state_age_seconds", "Seconds since the last valid joint state",
-                                labels=labels)
+        rate = GaugeMetricFamily(
+            "dmp_coach_robot_link_state_rate_hz", "Joint states per second the driver receives", labels=labels
+        )
+        age = GaugeMetricFamily(
+            "dmp_coach_robot_link_state_age_seconds", "Seconds since the last valid joint state", labels=labels
+        )
         states = CounterMetricFamily("dmp_coach_robot_link_states", "Valid joint states received", labels=labels)
-        sent = CounterMetricFamily("dmp_coach_robot_link_commands_sent", "Commands published to the robot",
-                                   labels=labels)
-        dropped = CounterMetricFamily("dmp_coach_robot_link_dropped", "Messages the driver dropped, per cause",
-                                      labels=labels + ["cause"])
+        sent = CounterMetricFamily(
+            "dmp_coach_robot_link_commands_sent", "Commands published to the robot", labels=labels
+        )
+        dropped = CounterMetricFamily(
+            "dmp_coach_robot_link_dropped", "Messages the driver dropped, per cause", labels=labels + ["cause"]
+        )
         for rid, link in self.links:
             lab = [rid, str(link.get("kind")), str(link.get("namespace") or "/")]
-            for fam, field in ((rate, "state_rate_hz"), (age, "state_age_s"), (states, "states"),
-                               (sent, "commands_sent")):
+            for fam, field in (
+                (rate, "state_rate_hz"),
+                (age, "state_age_s"),
+                (states, "states"),
+                (sent, "commands_sent"),
+            ):
                 if _number(link.get(field)) is not None:
                     fam.add_metric(lab, _number(link[field]))
             for cause, value in sorted((link.get("dropped") or {}).items()):
@@ -184,66 +209,88 @@ class ApiCollector:
 
     def collect(self):
         c = self.c
-        req = CounterMetricFamily("dmp_coach_api_requests", "HTTP requests answered (status 499: the client "
-                                  "went away before the answer)", labels=["method", "route", "status"])
+        req = CounterMetricFamily(
+            "dmp_coach_api_requests",
+            "HTTP requests answered (status 499: the client went away before the answer)",
+            labels=["method", "route", "status"],
+        )
         for (method, route, status), n in sorted(c.requests.items()):
             req.add_metric([method, route, str(status)], n)
         yield req
-        slow = CounterMetricFamily("dmp_coach_api_read_timeouts", "Requests answered 408 and closed because their "
-                                   "headers or body did not arrive in time", labels=["phase"])
+        slow = CounterMetricFamily(
+            "dmp_coach_api_read_timeouts",
+            "Requests answered 408 and closed because their headers or body did not arrive in time",
+            labels=["phase"],
+        )
         for phase in ("headers", "body"):
             slow.add_metric([phase], self.read_timeouts.get(phase, 0))
         yield slow
         open_ = GaugeMetricFamily("dmp_coach_api_websockets", "WebSockets open, per role", labels=["role"])
-        opened = CounterMetricFamily("dmp_coach_api_websockets_opened", "WebSockets accepted, per role",
-                                     labels=["role"])
+        opened = CounterMetricFamily(
+            "dmp_coach_api_websockets_opened", "WebSockets accepted, per role", labels=["role"]
+        )
         for role in ("coach", "watcher"):
             open_.add_metric([role], c.sockets_open[role])
             opened.add_metric([role], c.sockets_opened[role])
         yield open_
         yield opened
-        subs = GaugeMetricFamily("dmp_coach_api_telemetry_subscriptions",
-                                 "Sessions with WebSockets, each one zenoh subscriber and one state poll")
+        subs = GaugeMetricFamily(
+            "dmp_coach_api_telemetry_subscriptions",
+            "Sessions with WebSockets, each one zenoh subscriber and one state poll",
+        )
         subs.add_metric([], self.channels)
         yield subs
         sent = CounterMetricFamily("dmp_coach_api_telemetry_frames_sent", "Telemetry frames sent to WebSockets")
         sent.add_metric([], c.telemetry_sent)
         yield sent
-        dropped = CounterMetricFamily("dmp_coach_api_telemetry_frames_dropped",
-                                      "Telemetry frames a slow WebSocket dropped (its own oldest)")
+        dropped = CounterMetricFamily(
+            "dmp_coach_api_telemetry_frames_dropped", "Telemetry frames a slow WebSocket dropped (its own oldest)"
+        )
         dropped.add_metric([], c.telemetry_dropped)
         yield dropped
-        g = CounterMetricFamily("dmp_coach_api_gestures",
-                                "Gestures per door and outcome: forwarded (accepted by the service), refused "
-                                "(answered with an error), dropped (superseded in a full batch, answered); "
-                                "released_at_close: the API's release for a coach socket that closed while "
-                                "its gesture held",
-                                labels=["door", "outcome"])
-        for door, outcomes in (("rest", ("forwarded", "refused", "dropped")),
-                               ("ws", ("forwarded", "refused", "dropped", "released_at_close"))):
+        g = CounterMetricFamily(
+            "dmp_coach_api_gestures",
+            "Gestures per door and outcome: forwarded (accepted by the service), refused "
+            "(answered with an error), dropped (superseded in a full batch, answered); "
+            "released_at_close: the API's release for a coach socket that closed while "
+            "its gesture held",
+            labels=["door", "outcome"],
+        )
+        for door, outcomes in (
+            ("rest", ("forwarded", "refused", "dropped")),
+            ("ws", ("forwarded", "refused", "dropped", "released_at_close")),
+        ):
             for outcome in outcomes:
                 g.add_metric([door, outcome], c.gestures[door, outcome])
         yield g
-        rpcs = CounterMetricFamily("dmp_coach_api_gesture_rpcs",
-                                   "Gesture RPCs sent per door: one per batch of a WebSocket, one per REST "
-                                   "batches of a session joined in one event-loop turn", labels=["door"])
+        rpcs = CounterMetricFamily(
+            "dmp_coach_api_gesture_rpcs",
+            "Gesture RPCs sent per door: one per batch of a WebSocket, one per REST "
+            "batches of a session joined in one event-loop turn",
+            labels=["door"],
+        )
         for door in ("rest", "ws"):
             rpcs.add_metric([door], c.gesture_rpcs[door])
         yield rpcs
 
 
-@router.get("/metrics", include_in_schema=True, response_class=Response,
-            responses={200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "Prometheus text format"}})
+@router.get(
+    "/metrics",
+    include_in_schema=True,
+    response_class=Response,
+    responses={200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "Prometheus text format"}},
+)
 async def metrics(request: Request) -> Response:
     """Every counter of the service, per session, and the API's own, in Prometheus text format."""
     app = request.app
     gw = app.state.gateway
-    sessions, health, robots = await asyncio.gather(gw.call("session.list", timeout=2.0),
-                                                    gw.call("health", timeout=2.0),
-                                                    gw.call("robots.list", timeout=2.0))
+    sessions, health, robots = await asyncio.gather(
+        gw.call("session.list", timeout=2.0), gw.call("health", timeout=2.0), gw.call("robots.list", timeout=2.0)
+    )
     registry = CollectorRegistry(auto_describe=False)
     registry.register(ServiceCollector(sessions.result if sessions.ok else None, health.result if health.ok else None))
     registry.register(RobotLinkCollector(robots.result if robots.ok else None))
-    registry.register(ApiCollector(app.state.counters, len(app.state.hub.channels),
-                                   getattr(app.state, "read_timeouts", None)))
+    registry.register(
+        ApiCollector(app.state.counters, len(app.state.hub.channels), getattr(app.state, "read_timeouts", None))
+    )
     return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)

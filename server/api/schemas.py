@@ -39,12 +39,16 @@ class RobotOut(_Out):
     joint_units: list[str] | None = Field(None, description='"rad" or "m" per joint (positions; velocities per s)')
     active_joints: list[str] | None = Field(None, description="the joints coaching moves, if the robot names them")
     reach: float | None = Field(None, description="m: upper bound of the end effector's distance from the base")
-    paper_coupling: dict[str, float] | None = Field(None, description="the coupling defaults for this robot "
-                                                    "(the paper's for planar3 and talos_left_arm)")
+    paper_coupling: dict[str, float] | None = Field(
+        None, description="the coupling defaults for this robot (the paper's for planar3 and talos_left_arm)"
+    )
     coupling_defaults: dict[str, float] | None = None
     session_id: str | None = None
-    link: RobotLink | None = Field(None, description="a ROS 2 robot's driver link (namespace, topics, state rate, "
-                                   "age of the last state, drops by cause; docs/ros2.md); null: a simulated robot")
+    link: RobotLink | None = Field(
+        None,
+        description="a ROS 2 robot's driver link (namespace, topics, state rate, "
+        "age of the last state, drops by cause; docs/ros2.md); null: a simulated robot",
+    )
 
 
 class DemonstrationOut(_Out):
@@ -159,8 +163,9 @@ class KeptRecording(_Out):
     started_at: float | None = Field(None, description="s since the Unix epoch: when recording began")
     ended_at: float | None = Field(None, description="s since the Unix epoch: the last recorded message")
     size_bytes: int = Field(description="bytes on disk (the download, for a recording of one service run)")
-    runs: int = Field(1, description="service runs it spans (a restarted service records a session anew; "
-                      "the download joins them)")
+    runs: int = Field(
+        1, description="service runs it spans (a restarted service records a session anew; the download joins them)"
+    )
     messages: int = 0
     session_live: bool = Field(description="the session has not ended (this is an earlier run's recording)")
     damaged: str | None = Field(None, description="why the file cannot be downloaded (null: it can)")

@@ -29,8 +29,10 @@ BODY_TIMEOUT_S = 20.0
 def timeout_response(what: str, seconds: float) -> bytes:
     """A complete ``408`` HTTP/1.1 response with a JSON ``detail`` and ``Connection: close``."""
     body = json.dumps({"detail": f"request {what} not received within {seconds:g} s"}).encode()
-    head = (b"HTTP/1.1 408 Request Timeout\r\ncontent-type: application/json\r\nconnection: close\r\n"
-            b"content-length: " + str(len(body)).encode() + b"\r\n\r\n")
+    head = (
+        b"HTTP/1.1 408 Request Timeout\r\ncontent-type: application/json\r\nconnection: close\r\n"
+        b"content-length: " + str(len(body)).encode() + b"\r\n\r\n"
+    )
     return head + body
 
 

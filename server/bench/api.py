@@ -63,8 +63,9 @@ class _CpuMeter:
     def stop(self) -> dict[str, float | None]:
         wall = max(time.monotonic() - self.t0, 1e-9)
         c1 = cpu_seconds(self.pids)
-        return {n: None if c1[n] is None or self.c0[n] is None else round((c1[n] - self.c0[n]) / wall, 3)
-                for n in self.pids}
+        return {
+            n: None if c1[n] is None or self.c0[n] is None else round((c1[n] - self.c0[n]) / wall, 3) for n in self.pids
+        }
 
 
 class _Http:
@@ -83,8 +84,10 @@ class _Http:
 
     async def request(self, method: str, path: str, body=None) -> tuple[int, bytes]:
         data = b"" if body is None else json.dumps(body).encode()
-        head = (f"{method} {path} HTTP/1.1\r\nHost: {HOST}:{self.port}\r\n{self.extra}"
-                f"Content-Type: application/json\r\nContent-Length: {len(data)}\r\n\r\n")
+        head = (
+            f"{method} {path} HTTP/1.1\r\nHost: {HOST}:{self.port}\r\n{self.extra}"
+            f"Content-Type: application/json\r\nContent-Length: {len(data)}\r\n\r\n"
+        )
         self.writer.write(head.encode() + data)
         line = await self.reader.readline()
         if not line:
@@ -150,14 +153,16 @@ async def _watch(url: str, stats: dict):
                 stats["dropped"] = json.loads(text)["telemetry_dropped_total"]
 
 
-async def _websocket_phase(api_port: int, sid: str, token: str, commands: dict, n_watchers: int,
-                           rate_hz: float, duration_s: float) -> dict:
+async def _websocket_phase(
+    api_port: int, sid: str, token: str, commands: dict, n_watchers: int, rate_hz: float, duration_s: float
+) -> dict:
     import websockets
 
     url = f"ws://{HOST}:{api_port}/api/sessions/{sid}/ws"
     stats = [{"connected": 0, "telemetry": 0, "dropped": 0} for _ in range(n_watchers)]
     watchers = [asyncio.create_task(_watch(url, s)) for s in stats]
     try:
+
         async def all_connected():
             for w in watchers:
                 if w.done() and w.exception() is not None:
@@ -193,8 +198,12 @@ async def _websocket_phase(api_port: int, sid: str, token: str, commands: dict, 
                     await asyncio.sleep(delay)
                 sent[k] = time.perf_counter()
                 await coach.send(json.dumps({"type": "gesture", "gesture": _gesture(k)}))
-            await _until(lambda: answers["accepted"] + answers["dropped"] + answers["refused"] >= n,
-                         30, "the answers to every gesture", 0.05)
+            await _until(
+                lambda: answers["accepted"] + answers["dropped"] + answers["refused"] >= n,
+                30,
+                "the answers to every gesture",
+                0.05,
+            )
             await asyncio.sleep(0.2)  # the last commands
             reader.cancel()
         latencies = [commands[k] - t for k, t in sent.items() if k in commands and commands[k] >= t]
@@ -251,8 +260,17 @@ async def _rest_phase(api_port: int, sid: str, token: str, clients: int, count: 
     }
 
 
-async def _bench(api_port: int, zsession, robot_id: str, pids: dict[str, int], watchers: int, rate_hz: float,
-                 duration_s: float, rest_clients: int, rest_count: int) -> dict:
+async def _bench(
+    api_port: int,
+    zsession,
+    robot_id: str,
+    pids: dict[str, int],
+    watchers: int,
+    rate_hz: float,
+    duration_s: float,
+    rest_clients: int,
+    rest_count: int,
+) -> dict:
     from server.api.gateway import _callback
     from server.wire import keys
 
@@ -312,8 +330,15 @@ async def _bench(api_port: int, zsession, robot_id: str, pids: dict[str, int], w
     }
 
 
-def api_benchmark(watchers: int = 50, rate_hz: float = 50.0, duration_s: float = 10.0, rest_clients: int = 8,
-                  rest_count: int = 4000, robot: str = "planar3", timeout_s: float = 600.0) -> dict:
+def api_benchmark(
+    watchers: int = 50,
+    rate_hz: float = 50.0,
+    duration_s: float = 10.0,
+    rest_clients: int = 8,
+    rest_count: int = 4000,
+    robot: str = "planar3",
+    timeout_s: float = 600.0,
+) -> dict:
     """Run the benchmark (see the module docstring); ``BenchError`` when it cannot run."""
     from server.stack.commands import build_plan
     from server.stack.supervisor import ChildDied, Supervisor
@@ -325,8 +350,9 @@ def api_benchmark(watchers: int = 50, rate_hz: float = 50.0, duration_s: float =
         data = Path(tmp) / "data"
         creds = ensure_credentials(data)  # as `up` does at its first start
         zport, aport = free_port(), free_port()
-        plan = build_plan(data_dir=data, api_port=aport, zenoh_port=zport, robots=[robot], meshcat=False,
-                          meshcat_port=7000)
+        plan = build_plan(
+            data_dir=data, api_port=aport, zenoh_port=zport, robots=[robot], meshcat=False, meshcat_port=7000
+        )
         log_path = Path(tmp) / "stack.log"
         with open(log_path, "w") as log:
             sup = Supervisor(out=log)
@@ -337,9 +363,22 @@ def api_benchmark(watchers: int = 50, rate_hz: float = 50.0, duration_s: float =
                 pids = {spec.name.split()[0]: proc.pid for spec, proc in sup.children}
                 observer = creds.of("observer")
                 zsession = open_session(f"tcp/{HOST}:{zport}", user=observer.user, password=observer.password)
-                figures = run_coroutine(asyncio.wait_for(
-                    _bench(aport, zsession, robot, {k: pids[k] for k in ("api", "service", "sim", "router")},
-                           watchers, rate_hz, duration_s, rest_clients, rest_count), timeout_s))
+                figures = run_coroutine(
+                    asyncio.wait_for(
+                        _bench(
+                            aport,
+                            zsession,
+                            robot,
+                            {k: pids[k] for k in ("api", "service", "sim", "router")},
+                            watchers,
+                            rate_hz,
+                            duration_s,
+                            rest_clients,
+                            rest_count,
+                        ),
+                        timeout_s,
+                    )
+                )
             except (ChildDied, TimeoutError, asyncio.TimeoutError, OSError, BenchError, ValueError) as exc:
                 log.flush()
                 import shutil
@@ -357,6 +396,9 @@ def api_benchmark(watchers: int = 50, rate_hz: float = 50.0, duration_s: float =
         "rate_hz": rate_hz,
         "duration_s": duration_s,
         **figures,
-        "machine": {"cpus": os.cpu_count(), "loadavg_start": [round(v, 2) for v in load_start],
-                    "loadavg_end": [round(v, 2) for v in os.getloadavg()]},
+        "machine": {
+            "cpus": os.cpu_count(),
+            "loadavg_start": [round(v, 2) for v in load_start],
+            "loadavg_end": [round(v, 2) for v in os.getloadavg()],
+        },
     }

@@ -33,8 +33,22 @@ def bench_tick(
 @bench_app.command("latency")
 def bench_latency(
     gestures: Annotated[int, typer.Option(min=100, max=100000, help="number of gestures (one every 10 ms)")] = 2000,
-    compare_open: Annotated[int, typer.Option("--compare-open", min=0, max=20, help="also N pairs of runs, closed fabric then open (router --open), for the cost of authentication and access control")] = 0,
-    ros2: Annotated[bool, typer.Option("--ros2", help="also the robot ROS 2-style (up --ros2: sim --ros2 + dmp-coach ros2): gesture -> command on the ROS 2 topic, what it adds over the native robot, the driver's CPU (docs/ros2.md)")] = False,
+    compare_open: Annotated[
+        int,
+        typer.Option(
+            "--compare-open",
+            min=0,
+            max=20,
+            help="also N pairs of runs, closed fabric then open (router --open), for the cost of authentication and access control",
+        ),
+    ] = 0,
+    ros2: Annotated[
+        bool,
+        typer.Option(
+            "--ros2",
+            help="also the robot ROS 2-style (up --ros2: sim --ros2 + dmp-coach ros2): gesture -> command on the ROS 2 topic, what it adds over the native robot, the driver's CPU (docs/ros2.md)",
+        ),
+    ] = False,
     json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
 ) -> None:
     """Gesture on Zenoh -> first joint command reflecting it, p50/p99, beside zenoh's raw round trip,
@@ -49,8 +63,9 @@ def bench_latency(
             write_json(ros2_latency_benchmark(gestures * GESTURE_PERIOD_S), json_out)
             return
         if compare_open:
-            result = scale_benchmark([], gestures * GESTURE_PERIOD_S, runs=[(1, o) for _ in range(compare_open)
-                                                                             for o in (False, True)])
+            result = scale_benchmark(
+                [], gestures * GESTURE_PERIOD_S, runs=[(1, o) for _ in range(compare_open) for o in (False, True)]
+            )
             write_json({"benchmark": "latency", "compare_open": compare_fabrics(result["runs"]), **result}, json_out)
             return
         result = scale_benchmark([1], gestures * GESTURE_PERIOD_S)
@@ -61,7 +76,9 @@ def bench_latency(
 
 @bench_app.command("scale")
 def bench_scale(
-    robots: Annotated[str, typer.Option(help="robot counts to measure, comma-separated (planar3 and talos_left_arm, about half each)")] = "1,10,25",
+    robots: Annotated[
+        str, typer.Option(help="robot counts to measure, comma-separated (planar3 and talos_left_arm, about half each)")
+    ] = "1,10,25",
     duration: Annotated[float, typer.Option(help="measured seconds per count")] = 20.0,
     json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
 ) -> None:
@@ -83,8 +100,10 @@ def bench_scale(
         typer.echo("error: interrupted (every process stopped)", err=True)
         raise typer.Exit(130)
     except Exception as error:  # e.g. the fabric: one line, the processes are stopped already
-        typer.echo(f"error: bench scale failed: {type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}",
-                   err=True)
+        typer.echo(
+            f"error: bench scale failed: {type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}",
+            err=True,
+        )
         raise typer.Exit(1)
     write_json(result, json_out)
 
@@ -115,7 +134,9 @@ def bench_soak(
     watchers: Annotated[int, typer.Option(min=0, max=1000, help="WebSocket watchers, spread over the sessions")] = 20,
     rate: Annotated[float, typer.Option(min=1.0, max=200.0, help="REST gestures per second per session")] = 50.0,
     step_every: Annotated[float, typer.Option(min=1.0, max=3600.0, help="seconds between the ends of steps")] = 60.0,
-    cap_mb: Annotated[float | None, typer.Option(min=0.07, max=1e5, help="recording cap per session, MB (default 64 MiB)")] = None,
+    cap_mb: Annotated[
+        float | None, typer.Option(min=0.07, max=1e5, help="recording cap per session, MB (default 64 MiB)")
+    ] = None,
     json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
 ) -> None:
     """The stack of `up` (planar3, talos_left_arm) coached over REST with watchers: per minute latency,
@@ -157,7 +178,9 @@ def register(app: typer.Typer) -> None:
 
 @bench_app.command("heal")
 def bench_heal(
-    kills: Annotated[int, typer.Option(min=1, max=1000, help="SIGKILLs of each child (rounds over service, sim, API, router)")] = 20,
+    kills: Annotated[
+        int, typer.Option(min=1, max=1000, help="SIGKILLs of each child (rounds over service, sim, API, router)")
+    ] = 20,
     json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
 ) -> None:
     """`up` heals: each child SIGKILLed KILLS times, restart and recovery times, steps kept."""

@@ -35,7 +35,7 @@ RECOVER_TIMEOUT_S = 180.0
 POINT = {"kind": "point", "o": [1.8, -0.6], "d": [0.0, 1.0]}
 
 
-def _wait(condition, timeout_s: float, what: str, up: "_Up", poll_s: float = 0.1):
+def _wait(condition, timeout_s: float, what: str, up: "UpProcess", poll_s: float = 0.1):
     import httpx
 
     end = time.monotonic() + timeout_s
@@ -50,13 +50,17 @@ def _wait(condition, timeout_s: float, what: str, up: "_Up", poll_s: float = 0.1
         if value:
             return value
         if time.monotonic() > end:
-            raise BenchError(f"timed out after {timeout_s:.0f} s waiting for {what}"
-                             f"{f' ({last})' if last else ''}\n{up.tail()}")
+            raise BenchError(
+                f"timed out after {timeout_s:.0f} s waiting for {what}{f' ({last})' if last else ''}\n{up.tail()}"
+            )
         time.sleep(poll_s)  # polling the status file and the API, not a wait for a result
 
 
-class _Up:
-    """``dmp-coach up`` as a child process, its output kept for an error message."""
+class UpProcess:
+    """``dmp-coach up`` as a child process on free ports, its output kept for an error message.
+
+    Also what ``tests/integration/test_up_heals.py`` runs (one round of :func:`kill_rounds`).
+    """
 
     def __init__(self, base: Path):
         import httpx
@@ -66,12 +70,30 @@ class _Up:
         self.url = f"http://{HOST}:{self.aport}"
         env = {k: v for k, v in os.environ.items() if not k.startswith("DMP_COACH_")}
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "server.cli", "up", "--zenoh-port", str(self.zport), "--api-port", str(self.aport),
-             "--data-dir", str(self.data), "--no-meshcat", "--robots", ROBOT],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**env, "PYTHONUNBUFFERED": "1"})
+            [
+                sys.executable,
+                "-m",
+                "server.cli",
+                "up",
+                "--zenoh-port",
+                str(self.zport),
+                "--api-port",
+                str(self.aport),
+                "--data-dir",
+                str(self.data),
+                "--no-meshcat",
+                "--robots",
+                ROBOT,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env={**env, "PYTHONUNBUFFERED": "1"},
+        )
         self.lines: list[str] = []
-        self._reader = threading.Thread(target=lambda: self.lines.extend(iter(self.proc.stdout.readline, "")),
-                                        daemon=True)
+        self._reader = threading.Thread(
+            target=lambda: self.lines.extend(iter(self.proc.stdout.readline, "")), daemon=True
+        )
         self._reader.start()
         self.http = httpx.Client(base_url=self.url, timeout=30)
 
@@ -129,14 +151,17 @@ def heal_benchmark(kills: int = 20) -> dict:
     if not 1 <= kills <= 1000:
         raise ValueError(f"kills must be 1-1000, got {kills}")
     with tempfile.TemporaryDirectory(prefix="dmp-coach-heal-") as tmp:
-        up = _Up(Path(tmp))
+        up = UpProcess(Path(tmp))
         try:
-            return _rounds(up, kills)
+            return kill_rounds(up, kills)
         finally:
             up.close()
 
 
-def _rounds(up: _Up, kills: int) -> dict:
+def kill_rounds(up: UpProcess, kills: int) -> dict:
+    """A session coached to one step, then ``kills`` rounds of SIGKILL over ``CHILDREN``, a step
+    coached after each; :class:`BenchError` when a child does not come back or health does not
+    show it. The figures of :func:`heal_benchmark`."""
     _wait(lambda: any("dmp-coach is up" in ln for ln in up.lines), START_TIMEOUT_S, "dmp-coach up", up, 0.2)
     r = up.http.post("/api/sessions", json={"robot_id": ROBOT})
     if r.status_code != 201:
@@ -170,14 +195,24 @@ def _rounds(up: _Up, kills: int) -> dict:
             acknowledged += 1
             kept = up.coach_one_step(sid, token)
             steps_lost = max(steps_lost, acknowledged - kept)
-            print(f"round {round_ + 1}/{kills} {name}: running again after {restart_s[name][-1]:.1f} s, commanding "
-                  f"after {recovered_s[name][-1]:.1f} s, steps {kept} of {acknowledged}", file=sys.stderr, flush=True)
+            print(
+                f"round {round_ + 1}/{kills} {name}: running again after {restart_s[name][-1]:.1f} s, commanding "
+                f"after {recovered_s[name][-1]:.1f} s, steps {kept} of {acknowledged}",
+                file=sys.stderr,
+                flush=True,
+            )
     kept = int(up.http.get(f"/api/sessions/{sid}").json()["steps"])
     return {
         "benchmark": "heal",
         "kills_per_child": kills,
-        "children": {name: {"restart": percentiles(restart_s[name]), "recovered": percentiles(recovered_s[name]),
-                            "restarts_in_health": health_restarts.get(name, 0)} for name in CHILDREN},
+        "children": {
+            name: {
+                "restart": percentiles(restart_s[name]),
+                "recovered": percentiles(recovered_s[name]),
+                "restarts_in_health": health_restarts.get(name, 0),
+            }
+            for name in CHILDREN
+        },
         "steps_acknowledged": acknowledged,
         "steps_kept": kept,
         "steps_lost": steps_lost + max(0, acknowledged - kept),

@@ -42,9 +42,11 @@ class RosCommandTap:
         self.gestures: dict[int, float] = {}
         self.coach: list[tuple[float, int | None, tuple]] = []
         self.ros: dict[tuple, float] = {}
-        self._subs = [client.declare_subscriber(keys.robot_gesture(rid), self._on_gesture),
-                      client.declare_subscriber(keys.robot_command(rid), self._on_coach),
-                      ros.declare_subscriber(ros_key, self._on_ros)]
+        self._subs = [
+            client.declare_subscriber(keys.robot_gesture(rid), self._on_gesture),
+            client.declare_subscriber(keys.robot_command(rid), self._on_coach),
+            ros.declare_subscriber(ros_key, self._on_ros),
+        ]
 
     def _on_gesture(self, sample) -> None:
         now = time.perf_counter()
@@ -97,9 +99,13 @@ class RosCommandTap:
                 if k in gestures and q in ros:
                     to_ros.append(ros[q] - gestures[k])
             last = g
-        return {"gesture_to_ros_command": percentiles(to_ros), "driver_hop": percentiles(hop),
-                "ros_commands": len(ros), "coach_commands": len(coach),
-                "unmatched_coach_commands": sum(1 for _, _, q in coach if q not in ros)}
+        return {
+            "gesture_to_ros_command": percentiles(to_ros),
+            "driver_hop": percentiles(hop),
+            "ros_commands": len(ros),
+            "coach_commands": len(coach),
+            "unmatched_coach_commands": sum(1 for _, _, q in coach if q not in ros),
+        }
 
 
 def ros2_latency_benchmark(duration_s: float) -> dict:
@@ -116,7 +122,9 @@ def ros2_latency_benchmark(duration_s: float) -> dict:
 
     cores = ros.get("cpu_cores", {})
     return {
-        "benchmark": "latency", "ros2": True, "duration_s": duration_s,
+        "benchmark": "latency",
+        "ros2": True,
+        "duration_s": duration_s,
         "native_gesture_to_command": g2c,
         "gesture_to_ros_command": g2r,
         "ros2_added_p50_ms": added("p50_ms"),

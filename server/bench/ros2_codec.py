@@ -32,9 +32,14 @@ def _time_us(fn, iterations: int) -> float:
 
 
 def _sample(joints: int) -> tuple[JointState, np.ndarray]:
-    state = JointState(stamp_ns=time.time_ns(), frame_id="base_link", name=[f"joint_{i + 1}" for i in range(joints)],
-                       position=np.linspace(-1.0, 1.0, joints), velocity=np.linspace(0.0, 0.3, joints),
-                       effort=np.linspace(1.0, 2.0, joints))
+    state = JointState(
+        stamp_ns=time.time_ns(),
+        frame_id="base_link",
+        name=[f"joint_{i + 1}" for i in range(joints)],
+        position=np.linspace(-1.0, 1.0, joints),
+        velocity=np.linspace(0.0, 0.3, joints),
+        effort=np.linspace(1.0, 2.0, joints),
+    )
     return state, np.linspace(-0.5, 0.5, joints)
 
 
@@ -47,16 +52,25 @@ def _rosbags_calls(payload: bytes, command: np.ndarray):
     ts = get_typestore(Stores.ROS2_JAZZY)
     layout = ts.types["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0)
     cmd = ts.types[FLOAT64_MULTI_ARRAY.name](layout=layout, data=command)
-    same = (bytes(ts.serialize_cdr(cmd, FLOAT64_MULTI_ARRAY.name)) == encode_float64_multi_array(command)
-            and bytes(ts.serialize_cdr(ts.deserialize_cdr(payload, JOINT_STATE.name), JOINT_STATE.name)) == payload)
-    return (lambda: ts.deserialize_cdr(payload, JOINT_STATE.name),
-            lambda: ts.serialize_cdr(cmd, FLOAT64_MULTI_ARRAY.name), same)
+    same = (
+        bytes(ts.serialize_cdr(cmd, FLOAT64_MULTI_ARRAY.name)) == encode_float64_multi_array(command)
+        and bytes(ts.serialize_cdr(ts.deserialize_cdr(payload, JOINT_STATE.name), JOINT_STATE.name)) == payload
+    )
+    return (
+        lambda: ts.deserialize_cdr(payload, JOINT_STATE.name),
+        lambda: ts.serialize_cdr(cmd, FLOAT64_MULTI_ARRAY.name),
+        same,
+    )
 
 
 def _figures(decode: list[float], encode: list[float]) -> dict:
     tick = [d + e for d, e in zip(decode, encode)]
-    return {"decode_joint_state_us": float(np.median(decode)), "encode_float64_multi_array_us": float(np.median(encode)),
-            "tick_us": float(np.median(tick)), "best_tick_us": float(min(tick))}
+    return {
+        "decode_joint_state_us": float(np.median(decode)),
+        "encode_float64_multi_array_us": float(np.median(encode)),
+        "tick_us": float(np.median(tick)),
+        "best_tick_us": float(min(tick)),
+    }
 
 
 def ros2_codec_benchmark(joints: int = 7, iterations: int = 2000, batches: int = 15) -> dict:

@@ -78,8 +78,9 @@ def parse_robot_counts(text: str) -> list[int]:
 
 def check_duration(duration: float) -> float:
     """The measured seconds per count, within [``MIN_DURATION_S``, ``MAX_DURATION_S``]."""
-    if not (isinstance(duration, (int, float)) and math.isfinite(duration)
-            and MIN_DURATION_S <= duration <= MAX_DURATION_S):
+    if not (
+        isinstance(duration, (int, float)) and math.isfinite(duration) and MIN_DURATION_S <= duration <= MAX_DURATION_S
+    ):
         raise ValueError(f"--duration must be within [{MIN_DURATION_S:g}, {MAX_DURATION_S:g}] s, got {duration!r}")
     return float(duration)
 
@@ -99,7 +100,7 @@ def host_robot_ids(prefix: str, count: int) -> list[str]:
 def _set_option(argv: list[str], option: str, value: str) -> list[str]:
     """``argv`` with the value after ``option`` replaced."""
     i = argv.index(option)
-    return [*argv[:i + 1], value, *argv[i + 2:]]
+    return [*argv[: i + 1], value, *argv[i + 2 :]]
 
 
 def _say(text: str) -> None:
@@ -140,9 +141,17 @@ class Deployment:
 
         if not self.open_fabric:
             self.credentials = ensure_credentials(self.data_dir)  # as `up` does at its first start
-        plan = build_plan(data_dir=self.data_dir, api_port=free_port(), zenoh_port=self.zenoh_port,
-                          robots=["planar3"], meshcat=False, meshcat_port=7000, service_id=SERVICE_ID,
-                          open_fabric=self.open_fabric, ros2_port=self.ros2_port if self.ros2 else None)
+        plan = build_plan(
+            data_dir=self.data_dir,
+            api_port=free_port(),
+            zenoh_port=self.zenoh_port,
+            robots=["planar3"],
+            meshcat=False,
+            meshcat_port=7000,
+            service_id=SERVICE_ID,
+            open_fabric=self.open_fabric,
+            ros2_port=self.ros2_port if self.ros2 else None,
+        )
         specs = {spec.name.split(" ")[0]: spec for spec in plan}
         self.ros2_children = [spec for spec in plan if self.ros2 and spec.name.split(" ")[0] in ("ros2", "sim")]
         return specs["router"], specs["service"], specs["sim"]
@@ -178,8 +187,15 @@ class Deployment:
             ids = set(host_robot_ids(prefix, count))
             # up's sim command with this host's model, id prefix and count
             argv = _set_option(_set_option(sim.argv, "--robot", model), "--id", prefix) + ["--count", str(count)]
-            self.sup.start(ChildSpec(f"sim {prefix}", argv, env=dict(sim.env), ready_timeout=90.0,
-                                     ready=lambda ids=ids: ids <= set(self.health().get("robots_alive") or [])))
+            self.sup.start(
+                ChildSpec(
+                    f"sim {prefix}",
+                    argv,
+                    env=dict(sim.env),
+                    ready_timeout=90.0,
+                    ready=lambda ids=ids: ids <= set(self.health().get("robots_alive") or []),
+                )
+            )
 
     def _open_clients(self) -> None:
         from server.wire.credentials import COMMAND_IDENTITY
@@ -190,9 +206,16 @@ class Deployment:
         timer = threading.Timer(30.0, give_up.set)  # the router is up: this is only a bound
         timer.start()
         try:
-            self.client, self.echo = (open_session(self.endpoint, user=cred.user if cred else None,
-                                                   password=cred.password if cred else None,
-                                                   wait=True, stop=give_up) for _ in range(2))
+            self.client, self.echo = (
+                open_session(
+                    self.endpoint,
+                    user=cred.user if cred else None,
+                    password=cred.password if cred else None,
+                    wait=True,
+                    stop=give_up,
+                )
+                for _ in range(2)
+            )
         except Exception as exc:
             raise BenchError(f"cannot open a zenoh session to {self.endpoint}: {str(exc).splitlines()[0]}") from None
         finally:
@@ -302,8 +325,14 @@ def _window(before: dict[str, dict], after: dict[str, dict]) -> dict:
         if a.get("max_lateness_ms") is not None:
             worst = max(worst or 0.0, float(a["max_lateness_ms"]))
     due = ticks + skipped
-    return {"session_ticks": ticks, "skipped_ticks": skipped, "late_ticks": late,
-            "late_share": late / due if due else None, "lateness_p99_ms": p99, "max_lateness_ms": worst}
+    return {
+        "session_ticks": ticks,
+        "skipped_ticks": skipped,
+        "late_ticks": late,
+        "late_share": late / due if due else None,
+        "lateness_p99_ms": p99,
+        "max_lateness_ms": worst,
+    }
 
 
 def _scheduler_window(before: dict | None, after: dict | None) -> dict:
@@ -325,24 +354,35 @@ def _scheduler_window(before: dict | None, after: dict | None) -> dict:
     out = {
         "service_us_per_session_tick": per_tick(after.get("us_per_session_tick"), before.get("us_per_session_tick")),
         # the scheduler thread's CPU time of it (the rest: waiting for the interpreter lock, preempted)
-        "service_cpu_us_per_session_tick": per_tick(after.get("cpu_us_per_session_tick"),
-                                                    before.get("cpu_us_per_session_tick")),
+        "service_cpu_us_per_session_tick": per_tick(
+            after.get("cpu_us_per_session_tick"), before.get("cpu_us_per_session_tick")
+        ),
         # the same, stage by stage (server/service/scheduler.py STAGES), wall time in the tick
-        "service_stage_us_per_session_tick": {k: round(v, 1) for k in stages_a
-                                              if (v := per_tick(stages_a[k], stages_b.get(k, 0.0))) is not None},
+        "service_stage_us_per_session_tick": {
+            k: round(v, 1) for k in stages_a if (v := per_tick(stages_a[k], stages_b.get(k, 0.0))) is not None
+        },
         # the service loop's own counts of the two causes of a late tick (DeadlineLoop.stats), and
         # its longest step and stages since start-up
-        "service_loop": {**loop, "step_max_us": after.get("step_max_us"),
-                         "stage_max_us": {k: round(v) for k, v in (after.get("stage_max_us") or {}).items()}},
+        "service_loop": {
+            **loop,
+            "step_max_us": after.get("step_max_us"),
+            "stage_max_us": {k: round(v) for k, v in (after.get("stage_max_us") or {}).items()},
+        },
     }
     hist_a, hist_b = after.get("lateness_histogram"), before.get("lateness_histogram")
     if hist_a and hist_b and len(hist_a) == len(hist_b):
         hist = [x - y for x, y in zip(hist_a, hist_b)]
         out["lateness_p99_ms"] = 1e3 * histogram_quantile(hist, LATENESS_EDGES_S, 0.99)
         top = max((i for i, c in enumerate(hist) if c > 0), default=0)  # the highest bin reached
-        out["max_lateness_ms"] = 0.0 if top == 0 else 1e3 * min(
-            LATENESS_EDGES_S[top - 1] if top <= len(LATENESS_EDGES_S) else math.inf,
-            float(after.get("max_lateness_s", math.inf)))
+        out["max_lateness_ms"] = (
+            0.0
+            if top == 0
+            else 1e3
+            * min(
+                LATENESS_EDGES_S[top - 1] if top <= len(LATENESS_EDGES_S) else math.inf,
+                float(after.get("max_lateness_s", math.inf)),
+            )
+        )
     return out
 
 
@@ -388,8 +428,10 @@ def run_count(n: int, duration_s: float, open_fabric: bool = False, ros2: bool =
             dep.close()
             sim_log = dep.log_path.read_text(errors="replace") if dep.log_path.exists() else ""
     wall = t1 - t0
-    cores = {name: (None if cpu0[name] is None or cpu1[name] is None else round((cpu1[name] - cpu0[name]) / wall, 3))
-             for name in pids}
+    cores = {
+        name: (None if cpu0[name] is None or cpu1[name] is None else round((cpu1[name] - cpu0[name]) / wall, 3))
+        for name in pids
+    }
     cores["total"] = round(sum(v for v in cores.values() if v is not None), 3)
     scheduler = _scheduler_window(health0.get("scheduler"), health.get("scheduler"))
     latency = latency_figures(service, raw, n_gestures)
@@ -400,8 +442,11 @@ def run_count(n: int, duration_s: float, open_fabric: bool = False, ros2: bool =
     return {
         "robots": n,
         "fabric": "open" if open_fabric else "closed",
-        "sim_hosts": ({"planar3 (sim --ros2 + dmp-coach ros2)": 1} if ros2 else
-                      {f"{model} --id {prefix}": count for model, prefix, count in split_robots(n)}),
+        "sim_hosts": (
+            {"planar3 (sim --ros2 + dmp-coach ros2)": 1}
+            if ros2
+            else {f"{model} --id {prefix}": count for model, prefix, count in split_robots(n)}
+        ),
         "window_s": round(wall, 3),
         **figures,
         # below the control rate when ticks were skipped
@@ -452,8 +497,11 @@ def compare_fabrics(runs: list[dict]) -> dict:
     import statistics
 
     def median(fabric: str, key: str) -> float | None:
-        values = [r["gesture_to_command"][key] for r in runs if r.get("fabric") == fabric
-                  and r.get("gesture_to_command", {}).get(key) is not None]
+        values = [
+            r["gesture_to_command"][key]
+            for r in runs
+            if r.get("fabric") == fabric and r.get("gesture_to_command", {}).get(key) is not None
+        ]
         return statistics.median(values) if values else None
 
     out = {"pairs": sum(1 for r in runs if r.get("fabric") == "open")}

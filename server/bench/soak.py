@@ -66,8 +66,15 @@ class Minutes:
         k = int((t - self.t0) // self.minute_s)
         b = self.bins.get(k)
         if b is None:
-            b = self.bins[k] = {"rest_s": [], "rest_errors": 0, "rest_status": {}, "telemetry_gap_s": 0.0,
-                                "command_gap_s": 0.0, "telemetry": 0, "commands": 0}
+            b = self.bins[k] = {
+                "rest_s": [],
+                "rest_errors": 0,
+                "rest_status": {},
+                "telemetry_gap_s": 0.0,
+                "command_gap_s": 0.0,
+                "telemetry": 0,
+                "commands": 0,
+            }
         return b
 
     def request(self, t: float, seconds: float, status: int, session: str) -> None:
@@ -91,8 +98,15 @@ class Minutes:
                 self._stall(t - seconds, seconds, kind, session)
 
     def _stall(self, start: float, seconds: float, source: str, session: str) -> None:
-        self.stalls.append({"t_s": round(start - self.t0, 3), "minute": int((start - self.t0) // self.minute_s),
-                            "duration_ms": round(1000 * seconds, 1), "source": source, "session": session})
+        self.stalls.append(
+            {
+                "t_s": round(start - self.t0, 3),
+                "minute": int((start - self.t0) // self.minute_s),
+                "duration_ms": round(1000 * seconds, 1),
+                "source": source,
+                "session": session,
+            }
+        )
 
 
 class _Gaps:
@@ -158,10 +172,13 @@ def command_summary(robots: dict[str, dict]) -> dict:
     total = {c: sum((r.get("commands_per_tick") or {}).get(c, 0) for r in robots.values()) for c in columns}
     ticks = sum(total.values())
     worst = min(robots, key=lambda rid: robots[rid].get("fresh_share") or 0.0, default=None)
-    return {"ticks": ticks, "commands_per_tick": total,
-            "fresh_share": round(1 - total["0"] / ticks, 6) if ticks else None,
-            "superseded": sum(r.get("superseded") or 0 for r in robots.values()),
-            "least_fresh": None if worst is None else {"robot_id": worst, "fresh_share": robots[worst].get("fresh_share")}}
+    return {
+        "ticks": ticks,
+        "commands_per_tick": total,
+        "fresh_share": round(1 - total["0"] / ticks, 6) if ticks else None,
+        "superseded": sum(r.get("superseded") or 0 for r in robots.values()),
+        "least_fresh": None if worst is None else {"robot_id": worst, "fresh_share": robots[worst].get("fresh_share")},
+    }
 
 
 async def _coach(port: int, sid: str, token: str, rate_hz: float, until: float, minutes: Minutes) -> None:
@@ -210,8 +227,9 @@ async def _steps(port: int, sessions: dict[str, dict], step_s: float, until: flo
         for s in sessions.values():
             for action in ("stop", "start"):
                 try:
-                    await _json(port, "POST", f"/api/sessions/{s['session_id']}/coaching/{action}",
-                                token=s["coach_token"])
+                    await _json(
+                        port, "POST", f"/api/sessions/{s['session_id']}/coaching/{action}", token=s["coach_token"]
+                    )
                 except (OSError, BenchError, ValueError) as exc:
                     errors.append(f"coaching/{action} of {s['session_id']}: {str(exc)[:200]}")
                     continue
@@ -223,15 +241,26 @@ async def _sample(port: int, sessions: dict[str, dict], pids: dict[str, int]) ->
     """What the service and the processes report now."""
     states = {rid: await _json(port, "GET", f"/api/sessions/{s['session_id']}") for rid, s in sessions.items()}
     health = await _json(port, "GET", "/api/health")
-    return {"t": time.monotonic(), "processes": process_figures(pids), "page_cache_mb": dirty_pages_mb(),
-            "gc": (health.get("service") or {}).get("gc"),
-            "sessions": {rid: {"ticks": st.get("ticks"), "late_ticks": st.get("late_ticks"),
-                               "drops": st.get("drops"), "recording": st.get("recording")}
-                         for rid, st in states.items()}}
+    return {
+        "t": time.monotonic(),
+        "processes": process_figures(pids),
+        "page_cache_mb": dirty_pages_mb(),
+        "gc": (health.get("service") or {}).get("gc"),
+        "sessions": {
+            rid: {
+                "ticks": st.get("ticks"),
+                "late_ticks": st.get("late_ticks"),
+                "drops": st.get("drops"),
+                "recording": st.get("recording"),
+            }
+            for rid, st in states.items()
+        },
+    }
 
 
-async def _sampler(port: int, sessions: dict[str, dict], pids: dict[str, int], minutes: Minutes,
-                   until: float, samples: list) -> None:
+async def _sampler(
+    port: int, sessions: dict[str, dict], pids: dict[str, int], minutes: Minutes, until: float, samples: list
+) -> None:
     """A sample at the start and at the end of every minute (and at the end); a refused one is
     taken again (that minute is then a little longer), at most 5 times."""
     k = 0
@@ -261,24 +290,34 @@ async def _recording_events(port: int, sessions: dict[str, dict], until: float, 
                 continue
             now = (rec.get("segments_opened", rec.get("segments")), rec.get("dropped_chunks"))
             if rid in last and now != last[rid]:
-                events.append({"t_s": round(time.monotonic() - minutes.t0, 1), "session": rid,
-                               "segments": now[0], "dropped_chunks": now[1], "page_cache_mb": dirty_pages_mb()})
+                events.append(
+                    {
+                        "t_s": round(time.monotonic() - minutes.t0, 1),
+                        "session": rid,
+                        "segments": now[0],
+                        "dropped_chunks": now[1],
+                        "page_cache_mb": dirty_pages_mb(),
+                    }
+                )
             last[rid] = now
     return events
 
 
 def _annotate(stalls: list[dict], events: list[dict], within_s: float = 2.0) -> list[dict]:
     """Each stall with the recording events within ``within_s`` of it (a suspect)."""
-    return [{**st, "recording_events_near": [e for e in events if abs(e["t_s"] - st["t_s"]) <= within_s]}
-            for st in sorted(stalls, key=lambda st: st["t_s"])]
+    return [
+        {**st, "recording_events_near": [e for e in events if abs(e["t_s"] - st["t_s"]) <= within_s]}
+        for st in sorted(stalls, key=lambda st: st["t_s"])
+    ]
 
 
 def _minute_figures(minutes: Minutes, samples: list) -> list[dict]:
     """One entry per minute: the requests and gaps in it, the counters' change over it."""
     out = []
     for k, (a, b) in enumerate(zip(samples, samples[1:])):
-        m = minutes.bins.get(k, {"rest_s": [], "rest_errors": 0, "rest_status": {}, "telemetry_gap_s": 0.0,
-                                 "command_gap_s": 0.0})
+        m = minutes.bins.get(
+            k, {"rest_s": [], "rest_errors": 0, "rest_status": {}, "telemetry_gap_s": 0.0, "command_gap_s": 0.0}
+        )
         rest = percentiles(m["rest_s"])
         sessions = {}
         for rid, sb in b["sessions"].items():
@@ -287,23 +326,38 @@ def _minute_figures(minutes: Minutes, samples: list) -> list[dict]:
             late = (sb.get("late_ticks") or 0) - (sa.get("late_ticks") or 0)
             ra, rb = sa.get("recording") or {}, sb.get("recording") or {}
             sessions[rid] = {
-                "ticks": ticks, "late_ticks": late, "late_share": round(late / ticks, 6) if ticks else None,
+                "ticks": ticks,
+                "late_ticks": late,
+                "late_share": round(late / ticks, 6) if ticks else None,
                 "recording_mb": round((rb.get("bytes_on_disk") or 0) / 1e6, 2),
                 "recording_segments": rb.get("segments"),
                 "recording_dropped_chunks": (rb.get("dropped_chunks") or 0) - (ra.get("dropped_chunks") or 0),
                 "missed_states": (rb.get("missed_states") or 0) - (ra.get("missed_states") or 0),
             }
         gc_a, gc_b = a.get("gc") or {}, b.get("gc") or {}
-        collections = [y - x for x, y in zip(gc_a.get("collections") or [0, 0, 0], gc_b.get("collections") or [0, 0, 0])]
-        out.append({
-            "minute": k, "seconds": round(b["t"] - a["t"], 1),
-            "rest": {"n": rest["n"], "p50_ms": rest.get("p50_ms"), "p99_ms": rest.get("p99_ms"),
-                     "max_ms": rest.get("max_ms"), "non_2xx": m["rest_errors"], "non_2xx_status": m["rest_status"]},
-            "telemetry_max_gap_ms": round(1000 * m["telemetry_gap_s"], 1),
-            "command_max_gap_ms": round(1000 * m["command_gap_s"], 1),
-            "sessions": sessions, "processes": b["processes"], "page_cache_mb": b.get("page_cache_mb"),
-            "service_gc": {"collections": collections, "pause_ms_max": gc_b.get("pause_ms_max")},
-        })
+        collections = [
+            y - x for x, y in zip(gc_a.get("collections") or [0, 0, 0], gc_b.get("collections") or [0, 0, 0])
+        ]
+        out.append(
+            {
+                "minute": k,
+                "seconds": round(b["t"] - a["t"], 1),
+                "rest": {
+                    "n": rest["n"],
+                    "p50_ms": rest.get("p50_ms"),
+                    "p99_ms": rest.get("p99_ms"),
+                    "max_ms": rest.get("max_ms"),
+                    "non_2xx": m["rest_errors"],
+                    "non_2xx_status": m["rest_status"],
+                },
+                "telemetry_max_gap_ms": round(1000 * m["telemetry_gap_s"], 1),
+                "command_max_gap_ms": round(1000 * m["command_gap_s"], 1),
+                "sessions": sessions,
+                "processes": b["processes"],
+                "page_cache_mb": b.get("page_cache_mb"),
+                "service_gc": {"collections": collections, "pause_ms_max": gc_b.get("pause_ms_max")},
+            }
+        )
     return out
 
 
@@ -321,8 +375,17 @@ def _recording_rate(samples: list) -> dict[str, float | None]:
     return out
 
 
-async def _soak(port: int, zsession, robots: list[str], pids: dict[str, int], minutes_n: float, watchers: int,
-                rate_hz: float, step_s: float, minute_s: float) -> dict:
+async def _soak(
+    port: int,
+    zsession,
+    robots: list[str],
+    pids: dict[str, int],
+    minutes_n: float,
+    watchers: int,
+    rate_hz: float,
+    step_s: float,
+    minute_s: float,
+) -> dict:
     from server.api.gateway import _callback
     from server.wire import keys
 
@@ -331,6 +394,7 @@ async def _soak(port: int, zsession, robots: list[str], pids: dict[str, int], mi
         created = await _json(port, "POST", "/api/sessions", {"robot_id": rid})
         sessions[rid] = {"session_id": created["session"]["session_id"], "coach_token": created["coach_token"]}
     for rid, s in sessions.items():
+
         async def commanding(sid=s["session_id"]):
             return (await _json(port, "GET", f"/api/sessions/{sid}"))["commanding"]
 
@@ -339,31 +403,54 @@ async def _soak(port: int, zsession, robots: list[str], pids: dict[str, int], mi
     minutes = Minutes(time.monotonic(), minute_s)
     until = minutes.t0 + minutes_n * 60.0 * (minute_s / MINUTE_S)
     gaps = {rid: _Gaps(minutes, "command", rid) for rid in robots}
-    subs = [zsession.declare_subscriber(keys.robot_command(rid), _callback(lambda _s, g=gaps[rid]: g(), None))
-            for rid in robots]
-    tasks = [asyncio.create_task(_watch(f"ws://{HOST}:{port}/api/sessions/{sessions[rid]['session_id']}/ws",
-                                        _Gaps(minutes, "telemetry", rid)))
-             for i, rid in zip(range(watchers), robots * watchers)]
+    subs = [
+        zsession.declare_subscriber(keys.robot_command(rid), _callback(lambda _s, g=gaps[rid]: g(), None))
+        for rid in robots
+    ]
+    tasks = [
+        asyncio.create_task(
+            _watch(
+                f"ws://{HOST}:{port}/api/sessions/{sessions[rid]['session_id']}/ws", _Gaps(minutes, "telemetry", rid)
+            )
+        )
+        for i, rid in zip(range(watchers), robots * watchers)
+    ]
     samples: list = []
     errors: list = []
     try:
         coaches = [_coach(port, s["session_id"], s["coach_token"], rate_hz, until, minutes) for s in sessions.values()]
-        results = await asyncio.gather(_sampler(port, sessions, pids, minutes, until, samples),
-                                       _steps(port, sessions, step_s, until, errors),
-                                       _recording_events(port, sessions, until, minutes), *coaches)
+        results = await asyncio.gather(
+            _sampler(port, sessions, pids, minutes, until, samples),
+            _steps(port, sessions, step_s, until, errors),
+            _recording_events(port, sessions, until, minutes),
+            *coaches,
+        )
     finally:
         for t in tasks:
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
         for sub in subs:
             sub.undeclare()
-    return {"sessions": sessions, "steps_ended": results[1], "errors": errors, "minutes": _minute_figures(minutes, samples),
-            "stalls": _annotate(minutes.stalls, results[2]), "recording_events": results[2],
-            "recording_mb_per_30s": _recording_rate(samples)}
+    return {
+        "sessions": sessions,
+        "steps_ended": results[1],
+        "errors": errors,
+        "minutes": _minute_figures(minutes, samples),
+        "stalls": _annotate(minutes.stalls, results[2]),
+        "recording_events": results[2],
+        "recording_mb_per_30s": _recording_rate(samples),
+    }
 
 
-def soak_benchmark(minutes: float = 10.0, watchers: int = 20, rate_hz: float = 50.0, step_s: float = 60.0,
-                   robots=ROBOTS, cap_mb: float | None = None, minute_s: float = MINUTE_S) -> dict:
+def soak_benchmark(
+    minutes: float = 10.0,
+    watchers: int = 20,
+    rate_hz: float = 50.0,
+    step_s: float = 60.0,
+    robots=ROBOTS,
+    cap_mb: float | None = None,
+    minute_s: float = MINUTE_S,
+) -> dict:
     """Run the soak (see the module docstring); ``BenchError`` when it cannot run.
 
     ``cap_mb`` sets each session's recording cap (``DMP_COACH_RECORDING_CAP_MB``) to reach it
@@ -380,8 +467,9 @@ def soak_benchmark(minutes: float = 10.0, watchers: int = 20, rate_hz: float = 5
         data = Path(tmp) / "data"
         creds = ensure_credentials(data)
         zport, aport = free_port(), free_port()
-        plan = build_plan(data_dir=data, api_port=aport, zenoh_port=zport, robots=list(robots), meshcat=False,
-                          meshcat_port=7000)
+        plan = build_plan(
+            data_dir=data, api_port=aport, zenoh_port=zport, robots=list(robots), meshcat=False, meshcat_port=7000
+        )
         for spec in plan:
             if cap_mb is not None and spec.name.split()[0] == "service":
                 spec.env["DMP_COACH_RECORDING_CAP_MB"] = f"{cap_mb:g}"
@@ -395,8 +483,9 @@ def soak_benchmark(minutes: float = 10.0, watchers: int = 20, rate_hz: float = 5
                 pids = {spec.name: proc.pid for spec, proc in sup.children}
                 observer = creds.of("observer")
                 zsession = open_session(f"tcp/{HOST}:{zport}", user=observer.user, password=observer.password)
-                figures = run_coroutine(_soak(aport, zsession, list(robots), pids, minutes, watchers, rate_hz,
-                                            step_s, minute_s))
+                figures = run_coroutine(
+                    _soak(aport, zsession, list(robots), pids, minutes, watchers, rate_hz, step_s, minute_s)
+                )
                 sup.check()
             except (ChildDied, TimeoutError, asyncio.TimeoutError, OSError, BenchError, ValueError) as exc:
                 log.flush()
@@ -411,8 +500,18 @@ def soak_benchmark(minutes: float = 10.0, watchers: int = 20, rate_hz: float = 5
         robots_figures = sim_command_figures(log_path.read_text(errors="replace"))
         figures["commands_per_robot_tick"] = {"robots": robots_figures, **command_summary(robots_figures)}
     return {
-        "benchmark": "soak", "minutes": minutes, "robots": list(robots), "watchers": watchers, "rate_hz": rate_hz,
-        "step_s": step_s, "recording_cap_mb": cap_mb, "stall_threshold_ms": 1000 * STALL_S, **figures,
-        "machine": {"cpus": os.cpu_count(), "loadavg_start": [round(v, 2) for v in load_start],
-                    "loadavg_end": [round(v, 2) for v in os.getloadavg()]},
+        "benchmark": "soak",
+        "minutes": minutes,
+        "robots": list(robots),
+        "watchers": watchers,
+        "rate_hz": rate_hz,
+        "step_s": step_s,
+        "recording_cap_mb": cap_mb,
+        "stall_threshold_ms": 1000 * STALL_S,
+        **figures,
+        "machine": {
+            "cpus": os.cpu_count(),
+            "loadavg_start": [round(v, 2) for v in load_start],
+            "loadavg_end": [round(v, 2) for v in os.getloadavg()],
+        },
     }

@@ -28,8 +28,9 @@ def _median_us(fn, batches: int, batch_size: int) -> float:
     return float(np.median(samples))
 
 
-def tick_benchmark(robot_name: str = "talos_left_arm", learner: str = "per_kernel", batches: int = 21,
-                   batch_size: int = 2000) -> dict:  # fmt: skip
+def tick_benchmark(
+    robot_name: str = "talos_left_arm", learner: str = "per_kernel", batches: int = 21, batch_size: int = 2000
+) -> dict:
     """Median microseconds per coached and uncoached control tick, with a breakdown.
 
     The coached tick is what the service runs while a coach points: phase, DMP step,
@@ -37,7 +38,9 @@ def tick_benchmark(robot_name: str = "talos_left_arm", learner: str = "per_kerne
     the path so the field is active.
     """
     robot = load_robot(robot_name)
-    parameters = EngineParameters(coupling=coupling_defaults(robot.name, robot.reach), learning=LearningParameters(learner=learner))
+    parameters = EngineParameters(
+        coupling=coupling_defaults(robot.name, robot.reach), learning=LearningParameters(learner=learner)
+    )
     loop = CoachingLoop.from_demonstration(robot, default_demonstration(robot), parameters)
     path = loop.path(100)[:, : robot.task_dim]
     origin = path[0] + 0.05 * (path[0] - path.mean(axis=0)) / np.linalg.norm(path[0] - path.mean(axis=0))
@@ -65,7 +68,9 @@ def tick_benchmark(robot_name: str = "talos_left_arm", learner: str = "per_kerne
         "phase_us": _median_us(lambda: loop.phase_source.step(loop.dt), **small),
         "dmp_step_us": _median_us(lambda: loop.dmp.step(0.0, loop.phase_source.omega, 0.0), **small),
         "kinematics_us": _median_us(lambda: robot.kinematics(q), **small),
-        "coupling_term_us": _median_us(lambda: loop.coupling_term.coupling_term(x, x_dot, gesture.origin, gesture.direction), **small),
+        "coupling_term_us": _median_us(
+            lambda: loop.coupling_term.coupling_term(x, x_dot, gesture.origin, gesture.direction), **small
+        ),
         "damped_inverse_us": _median_us(lambda: loop.mapping.coupling_to_joints(jacobian, c_y), **small),
         "rls_update_us": _median_us(lambda: loop.learner.coach(weights, psi, c_q, 1.0), **small),
     }

@@ -36,8 +36,25 @@ FIELD_PARAMETERS = ("gamma", "eta", "r_m", "beta", "singular_value_threshold", "
 
 
 @njit(cache=True)
-def batch_dmp_step(ticking, phase, omega, dt, weights, centers, width, amplitude, goal, alpha_z, beta_z,
-                   y, z, y_dot, psi, forcing, tick_phase):  # fmt: skip
+def batch_dmp_step(
+    ticking,
+    phase,
+    omega,
+    dt,
+    weights,
+    centers,
+    width,
+    amplitude,
+    goal,
+    alpha_z,
+    beta_z,
+    y,
+    z,
+    y_dot,
+    psi,
+    forcing,
+    tick_phase,
+):
     """One control period of the periodic DMPs (eq. 4-7) of every ticking loop of a batch.
 
     Parameters
@@ -59,15 +76,49 @@ def batch_dmp_step(ticking, phase, omega, dt, weights, centers, width, amplitude
         if not ticking[s]:
             continue
         tick_phase[s] = phase[s]
-        periodic_dmp_step(phase[s], omega[s], dt, weights[s], centers, width, amplitude, goal[s], alpha_z, beta_z,
-                          y[s], z[s], y_dot[s], psi[s], forcing[s])  # fmt: skip
+        periodic_dmp_step(
+            phase[s],
+            omega[s],
+            dt,
+            weights[s],
+            centers,
+            width,
+            amplitude,
+            goal[s],
+            alpha_z,
+            beta_z,
+            y[s],
+            z[s],
+            y_dot[s],
+            psi[s],
+            forcing[s],
+        )
         phase[s] = (phase[s] + dt * omega[s]) % TWO_PI
 
 
 @njit(cache=True)
-def batch_coaching_step(gesture, learn, jacobian, x, y_dot, origin, direction, field_parameters, x_dot, c_y, c_q,
-                        gate, weights, covariance, psi, amplitude, forgetting_factor, p_min, p_max,
-                        learned):  # fmt: skip
+def batch_coaching_step(
+    gesture,
+    learn,
+    jacobian,
+    x,
+    y_dot,
+    origin,
+    direction,
+    field_parameters,
+    x_dot,
+    c_y,
+    c_q,
+    gate,
+    weights,
+    covariance,
+    psi,
+    amplitude,
+    forgetting_factor,
+    p_min,
+    p_max,
+    learned,
+):
     """Gesture field, its joint mapping and the coaching update of a batch (eq. 9-17).
 
     Parameters
@@ -107,8 +158,9 @@ def batch_coaching_step(gesture, learn, jacobian, x, y_dot, origin, direction, f
         gate[s] = coupling_term(x[s], x_dot[s], origin[s], direction[s], p[0], p[1], p[2], p[3], c_y[s])
         map_coupling_to_joints(J, c_y[s], p[4], p[5], c_q[s])
         if learn[s]:
-            learned[s] = per_kernel_coaching_update(weights[s], covariance[s], psi[s], c_q[s], amplitude,
-                                                    forgetting_factor, p_min, p_max)  # fmt: skip
+            learned[s] = per_kernel_coaching_update(
+                weights[s], covariance[s], psi[s], c_q[s], amplitude, forgetting_factor, p_min, p_max
+            )
 
 
 class LoopBatch:
@@ -135,8 +187,11 @@ class LoopBatch:
         first = loops[0]
         p = first.parameters.dmp
         for loop in loops:
-            if loop.parameters.dmp != p or loop.robot.n_joints != first.robot.n_joints \
-                    or loop.robot.task_dim != first.robot.task_dim:
+            if (
+                loop.parameters.dmp != p
+                or loop.robot.n_joints != first.robot.n_joints
+                or loop.robot.task_dim != first.robot.task_dim
+            ):
                 raise ValueError("every loop of a batch must have the same robot dimensions and DMP parameters")
             if not batchable(loop):
                 raise ValueError("only loops with a fixed-frequency phase source can be batched")
@@ -156,7 +211,13 @@ class LoopBatch:
         self.y, self.z, self.y_dot, self.forcing = z((S, k)), z((S, k)), z((S, k)), z((S, k))
         self.psi, self.covariance = z((S, N)), np.ones((S, N))
         self.phase, self.omega, self.tick_phase, self.gate = z(S), z(S), z(S), z(S)
-        self.x, self.x_dot, self.c_y, self.origin, self.direction = z((S, m)), z((S, m)), z((S, m)), z((S, m)), z((S, m))
+        self.x, self.x_dot, self.c_y, self.origin, self.direction = (
+            z((S, m)),
+            z((S, m)),
+            z((S, m)),
+            z((S, m)),
+            z((S, m)),
+        )
         self.jacobian, self.c_q = z((S, m, k)), z((S, k))
         self.field_parameters = z((S, len(FIELD_PARAMETERS)))
         self.ticking, self.gesture = np.zeros(S, dtype=bool), np.zeros(S, dtype=bool)
@@ -226,9 +287,25 @@ class LoopBatch:
         The caller arms the rows that tick first (:meth:`arm`); a learning loop whose learner is not the per-kernel RLS is updated here with its
         own learner, after the batched field.
         """
-        batch_dmp_step(self.ticking, self.phase, self.omega, self.dt, self.weights, self.centers, self.width,
-                       self.amplitude, self.goal, self.alpha_z, self.beta_z, self.y, self.z, self.y_dot, self.psi,
-                       self.forcing, self.tick_phase)  # fmt: skip
+        batch_dmp_step(
+            self.ticking,
+            self.phase,
+            self.omega,
+            self.dt,
+            self.weights,
+            self.centers,
+            self.width,
+            self.amplitude,
+            self.goal,
+            self.alpha_z,
+            self.beta_z,
+            self.y,
+            self.z,
+            self.y_dot,
+            self.psi,
+            self.forcing,
+            self.tick_phase,
+        )
         gesture = self.gesture & self.ticking
         if not gesture.any():
             self.learned[:] = False
@@ -238,10 +315,28 @@ class LoopBatch:
             self.x[s] = x
             self.jacobian[s] = J
         learn = self.learn & gesture
-        batch_coaching_step(gesture, learn & self.per_kernel, self.jacobian, self.x, self.y_dot, self.origin,
-                            self.direction, self.field_parameters, self.x_dot, self.c_y, self.c_q, self.gate,
-                            self.weights, self.covariance, self.psi, self.amplitude, self.forgetting_factor,
-                            self.p_min, self.p_max, self.learned)  # fmt: skip
+        batch_coaching_step(
+            gesture,
+            learn & self.per_kernel,
+            self.jacobian,
+            self.x,
+            self.y_dot,
+            self.origin,
+            self.direction,
+            self.field_parameters,
+            self.x_dot,
+            self.c_y,
+            self.c_q,
+            self.gate,
+            self.weights,
+            self.covariance,
+            self.psi,
+            self.amplitude,
+            self.forgetting_factor,
+            self.p_min,
+            self.p_max,
+            self.learned,
+        )
         for s in np.flatnonzero(learn & ~self.per_kernel):
             loop = self.loops[s]
             self.learned[s] = loop.learner.coach(self.weights[s], self.psi[s], self.c_q[s], self.amplitude)
@@ -257,11 +352,45 @@ def compile_batch_kernels() -> None:
     S, k, m, N = 1, 3, 2, 4
     b = np.ones(S, dtype=bool)
     w = np.zeros((S, k, N))
-    batch_dmp_step(b, np.zeros(S), np.ones(S), 0.002, w, np.linspace(0, 6, N), 10.0, 1.0, np.zeros((S, k)), 8.0, 2.0,
-                   np.zeros((S, k)), np.zeros((S, k)), np.zeros((S, k)), np.zeros((S, N)), np.zeros((S, k)),
-                   np.zeros(S))  # fmt: skip
+    batch_dmp_step(
+        b,
+        np.zeros(S),
+        np.ones(S),
+        0.002,
+        w,
+        np.linspace(0, 6, N),
+        10.0,
+        1.0,
+        np.zeros((S, k)),
+        8.0,
+        2.0,
+        np.zeros((S, k)),
+        np.zeros((S, k)),
+        np.zeros((S, k)),
+        np.zeros((S, N)),
+        np.zeros((S, k)),
+        np.zeros(S),
+    )
     for m in (2, 3):
-        batch_coaching_step(b, b, np.ones((S, m, k)), np.zeros((S, m)), np.ones((S, k)), np.ones((S, m)),
-                            np.ones((S, m)) / math.sqrt(m), np.array([[1.0, 1.0, 0.1, -1.0, 0.05, 0.05]]),
-                            np.zeros((S, m)), np.zeros((S, m)), np.zeros((S, k)), np.zeros(S), w, np.ones((S, N)),
-                            np.ones((S, N)), 1.0, 0.9995, 1e-9, 1.0, np.zeros(S, dtype=bool))  # fmt: skip
+        batch_coaching_step(
+            b,
+            b,
+            np.ones((S, m, k)),
+            np.zeros((S, m)),
+            np.ones((S, k)),
+            np.ones((S, m)),
+            np.ones((S, m)) / math.sqrt(m),
+            np.array([[1.0, 1.0, 0.1, -1.0, 0.05, 0.05]]),
+            np.zeros((S, m)),
+            np.zeros((S, m)),
+            np.zeros((S, k)),
+            np.zeros(S),
+            w,
+            np.ones((S, N)),
+            np.ones((S, N)),
+            1.0,
+            0.9995,
+            1e-9,
+            1.0,
+            np.zeros(S, dtype=bool),
+        )

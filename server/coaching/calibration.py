@@ -104,15 +104,11 @@ class Calibration:
             raise CalibrationError("rotation and translation must be arrays of numbers") from exc
         if rotation.shape != (3, 3) or translation.shape != (3,):
             raise CalibrationError(
-                f"rotation must be (3, 3) and translation (3,), got {rotation.shape} and "
-                f"{translation.shape}"
+                f"rotation must be (3, 3) and translation (3,), got {rotation.shape} and {translation.shape}"
             )
         if not (np.all(np.isfinite(rotation)) and np.all(np.isfinite(translation))):
             raise CalibrationError("rotation and translation must be finite")
-        if (
-            np.abs(rotation @ rotation.T - np.eye(3)).max() > _ORTHONORMAL_TOL
-            or np.linalg.det(rotation) < 0.0
-        ):
+        if np.abs(rotation @ rotation.T - np.eye(3)).max() > _ORTHONORMAL_TOL or np.linalg.det(rotation) < 0.0:
             raise CalibrationError("rotation must be a proper rotation matrix (R R^T = I, det +1)")
         for name in ("rms_residual", "max_residual"):
             value = getattr(self, name)
@@ -211,8 +207,7 @@ def fit_rigid_transform(sensor_points, robot_points, max_rms_residual: float | N
     robot = _points(robot_points, "robot_points")
     if sensor.shape[0] != robot.shape[0]:
         raise CalibrationError(
-            f"need as many sensor points as robot points, got {sensor.shape[0]} and "
-            f"{robot.shape[0]}"
+            f"need as many sensor points as robot points, got {sensor.shape[0]} and {robot.shape[0]}"
         )
     n = sensor.shape[0]
     if n < MIN_POINTS:
@@ -224,8 +219,7 @@ def fit_rigid_transform(sensor_points, robot_points, max_rms_residual: float | N
     spread = np.linalg.svd(s_c, compute_uv=False)
     if spread[0] < _MIN_SPREAD or spread[1] < _RANK_RTOL * spread[0]:
         raise CalibrationError(
-            "sensor points are degenerate (coincident or collinear), record points spread in "
-            "a plane or in space"
+            "sensor points are degenerate (coincident or collinear), record points spread in a plane or in space"
         )
     u, _, vt = np.linalg.svd(s_c.T @ r_c)
     v = vt.T

@@ -64,7 +64,9 @@ def periodic_dmp_step(phase, omega, dt, weights, centers, width, amplitude, goal
 
 
 @njit(cache=True, nogil=True)  # computed beside running control loops: must not hold the GIL
-def periodic_limit_cycle(weights, centers, width, amplitude, goal, alpha_z, beta_z, omega, dt, y0, z0, periods, n_samples):
+def periodic_limit_cycle(
+    weights, centers, width, amplitude, goal, alpha_z, beta_z, omega, dt, y0, z0, periods, n_samples
+):
     """Joint positions of the periodic DMP over one period after ``periods`` settling periods.
 
     Integrates eq. 4-7 with a fixed frequency from phase 0 and ``(y0, z0)``; returns
@@ -86,7 +88,9 @@ def periodic_limit_cycle(weights, centers, width, amplitude, goal, alpha_z, beta
     for k in range(total):
         y_before[:] = y
         phase = (k * step_omega * dt) % TWO_PI
-        periodic_dmp_step(phase, step_omega, dt, weights, centers, width, amplitude, goal, alpha_z, beta_z, y, z, y_dot, psi, f)
+        periodic_dmp_step(
+            phase, step_omega, dt, weights, centers, width, amplitude, goal, alpha_z, beta_z, y, z, y_dot, psi, f
+        )
         local = k - periods * steps_per_period  # y_before is the state at phase 2 pi local / steps
         if local >= 0:
             while next_sample < n_samples and next_sample * steps_per_period < (local + 1) * n_samples:
@@ -163,9 +167,22 @@ class PeriodicDMP:
         """Advance the transformation system by ``dt`` at ``phase``/``omega``; return ``y``."""
         p = self.parameters
         periodic_dmp_step(
-            phase, omega, dt, self.weights, self.centers, self.width, p.amplitude, self.goal,
-            p.alpha_z, p.beta_z, self.y, self.z, self.y_dot, self.psi, self.forcing,
-        )  # fmt: skip
+            phase,
+            omega,
+            dt,
+            self.weights,
+            self.centers,
+            self.width,
+            p.amplitude,
+            self.goal,
+            p.alpha_z,
+            p.beta_z,
+            self.y,
+            self.z,
+            self.y_dot,
+            self.psi,
+            self.forcing,
+        )
         return self.y
 
     def kernels(self, phase: float) -> np.ndarray:
@@ -185,9 +202,20 @@ class PeriodicDMP:
             raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
         w = self.weights if weights is None else np.ascontiguousarray(weights, dtype=float)
         return periodic_limit_cycle(
-            w, self.centers, self.width, p.amplitude, self.goal, p.alpha_z, p.beta_z, float(omega), float(dt),
-            self.goal.copy(), np.zeros(self.n_joints), int(periods), int(n_samples),
-        )  # fmt: skip
+            w,
+            self.centers,
+            self.width,
+            p.amplitude,
+            self.goal,
+            p.alpha_z,
+            p.beta_z,
+            float(omega),
+            float(dt),
+            self.goal.copy(),
+            np.zeros(self.n_joints),
+            int(periods),
+            int(n_samples),
+        )
 
 
 # --------------------------------------------------------------------------- discrete DMP
@@ -236,8 +264,15 @@ class DiscreteDMP:
     alpha_z, beta_z, alpha_x : float
     """
 
-    def __init__(self, n_joints: int, duration: float, n_kernels: int = 25, alpha_z: float = 25.0,
-                 beta_z: float = 6.25, alpha_x: float = 4.0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        n_joints: int,
+        duration: float,
+        n_kernels: int = 25,
+        alpha_z: float = 25.0,
+        beta_z: float = 6.25,
+        alpha_x: float = 4.0,
+    ) -> None:
         if not duration > 0:
             raise ValueError("duration must be positive")
         self.n_joints = n_joints
@@ -268,9 +303,23 @@ class DiscreteDMP:
     def step(self, dt: float) -> np.ndarray:
         """Advance by ``dt``; return ``y``."""
         self.x = discrete_dmp_step(
-            self.x, dt, self.tau, self.alpha_x, self.weights, self.centers, self.widths, self.start, self.goal,
-            self.alpha_z, self.beta_z, self.y, self.z, self.y_dot, self.psi, self.forcing,
-        )  # fmt: skip
+            self.x,
+            dt,
+            self.tau,
+            self.alpha_x,
+            self.weights,
+            self.centers,
+            self.widths,
+            self.start,
+            self.goal,
+            self.alpha_z,
+            self.beta_z,
+            self.y,
+            self.z,
+            self.y_dot,
+            self.psi,
+            self.forcing,
+        )
         return self.y
 
     def regressor_amplitude(self) -> float:

@@ -139,8 +139,7 @@ class PointGesture:
         direction = _vector(self.direction, "direction", (2, 3))
         if origin.shape != direction.shape:
             raise GestureError(
-                f"origin and direction must have the same length, got {origin.shape[0]} "
-                f"and {direction.shape[0]}"
+                f"origin and direction must have the same length, got {origin.shape[0]} and {direction.shape[0]}"
             )
         object.__setattr__(self, "origin", origin)
         object.__setattr__(self, "direction", _unit(direction, "direction"))

@@ -118,7 +118,9 @@ def normalised_regressor(psi, amplitude, out):
 
 
 @njit(cache=True)
-def global_imitation_update(weights, covariance, psi, target, amplitude, forgetting_factor, max_trace, regressor, gain, error):
+def global_imitation_update(
+    weights, covariance, psi, target, amplitude, forgetting_factor, max_trace, regressor, gain, error
+):
     """Imitation step of the global learner: ``e_j = f_d,j - w_j . phi``."""
     if not (all_finite(target) and math.isfinite(amplitude)):
         return False
@@ -133,7 +135,9 @@ def global_imitation_update(weights, covariance, psi, target, amplitude, forgett
 
 
 @njit(cache=True)
-def global_coaching_update(weights, covariance, psi, coupling, amplitude, forgetting_factor, max_trace, regressor, gain):
+def global_coaching_update(
+    weights, covariance, psi, coupling, amplitude, forgetting_factor, max_trace, regressor, gain
+):
     """Coaching step of the global learner: the error is the joint coupling term (eq. 13)."""
     if not (all_finite(coupling) and math.isfinite(amplitude)):
         return False
@@ -177,7 +181,9 @@ class PerKernelRLS:
         return {"covariance": self.covariance.tolist()}
 
     def load_state(self, state: dict) -> None:
-        self.covariance[:] = np.clip(state["covariance"], self.parameters.min_covariance, self.parameters.max_covariance)
+        self.covariance[:] = np.clip(
+            state["covariance"], self.parameters.min_covariance, self.parameters.max_covariance
+        )
 
 
 class GlobalRLS:
@@ -205,16 +211,31 @@ class GlobalRLS:
         if self._error.shape[0] != weights.shape[0]:
             self._error = np.zeros(weights.shape[0])
         return global_imitation_update(
-            weights, self.covariance, psi, target, amplitude, self.parameters.forgetting_factor, self.max_trace,
-            self._regressor, self._gain, self._error,
-        )  # fmt: skip
+            weights,
+            self.covariance,
+            psi,
+            target,
+            amplitude,
+            self.parameters.forgetting_factor,
+            self.max_trace,
+            self._regressor,
+            self._gain,
+            self._error,
+        )
 
     def coach(self, weights: np.ndarray, psi: np.ndarray, coupling: np.ndarray, amplitude: float = 1.0) -> bool:
         """Update ``weights`` in place from the joint coupling term ``C_q`` (eq. 13)."""
         return global_coaching_update(
-            weights, self.covariance, psi, coupling, amplitude, self.parameters.forgetting_factor, self.max_trace,
-            self._regressor, self._gain,
-        )  # fmt: skip
+            weights,
+            self.covariance,
+            psi,
+            coupling,
+            amplitude,
+            self.parameters.forgetting_factor,
+            self.max_trace,
+            self._regressor,
+            self._gain,
+        )
 
     def state(self) -> dict:
         return {"covariance": self.covariance.tolist()}

@@ -317,13 +317,30 @@ def limit_commands(target, q, qd, qdd, q_ref, qd_ref, low, high, lower, upper, v
     """
     for s in range(target.shape[0]):
         for j in range(target.shape[1]):
-            _limit_joint(s, j, target, q, qd, qdd, q_ref, qd_ref, low, high, lower, upper, vmax, amax, jmax, dt,
-                         hits)  # fmt: skip
+            _limit_joint(s, j, target, q, qd, qdd, q_ref, qd_ref, low, high, lower, upper, vmax, amax, jmax, dt, hits)
 
 
 @njit(cache=True)
-def reset_commands(s, q_measured, qd_measured, q, qd, qdd, q_ref, qd_ref, low, high, lower, upper, hard_lower,
-                   hard_upper, vmax, amax, jmax, dt):  # fmt: skip
+def reset_commands(
+    s,
+    q_measured,
+    qd_measured,
+    q,
+    qd,
+    qdd,
+    q_ref,
+    qd_ref,
+    low,
+    high,
+    lower,
+    upper,
+    hard_lower,
+    hard_upper,
+    vmax,
+    amax,
+    jmax,
+    dt,
+):
     """Start session ``s`` from the robot's measured state ``(q_measured, qd_measured)``, (k,).
 
     The position is clamped into the robot's limits and the velocity into ``+-v_max``, then
@@ -398,7 +415,9 @@ def weight_bounds(lower, upper, goal, dmp_params, margin=None) -> tuple[np.ndarr
     inside = np.isfinite(goal) & (lo <= goal) & (goal <= hi)
     if not np.all(inside):
         joints = ", ".join(str(int(j)) for j in np.flatnonzero(~inside))
-        raise ValueError(f"the pattern's centre (goal) of joint(s) {joints} is outside the joint limits less the margin")
+        raise ValueError(
+            f"the pattern's centre (goal) of joint(s) {joints} is outside the joint limits less the margin"
+        )
     gain = a_z * b_z / r
     return gain * (lo - goal), gain * (hi - goal)
 
@@ -461,8 +480,16 @@ class JointLimits:
     dt: float
 
     @classmethod
-    def from_robot(cls, robot, dt: float, parameters: LimitParameters | None = None, margin=None,
-                   acceleration=None, jerk=None, velocity=None) -> JointLimits:  # fmt: skip
+    def from_robot(
+        cls,
+        robot,
+        dt: float,
+        parameters: LimitParameters | None = None,
+        margin=None,
+        acceleration=None,
+        jerk=None,
+        velocity=None,
+    ) -> JointLimits:
         """Limits of ``robot`` (``lower_limits``, ``upper_limits``, ``velocity_limits``).
 
         URDFs carry no acceleration or jerk limits: by default (:class:`LimitParameters`)
@@ -530,14 +557,47 @@ class LimiterState:
         if q.shape != (self.q.shape[1],) or qd.shape != q.shape:
             raise ValueError(f"measured state must be {self.q.shape[1]} positions and velocities")
         lm = limits
-        reset_commands(s, q, qd, self.q, self.qd, self.qdd, self.q_ref, self.qd_ref, self.low, self.high, lm.lower,
-                       lm.upper, lm.hard_lower, lm.hard_upper, lm.velocity, lm.acceleration, lm.jerk, lm.dt)  # fmt: skip
+        reset_commands(
+            s,
+            q,
+            qd,
+            self.q,
+            self.qd,
+            self.qdd,
+            self.q_ref,
+            self.qd_ref,
+            self.low,
+            self.high,
+            lm.lower,
+            lm.upper,
+            lm.hard_lower,
+            lm.hard_upper,
+            lm.velocity,
+            lm.acceleration,
+            lm.jerk,
+            lm.dt,
+        )
 
     def limit(self, target: np.ndarray, limits: JointLimits) -> None:
         """:func:`limit_commands` for all rows; ``target`` (S, k) float64, C-contiguous."""
         lm = limits
-        limit_commands(target, self.q, self.qd, self.qdd, self.q_ref, self.qd_ref, self.low, self.high, lm.lower,
-                       lm.upper, lm.velocity, lm.acceleration, lm.jerk, lm.dt, self.hits)  # fmt: skip
+        limit_commands(
+            target,
+            self.q,
+            self.qd,
+            self.qdd,
+            self.q_ref,
+            self.qd_ref,
+            self.low,
+            self.high,
+            lm.lower,
+            lm.upper,
+            lm.velocity,
+            lm.acceleration,
+            lm.jerk,
+            lm.dt,
+            self.hits,
+        )
 
 
 def hit_counts(hits: np.ndarray) -> dict[str, list[int]]:
@@ -593,8 +653,16 @@ class CommandLimiter:
 
 def compile_kernels() -> None:
     """Compile (or load from numba's cache) the limiter's and the weight bound's kernels."""
-    limits = JointLimits(np.array([-1.0]), np.array([1.0]), np.array([-1.1]), np.array([1.1]), np.array([1.0]),
-                         np.array([10.0]), np.array([500.0]), 0.002)  # fmt: skip
+    limits = JointLimits(
+        np.array([-1.0]),
+        np.array([1.0]),
+        np.array([-1.1]),
+        np.array([1.1]),
+        np.array([1.0]),
+        np.array([10.0]),
+        np.array([500.0]),
+        0.002,
+    )
     state = LimiterState.zeros(1, 1)
     state.reset(0, limits, np.array([1.05]), np.array([1.0]))
     state.limit(np.array([[np.nan]]), limits)

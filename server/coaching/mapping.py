@@ -128,9 +128,7 @@ def _damped_gram_inverse_3(J, threshold, max_damping):
         e01 = a01 * ip
         e02 = a02 * ip
         e12 = a12 * ip
-        half_det = 0.5 * (
-            c0 * (c1 * c2 - e12 * e12) - e01 * (e01 * c2 - e12 * e02) + e02 * (e01 * e12 - c1 * e02)
-        )
+        half_det = 0.5 * (c0 * (c1 * c2 - e12 * e12) - e01 * (e01 * c2 - e12 * e02) + e02 * (e01 * e12 - c1 * e02))
         if half_det > 1.0:
             half_det = 1.0
         elif half_det < -1.0:

@@ -24,8 +24,9 @@ from server.coaching.parameters import EngineParameters
 
 
 @njit(cache=True)
-def field_to_joints(jacobian, x, y_dot, origin, direction, gamma, eta, r_m, beta, threshold, max_damping,
-                    x_dot, c_y, c_q, map_to_joints):  # fmt: skip
+def field_to_joints(
+    jacobian, x, y_dot, origin, direction, gamma, eta, r_m, beta, threshold, max_damping, x_dot, c_y, c_q, map_to_joints
+):
     """``x' = J y'``, ``C_y`` (eq. 14-16) and, if ``map_to_joints``, ``C_q = J# C_y`` (eq. 17).
 
     The coupling and mapping kernels of one control tick in one call (the loop's hot path;
@@ -94,8 +95,9 @@ class CoachingLoop:
         Defaults to the learner named by ``parameters.learning``.
     """
 
-    def __init__(self, robot, dmp: PeriodicDMP, phase_source, parameters: EngineParameters | None = None,
-                 learner=None) -> None:  # fmt: skip
+    def __init__(
+        self, robot, dmp: PeriodicDMP, phase_source, parameters: EngineParameters | None = None, learner=None
+    ) -> None:
         self.parameters = parameters or EngineParameters()
         p = self.parameters
         self.robot = robot
@@ -114,11 +116,18 @@ class CoachingLoop:
         self._blend: tuple[np.ndarray, np.ndarray, int, int] | None = None  # from, to, done, total
         k, m = robot.n_joints, robot.task_dim
         c, mp = p.coupling, p.mapping
-        self._field_parameters = (float(c.gamma), float(c.eta), float(c.r_m), float(c.beta),
-                                  float(mp.singular_value_threshold), float(mp.max_damping))  # fmt: skip
+        self._field_parameters = (
+            float(c.gamma),
+            float(c.eta),
+            float(c.r_m),
+            float(c.beta),
+            float(mp.singular_value_threshold),
+            float(mp.max_damping),
+        )
         self._x_dot = np.zeros(m)
-        self.state = LoopState(0.0, dmp.y, dmp.y_dot, phase_source.phase, phase_source.omega,
-                               np.zeros(m), np.zeros(m), 0.0, np.zeros(k))  # fmt: skip
+        self.state = LoopState(
+            0.0, dmp.y, dmp.y_dot, phase_source.phase, phase_source.omega, np.zeros(m), np.zeros(m), 0.0, np.zeros(k)
+        )
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -174,7 +183,9 @@ class CoachingLoop:
     def set_gesture(self, gesture: PointGesture | None) -> None:
         """Set (or clear, with None) the coaching point: origin o and unit direction d, task frame."""
         if gesture is not None and gesture.dim != self.robot.task_dim:
-            raise GestureError(f"gesture has {gesture.dim} dimensions, the robot's task space has {self.robot.task_dim}")
+            raise GestureError(
+                f"gesture has {gesture.dim} dimensions, the robot's task space has {self.robot.task_dim}"
+            )
         self.gesture = gesture
         if gesture is None:
             self.state.coupling[:] = 0.0
@@ -255,9 +266,23 @@ class CoachingLoop:
             st.x[:] = x
             learn = self.coaching and self._blend is None
             gamma, eta, r_m, beta, threshold, max_damping = self._field_parameters
-            st.gate = field_to_joints(jacobian, x, dmp.y_dot, gesture.origin, gesture.direction, gamma, eta, r_m,
-                                      beta, threshold, max_damping, self._x_dot, st.coupling, st.coupling_joints,
-                                      learn)  # fmt: skip
+            st.gate = field_to_joints(
+                jacobian,
+                x,
+                dmp.y_dot,
+                gesture.origin,
+                gesture.direction,
+                gamma,
+                eta,
+                r_m,
+                beta,
+                threshold,
+                max_damping,
+                self._x_dot,
+                st.coupling,
+                st.coupling_joints,
+                learn,
+            )
             if learn:
                 st.learned = self.learner.coach(dmp.weights, dmp.psi, st.coupling_joints, self.amplitude)
         return st
@@ -289,13 +314,29 @@ def compile_kernels() -> None:
 
     dmp = PeriodicDMP(2)
     dmp.step(0.0, 1.0, 0.002)
-    periodic_limit_cycle(dmp.weights, dmp.centers, dmp.width, 1.0, dmp.goal, 8.0, 2.0, 1.0, 0.5, dmp.goal.copy(),
-                         np.zeros(2), 1, 4)  # fmt: skip
+    periodic_limit_cycle(
+        dmp.weights, dmp.centers, dmp.width, 1.0, dmp.goal, 8.0, 2.0, 1.0, 0.5, dmp.goal.copy(), np.zeros(2), 1, 4
+    )
     AdaptiveFrequencyOscillator(1.0).step(0.002, 0.5)
     for learner in (PerKernelRLS(dmp.centers.shape[0]), GlobalRLS(dmp.centers.shape[0])):
         learner.imitate(dmp.weights, dmp.psi, np.zeros(2))
         learner.coach(dmp.weights, dmp.psi, np.zeros(2))
     for m in (2, 3):
         jacobian = np.ascontiguousarray(np.eye(m, 4))
-        field_to_joints(jacobian, np.zeros(m), np.ones(4), np.ones(m), np.ones(m) / math.sqrt(m), 1.0, 1.0, 0.1,
-                        -1.0, 0.05, 0.05, np.zeros(m), np.zeros(m), np.zeros(4), True)  # fmt: skip
+        field_to_joints(
+            jacobian,
+            np.zeros(m),
+            np.ones(4),
+            np.ones(m),
+            np.ones(m) / math.sqrt(m),
+            1.0,
+            1.0,
+            0.1,
+            -1.0,
+            0.05,
+            0.05,
+            np.zeros(m),
+            np.zeros(m),
+            np.zeros(4),
+            True,
+        )

@@ -60,23 +60,45 @@ def write_json(figures: dict, target: str) -> None:
 
 def simulate(
     robot: Annotated[str, typer.Option(help="planar3, talos_left_arm, or urdf:PATH#FRAME")] = "planar3",
-    scenario: Annotated[Optional[str], typer.Option(help="a named case: push-in, push-out, follow (planar3); xy-push, xy-pull, yz-push, yz-pull, timeline (talos_left_arm)")] = None,
+    scenario: Annotated[
+        Optional[str],
+        typer.Option(
+            help="a named case: push-in, push-out, follow (planar3); xy-push, xy-pull, yz-push, yz-pull, timeline (talos_left_arm)"
+        ),
+    ] = None,
     o: Annotated[Optional[str], typer.Option("--o", help="coaching point o, e.g. 1.8,-0.6")] = None,
     d: Annotated[Optional[str], typer.Option("--d", help="coaching direction d, e.g. 0,1")] = None,
-    follow: Annotated[bool, typer.Option("--follow", help="Fig. 4: o follows the end-effector, d towards the path centre")] = False,
+    follow: Annotated[
+        bool, typer.Option("--follow", help="Fig. 4: o follows the end-effector, d towards the path centre")
+    ] = False,
     follow_distance: Annotated[float, typer.Option(help="distance of o from the end-effector with --follow [m]")] = 0.1,
     gamma: Annotated[Optional[float], typer.Option(help="field strength gamma (eq. 14)")] = None,
     eta: Annotated[Optional[float], typer.Option(help="gate steepness eta (eq. 16)")] = None,
     r_m: Annotated[Optional[float], typer.Option("--r-m", help="field radius r_m (eq. 16) [m]")] = None,
     beta: Annotated[Optional[float], typer.Option(help="angular factor beta (A = exp(-|beta| phi_x))")] = None,
     coach_from: Annotated[Optional[float], typer.Option(help="coaching on at this time, seconds")] = None,
-    coach_until: Annotated[Optional[float], typer.Option(help="coaching off at this time, seconds (default: the end)")] = None,
-    switch_back_at: Annotated[Optional[float], typer.Option(help="switch back to the original pattern at this time, seconds")] = None,
-    duration: Annotated[Optional[float], typer.Option(help="length of the run in seconds, at most 3600 (held in memory)")] = None,
+    coach_until: Annotated[
+        Optional[float], typer.Option(help="coaching off at this time, seconds (default: the end)")
+    ] = None,
+    switch_back_at: Annotated[
+        Optional[float], typer.Option(help="switch back to the original pattern at this time, seconds")
+    ] = None,
+    duration: Annotated[
+        Optional[float], typer.Option(help="length of the run in seconds, at most 3600 (held in memory)")
+    ] = None,
     learner: Annotated[str, typer.Option(help="per_kernel (the paper's) or global")] = "per_kernel",
-    demo: Annotated[Optional[Path], typer.Option(help="recorded demonstration (CSV or NPZ: time, one column per joint; at least 2 periods, see README)")] = None,
-    frequency: Annotated[Optional[float], typer.Option(help="frequency of --demo [Hz]; omitted: the oscillator extracts it")] = None,
-    json_out: Annotated[Optional[str], typer.Option("--json", help="write the figures as JSON to FILE, or - for stdout")] = None,
+    demo: Annotated[
+        Optional[Path],
+        typer.Option(
+            help="recorded demonstration (CSV or NPZ: time, one column per joint; at least 2 periods, see README)"
+        ),
+    ] = None,
+    frequency: Annotated[
+        Optional[float], typer.Option(help="frequency of --demo [Hz]; omitted: the oscillator extracts it")
+    ] = None,
+    json_out: Annotated[
+        Optional[str], typer.Option("--json", help="write the figures as JSON to FILE, or - for stdout")
+    ] = None,
     plot: Annotated[Optional[Path], typer.Option(help="draw the paper-style figure to FILE.png")] = None,
 ) -> None:
     """Run one coaching case in simulated time and report its figures (README: "Measured here")."""
@@ -91,8 +113,27 @@ def simulate(
             typer.echo(f"{key:>30}: {value}")
 
 
-def _simulate(robot, scenario, o, d, follow, follow_distance, gamma, eta, r_m, beta, coach_from, coach_until,
-              switch_back_at, duration, learner, demo, frequency, json_out, plot) -> dict:  # fmt: skip
+def _simulate(
+    robot,
+    scenario,
+    o,
+    d,
+    follow,
+    follow_distance,
+    gamma,
+    eta,
+    r_m,
+    beta,
+    coach_from,
+    coach_until,
+    switch_back_at,
+    duration,
+    learner,
+    demo,
+    frequency,
+    json_out,
+    plot,
+) -> dict:
     from server.models.demos import DemonstrationError, load_demonstration
     from server.models.robots import RobotError, load_robot
     from server.coaching.gestures import GestureError
@@ -104,9 +145,18 @@ def _simulate(robot, scenario, o, d, follow, follow_distance, gamma, eta, r_m, b
 
     if learner not in LEARNERS:
         raise CommandError(f"--learner must be one of {', '.join(LEARNERS)}, got {learner!r}")
-    for name, value in (("gamma", gamma), ("eta", eta), ("r-m", r_m), ("beta", beta), ("coach-from", coach_from),
-                        ("coach-until", coach_until), ("duration", duration), ("follow-distance", follow_distance),
-                        ("frequency", frequency), ("switch-back-at", switch_back_at)):  # fmt: skip
+    for name, value in (
+        ("gamma", gamma),
+        ("eta", eta),
+        ("r-m", r_m),
+        ("beta", beta),
+        ("coach-from", coach_from),
+        ("coach-until", coach_until),
+        ("duration", duration),
+        ("follow-distance", follow_distance),
+        ("frequency", frequency),
+        ("switch-back-at", switch_back_at),
+    ):
         finite(value, name)
     for name, value in (("gamma", gamma), ("eta", eta), ("r_m", r_m), ("beta", beta)):
         lo, hi = COUPLING_RANGES[name]
@@ -135,8 +185,18 @@ def _simulate(robot, scenario, o, d, follow, follow_distance, gamma, eta, r_m, b
     else:
         case = CoachingCase()
     origin, direction = parse_vector(o, "o"), parse_vector(d, "d")
-    changes = {k: v for k, v in dict(origin=origin, direction=direction, coach_from=coach_from, coach_until=coach_until,
-                                     switch_back_at=switch_back_at, duration=duration).items() if v is not None}  # fmt: skip
+    changes = {
+        k: v
+        for k, v in dict(
+            origin=origin,
+            direction=direction,
+            coach_from=coach_from,
+            coach_until=coach_until,
+            switch_back_at=switch_back_at,
+            duration=duration,
+        ).items()
+        if v is not None
+    }
     if follow:
         changes.update(follow=follow_distance, origin=None, direction=None, skeleton=None)
     elif origin is not None or direction is not None:
@@ -157,7 +217,9 @@ def _simulate(robot, scenario, o, d, follow, follow_distance, gamma, eta, r_m, b
     if case.duration < case.coach_from + 2 * (1 / (frequency or 0.5)):
         raise CommandError("--duration must leave at least two periods of coaching after --coach-from")
     coupling = coupling_defaults(model.name, model.reach)
-    coupling = replace(coupling, **{k: v for k, v in dict(gamma=gamma, eta=eta, r_m=r_m, beta=beta).items() if v is not None})
+    coupling = replace(
+        coupling, **{k: v for k, v in dict(gamma=gamma, eta=eta, r_m=r_m, beta=beta).items() if v is not None}
+    )
     if coupling.eta < 0 or coupling.r_m < 0:
         raise CommandError("--eta and --r-m must not be negative")
     parameters = EngineParameters(coupling=coupling, learning=LearningParameters(learner=learner))

@@ -62,10 +62,12 @@ def figures(record: RunRecord) -> dict:
     wrapped = record.phase[coached] % (2 * math.pi)
     order = np.argsort(wrapped)
     m = record.robot.task_dim
-    origin = np.column_stack([np.interp(grid, wrapped[order], record.origin[coached][order, a], period=2 * math.pi)
-                              for a in range(m)])  # fmt: skip
-    direction = np.column_stack([np.interp(grid, wrapped[order], record.direction[coached][order, a], period=2 * math.pi)
-                                 for a in range(m)])  # fmt: skip
+    origin = np.column_stack(
+        [np.interp(grid, wrapped[order], record.origin[coached][order, a], period=2 * math.pi) for a in range(m)]
+    )
+    direction = np.column_stack(
+        [np.interp(grid, wrapped[order], record.direction[coached][order, a], period=2 * math.pi) for a in range(m)]
+    )
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
 
     distance = np.linalg.norm(_task(first, record) - origin, axis=1)
@@ -91,7 +93,9 @@ def figures(record: RunRecord) -> dict:
     if case.switch_back_at is not None:  # Fig. 7: what coaching achieved before the switch back
         coached_end = case.switch_back_at if case.coach_until is None else min(case.coach_until, case.switch_back_at)
         before, _ = period_at(record, coached_end)
-        extra["displacement_before_switch_m"] = float((_task(before, record) - _task(first, record))[nearest] @ direction[nearest])
+        extra["displacement_before_switch_m"] = float(
+            (_task(before, record) - _task(first, record))[nearest] @ direction[nearest]
+        )
         extra["switch_back_error_m"] = float(np.linalg.norm(last - first, axis=1).max())
     return extra | {
         "robot": record.robot.name,

@@ -43,23 +43,31 @@ def regenerate(outdir: Path, learner: str = "per_kernel") -> dict:
         for robot_name, case_name, filename in RUNS:
             bar.update(task, description=f"{robot_name} {case_name}")
             robot = robots[robot_name]
-            parameters = EngineParameters(coupling=paper_coupling(robot.name), learning=LearningParameters(learner=learner))
+            parameters = EngineParameters(
+                coupling=paper_coupling(robot.name), learning=LearningParameters(learner=learner)
+            )
             case = cases[robot_name][case_name]
             record = run_case(robot, case, parameters, demos[robot_name])
             result["runs"][f"{robot_name}/{case_name}"] = figures(record)
             events = None
             if case_name == "timeline":
-                events = {"coaching on": case.coach_from, "coaching off": case.coach_until, "original": case.switch_back_at}
+                events = {
+                    "coaching on": case.coach_from,
+                    "coaching off": case.coach_until,
+                    "original": case.switch_back_at,
+                }
             result["files"].append(str(run_figure(record, outdir / filename, events=events)))
             if filename.startswith("fig9"):
                 fig9[case_name] = record
             bar.advance(task)
         bar.update(task, description="Fig. 9 four cases")
-        result["files"].append(str(cases_figure(fig9, outdir / "fig9_cases.png",
-                                                "talos_left_arm: push and pull, x-y and y-z (skeleton gestures)")))  # fmt: skip
+        result["files"].append(
+            str(
+                cases_figure(
+                    fig9, outdir / "fig9_cases.png", "talos_left_arm: push and pull, x-y and y-z (skeleton gestures)"
+                )
+            )
+        )
         bar.advance(task)
     (outdir / "figures.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
-
-
-

@@ -47,8 +47,12 @@ def draw_path(ax, record: RunRecord, plane: str | None = None, n_grey: int = 8) 
         d3 = np.append(d, 0.0) if d.shape[0] == 2 else d
         ax.plot(o3[a], o3[b], "ko", ms=5)
         scale = 2 * record.parameters.coupling.r_m / 3
-        ax.annotate("", xy=(o3[a] + scale * d3[a], o3[b] + scale * d3[b]), xytext=(o3[a], o3[b]),
-                    arrowprops={"arrowstyle": "->", "color": "k"})  # fmt: skip
+        ax.annotate(
+            "",
+            xy=(o3[a] + scale * d3[a], o3[b] + scale * d3[b]),
+            xytext=(o3[a], o3[b]),
+            arrowprops={"arrowstyle": "->", "color": "k"},
+        )
         ax.add_patch(plt.Circle((o3[a], o3[b]), record.parameters.coupling.r_m, fill=False, ls=":", color="k"))
     ax.set_xlabel(f"{plane[0]} [m]")
     ax.set_ylabel(f"{plane[2]} [m]")
@@ -56,7 +60,9 @@ def draw_path(ax, record: RunRecord, plane: str | None = None, n_grey: int = 8) 
     ax.legend(loc="best", fontsize=8)
 
 
-def run_figure(record: RunRecord, path: str | Path, title: str | None = None, events: dict[str, float] | None = None) -> Path:
+def run_figure(
+    record: RunRecord, path: str | Path, title: str | None = None, events: dict[str, float] | None = None
+) -> Path:
     """Joint trajectories over time, |C| over time, and the task-space path; saved as PNG."""
     k = record.robot.n_joints
     fig = plt.figure(figsize=(12, max(6, 1.3 * (k + 1))))
@@ -98,8 +104,10 @@ def coupling_figure(path: str | Path, parameters: CouplingParameters | None = No
     ax2.set_xlabel("|o - x| [m]")
     ax2.set_ylabel("C_y")
     ax2.legend(fontsize=8)
-    fig.suptitle(f"Coupling term (eq. 14-16): gamma={parameters.gamma:g}, eta={parameters.eta:g}, "
-                 f"r_m={parameters.r_m:g}, beta={parameters.beta:.3g}; A = exp(-|beta| phi_x)")  # fmt: skip
+    fig.suptitle(
+        f"Coupling term (eq. 14-16): gamma={parameters.gamma:g}, eta={parameters.eta:g}, "
+        f"r_m={parameters.r_m:g}, beta={parameters.beta:.3g}; A = exp(-|beta| phi_x)"
+    )
     fig.tight_layout()
     return _save(fig, path)
 

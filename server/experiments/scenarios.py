@@ -127,7 +127,9 @@ def named_cases(robot: Robot, demonstration: Demonstration | None = None) -> dic
         return {
             "push-in": CoachingCase("push-in", (1.8, -0.6), (0.0, 1.0), description="Fig. 2: circle pushed in"),
             "push-out": CoachingCase("push-out", (1.8, 0.8), (0.0, 1.0), description="Fig. 3: circle pushed out"),
-            "follow": CoachingCase("follow", follow=0.1, description="Fig. 4: o follows the end-effector, d to the centre"),
+            "follow": CoachingCase(
+                "follow", follow=0.1, description="Fig. 4: o follows the end-effector, d to the centre"
+            ),
         }
     demonstration = demonstration or default_demonstration(robot)
     center = _talos_center(robot, demonstration)
@@ -141,20 +143,32 @@ def named_cases(robot: Robot, demonstration: Demonstration | None = None) -> dic
         return CoachingCase(name, tuple(o), tuple(d), duration=40.0, skeleton=coach, description=text)
 
     return {
-        "xy-push": case("xy-push", side + [0.04, 0.0, 0.0], (-1.0, 0.0, 0.0), push, "Fig. 9: pushed away from the coach (x-y)"),
-        "xy-pull": case("xy-pull", side + [-0.04, 0.0, 0.0], (1.0, 0.0, 0.0), pull, "Fig. 9: pulled towards the coach (x-y)"),
+        "xy-push": case(
+            "xy-push", side + [0.04, 0.0, 0.0], (-1.0, 0.0, 0.0), push, "Fig. 9: pushed away from the coach (x-y)"
+        ),
+        "xy-pull": case(
+            "xy-pull", side + [-0.04, 0.0, 0.0], (1.0, 0.0, 0.0), pull, "Fig. 9: pulled towards the coach (x-y)"
+        ),
         "yz-push": case("yz-push", top + [0.0, 0.0, 0.04], (0.0, 0.0, -1.0), push, "Fig. 9: pushed down (y-z)"),
         "yz-pull": case("yz-pull", bottom + [0.0, 0.0, 0.04], (0.0, 0.0, -1.0), pull, "Fig. 9: pulled down (y-z)"),
         "timeline": replace(
-            case("timeline", side + [-0.04, 0.0, 0.0], (1.0, 0.0, 0.0), pull,
-                 "Fig. 7: coached from 5 s, stopped at 50 s, original back at 55 s"),
-            coach_until=50.0, switch_back_at=55.0, duration=65.0,
+            case(
+                "timeline",
+                side + [-0.04, 0.0, 0.0],
+                (1.0, 0.0, 0.0),
+                pull,
+                "Fig. 7: coached from 5 s, stopped at 50 s, original back at 55 s",
+            ),
+            coach_until=50.0,
+            switch_back_at=55.0,
+            duration=65.0,
         ),
-    }  # fmt: skip
+    }
 
 
-def skeleton_for(coach: SkeletonCoach, origin: np.ndarray, direction: np.ndarray, xi: float,
-                 rng: np.random.Generator) -> SkeletonGesture:  # fmt: skip
+def skeleton_for(
+    coach: SkeletonCoach, origin: np.ndarray, direction: np.ndarray, xi: float, rng: np.random.Generator
+) -> SkeletonGesture:
     """The tracked skeleton (sensor frame) of a hand that means (origin, direction) by eq. 18-21.
 
     The other hand hangs by the coach's side, farther from the robot's end-effector.
@@ -168,7 +182,10 @@ def skeleton_for(coach: SkeletonCoach, origin: np.ndarray, direction: np.ndarray
         wrist = origin + xi * direction
         elbow = wrist + forearm * direction
     resting = coach.sensor_to_robot.apply(np.array([0.0, -0.3 if coach.hand == "right" else 0.3, -0.6]))
-    hands = {coach.hand: (wrist, elbow), ("left" if coach.hand == "right" else "right"): (resting, resting + [0, 0, 0.25])}
+    hands = {
+        coach.hand: (wrist, elbow),
+        ("left" if coach.hand == "right" else "right"): (resting, resting + [0, 0, 0.25]),
+    }
 
     def observed(point):  # robot frame -> sensor frame, with tracker noise
         rot, trans = coach.sensor_to_robot.rotation, coach.sensor_to_robot.translation
@@ -181,9 +198,13 @@ def skeleton_for(coach: SkeletonCoach, origin: np.ndarray, direction: np.ndarray
 
 
 # --------------------------------------------------------------------------- running
-def run_case(robot: Robot, case: CoachingCase, parameters: EngineParameters | None = None,
-             demonstration: Demonstration | None = None,
-             progress: Callable[[float], None] | None = None) -> RunRecord:  # fmt: skip
+def run_case(
+    robot: Robot,
+    case: CoachingCase,
+    parameters: EngineParameters | None = None,
+    demonstration: Demonstration | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> RunRecord:
     """Learn the demonstration, then run ``case`` for ``case.duration`` seconds of loop time.
 
     ``parameters`` default to the robot's coupling defaults (the paper's for its two robots).
@@ -220,11 +241,16 @@ def run_case(robot: Robot, case: CoachingCase, parameters: EngineParameters | No
                 gesture = point_gesture(here + case.follow * outward, -outward)
             elif case.skeleton is not None:
                 if k % frame_ticks == 0 or gesture is None:
-                    skeleton = skeleton_for(case.skeleton, np.array(case.origin), np.array(case.direction),
-                                            parameters.gesture.xi_push if case.skeleton.hand == "right"
-                                            else parameters.gesture.xi_pull, rng)  # fmt: skip
-                    gesture = interpret_skeleton(skeleton, robot.ee_position(loop.dmp.y), parameters.gesture,
-                                                 case.skeleton.calibration)  # fmt: skip
+                    skeleton = skeleton_for(
+                        case.skeleton,
+                        np.array(case.origin),
+                        np.array(case.direction),
+                        parameters.gesture.xi_push if case.skeleton.hand == "right" else parameters.gesture.xi_pull,
+                        rng,
+                    )
+                    gesture = interpret_skeleton(
+                        skeleton, robot.ee_position(loop.dmp.y), parameters.gesture, case.skeleton.calibration
+                    )
                     hands.append(gesture.active_hand)
             elif gesture is None:
                 gesture = point_gesture(case.origin, case.direction)
@@ -245,8 +271,25 @@ def run_case(robot: Robot, case: CoachingCase, parameters: EngineParameters | No
             origins[k], directions[k] = loop.gesture.origin, loop.gesture.direction
         if progress is not None and k % 500 == 0:
             progress(t / case.duration)
-    return RunRecord(robot, case, parameters, dt, loop.phase_source.omega, rec["t"], rec["phase"], q, x,
-                     rec["coupling"], rec["gate"], origins, directions, demo_path, learned_path, hands, loop.imitation)  # fmt: skip
+    return RunRecord(
+        robot,
+        case,
+        parameters,
+        dt,
+        loop.phase_source.omega,
+        rec["t"],
+        rec["phase"],
+        q,
+        x,
+        rec["coupling"],
+        rec["gate"],
+        origins,
+        directions,
+        demo_path,
+        learned_path,
+        hands,
+        loop.imitation,
+    )
 
 
 def demonstration_path(robot: Robot, demonstration: Demonstration, imitation, learned_path: np.ndarray) -> np.ndarray:
@@ -272,5 +315,7 @@ def demonstration_path(robot: Robot, demonstration: Demonstration, imitation, le
     mean[filled] /= counts[filled, None]
     if not filled.all():
         centres = grid[:n]
-        mean = np.column_stack([np.interp(centres, centres[filled], mean[filled, a], period=2 * math.pi) for a in range(3)])
+        mean = np.column_stack(
+            [np.interp(centres, centres[filled], mean[filled, a], period=2 * math.pi) for a in range(3)]
+        )
     return learned_path + mean

@@ -22,8 +22,7 @@ __all__ = ["ActiveJointsRobot"]
 
 
 def _active_names(names, joints: list[str], robot: str) -> list[str]:
-    if isinstance(names, str) or not isinstance(names, Sequence) or \
-            not all(isinstance(n, str) for n in names):  # fmt: skip
+    if isinstance(names, str) or not isinstance(names, Sequence) or not all(isinstance(n, str) for n in names):
         raise RobotError(f"active joints must be a list of joint names, got {names!r}")
     if not names:
         raise RobotError(f"robot {robot!r}: name at least one active joint")
@@ -68,8 +67,9 @@ class ActiveJointsRobot(Robot):
         held = [f"{hold[i]:.6g}" for i, j in enumerate(parent.joint_names) if j not in active]
         name = f"{parent.name}[{','.join(active)}{'; held ' + ','.join(held) if held else ''}]"
         continuous = [j for j, kind in zip(parent.joint_names, parent.joint_kinds) if kind == "continuous"]
-        super().__init__(name, model, parent.ee_frame, parent.task_dim, _reduced_geometry(parent, locked, hold),
-                         continuous)  # fmt: skip
+        super().__init__(
+            name, model, parent.ee_frame, parent.task_dim, _reduced_geometry(parent, locked, hold), continuous
+        )
         self.parent = parent
         self._active = np.array([parent.joint_names.index(j) for j in active], dtype=int)
         self._hold = hold
@@ -105,6 +105,7 @@ class ActiveJointsRobot(Robot):
 
 def _reduced_geometry(parent: Robot, locked: list[int], hold: np.ndarray) -> Callable:
     """The parent's geometry reduced like its model (lazily, on first access)."""
+
     def build():
         visual, collision = parent.visual_model, parent.collision_model
         try:

@@ -102,15 +102,11 @@ def _planar3_geometry(model: pin.Model, link_frames: list[int]):
         )
         link.meshColor = colors[0]
         visual.addGeometryObject(link)
-        axis = pin.GeometryObject(
-            f"joint{jid}_cylinder", jid, frame_id, pin.SE3.Identity(), coal.Cylinder(0.07, 0.12)
-        )
+        axis = pin.GeometryObject(f"joint{jid}_cylinder", jid, frame_id, pin.SE3.Identity(), coal.Cylinder(0.07, 0.12))
         axis.meshColor = colors[1]
         visual.addGeometryObject(axis)
     ee_id = model.getFrameId(PLANAR_EE)
-    tip = pin.GeometryObject(
-        "ee_sphere", len(link_frames), ee_id, model.frames[ee_id].placement, coal.Sphere(0.06)
-    )
+    tip = pin.GeometryObject("ee_sphere", len(link_frames), ee_id, model.frames[ee_id].placement, coal.Sphere(0.06))
     tip.meshColor = np.array([0.8, 0.1, 0.1, 1.0])
     visual.addGeometryObject(tip)
     collision = visual.copy()
@@ -171,21 +167,15 @@ def talos_left_arm_model() -> tuple[pin.Model, LazyGeometry]:
     missing = [j for j in TALOS_ARM_JOINTS if not full.existJointName(j)]
     if missing:
         raise RobotError(f"Talos model lacks joints {', '.join(missing)}")
-    locked = [
-        jid for jid in range(1, full.njoints) if full.names[jid] not in TALOS_ARM_JOINTS
-    ]
+    locked = [jid for jid in range(1, full.njoints) if full.names[jid] not in TALOS_ARM_JOINTS]
     q_lock = pin.neutral(full)
     model = pin.buildReducedModel(full, locked, q_lock)
     model.name = "talos_left_arm"
 
     def geometry():
         # Same reduction as above, so joint and frame indices match the kinematic model.
-        full_m, collision, visual = pin.buildModelsFromUrdf(
-            urdf, package_dirs=package_dirs(robots_dir)
-        )
-        _, (visual_r, collision_r) = pin.buildReducedModel(
-            full_m, [visual, collision], locked, q_lock
-        )
+        full_m, collision, visual = pin.buildModelsFromUrdf(urdf, package_dirs=package_dirs(robots_dir))
+        _, (visual_r, collision_r) = pin.buildReducedModel(full_m, [visual, collision], locked, q_lock)
         return visual_r, collision_r
 
     return model, LazyGeometry(geometry)
@@ -199,7 +189,11 @@ def talos_left_arm_model() -> tuple[pin.Model, LazyGeometry]:
 CONTINUOUS_LIMIT = 2.0 * np.pi
 """Position limits (+-, rad) given to a URDF ``continuous`` joint: one turn either way."""
 
-_UNBOUNDED = {"JointModelRUBX": pin.JointModelRX, "JointModelRUBY": pin.JointModelRY, "JointModelRUBZ": pin.JointModelRZ}
+_UNBOUNDED = {
+    "JointModelRUBX": pin.JointModelRX,
+    "JointModelRUBY": pin.JointModelRY,
+    "JointModelRUBZ": pin.JointModelRZ,
+}
 
 
 def revolute_continuous_joints(model: pin.Model) -> tuple[pin.Model, tuple[str, ...]]:
@@ -225,12 +219,22 @@ def revolute_continuous_joints(model: pin.Model) -> tuple[pin.Model, tuple[str, 
             iq = joint.idx_q
             lower = model.lowerPositionLimit[iq : iq + joint.nq]
             upper = model.upperPositionLimit[iq : iq + joint.nq]
-        jid = out.addJoint(int(model.parents[j]), joint, model.jointPlacements[j], str(model.names[j]),
-                           np.array(effort), np.array(velocity), np.array(lower), np.array(upper))  # fmt: skip
+        jid = out.addJoint(
+            int(model.parents[j]),
+            joint,
+            model.jointPlacements[j],
+            str(model.names[j]),
+            np.array(effort),
+            np.array(velocity),
+            np.array(lower),
+            np.array(upper),
+        )
         out.appendBodyToJoint(jid, model.inertias[j], pin.SE3.Identity())
     for frame in list(model.frames)[1:]:  # frame 0 is the universe, made by pin.Model()
-        out.addFrame(pin.Frame(frame.name, frame.parentJoint, frame.parentFrame, frame.placement, frame.type,
-                               frame.inertia), False)  # fmt: skip  (inertias were copied with the joints)
+        out.addFrame(
+            pin.Frame(frame.name, frame.parentJoint, frame.parentFrame, frame.placement, frame.type, frame.inertia),
+            False,
+        )  # (inertias were copied with the joints)
     return out, tuple(converted)
 
 

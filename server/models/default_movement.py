@@ -137,8 +137,14 @@ def default_movement_plan(robot: Robot, q_current=None) -> DefaultMovement:
                 f"positions, got shape {q_current.shape}"
             )
     # the name, the limits and the hand at the neutral posture: a URDF edited in place is another robot
-    key = (robot.name, robot.lower_limits.tobytes(), robot.upper_limits.tobytes(), robot.velocity_limits.tobytes(),
-           _Kinematics(robot)(robot.neutral())[0].tobytes(), None if q_current is None else q_current.tobytes())  # fmt: skip
+    key = (
+        robot.name,
+        robot.lower_limits.tobytes(),
+        robot.upper_limits.tobytes(),
+        robot.velocity_limits.tobytes(),
+        _Kinematics(robot)(robot.neutral())[0].tobytes(),
+        None if q_current is None else q_current.tobytes(),
+    )
     with _cache_lock:
         if key not in _cache:
             if len(_cache) >= _CACHE_SIZE:
@@ -146,9 +152,15 @@ def default_movement_plan(robot: Robot, q_current=None) -> DefaultMovement:
             _cache[key] = _plan(robot, q_current)
         plan = _cache[key]
     d = plan.demonstration
-    return DefaultMovement(Demonstration(d.time.copy(), d.positions.copy(), d.frequency_hz, True, d.name),
-                           plan.posture.copy(), plan.centre.copy(), plan.plane.copy(), plan.radius,
-                           plan.frequency_hz, plan.peak_speed_fraction)  # fmt: skip
+    return DefaultMovement(
+        Demonstration(d.time.copy(), d.positions.copy(), d.frequency_hz, True, d.name),
+        plan.posture.copy(),
+        plan.centre.copy(),
+        plan.plane.copy(),
+        plan.radius,
+        plan.frequency_hz,
+        plan.peak_speed_fraction,
+    )
 
 
 # --------------------------------------------------------------------------- kernels
@@ -191,8 +203,9 @@ def solve_small(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     c11, c12, c22 = a * f - c * c, b_ * c - a * e, a * d - b_ * b_
     det = a * c00 + b_ * c01 + c * c02
     x0, x1, x2 = b.tolist()
-    return np.array([c00 * x0 + c01 * x1 + c02 * x2, c01 * x0 + c11 * x1 + c12 * x2,
-                     c02 * x0 + c12 * x1 + c22 * x2]) / det  # fmt: skip
+    return (
+        np.array([c00 * x0 + c01 * x1 + c02 * x2, c01 * x0 + c11 * x1 + c12 * x2, c02 * x0 + c12 * x1 + c22 * x2]) / det
+    )
 
 
 def inner_limits(robot: Robot, fraction: float) -> tuple[np.ndarray, np.ndarray]:

@@ -22,9 +22,14 @@ __all__ = ["load_demonstration", "save_demonstration"]
 _NUMBERED = re.compile(r"^(q|j|joint|theta)[ _]?\d+$", re.IGNORECASE)
 
 
-def load_demonstration(path, n_joints: int, frequency_hz: float | None = None, *,
-                       joint_names: Sequence[str] | None = None,
-                       active: Sequence[int] | None = None) -> Demonstration:  # fmt: skip
+def load_demonstration(
+    path,
+    n_joints: int,
+    frequency_hz: float | None = None,
+    *,
+    joint_names: Sequence[str] | None = None,
+    active: Sequence[int] | None = None,
+) -> Demonstration:
     """Read a recorded demonstration from a CSV or NPZ file.
 
     CSV: one row per sample, columns ``time, q_1, ..., q_n`` separated by commas,
@@ -74,8 +79,9 @@ def load_demonstration(path, n_joints: int, frequency_hz: float | None = None, *
     if names is not None and joint_names is not None:
         q = q[:, _column_order(path, names, [str(n) for n in joint_names])]
     stem = os.path.splitext(os.path.basename(path))[0]
-    return demonstration_from_samples(t, q, frequency_hz=frequency_hz, joint_names=joint_names or names,
-                                      active=active, name=stem, source=path)  # fmt: skip
+    return demonstration_from_samples(
+        t, q, frequency_hz=frequency_hz, joint_names=joint_names or names, active=active, name=stem, source=path
+    )
 
 
 def _column_order(path: str, named: list[str], expected: list[str]) -> list[int]:
@@ -116,8 +122,7 @@ def _read_npz(path: str, n_joints: int) -> tuple[np.ndarray, np.ndarray, list[st
                     break
             else:
                 raise DemonstrationError(
-                    f"{path}: NPZ needs arrays 'time' and 'positions' (or 't' and 'q'), "
-                    f"has {sorted(keys)}"
+                    f"{path}: NPZ needs arrays 'time' and 'positions' (or 't' and 'q'), has {sorted(keys)}"
                 )
     except DemonstrationError:
         raise
@@ -125,8 +130,11 @@ def _read_npz(path: str, n_joints: int) -> tuple[np.ndarray, np.ndarray, list[st
         reason = f"{type(exc).__name__}: {exc}".splitlines()[0]
         raise DemonstrationError(f"{path}: unreadable NPZ file ({reason})") from None
     # real numbers only: a complex array would lose its imaginary part in astype(float)
-    if not (np.issubdtype(t.dtype, np.number) and np.issubdtype(q.dtype, np.number)) or \
-            np.iscomplexobj(t) or np.iscomplexobj(q):
+    if (
+        not (np.issubdtype(t.dtype, np.number) and np.issubdtype(q.dtype, np.number))
+        or np.iscomplexobj(t)
+        or np.iscomplexobj(q)
+    ):
         raise DemonstrationError(f"{path}: time and positions must be arrays of real numbers")
     t = t.astype(float)
     q = q.astype(float)
@@ -137,9 +145,7 @@ def _read_npz(path: str, n_joints: int) -> tuple[np.ndarray, np.ndarray, list[st
     if t.ndim != 1:
         raise DemonstrationError(f"{path}: time must be 1-D, got shape {t.shape}")
     if q.ndim != 2 or q.shape[0] != t.shape[0]:
-        raise DemonstrationError(
-            f"{path}: positions must have shape ({t.shape[0]}, {n_joints}), got {q.shape}"
-        )
+        raise DemonstrationError(f"{path}: positions must have shape ({t.shape[0]}, {n_joints}), got {q.shape}")
     if q.shape[1] != n_joints:
         raise DemonstrationError(f"{path}: expected {n_joints} joints, got {q.shape[1]}")
     if names is not None:
@@ -174,18 +180,14 @@ def _read_csv(path: str, n_joints: int) -> tuple[np.ndarray, np.ndarray, list[st
             if idx == 0:  # a header line
                 if len(cells) != expected:
                     raise DemonstrationError(
-                        f"{path}: expected {n_joints} joints (time + {n_joints} columns), "
-                        f"header has {len(cells) - 1}"
+                        f"{path}: expected {n_joints} joints (time + {n_joints} columns), header has {len(cells) - 1}"
                     ) from None
                 names = _header_names(cells)
                 continue
-            raise DemonstrationError(
-                f"{path}: line {lineno}: not a number in {line[:60]!r}"
-            ) from None
+            raise DemonstrationError(f"{path}: line {lineno}: not a number in {line[:60]!r}") from None
         if len(values) != expected:
             raise DemonstrationError(
-                f"{path}: line {lineno}: expected {n_joints} joints (time + {n_joints} "
-                f"columns), got {len(values) - 1}"
+                f"{path}: line {lineno}: expected {n_joints} joints (time + {n_joints} columns), got {len(values) - 1}"
             )
         if not all(math.isfinite(v) for v in values):
             raise DemonstrationError(f"{path}: line {lineno}: non-finite value")

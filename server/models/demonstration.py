@@ -75,8 +75,7 @@ class Demonstration:
         q = np.asarray(self.positions, dtype=float)
         if t.ndim != 1 or q.ndim != 2 or q.shape[0] != t.shape[0]:
             raise DemonstrationError(
-                f"demonstration needs time (T,) and positions (T, n_joints), got "
-                f"{t.shape} and {q.shape}"
+                f"demonstration needs time (T,) and positions (T, n_joints), got {t.shape} and {q.shape}"
             )
         if t.shape[0] < 2:
             raise DemonstrationError(f"demonstration has {t.shape[0]} samples, needs at least 2")
@@ -84,9 +83,7 @@ class Demonstration:
             raise DemonstrationError("demonstration has non-finite values")
         if np.any(np.diff(t) <= 0):
             raise DemonstrationError("demonstration time is not strictly increasing")
-        if self.frequency_hz is not None and not (
-            math.isfinite(self.frequency_hz) and self.frequency_hz > 0
-        ):
+        if self.frequency_hz is not None and not (math.isfinite(self.frequency_hz) and self.frequency_hz > 0):
             raise DemonstrationError(f"frequency_hz must be positive, got {self.frequency_hz}")
         object.__setattr__(self, "time", t)
         object.__setattr__(self, "positions", q)
@@ -115,8 +112,7 @@ def sample_times(frequency_hz: float, dt: float) -> np.ndarray:
     T = int(round(n))
     if T < MIN_SAMPLES or abs(n - T) > 1e-9 * n:
         raise DemonstrationError(
-            f"one period (1/{frequency_hz} s) must be a whole number (>= {MIN_SAMPLES}) "
-            f"of steps dt = {dt}"
+            f"one period (1/{frequency_hz} s) must be a whole number (>= {MIN_SAMPLES}) of steps dt = {dt}"
         )
     return np.arange(T) * dt
 
@@ -190,8 +186,11 @@ def demonstration_from_samples(
     _require_motion(q, _active_indices(active, q.shape[1], where), labels, where)
     t, q = _uniform(t, q)
     if frequency_hz is not None:
-        if isinstance(frequency_hz, bool) or not isinstance(frequency_hz, numbers.Real) or \
-                not (math.isfinite(frequency_hz) and frequency_hz > 0):  # fmt: skip
+        if (
+            isinstance(frequency_hz, bool)
+            or not isinstance(frequency_hz, numbers.Real)
+            or not (math.isfinite(frequency_hz) and frequency_hz > 0)
+        ):
             raise DemonstrationError(f"frequency must be a positive number of Hz, got {frequency_hz!r}")
         periods = (t[-1] - t[0] + median) * frequency_hz
         if periods < MIN_PERIODS:
@@ -242,9 +241,7 @@ def _active_indices(active, n: int, where: str) -> np.ndarray:
     except (TypeError, ValueError):
         raise DemonstrationError(f"{where}active joints must be joint indices, got {active!r}") from None
     if idx.size == 0 or idx.ndim != 1 or np.any(idx < 0) or np.any(idx >= n) or np.unique(idx).size != idx.size:
-        raise DemonstrationError(
-            f"{where}active joints must be distinct indices in 0..{n - 1}, got {idx.tolist()}"
-        )
+        raise DemonstrationError(f"{where}active joints must be distinct indices in 0..{n - 1}, got {idx.tolist()}")
     return idx
 
 

@@ -114,9 +114,7 @@ def planar_circle(
     # Guard against a robot whose end-effector frame is not the tip of link 3.
     x0 = load_robot(robot.name).ee_position(positions[0])[:2]
     if np.linalg.norm(x0 - p[0]) > 1e-9:
-        raise DemonstrationError(
-            f"robot {robot.name!r} is not the planar3 arm with its tip as end-effector"
-        )
+        raise DemonstrationError(f"robot {robot.name!r} is not the planar3 arm with its tip as end-effector")
     return Demonstration(t, positions, float(frequency_hz), True, "planar_circle")
 
 
@@ -219,9 +217,7 @@ def _talos_circle(name, radius, frequency_hz, q_ref, dt):
         if repeat < 1e-14:
             break
     if repeat > 1e-10:
-        raise DemonstrationError(
-            f"talos circle IK did not settle (period-to-period change {repeat:.1e} rad)"
-        )
+        raise DemonstrationError(f"talos circle IK did not settle (period-to-period change {repeat:.1e} rad)")
 
     # Polish every sample onto the circle by minimum-norm Newton steps; a function of the
     # sample alone, so the polished path is as periodic as the settled one.

@@ -185,15 +185,16 @@ class Robot:
         self.ee_frame = ee_frame
         self.ee_frame_id = int(model.getFrameId(ee_frame))
         self._geometry = geometry
-        self.joint_kinds = tuple("continuous" if model.names[j] in continuous else joint_kind(model.joints[j])
-                                 for j in range(1, model.njoints))  # fmt: skip
+        self.joint_kinds = tuple(
+            "continuous" if model.names[j] in continuous else joint_kind(model.joints[j])
+            for j in range(1, model.njoints)
+        )
         self.joint_units = tuple(JOINT_UNITS[kind] for kind in self.joint_kinds)
         self.reach = chain_reach(model, self.ee_frame_id)
 
     def __repr__(self) -> str:
         return (
-            f"Robot(name={self.name!r}, n_joints={self.n_joints}, "
-            f"task_dim={self.task_dim}, ee_frame={self.ee_frame!r})"
+            f"Robot(name={self.name!r}, n_joints={self.n_joints}, task_dim={self.task_dim}, ee_frame={self.ee_frame!r})"
         )
 
     # Geometry is loaded lazily (Talos' meshes take about a second to parse).
@@ -210,10 +211,7 @@ class Robot:
     def _check_q(self, q) -> np.ndarray:
         q = np.asarray(q, dtype=float)
         if q.shape != (self.n_joints,):
-            raise RobotError(
-                f"robot {self.name!r} expects {self.n_joints} joint positions, "
-                f"got shape {q.shape}"
-            )
+            raise RobotError(f"robot {self.name!r} expects {self.n_joints} joint positions, got shape {q.shape}")
         return q
 
     def ee_position(self, q) -> np.ndarray:
@@ -284,8 +282,7 @@ class Robot:
         Q = np.asarray(positions, dtype=float)
         if Q.ndim != 2 or Q.shape[1] != self.n_joints:
             raise RobotError(
-                f"robot {self.name!r} expects positions of shape (T, {self.n_joints}), "
-                f"got shape {Q.shape}"
+                f"robot {self.name!r} expects positions of shape (T, {self.n_joints}), got shape {Q.shape}"
             )
         model, data, fid = self.model, self.data, self.ee_frame_id
         out = np.empty((Q.shape[0], 3))
@@ -301,8 +298,7 @@ class Robot:
 
     def neutral(self) -> np.ndarray:
         """Pinocchio's neutral configuration clipped into the position limits (a fresh array)."""
-        return np.clip(np.asarray(pin.neutral(self.model), dtype=float), self.lower_limits,
-                       self.upper_limits)
+        return np.clip(np.asarray(pin.neutral(self.model), dtype=float), self.lower_limits, self.upper_limits)
 
     def within_limits(self, q, tol: float = 0.0) -> bool:
         """True if every joint of ``q`` is inside its position limits (up to ``tol``)."""
@@ -423,7 +419,7 @@ def load_robot(name: str, *, urdf: str | None = None, ee_frame: str | None = Non
             "load the robot it was narrowed from and name its active joints again"
         )
     if urdf is None and name.startswith(_URDF_PREFIX):
-        urdf = name[len(_URDF_PREFIX):]
+        urdf = name[len(_URDF_PREFIX) :]
         if "#" in urdf:
             urdf, frame_in_name = urdf.rsplit("#", 1)
             ee_frame = ee_frame or frame_in_name or None
@@ -432,9 +428,7 @@ def load_robot(name: str, *, urdf: str | None = None, ee_frame: str | None = Non
     elif urdf is None:
         base, _, frame_in_name = name.partition("#")
         if base not in ROBOT_NAMES:
-            raise RobotError(
-                f"unknown robot {name!r}; known: {', '.join(ROBOT_NAMES)}, or urdf:<path>#<frame>"
-            )
+            raise RobotError(f"unknown robot {name!r}; known: {', '.join(ROBOT_NAMES)}, or urdf:<path>#<frame>")
         ee_frame = ee_frame or frame_in_name or None
         if base == "planar3":
             return _make(base, planar3_model(), ee_frame, PLANAR_EE, 2)

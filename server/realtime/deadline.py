@@ -42,8 +42,7 @@ _BINS_PER_DECADE = 40
 _FIRST_EDGE_S = 1e-6
 _DECADES = 8  # 1 us ... 100 s
 #: Upper edges of the lateness histogram; bin 0 holds the ticks on time (lateness <= 0).
-LATENESS_EDGES_S = tuple(_FIRST_EDGE_S * 10.0 ** (i / _BINS_PER_DECADE)
-                         for i in range(_BINS_PER_DECADE * _DECADES + 1))
+LATENESS_EDGES_S = tuple(_FIRST_EDGE_S * 10.0 ** (i / _BINS_PER_DECADE) for i in range(_BINS_PER_DECADE * _DECADES + 1))
 
 
 def histogram_quantile(counts, edges, q: float) -> float:
@@ -101,10 +100,16 @@ class DeadlineLoop:
         Used in log messages.
     """
 
-    def __init__(self, period: float, step: Callable[[int, float], object], *,
-                 clock: Callable[[], float] = time.monotonic,
-                 wait: Callable[[float], bool] | None = None,
-                 max_catch_up: int = MAX_CATCH_UP, name: str = "loop"):
+    def __init__(
+        self,
+        period: float,
+        step: Callable[[int, float], object],
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        wait: Callable[[float], bool] | None = None,
+        max_catch_up: int = MAX_CATCH_UP,
+        name: str = "loop",
+    ):
         if not (isinstance(period, (int, float)) and math.isfinite(period) and period > 0):
             raise ValueError(f"period must be a positive number of seconds, got {period!r}")
         if int(max_catch_up) < 1:
@@ -145,8 +150,14 @@ class DeadlineLoop:
         self.tick_errors += 1
         if now - self._error_log_at >= ERROR_LOG_PERIOD_S:
             more = f" (+{self._errors_unlogged} more since the last report)" if self._errors_unlogged else ""
-            log.error("%s: tick failed: %s: %s%s", self.name, type(exc).__name__, exc, more,
-                      exc_info=self._errors_unlogged == 0 and self.tick_errors == 1)
+            log.error(
+                "%s: tick failed: %s: %s%s",
+                self.name,
+                type(exc).__name__,
+                exc,
+                more,
+                exc_info=self._errors_unlogged == 0 and self.tick_errors == 1,
+            )
             self._error_log_at = now
             self._errors_unlogged = 0
         else:

@@ -24,8 +24,7 @@ def set_realtime_priority(priority: int) -> bool:
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
     except (AttributeError, OSError, ValueError) as exc:
-        log.info("real-time priority %d not available (%s): the control thread runs at normal priority",
-                 priority, exc)  # fmt: skip
+        log.info("real-time priority %d not available (%s): the control thread runs at normal priority", priority, exc)
         return False
     log.info("control thread at SCHED_FIFO priority %d", priority)
     return True

@@ -196,8 +196,14 @@ class ChunkBuilder:
         data = bytes(self.buf)
         compressed = compressor.compress(data)
         rb = RecordBuilder()
-        Chunk(compression="zstd", data=compressed, message_start_time=self.start, message_end_time=self.end,
-              uncompressed_crc=zlib.crc32(data), uncompressed_size=len(data)).write(rb)
+        Chunk(
+            compression="zstd",
+            data=compressed,
+            message_start_time=self.start,
+            message_end_time=self.end,
+            uncompressed_crc=zlib.crc32(data),
+            uncompressed_size=len(data),
+        ).write(rb)
         chunk_length = rb.count
         index_offsets, counts = {}, {}
         for cid in sorted(self.indices):
@@ -206,9 +212,17 @@ class ChunkBuilder:
             counts[cid] = len(flat) // 2
             rb.write(message_index(cid, flat))
         blob = rb.end()
-        ref = ChunkRef(offset=0, chunk_length=chunk_length, index_offsets=index_offsets,
-                       index_length=len(blob) - chunk_length, start=self.start, end=self.end,
-                       compressed_size=len(compressed), uncompressed_size=len(data), counts=counts)
+        ref = ChunkRef(
+            offset=0,
+            chunk_length=chunk_length,
+            index_offsets=index_offsets,
+            index_length=len(blob) - chunk_length,
+            start=self.start,
+            end=self.end,
+            compressed_size=len(compressed),
+            uncompressed_size=len(data),
+            counts=counts,
+        )
         self.buf = bytearray()
         self.indices = {}
         self.messages = 0

@@ -13,18 +13,28 @@ import typer
 #: recording; faster than 1000 every gesture is due at once).
 MIN_SPEED, MAX_SPEED = 1e-3, 1e3
 
-gestures_app = typer.Typer(name="gestures", help="Gestures from files: replay a recording into a session.",
-                           no_args_is_help=True)
+gestures_app = typer.Typer(
+    name="gestures", help="Gestures from files: replay a recording into a session.", no_args_is_help=True
+)
 
 
 @gestures_app.command("replay")
 def replay_command(
-    file: Path = typer.Argument(..., help="MCAP file: a session recording (/coach/gesture) or a plain "
-                                          "skeleton recording (/coach/skeleton, docs/protocol.md)"),
+    file: Path = typer.Argument(
+        ...,
+        help="MCAP file: a session recording (/coach/gesture) or a plain "
+        "skeleton recording (/coach/skeleton, docs/protocol.md)",
+    ),
     session: str = typer.Option(..., "--session", help="session id to coach"),
     token: str = typer.Option(..., "--token", help="the session's coach token"),
-    api: Optional[str] = typer.Option(None, "--api", help="API base URL (default: http://127.0.0.1:8000, from DMP_COACH_API_HOST / DMP_COACH_API_PORT)"),
-    speed: float = typer.Option(1.0, "--speed", help=f"time scale: 2 replays twice as fast ({MIN_SPEED:g}-{MAX_SPEED:g})"),
+    api: Optional[str] = typer.Option(
+        None,
+        "--api",
+        help="API base URL (default: http://127.0.0.1:8000, from DMP_COACH_API_HOST / DMP_COACH_API_PORT)",
+    ),
+    speed: float = typer.Option(
+        1.0, "--speed", help=f"time scale: 2 replays twice as fast ({MIN_SPEED:g}-{MAX_SPEED:g})"
+    ),
     quiet: bool = typer.Option(False, "--quiet", help="print nothing on success"),
 ) -> None:
     """Stream the gestures of a recording to a session at their recorded times (REST).
@@ -48,8 +58,10 @@ def replay_command(
         sender.check_session()
         span = (gestures[-1].log_time - gestures[0].log_time) / 1e9
         if not quiet:
-            typer.echo(f"replaying {len(gestures)} gestures ({span:.1f} s recorded, {span / speed:.1f} s at "
-                       f"speed {speed:g}) into session {session}")
+            typer.echo(
+                f"replaying {len(gestures)} gestures ({span:.1f} s recorded, {span / speed:.1f} s at "
+                f"speed {speed:g}) into session {session}"
+            )
         try:
             n = replay(gestures, sender, speed=speed)
         except KeyboardInterrupt:

@@ -89,8 +89,11 @@ def write_owner(directory: Path, session_id: str, token_hash: str) -> None:
             json.dump({"session_id": session_id, "token_hash": token_hash}, f)
         os.replace(tmp, path)
     except OSError as exc:
-        log.warning("recording %s: could not keep its owner (deleting it will need the file removed by hand): %s",
-                    session_id, exc)
+        log.warning(
+            "recording %s: could not keep its owner (deleting it will need the file removed by hand): %s",
+            session_id,
+            exc,
+        )
 
 
 class Damaged(ValueError):
@@ -175,7 +178,10 @@ def _inspect(run: Run) -> None:
                 raise Damaged(f"channel {ch.topic} names schema {ch.schema_id}, which the file does not have")
         end = len(MAGIC)
         for c in run.chunk_indexes:
-            if c.chunk_start_offset < end or c.chunk_start_offset + c.chunk_length + c.message_index_length > summary_start:
+            if (
+                c.chunk_start_offset < end
+                or c.chunk_start_offset + c.chunk_length + c.message_index_length > summary_start
+            ):
                 raise Damaged(f"the chunk at byte {c.chunk_start_offset} lies outside the data section")
             _check_record(f, c.chunk_start_offset, c.chunk_length, Opcode.CHUNK, "chunk")
             end = c.chunk_start_offset + c.chunk_length + c.message_index_length
@@ -283,8 +289,10 @@ class KeptRecordings:
     @staticmethod
     def _entry(sid: str, runs: list[Run], live: bool) -> dict:
         good = [r for r in runs if r.damaged is None]
-        robot = next((r.metadata.get(channels.METADATA_ROBOT) for r in good if channels.METADATA_ROBOT in r.metadata),
-                     None) or {}  # fmt: skip
+        robot = (
+            next((r.metadata.get(channels.METADATA_ROBOT) for r in good if channels.METADATA_ROBOT in r.metadata), None)
+            or {}
+        )
         started = None
         for r in good:
             started = _float(r.metadata.get(channels.METADATA_SESSION, {}).get("started_at"))
@@ -319,8 +327,9 @@ class KeptRecordings:
         fingerprint of the files it is made of. 404: none kept; 409: damaged, or runs that
         cannot be joined."""
         runs = [self._run(p) for p in self.files_of(session_id)]
-        fingerprint = hashlib.sha256("\n".join(f"{r.path.name}:{r.size}:{r.mtime_ns}" for r in runs).encode()
-                                     ).hexdigest()[:24]  # fmt: skip
+        fingerprint = hashlib.sha256(
+            "\n".join(f"{r.path.name}:{r.size}:{r.mtime_ns}" for r in runs).encode()
+        ).hexdigest()[:24]
         with self._lock:
             snap = self._views.get(fingerprint)
             if snap is not None:
@@ -328,9 +337,12 @@ class KeptRecordings:
                 return snap
         damaged = [r for r in runs if r.damaged]
         if damaged:
-            raise ProtocolError(f"the kept recording of session {session_id} is damaged ({damaged[0].path.name}: "
-                                f"{damaged[0].damaged}); delete it (DELETE /api/recordings/{session_id}) or "
-                                f"repair the file in the data dir's recordings/", 409)  # fmt: skip
+            raise ProtocolError(
+                f"the kept recording of session {session_id} is damaged ({damaged[0].path.name}: "
+                f"{damaged[0].damaged}); delete it (DELETE /api/recordings/{session_id}) or "
+                f"repair the file in the data dir's recordings/",
+                409,
+            )
         if len(runs) == 1:
             snap = Snapshot(fingerprint, [(runs[0].path, 0, runs[0].size)], runs[0].size, [], 0.0)
         else:
@@ -342,8 +354,9 @@ class KeptRecordings:
                 self._views.popitem(last=False)
         return snap
 
-    def chunk(self, session_id: str, offset: int = 0, length: int = MAX_RANGE_BYTES,
-              snapshot: str | None = None) -> dict:
+    def chunk(
+        self, session_id: str, offset: int = 0, length: int = MAX_RANGE_BYTES, snapshot: str | None = None
+    ) -> dict:
         """One byte range of the session's kept recording, the reply of ``recording.get``'s
         form: ``{"snapshot", "size", "offset", "length", "data" (base64), "done"}``; ``snapshot``
         is the fingerprint of the first reply (409 when the files changed since)."""
@@ -357,8 +370,9 @@ class KeptRecordings:
             raise ProtocolError(f"snapshot must be a string, got {snapshot!r}")
         snap = self.view(session_id)
         if snapshot is not None and snapshot != snap.id:
-            raise ProtocolError(f"the kept recording of session {session_id} changed during the download: "
-                                f"download it again", 409)  # fmt: skip
+            raise ProtocolError(
+                f"the kept recording of session {session_id} changed during the download: download it again", 409
+            )
         if offset > snap.size:
             raise ProtocolError(f"offset {offset} is past the end of the recording ({snap.size} bytes)")
         try:
@@ -367,8 +381,14 @@ class KeptRecordings:
             raise ProtocolError(f"the kept recording of session {session_id} was deleted meanwhile", 404) from None
         except OSError as exc:
             raise ProtocolError(f"the kept recording of session {session_id} cannot be read: {exc}", 409) from None
-        return {"snapshot": snap.id, "size": snap.size, "offset": offset, "length": len(data),
-                "data": base64.b64encode(data).decode("ascii"), "done": offset + len(data) >= snap.size}
+        return {
+            "snapshot": snap.id,
+            "size": snap.size,
+            "offset": offset,
+            "length": len(data),
+            "data": base64.b64encode(data).decode("ascii"),
+            "done": offset + len(data) >= snap.size,
+        }
 
     # ------------------------------------------------------------------ owner, delete
     def owner(self, session_id: str) -> str | None:
@@ -412,11 +432,14 @@ def joined_parts(runs: list[Run], session_id: str) -> list:
                 if table.setdefault(rid, rec) != rec:
                     raise ProtocolError(
                         f"the runs of session {session_id}'s recording do not share their channels and schemas "
-                        f"(recorded by different versions): take its files from the data dir's recordings/", 409)
+                        f"(recorded by different versions): take its files from the data dir's recordings/",
+                        409,
+                    )
     rb = RecordBuilder()
     first = runs[0].header
-    Header(profile=first.profile if first else channels.PROFILE,
-           library=first.library if first else channels.LIBRARY).write(rb)
+    Header(
+        profile=first.profile if first else channels.PROFILE, library=first.library if first else channels.LIBRARY
+    ).write(rb)
     schema_records = [schemas[i] for i in sorted(schemas)]
     channel_records = [chans[i] for i in sorted(chans)]
     for rec in (*schema_records, *channel_records):
@@ -442,12 +465,19 @@ def joined_parts(runs: list[Run], session_id: str) -> list:
                     parts.append((r.path, *span))
                 span = (c.chunk_start_offset, length)
             shift = pos - c.chunk_start_offset
-            chunk_indexes.append(ChunkIndex(
-                message_start_time=c.message_start_time, message_end_time=c.message_end_time,
-                chunk_start_offset=c.chunk_start_offset + shift, chunk_length=c.chunk_length,
-                message_index_offsets={k: v + shift for k, v in c.message_index_offsets.items()},
-                message_index_length=c.message_index_length, compression=c.compression,
-                compressed_size=c.compressed_size, uncompressed_size=c.uncompressed_size))
+            chunk_indexes.append(
+                ChunkIndex(
+                    message_start_time=c.message_start_time,
+                    message_end_time=c.message_end_time,
+                    chunk_start_offset=c.chunk_start_offset + shift,
+                    chunk_length=c.chunk_length,
+                    message_index_offsets={k: v + shift for k, v in c.message_index_offsets.items()},
+                    message_index_length=c.message_index_length,
+                    compression=c.compression,
+                    compressed_size=c.compressed_size,
+                    uncompressed_size=c.uncompressed_size,
+                )
+            )
             pos += length
         if span is not None:
             parts.append((r.path, *span))
@@ -458,36 +488,46 @@ def joined_parts(runs: list[Run], session_id: str) -> list:
             starts.append(stats.message_start_time)
             ends.append(stats.message_end_time)
     statistics = Statistics(
-        attachment_count=0, channel_count=len(channel_records), channel_message_counts=dict(counts),
-        chunk_count=len(chunk_indexes), message_count=sum(counts.values()),
-        message_end_time=max(ends, default=0), message_start_time=min(starts, default=0),
-        metadata_count=len(metadata_index), schema_count=len(schema_records))
+        attachment_count=0,
+        channel_count=len(channel_records),
+        channel_message_counts=dict(counts),
+        chunk_count=len(chunk_indexes),
+        message_count=sum(counts.values()),
+        message_end_time=max(ends, default=0),
+        message_start_time=min(starts, default=0),
+        metadata_count=len(metadata_index),
+        schema_count=len(schema_records),
+    )
     parts.append(summary_section(pos, schema_records, channel_records, statistics, chunk_indexes, metadata_index))
     return parts
 
 
-def summary_section(data_end: int, schema_records, channel_records, statistics, chunk_indexes,
-                    metadata_index) -> bytes:
+def summary_section(data_end: int, schema_records, channel_records, statistics, chunk_indexes, metadata_index) -> bytes:
     """DataEnd, the summary section (its offsets), footer (with the summary's CRC) and magic of
     a file whose data section ends at ``data_end``."""
     rb = RecordBuilder()
     DataEnd(data_section_crc=0).write(rb)
     summary_start = data_end + rb.count
     offsets = []
-    for opcode, records in ((Opcode.SCHEMA, schema_records), (Opcode.CHANNEL, channel_records),
-                            (Opcode.STATISTICS, [statistics]), (Opcode.CHUNK_INDEX, chunk_indexes),
-                            (Opcode.METADATA_INDEX, metadata_index)):  # fmt: skip
+    for opcode, records in (
+        (Opcode.SCHEMA, schema_records),
+        (Opcode.CHANNEL, channel_records),
+        (Opcode.STATISTICS, [statistics]),
+        (Opcode.CHUNK_INDEX, chunk_indexes),
+        (Opcode.METADATA_INDEX, metadata_index),
+    ):
         start = rb.count
         for rec in records:
             rec.write(rb)
         if rb.count > start:
-            offsets.append(SummaryOffset(group_opcode=opcode, group_start=data_end + start,
-                                         group_length=rb.count - start))  # fmt: skip
+            offsets.append(
+                SummaryOffset(group_opcode=opcode, group_start=data_end + start, group_length=rb.count - start)
+            )
     summary_offset_start = data_end + rb.count
     for o in offsets:
         o.write(rb)
     body = rb.end()
-    crc = zlib.crc32(body[summary_start - data_end:])
+    crc = zlib.crc32(body[summary_start - data_end :])
     crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start), crc)
     rb2 = RecordBuilder()
     Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=crc).write(rb2)

@@ -157,8 +157,16 @@ class SessionRecorder:
     not changed after the call, or the JSON bytes already published (cheapest: no encoding).
     """
 
-    def __init__(self, directory: Path, session_id: str, *, robot: dict, cap_bytes: int | None = None,
-                 encode_in_writer: bool = True, configuration: dict | None = None):
+    def __init__(
+        self,
+        directory: Path,
+        session_id: str,
+        *,
+        robot: dict,
+        cap_bytes: int | None = None,
+        encode_in_writer: bool = True,
+        configuration: dict | None = None,
+    ):
         if not valid_id(session_id):
             raise ValueError(f"invalid session id {session_id!r}")
         cap_bytes = default_cap_bytes() if cap_bytes is None else int(cap_bytes)
@@ -205,9 +213,13 @@ class SessionRecorder:
         self._thread.start()
 
     def _metadata(self, robot: dict, configuration: dict | None) -> list[tuple[str, dict]]:
-        session = {"session_id": self.session_id, "started_at": repr(self.started_at),
-                   "log_time": "wall clock of the service, ns since the Unix epoch, on every channel",
-                   "cap_bytes": str(self.cap_bytes), "recorder": channels.LIBRARY}
+        session = {
+            "session_id": self.session_id,
+            "started_at": repr(self.started_at),
+            "log_time": "wall clock of the service, ns since the Unix epoch, on every channel",
+            "cap_bytes": str(self.cap_bytes),
+            "recorder": channels.LIBRARY,
+        }
         out = [(channels.METADATA_ROBOT, robot or {}), (channels.METADATA_SESSION, session)]
         if configuration is not None:
             out.append((channels.METADATA_CONFIGURATION, configuration))
@@ -301,8 +313,13 @@ class SessionRecorder:
             except Exception as exc:  # bad payload: counted, never raised to anyone
                 self._invalid += 1
                 if self._invalid <= 5 or self._invalid % 1000 == 0:
-                    log.warning("recording %s: %s message not recorded (%d so far): %s",
-                                self.session_id, self._topics[channel_id - 1], self._invalid, exc)
+                    log.warning(
+                        "recording %s: %s message not recorded (%d so far): %s",
+                        self.session_id,
+                        self._topics[channel_id - 1],
+                        self._invalid,
+                        exc,
+                    )
             if len(self._chunk) >= self.chunk_bytes:
                 if not finish:
                     break
@@ -425,10 +442,16 @@ class SessionRecorder:
         (deleted by the cap or lost to a write error), ``missed_states`` / ``state_gaps`` (robot
         states not in the recording, by ``seq``) and ``state_seq_restarts``, ``queued``,
         ``cap_bytes``, ``segments`` (kept) and ``segments_opened``."""
-        return {**self._stats, "messages": self._messages, "dropped_messages": self._dropped_messages,
-                "invalid_messages": self._invalid, "missed_states": self._gaps.missed,
-                "state_gaps": self._gaps.gaps, "state_seq_restarts": self._gaps.restarts,
-                "queued": len(self._queue)}
+        return {
+            **self._stats,
+            "messages": self._messages,
+            "dropped_messages": self._dropped_messages,
+            "invalid_messages": self._invalid,
+            "missed_states": self._gaps.missed,
+            "state_gaps": self._gaps.gaps,
+            "state_seq_restarts": self._gaps.restarts,
+            "queued": len(self._queue),
+        }
 
     def _publish_stats(self) -> None:
         self._stats = self._stats_locked()  # one reference assignment: readers see old or new

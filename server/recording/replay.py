@@ -142,40 +142,50 @@ def read_gestures(path: str | Path) -> list[TimedGesture]:
         if summary is not None:
             topics = sorted({c.topic for c in summary.channels.values()})
             if not set(topics) & set(channels.GESTURE_CHANNELS):
-                raise ReplayError(f"{path} has no gesture channel ({' or '.join(channels.GESTURE_CHANNELS)}); "
-                                  f"its channels: {', '.join(topics) or 'none'}")
+                raise ReplayError(
+                    f"{path} has no gesture channel ({' or '.join(channels.GESTURE_CHANNELS)}); "
+                    f"its channels: {', '.join(topics) or 'none'}"
+                )
         index = 0
         try:
             for _, channel, message in reader.iter_messages(topics=list(channels.GESTURE_CHANNELS)):
                 index += 1
                 where = f"{path}: message {index} on {channel.topic} (log time {message.log_time} ns)"
                 if channel.message_encoding != channels.MESSAGE_ENCODING:
-                    raise ReplayError(f"{path}: channel {channel.topic} has message encoding "
-                                      f"{channel.message_encoding!r}, expected 'json'")
+                    raise ReplayError(
+                        f"{path}: channel {channel.topic} has message encoding "
+                        f"{channel.message_encoding!r}, expected 'json'"
+                    )
                 try:
                     obj = parse_json(message.data)
                 except ProtocolError as exc:
                     raise ReplayError(f"{where}: {exc}") from None
                 try:
-                    gesture = (skeleton_to_gesture(obj) if channel.topic == channels.SKELETON
-                               else _session_gesture(obj))
+                    gesture = skeleton_to_gesture(obj) if channel.topic == channels.SKELETON else _session_gesture(obj)
                 except ReplayError as exc:
                     raise ReplayError(f"{where}: {exc}") from None
                 gestures.append(TimedGesture(int(message.log_time), gesture, channel.topic))
         except ReplayError:
             raise
         except Exception as exc:
-            raise ReplayError(f"{path} is not a valid MCAP file (after {index} gesture messages): "
-                              f"{_mcap_problem(exc)}") from None
+            raise ReplayError(
+                f"{path} is not a valid MCAP file (after {index} gesture messages): {_mcap_problem(exc)}"
+            ) from None
     if not gestures:
         raise ReplayError(f"{path} has no gestures on {' or '.join(channels.GESTURE_CHANNELS)}")
     gestures.sort(key=lambda g: g.log_time)  # stable: equal times keep the file's order
     return gestures
 
 
-def replay(gestures: Sequence[TimedGesture], send: Callable[[list[dict]], None], *, speed: float = 1.0,
-           clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
-           release_at_end: bool = True) -> int:
+def replay(
+    gestures: Sequence[TimedGesture],
+    send: Callable[[list[dict]], None],
+    *,
+    speed: float = 1.0,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+    release_at_end: bool = True,
+) -> int:
     """Send ``gestures`` at their recorded times (relative to the first, divided by ``speed``).
 
     The schedule is absolute (``start + (t_k - t_0) / speed``, never re-based): when sending
@@ -219,8 +229,9 @@ class RestSender:
             raise ReplayError(f"--api must be an http(s) URL like http://127.0.0.1:8000, got {api!r}")
         # it goes into a header: visible ASCII only (a coach token is URL-safe base64); not echoed
         if not token or not all("!" <= ch <= "~" for ch in token):
-            raise ReplayError("--token must be the session's coach token: visible ASCII characters, no spaces or "
-                              "line breaks")
+            raise ReplayError(
+                "--token must be the session's coach token: visible ASCII characters, no spaces or line breaks"
+            )
         self.api = api.rstrip("/")
         self._conn_args = (url.hostname, port, timeout)
         self._https = url.scheme == "https"
@@ -263,8 +274,9 @@ class RestSender:
 
     def __call__(self, batch: list[dict]) -> None:
         body = json.dumps({"gestures": batch}, allow_nan=False).encode("utf-8")
-        status, data = self.request("POST", f"/api/sessions/{urllib.parse.quote(self.session_id)}/gestures",
-                                    body, self._headers)
+        status, data = self.request(
+            "POST", f"/api/sessions/{urllib.parse.quote(self.session_id)}/gestures", body, self._headers
+        )
         if status != 200:
             raise ReplayError(f"the API refused gesture {batch[0].get('seq')}: {status} {_detail(data)}")
 

@@ -61,7 +61,9 @@ class Snapshot:
             n = len(part) if isinstance(part, bytes) else part[2]
             lo, hi = max(offset, pos), min(end, pos + n)
             if lo < hi:
-                out.append(part[lo - pos:hi - pos] if isinstance(part, bytes) else _read_file(part, lo - pos, hi - lo))
+                out.append(
+                    part[lo - pos : hi - pos] if isinstance(part, bytes) else _read_file(part, lo - pos, hi - lo)
+                )
             pos += n
             if pos >= end:
                 break
@@ -118,8 +120,10 @@ def build_summary(layout: Layout, data_end: int, refs: list[tuple[int, ChunkRef]
     ``counters`` (the recorder's, when the snapshot was taken) as the ``recording`` metadata."""
     rb = RecordBuilder()
     Metadata(name=channels.METADATA_RECORDING, metadata={k: str(v) for k, v in counters.items()}).write(rb)
-    metadata_index = [*layout.metadata_index,
-                      MetadataIndex(offset=data_end, length=rb.count, name=channels.METADATA_RECORDING)]
+    metadata_index = [
+        *layout.metadata_index,
+        MetadataIndex(offset=data_end, length=rb.count, name=channels.METADATA_RECORDING),
+    ]
     DataEnd(data_section_crc=0).write(rb)
     summary_start = data_end + rb.count
     offsets = []
@@ -135,16 +139,28 @@ def build_summary(layout: Layout, data_end: int, refs: list[tuple[int, ChunkRef]
         for cid, n in ref.counts.items():
             counts[cid] += n
     stats = Statistics(
-        attachment_count=0, channel_count=len(layout.channel_records), channel_message_counts=dict(counts),
-        chunk_count=len(refs), message_count=sum(counts.values()),
+        attachment_count=0,
+        channel_count=len(layout.channel_records),
+        channel_message_counts=dict(counts),
+        chunk_count=len(refs),
+        message_count=sum(counts.values()),
         message_end_time=max((r.end for _, r in refs), default=0),
         message_start_time=min((r.start for _, r in refs), default=0),
-        metadata_count=len(metadata_index), schema_count=len(layout.schema_records))
+        metadata_count=len(metadata_index),
+        schema_count=len(layout.schema_records),
+    )
     chunk_indexes = [
-        ChunkIndex(message_start_time=r.start, message_end_time=r.end, chunk_start_offset=off,
-                   chunk_length=r.chunk_length, message_index_offsets={c: off + rel for c, rel in r.index_offsets.items()},
-                   message_index_length=r.index_length, compression="zstd",
-                   compressed_size=r.compressed_size, uncompressed_size=r.uncompressed_size)
+        ChunkIndex(
+            message_start_time=r.start,
+            message_end_time=r.end,
+            chunk_start_offset=off,
+            chunk_length=r.chunk_length,
+            message_index_offsets={c: off + rel for c, rel in r.index_offsets.items()},
+            message_index_length=r.index_length,
+            compression="zstd",
+            compressed_size=r.compressed_size,
+            uncompressed_size=r.uncompressed_size,
+        )
         for off, r in refs
     ]
     group(Opcode.SCHEMA, layout.schema_records)
@@ -156,7 +172,7 @@ def build_summary(layout: Layout, data_end: int, refs: list[tuple[int, ChunkRef]
     for o in offsets:
         o.write(rb)
     body = rb.end()
-    summary = body[summary_start - data_end:]
+    summary = body[summary_start - data_end :]
     crc = zlib.crc32(summary)
     crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start), crc)
     rb2 = RecordBuilder()
@@ -219,5 +235,11 @@ def recording_chunk(recorder, offset: int = 0, length: int = MAX_RANGE_BYTES, sn
         raise _expired(snapshot) from None
     except OSError as exc:  # the recording was closed (session deleted) during the download
         raise ProtocolError(f"the recording is no longer available: {exc}", 410) from None
-    return {"snapshot": snapshot, "size": size, "offset": offset, "length": len(data),
-            "data": base64.b64encode(data).decode("ascii"), "done": offset + len(data) >= size}
+    return {
+        "snapshot": snapshot,
+        "size": size,
+        "offset": offset,
+        "length": len(data),
+        "data": base64.b64encode(data).decode("ascii"),
+        "done": offset + len(data) >= size,
+    }

@@ -77,7 +77,8 @@ def decode_attachment(buf) -> Attachment:
     if len(buf) == _LABELLED.size:
         n1, l1, seq, n2, l2, stamp, n3, l3, n4, gid = _LABELLED.unpack(buf)
         if (n1, l1, n2, l2, n3, l3, n4) != (15, b"sequence_number", 16, b"source_timestamp", 10, b"source_gid", 16):
-            raise AttachmentError("77-byte attachment without rmw_zenoh's labels "
-                                  "(sequence_number, source_timestamp, source_gid)")
+            raise AttachmentError(
+                "77-byte attachment without rmw_zenoh's labels (sequence_number, source_timestamp, source_gid)"
+            )
         return Attachment(seq, stamp, gid)
     raise AttachmentError(f"attachment of {len(buf)} bytes is neither rmw_zenoh form (33 or 77 bytes)")

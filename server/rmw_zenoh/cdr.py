@@ -45,7 +45,9 @@ def check_header(buf: bytes) -> None:
     if buf[0] != 0 or buf[1] != 1:
         if buf[0] == 0 and buf[1] == 0:
             raise CdrError("big-endian CDR (header 00 00) is not supported; ROS 2 sends little-endian 00 01")
-        raise CdrError(f"unsupported CDR encapsulation {buf[0]:02x} {buf[1]:02x} (expected 00 01, plain CDR little-endian)")
+        raise CdrError(
+            f"unsupported CDR encapsulation {buf[0]:02x} {buf[1]:02x} (expected 00 01, plain CDR little-endian)"
+        )
 
 
 def align4(pos: int) -> int:
@@ -77,7 +79,7 @@ def read_string(buf: bytes, pos: int, what: str) -> tuple[str, int]:
     if buf[end - 1] != 0:
         raise CdrError(f"{what} is not NUL-terminated")
     try:
-        return buf[pos:end - 1].decode("utf-8"), end
+        return buf[pos : end - 1].decode("utf-8"), end
     except UnicodeDecodeError:
         raise CdrError(f"{what} is not valid UTF-8") from None
 
@@ -102,8 +104,9 @@ def read_float64_sequence(buf: bytes, pos: int, what: str) -> tuple[np.ndarray, 
     start = ((pos + 3) & ~7) + 4
     end = start + 8 * count
     if end > len(buf):
-        raise CdrError(f"truncated: {what} count {count} needs {8 * count} bytes at byte {start}, "
-                       f"{max(len(buf) - start, 0)} left")
+        raise CdrError(
+            f"truncated: {what} count {count} needs {8 * count} bytes at byte {start}, {max(len(buf) - start, 0)} left"
+        )
     return np.frombuffer(buf, dtype=_F64, count=count, offset=start).copy(), end
 
 

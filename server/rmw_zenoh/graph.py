@@ -25,9 +25,23 @@ import xxhash
 from server.rmw_zenoh.messages import MessageType
 
 __all__ = [
-    "Qos", "SENSOR_QOS", "COMMAND_QOS", "LATCHED_QOS", "DEFAULT_DEPTH", "resolve_topic", "data_key",
-    "node_token", "endpoint_token", "gid_of", "mangle", "demangle", "Token", "parse_token", "ADMIN_SPACE",
-    "normalize_namespace", "check_node_name",
+    "Qos",
+    "SENSOR_QOS",
+    "COMMAND_QOS",
+    "LATCHED_QOS",
+    "DEFAULT_DEPTH",
+    "resolve_topic",
+    "data_key",
+    "node_token",
+    "endpoint_token",
+    "gid_of",
+    "mangle",
+    "demangle",
+    "Token",
+    "parse_token",
+    "ADMIN_SPACE",
+    "normalize_namespace",
+    "check_node_name",
 ]
 
 ADMIN_SPACE = "@ros2_lv"
@@ -97,8 +111,10 @@ _TOKEN_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 def _check_tokens(name: str, what: str) -> None:
     for token in name.strip("/").split("/"):
         if not _TOKEN_RE.fullmatch(token):
-            raise ValueError(f"{what} {name!r} is not a valid ROS name (tokens of letters, digits and "
-                             f"'_', not starting with a digit, separated by single '/')")
+            raise ValueError(
+                f"{what} {name!r} is not a valid ROS name (tokens of letters, digits and "
+                f"'_', not starting with a digit, separated by single '/')"
+            )
 
 
 def normalize_namespace(namespace: str) -> str:
@@ -130,7 +146,7 @@ def resolve_topic(topic: str, namespace: str, node_name: str) -> str:
     ns = normalize_namespace(namespace)
     check_node_name(node_name)
     if topic == "~" or topic.startswith("~/"):
-        base = (ns.rstrip("/") + "/" + node_name)
+        base = ns.rstrip("/") + "/" + node_name
         name = base + topic[1:]
     elif topic.startswith("/"):
         name = topic
@@ -173,18 +189,33 @@ def _enclave(enclave: str) -> str:
 
 def node_token(domain: int, zid: str, node_id: int, enclave: str, namespace: str, node_name: str) -> str:
     """The liveliness key of a node (its id repeated as the entity id)."""
-    return (f"{ADMIN_SPACE}/{_domain(domain)}/{zid}/{int(node_id)}/{int(node_id)}/NN/{_enclave(enclave)}/"
-            f"{mangle(normalize_namespace(namespace))}/{check_node_name(node_name)}")
+    return (
+        f"{ADMIN_SPACE}/{_domain(domain)}/{zid}/{int(node_id)}/{int(node_id)}/NN/{_enclave(enclave)}/"
+        f"{mangle(normalize_namespace(namespace))}/{check_node_name(node_name)}"
+    )
 
 
-def endpoint_token(domain: int, zid: str, node_id: int, entity_id: int, kind: str, enclave: str,
-                   namespace: str, node_name: str, topic: str, msg_type: MessageType, qos: Qos) -> str:
+def endpoint_token(
+    domain: int,
+    zid: str,
+    node_id: int,
+    entity_id: int,
+    kind: str,
+    enclave: str,
+    namespace: str,
+    node_name: str,
+    topic: str,
+    msg_type: MessageType,
+    qos: Qos,
+) -> str:
     """The liveliness key of a publisher (``kind="MP"``) or subscription (``"MS"``)."""
     if kind not in ("MP", "MS"):
         raise ValueError(f"endpoint kind must be 'MP' or 'MS', got {kind!r}")
-    return (f"{ADMIN_SPACE}/{_domain(domain)}/{zid}/{int(node_id)}/{int(entity_id)}/{kind}/{_enclave(enclave)}/"
-            f"{mangle(normalize_namespace(namespace))}/{check_node_name(node_name)}/{mangle(topic)}/"
-            f"{mangle(msg_type.dds_name)}/{mangle(msg_type.type_hash)}/{qos.token_text()}")
+    return (
+        f"{ADMIN_SPACE}/{_domain(domain)}/{zid}/{int(node_id)}/{int(entity_id)}/{kind}/{_enclave(enclave)}/"
+        f"{mangle(normalize_namespace(namespace))}/{check_node_name(node_name)}/{mangle(topic)}/"
+        f"{mangle(msg_type.dds_name)}/{mangle(msg_type.type_hash)}/{qos.token_text()}"
+    )
 
 
 def gid_of(token_key: str) -> bytes:
@@ -226,8 +257,16 @@ def parse_token(key: str) -> Token:
         domain = int(parts[1])
     except ValueError:
         raise ValueError(f"domain {parts[1]!r} in token {key!r} is not a number") from None
-    common = dict(domain=domain, zid=parts[2], node_id=parts[3], entity_id=parts[4], kind=kind,
-                  enclave=demangle(parts[6]), namespace=demangle(parts[7]), node_name=demangle(parts[8]))
+    common = dict(
+        domain=domain,
+        zid=parts[2],
+        node_id=parts[3],
+        entity_id=parts[4],
+        kind=kind,
+        enclave=demangle(parts[6]),
+        namespace=demangle(parts[7]),
+        node_name=demangle(parts[8]),
+    )
     if kind == "NN":
         return Token(**common)
     if len(parts) < 13:

@@ -41,9 +41,18 @@ from server.rmw_zenoh.cdr import (
 )
 
 __all__ = [
-    "CdrError", "MessageType", "JOINT_STATE", "FLOAT64_MULTI_ARRAY", "STRING", "JointState",
-    "encode_joint_state", "decode_joint_state", "encode_float64_multi_array",
-    "decode_float64_multi_array", "encode_string", "decode_string",
+    "CdrError",
+    "MessageType",
+    "JOINT_STATE",
+    "FLOAT64_MULTI_ARRAY",
+    "STRING",
+    "JointState",
+    "encode_joint_state",
+    "decode_joint_state",
+    "encode_float64_multi_array",
+    "decode_float64_multi_array",
+    "encode_string",
+    "decode_string",
 ]
 
 _NS = 1_000_000_000
@@ -83,11 +92,12 @@ class MessageType:
 
 # The hashes are rosbags' hash_rihs01 (the same in Humble, Jazzy and Kilted; tests check them).
 JOINT_STATE = MessageType(
-    "sensor_msgs/msg/JointState", "RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e")
+    "sensor_msgs/msg/JointState", "RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e"
+)
 FLOAT64_MULTI_ARRAY = MessageType(
-    "std_msgs/msg/Float64MultiArray", "RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f")
-STRING = MessageType(
-    "std_msgs/msg/String", "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18")
+    "std_msgs/msg/Float64MultiArray", "RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f"
+)
+STRING = MessageType("std_msgs/msg/String", "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18")
 
 
 def _empty() -> np.ndarray:
@@ -175,19 +185,25 @@ _EMPTY.flags.writeable = False  # one shared empty array: nothing to write into 
 _last_names: tuple[bytes, tuple[str, ...]] = (b"", ())
 # The last usual state's layout: (payload length, its bytes from offset 12 up to the first
 # position value: frame_id, names, position count and padding; n; that offset; frame_id;
-# names). A state of the same length with the same bytes there and n velocities and efforts
+# names; the unpack of its stamp and counts). A state of the same length with the same bytes there and n velocities and efforts
 # has every field at the same place: only its stamp and values are read.
-_last_layout: tuple = (-1, b"", 0, 0, "", ())
+_last_layout: tuple = (-1, b"", 0, 0, "", (), None)
 
 
 def _decode_same_layout(buf: bytes, layout: tuple) -> JointState | None:
     """A state laid out as the last usual one (the caller compared length and prefix)."""
-    _, _, n, start, frame_id, names = layout
-    sec, nanosec = _STAMP.unpack_from(buf, 4)
-    if nanosec >= _NS or _u32_at(buf, start + 8 * n)[0] != n or _u32_at(buf, start + 16 * n + 8)[0] != n:
+    _, _, n, start, frame_id, names, stamp_and_counts = layout
+    sec, nanosec, n_velocity, n_effort = stamp_and_counts(buf)
+    if nanosec >= _NS or n_velocity != n or n_effort != n:
         return None
     rows = np.ndarray((3, n), _f64, bytearray(buf), start, (8 * (n + 1), 8))
     return JointState(sec * _NS + nanosec, frame_id, list(names), rows[0], rows[1], rows[2])
+
+
+def _stamp_and_counts(n: int, start: int):
+    """One ``unpack_from`` reading the stamp and the velocity and effort counts of a usual state
+    of ``n`` joints whose positions start at ``start``."""
+    return struct.Struct(f"<4xiI{start + 8 * n - 12}xI{8 * n + 4}xI").unpack_from
 
 
 def _decode_joint_state_fast(buf: bytes) -> JointState:
@@ -199,7 +215,7 @@ def _decode_joint_state_fast(buf: bytes) -> JointState:
     end = 16 + length
     if not length or buf[end - 1] or nanosec >= _NS:
         raise _Slow
-    frame_id = buf[16:end - 1].decode("utf-8")
+    frame_id = buf[16 : end - 1].decode("utf-8")
     p = (end + 3) & ~3
     block, cached = _last_names
     if block and buf.startswith(block, p):
@@ -218,7 +234,7 @@ def _decode_joint_state_fast(buf: bytes) -> JointState:
             end = p + 4 + length
             if not length or buf[end - 1]:
                 raise _Slow
-            names.append(buf[p + 4:end - 1].decode("utf-8"))
+            names.append(buf[p + 4 : end - 1].decode("utf-8"))
             p = end
         _last_names = (buf[start:p], tuple(names))
     # one writable copy of the payload; the arrays are views on it, not on zenoh's buffer
@@ -226,13 +242,19 @@ def _decode_joint_state_fast(buf: bytes) -> JointState:
     n = len(names)
     p = (p + 3) & ~3
     start = ((p + 7) & ~7) + 4  # where the position values start when there are n of them
-    if n and len(buf) == start + 8 * (3 * n + 2) and _u32_at(buf, p)[0] == n \
-            and _u32_at(buf, start + 8 * n)[0] == n and _u32_at(buf, start + 16 * n + 8)[0] == n:
+    if (
+        n
+        and len(buf) == start + 8 * (3 * n + 2)
+        and _u32_at(buf, p)[0] == n
+        and _u32_at(buf, start + 8 * n)[0] == n
+        and _u32_at(buf, start + 16 * n + 8)[0] == n
+    ):
         # the usual state: n positions, velocities and efforts, each run of values 8 bytes
         # (its successor's count and padding) before the next: one strided view, three rows
         rows = np.ndarray((3, n), _f64, owned, start, (8 * (n + 1), 8))
         position, velocity, effort = rows[0], rows[1], rows[2]
-        _last_layout = (len(buf), buf[12:start], n, start, frame_id, tuple(names))
+        if _last_layout[:4] != (len(buf), buf[12:start], n, start):
+            _last_layout = (len(buf), buf[12:start], n, start, frame_id, tuple(names), _stamp_and_counts(n, start))
     else:
         position, p = _view(owned, p)
         velocity, p = _view(owned, p)

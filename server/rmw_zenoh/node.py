@@ -61,8 +61,15 @@ from server.rmw_zenoh.graph import (
 )
 from server.rmw_zenoh.messages import MessageType
 
-__all__ = ["Ros2Node", "Ros2Publisher", "Ros2Subscription", "Ros2NodeError", "enable_timestamping",
-           "OnSample", "HEARTBEAT_PERIOD_S"]
+__all__ = [
+    "Ros2Node",
+    "Ros2Publisher",
+    "Ros2Subscription",
+    "Ros2NodeError",
+    "enable_timestamping",
+    "OnSample",
+    "HEARTBEAT_PERIOD_S",
+]
 
 log = logging.getLogger(__name__)
 
@@ -114,22 +121,33 @@ class Ros2Publisher:
         self._sequence_number = 0
         self._closed = False
         reliability = zenoh.Reliability.RELIABLE if qos.reliable else zenoh.Reliability.BEST_EFFORT
-        congestion = (zenoh.CongestionControl.BLOCK if qos.reliable and not qos.keep_last
-                      else zenoh.CongestionControl.DROP)
+        congestion = (
+            zenoh.CongestionControl.BLOCK if qos.reliable and not qos.keep_last else zenoh.CongestionControl.DROP
+        )
         try:
             if qos.transient_local:
-                miss = (zext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=HEARTBEAT_PERIOD_S)
-                        if qos.reliable else None)
+                miss = (
+                    zext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=HEARTBEAT_PERIOD_S)
+                    if qos.reliable
+                    else None
+                )
                 self._publisher = zext.declare_advanced_publisher(
-                    session, key, reliability=reliability, congestion_control=congestion,
-                    cache=zext.CacheConfig(qos.depth), publisher_detection=True, sample_miss_detection=miss)
+                    session,
+                    key,
+                    reliability=reliability,
+                    congestion_control=congestion,
+                    cache=zext.CacheConfig(qos.depth),
+                    publisher_detection=True,
+                    sample_miss_detection=miss,
+                )
             else:
-                self._publisher = session.declare_publisher(key, reliability=reliability,
-                                                            congestion_control=congestion)
+                self._publisher = session.declare_publisher(key, reliability=reliability, congestion_control=congestion)
         except zenoh.ZError as error:
             if "timestamping" in str(error):
-                raise Ros2NodeError(f"transient-local publisher on {key} needs zenoh timestamping on in the "
-                                    "session's config (server.rmw_zenoh.node.enable_timestamping)") from None
+                raise Ros2NodeError(
+                    f"transient-local publisher on {key} needs zenoh timestamping on in the "
+                    "session's config (server.rmw_zenoh.node.enable_timestamping)"
+                ) from None
             raise Ros2NodeError(f"cannot declare a publisher on {key}: {error}") from None
         try:
             self._token = session.liveliness().declare_token(token_key)
@@ -201,7 +219,8 @@ class Ros2Subscription:
                 recovery = zext.RecoveryConfig(periodic_queries=None, heartbeat=True) if qos.reliable else None
                 history = zext.HistoryConfig(detect_late_publishers=True, max_samples=qos.depth)
                 self._subscriber = zext.declare_advanced_subscriber(
-                    session, key, self._handle, history=history, recovery=recovery, subscriber_detection=True)
+                    session, key, self._handle, history=history, recovery=recovery, subscriber_detection=True
+                )
             else:
                 self._subscriber = session.declare_subscriber(key, self._handle)
             self._token = session.liveliness().declare_token(token_key)
@@ -257,8 +276,7 @@ class Ros2Node:
         The SROS enclave, ``""`` for the default ``/``.
     """
 
-    def __init__(self, session: "zenoh.Session", name: str, namespace: str = "", domain: int = 0,
-                 enclave: str = ""):
+    def __init__(self, session: "zenoh.Session", name: str, namespace: str = "", domain: int = 0, enclave: str = ""):
         self.name = check_node_name(name)
         self.namespace = normalize_namespace(namespace)
         self.domain = domain
@@ -281,8 +299,19 @@ class Ros2Node:
         if not isinstance(msg_type, MessageType) or not isinstance(qos, Qos):
             raise ValueError("msg_type must be a MessageType and qos a Qos")
         fqn = resolve_topic(topic, self.namespace, self.name)
-        token = endpoint_token(self.domain, self.zid, self.node_id, _next_id(self.zid), kind, self.enclave,
-                               self.namespace, self.name, fqn, msg_type, qos)
+        token = endpoint_token(
+            self.domain,
+            self.zid,
+            self.node_id,
+            _next_id(self.zid),
+            kind,
+            self.enclave,
+            self.namespace,
+            self.name,
+            fqn,
+            msg_type,
+            qos,
+        )
         return fqn, data_key(self.domain, fqn, msg_type), token
 
     def _keep(self, entity):

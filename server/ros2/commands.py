@@ -64,17 +64,43 @@ def _robot_taken(session, robot_id: str) -> bool:
 def ros2(
     robot_id: str = typer.Option(..., "--robot-id", help="robot id on the coach fabric ([A-Za-z0-9_-])"),
     ros_connect: str = typer.Option(ROS_ROUTER, "--ros-connect", help="the ROS 2 zenoh router (rmw_zenohd)"),
-    data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="the stack's data dir: the 'robot' credentials, and where a robot_description is written [DMP_COACH_DATA_DIR]"),
-    connect: Optional[str] = typer.Option(None, "--connect", help="the coach fabric's router [DMP_COACH_ZENOH_CONNECT, tcp/127.0.0.1:7447]"),
+    data_dir: Optional[Path] = typer.Option(
+        None,
+        "--data-dir",
+        help="the stack's data dir: the 'robot' credentials, and where a robot_description is written [DMP_COACH_DATA_DIR]",
+    ),
+    connect: Optional[str] = typer.Option(
+        None, "--connect", help="the coach fabric's router [DMP_COACH_ZENOH_CONNECT, tcp/127.0.0.1:7447]"
+    ),
     domain: Optional[int] = typer.Option(None, "--domain", help="ROS 2 domain id [ROS_DOMAIN_ID, 0]"),
     namespace: str = typer.Option("", "--namespace", help="the robot's ROS 2 namespace, e.g. /arm"),
-    joint_states: str = typer.Option("joint_states", "--joint-states", help="JointState topic, relative to the namespace (or absolute)"),
-    controller: str = typer.Option("forward_position_controller", "--controller", help="forward_command_controller whose ~/commands take the positions"),
-    urdf: Optional[Path] = typer.Option(None, "--urdf", help="URDF file of the robot (default: the <namespace>/robot_description topic)"),
-    ee_frame: Optional[str] = typer.Option(None, "--ee-frame", help="end-effector frame (default: the URDF's last link)"),
-    joints: Optional[str] = typer.Option(None, "--joints", help="the joints coaching moves, comma-separated names (announced in the robot's info; a session holds the others where they are, e.g. a gripper's fingers); default: all"),
-    state_timeout: float = typer.Option(0.25, "--state-timeout", help="seconds without a valid joint state after which the robot leaves the fabric and its session waits (0.005-60; commands stop at once)"),
-    description_timeout: float = typer.Option(60.0, "--description-timeout", help="seconds to wait for robot_description"),
+    joint_states: str = typer.Option(
+        "joint_states", "--joint-states", help="JointState topic, relative to the namespace (or absolute)"
+    ),
+    controller: str = typer.Option(
+        "forward_position_controller",
+        "--controller",
+        help="forward_command_controller whose ~/commands take the positions",
+    ),
+    urdf: Optional[Path] = typer.Option(
+        None, "--urdf", help="URDF file of the robot (default: the <namespace>/robot_description topic)"
+    ),
+    ee_frame: Optional[str] = typer.Option(
+        None, "--ee-frame", help="end-effector frame (default: the URDF's last link)"
+    ),
+    joints: Optional[str] = typer.Option(
+        None,
+        "--joints",
+        help="the joints coaching moves, comma-separated names (announced in the robot's info; a session holds the others where they are, e.g. a gripper's fingers); default: all",
+    ),
+    state_timeout: float = typer.Option(
+        0.25,
+        "--state-timeout",
+        help="seconds without a valid joint state after which the robot leaves the fabric and its session waits (0.005-60; commands stop at once)",
+    ),
+    description_timeout: float = typer.Option(
+        60.0, "--description-timeout", help="seconds to wait for robot_description"
+    ),
     zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help=_Z["user"]),
     zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help=_Z["password"]),
     zenoh_password_file: Optional[Path] = typer.Option(None, "--zenoh-password-file", help=_Z["password_file"]),
@@ -90,8 +116,13 @@ def ros2(
     from server.wire import keys
     from server.wire.fabric import stop_on_signal
 
-    settings = get_settings(zenoh_connect=connect, data_dir=data_dir, zenoh_user=zenoh_user,
-                            zenoh_password=zenoh_password, zenoh_password_file=zenoh_password_file)
+    settings = get_settings(
+        zenoh_connect=connect,
+        data_dir=data_dir,
+        zenoh_user=zenoh_user,
+        zenoh_password=zenoh_password,
+        zenoh_password_file=zenoh_password_file,
+    )
     try:
         keys.check_id(robot_id)
         ros_domain = resolve_domain(domain)
@@ -121,25 +152,43 @@ def ros2(
         stats = LinkStats(robot_id)
         if model is None:
             typer.echo(f"waiting for {description} on {ros_connect} (domain {ros_domain})", err=True)
-            model = wait_for_description(node, description, stats, settings.data_dir, robot_id, ee_frame,
-                                         description_timeout, stop)
+            model = wait_for_description(
+                node, description, stats, settings.data_dir, robot_id, ee_frame, description_timeout, stop
+            )
             if model is None:
                 if stop.is_set():
                     return
-                _fail(f"no usable robot_description on {description} within {description_timeout:g} s "
-                      f"(dropped: {sum(stats.dropped.values())}); give --urdf FILE", 1)
-        login = dict(user=cred.user if cred else None, password=cred.password if cred else None, tls=tls,
-                     source=cred.source if cred else "")
+                _fail(
+                    f"no usable robot_description on {description} within {description_timeout:g} s "
+                    f"(dropped: {sum(stats.dropped.values())}); give --urdf FILE",
+                    1,
+                )
+        login = dict(
+            user=cred.user if cred else None,
+            password=cred.password if cred else None,
+            tls=tls,
+            source=cred.source if cred else "",
+        )
         coach = _open(settings.zenoh_connect, "the coach fabric", stop, **login)
         if coach is None:
             return
         if _robot_taken(coach, robot_id):
             _fail(f"robot id {robot_id!r} is already on the fabric; choose another --robot-id", 2)
         try:
-            driver = Ros2Driver(model, robot_id, coach, node, ros_session=ros_session, namespace=namespace,
-                                joint_states=joint_states,
-                                controller=controller, description=description, domain=ros_domain,
-                                state_timeout=state_timeout, active_joints=parse_joint_names(joints))
+            driver = Ros2Driver(
+                model,
+                robot_id,
+                coach,
+                node,
+                ros_session=ros_session,
+                namespace=namespace,
+                joint_states=joint_states,
+                controller=controller,
+                description=description,
+                domain=ros_domain,
+                state_timeout=state_timeout,
+                active_joints=parse_joint_names(joints),
+            )
         except ValueError as exc:
             _fail(str(exc), 2)
         driver.stats.dropped.update({k: v for k, v in stats.dropped.items() if v})
@@ -147,8 +196,11 @@ def ros2(
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: (stop.set(), driver.stop()))
-        typer.echo(f"robot {robot_id} ({model.name}, {model.n_joints} joints): {driver.joint_states_topic} -> "
-                   f"{driver.commands_topic} on {ros_connect}, coach fabric {settings.zenoh_connect}", err=True)
+        typer.echo(
+            f"robot {robot_id} ({model.name}, {model.n_joints} joints): {driver.joint_states_topic} -> "
+            f"{driver.commands_topic} on {ros_connect}, coach fabric {settings.zenoh_connect}",
+            err=True,
+        )
         driver.run()
     finally:
         for closing in (node, coach, ros_session):  # the node's tokens go before its session

@@ -73,11 +73,17 @@ def topic_name(namespace: str, topic: str) -> str:
 def robot_info(robot, robot_id: str, link: RobotLink | None = None, active_joints=None) -> RobotInfo:
     """The robot's ``RobotInfo`` (limits as the simulator announces them; ``active_joints``: the
     joints a session moves, None for all)."""
-    return RobotInfo(robot_id=robot_id, model=robot.name, n_joints=robot.n_joints, active_joints=active_joints,
-                     joint_names=list(robot.joint_names),
-                     lower=[float(v) for v in np.clip(robot.lower_limits, -MAX_ABS, MAX_ABS)],
-                     upper=[float(v) for v in np.clip(robot.upper_limits, -MAX_ABS, MAX_ABS)],
-                     velocity_limit=[float(v) for v in effective_velocity_limits(robot)], link=link)
+    return RobotInfo(
+        robot_id=robot_id,
+        model=robot.name,
+        n_joints=robot.n_joints,
+        active_joints=active_joints,
+        joint_names=list(robot.joint_names),
+        lower=[float(v) for v in np.clip(robot.lower_limits, -MAX_ABS, MAX_ABS)],
+        upper=[float(v) for v in np.clip(robot.upper_limits, -MAX_ABS, MAX_ABS)],
+        velocity_limit=[float(v) for v in effective_velocity_limits(robot)],
+        link=link,
+    )
 
 
 def _gid(attachment) -> bytes | None:
@@ -108,10 +114,23 @@ class Ros2Driver:
         The joints a session moves (``--joints``, announced in the info); the others it holds.
     """
 
-    def __init__(self, robot, robot_id: str, session, node, *, ros_session=None, namespace: str = "",
-                 joint_states: str = "joint_states", controller: str = DEFAULT_CONTROLLER,
-                 description: str = "", domain: int = 0, state_timeout: float = DEFAULT_STATE_TIMEOUT_S,
-                 clock=time.monotonic, active_joints=None):
+    def __init__(
+        self,
+        robot,
+        robot_id: str,
+        session,
+        node,
+        *,
+        ros_session=None,
+        namespace: str = "",
+        joint_states: str = "joint_states",
+        controller: str = DEFAULT_CONTROLLER,
+        description: str = "",
+        domain: int = 0,
+        state_timeout: float = DEFAULT_STATE_TIMEOUT_S,
+        clock=time.monotonic,
+        active_joints=None,
+    ):
         keys.check_id(robot_id)
         self.active_joints = announced_joints(robot, active_joints)
         if not (math.isfinite(state_timeout) and 0.005 <= state_timeout <= 60.0):
@@ -122,9 +141,14 @@ class Ros2Driver:
         self.state_timeout = float(state_timeout)
         self._clock = clock
         self.stats = LinkStats(robot_id, clock)
-        self._link = dict(domain=int(domain), namespace=namespace, node=getattr(node, "name", ""),
-                          joint_states=self.joint_states_topic, commands=self.commands_topic,
-                          description=description)
+        self._link = dict(
+            domain=int(domain),
+            namespace=namespace,
+            node=getattr(node, "name", ""),
+            joint_states=self.joint_states_topic,
+            commands=self.commands_topic,
+            description=description,
+        )
         self.lower = np.asarray(robot.lower_limits, dtype=float)
         self.upper = np.asarray(robot.upper_limits, dtype=float)
         self._matcher = JointMatcher(robot.joint_names)
@@ -150,12 +174,20 @@ class Ros2Driver:
 
     # -- the link's figures ----------------------------------------------------------------------
     def info(self) -> RobotInfo:
-        return robot_info(self.robot, self.robot_id, RobotLink(**self._link, **self.stats.snapshot()),
-                          self.active_joints)
+        return robot_info(
+            self.robot, self.robot_id, RobotLink(**self._link, **self.stats.snapshot()), self.active_joints
+        )
 
     def link_stats(self) -> dict:
-        return {**self._link, **self.stats.snapshot(), "live": self.live, "armed": self.armed,
-                "held": self.held, "silences": self.silences, "superseded": self.superseded}
+        return {
+            **self._link,
+            **self.stats.snapshot(),
+            "live": self.live,
+            "armed": self.armed,
+            "held": self.held,
+            "silences": self.silences,
+            "superseded": self.superseded,
+        }
 
     # -- inputs (zenoh threads: queue only) ------------------------------------------------------
     def _on_state(self, payload, attachment, error) -> None:
@@ -166,9 +198,17 @@ class Ros2Driver:
         type hash are reported (the node's subscription takes the right ones)."""
         key = str(sample.key_expr)
         if key != self._state_key:
-            self._inbox.put((_STATE, None, None, f"type hash {key.rsplit('/', 1)[-1][:80]} on "
-                             f"{self.joint_states_topic}, expected {self._state_key.rsplit('/', 1)[-1]} "
-                             "(another ROS 2 distribution or message definition?)", self._clock()))
+            self._inbox.put(
+                (
+                    _STATE,
+                    None,
+                    None,
+                    f"type hash {key.rsplit('/', 1)[-1][:80]} on "
+                    f"{self.joint_states_topic}, expected {self._state_key.rsplit('/', 1)[-1]} "
+                    "(another ROS 2 distribution or message definition?)",
+                    self._clock(),
+                )
+            )
 
     def _on_command(self, sample) -> None:
         try:
@@ -191,7 +231,9 @@ class Ros2Driver:
             return False
         gid = _gid(attachment)
         if self._gid is not None and gid != self._gid:
-            stats.drop("other_publisher", f"a second publisher on {self.joint_states_topic} (GID {gid.hex() if gid else None})")
+            stats.drop(
+                "other_publisher", f"a second publisher on {self.joint_states_topic} (GID {gid.hex() if gid else None})"
+            )
             return False
         try:
             msg = decode_joint_state(payload)
@@ -297,9 +339,14 @@ class Ros2Driver:
         self.silences += 1
         if now - self._silence_logged_at >= SILENCE_LOG_PERIOD_S:
             more = self.silences - self._silence_logged - 1
-            log.warning("robot %s: no valid joint state on %s for %.0f ms: commands stopped, robot off the "
-                        "coach fabric until its states come back%s", self.robot_id, self.joint_states_topic,
-                        1000 * (self.stats.age(now) or 0.0), f" ({more} more silences since the last report)" if more else "")
+            log.warning(
+                "robot %s: no valid joint state on %s for %.0f ms: commands stopped, robot off the "
+                "coach fabric until its states come back%s",
+                self.robot_id,
+                self.joint_states_topic,
+                1000 * (self.stats.age(now) or 0.0),
+                f" ({more} more silences since the last report)" if more else "",
+            )
             self._silence_logged_at, self._silence_logged = now, self.silences
 
     def _answer_queries(self) -> None:
@@ -332,8 +379,9 @@ class Ros2Driver:
         s = self.session
         if s is not None:
             self._services = ServiceInstances(s)
-            self._state_pub = s.declare_publisher(keys.robot_state(self.robot_id), express=False,
-                                                  congestion_control=zenoh.CongestionControl.DROP)
+            self._state_pub = s.declare_publisher(
+                keys.robot_state(self.robot_id), express=False, congestion_control=zenoh.CongestionControl.DROP
+            )
             self._source = source_info_of(self._state_pub)
             self._command_sub = s.declare_subscriber(keys.robot_command(self.robot_id), self._on_command)
             self._info = s.declare_queryable(keys.robot_info(self.robot_id), zenoh.handlers.FifoChannel(64))
@@ -388,14 +436,21 @@ class Ros2Driver:
 
     def close(self) -> None:
         """Undeclare everything (the sessions belong to the caller)."""
-        undeclare(self._token, self._info, self._command_sub, self._state_pub, self._hash_watch, self._ros_sub,
-                  self._ros_pub)
+        undeclare(
+            self._token, self._info, self._command_sub, self._state_pub, self._hash_watch, self._ros_sub, self._ros_pub
+        )
         self._token = self._info = self._command_sub = self._state_pub = self._ros_sub = self._ros_pub = None
         self._hash_watch = None
         if self._services is not None:
             self._services.close()
             self._services = None
         st = self.stats.snapshot()
-        log.info("robot %s stopped: %d states, %d commands sent, %d held, %d silences, dropped %s", self.robot_id,
-                 st["states"], st["commands_sent"], self.held, self.silences,
-                 {k: v for k, v in st["dropped"].items() if v})
+        log.info(
+            "robot %s stopped: %d states, %d commands sent, %d held, %d silences, dropped %s",
+            self.robot_id,
+            st["states"],
+            st["commands_sent"],
+            self.held,
+            self.silences,
+            {k: v for k, v in st["dropped"].items() if v},
+        )

@@ -33,7 +33,8 @@ class JointMatcher:
             where.setdefault(n, i)  # a name given twice: the first one counts
         missing = [j for j in self.model_joints if j not in where]
         if missing:
-            raise JointMatchError(f"no position for joint(s) {', '.join(missing[:5])} "
-                                  f"(the message names {', '.join(list(names)[:8])})")
+            raise JointMatchError(
+                f"no position for joint(s) {', '.join(missing[:5])} (the message names {', '.join(list(names)[:8])})"
+            )
         self._names, self._index = list(names), np.array([where[j] for j in self.model_joints], dtype=np.intp)
         return self._index

@@ -46,8 +46,13 @@ class LinkStats:
             cause = "cdr" if cause not in LINK_DROP_CAUSES else cause
         self.dropped[cause] += 1
         if self.dropped[cause] == 1:
-            log.warning("robot %s: dropped a message (%s): %s (logged once per cause; the counts are in "
-                        "GET /api/robots and /metrics)", self.robot_id, cause, str(detail)[:200])
+            log.warning(
+                "robot %s: dropped a message (%s): %s (logged once per cause; the counts are in "
+                "GET /api/robots and /metrics)",
+                self.robot_id,
+                cause,
+                str(detail)[:200],
+            )
 
     def state(self, now: float) -> None:
         """Count one accepted joint state received at ``now``."""
@@ -76,7 +81,10 @@ class LinkStats:
         age = self.age()
         if rate is not None and age is not None and age > RATE_WINDOW_S:
             rate = 0.0  # no state for longer than a window
-        return {"state_rate_hz": None if rate is None else round(rate, 1),
-                "state_age_s": None if age is None else round(age, 4),
-                "states": self.states, "commands_sent": self.commands_sent,
-                "dropped": dict(self.dropped)}
+        return {
+            "state_rate_hz": None if rate is None else round(rate, 1),
+            "state_age_s": None if age is None else round(age, 4),
+            "states": self.states,
+            "commands_sent": self.commands_sent,
+            "dropped": dict(self.dropped),
+        }

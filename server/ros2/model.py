@@ -49,8 +49,9 @@ def robot_from_text(text: str, data_dir: Path, robot_id: str, ee_frame: str | No
     return load_robot(f"urdf:{path}", ee_frame=ee_frame)
 
 
-def wait_for_description(node, topic: str, stats, data_dir: Path, robot_id: str, ee_frame: str | None,
-                         timeout: float, stop=None) -> Robot | None:
+def wait_for_description(
+    node, topic: str, stats, data_dir: Path, robot_id: str, ee_frame: str | None, timeout: float, stop=None
+) -> Robot | None:
     """The model from the transient-local ``topic`` (``std_msgs/msg/String``), waited for up to
     ``timeout`` s (None if it did not come, or ``stop`` was set). A description that is not a
     usable URDF is counted (``description``) and the next one is waited for."""

@@ -48,8 +48,11 @@ class Behaviours:
             raise StepError(409, f"behaviour {b.id} is for robot model {b.robot_model}, the session's is {model}")
         w = np.asarray(b.weights, dtype=float)
         if w.shape != tuple(shape) or not np.all(np.isfinite(w)):
-            raise StepError(409, f"behaviour {b.id} has weights of shape {w.shape} (finite "
-                                 f"{bool(np.all(np.isfinite(w)))}), expected finite weights of shape {tuple(shape)}")
+            raise StepError(
+                409,
+                f"behaviour {b.id} has weights of shape {w.shape} (finite "
+                f"{bool(np.all(np.isfinite(w)))}), expected finite weights of shape {tuple(shape)}",
+            )
         return w
 
     def save(self, s, name: str) -> dict:
@@ -67,13 +70,25 @@ class Behaviours:
         if by_source_hand:
             gesture_log["by_source_hand"] = dict(by_source_hand)
         row = BehaviourRow(
-            id=new_id("b"), name=name, robot_model=s.model, n_joints=s.n_joints, n_kernels=int(weights.shape[1]),
-            weights=weights.tolist(), parameters=asdict(s.engine_parameters),
-            provenance={"session_id": s.id, "robot_id": s.robot_id, "robot_model": s.model,
-                        "service_id": self.service_id, "base_behaviour_id": base,
-                        "saved_during_coaching": in_progress, "steps": steps, "gesture_log": gesture_log},
+            id=new_id("b"),
+            name=name,
+            robot_model=s.model,
+            n_joints=s.n_joints,
+            n_kernels=int(weights.shape[1]),
+            weights=weights.tolist(),
+            parameters=asdict(s.engine_parameters),
+            provenance={
+                "session_id": s.id,
+                "robot_id": s.robot_id,
+                "robot_model": s.model,
+                "service_id": self.service_id,
+                "base_behaviour_id": base,
+                "saved_during_coaching": in_progress,
+                "steps": steps,
+                "gesture_log": gesture_log,
+            },
             created_at=time.time(),
-        )  # fmt: skip
+        )
         self.store.add_behaviour(row)
         return {**row.summary(), "provenance": row.provenance}
 
@@ -103,17 +118,31 @@ class Behaviours:
             raise StepError(422, validation_message(exc)) from None
         provenance = dict(doc.provenance or {})
         provenance["imported_from"] = {"id": doc.id, "created_at": doc.created_at}
-        row = BehaviourRow(id=new_id("b"), name=doc.name, robot_model=doc.robot.model, n_joints=doc.robot.n_joints,
-                           n_kernels=doc.n_kernels, weights=[list(r) for r in doc.weights],
-                           parameters=dict(doc.parameters or {}), provenance=provenance,
-                           created_at=time.time())  # fmt: skip
+        row = BehaviourRow(
+            id=new_id("b"),
+            name=doc.name,
+            robot_model=doc.robot.model,
+            n_joints=doc.robot.n_joints,
+            n_kernels=doc.n_kernels,
+            weights=[list(r) for r in doc.weights],
+            parameters=dict(doc.parameters or {}),
+            provenance=provenance,
+            created_at=time.time(),
+        )
         # Stored, it must still fit a reply: its export and its details (``behaviour.get``) are
         # larger than the document imported (a new id, ``imported_from``, numbers re-encoded).
-        size = max(len(encode(RpcReply(ok=True, status=200, result=form))) for form in (
-            self.document(row),
-            {**row.summary(), "weights": row.weights, "parameters": row.parameters, "provenance": row.provenance}))
+        size = max(
+            len(encode(RpcReply(ok=True, status=200, result=form)))
+            for form in (
+                self.document(row),
+                {**row.summary(), "weights": row.weights, "parameters": row.parameters, "provenance": row.provenance},
+            )
+        )
         if size > MAX_PAYLOAD_BYTES:
-            raise StepError(413, f"the imported behaviour would be {size} bytes when exported, above the limit of "
-                                 f"{MAX_PAYLOAD_BYTES} bytes: make its provenance or parameters smaller")
+            raise StepError(
+                413,
+                f"the imported behaviour would be {size} bytes when exported, above the limit of "
+                f"{MAX_PAYLOAD_BYTES} bytes: make its provenance or parameters smaller",
+            )
         self.store.add_behaviour(row)
         return {**row.summary(), "provenance": row.provenance}

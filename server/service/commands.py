@@ -20,12 +20,24 @@ _S = zenoh_options("service")
 
 
 def router(
-    listen: Optional[str] = typer.Option(None, "--listen", help="endpoint(s) to listen on, comma-separated [DMP_COACH_ZENOH_LISTEN, tcp/127.0.0.1:7447]"),
-    data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="the stack's data dir: its credentials (created if missing) and access control list [DMP_COACH_DATA_DIR]"),
-    zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help="instead of the stack's credentials: one user, allowed everything [DMP_COACH_ZENOH_USER]"),
+    listen: Optional[str] = typer.Option(
+        None, "--listen", help="endpoint(s) to listen on, comma-separated [DMP_COACH_ZENOH_LISTEN, tcp/127.0.0.1:7447]"
+    ),
+    data_dir: Optional[Path] = typer.Option(
+        None,
+        "--data-dir",
+        help="the stack's data dir: its credentials (created if missing) and access control list [DMP_COACH_DATA_DIR]",
+    ),
+    zenoh_user: Optional[str] = typer.Option(
+        None,
+        "--zenoh-user",
+        help="instead of the stack's credentials: one user, allowed everything [DMP_COACH_ZENOH_USER]",
+    ),
     zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help=_R["password"]),
     zenoh_password_file: Optional[Path] = typer.Option(None, "--zenoh-password-file", help=_R["password_file"]),
-    open_fabric: bool = typer.Option(False, "--open", help="no authentication, no access control: anyone who reaches the endpoint may do anything"),
+    open_fabric: bool = typer.Option(
+        False, "--open", help="no authentication, no access control: anyone who reaches the endpoint may do anything"
+    ),
     log_level: str = typer.Option("INFO", "--log-level"),
 ) -> None:
     """Run an in-process zenoh router (multicast scouting off; by default with the stack's
@@ -36,13 +48,22 @@ def router(
     from server.wire.fabric import Tls, run_router
     from server.settings import get_settings
 
-    settings = get_settings(zenoh_listen=listen, data_dir=data_dir, zenoh_user=zenoh_user,
-                            zenoh_password=zenoh_password, zenoh_password_file=zenoh_password_file)
+    settings = get_settings(
+        zenoh_listen=listen,
+        data_dir=data_dir,
+        zenoh_user=zenoh_user,
+        zenoh_password=zenoh_password,
+        zenoh_password_file=zenoh_password_file,
+    )
     kwargs: dict = {}
     try:
         tls = Tls.from_settings(settings)
-        single = credential_for("router", user=settings.zenoh_user, password=settings.zenoh_password,
-                                password_file=settings.zenoh_password_file)
+        single = credential_for(
+            "router",
+            user=settings.zenoh_user,
+            password=settings.zenoh_password,
+            password_file=settings.zenoh_password_file,
+        )
         if single is not None and open_fabric:
             raise CredentialsError("--open and --zenoh-user exclude each other")
         if single is not None:
@@ -59,23 +80,49 @@ def router(
     try:
         run_router(settings.zenoh_listen, tls=tls, **kwargs)
     except Exception as exc:
-        typer.echo(f"error: cannot start the zenoh router on {settings.zenoh_listen}: {str(exc).splitlines()[0]}", err=True)
+        typer.echo(
+            f"error: cannot start the zenoh router on {settings.zenoh_listen}: {str(exc).splitlines()[0]}", err=True
+        )
         raise typer.Exit(1)
 
 
 def service(
-    connect: Optional[str] = typer.Option(None, "--connect", help="zenoh endpoint(s), comma-separated [DMP_COACH_ZENOH_CONNECT]"),
-    data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="directory of the SQLite database and of the stack's credentials [DMP_COACH_DATA_DIR]"),
-    store: Optional[str] = typer.Option(None, "--store", help="the store: 'sqlite' (DATA_DIR/dmp-coach.sqlite3) or a postgresql://[user@]host[:port]/dbname URL, a fleet's shared database (docs/store.md) [DMP_COACH_STORE, sqlite]"),
-    service_id: Optional[str] = typer.Option(None, "--service-id", help="service id on the fabric [DMP_COACH_SERVICE_ID, main]"),
-    meshcat: Optional[bool] = typer.Option(None, "--meshcat/--no-meshcat", help="draw each session in Meshcat [DMP_COACH_MESHCAT_ENABLED]"),
+    connect: Optional[str] = typer.Option(
+        None, "--connect", help="zenoh endpoint(s), comma-separated [DMP_COACH_ZENOH_CONNECT]"
+    ),
+    data_dir: Optional[Path] = typer.Option(
+        None, "--data-dir", help="directory of the SQLite database and of the stack's credentials [DMP_COACH_DATA_DIR]"
+    ),
+    store: Optional[str] = typer.Option(
+        None,
+        "--store",
+        help="the store: 'sqlite' (DATA_DIR/dmp-coach.sqlite3) or a postgresql://[user@]host[:port]/dbname URL, a fleet's shared database (docs/store.md) [DMP_COACH_STORE, sqlite]",
+    ),
+    service_id: Optional[str] = typer.Option(
+        None, "--service-id", help="service id on the fabric [DMP_COACH_SERVICE_ID, main]"
+    ),
+    meshcat: Optional[bool] = typer.Option(
+        None, "--meshcat/--no-meshcat", help="draw each session in Meshcat [DMP_COACH_MESHCAT_ENABLED]"
+    ),
     meshcat_host: Optional[str] = typer.Option(None, "--meshcat-host", help="Meshcat bind address [127.0.0.1]"),
-    meshcat_port: Optional[int] = typer.Option(None, "--meshcat-port", help="Meshcat port of the first session, the next ones count up from it [7000]", **PORT),
+    meshcat_port: Optional[int] = typer.Option(
+        None, "--meshcat-port", help="Meshcat port of the first session, the next ones count up from it [7000]", **PORT
+    ),
     zenoh_user: Optional[str] = typer.Option(None, "--zenoh-user", help=_S["user"]),
     zenoh_password: Optional[str] = typer.Option(None, "--zenoh-password", help=_S["password"]),
     zenoh_password_file: Optional[Path] = typer.Option(None, "--zenoh-password-file", help=_S["password_file"]),
-    realtime_priority: Optional[int] = typer.Option(None, "--realtime-priority", min=0, max=99, help="SCHED_FIFO priority of the control thread if allowed (root / CAP_SYS_NICE; the service's other threads then run at SCHED_FIFO 1), 0 = normal [DMP_COACH_REALTIME_PRIORITY, 50]"),
-    record: Optional[bool] = typer.Option(None, "--record/--no-record", help="record every session to MCAP in DATA_DIR/recordings [DMP_COACH_RECORD_SESSIONS, on]"),
+    realtime_priority: Optional[int] = typer.Option(
+        None,
+        "--realtime-priority",
+        min=0,
+        max=99,
+        help="SCHED_FIFO priority of the control thread if allowed (root / CAP_SYS_NICE; the service's other threads then run at SCHED_FIFO 1), 0 = normal [DMP_COACH_REALTIME_PRIORITY, 50]",
+    ),
+    record: Optional[bool] = typer.Option(
+        None,
+        "--record/--no-record",
+        help="record every session to MCAP in DATA_DIR/recordings [DMP_COACH_RECORD_SESSIONS, on]",
+    ),
     log_level: str = typer.Option("INFO", "--log-level"),
 ) -> None:
     """Run the coaching service: one 500 Hz coaching session per robot, RPC for the API."""
@@ -110,8 +157,9 @@ def service(
 
     zsession = None
     try:
-        zsession = open_session(settings.zenoh_connect, user=cred.user if cred else None,
-                                password=cred.password if cred else None, tls=tls)
+        zsession = open_session(
+            settings.zenoh_connect, user=cred.user if cred else None, password=cred.password if cred else None, tls=tls
+        )
         host = SessionsHost(
             settings.zenoh_connect,
             settings.data_dir,

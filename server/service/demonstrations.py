@@ -72,9 +72,12 @@ RpcError = StepError
 def robot_facts(model: str) -> dict:
     """Joint kinds and units, reach and kind of robot ``model`` (a model loaded once per process)."""
     robot = load_robot(model)
-    return {"kind": "builtin" if model.partition("#")[0] in ROBOT_NAMES else "urdf",
-            "joint_kinds": list(robot.joint_kinds), "joint_units": list(robot.joint_units),
-            "reach": float(robot.reach)}  # fmt: skip
+    return {
+        "kind": "builtin" if model.partition("#")[0] in ROBOT_NAMES else "urdf",
+        "joint_kinds": list(robot.joint_kinds),
+        "joint_units": list(robot.joint_units),
+        "reach": float(robot.reach),
+    }
 
 
 def robot_entry(model: str) -> dict:
@@ -84,7 +87,10 @@ def robot_entry(model: str) -> dict:
         facts = robot_facts(model)
     except RobotError as exc:  # a model this service cannot load: no facts, the paper's humanoid values
         log.debug("robot model %s: %s", model, exc)
-        return {"paper_coupling": asdict(coupling_defaults(model)), "coupling_defaults": asdict(coupling_defaults(model))}
+        return {
+            "paper_coupling": asdict(coupling_defaults(model)),
+            "coupling_defaults": asdict(coupling_defaults(model)),
+        }
     coupling = asdict(coupling_defaults(model, facts["reach"]))
     return {**facts, "paper_coupling": coupling, "coupling_defaults": coupling}
 
@@ -95,8 +101,9 @@ def active_joints(joint_names: list[str], joints) -> list[str] | None:
         return None
     unknown = [j for j in joints if j not in joint_names]
     if unknown:
-        raise RpcError(422, f"the robot has no joint {', '.join(map(repr, unknown))}; its joints: "
-                            f"{', '.join(joint_names)}")  # fmt: skip
+        raise RpcError(
+            422, f"the robot has no joint {', '.join(map(repr, unknown))}; its joints: {', '.join(joint_names)}"
+        )
     if len(set(joints)) != len(joints):
         raise RpcError(422, f"joints named twice in {list(joints)}")
     chosen = [j for j in joint_names if j in joints]
@@ -128,8 +135,11 @@ class StateTap:
                     raise ValueError("not the robot's")
                 msg = orjson.loads(data)
                 t, q, qd, seq = float(msg["t"]), msg["q"], msg["qd"], int(msg["seq"])
-                if len(q) != self.n_joints or len(qd) != self.n_joints or \
-                        not math.isfinite(t + math.fsum(q) + math.fsum(qd)):  # fmt: skip
+                if (
+                    len(q) != self.n_joints
+                    or len(qd) != self.n_joints
+                    or not math.isfinite(t + math.fsum(q) + math.fsum(qd))
+                ):
                     raise ValueError("bad state")
             except (ValueError, TypeError, KeyError):
                 self.dropped += 1
@@ -185,8 +195,11 @@ def record_states(host, rid: str, info, duration_s: float) -> tuple[np.ndarray, 
             time.sleep(TAP_POLL_S)
             states += tap.take()
             if rid not in host.alive:
-                raise RpcError(409, f"robot {rid} left the fabric during the recording (after {len(states)} "
-                                    f"states): nothing was stored; record again once it is back")  # fmt: skip
+                raise RpcError(
+                    409,
+                    f"robot {rid} left the fabric during the recording (after {len(states)} "
+                    f"states): nothing was stored; record again once it is back",
+                )
         states += tap.take()
     finally:
         tap.close()
@@ -195,8 +208,11 @@ def record_states(host, rid: str, info, duration_s: float) -> tuple[np.ndarray, 
     if len(states) < 2:
         raise RpcError(409, f"robot {rid} sent {len(states)} joint states in {duration_s:g} s: is it publishing?")
     states.sort(key=lambda s: s[3])  # by the robot's sequence number
-    return (np.array([s[0] for s in states]), np.array([s[1] for s in states], dtype=float),
-            np.array([s[3] for s in states]))  # fmt: skip
+    return (
+        np.array([s[0] for s in states]),
+        np.array([s[1] for s in states], dtype=float),
+        np.array([s[3] for s in states]),
+    )
 
 
 def _require_motion(q: np.ndarray, joint_names: list[str], active: list[str] | None) -> None:
@@ -204,9 +220,12 @@ def _require_motion(q: np.ndarray, joint_names: list[str], active: list[str] | N
     cols = [joint_names.index(j) for j in active] if active else list(range(len(joint_names)))
     span = np.ptp(q[:, cols], axis=0)
     if np.all(span <= STILL_JOINT * np.maximum(1.0, np.abs(q[:, cols]).max(axis=0))):
-        raise RpcError(422, f"the robot never moves (no joint that takes part changed: "
-                            f"{', '.join(joint_names[c] for c in cols[:4])}{', ...' if len(cols) > 4 else ''}): "
-                            f"move the arm while it records, or check that its joint states arrive")  # fmt: skip
+        raise RpcError(
+            422,
+            f"the robot never moves (no joint that takes part changed: "
+            f"{', '.join(joint_names[c] for c in cols[:4])}{', ...' if len(cols) > 4 else ''}): "
+            f"move the arm while it records, or check that its joint states arrive",
+        )
 
 
 def _regular(t: np.ndarray, q: np.ndarray, seq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -222,21 +241,26 @@ def _regular(t: np.ndarray, q: np.ndarray, seq: np.ndarray) -> tuple[np.ndarray,
     long = np.diff(t) > max(MAX_GAP * step, LIVE_GAP_S)
     if np.any(long) or np.any(np.diff(t) <= 0):
         i = int(np.argmax(long | (np.diff(t) <= 0)))
-        raise RpcError(422, f"the recording has a gap at t = {t[i] - t[0]:.3f} s ({int(lost[i])} states lost, "
-                            f"{t[i + 1] - t[i]:.3f} s without a state; the robot's step is {step:.4f} s): the robot "
-                            f"or the network stalled; record again")  # fmt: skip
+        raise RpcError(
+            422,
+            f"the recording has a gap at t = {t[i] - t[0]:.3f} s ({int(lost[i])} states lost, "
+            f"{t[i + 1] - t[i]:.3f} s without a state; the robot's step is {step:.4f} s): the robot "
+            f"or the network stalled; record again",
+        )
     grid = t[0] + step * np.arange(int((t[-1] - t[0]) / step) + 1)
     return grid - t[0], np.column_stack([np.interp(grid, t, q[:, j]) for j in range(q.shape[1])])
 
 
 # ----------------------------------------------------------------------- storing
-def _extract(time_s, positions, joint_names: list[str], active: list[str] | None,
-             frequency_hz: float | None) -> tuple[Demonstration, float, float]:
+def _extract(
+    time_s, positions, joint_names: list[str], active: list[str] | None, frequency_hz: float | None
+) -> tuple[Demonstration, float, float]:
     """The checked demonstration, its frequency (Hz) and whole periods; 422 naming the problem."""
     cols = list(range(len(joint_names))) if active is None else [joint_names.index(j) for j in active]
     try:
-        demo = demonstration_from_samples(time_s, positions, frequency_hz=frequency_hz, joint_names=joint_names,
-                                          active=cols)  # fmt: skip
+        demo = demonstration_from_samples(
+            time_s, positions, frequency_hz=frequency_hz, joint_names=joint_names, active=cols
+        )
         pattern = fit_pattern(Demonstration(demo.time, demo.positions[:, cols], frequency_hz), 12)
     except DemonstrationError as exc:
         raise RpcError(422, str(exc)) from None
@@ -245,12 +269,25 @@ def _extract(time_s, positions, joint_names: list[str], active: list[str] | None
 
 def _store(host, rid: str, info, demo: Demonstration, meta: dict) -> dict:
     facts = robot_facts(info.model)
-    row = DemonstrationRow(id=new_id("d"), robot_id=rid, model=info.model, time=demo.time,
-                           positions=demo.positions, created_at=time.time(),
-                           meta={"joint_names": list(info.joint_names), "joint_units": facts["joint_units"], **meta})
+    row = DemonstrationRow(
+        id=new_id("d"),
+        robot_id=rid,
+        model=info.model,
+        time=demo.time,
+        positions=demo.positions,
+        created_at=time.time(),
+        meta={"joint_names": list(info.joint_names), "joint_units": facts["joint_units"], **meta},
+    )
     add_demonstration(host.store, row)
-    log.info("demonstration %s stored for robot %s: %d samples, %.3g Hz, %.2f periods (%s)", row.id, rid,
-             demo.n_samples, meta["frequency_hz"], meta["periods"], meta["source"])  # fmt: skip
+    log.info(
+        "demonstration %s stored for robot %s: %d samples, %.3g Hz, %.2f periods (%s)",
+        row.id,
+        rid,
+        demo.n_samples,
+        meta["frequency_hz"],
+        meta["periods"],
+        meta["source"],
+    )
     return row.summary()
 
 
@@ -270,14 +307,30 @@ def create(host, rid: str, body: DemonstrationUpload, decimated: int = 1) -> dic
         raise RpcError(422, f"time has {len(body.time)} samples but positions has {len(positions)} rows")
     bad = next((i for i, row in enumerate(positions) if len(row) != info.n_joints), None)
     if bad is not None:
-        raise RpcError(422, f"positions row {bad} has {len(positions[bad])} joints; robot {rid} ({info.model}) has "
-                            f"{info.n_joints}: {', '.join(info.joint_names)}")  # fmt: skip
+        raise RpcError(
+            422,
+            f"positions row {bad} has {len(positions[bad])} joints; robot {rid} ({info.model}) has "
+            f"{info.n_joints}: {', '.join(info.joint_names)}",
+        )
     active = active_joints(info.joint_names, body.joints or info.active_joints)
-    demo, frequency, periods = _extract(np.array(body.time), np.array(positions), info.joint_names, active,
-                                        body.frequency_hz)  # fmt: skip
-    return _store(host, rid, info, demo, {"name": body.name or "upload", "active_joints": active,
-                                          "frequency_hz": frequency, "frequency_given": body.frequency_hz is not None,
-                                          "periods": periods, "source": "upload", "decimated": int(decimated)})
+    demo, frequency, periods = _extract(
+        np.array(body.time), np.array(positions), info.joint_names, active, body.frequency_hz
+    )
+    return _store(
+        host,
+        rid,
+        info,
+        demo,
+        {
+            "name": body.name or "upload",
+            "active_joints": active,
+            "frequency_hz": frequency,
+            "frequency_given": body.frequency_hz is not None,
+            "periods": periods,
+            "source": "upload",
+            "decimated": int(decimated),
+        },
+    )
 
 
 def record(host, rid: str, body: DemonstrationRecord) -> dict:
@@ -288,10 +341,20 @@ def record(host, rid: str, body: DemonstrationRecord) -> dict:
     _require_motion(q, info.joint_names, active)
     t, q = _regular(t, q, seq)
     demo, frequency, periods = _extract(t, q, info.joint_names, active, body.frequency_hz)
-    return _store(host, rid, info, demo, {"name": body.name or f"recorded {time.strftime('%Y-%m-%d %H:%M:%S')}",
-                                          "active_joints": active, "frequency_hz": frequency,
-                                          "frequency_given": body.frequency_hz is not None, "periods": periods,
-                                          "source": "recorded"})  # fmt: skip
+    return _store(
+        host,
+        rid,
+        info,
+        demo,
+        {
+            "name": body.name or f"recorded {time.strftime('%Y-%m-%d %H:%M:%S')}",
+            "active_joints": active,
+            "frequency_hz": frequency,
+            "frequency_given": body.frequency_hz is not None,
+            "periods": periods,
+            "source": "recorded",
+        },
+    )
 
 
 def _get(host, rid, did) -> DemonstrationRow:
@@ -311,8 +374,12 @@ def details(host, rid: str, did: str) -> dict:
     """One demonstration with its samples, at most ``PLOT_SAMPLES`` of them (every k-th)."""
     row = _get(host, rid, did)
     step = max(1, -(-row.time.shape[0] // PLOT_SAMPLES))
-    return {**row.summary(), "plot_step": step, "time": row.time[::step].tolist(),
-            "positions": row.positions[::step].tolist()}  # fmt: skip
+    return {
+        **row.summary(),
+        "plot_step": step,
+        "time": row.time[::step].tolist(),
+        "positions": row.positions[::step].tolist(),
+    }
 
 
 def delete(host, rid: str, did: str) -> dict:
@@ -375,11 +442,14 @@ def session_plan(host, rid: str, info, robot, req) -> dict:
     if req.demonstration_id is not None:
         row = _get(host, rid, req.demonstration_id)
         if row.model != info.model:
-            raise RpcError(409, f"demonstration {row.id} was made for robot model {row.model}; robot {rid} is "
-                                f"{info.model}")  # fmt: skip
+            raise RpcError(
+                409, f"demonstration {row.id} was made for robot model {row.model}; robot {rid} is {info.model}"
+            )
         if list(row.meta.get("joint_names", [])) != list(info.joint_names):
-            raise RpcError(409, f"demonstration {row.id} has joints {row.meta.get('joint_names')}; robot {rid} has "
-                                f"{info.joint_names}")  # fmt: skip
+            raise RpcError(
+                409,
+                f"demonstration {row.id} has joints {row.meta.get('joint_names')}; robot {rid} has {info.joint_names}",
+            )
         plan["demonstration_id"] = row.id
     elif q is not None:
         idx = [info.joint_names.index(j) for j in joints] if joints else list(range(info.n_joints))

@@ -60,7 +60,6 @@ WEIGHT_CHANGES = frozenset({"coaching_stop", "undo", "redo", "load"})
 QUERY_WORKERS = 8
 
 
-
 class SessionsHost:
     """All sessions of one service on one zenoh session.
 
@@ -76,11 +75,26 @@ class SessionsHost:
     realtime_priority : SCHED_FIFO priority of the scheduler thread when allowed (0: never)
     """
 
-    def __init__(self, connect, data_dir, *, service_id: str = "main", meshcat: bool = False,
-                 meshcat_host: str = "127.0.0.1", meshcat_port: int | None = None, user: str | None = None,
-                 password: str | None = None, control_period: float = 0.002, gesture_timeout: float = 0.2,
-                 mode: str = "client", zsession=None, record: bool = True, realtime_priority: int = 0,
-                 clock=time.monotonic, store: str | None = None):  # fmt: skip
+    def __init__(
+        self,
+        connect,
+        data_dir,
+        *,
+        service_id: str = "main",
+        meshcat: bool = False,
+        meshcat_host: str = "127.0.0.1",
+        meshcat_port: int | None = None,
+        user: str | None = None,
+        password: str | None = None,
+        control_period: float = 0.002,
+        gesture_timeout: float = 0.2,
+        mode: str = "client",
+        zsession=None,
+        record: bool = True,
+        realtime_priority: int = 0,
+        clock=time.monotonic,
+        store: str | None = None,
+    ):
         from server.wire.fabric import open_session
 
         self.service_id = keys.check_id(service_id)
@@ -102,8 +116,9 @@ class SessionsHost:
         self.scheduler = Scheduler(self.control_period, clock=clock, realtime_priority=realtime_priority)
         self.gc_pauses = GcPauses()
         self._own_zsession = zsession is None
-        self.zsession = zsession if zsession is not None else open_session(connect, mode=mode, user=user,
-                                                                            password=password)  # fmt: skip
+        self.zsession = (
+            zsession if zsession is not None else open_session(connect, mode=mode, user=user, password=password)
+        )
         self.sessions: dict[str, Session] = {}  # by session id
         self.by_robot: dict[str, Session] = {}
         #: stored sessions that could not be restored, by id (health, API; their robot stays theirs)
@@ -155,8 +170,9 @@ class SessionsHost:
                 if port not in self._meshcat_ports_claimed:
                     self._meshcat_ports_claimed.add(port)
                     return port
-        log.warning("all %d meshcat ports from %s are taken: the viewer picks a free port", MESHCAT_PORTS,
-                    self.meshcat_port)  # fmt: skip
+        log.warning(
+            "all %d meshcat ports from %s are taken: the viewer picks a free port", MESHCAT_PORTS, self.meshcat_port
+        )
         return None
 
     def release_meshcat_port(self, port: int | None) -> None:
@@ -223,8 +239,9 @@ class SessionsHost:
         self.gc_pauses.install()  # the collections of the running service, not of its start-up
         self.scheduler.start()
         self._token = z.liveliness().declare_token(keys.alive_service(self.service_id))
-        log.info("service %s up: %d session(s) restored, data in %s", self.service_id, len(self.sessions),
-                 self.data_dir)  # fmt: skip
+        log.info(
+            "service %s up: %d session(s) restored, data in %s", self.service_id, len(self.sessions), self.data_dir
+        )
 
     def close(self) -> None:
         self._stop.set()
@@ -256,8 +273,16 @@ class SessionsHost:
 
     # ------------------------------------------------------------------ sessions on the fabric
     def _build(self, row: SessionRow, steps: list, undone: list = (), robot=None) -> Session:
-        return Session(row, steps, self.store, self.scheduler.lock, control_period=self.control_period,
-                       gesture_timeout=self.gesture_timeout, undone=undone, robot=robot)  # fmt: skip
+        return Session(
+            row,
+            steps,
+            self.store,
+            self.scheduler.lock,
+            control_period=self.control_period,
+            gesture_timeout=self.gesture_timeout,
+            undone=undone,
+            robot=robot,
+        )
 
     def _attach(self, s: Session) -> None:
         """Declare the session's publishers and state subscriber, start recording and its viewer,
@@ -278,13 +303,19 @@ class SessionsHost:
                 from server.recording.recorder import SessionRecorder
 
                 rt.recorder = SessionRecorder(
-                    self.data_dir / "recordings", s.id,
-                    robot={"robot_id": s.robot_id, "model": s.model, "n_joints": len(s.joint_names),
-                           "joint_names": list(s.joint_names), "active_joints": s.active_joints,
-                           "task_dim": s.task_dim},
+                    self.data_dir / "recordings",
+                    s.id,
+                    robot={
+                        "robot_id": s.robot_id,
+                        "model": s.model,
+                        "n_joints": len(s.joint_names),
+                        "joint_names": list(s.joint_names),
+                        "active_joints": s.active_joints,
+                        "task_dim": s.task_dim,
+                    },
                     encode_in_writer=False,  # the scheduler encodes in its slack (scheduler.py)
                     configuration=s.recording_configuration("start"),
-                )  # fmt: skip
+                )
             except Exception as exc:
                 log.warning("session %s: recording unavailable, going on without it: %s", s.id, exc)
         if self.meshcat:
@@ -316,8 +347,15 @@ class SessionsHost:
             try:
                 s = self._build(row, self.store.steps(row.id), self.store.redo_stack(row.id))
             except Exception as exc:
-                self._not_restored({"session_id": row.id, "robot_id": row.robot_id, "model": row.model,
-                                    "token_hash": row.token_hash, "error": f"{type(exc).__name__}: {exc}"})
+                self._not_restored(
+                    {
+                        "session_id": row.id,
+                        "robot_id": row.robot_id,
+                        "model": row.model,
+                        "token_hash": row.token_hash,
+                        "error": f"{type(exc).__name__}: {exc}",
+                    }
+                )
                 continue
             s.runtime.robot_status = "gone"  # until its liveliness token is seen
             self.sessions[s.id] = s
@@ -328,8 +366,9 @@ class SessionsHost:
         """Keep a stored session that cannot run: shown in health and by the API, and its robot
         refused to new sessions until it is deleted (docs/store.md)."""
         entry["error"] = str(entry["error"])[:300]
-        log.error("session %s (robot %s) could not be restored: %s", entry["session_id"], entry["robot_id"],
-                  entry["error"])  # fmt: skip
+        log.error(
+            "session %s (robot %s) could not be restored: %s", entry["session_id"], entry["robot_id"], entry["error"]
+        )
         self.unrestored[entry["session_id"]] = entry
 
     def unrestored_public(self) -> list[dict]:
@@ -347,9 +386,12 @@ class SessionsHost:
                 raise RpcError(409, f"robot {rid} already has a session ({self.by_robot[rid].id})")
             for e in list(self.unrestored.values()):
                 if e["robot_id"] == rid:
-                    raise RpcError(409, f"robot {rid} has a stored session ({e['session_id']}) that could not be "
-                                        f"restored ({e['error']}); delete it with its coach token, or restore the "
-                                        f"database (docs/store.md)")  # fmt: skip
+                    raise RpcError(
+                        409,
+                        f"robot {rid} has a stored session ({e['session_id']}) that could not be "
+                        f"restored ({e['error']}); delete it with its coach token, or restore the "
+                        f"database (docs/store.md)",
+                    )
             if rid not in self.alive:
                 raise RpcError(404, f"robot {rid} is not on the fabric (no liveliness token)")
             info = self.robot_info(rid)
@@ -358,8 +400,9 @@ class SessionsHost:
             except RobotError as exc:
                 raise RpcError(422, f"robot model {info.model!r} cannot be loaded here: {exc}") from None
             if robot.n_joints != info.n_joints:
-                raise RpcError(409, f"robot {rid} reports {info.n_joints} joints, model {info.model} has "
-                                    f"{robot.n_joints}")  # fmt: skip
+                raise RpcError(
+                    409, f"robot {rid} reports {info.n_joints} joints, model {info.model} has {robot.n_joints}"
+                )
             params = {
                 "learner": req.learner,
                 "coupling": req.coupling.model_dump(exclude_none=True) if req.coupling else {},
@@ -376,9 +419,19 @@ class SessionsHost:
                 behaviour_id = b.id
             token = secrets.token_urlsafe(24)
             now = time.time()
-            row = SessionRow(id=new_id("s"), robot_id=rid, model=info.model, params=params,
-                             token_hash=hash_token(token), created_at=now, updated_at=now, coached_weights=coached,
-                             pattern="coached", behaviour_id=behaviour_id, calibration=None)  # fmt: skip
+            row = SessionRow(
+                id=new_id("s"),
+                robot_id=rid,
+                model=info.model,
+                params=params,
+                token_hash=hash_token(token),
+                created_at=now,
+                updated_at=now,
+                coached_weights=coached,
+                pattern="coached",
+                behaviour_id=behaviour_id,
+                calibration=None,
+            )
             try:
                 s = self._build(row, [], robot=robot)
             except ValueError as exc:  # e.g. a model whose limits the limiter cannot work with
@@ -386,8 +439,9 @@ class SessionsHost:
             except RpcError:
                 raise
             except Exception as exc:  # e.g. Pinocchio refusing a narrowed model: never a 500
-                raise RpcError(422, f"robot {rid} ({info.model}) cannot be coached: {type(exc).__name__}: "
-                                    f"{exc}") from None
+                raise RpcError(
+                    422, f"robot {rid} ({info.model}) cannot be coached: {type(exc).__name__}: {exc}"
+                ) from None
             row.coached_weights = s.steps.coached_weights.tolist()
             self.store.save_session(row)
             s.runtime.robot_status = "waiting" if rid in self.alive else "gone"
@@ -506,13 +560,24 @@ class SessionsHost:
             if info is None:
                 self._refresh_info(rid)
                 if s is not None:
-                    entry.update(model=s.model, n_joints=s.n_joints, joint_names=list(s.robot.joint_names),
-                                 paper_coupling=asdict(paper_coupling(s.model)))  # fmt: skip
+                    entry.update(
+                        model=s.model,
+                        n_joints=s.n_joints,
+                        joint_names=list(s.robot.joint_names),
+                        paper_coupling=asdict(paper_coupling(s.model)),
+                    )
                 out.append(entry)
                 continue
-            entry.update(model=info.model, n_joints=info.n_joints, joint_names=info.joint_names, lower=info.lower,
-                         upper=info.upper, velocity_limit=info.velocity_limit, active_joints=info.active_joints,
-                         **demonstrations.robot_entry(info.model))  # fmt: skip
+            entry.update(
+                model=info.model,
+                n_joints=info.n_joints,
+                joint_names=info.joint_names,
+                lower=info.lower,
+                upper=info.upper,
+                velocity_limit=info.velocity_limit,
+                active_joints=info.active_joints,
+                **demonstrations.robot_entry(info.model),
+            )
             if info.link is not None:  # a driven (ROS 2) robot: its link as of the last info query
                 entry["link"] = info.link.model_dump()
                 self._refresh_info(rid)  # in the background: fresh figures for the next listing

@@ -54,8 +54,11 @@ def _session(host: SessionsHost, args: dict) -> Session:
     if s is None:
         lost = host.unrestored.get(sid)
         if lost is not None:  # stored, not running: say why instead of "unknown"
-            raise RpcError(409, f"session {sid} (robot {lost['robot_id']}) could not be restored at the service's "
-                                f"start: {lost['error']}; only deleting it is possible (docs/store.md)")  # fmt: skip
+            raise RpcError(
+                409,
+                f"session {sid} (robot {lost['robot_id']}) could not be restored at the service's "
+                f"start: {lost['error']}; only deleting it is possible (docs/store.md)",
+            )
         raise RpcError(404, f"unknown session {sid}")
     return s
 
@@ -157,8 +160,13 @@ def _undo_redo(action: str) -> Callable:
 
 def _path(host, s, args, token):
     original, current = s.paths()
-    return 200, {"session_id": s.id, "original": original.tolist(), "current": current.tolist(),
-                 "pattern": s.steps.pattern, "samples": original.shape[0]}  # fmt: skip
+    return 200, {
+        "session_id": s.id,
+        "original": original.tolist(),
+        "current": current.tolist(),
+        "pattern": s.steps.pattern,
+        "samples": original.shape[0],
+    }
 
 
 def _weights(host, s, args, token):
@@ -171,8 +179,11 @@ def _calibration(host, s, args, token):
 
     req = _validated(CalibrationRequest, args.get("body"))
     try:
-        cal = fit_rigid_transform(np.array(req.sensor_points), np.array(req.robot_points),
-                                  max_rms_residual=get_settings().calibration_max_rms_m)
+        cal = fit_rigid_transform(
+            np.array(req.sensor_points),
+            np.array(req.robot_points),
+            max_rms_residual=get_settings().calibration_max_rms_m,
+        )
     except CalibrationError as exc:
         raise RpcError(422, str(exc)) from None
     s.set_calibration(cal)
@@ -199,8 +210,9 @@ def _demonstration(action: str) -> Callable:
     def handler(host, args, token):
         rid, did = args.get("robot_id"), args.get("demonstration_id")
         if action == "create":
-            return 201, demonstrations.create(host, rid, _validated(DemonstrationUpload, args.get("body")),
-                                              decimated=int(args.get("decimated") or 1))  # fmt: skip
+            return 201, demonstrations.create(
+                host, rid, _validated(DemonstrationUpload, args.get("body")), decimated=int(args.get("decimated") or 1)
+            )
         if action == "record":
             return 201, demonstrations.record(host, rid, _validated(DemonstrationRecord, args.get("body")))
         if action == "list":
@@ -250,11 +262,15 @@ def _kept_recording_delete(host, args, token):
         live = host.sessions.get(sid)
         expected = live.token_hash if live is not None else (host.unrestored.get(sid) or {}).get("token_hash")
     if not token:
-        raise RpcError(401, "this operation needs the coach token of the recording's session "
-                            "(Authorization: Bearer <token>)")  # fmt: skip
+        raise RpcError(
+            401, "this operation needs the coach token of the recording's session (Authorization: Bearer <token>)"
+        )
     if expected is None:
-        raise RpcError(403, f"no coach token is known for the kept recording of session {sid} (kept without "
-                            f"one): delete its files from the data dir's recordings/ by hand")  # fmt: skip
+        raise RpcError(
+            403,
+            f"no coach token is known for the kept recording of session {sid} (kept without "
+            f"one): delete its files from the data dir's recordings/ by hand",
+        )
     if not hmac.compare_digest(hash_token(token), expected):
         raise RpcError(403, "wrong coach token for this recording's session")
     return 200, host.kept.delete(sid)
@@ -309,10 +325,10 @@ def dispatch(host: SessionsHost, op: str, args: dict, token: str | None) -> tupl
     except RpcError as exc:
         sid = args.get("session_id")
         if op == "recording.get" and exc.status == 404 and isinstance(sid, str) and host.kept.has(sid):
-            raise RpcError(404, f"session {sid} has ended; its recording is kept: "
-                                f"GET /api/recordings/{sid}/recording.mcap") from None  # fmt: skip
+            raise RpcError(
+                404, f"session {sid} has ended; its recording is kept: GET /api/recordings/{sid}/recording.mcap"
+            ) from None
         raise
     if operation.token:
         s.check_token(token)
     return handler(host, s, args, token)
-

@@ -112,8 +112,19 @@ class SessionRuntime:
         unless it asked for another lease (``lease_ms``, up to 1 s).
     """
 
-    def __init__(self, session_id: str, robot_id: str, robot, loop, steps, lock, *, gesture_timeout: float,
-                 gesture_parameters, calibration=None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        session_id: str,
+        robot_id: str,
+        robot,
+        loop,
+        steps,
+        lock,
+        *,
+        gesture_timeout: float,
+        gesture_parameters,
+        calibration=None,
+    ) -> None:
         self.session_id = session_id
         self.robot_id = robot_id
         self.robot = robot
@@ -225,9 +236,18 @@ class SessionRuntime:
         lease_ms = getattr(gestures[-1], "lease_ms", None)  # the last acts (a release has none)
         lease = self.gesture_timeout if lease_ms is None else lease_ms / 1000.0
         now = time.monotonic()
-        item = QueuedGestures(pg=pg, hand=hand, o=None if pg is None else [float(v) for v in pg.origin],
-                              d=None if pg is None else [float(v) for v in pg.direction], seq=seq, received=now,
-                              source=source, n=len(gestures), hands=hands, lease=lease)  # fmt: skip
+        item = QueuedGestures(
+            pg=pg,
+            hand=hand,
+            o=None if pg is None else [float(v) for v in pg.origin],
+            d=None if pg is None else [float(v) for v in pg.direction],
+            seq=seq,
+            received=now,
+            source=source,
+            n=len(gestures),
+            hands=hands,
+            lease=lease,
+        )
         with self.lock:
             if len(self.inbox) == self.inbox.maxlen:  # the oldest batch makes room (dropped)
                 old = self.inbox[0]
@@ -436,12 +456,20 @@ class SessionRuntime:
             # the fields of CommandPayload, in its order
             # (orjson: the lists are the limiter's finite Python floats; a third faster than pydantic's)
             q_out, qd_out = (q, qd) if self._active is None else self._expand(q, qd)
-            command = orjson.dumps({"v": 1, "seq": self.cmd_seq, "t": now - self.t_start, "q": q_out,
-                                    "qd": qd_out, "gesture_seq": self.gesture_seq})  # fmt: skip
+            command = orjson.dumps(
+                {
+                    "v": 1,
+                    "seq": self.cmd_seq,
+                    "t": now - self.t_start,
+                    "q": q_out,
+                    "qd": qd_out,
+                    "gesture_seq": self.gesture_seq,
+                }
+            )
             self._last_q = q
             if self.cmd_seq % TELEMETRY_DECIMATION == 1:
                 if ticked and x_task is not None:  # the loop's x (task_dim entries): the rest does not move
-                    x = np.concatenate([x_task, self.last_x[len(x_task):]])
+                    x = np.concatenate([x_task, self.last_x[len(x_task) :]])
                 else:
                     x = np.asarray(self.robot.ee_position(self.last_q), dtype=float)
                 self.last_x = x  # replaced, never changed in place: other threads read it
@@ -462,18 +490,30 @@ class SessionRuntime:
     def _telemetry(self, now: float, q_list: list) -> bytes:
         """The encoded TelemetryPayload (fields in its order; checked by the protocol tests)."""
         st, steps, active = self.loop.state, self.steps, self.gesture_active
-        return to_json({
-            "v": 1, "session_id": self.session_id, "t": now - self.t_start, "tick": self.ticks,
-            "phase": float(st.phase), "omega": float(st.omega),
-            "c_y": _finite_list(st.coupling) if active else [0.0] * self.task_dim,
-            "s": float(st.gate) if active and math.isfinite(st.gate) else 0.0,
-            "active_hand": self.active_hand if active else None, "gesture_active": active,
-            "gesture_o": self.gesture_o if active else None, "gesture_d": self.gesture_d if active else None,
-            "gesture_seq": self.gesture_seq, "behaviour_version": steps.behaviour_version,
-            "q": q_list,  # the robot's joints (held ones too)
-            "x": _finite_list(self.last_x), "coaching": steps.coaching, "pattern": steps.pattern,
-            "robot": self.robot_status, "late_ticks": self.late_ticks,
-        })  # fmt: skip
+        return to_json(
+            {
+                "v": 1,
+                "session_id": self.session_id,
+                "t": now - self.t_start,
+                "tick": self.ticks,
+                "phase": float(st.phase),
+                "omega": float(st.omega),
+                "c_y": _finite_list(st.coupling) if active else [0.0] * self.task_dim,
+                "s": float(st.gate) if active and math.isfinite(st.gate) else 0.0,
+                "active_hand": self.active_hand if active else None,
+                "gesture_active": active,
+                "gesture_o": self.gesture_o if active else None,
+                "gesture_d": self.gesture_d if active else None,
+                "gesture_seq": self.gesture_seq,
+                "behaviour_version": steps.behaviour_version,
+                "q": q_list,  # the robot's joints (held ones too)
+                "x": _finite_list(self.last_x),
+                "coaching": steps.coaching,
+                "pattern": steps.pattern,
+                "robot": self.robot_status,
+                "late_ticks": self.late_ticks,
+            }
+        )
 
     def publish(self, command: bytes | None, telemetry: bytes | None) -> None:
         """Scheduler thread, without the lock: put what :meth:`finish` encoded."""

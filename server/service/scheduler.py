@@ -349,12 +349,15 @@ class Scheduler:
         """The loop's counters and what a session-tick costs (service-wide)."""
         s = self.loop.stats()
         n = max(self.session_ticks, 1)
-        s.update(sessions=sum(len(g.runtimes) for g in self.groups.values()), groups=len(self.groups),
-                 session_ticks=self.session_ticks,
-                 us_per_session_tick=1e6 * self.tick_busy_s / n if self.session_ticks else None,
-                 cpu_us_per_session_tick=1e6 * self.tick_cpu_s / n if self.session_ticks else None,
-                 stage_us_per_session_tick={k: 1e6 * v / n for k, v in self.stage_s.items()},
-                 stage_max_us={k: 1e6 * v for k, v in self.stage_max_s.items()})  # fmt: skip
+        s.update(
+            sessions=sum(len(g.runtimes) for g in self.groups.values()),
+            groups=len(self.groups),
+            session_ticks=self.session_ticks,
+            us_per_session_tick=1e6 * self.tick_busy_s / n if self.session_ticks else None,
+            cpu_us_per_session_tick=1e6 * self.tick_cpu_s / n if self.session_ticks else None,
+            stage_us_per_session_tick={k: 1e6 * v / n for k, v in self.stage_s.items()},
+            stage_max_us={k: 1e6 * v for k, v in self.stage_max_s.items()},
+        )
         return s
 
 
@@ -362,5 +365,6 @@ def _count_error(rt: SessionRuntime, exc: Exception) -> None:
     rt.counters["tick_errors"] += 1
     n = rt.counters["tick_errors"]
     if n <= 5 or n % 1000 == 0:
-        log.error("session %s: tick failed (%d so far): %s: %s", rt.session_id, n, type(exc).__name__, exc,
-                  exc_info=n == 1)  # fmt: skip
+        log.error(
+            "session %s: tick failed (%d so far): %s: %s", rt.session_id, n, type(exc).__name__, exc, exc_info=n == 1
+        )

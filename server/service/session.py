@@ -59,8 +59,9 @@ def engine_parameters(model: str, params: dict, control_period: float, reach: fl
     learning = LearningParameters()
     if params.get("learner"):
         learning = replace(learning, learner=params["learner"])
-    return EngineParameters(coupling=coupling, gesture=replace(GestureParameters(), **g), learning=learning,
-                            control_period=control_period)  # fmt: skip
+    return EngineParameters(
+        coupling=coupling, gesture=replace(GestureParameters(), **g), learning=learning, control_period=control_period
+    )
 
 
 class Session:
@@ -79,8 +80,18 @@ class Session:
         An already loaded instance of the session's model (the scheduler thread's).
     """
 
-    def __init__(self, row: SessionRow, steps: list, store, lock, *, control_period: float, gesture_timeout: float,
-                 undone: list = (), robot=None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        row: SessionRow,
+        steps: list,
+        store,
+        lock,
+        *,
+        control_period: float,
+        gesture_timeout: float,
+        undone: list = (),
+        robot=None,
+    ) -> None:
         self.id = row.id
         self.robot_id = row.robot_id
         self.model = row.model
@@ -108,14 +119,30 @@ class Session:
             coached = self.original_weights.copy()
         pattern = row.pattern if row.pattern in ("original", "coached") else "coached"
         # loaded weights are bounded before they play, so what is reported and saved is what plays
-        self.steps = StepMachine(self.id, self.loop, store, lock, steps=steps, undone=undone,
-                                 coached_weights=np.clip(coached, w_lo[:, None], w_hi[:, None]), pattern=pattern,
-                                 behaviour_id=row.behaviour_id,
-                                 bound=lambda w: np.clip(w, w_lo[:, None], w_hi[:, None]))  # fmt: skip
+        self.steps = StepMachine(
+            self.id,
+            self.loop,
+            store,
+            lock,
+            steps=steps,
+            undone=undone,
+            coached_weights=np.clip(coached, w_lo[:, None], w_hi[:, None]),
+            pattern=pattern,
+            behaviour_id=row.behaviour_id,
+            bound=lambda w: np.clip(w, w_lo[:, None], w_hi[:, None]),
+        )
         self.loop.weights = self.steps.coached_weights if pattern == "coached" else self.original_weights
-        self.runtime = SessionRuntime(self.id, self.robot_id, self.robot, self.loop, self.steps, lock,
-                                      gesture_timeout=gesture_timeout, gesture_parameters=self.engine_parameters.gesture,
-                                      calibration=Calibration.from_dict(row.calibration) if row.calibration else None)  # fmt: skip
+        self.runtime = SessionRuntime(
+            self.id,
+            self.robot_id,
+            self.robot,
+            self.loop,
+            self.steps,
+            lock,
+            gesture_timeout=gesture_timeout,
+            gesture_parameters=self.engine_parameters.gesture,
+            calibration=Calibration.from_dict(row.calibration) if row.calibration else None,
+        )
         self.runtime.limits = self.limits
         self.runtime.weight_bounds = (w_lo, w_hi)
         self.store = store
@@ -260,9 +287,13 @@ class Session:
                 "learner": self.engine_parameters.learning.learner,
                 "control_period": self.dt,
                 "gesture_timeout": rt.gesture_timeout,
-                "limits": {"lower": self.limits.lower.tolist(), "upper": self.limits.upper.tolist(),
-                           "velocity": self.limits.velocity.tolist(),
-                           "acceleration": self.limits.acceleration.tolist(), "jerk": self.limits.jerk.tolist()},
+                "limits": {
+                    "lower": self.limits.lower.tolist(),
+                    "upper": self.limits.upper.tolist(),
+                    "velocity": self.limits.velocity.tolist(),
+                    "acceleration": self.limits.acceleration.tolist(),
+                    "jerk": self.limits.jerk.tolist(),
+                },
             },
             meshcat_url=self.meshcat_url,
             recording=recording,

@@ -41,8 +41,17 @@ class StepError(Exception):
 
 
 class StepStore(Protocol):
-    def add_step(self, session_id: str, kind: str, weights_before, weights_after, started_at: float,
-                 finished_at: float, summary: dict, **session_fields) -> int: ...  # fmt: skip
+    def add_step(
+        self,
+        session_id: str,
+        kind: str,
+        weights_before,
+        weights_after,
+        started_at: float,
+        finished_at: float,
+        summary: dict,
+        **session_fields,
+    ) -> int: ...
 
     def undo_step(self, step_id: int, session_id: str, coached_weights, **session_fields) -> None: ...
 
@@ -71,9 +80,20 @@ class StepMachine:
         The saved behaviour the session's weights come from.
     """
 
-    def __init__(self, session_id: str, loop, store: StepStore, lock, *, steps=(), undone=(),
-                 coached_weights=None, pattern: str = "coached", behaviour_id: str | None = None,
-                 bound=None):  # fmt: skip
+    def __init__(
+        self,
+        session_id: str,
+        loop,
+        store: StepStore,
+        lock,
+        *,
+        steps=(),
+        undone=(),
+        coached_weights=None,
+        pattern: str = "coached",
+        behaviour_id: str | None = None,
+        bound=None,
+    ):
         self.session_id = session_id
         self.loop = loop
         self.store = store
@@ -162,11 +182,28 @@ class StepMachine:
     def _store_step(self, kind: str, before, after, started: float, summary: dict, **session_fields) -> StepRow:
         before_l, after_l = np.asarray(before).tolist(), np.asarray(after).tolist()
         finished = time.time()
-        step_id = self.store.add_step(self.session_id, kind, before_l, after_l, started, finished, summary,
-                                      coached_weights=after_l, **session_fields)  # fmt: skip
-        return StepRow(id=step_id, session_id=self.session_id, kind=kind, weights_before=before_l,
-                       weights_after=after_l, started_at=started, finished_at=finished, summary=summary,
-                       undone=False)  # fmt: skip
+        step_id = self.store.add_step(
+            self.session_id,
+            kind,
+            before_l,
+            after_l,
+            started,
+            finished,
+            summary,
+            coached_weights=after_l,
+            **session_fields,
+        )
+        return StepRow(
+            id=step_id,
+            session_id=self.session_id,
+            kind=kind,
+            weights_before=before_l,
+            weights_after=after_l,
+            started_at=started,
+            finished_at=finished,
+            summary=summary,
+            undone=False,
+        )
 
     def _push(self, step: StepRow, weights) -> None:
         """Under the lock: a new finished step (the redo stack is emptied)."""
@@ -247,8 +284,9 @@ class StepMachine:
                 before, previous = self.coached_weights.copy(), self.behaviour_id
             weights = self.bound(np.array(weights, dtype=float))
             summary = {"behaviour_id": behaviour_id, "previous_behaviour_id": previous}
-            step = self._store_step("load", before, weights, time.time(), summary, pattern="coached",
-                                    behaviour_id=behaviour_id)  # fmt: skip
+            step = self._store_step(
+                "load", before, weights, time.time(), summary, pattern="coached", behaviour_id=behaviour_id
+            )
             with self.lock:
                 self._push(step, weights)
                 self.pattern = "coached"

@@ -39,7 +39,7 @@ def parse_robots(text: str) -> dict[str, str]:
             continue
         rid, _, model = item.partition("=") if "=" in item.partition("urdf:")[0] else ("", "", item)
         if not rid:
-            stem = model[len("urdf:"):].partition("#")[0] if model.startswith("urdf:") else model
+            stem = model[len("urdf:") :].partition("#")[0] if model.startswith("urdf:") else model
             rid = re.sub(r"[^A-Za-z0-9_-]", "_", Path(stem).stem if model.startswith("urdf:") else stem)[:64]
         if model.partition("#")[0] not in ROBOT_NAMES and not model.startswith("urdf:"):
             raise ValueError(f"unknown robot {model!r}; known: {', '.join(ROBOT_NAMES)}, or urdf:PATH#FRAME")
@@ -57,9 +57,20 @@ def parse_robots(text: str) -> dict[str, str]:
     return robots
 
 
-def build_plan(*, data_dir: Path, api_port: int, zenoh_port: int, robots: list[str], meshcat: bool,
-               meshcat_port: int, service_id: str = "main", open_fabric: bool = False,
-               models: dict[str, str] | None = None, ros2_port: int | None = None, store: str | None = None):
+def build_plan(
+    *,
+    data_dir: Path,
+    api_port: int,
+    zenoh_port: int,
+    robots: list[str],
+    meshcat: bool,
+    meshcat_port: int,
+    service_id: str = "main",
+    open_fabric: bool = False,
+    models: dict[str, str] | None = None,
+    ros2_port: int | None = None,
+    store: str | None = None,
+):
     """The children of ``up``, in start order (a list of ``ChildSpec``).
 
     ``store`` (``up --store``): the service's store, None for the SQLite file in ``data_dir``;
@@ -90,14 +101,29 @@ def build_plan(*, data_dir: Path, api_port: int, zenoh_port: int, robots: list[s
     else:
         service.append("--no-meshcat")
     # the children's settings come from their flags and the data dir, not from this environment
-    clean = {"DMP_COACH_ZENOH_USER": "", "DMP_COACH_ZENOH_PASSWORD": "", "DMP_COACH_ZENOH_PASSWORD_FILE": "",
-             "DMP_COACH_DATA_DIR": str(data_dir)}
+    clean = {
+        "DMP_COACH_ZENOH_USER": "",
+        "DMP_COACH_ZENOH_PASSWORD": "",
+        "DMP_COACH_ZENOH_PASSWORD_FILE": "",
+        "DMP_COACH_DATA_DIR": str(data_dir),
+    }
     plan = [
-        ChildSpec("router", _dmp_coach("router", "--listen", endpoint, "--data-dir", str(data_dir),
-                                       *(["--open"] if open_fabric else [])), env=clean,
-                  ready=lambda: port_open(HOST, zenoh_port), ready_timeout=30, ready_line="zenoh router listening"),
-        ChildSpec("service", _dmp_coach(*service), env={**clean, "DMP_COACH_STORE": store or ""},
-                  ready_line=f"service {service_id} ready"),
+        ChildSpec(
+            "router",
+            _dmp_coach(
+                "router", "--listen", endpoint, "--data-dir", str(data_dir), *(["--open"] if open_fabric else [])
+            ),
+            env=clean,
+            ready=lambda: port_open(HOST, zenoh_port),
+            ready_timeout=30,
+            ready_line="zenoh router listening",
+        ),
+        ChildSpec(
+            "service",
+            _dmp_coach(*service),
+            env={**clean, "DMP_COACH_STORE": store or ""},
+            ready_line=f"service {service_id} ready",
+        ),
     ]
     if ros2_port is not None:
         plan += _ros2_children(robots, models or {}, endpoint, data_dir, ros2_port, clean)
@@ -105,14 +131,46 @@ def build_plan(*, data_dir: Path, api_port: int, zenoh_port: int, robots: list[s
     else:
         robots_simulated = robots
     for name in robots_simulated:  # robot ids; their model is ``models[name]`` (default: the id, a built-in name)
-        plan.append(ChildSpec(f"sim {name}", _dmp_coach("sim", "--robot", (models or {}).get(name, name), "--id", name,
-                                                         "--connect", endpoint, "--data-dir", str(data_dir)), env=clean,
-                              ready_line=f"robot {name} ("))
-    plan.append(ChildSpec("api", _dmp_coach("api", "--connect", endpoint, "--host", HOST,
-                                            "--port", str(api_port), "--service-id", service_id,
-                                            "--data-dir", str(data_dir)),
-                          env={**clean, "DMP_COACH_SUPERVISOR_STATUS": str(data_dir / STATUS_FILE)},
-                          ready=everything_up, ready_timeout=180, ready_line="Application startup complete"))
+        plan.append(
+            ChildSpec(
+                f"sim {name}",
+                _dmp_coach(
+                    "sim",
+                    "--robot",
+                    (models or {}).get(name, name),
+                    "--id",
+                    name,
+                    "--connect",
+                    endpoint,
+                    "--data-dir",
+                    str(data_dir),
+                ),
+                env=clean,
+                ready_line=f"robot {name} (",
+            )
+        )
+    plan.append(
+        ChildSpec(
+            "api",
+            _dmp_coach(
+                "api",
+                "--connect",
+                endpoint,
+                "--host",
+                HOST,
+                "--port",
+                str(api_port),
+                "--service-id",
+                service_id,
+                "--data-dir",
+                str(data_dir),
+            ),
+            env={**clean, "DMP_COACH_SUPERVISOR_STATUS": str(data_dir / STATUS_FILE)},
+            ready=everything_up,
+            ready_timeout=180,
+            ready_line="Application startup complete",
+        )
+    )
     return plan
 
 
@@ -124,43 +182,109 @@ def ros2_namespace(robot_id: str) -> str:
     return "/" + (ns if not ns[0].isdigit() else f"r_{ns}")
 
 
-def _ros2_children(robots: list[str], models: dict[str, str], endpoint: str, data_dir: Path, port: int,
-                   env: dict) -> list:
+def _ros2_children(
+    robots: list[str], models: dict[str, str], endpoint: str, data_dir: Path, port: int, env: dict
+) -> list:
     """``up --ros2``: the ROS 2 router, then per robot its simulated arm and its driver."""
     from server.stack.supervisor import ChildSpec, port_open
 
     ros_ep = f"tcp/{HOST}:{port}"
-    children = [ChildSpec("ros2 router", _dmp_coach("router", "--open", "--listen", ros_ep), env=env,
-                          ready=lambda: port_open(HOST, port), ready_timeout=30, ready_line="zenoh router listening")]
+    children = [
+        ChildSpec(
+            "ros2 router",
+            _dmp_coach("router", "--open", "--listen", ros_ep),
+            env=env,
+            ready=lambda: port_open(HOST, port),
+            ready_timeout=30,
+            ready_line="zenoh router listening",
+        )
+    ]
     for name in robots:
         ns = ros2_namespace(name)
-        children.append(ChildSpec(f"sim {name}", _dmp_coach("sim", "--ros2", "--robot", models.get(name, name), "--id", name,
-                                                             "--ros-connect", ros_ep, "--namespace", ns), env=env,
-                                  ready_line=f"ROS 2 arm {name} ("))
-        children.append(ChildSpec(f"ros2 {name}", _dmp_coach("ros2", "--robot-id", name, "--ros-connect", ros_ep,
-                                                              "--namespace", ns, "--connect", endpoint,
-                                                              "--data-dir", str(data_dir)), env=env,
-                                  ready_line=f"robot {name} ("))
+        children.append(
+            ChildSpec(
+                f"sim {name}",
+                _dmp_coach(
+                    "sim",
+                    "--ros2",
+                    "--robot",
+                    models.get(name, name),
+                    "--id",
+                    name,
+                    "--ros-connect",
+                    ros_ep,
+                    "--namespace",
+                    ns,
+                ),
+                env=env,
+                ready_line=f"ROS 2 arm {name} (",
+            )
+        )
+        children.append(
+            ChildSpec(
+                f"ros2 {name}",
+                _dmp_coach(
+                    "ros2",
+                    "--robot-id",
+                    name,
+                    "--ros-connect",
+                    ros_ep,
+                    "--namespace",
+                    ns,
+                    "--connect",
+                    endpoint,
+                    "--data-dir",
+                    str(data_dir),
+                ),
+                env=env,
+                ready_line=f"robot {name} (",
+            )
+        )
     return children
 
 
 def up(
-    data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="behaviours database and zenoh credentials (created at the first start) [DMP_COACH_DATA_DIR]"),
+    data_dir: Optional[Path] = typer.Option(
+        None,
+        "--data-dir",
+        help="behaviours database and zenoh credentials (created at the first start) [DMP_COACH_DATA_DIR]",
+    ),
     api_port: Optional[int] = typer.Option(None, "--api-port", help="API and dashboard port [8000]", min=1, max=65535),
     zenoh_port: Optional[int] = typer.Option(None, "--zenoh-port", help="zenoh router port [7447]", min=1, max=65535),
-    robots: Optional[str] = typer.Option(None, "--robots", help="robots to simulate, comma-separated: built-in names, urdf:PATH#FRAME (id: the file's stem) or ID=MODEL \\[planar3,talos_left_arm]"),
+    robots: Optional[str] = typer.Option(
+        None,
+        "--robots",
+        help="robots to simulate, comma-separated: built-in names, urdf:PATH#FRAME (id: the file's stem) or ID=MODEL \\[planar3,talos_left_arm]",
+    ),
     no_meshcat: bool = typer.Option(False, "--no-meshcat", help="do not start Meshcat viewers"),
-    meshcat_port: Optional[int] = typer.Option(None, "--meshcat-port", help="first Meshcat port (one per session) [7000]", min=1, max=65535),
-    ros2: bool = typer.Option(False, "--ros2", help="the robots ROS 2-style: a ROS 2 zenoh router, each robot a simulated ros2_control arm on it and a `dmp-coach ros2` driver (docs/ros2.md)"),
-    ros2_port: int = typer.Option(7448, "--ros2-port", help="with --ros2: the ROS 2 router's port (rmw_zenohd's default 7447 is the coach router's)", min=1, max=65535),
-    store: Optional[str] = typer.Option(None, "--store", help="the service's store: 'sqlite' (DATA_DIR/dmp-coach.sqlite3) or a postgresql://[user@]host[:port]/dbname URL (docs/store.md) [DMP_COACH_STORE, sqlite]"),
+    meshcat_port: Optional[int] = typer.Option(
+        None, "--meshcat-port", help="first Meshcat port (one per session) [7000]", min=1, max=65535
+    ),
+    ros2: bool = typer.Option(
+        False,
+        "--ros2",
+        help="the robots ROS 2-style: a ROS 2 zenoh router, each robot a simulated ros2_control arm on it and a `dmp-coach ros2` driver (docs/ros2.md)",
+    ),
+    ros2_port: int = typer.Option(
+        7448,
+        "--ros2-port",
+        help="with --ros2: the ROS 2 router's port (rmw_zenohd's default 7447 is the coach router's)",
+        min=1,
+        max=65535,
+    ),
+    store: Optional[str] = typer.Option(
+        None,
+        "--store",
+        help="the service's store: 'sqlite' (DATA_DIR/dmp-coach.sqlite3) or a postgresql://[user@]host[:port]/dbname URL (docs/store.md) [DMP_COACH_STORE, sqlite]",
+    ),
 ) -> None:
     """Start the embedded default (router, service, simulated robots, API) until Ctrl-C."""
     from server.settings import get_settings
     from server.stack.supervisor import ChildDied, Supervisor, port_free
 
-    settings = get_settings(data_dir=data_dir, api_port=api_port, meshcat_port=meshcat_port,
-                            default_robots=robots, store=store)
+    settings = get_settings(
+        data_dir=data_dir, api_port=api_port, meshcat_port=meshcat_port, default_robots=robots, store=store
+    )
     zport = zenoh_port if zenoh_port is not None else int(settings.zenoh_listen.rsplit(":", 1)[-1])
     try:
         models = parse_robots(settings.default_robots)
@@ -170,8 +294,11 @@ def up(
     names = list(models)
     for what, port in (("zenoh", zport), ("API", settings.api_port), *((("ros2", ros2_port),) if ros2 else ())):
         if not port_free(HOST, port):
-            typer.echo(f"error: {HOST}:{port} ({what}) is in use - is dmp-coach already running? "
-                       f"(choose another with --{what.lower()}-port)", err=True)
+            typer.echo(
+                f"error: {HOST}:{port} ({what}) is in use - is dmp-coach already running? "
+                f"(choose another with --{what.lower()}-port)",
+                err=True,
+            )
             raise typer.Exit(1)
     data = Path(settings.data_dir).expanduser()
     from server.wire.credentials import CredentialsError, ensure_credentials, write_client_config
@@ -202,10 +329,18 @@ def up(
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: sup.request_stop())
-    plan = build_plan(data_dir=data, api_port=settings.api_port, zenoh_port=zport, robots=names,
-                      meshcat=meshcat, meshcat_port=settings.meshcat_port, service_id=settings.service_id,
-                      models=models, ros2_port=ros2_port if ros2 else None,
-                      store=None if location.is_sqlite else location.url)
+    plan = build_plan(
+        data_dir=data,
+        api_port=settings.api_port,
+        zenoh_port=zport,
+        robots=names,
+        meshcat=meshcat,
+        meshcat_port=settings.meshcat_port,
+        service_id=settings.service_id,
+        models=models,
+        ros2_port=ros2_port if ros2 else None,
+        store=None if location.is_sqlite else location.url,
+    )
     code = 0
     try:
         for spec in plan:
@@ -221,15 +356,21 @@ def up(
                 f"  API docs   {base}/docs",
                 f"  zenoh      tcp/{HOST}:{zport} (authenticated, access control on)",
                 f"  observer   {client_config} (read-only zenoh client config)",
-                f"  robots     {', '.join(names)}" + (f" (ROS 2 arms on tcp/{HOST}:{ros2_port}, namespaces "
-                                                       f"{', '.join(ros2_namespace(n) for n in names)})" if ros2 else ""),
+                f"  robots     {', '.join(names)}"
+                + (
+                    f" (ROS 2 arms on tcp/{HOST}:{ros2_port}, namespaces {', '.join(ros2_namespace(n) for n in names)})"
+                    if ros2
+                    else ""
+                ),
                 f"  data       {data}",
             ]
             if not location.is_sqlite:
                 lines.append(f"  store      {location.where}")
             if meshcat:
-                lines.append(f"  Meshcat    one viewer per session on ports from {settings.meshcat_port} "
-                             f"(http://{HOST}:<port>/static/; the session's URL is in GET /api/sessions/<id>)")
+                lines.append(
+                    f"  Meshcat    one viewer per session on ports from {settings.meshcat_port} "
+                    f"(http://{HOST}:<port>/static/; the session's URL is in GET /api/sessions/<id>)"
+                )
             lines += ["Press Ctrl-C to stop.", ""]
             sup.say("\n".join(lines))
             sup.watch()

@@ -130,9 +130,19 @@ class Supervisor:
     as JSON, to ``status_file`` (``/api/health`` shows it).
     """
 
-    def __init__(self, *, out: TextIO | None = None, stop_timeout: float = 10.0, name_width: int = 7,
-                 status_file: str | os.PathLike | None = None, backoff_s: float = 0.5, max_backoff_s: float = 10.0,
-                 stable_s: float = 30.0, min_uptime: float = 10.0, max_start_failures: int = 3):  # fmt: skip
+    def __init__(
+        self,
+        *,
+        out: TextIO | None = None,
+        stop_timeout: float = 10.0,
+        name_width: int = 7,
+        status_file: str | os.PathLike | None = None,
+        backoff_s: float = 0.5,
+        max_backoff_s: float = 10.0,
+        stable_s: float = 30.0,
+        min_uptime: float = 10.0,
+        max_start_failures: int = 3,
+    ):
         self.out = out or sys.stderr
         self.name_width = name_width
         self.stop_timeout = stop_timeout
@@ -192,13 +202,19 @@ class Supervisor:
             children[c.spec.name] = {
                 "pid": c.proc.pid if running else None,
                 "state": ("running" if c.ready.is_set() or now - c.started_at >= self.min_uptime else "starting")
-                if running else ("restarting" if c.restart_at is not None else "stopped"),
+                if running
+                else ("restarting" if c.restart_at is not None else "stopped"),
                 "restarts": c.restarts,
                 "uptime_s": round(now - c.started_at, 3) if running else None,
                 "last_exit": c.last_exit,
             }
-        body = {"pid": os.getpid(), "started_at": self.started_at, "updated_at": time.time(),
-                "stopping": self.stopping, "children": children}
+        body = {
+            "pid": os.getpid(),
+            "started_at": self.started_at,
+            "updated_at": time.time(),
+            "stopping": self.stopping,
+            "children": children,
+        }
         tmp = f"{self.status_file}.{os.getpid()}.tmp"
         try:
             with open(tmp, "w") as f:
@@ -211,9 +227,16 @@ class Supervisor:
     def _spawn(self, spec: ChildSpec) -> subprocess.Popen:
         env = {**os.environ, "PYTHONUNBUFFERED": "1", **spec.env}
         return subprocess.Popen(
-            spec.argv, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT, text=True, bufsize=1, errors="replace",
-            start_new_session=True, preexec_fn=die_with_parent(),
+            spec.argv,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            bufsize=1,
+            errors="replace",
+            start_new_session=True,
+            preexec_fn=die_with_parent(),
         )
 
     def _pump_thread(self, child: Child) -> None:
@@ -282,14 +305,23 @@ class Supervisor:
         if c.pump is not None:  # its last lines (a ready line among them) are read first
             c.pump.join(timeout=1.0)
         started = c.ready.is_set() if c.spec.ready_line is not None else uptime >= self.min_uptime
-        c.last_exit = {"code": code, "what": exit_description(code), "at": time.time(), "uptime_s": round(uptime, 3),
-                       "started": started}
+        c.last_exit = {
+            "code": code,
+            "what": exit_description(code),
+            "at": time.time(),
+            "uptime_s": round(uptime, 3),
+            "started": started,
+        }
         c.start_failures = 0 if started else c.start_failures + 1
         c.crashes_in_a_row = 1 if uptime >= self.stable_s else c.crashes_in_a_row + 1
         if c.start_failures >= self.max_start_failures:
             self.write_status()
-            raise ChildDied(c.spec.name, code, f"{c.spec.name} keeps failing at start ({c.start_failures} times in a "
-                                               f"row, last {exit_description(code)})")  # fmt: skip
+            raise ChildDied(
+                c.spec.name,
+                code,
+                f"{c.spec.name} keeps failing at start ({c.start_failures} times in a "
+                f"row, last {exit_description(code)})",
+            )
         delay = min(self.max_backoff_s, self.backoff_s * 2 ** (c.crashes_in_a_row - 1))
         c.restart_at = now + delay
         self.say(f"{c.spec.name} exited ({exit_description(code)}) after {uptime:.1f} s; restarting in {delay:g} s")
@@ -353,6 +385,7 @@ class Supervisor:
 
 # -- readiness probes ----------------------------------------------------------------------------
 
+
 def port_open(host: str, port: int, timeout: float = 0.5) -> bool:
     try:
         with socket.create_connection((host, port), timeout=timeout):
@@ -383,4 +416,3 @@ def http_json(url: str, timeout: float = 1.0):
             return json.loads(resp.read()) if 200 <= resp.status < 300 else None
     except (urllib.error.URLError, OSError, ValueError):
         return None
-

@@ -12,14 +12,22 @@ from typing import Optional
 
 import typer
 
-store_app = typer.Typer(name="store", help="Check, back up and restore the database (docs/store.md).",
-                        no_args_is_help=True, add_completion=False)
+store_app = typer.Typer(
+    name="store",
+    help="Check, back up and restore the database (docs/store.md).",
+    no_args_is_help=True,
+    add_completion=False,
+)
 
 _DATA = "the stack's data dir [DMP_COACH_DATA_DIR]"
-STORE_HELP = ("the store: 'sqlite' (DATA_DIR/dmp-coach.sqlite3) or a postgresql://[user@]host[:port]/dbname URL "
-              "[DMP_COACH_STORE, sqlite]")
-_PG_BACKUP = ("backup and restore here are the SQLite store's; back up a PostgreSQL store with pg_dump and "
-              "restore it with pg_restore (docs/store.md)")
+STORE_HELP = (
+    "the store: 'sqlite' (DATA_DIR/dmp-coach.sqlite3) or a postgresql://[user@]host[:port]/dbname URL "
+    "[DMP_COACH_STORE, sqlite]"
+)
+_PG_BACKUP = (
+    "backup and restore here are the SQLite store's; back up a PostgreSQL store with pg_dump and "
+    "restore it with pg_restore (docs/store.md)"
+)
 
 
 def _location(data_dir: Path | None, store: str | None):
@@ -62,8 +70,10 @@ def _check_postgresql(url: str) -> None:
             typer.echo(f"damaged: {report.where}: {p}", err=True)
         _fail(f"{report.where} is not usable: restore a pg_dump of it or repair it by hand (docs/store.md)")
     s = report.summary
-    typer.echo(f"ok: {report.where} ({s['server']}; schema {s['schema_version']}; {_counts(s)}, "
-               f"{s['demonstrations']} demonstration(s))")  # fmt: skip
+    typer.echo(
+        f"ok: {report.where} ({s['server']}; schema {s['schema_version']}; {_counts(s)}, "
+        f"{s['demonstrations']} demonstration(s))"
+    )
 
 
 @store_app.command("check")
@@ -92,8 +102,10 @@ def check(
     s = summary(path)
     version = int(s["schema_version"])
     if version > SCHEMA_VERSION:
-        _fail(f"{path} has schema version {version}, newer than this dmp-coach knows ({SCHEMA_VERSION}): it was "
-              f"written by a newer dmp-coach")  # fmt: skip
+        _fail(
+            f"{path} has schema version {version}, newer than this dmp-coach knows ({SCHEMA_VERSION}): it was "
+            f"written by a newer dmp-coach"
+        )
     if version < SCHEMA_VERSION:
         typer.echo(f"note: schema version {version}: the next start migrates it to {SCHEMA_VERSION}")
     typer.echo(f"ok: {path} (schema {s['schema_version']}; {_counts(s)})")

@@ -58,11 +58,22 @@ def add_demonstration(store, row: DemonstrationRow) -> None:
     t = np.ascontiguousarray(row.time, dtype=_DTYPE)
     q = np.ascontiguousarray(row.positions, dtype=_DTYPE)
     meta = {**row.meta, "n_joints": int(q.shape[1])}
-    store._tx([(
-        "INSERT INTO demonstrations(id, robot_id, model, meta, time, positions, created_at) VALUES (?,?,?,?,?,?,?)",
-        (row.id, row.robot_id, row.model, json.dumps(meta, allow_nan=False), t.tobytes(), q.tobytes(),
-         row.created_at),
-    )])  # fmt: skip
+    store._tx(
+        [
+            (
+                "INSERT INTO demonstrations(id, robot_id, model, meta, time, positions, created_at) VALUES (?,?,?,?,?,?,?)",
+                (
+                    row.id,
+                    row.robot_id,
+                    row.model,
+                    json.dumps(meta, allow_nan=False),
+                    t.tobytes(),
+                    q.tobytes(),
+                    row.created_at,
+                ),
+            )
+        ]
+    )
 
 
 def demonstration(store, demonstration_id: str) -> DemonstrationRow | None:
@@ -73,8 +84,9 @@ def demonstration(store, demonstration_id: str) -> DemonstrationRow | None:
 
 def demonstrations(store, *, model: str | None = None, robot_id: str | None = None) -> list[DemonstrationRow]:
     """The demonstrations of robot ``model`` or made on ``robot_id`` (either matches), oldest first."""
-    rows = store._fetchall("SELECT * FROM demonstrations WHERE model = ? OR robot_id = ? ORDER BY created_at",
-                           (model, robot_id))  # fmt: skip
+    rows = store._fetchall(
+        "SELECT * FROM demonstrations WHERE model = ? OR robot_id = ? ORDER BY created_at", (model, robot_id)
+    )
     return [_row(r) for r in rows]
 
 
@@ -87,5 +99,6 @@ def _row(r) -> DemonstrationRow:
     meta = json.loads(r["meta"])
     t = np.frombuffer(r["time"], dtype=_DTYPE).copy()
     q = np.frombuffer(r["positions"], dtype=_DTYPE).copy().reshape(t.shape[0], int(meta["n_joints"]))
-    return DemonstrationRow(id=r["id"], robot_id=r["robot_id"], model=r["model"], time=t, positions=q,
-                            created_at=r["created_at"], meta=meta)  # fmt: skip
+    return DemonstrationRow(
+        id=r["id"], robot_id=r["robot_id"], model=r["model"], time=t, positions=q, created_at=r["created_at"], meta=meta
+    )

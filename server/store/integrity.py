@@ -40,15 +40,16 @@ class StoreDamaged(RuntimeError):
         more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
         first = (problems[0] if problems else "unknown problem").replace("\n", " ")[:200]
         if remedy is None:
-            remedy = (f"Restore a backup (dmp-coach store restore BACKUP --data-dir {self.path.parent}) or move the "
-                      f"file away to start with an empty store (docs/store.md)")
+            remedy = (
+                f"Restore a backup (dmp-coach store restore BACKUP --data-dir {self.path.parent}) or move the "
+                f"file away to start with an empty store (docs/store.md)"
+            )
         super().__init__(f"the database {self.path} is damaged: {first}{more}; refusing to start on it. {remedy}")
 
 
 def _connect_ro(path: Path) -> sqlite3.Connection:
     # read-only, and never create the file; WAL readers still need the -shm (created if absent)
-    return sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True, isolation_level=None,
-                           timeout=30.0)
+    return sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True, isolation_level=None, timeout=30.0)
 
 
 def problems_of(path: str | Path) -> list[str]:

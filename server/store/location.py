@@ -82,8 +82,10 @@ def parse(store: str | None, data_dir: str | Path) -> StoreLocation:
         return StoreLocation(SQLITE, data_dir)
     if text.lower().startswith(_PG_SCHEMES):
         return StoreLocation(POSTGRESQL, data_dir, text)
-    raise ValueError(f"--store {redact(text)!r}: expected 'sqlite' (the file in the data dir) or a PostgreSQL "
-                     f"URL postgresql://[user@]host[:port]/dbname (docs/store.md)")  # fmt: skip
+    raise ValueError(
+        f"--store {redact(text)!r}: expected 'sqlite' (the file in the data dir) or a PostgreSQL "
+        f"URL postgresql://[user@]host[:port]/dbname (docs/store.md)"
+    )
 
 
 def open_store(location: StoreLocation, **kwargs):

@@ -102,10 +102,11 @@ _SQLITE_1 = (
 # The same tables: REAL is SQLite's 8-byte float (PostgreSQL's REAL has 4), hence DOUBLE
 # PRECISION; AUTOINCREMENT ids an identity column; BLOB bytea; JSON stays TEXT (as in SQLite).
 _POSTGRESQL_1 = tuple(
-    s.replace("REAL", "DOUBLE PRECISION").replace("BLOB", "BYTEA")
+    s.replace("REAL", "DOUBLE PRECISION")
+    .replace("BLOB", "BYTEA")
     .replace("INTEGER PRIMARY KEY AUTOINCREMENT", "BIGINT GENERATED ALWAYS AS IDENTITY PRIMARY KEY")
     for s in _SQLITE_1
-)  # fmt: skip
+)
 
 MIGRATIONS: tuple[Migration, ...] = (
     Migration(1, "sessions, steps, behaviours, demonstrations", sqlite=_SQLITE_1, postgresql=_POSTGRESQL_1),

@@ -38,7 +38,7 @@ CONNECT_TIMEOUT_S = 10
 #: the ``pg_advisory_xact_lock`` key that serializes migrations (any fixed 64-bit number)
 MIGRATION_LOCK = 0x646D_705F_636F_6163  # "dmp_coac"
 #: what a damaged PostgreSQL store's message says to do
-REMEDY = "restore a pg_dump of it, or repair it by hand (docs/store.md, \"PostgreSQL\")"
+REMEDY = 'restore a pg_dump of it, or repair it by hand (docs/store.md, "PostgreSQL")'
 #: the tables whose rows ``check`` counts
 COUNTED = ("sessions", "steps", "behaviours", "demonstrations")
 
@@ -76,10 +76,14 @@ def connect(url: str, *, read_only: bool = False) -> psycopg.Connection:
 
 # --- the schema: what is there, migrations ---------------------------------------------------
 
+
 def _tables(conn) -> set[str]:
     """The store's tables present in the schema that unqualified names create in."""
-    rows = conn.execute("SELECT table_name FROM information_schema.tables WHERE table_schema = current_schema()"
-                        " AND table_name = ANY(%s)", (list(TABLES),)).fetchall()  # fmt: skip
+    rows = conn.execute(
+        "SELECT table_name FROM information_schema.tables WHERE table_schema = current_schema()"
+        " AND table_name = ANY(%s)",
+        (list(TABLES),),
+    ).fetchall()
     return {r["table_name"] for r in rows}
 
 
@@ -88,14 +92,22 @@ def _version(conn, where: str, tables: set[str]) -> int:
     there without a version, or the version is not a number."""
     if "meta" not in tables:
         if tables:
-            raise StoreDamaged(where, [f"tables {', '.join(sorted(tables))} but no meta table (no schema version): "
-                                       f"not a dmp-coach database, or its meta table was dropped"],
-                               remedy=REMEDY)  # fmt: skip
+            raise StoreDamaged(
+                where,
+                [
+                    f"tables {', '.join(sorted(tables))} but no meta table (no schema version): "
+                    f"not a dmp-coach database, or its meta table was dropped"
+                ],
+                remedy=REMEDY,
+            )
         return 0
     r = conn.execute("SELECT value FROM meta WHERE key = %s", (VERSION_KEY,)).fetchone()
     if r is None:
-        raise StoreDamaged(where, ["no schema version in its meta table: it was emptied, or is not a dmp-coach "
-                                   "database"], remedy=REMEDY)  # fmt: skip
+        raise StoreDamaged(
+            where,
+            ["no schema version in its meta table: it was emptied, or is not a dmp-coach database"],
+            remedy=REMEDY,
+        )
     try:
         return int(r["value"])
     except ValueError:
@@ -107,11 +119,15 @@ def _structure_problems(conn, tables: set[str]) -> list[str]:
     missing = [t for t in TABLES if t not in tables]
     if missing:
         return [f"tables missing: {', '.join(missing)}"]
-    r = conn.execute("SELECT pg_sequence_last_value(pg_get_serial_sequence('steps', 'id')::regclass) AS last,"
-                     " (SELECT max(id) FROM steps) AS top").fetchone()  # fmt: skip
+    r = conn.execute(
+        "SELECT pg_sequence_last_value(pg_get_serial_sequence('steps', 'id')::regclass) AS last,"
+        " (SELECT max(id) FROM steps) AS top"
+    ).fetchone()
     if r["top"] is not None and (r["last"] is None or r["last"] < r["top"]):
-        return [f"the step id sequence ({r['last']}) is behind the largest step id ({r['top']}): the next step would "
-                f"be refused; SELECT setval(pg_get_serial_sequence('steps', 'id'), {r['top']})"]
+        return [
+            f"the step id sequence ({r['last']}) is behind the largest step id ({r['top']}): the next step would "
+            f"be refused; SELECT setval(pg_get_serial_sequence('steps', 'id'), {r['top']})"
+        ]
     return []
 
 
@@ -128,8 +144,10 @@ def migrate(conn, where: str, migrations: tuple[Migration, ...] = MIGRATIONS) ->
         for step in pending(current, migrations):
             for statement in step.postgresql:
                 conn.execute(statement)
-            conn.execute("INSERT INTO meta(key, value) VALUES (%s, %s) ON CONFLICT (key) DO UPDATE SET value ="
-                         " EXCLUDED.value", (VERSION_KEY, str(step.version)))  # fmt: skip
+            conn.execute(
+                "INSERT INTO meta(key, value) VALUES (%s, %s) ON CONFLICT (key) DO UPDATE SET value = EXCLUDED.value",
+                (VERSION_KEY, str(step.version)),
+            )
         problems = _structure_problems(conn, _tables(conn))
         if problems:
             raise StoreDamaged(where, problems, remedy=REMEDY)
@@ -155,6 +173,7 @@ def check_at_start(url: str) -> None:
 
 
 # --- check -----------------------------------------------------------------------------------
+
 
 @dataclass
 class Report:
@@ -204,8 +223,9 @@ def _inspect(conn, where: str, report: Report) -> None:
         return
     s["schema_version"] = version
     if version > latest():
-        report.problems.append(f"schema version {version} is newer than this dmp-coach knows ({latest()}): written "
-                               f"by a newer dmp-coach")  # fmt: skip
+        report.problems.append(
+            f"schema version {version} is newer than this dmp-coach knows ({latest()}): written by a newer dmp-coach"
+        )
         return
     if version < latest():
         report.notes.append(f"schema version {version}: the next start migrates it to {latest()}")
@@ -215,27 +235,33 @@ def _inspect(conn, where: str, report: Report) -> None:
         return
     for table in COUNTED:
         s[table] = int(conn.execute(f"SELECT count(*) AS n FROM {table}").fetchone()["n"])
-    bad_flags = conn.execute("SELECT count(*) AS n FROM steps WHERE undone NOT IN (0, 1)"
-                             " OR (undone = 1) <> (undone_at IS NOT NULL)").fetchone()["n"]  # fmt: skip
+    bad_flags = conn.execute(
+        "SELECT count(*) AS n FROM steps WHERE undone NOT IN (0, 1) OR (undone = 1) <> (undone_at IS NOT NULL)"
+    ).fetchone()["n"]
     if bad_flags:
         report.problems.append(f"{bad_flags} step(s) whose undone flag and undone_at disagree")
     bad_samples = conn.execute(
         "SELECT count(*) AS n FROM demonstrations WHERE octet_length(time) % 8 <> 0 OR octet_length(positions) % 8 <> 0"
-        " OR (octet_length(time) > 0 AND octet_length(positions) % octet_length(time) <> 0)").fetchone()["n"]
+        " OR (octet_length(time) > 0 AND octet_length(positions) % octet_length(time) <> 0)"
+    ).fetchone()["n"]
     if bad_samples:
         report.problems.append(f"{bad_samples} demonstration(s) whose samples are not whole float64 rows")
-    orphans = conn.execute("SELECT count(*) AS n FROM steps st WHERE NOT EXISTS"
-                           " (SELECT 1 FROM sessions se WHERE se.id = st.session_id)").fetchone()["n"]  # fmt: skip
+    orphans = conn.execute(
+        "SELECT count(*) AS n FROM steps st WHERE NOT EXISTS (SELECT 1 FROM sessions se WHERE se.id = st.session_id)"
+    ).fetchone()["n"]
     if orphans:
         report.notes.append(f"{orphans} step(s) of no session (removed at the next start)")
     for name in ("fsync", "synchronous_commit"):
         value = conn.execute(f"SHOW {name}").fetchone()[name]
         if value == "off":
-            report.notes.append(f"the server runs with {name} = off: an acknowledged step can be lost in a crash "
-                                f"(dmp-coach sets synchronous_commit = on for its own connections)")  # fmt: skip
+            report.notes.append(
+                f"the server runs with {name} = off: an acknowledged step can be lost in a crash "
+                f"(dmp-coach sets synchronous_commit = on for its own connections)"
+            )
 
 
 # --- the store -------------------------------------------------------------------------------
+
 
 def _pg(sql: str) -> str:
     """The store's ``?`` placeholders as psycopg's ``%s`` (its SQL has no other ``?`` or ``%``)."""
@@ -269,8 +295,9 @@ class PostgresStore(SqlStore):
         try:
             migrate(self._db, self.where, migrations)
             # as the SQLite store does: steps whose session is gone are removed
-            self._db.execute("DELETE FROM steps st WHERE NOT EXISTS (SELECT 1 FROM sessions se"
-                             " WHERE se.id = st.session_id)")  # fmt: skip
+            self._db.execute(
+                "DELETE FROM steps st WHERE NOT EXISTS (SELECT 1 FROM sessions se WHERE se.id = st.session_id)"
+            )
         except BaseException:
             self._db.close()
             raise

@@ -53,8 +53,17 @@ class StoreInterface(Protocol):
 
     def readable_sessions(self) -> tuple[list[SessionRow], list[dict]]: ...
 
-    def add_step(self, session_id: str, kind: str, weights_before, weights_after, started_at: float,
-                 finished_at: float, summary: dict, **session_fields) -> int: ...  # fmt: skip
+    def add_step(
+        self,
+        session_id: str,
+        kind: str,
+        weights_before,
+        weights_after,
+        started_at: float,
+        finished_at: float,
+        summary: dict,
+        **session_fields,
+    ) -> int: ...
 
     def undo_step(self, step_id: int, session_id: str, coached_weights, **session_fields) -> None: ...
 
@@ -112,12 +121,26 @@ class SqlStore:
     # --- sessions --------------------------------------------------------------------------
 
     def save_session(self, row: SessionRow) -> None:
-        self._tx([(
-            self._UPSERT_SESSION,
-            (row.id, row.robot_id, row.model, _j(row.params), row.token_hash, row.created_at, time.time(),
-             _j(row.coached_weights), row.pattern, row.behaviour_id,
-             None if row.calibration is None else _j(row.calibration)),
-        )])  # fmt: skip
+        self._tx(
+            [
+                (
+                    self._UPSERT_SESSION,
+                    (
+                        row.id,
+                        row.robot_id,
+                        row.model,
+                        _j(row.params),
+                        row.token_hash,
+                        row.created_at,
+                        time.time(),
+                        _j(row.coached_weights),
+                        row.pattern,
+                        row.behaviour_id,
+                        None if row.calibration is None else _j(row.calibration),
+                    ),
+                )
+            ]
+        )
 
     _SESSION_FIELDS = ("coached_weights", "pattern", "behaviour_id", "calibration")
 
@@ -158,8 +181,15 @@ class SqlStore:
             try:
                 good.append(self._session(r))
             except (ValueError, TypeError, KeyError) as exc:
-                bad.append({"session_id": str(r["id"]), "robot_id": str(r["robot_id"]), "model": str(r["model"]),
-                            "token_hash": str(r["token_hash"]), "error": f"its stored row is unreadable: {exc}"})
+                bad.append(
+                    {
+                        "session_id": str(r["id"]),
+                        "robot_id": str(r["robot_id"]),
+                        "model": str(r["model"]),
+                        "token_hash": str(r["token_hash"]),
+                        "error": f"its stored row is unreadable: {exc}",
+                    }
+                )
         return good, bad
 
     @staticmethod
@@ -217,11 +247,13 @@ class SqlStore:
         fields = {"coached_weights": coached_weights, **session_fields}
         self._tx(
             [
-                ("UPDATE steps SET undone = ?, undone_at = ? WHERE id = ?",
-                 (int(undone), time.time() if undone else None, step_id)),
+                (
+                    "UPDATE steps SET undone = ?, undone_at = ? WHERE id = ?",
+                    (int(undone), time.time() if undone else None, step_id),
+                ),
                 self._session_update(session_id, fields),
             ]
-        )  # fmt: skip
+        )
 
     def redo_stack(self, session_id: str) -> list[StepRow]:
         """The undone steps that redo can bring back: those after the last live step, the most
@@ -233,7 +265,9 @@ class SqlStore:
         return sorted(undone, key=lambda st: st.id, reverse=True)
 
     def steps(self, session_id: str, *, include_undone: bool = False) -> list[StepRow]:
-        sql = "SELECT * FROM steps WHERE session_id = ?" + ("" if include_undone else " AND undone = 0") + " ORDER BY id"
+        sql = (
+            "SELECT * FROM steps WHERE session_id = ?" + ("" if include_undone else " AND undone = 0") + " ORDER BY id"
+        )
         return [
             StepRow(
                 id=r["id"],
@@ -295,4 +329,3 @@ class SqlStore:
 
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.where}>"
-

@@ -151,9 +151,13 @@ def read_startup_lines(proc: subprocess.Popen, keys: tuple[str, ...], deadline: 
             buf += chunk
 
 
-def start_meshcat_server(host: str = "127.0.0.1", port: int | None = None, *,
-                         timeout: float = START_TIMEOUT_S,
-                         command: list[str] | None = None) -> tuple[subprocess.Popen, str, str]:
+def start_meshcat_server(
+    host: str = "127.0.0.1",
+    port: int | None = None,
+    *,
+    timeout: float = START_TIMEOUT_S,
+    command: list[str] | None = None,
+) -> tuple[subprocess.Popen, str, str]:
     """Start ``server.viz.meshcat_server`` as a child; return (process, zmq_url, web_url).
 
     Raises ``RuntimeError`` if it has not printed its URLs within ``timeout`` seconds.
@@ -168,7 +172,11 @@ def start_meshcat_server(host: str = "127.0.0.1", port: int | None = None, *,
     root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, env=env,
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        stdin=subprocess.DEVNULL,
+        env=env,
         start_new_session=True,  # a Ctrl-C in the terminal is handled by our owner, not the server
     )
     urls = read_startup_lines(proc, ("zmq_url", "web_url"), time.monotonic() + timeout)
@@ -179,8 +187,15 @@ def start_meshcat_server(host: str = "127.0.0.1", port: int | None = None, *,
 class SessionViewer:
     """A Meshcat viewer of one robot and one coaching session."""
 
-    def __init__(self, robot, *, host: str = "127.0.0.1", port: int | None = None,
-                 public_host: str | None = None, root: str = "robot"):
+    def __init__(
+        self,
+        robot,
+        *,
+        host: str = "127.0.0.1",
+        port: int | None = None,
+        public_host: str | None = None,
+        root: str = "robot",
+    ):
         import meshcat
         import meshcat.geometry as mg
         from pinocchio.visualize import MeshcatVisualizer
@@ -263,8 +278,7 @@ class SessionViewer:
     def _make_overlays(self) -> None:
         mg = self._mg
         v = self._vis["coach"]
-        v["point"].set_object(mg.Sphere(1.0), mg.MeshLambertMaterial(color=POINT_COLOR, opacity=0.35,
-                                                                        transparent=True))
+        v["point"].set_object(mg.Sphere(1.0), mg.MeshLambertMaterial(color=POINT_COLOR, opacity=0.35, transparent=True))
         arrow = v["direction"]
         # A unit arrow along +y from the origin: shaft 0..0.75, head 0.75..1.
         arrow["shaft"].set_object(mg.Cylinder(0.75, 0.03), mg.MeshLambertMaterial(color=ARROW_COLOR))
@@ -283,7 +297,8 @@ class SessionViewer:
             return
         mg = self._mg
         self._vis["coach"][name].set_object(
-            mg.Line(mg.PointsGeometry(path.T), mg.LineBasicMaterial(color=color, linewidth=3)))
+            mg.Line(mg.PointsGeometry(path.T), mg.LineBasicMaterial(color=color, linewidth=3))
+        )
         if name == "original" and not self._camera_aimed:
             self._aim_camera(path)
             self._camera_aimed = True
@@ -341,8 +356,7 @@ class SessionViewer:
         self._last_marker = key
 
     # -- public API ------------------------------------------------------------------------
-    def update(self, q=None, original_path=None, current_path=None, origin=None, direction=None,
-               r_m=None) -> bool:
+    def update(self, q=None, original_path=None, current_path=None, origin=None, direction=None, r_m=None) -> bool:
         """Draw the robot at q and the session's overlays; returns False if something failed.
 
         Paths are (n, 3) (or (n, 2)) points and are sent only when they differ from the last
@@ -434,8 +448,14 @@ def _cone_class():
             self.radial_segments = radial_segments
 
         def lower(self, object_data):
-            return {"uuid": self.uuid, "type": "ConeGeometry", "radius": self.radius,
-                    "height": self.height, "radialSegments": self.radial_segments, "openEnded": False}
+            return {
+                "uuid": self.uuid,
+                "type": "ConeGeometry",
+                "radius": self.radius,
+                "height": self.height,
+                "radialSegments": self.radial_segments,
+                "openEnded": False,
+            }
 
     return Cone
 

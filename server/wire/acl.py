@@ -39,8 +39,17 @@ ALIVE_ROBOTS = f"{PREFIX}/alive/robot/*"
 ALIVE_SERVICES = f"{PREFIX}/alive/service/**"
 EVERYTHING = f"{PREFIX}/**"
 
-ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
-                "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
+ALL_MESSAGES = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "reply",
+    "declare_queryable",
+    "liveliness_token",
+    "liveliness_query",
+    "declare_liveliness_subscriber",
+]
 IN, OUT, BOTH = ["ingress"], ["egress"], ["ingress", "egress"]
 
 
@@ -51,21 +60,23 @@ def _rule(rule_id: str, messages: list[str], flows: list[str], key_exprs: list[s
 def _publish(rule_id: str, keys: list[str]) -> list[dict]:
     """Put on ``keys``: the samples go in; the subscribers' declarations come out, because a
     publisher sends only what someone subscribes to."""
-    return [_rule(rule_id, ["put"], IN, keys),
-            _rule(f"{rule_id}_subscribers", ["declare_subscriber"], OUT, keys)]
+    return [_rule(rule_id, ["put"], IN, keys), _rule(f"{rule_id}_subscribers", ["declare_subscriber"], OUT, keys)]
 
 
 def _watch(prefix: str, keys: list[str]) -> list[dict]:
     """Subscribe to ``keys``: the declaration goes in, the samples come out."""
-    return [_rule(f"{prefix}_subscribe", ["declare_subscriber"], IN, keys),
-            _rule(f"{prefix}_receive", ["put", "delete"], OUT, keys)]
+    return [
+        _rule(f"{prefix}_subscribe", ["declare_subscriber"], IN, keys),
+        _rule(f"{prefix}_receive", ["put", "delete"], OUT, keys),
+    ]
 
 
 def _watch_services(prefix: str) -> list[dict]:
     """Follow the services' liveliness tokens (which service instances are up)."""
-    return [_rule(f"{prefix}_alive_services", ["declare_liveliness_subscriber", "liveliness_query"], IN,
-                  [ALIVE_SERVICES]),
-            _rule(f"{prefix}_alive_services_seen", ["liveliness_token", "reply"], OUT, [ALIVE_SERVICES])]
+    return [
+        _rule(f"{prefix}_alive_services", ["declare_liveliness_subscriber", "liveliness_query"], IN, [ALIVE_SERVICES]),
+        _rule(f"{prefix}_alive_services_seen", ["liveliness_token", "reply"], OUT, [ALIVE_SERVICES]),
+    ]
 
 
 RULES: dict[str, list[dict]] = {
@@ -111,5 +122,4 @@ def access_control(usernames: dict[str, str]) -> dict:
         rules += identity_rules
         subjects.append({"id": identity, "usernames": [user]})
         policies.append({"id": identity, "rules": [r["id"] for r in identity_rules], "subjects": [identity]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-            "policies": policies}
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}

@@ -138,8 +138,9 @@ def load_credentials(data_dir: str | os.PathLike) -> Credentials | None:
         doc = json.loads(text)
         if doc.get("version") != VERSION:
             raise ValueError(f"version {doc.get('version')!r}, expected {VERSION}")
-        users = {identity: Credential(str(u["user"]), str(u["password"]), str(path))
-                 for identity, u in doc["users"].items()}
+        users = {
+            identity: Credential(str(u["user"]), str(u["password"]), str(path)) for identity, u in doc["users"].items()
+        }
     except (ValueError, KeyError, TypeError, AttributeError) as exc:
         raise CredentialsError(f"{path} is not a dmp-coach credentials file: {exc}") from None
     for identity, c in users.items():
@@ -187,8 +188,9 @@ def write_credentials(data_dir: str | os.PathLike, users: dict[str, Credential])
     return creds
 
 
-def write_client_config(creds: Credentials, connect: list[str], identity: str = "observer",
-                        path: Path | None = None) -> Path:
+def write_client_config(
+    creds: Credentials, connect: list[str], identity: str = "observer", path: Path | None = None
+) -> Path:
     """Write a zenoh client config (JSON5) with ``identity``'s credentials; returns its path.
 
     Load it with ``zenoh.Config.from_file(path)`` (zenoh-python) or ``-c path`` (zenoh tools).
@@ -200,10 +202,12 @@ def write_client_config(creds: Credentials, connect: list[str], identity: str = 
         "scouting": {"multicast": {"enabled": False}},
         "transport": {"auth": {"usrpwd": {"user": c.user, "password": c.password}}},
     }
-    header = (f"// zenoh client config of the dmp-coach {identity!r} identity (written by dmp-coach up).\n"
-              "// Read-only: it may subscribe to coach/robot/*/state, command and telemetry.\n"
-              if identity == "observer" else
-              f"// zenoh client config of the dmp-coach {identity!r} identity (written by dmp-coach up).\n")
+    header = (
+        f"// zenoh client config of the dmp-coach {identity!r} identity (written by dmp-coach up).\n"
+        "// Read-only: it may subscribe to coach/robot/*/state, command and telemetry.\n"
+        if identity == "observer"
+        else f"// zenoh client config of the dmp-coach {identity!r} identity (written by dmp-coach up).\n"
+    )
     path = path or creds.client_config_file
     _write_private(path, header + json.dumps(config, indent=2) + "\n")
     return path
@@ -222,9 +226,14 @@ def read_password_file(path: str | os.PathLike) -> str:
     return password
 
 
-def credential_for(identity: str, *, user: str | None = None, password: str | None = None,
-                   password_file: str | os.PathLike | None = None,
-                   data_dir: str | os.PathLike | None = None) -> Credential | None:
+def credential_for(
+    identity: str,
+    *,
+    user: str | None = None,
+    password: str | None = None,
+    password_file: str | os.PathLike | None = None,
+    data_dir: str | os.PathLike | None = None,
+) -> Credential | None:
     """The zenoh credentials a command runs with (None: none, for an open router).
 
     Explicit ones first (``--zenoh-user`` with ``--zenoh-password`` or ``--zenoh-password-file``,
@@ -249,8 +258,13 @@ def login(settings, identity: str):
     """``(Credential | None, Tls | None)`` of a command from its settings (``CredentialsError``)."""
     from server.wire.fabric import Tls
 
-    cred = credential_for(identity, user=settings.zenoh_user, password=settings.zenoh_password,
-                          password_file=settings.zenoh_password_file, data_dir=settings.data_dir)
+    cred = credential_for(
+        identity,
+        user=settings.zenoh_user,
+        password=settings.zenoh_password,
+        password_file=settings.zenoh_password_file,
+        data_dir=settings.data_dir,
+    )
     try:
         tls = Tls.from_settings(settings)
     except ValueError as exc:

@@ -211,8 +211,11 @@ def refusal_message(endpoints: list[str], user: str | None, tls: Tls | None = No
     who = f"user {user!r}" if user is not None else "a session without credentials"
     if user is not None and source:
         who += f" (from {source})"
-    hint = ("wrong zenoh user or password?" if user is not None else
-            "give --zenoh-user and --zenoh-password (or --zenoh-password-file), or --data-dir of the stack")
+    hint = (
+        "wrong zenoh user or password?"
+        if user is not None
+        else "give --zenoh-user and --zenoh-password (or --zenoh-password-file), or --data-dir of the stack"
+    )
     if tls is not None:
         hint += " Or a certificate the router does not trust."
     return f"the zenoh router at {where} refused {who} ({hint})"
@@ -268,8 +271,15 @@ def open_session(
             time.sleep(RETRY_PERIOD_S)
 
 
-def wait_for_router(connect: Iterable[str] | str, *, user: str | None = None, password: str | None = None,
-                    tls: Tls | None = None, stop: threading.Event | None = None, source: str = "") -> bool:
+def wait_for_router(
+    connect: Iterable[str] | str,
+    *,
+    user: str | None = None,
+    password: str | None = None,
+    tls: Tls | None = None,
+    stop: threading.Event | None = None,
+    source: str = "",
+) -> bool:
     """Block until a session to ``connect`` opens with these credentials (then closed again).
 
     False if ``stop`` was set first; ``FabricAuthError`` if the router refuses them.
@@ -306,8 +316,16 @@ def open_router(
         dictionary_file = temporary
     try:
         # zenoh reads the dictionary while it opens: the temporary file is not needed after
-        return zenoh.open(router_config(listen, user=user, password=password, dictionary_file=dictionary_file,
-                                        access_control=access_control, tls=tls))
+        return zenoh.open(
+            router_config(
+                listen,
+                user=user,
+                password=password,
+                dictionary_file=dictionary_file,
+                access_control=access_control,
+                tls=tls,
+            )
+        )
     finally:
         if temporary is not None:
             try:
@@ -320,8 +338,12 @@ def open_stack_router(listen: Iterable[str] | str, credentials, *, tls: Tls | No
     """The router of a stack: the credentials' dictionary and the identities' access control list."""
     from server.wire.acl import access_control
 
-    return open_router(listen, dictionary_file=credentials.dictionary_file,
-                       access_control=access_control(credentials.usernames()), tls=tls)
+    return open_router(
+        listen,
+        dictionary_file=credentials.dictionary_file,
+        access_control=access_control(credentials.usernames()),
+        tls=tls,
+    )
 
 
 def stop_on_signal(stop: threading.Event | None = None) -> threading.Event:
@@ -345,11 +367,17 @@ def run_router(
 ) -> None:
     """Run a router until SIGINT / SIGTERM (or ``stop`` is set)."""
     stop = stop_on_signal(stop)
-    session = open_router(listen, user=user, password=password, dictionary_file=dictionary_file,
-                          access_control=access_control, tls=tls)
+    session = open_router(
+        listen, user=user, password=password, dictionary_file=dictionary_file, access_control=access_control, tls=tls
+    )
     where = ", ".join(split_endpoints(listen))
-    guard = ("access control on" if access_control else
-             "usrpwd authentication" if dictionary_file or user else "open: no authentication")
+    guard = (
+        "access control on"
+        if access_control
+        else "usrpwd authentication"
+        if dictionary_file or user
+        else "open: no authentication"
+    )
     log.info("zenoh router %s listening on %s (%s)", session.zid(), where, guard)
     print(f"zenoh router listening on {where} ({guard})", flush=True)
     try:

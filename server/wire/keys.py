@@ -39,8 +39,10 @@ def robot_ids(base: str, count: int) -> list[str]:
         return [base]
     ids = [f"{base}-{i}" for i in range(1, count + 1)]
     if not valid_id(ids[-1]):
-        raise ValueError(f"invalid robot id {ids[-1]!r}: with --count {count} the id {base!r} is too long "
-                         "(ids are at most 64 characters)")
+        raise ValueError(
+            f"invalid robot id {ids[-1]!r}: with --count {count} the id {base!r} is too long "
+            "(ids are at most 64 characters)"
+        )
     return ids
 
 
@@ -52,6 +54,7 @@ def check_id(ident: str) -> str:
 
 
 # --- robots ---------------------------------------------------------------------------------
+
 
 def robot_state(rid: str) -> str:
     """Joint state published by the robot (sim), 500 Hz: ``StatePayload``."""
@@ -84,6 +87,7 @@ def robot_info(rid: str) -> str:
 
 
 # --- service --------------------------------------------------------------------------------
+
 
 def service_rpc(sid: str) -> str:
     """Queryable of the service: ``RpcRequest`` in, ``RpcReply`` out."""
@@ -129,4 +133,3 @@ def robot_id_of(key: str) -> str | None:
     else:
         return None
     return rid if valid_id(rid) else None
-

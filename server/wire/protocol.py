@@ -65,9 +65,17 @@ SeqNo = Annotated[int, Field(ge=0, le=2**63 - 1)]
 #: service's stale-gesture timeout, 200 ms). A client whose sends may stall (a starved browser
 #: page) asks for more, up to ``MAX_LEASE_MS``; a release ends it at once.
 MIN_LEASE_MS, MAX_LEASE_MS = 10, 1000
-LeaseMs = Annotated[int, Field(ge=MIN_LEASE_MS, le=MAX_LEASE_MS, description=(
-    f"how long this gesture holds without a renewal, ms ({MIN_LEASE_MS}-{MAX_LEASE_MS}; default: the "
-    "service's stale-gesture timeout, 200 ms); a release ends it at once"))]
+LeaseMs = Annotated[
+    int,
+    Field(
+        ge=MIN_LEASE_MS,
+        le=MAX_LEASE_MS,
+        description=(
+            f"how long this gesture holds without a renewal, ms ({MIN_LEASE_MS}-{MAX_LEASE_MS}; default: the "
+            "service's stale-gesture timeout, 200 ms); a release ends it at once"
+        ),
+    ),
+]
 
 
 class ProtocolError(ValueError):
@@ -151,8 +159,17 @@ class CommandPayload(_Input):
 
 
 #: Why a ROS 2 robot's driver dropped a message (``RobotLink.dropped``; docs/ros2.md, "Faults").
-LINK_DROP_CAUSES = ("cdr", "type_hash", "non_finite", "length", "missing_joint", "other_publisher",
-                    "attachment", "description", "command")
+LINK_DROP_CAUSES = (
+    "cdr",
+    "type_hash",
+    "non_finite",
+    "length",
+    "missing_joint",
+    "other_publisher",
+    "attachment",
+    "description",
+    "command",
+)
 
 
 class RobotLink(_Input):
@@ -166,14 +183,17 @@ class RobotLink(_Input):
     joint_states: Annotated[str, StringConstraints(max_length=400)] = Field(description="JointState topic")
     commands: Annotated[str, StringConstraints(max_length=400)] = Field(description="Float64MultiArray topic")
     description: Annotated[str, StringConstraints(max_length=400)] = Field(
-        "", description="where the model came from: the robot_description topic or a URDF file")
+        "", description="where the model came from: the robot_description topic or a URDF file"
+    )
     state_rate_hz: Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=MAX_ABS)] | None = None
     state_age_s: Annotated[float, Field(allow_inf_nan=False, ge=0.0)] | None = Field(
-        None, description="seconds since the last valid joint state (None: none yet)")
+        None, description="seconds since the last valid joint state (None: none yet)"
+    )
     states: SeqNo = 0
     commands_sent: SeqNo = 0
     dropped: dict[Annotated[str, StringConstraints(max_length=40)], SeqNo] = Field(
-        default_factory=dict, max_length=32, description="dropped messages by cause (LINK_DROP_CAUSES)")
+        default_factory=dict, max_length=32, description="dropped messages by cause (LINK_DROP_CAUSES)"
+    )
 
 
 class RobotInfo(_Input):
@@ -188,8 +208,11 @@ class RobotInfo(_Input):
     lower: JointVector
     upper: JointVector
     velocity_limit: JointVector
-    active_joints: list[Name] | None = Field(None, max_length=MAX_JOINTS, description=(
-        "the joints coaching moves (`sim --joints`); the others are held; null: every joint"))
+    active_joints: list[Name] | None = Field(
+        None,
+        max_length=MAX_JOINTS,
+        description=("the joints coaching moves (`sim --joints`); the others are held; null: every joint"),
+    )
     link: RobotLink | None = None
 
     @model_validator(mode="after")
@@ -294,7 +317,9 @@ class TelemetryPayload(_Model):
     gesture_o: list[Finite] | None = None
     gesture_d: list[Finite] | None = None
     gesture_seq: SeqNo | None = None
-    behaviour_version: int = Field(description="increments on every weight change not made by the RLS (undo, pattern, load)")
+    behaviour_version: int = Field(
+        description="increments on every weight change not made by the RLS (undo, pattern, load)"
+    )
     q: JointVector
     x: Point3
     coaching: CoachingStatus
@@ -314,11 +339,15 @@ class SessionState(_Model):
     joint_names: list[str]
     task_dim: int
     created_at: float
-    active_joints: list[str] | None = Field(None, description="the joints coaching moves (weights, limits and "
-                                            "limiter hits are of these, in this order); null: every joint")
+    active_joints: list[str] | None = Field(
+        None,
+        description="the joints coaching moves (weights, limits and "
+        "limiter hits are of these, in this order); null: every joint",
+    )
     joint_units: list[str] = Field(default_factory=list, description='"rad" or "m" per joint of joint_names')
-    demonstration_id: str | None = Field(None, description="the stored demonstration learned (null: built-in "
-                                         "or default movement)")
+    demonstration_id: str | None = Field(
+        None, description="the stored demonstration learned (null: built-in or default movement)"
+    )
     robot: RobotStatus
     commanding: bool
     coaching: CoachingStatus
@@ -342,20 +371,32 @@ class SessionState(_Model):
     gesture_d: list[float] | None
     gestures_received: int
     gesture_rate_hz: float = Field(0.0, description="gestures received per second over the last second")
-    gesture_latency_ms: dict[str, float] = Field(default_factory=dict, description="the service's share of the "
-                                                 "gesture-to-command latency (receipt to the publication of the "
-                                                 "first command reflecting it, latest 10000): p50, p99, max")
+    gesture_latency_ms: dict[str, float] = Field(
+        default_factory=dict,
+        description="the service's share of the "
+        "gesture-to-command latency (receipt to the publication of the "
+        "first command reflecting it, latest 10000): p50, p99, max",
+    )
     drops: dict[str, int] = Field(description="dropped inputs per door/reason (zenoh gestures, states, rpc)")
-    counters: dict[str, int] = Field(default_factory=dict, description="every counter of the session's runtime "
-                                     "(gestures per door, applied, stale; tick and publish errors, skipped ticks, "
-                                     "non-finite commands)")
-    limiter_hits: dict[str, list[int]] = Field(default_factory=dict, description="command limiter hits per kind "
-                                               "(position, velocity, acceleration, jerk, nonfinite, weight), per joint")
+    counters: dict[str, int] = Field(
+        default_factory=dict,
+        description="every counter of the session's runtime "
+        "(gestures per door, applied, stale; tick and publish errors, skipped ticks, "
+        "non-finite commands)",
+    )
+    limiter_hits: dict[str, list[int]] = Field(
+        default_factory=dict,
+        description="command limiter hits per kind "
+        "(position, velocity, acceleration, jerk, nonfinite, weight), per joint",
+    )
     calibration: dict[str, Any] | None
     parameters: dict[str, Any]
     meshcat_url: str | None
-    recording: dict[str, Any] | None = Field(None, description="the session's MCAP recording: bytes on disk, "
-                                             "messages, dropped messages and chunks, cap (null when not recorded)")
+    recording: dict[str, Any] | None = Field(
+        None,
+        description="the session's MCAP recording: bytes on disk, "
+        "messages, dropped messages and chunks, cap (null when not recorded)",
+    )
 
 
 # =============================================================================================
@@ -424,12 +465,22 @@ class SessionCreate(_Request):
     robot_id: Identifier
     learner: Literal["per_kernel", "global"] | None = None
     behaviour_id: Identifier | None = Field(None, description="start from a saved behaviour's weights")
-    demonstration_id: Identifier | None = Field(None, description=(
-        "learn from this stored demonstration (default: the robot's built-in one, or a small circle "
-        "around its measured pose)"))
-    joints: list[Name] | None = Field(None, min_length=1, max_length=MAX_JOINTS, description=(
-        "the joints the coaching moves; the others are held where the robot is (default: the robot's "
-        "active joints, else all)"))
+    demonstration_id: Identifier | None = Field(
+        None,
+        description=(
+            "learn from this stored demonstration (default: the robot's built-in one, or a small circle "
+            "around its measured pose)"
+        ),
+    )
+    joints: list[Name] | None = Field(
+        None,
+        min_length=1,
+        max_length=MAX_JOINTS,
+        description=(
+            "the joints the coaching moves; the others are held where the robot is (default: the robot's "
+            "active joints, else all)"
+        ),
+    )
     coupling: CouplingSettings | None = None
     gesture: GestureSettings | None = None
 
@@ -518,7 +569,8 @@ class BehaviourDocument(_Request):
     robot: BehaviourRobot
     n_kernels: int = Field(ge=1, le=MAX_KERNELS)
     weights: list[Annotated[list[Finite], Field(min_length=1, max_length=MAX_KERNELS)]] = Field(
-        min_length=1, max_length=MAX_JOINTS)
+        min_length=1, max_length=MAX_JOINTS
+    )
     parameters: dict[str, Any] | None = None
     provenance: dict[str, Any] | None = None
 
@@ -559,7 +611,9 @@ def parse_json(data: bytes | bytearray | memoryview | str) -> Any:
     """Strict JSON: size-capped, UTF-8, no ``NaN`` / ``Infinity`` literals."""
     if isinstance(data, str):
         if len(data) > MAX_PAYLOAD_BYTES:  # a str has at least as many bytes as characters
-            raise ProtocolError(f"payload of {len(data)} characters exceeds the limit of {MAX_PAYLOAD_BYTES} bytes", 400)
+            raise ProtocolError(
+                f"payload of {len(data)} characters exceeds the limit of {MAX_PAYLOAD_BYTES} bytes", 400
+            )
         text = data
         size = len(data.encode("utf-8", errors="surrogatepass"))
     else:

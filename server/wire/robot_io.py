@@ -33,8 +33,10 @@ def active_joints(robot, names) -> list[str] | None:
         return None
     unknown = [j for j in names if j not in robot.joint_names]
     if unknown:  # announced in the info: the joints a session moves, the others it holds
-        raise ValueError(f"--joints: robot {robot.name} has no joint {', '.join(map(repr, unknown))}; its "
-                         f"joints: {', '.join(robot.joint_names)}")
+        raise ValueError(
+            f"--joints: robot {robot.name} has no joint {', '.join(map(repr, unknown))}; its "
+            f"joints: {', '.join(robot.joint_names)}"
+        )
     return [j for j in robot.joint_names if j in names]
 
 
@@ -128,11 +130,19 @@ def state_format(n_joints: int) -> str:
     model's own): ``%.12g`` costs under half of ``%.17g`` and a third of ``repr``, and this runs
     for every state of every robot.
     """
+
     def floats(k: int) -> str:
         return ",".join(["%.12g"] * k)
 
-    return ('{"v":1,"seq":%d,"t":%.17g,"q":[' + floats(n_joints) + '],"qd":[' + floats(n_joints)
-            + '],"x":[' + floats(3) + "]}")
+    return (
+        '{"v":1,"seq":%d,"t":%.17g,"q":['
+        + floats(n_joints)
+        + '],"qd":['
+        + floats(n_joints)
+        + '],"x":['
+        + floats(3)
+        + "]}"
+    )
 
 
 def encode_state(seq: int, t: float, q, qd, x, fmt: str | None = None) -> bytes:

@@ -31,6 +31,7 @@ HOLD_S = 8.0
 
 # ----------------------------------------------------------------------------- helpers
 
+
 def api_json(stack, path: str):
     return get_json(f"{stack.api_url}{path}", timeout=10)
 
@@ -77,7 +78,10 @@ def expect_feedback(page, since: int, kind: str, text: str, timeout=10_000) -> s
                     if (li.dataset.kind === kind && li.textContent.includes(text)) return li.textContent;
                 }
                 return null;
-            }""", arg=[since, kind, text], timeout=timeout).json_value()
+            }""",
+            arg=[since, kind, text],
+            timeout=timeout,
+        ).json_value()
     except PlaywrightTimeout:
         lines = page.locator("#activity li").all_inner_texts()[:5]
         pytest.fail(f"no new {kind} activity line containing {text!r} after line {since}; newest: {lines}")
@@ -100,6 +104,7 @@ def telemetry(page):
 
 # ----------------------------------------------------------------------------- fixtures
 # Each test makes the session it needs (one session per robot: the one before it is deleted).
+
 
 @pytest.fixture(scope="module")
 def made_sessions() -> dict[str, str]:
@@ -186,6 +191,7 @@ def coach_a_step_over_rest(stack, sid: str, token: str) -> dict:
 
 # ----------------------------------------------------------------------------- tests
 
+
 def test_page_loads_without_console_errors_and_lists_the_live_robot(page, stack, screenshot):
     expect(page).to_have_title("dmp-coach · dashboard")
     expect(page.get_by_test_id("robot-list").locator(f'[data-robot="{RID}"]')).to_be_visible()
@@ -238,7 +244,9 @@ def test_a_session_starts_and_the_plots_receive_data(free_robot, page, stack, sc
     expect(page.get_by_test_id("ws-status")).to_have_attribute("data-state", "ok")
     expect(page.get_by_test_id("robot-status")).to_have_attribute("data-state", "ok")
     # The path view got both paths.
-    page.wait_for_function("window.dmpCoach.pathView.current.length > 10 && window.dmpCoach.pathView.original.length > 10")
+    page.wait_for_function(
+        "window.dmpCoach.pathView.current.length > 10 && window.dmpCoach.pathView.original.length > 10"
+    )
     screenshot(page, "02-session")
 
 
@@ -260,12 +268,14 @@ def test_pointer_drag_streams_gestures_and_moves_the_path_along_the_drag(coach, 
     page.mouse.move(end["x"], end["y"], steps=8)  # drag up: d = +y
     # While held, the gesture streams (its rate is the benchmarks' business, not a test's) ...
     page.wait_for_function(f"window.dmpCoach.stats.gesturesSent > {sent0 + 10}", timeout=10_000)
+
     # ... and reaches the service: the field is on, at o, along d.
     # (o follows the pointer: wait for the service's telemetry of the pointer's last position)
     def at_end():
         t = telemetry(page) or {}
         o = t.get("gesture_o") if t.get("gesture_active") else None
         return o is not None and abs(o[0] - PUSH_O[0]) <= 0.02 and abs(o[1] - PUSH_O[1]) <= 0.02 and t
+
     tel = wait_until(at_end, 5, message="the field to switch on at the pointer's last position")
     assert tel["gesture_o"][:2] == pytest.approx(PUSH_O[:2], abs=0.02)
     assert tel["gesture_d"][:2] == pytest.approx(PUSH_D[:2], abs=0.05)
@@ -283,10 +293,20 @@ def test_pointer_drag_streams_gestures_and_moves_the_path_along_the_drag(coach, 
     moved = displacement_along(path, PUSH_O, PUSH_D)
     assert moved > 0.01, f"the path moved {moved:.4f} m along d at o"
     # ... and the page shows that path (it re-fetches /path).
-    wait_until(lambda: abs(page.evaluate(
-        "window.dmpCoach.pathView.current.length && window.dmpCoach.pathView.current"
-        f"[{nearest_index(path['original'], PUSH_O)}][1]") - path["current"][nearest_index(path['original'], PUSH_O)][1]) < 1e-3,
-        5, message="the page to show the moved path")
+    wait_until(
+        lambda: (
+            abs(
+                page.evaluate(
+                    "window.dmpCoach.pathView.current.length && window.dmpCoach.pathView.current"
+                    f"[{nearest_index(path['original'], PUSH_O)}][1]"
+                )
+                - path["current"][nearest_index(path["original"], PUSH_O)][1]
+            )
+            < 1e-3
+        ),
+        5,
+        message="the page to show the moved path",
+    )
     screenshot(page, "04-coached")
 
 
@@ -311,11 +331,13 @@ def test_touch_drag_works_like_the_mouse_and_pull_reverses_d(browser, stack, coa
         touch("touchStart", [{"x": p["x"], "y": p["y"] - 48}])
         for k in range(1, 9):  # drag down onto the circle (o follows): pull gives d = up (+y)
             touch("touchMove", [{"x": p["x"], "y": p["y"] - 48 + 6 * k}])
+
         # o follows the finger: wait for the service's telemetry of the last touch position
         def at_last_point():
             t = telemetry(page) or {}
             o = t.get("gesture_o") if t.get("gesture_active") else None
             return o is not None and abs(o[0] - 1.8) <= 0.02 and abs(o[1] - 0.8) <= 0.02 and t
+
         tel = wait_until(at_last_point, 5, message="the touch gesture at the service, at the last touch point")
         assert tel["gesture_o"][:2] == pytest.approx([1.8, 0.8], abs=0.02)
         assert tel["gesture_d"][:2] == pytest.approx([0.0, 1.0], abs=0.05)
@@ -338,16 +360,24 @@ def test_switch_back_and_undo_change_the_path_back(coach, stack, screenshot):
     screenshot(page, "05-original")
 
     click_expecting(page, "btn-coached", "ok", "coached pattern")
-    wait_until(lambda: displacement_along(api_json(stack, url), PUSH_O, PUSH_D) > 0.01, 5,
-               message="the coached path again")
+    wait_until(
+        lambda: displacement_along(api_json(stack, url), PUSH_O, PUSH_D) > 0.01, 5, message="the coached path again"
+    )
 
     click_expecting(page, "btn-undo", "ok", "undone")
     wait_until(lambda: max_difference(api_json(stack, url)) < 1e-3, 5, message="undo to restore the path")
     # The page follows.
-    wait_until(lambda: page.evaluate(
-        "(() => { const v = window.dmpCoach.pathView; return Math.max(...v.current.map((p, i) =>"
-        " Math.hypot(p[0] - v.original[i][0], p[1] - v.original[i][1]))); })()") < 1e-3, 5,
-        message="the page to show the restored path")
+    wait_until(
+        lambda: (
+            page.evaluate(
+                "(() => { const v = window.dmpCoach.pathView; return Math.max(...v.current.map((p, i) =>"
+                " Math.hypot(p[0] - v.original[i][0], p[1] - v.original[i][1]))); })()"
+            )
+            < 1e-3
+        ),
+        5,
+        message="the page to show the restored path",
+    )
     screenshot(page, "06-undone")
 
 
@@ -362,8 +392,11 @@ def test_saved_behaviour_exports_and_loads(coach, stack, screenshot):
     expect(item).to_be_visible()
     assert any(b["name"] == name for b in api_json(stack, "/api/behaviours"))
     click_expecting(page, "btn-undo", "ok", "undone")
-    wait_until(lambda: max_difference(api_json(stack, f"/api/sessions/{sid}/path")) < 1e-3, 5,
-               message="undo to restore the path")
+    wait_until(
+        lambda: max_difference(api_json(stack, f"/api/sessions/{sid}/path")) < 1e-3,
+        5,
+        message="undo to restore the path",
+    )
     since = feedback_count(page)
     with page.expect_download() as dl:
         item.get_by_role("button", name="Export").click()
@@ -373,8 +406,11 @@ def test_saved_behaviour_exports_and_loads(coach, stack, screenshot):
     expect_feedback(page, since, "ok", "Exported")
 
     click_expecting(page, item.get_by_role("button", name="Load"), "ok", "Loaded")
-    wait_until(lambda: displacement_along(api_json(stack, f"/api/sessions/{sid}/path"), PUSH_O, PUSH_D) > 0.01, 5,
-               message="the loaded behaviour's path")
+    wait_until(
+        lambda: displacement_along(api_json(stack, f"/api/sessions/{sid}/path"), PUSH_O, PUSH_D) > 0.01,
+        5,
+        message="the loaded behaviour's path",
+    )
     screenshot(page, "07-loaded")
 
 
@@ -407,8 +443,11 @@ def test_a_watcher_sees_the_session_but_its_controls_are_off(browser, stack, coa
         ctx.close()
     after = session_of(stack)
     assert after["gestures_received"] == sess["gestures_received"]
-    assert (after["coaching"], after["pattern"], after["behaviour_version"]) == \
-        (sess["coaching"], sess["pattern"], sess["behaviour_version"])
+    assert (after["coaching"], after["pattern"], after["behaviour_version"]) == (
+        sess["coaching"],
+        sess["pattern"],
+        sess["behaviour_version"],
+    )
 
 
 def test_killing_the_sim_shows_disconnected_and_restarting_recovers(coach, stack, screenshot):
@@ -452,8 +491,11 @@ def test_the_stream_reconnects_by_itself_and_keeps_the_coach_in_control(coach, s
     page.wait_for_function(f"window.dmpCoach.stats.telemetry > {n + 25}")
     # The plots kept their buffers and never hold more than their fixed capacity; once they hold
     # more than 10 s of samples they show the newest 10 s.
-    page.wait_for_function("(() => { const t = window.dmpCoach.charts.joints.data[0];"
-                           " return t.length > 1 && t[t.length - 1] - t[0] > 10.2; })()", timeout=30_000)
+    page.wait_for_function(
+        "(() => { const t = window.dmpCoach.charts.joints.data[0];"
+        " return t.length > 1 && t[t.length - 1] - t[0] > 10.2; })()",
+        timeout=30_000,
+    )
     assert page.evaluate("window.dmpCoach.charts.joints.data[0].length") <= 1024
     span = page.evaluate("(() => { const s = window.dmpCoach.charts.joints.plot.scales.x; return s.max - s.min; })()")
     assert span == pytest.approx(10.0, abs=0.05)
@@ -485,15 +527,31 @@ def test_the_session_state_comes_from_the_socket_and_the_session_list_keeps_focu
 # ----------------------------------------------------------------------------- a page with a
 # mocked stream: the test plays the WebSocket's part (nothing reaches the real one)
 
+
 def synthetic_telemetry(session: dict, t: float, **fields) -> dict:
     """A telemetry message of the WebSocket (``{"type": "telemetry", ...TelemetryPayload}``)."""
     msg = {
-        "type": "telemetry", "v": 1, "session_id": session["session_id"], "t": t, "tick": round(t * 500),
-        "phase": 0.0, "omega": math.pi, "c_y": [0.0] * session["task_dim"], "s": 0.0, "active_hand": None,
-        "gesture_active": False, "gesture_o": None, "gesture_d": None, "gesture_seq": None,
-        "behaviour_version": session["behaviour_version"], "q": [0.1] * session["n_joints"],
-        "x": [1.8, 0.1, 0.0], "coaching": session["coaching"], "pattern": session["pattern"],
-        "robot": "alive", "late_ticks": 0,
+        "type": "telemetry",
+        "v": 1,
+        "session_id": session["session_id"],
+        "t": t,
+        "tick": round(t * 500),
+        "phase": 0.0,
+        "omega": math.pi,
+        "c_y": [0.0] * session["task_dim"],
+        "s": 0.0,
+        "active_hand": None,
+        "gesture_active": False,
+        "gesture_o": None,
+        "gesture_d": None,
+        "gesture_seq": None,
+        "behaviour_version": session["behaviour_version"],
+        "q": [0.1] * session["n_joints"],
+        "x": [1.8, 0.1, 0.0],
+        "coaching": session["coaching"],
+        "pattern": session["pattern"],
+        "robot": "alive",
+        "late_ticks": 0,
     }
     msg.update(fields)
     return msg
@@ -533,7 +591,9 @@ def test_a_stalled_stream_does_not_hide_what_a_control_changed(stack, coach_sess
     session state from the API, so a successful Start shows "on" at once."""
     sid, token = coach_session
     for action in ("start", "pause"):  # coaching paused (REST, the coach's token)
-        assert httpx.post(f"{stack.api_url}/api/sessions/{sid}/coaching/{action}", headers=auth(token)).status_code == 200
+        assert (
+            httpx.post(f"{stack.api_url}/api/sessions/{sid}/coaching/{action}", headers=auth(token)).status_code == 200
+        )
     page, sockets = mocked_stream(sid, token)
     expect(page.get_by_test_id("role")).to_have_attribute("data-role", "coach")
     session = page.evaluate("window.dmpCoach.state.session")
@@ -553,7 +613,9 @@ def test_a_stalled_stream_does_not_hide_what_a_control_changed(stack, coach_sess
     expect(chip).to_have_attribute("data-value", "paused")
 
 
-def test_an_hour_of_telemetry_through_the_socket_handler_keeps_the_plots_memory_flat(stack, coach_session, mocked_stream):
+def test_an_hour_of_telemetry_through_the_socket_handler_keeps_the_plots_memory_flat(
+    stack, coach_session, mocked_stream
+):
     """180 000 telemetry messages (an hour at 50 Hz) through the page's socket message handler
     (``dmpCoach.receive``, what the WebSocket calls) on a page showing the session: the charts
     keep fixed buffers and are redrawn up to the newest sample, the readout follows, and the JS

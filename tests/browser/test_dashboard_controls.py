@@ -36,7 +36,9 @@ def coach(browser, stack):
     page.get_by_test_id("start-session").click()
     expect(page.get_by_test_id("role")).to_have_attribute("data-role", "coach", timeout=60_000)
     page.wait_for_function("window.dmpCoach.pathView.current.length > 10")
-    page.wait_for_function("window.dmpCoach.stats.gestureWs === 'open' && window.dmpCoach.stats.gestureRole === 'coach'")
+    page.wait_for_function(
+        "window.dmpCoach.stats.gestureWs === 'open' && window.dmpCoach.stats.gestureRole === 'coach'"
+    )
     yield page
     ctx.close()
 
@@ -66,7 +68,8 @@ def expect_new_line(page, since: int, kind: str, text: str) -> None:
     page.wait_for_function(
         """([since, kind, text]) => [...document.querySelectorAll('#activity li')].some((li) =>
             Number(li.dataset.seq) > since && li.dataset.kind === kind && li.textContent.includes(text))""",
-        arg=[since, kind, text])
+        arg=[since, kind, text],
+    )
 
 
 def press(page, key: str, kind: str, text: str) -> None:
@@ -95,13 +98,16 @@ def ensure_a_step(page, stack) -> dict:
 
 # ----------------------------------------------------------------------------- tests
 
+
 def test_before_any_coaching_the_chip_says_original_and_the_original_path_is_a_visible_loop(browser, stack):
     stack.start_sim("planar3", FRESH)
     sid, token = create_session(stack, FRESH)
     ctx = browser.new_context(viewport=VIEWPORT)
     try:
-        ctx.add_init_script(f"sessionStorage.setItem('dmpCoach.view', JSON.stringify({json.dumps({'sessionId': sid})}));"
-                            f"localStorage.setItem('dmpCoach.tokens', JSON.stringify({json.dumps({sid: token})}));")
+        ctx.add_init_script(
+            f"sessionStorage.setItem('dmpCoach.view', JSON.stringify({json.dumps({'sessionId': sid})}));"
+            f"localStorage.setItem('dmpCoach.tokens', JSON.stringify({json.dumps({sid: token})}));"
+        )
         page = ctx.new_page()
         page.goto(f"{stack.api_url}/")
         page.wait_for_function("window.dmpCoach.pathView.original.length > 10")
@@ -190,15 +196,17 @@ def test_each_undo_writes_its_own_activity_line_even_right_after_an_equal_one(co
     page.wait_for_function(
         """(since) => [...document.querySelectorAll('#activity li')].filter((li) =>
             Number(li.dataset.seq) > since && li.dataset.kind === 'ok' && li.textContent.includes('undone')).length === 2""",
-        arg=since)
+        arg=since,
+    )
     assert session(stack, page)["steps"] == steps - 2
 
 
 def test_the_from_behaviour_chip_goes_when_the_load_is_undone(coach, stack):
     page = coach
     sid, token = sid_of(page), token_of(page)
-    r = httpx.post(f"{stack.api_url}/api/sessions/{sid}/behaviours", json={"name": "for the chip"},
-                   headers=auth(token), timeout=20)
+    r = httpx.post(
+        f"{stack.api_url}/api/sessions/{sid}/behaviours", json={"name": "for the chip"}, headers=auth(token), timeout=20
+    )
     assert r.status_code == 201, r.text
     bid = r.json()["id"]
     before = session(stack, page)["behaviour_id"]
@@ -220,8 +228,9 @@ def test_the_from_behaviour_chip_goes_when_the_load_is_undone(coach, stack):
 def test_an_exported_behaviour_imports_from_a_file(coach, stack, tmp_path):
     page = coach
     sid, token = sid_of(page), token_of(page)
-    r = httpx.post(f"{stack.api_url}/api/sessions/{sid}/behaviours", json={"name": "to import"},
-                   headers=auth(token), timeout=20)
+    r = httpx.post(
+        f"{stack.api_url}/api/sessions/{sid}/behaviours", json={"name": "to import"}, headers=auth(token), timeout=20
+    )
     assert r.status_code == 201, r.text
     exported = get_json(f"{stack.api_url}/api/behaviours/{r.json()['id']}/export")
     ids = {b["id"] for b in get_json(f"{stack.api_url}/api/behaviours")}
@@ -277,9 +286,14 @@ def test_o_follows_the_pointer_while_held_and_d_is_the_drag_direction(coach, sta
     page.mouse.move(a["x"], a["y"])
     page.mouse.down()
     page.mouse.move(b["x"], b["y"], steps=6)
-    wait_until(lambda: telemetry(page).get("gesture_active")
-               and telemetry(page)["gesture_o"][:2] == pytest.approx([1.8, -0.4], abs=0.02), 5,
-               message="o at the pointer")
+    wait_until(
+        lambda: (
+            telemetry(page).get("gesture_active")
+            and telemetry(page)["gesture_o"][:2] == pytest.approx([1.8, -0.4], abs=0.02)
+        ),
+        5,
+        message="o at the pointer",
+    )
     d = telemetry(page)["gesture_d"][:2]
     assert d == pytest.approx([math.sqrt(0.5), math.sqrt(0.5)], abs=0.03), d  # from the press, 45 degrees
     page.mouse.up()

@@ -47,9 +47,12 @@ def talos_stack(tmp_path_factory, dashboard_dist):
     with Stack(tmp_path_factory.mktemp("load-stack"), service=False, meshcat=True) as s:
         s.start_service(extra_args=["--meshcat-host", "127.0.0.1", "--meshcat-port", str(free_port())])
         s.start_sim("talos_left_arm", RID)
-        wait_until(lambda: any(r["robot_id"] == RID and r.get("model")
-                               for r in get_json(f"{s.api_url}/api/robots")),
-                   START_TIMEOUT_S, 0.2, message="the API to list the arm")
+        wait_until(
+            lambda: any(r["robot_id"] == RID and r.get("model") for r in get_json(f"{s.api_url}/api/robots")),
+            START_TIMEOUT_S,
+            0.2,
+            message="the API to list the arm",
+        )
         yield s
 
 
@@ -67,7 +70,9 @@ def coach(browser, talos_stack):
     expect(page.get_by_test_id("meshcat")).to_be_visible(timeout=SLOW_MS)
     expect(page.frame_locator('[data-testid="meshcat"]').locator("canvas").first).to_be_attached(timeout=SLOW_MS)
     page.wait_for_function("window.dmpCoach.pathView.current.length > 10")
-    page.wait_for_function("window.dmpCoach.stats.gestureWs === 'open' && window.dmpCoach.stats.gestureRole === 'coach'")
+    page.wait_for_function(
+        "window.dmpCoach.stats.gestureWs === 'open' && window.dmpCoach.stats.gestureRole === 'coach'"
+    )
     yield page
     ctx.close()
 
@@ -91,8 +96,9 @@ def drag(page, stack, seconds: float = DRAG_S) -> tuple[int, int, float]:
     received0 = session(stack, page)["gestures_received"]
     s0 = stats(page)
     path = page.evaluate("window.dmpCoach.pathView.current")
-    x, y = page.evaluate(f"(() => {{ const p = window.dmpCoach.pathView.clientPoint({json.dumps(path[0])});"
-                         " return [p.x, p.y]; })()")
+    x, y = page.evaluate(
+        f"(() => {{ const p = window.dmpCoach.pathView.clientPoint({json.dumps(path[0])}); return [p.x, p.y]; }})()"
+    )
     page.mouse.move(x, y)
     page.mouse.down()
     start = time.monotonic()
@@ -100,18 +106,27 @@ def drag(page, stack, seconds: float = DRAG_S) -> tuple[int, int, float]:
     while time.monotonic() < end:  # the drag itself: 3 s of pointer moves (a move may take long on a starved page)
         k += 1
         page.mouse.move(x + 10 + 5 * (k % 8), y - 20 - 3 * (k % 5))
-        time.sleep(max(0.0, min(end, start + k * MOVE_EVERY_S) - time.monotonic()))  # the coach's pace, not a wait for a result
+        time.sleep(
+            max(0.0, min(end, start + k * MOVE_EVERY_S) - time.monotonic())
+        )  # the coach's pace, not a wait for a result
     page.mouse.up()
     held = time.monotonic() - start
     # Released (the worker counted its release), then every gesture answered by the API.
     page.wait_for_function(f"window.dmpCoach.stats.gestureReleases > {s0['gestureReleases']}", polling=100)
-    page.wait_for_function("(() => { const s = window.dmpCoach.stats;"
-                           " return !s.gestureHeld && s.gesturesAccepted + s.gesturesDropped >= s.gesturesSent; })()", polling=100)
+    page.wait_for_function(
+        "(() => { const s = window.dmpCoach.stats;"
+        " return !s.gestureHeld && s.gesturesAccepted + s.gesturesDropped >= s.gesturesSent; })()",
+        polling=100,
+    )
     s1 = stats(page)
     sent = s1["gesturesSent"] - s0["gesturesSent"]
     assert s1["gesturesDropped"] == s0["gesturesDropped"], f"the API dropped gestures: {s1}"
-    received = wait_until(lambda: (r := session(stack, page)["gestures_received"] - received0) >= sent and r,
-                          10, 0.1, message=f"the service to count the {sent} gestures the page sent")
+    received = wait_until(
+        lambda: (r := session(stack, page)["gestures_received"] - received0) >= sent and r,
+        10,
+        0.1,
+        message=f"the service to count the {sent} gestures the page sent",
+    )
     return sent, received, held
 
 
@@ -143,8 +158,10 @@ def drags(coach, talos_stack) -> dict:
     page.get_by_test_id("btn-stop").click(no_wait_after=True)
     expect(page.get_by_test_id("chip-coaching")).to_have_attribute("data-value", "off", timeout=SLOW_MS)
     (_, i_recv, i_held, _), (_, l_recv, l_held, _) = out["idle"], out["loaded"]
-    print(f"\ngestures delivered in a {DRAG_S:.0f} s drag: idle {i_recv} in {i_held:.1f} s ({i_recv / i_held:.0f}/s), "
-          f"loaded {l_recv} in {l_held:.1f} s ({l_recv / l_held:.0f}/s): {(l_recv / l_held) / (i_recv / i_held):.0%}")
+    print(
+        f"\ngestures delivered in a {DRAG_S:.0f} s drag: idle {i_recv} in {i_held:.1f} s ({i_recv / i_held:.0f}/s), "
+        f"loaded {l_recv} in {l_held:.1f} s ({l_recv / l_held:.0f}/s): {(l_recv / l_held) / (i_recv / i_held):.0%}"
+    )
     return out
 
 

@@ -21,9 +21,12 @@ def talos_stack(tmp_path_factory, dashboard_dist):
     with Stack(tmp_path_factory.mktemp("meshcat-stack"), service=False, meshcat=True) as s:
         s.start_service(extra_args=["--meshcat-host", "127.0.0.1", "--meshcat-port", str(free_port())])
         s.start_sim("talos_left_arm", RID)
-        wait_until(lambda: any(r["robot_id"] == RID and r.get("model")
-                               for r in get_json(f"{s.api_url}/api/robots")),
-                   START_TIMEOUT_S, 0.2, message="the API to list the arm")
+        wait_until(
+            lambda: any(r["robot_id"] == RID and r.get("model") for r in get_json(f"{s.api_url}/api/robots")),
+            START_TIMEOUT_S,
+            0.2,
+            message="the API to list the arm",
+        )
         yield s
 
 
@@ -41,8 +44,12 @@ def test_the_sessions_meshcat_viewer_is_embedded(browser, talos_stack, screensho
         page.get_by_test_id("start-session").click()
         expect(page.get_by_test_id("role")).to_have_attribute("data-role", "coach", timeout=60_000)
         sid = page.evaluate("window.dmpCoach.state.sid")
-        url = wait_until(lambda: get_json(f"{talos_stack.api_url}/api/sessions/{sid}")["meshcat_url"],
-                         30, 0.5, message="the session's meshcat_url")
+        url = wait_until(
+            lambda: get_json(f"{talos_stack.api_url}/api/sessions/{sid}")["meshcat_url"],
+            30,
+            0.5,
+            message="the session's meshcat_url",
+        )
         frame = page.get_by_test_id("meshcat")
         expect(frame).to_be_visible()
         expect(frame).to_have_attribute("src", url)
@@ -50,8 +57,10 @@ def test_the_sessions_meshcat_viewer_is_embedded(browser, talos_stack, screensho
         inner = page.frame_locator('[data-testid="meshcat"]')
         expect(inner.locator("canvas").first).to_be_attached(timeout=30_000)
         # A 7-joint arm: seven joint series; the coaching view shows the y-z plane.
-        page.wait_for_function("window.dmpCoach.charts.joints.data.length === 8 && "
-                               "window.dmpCoach.charts.joints.data[0].length > 50", timeout=30_000)
+        page.wait_for_function(
+            "window.dmpCoach.charts.joints.data.length === 8 && window.dmpCoach.charts.joints.data[0].length > 50",
+            timeout=30_000,
+        )
         expect(page.get_by_test_id("plane-yz")).to_have_class("active", timeout=10_000)
         page.wait_for_function("window.dmpCoach.pathView.current.length > 10")
         page.wait_for_timeout(2500)  # let Meshcat draw the robot and paths

@@ -44,7 +44,6 @@ def robots_dir() -> Path:
     return p
 
 
-
 @pytest.fixture(autouse=True)
 def patient_expect():
     """A loaded machine (the browser tests share it) is slow, not wrong: expect() waits up to
@@ -52,6 +51,8 @@ def patient_expect():
     expect.set_options(timeout=30_000)
     yield
     expect.set_options(timeout=5_000)
+
+
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory, dashboard_dist):
     erd = robots_dir()
@@ -75,6 +76,7 @@ def coach(browser, stack):
         tk = page.evaluate(f"window.dmpCoach.store.getToken({json.dumps(s['session_id'])})")
         if tk:
             import httpx
+
             httpx.delete(f"{stack.api_url}/api/sessions/{s['session_id']}", headers={"Authorization": f"Bearer {tk}"})
     ctx.close()
 
@@ -93,19 +95,32 @@ def start_session(page, stack, rid: str) -> str:
     """Start a session from the form; returns its id once the page shows it with both paths."""
     before = {s["session_id"] for s in api_json(stack, "/api/sessions")}
     page.get_by_test_id("start-session").click()
-    sid = wait_until(lambda: next((s["session_id"] for s in api_json(stack, "/api/sessions")
-                                   if s["robot_id"] == rid and s["session_id"] not in before), None),
-                     120, 0.2, message=f"a new session on {rid}")
+    sid = wait_until(
+        lambda: next(
+            (
+                s["session_id"]
+                for s in api_json(stack, "/api/sessions")
+                if s["robot_id"] == rid and s["session_id"] not in before
+            ),
+            None,
+        ),
+        120,
+        0.2,
+        message=f"a new session on {rid}",
+    )
     page.wait_for_function(f"window.dmpCoach.state.session?.session_id === {json.dumps(sid)}")
-    page.wait_for_function("window.dmpCoach.pathView.current.length > 10 && window.dmpCoach.pathView.original.length > 10")
+    page.wait_for_function(
+        "window.dmpCoach.pathView.current.length > 10 && window.dmpCoach.pathView.original.length > 10"
+    )
     wait_until(lambda: api_json(stack, f"/api/sessions/{sid}")["commanding"], 30, message="the session commanding")
     return sid
 
 
 def end_session(page, stack, sid: str) -> None:
     page.get_by_test_id("btn-delete").click()  # the confirm dialog is accepted
-    wait_until(lambda: all(s["session_id"] != sid for s in api_json(stack, "/api/sessions")), 20,
-               message="the session to end")
+    wait_until(
+        lambda: all(s["session_id"] != sid for s in api_json(stack, "/api/sessions")), 20, message="the session to end"
+    )
     page.wait_for_function("window.dmpCoach.state.sid === null")
 
 
@@ -136,10 +151,17 @@ def push_until_moved(page, stack, sid: str) -> float:
     page.mouse.down()
     page.mouse.move(end["x"], end["y"], steps=8)
     try:
-        wait_until(lambda: page.evaluate("window.dmpCoach.state.telemetry?.gesture_active"), 30,
-                   message="the field to switch on")
-        moved = wait_until(lambda: (lambda d: d if d > 0.005 else 0)(max_difference(api_json(stack, f"/api/sessions/{sid}/path"))),
-                           60, 0.2, message="the push to move the path by 5 mm")
+        wait_until(
+            lambda: page.evaluate("window.dmpCoach.state.telemetry?.gesture_active"),
+            30,
+            message="the field to switch on",
+        )
+        moved = wait_until(
+            lambda: (lambda d: d if d > 0.005 else 0)(max_difference(api_json(stack, f"/api/sessions/{sid}/path"))),
+            60,
+            0.2,
+            message="the push to move the path by 5 mm",
+        )
     finally:
         page.mouse.up()
     page.get_by_test_id("btn-stop").click()
@@ -149,8 +171,11 @@ def push_until_moved(page, stack, sid: str) -> float:
 
 def undo_restores(page, stack, sid: str) -> None:
     page.get_by_test_id("btn-undo").click()
-    wait_until(lambda: max_difference(api_json(stack, f"/api/sessions/{sid}/path")) < 1e-3, 10,
-               message="undo to restore the original path")
+    wait_until(
+        lambda: max_difference(api_json(stack, f"/api/sessions/{sid}/path")) < 1e-3,
+        10,
+        message="undo to restore the original path",
+    )
 
 
 def record_and_use(page, rid: str, attempts: int = 5) -> dict:
@@ -162,12 +187,16 @@ def record_and_use(page, rid: str, attempts: int = 5) -> dict:
         page.get_by_test_id("demo-record").click()
         # while it records (the click handler has started it), the progress shows and the
         # form starts nothing else
-        busy = page.evaluate("[window.dmpCoach.demonstrations.recording, document.querySelector('#f-submit').disabled,"
-                             " !document.querySelector('#demo-recording').hidden]")
+        busy = page.evaluate(
+            "[window.dmpCoach.demonstrations.recording, document.querySelector('#f-submit').disabled,"
+            " !document.querySelector('#demo-recording').hidden]"
+        )
         assert busy == [True, True, True], busy
-        page.wait_for_function("!document.querySelector('#demo-preview').hidden"
-                               " || document.querySelector('#demo-msg').dataset.kind === 'error'",
-                               timeout=(RECORD_S + 90) * 1000)
+        page.wait_for_function(
+            "!document.querySelector('#demo-preview').hidden"
+            " || document.querySelector('#demo-msg').dataset.kind === 'error'",
+            timeout=(RECORD_S + 90) * 1000,
+        )
         msg = page.get_by_test_id("demo-msg")
         if msg.get_attribute("data-kind") != "error":
             break
@@ -212,7 +241,8 @@ def test_own_robot_default_then_recorded_movement_push_and_undo(coach, stack, sc
     labels = page.evaluate("window.dmpCoach.charts.joints.plot.series.slice(1).map((s) => s.label)")
     assert labels == [f"{n} ({u})" for n, u in zip(robot["joint_names"], robot["joint_units"])]
     expect(page.locator("#chart-joints .u-title")).to_have_text(
-        "Joint positions q (rad, m)" if "m" in robot["joint_units"] else "Joint positions q (rad)")
+        "Joint positions q (rad, m)" if "m" in robot["joint_units"] else "Joint positions q (rad)"
+    )
 
     # 2. Record the robot moving its default movement; Use it; a new session learns it.
     demo = record_and_use(page, rid)

@@ -23,17 +23,37 @@ RID = "arm1"
 def stack(tmp_path_factory, dashboard_dist):
     ros_ep = f"tcp/127.0.0.1:{free_port()}"
     ros_router = ros2_robot.router(ros_ep)
-    arm = Ros2Arm(ros_ep, ARM3_PUBLISHED, ARM3_Q0, namespace=f"/{RID}", controller_joints=ARM3_JOINTS,
-                  urdf=ARM3_URDF)
+    arm = Ros2Arm(ros_ep, ARM3_PUBLISHED, ARM3_Q0, namespace=f"/{RID}", controller_joints=ARM3_JOINTS, urdf=ARM3_URDF)
     try:
         with Stack(tmp_path_factory.mktemp("ros2-list")) as st:
             st.start_sim("planar3", "r1")
-            proc = st._spawn(f"ros2-{RID}", ["ros2", "--robot-id", RID, "--ros-connect", ros_ep,
-                                             "--connect", st.zenoh_endpoint, "--data-dir", str(st.data_dir),
-                                             "--namespace", f"/{RID}", "--state-timeout", "2"])
-            wait_until(lambda: st._check_alive(proc) and any(
-                r["robot_id"] == RID and r.get("link") for r in get_json(f"{st.api_url}/api/robots")),
-                120, 0.2, message="the API to list the ROS 2 arm with its link")
+            proc = st._spawn(
+                f"ros2-{RID}",
+                [
+                    "ros2",
+                    "--robot-id",
+                    RID,
+                    "--ros-connect",
+                    ros_ep,
+                    "--connect",
+                    st.zenoh_endpoint,
+                    "--data-dir",
+                    str(st.data_dir),
+                    "--namespace",
+                    f"/{RID}",
+                    "--state-timeout",
+                    "2",
+                ],
+            )
+            wait_until(
+                lambda: (
+                    st._check_alive(proc)
+                    and any(r["robot_id"] == RID and r.get("link") for r in get_json(f"{st.api_url}/api/robots"))
+                ),
+                120,
+                0.2,
+                message="the API to list the ROS 2 arm with its link",
+            )
             yield st, arm
     finally:
         arm.close()

@@ -29,7 +29,6 @@ LONG = "a-robot-with-a-very-long-name-that-must-wrap-inside-its-card-0123"[:64]
 WIDTHS = [1280, 1920]
 
 
-
 @pytest.fixture(autouse=True)
 def patient_expect():
     """A loaded machine (the browser tests share it) is slow, not wrong: expect() waits up to
@@ -37,6 +36,8 @@ def patient_expect():
     expect.set_options(timeout=30_000)
     yield
     expect.set_options(timeout=5_000)
+
+
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory, dashboard_dist):
     with Stack(tmp_path_factory.mktemp("share-stack")) as s:
@@ -64,8 +65,10 @@ def open_page(browser, stack):
         if sid:
             init += f"sessionStorage.setItem('dmpCoach.view', JSON.stringify({json.dumps({'sessionId': sid})}));"
         if tokens:
-            init += f"if (!localStorage.getItem('seeded')) {{ localStorage.setItem('seeded', '1');" \
-                    f" localStorage.setItem('dmpCoach.tokens', JSON.stringify({json.dumps(tokens)})); }}"
+            init += (
+                f"if (!localStorage.getItem('seeded')) {{ localStorage.setItem('seeded', '1');"
+                f" localStorage.setItem('dmpCoach.tokens', JSON.stringify({json.dumps(tokens)})); }}"
+            )
         if init:
             ctx.add_init_script(init)
         page = ctx.new_page()
@@ -91,14 +94,21 @@ def box(locator) -> dict:
 
 
 def inside(inner: dict, outer: dict, slack: float = 1.0) -> bool:
-    return (inner["x"] >= outer["x"] - slack and inner["y"] >= outer["y"] - slack
-            and inner["x"] + inner["width"] <= outer["x"] + outer["width"] + slack
-            and inner["y"] + inner["height"] <= outer["y"] + outer["height"] + slack)
+    return (
+        inner["x"] >= outer["x"] - slack
+        and inner["y"] >= outer["y"] - slack
+        and inner["x"] + inner["width"] <= outer["x"] + outer["width"] + slack
+        and inner["y"] + inner["height"] <= outer["y"] + outer["height"] + slack
+    )
 
 
 def overlap(a: dict, b: dict) -> bool:
-    return not (a["x"] + a["width"] <= b["x"] or b["x"] + b["width"] <= a["x"]
-                or a["y"] + a["height"] <= b["y"] or b["y"] + b["height"] <= a["y"])
+    return not (
+        a["x"] + a["width"] <= b["x"]
+        or b["x"] + b["width"] <= a["x"]
+        or a["y"] + a["height"] <= b["y"]
+        or b["y"] + b["height"] <= a["y"]
+    )
 
 
 def test_share_control_shows_and_copies_the_token_and_another_browser_takes_control(open_page, session):

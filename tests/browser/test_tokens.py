@@ -18,8 +18,18 @@ from tests.support.stack import create_session, get_json
 
 RID = "r1"
 WRONG = "not-the-coach-token-0123456789abcdef"
-CONTROLS = ["btn-start", "btn-pause", "btn-stop", "btn-undo", "btn-redo", "btn-original", "btn-coached",
-            "btn-save", "btn-delete", "typed-apply"]
+CONTROLS = [
+    "btn-start",
+    "btn-pause",
+    "btn-stop",
+    "btn-undo",
+    "btn-redo",
+    "btn-original",
+    "btn-coached",
+    "btn-save",
+    "btn-delete",
+    "typed-apply",
+]
 
 
 @pytest.fixture(scope="module")
@@ -38,8 +48,10 @@ def open_page(browser, stack):
         contexts.append(ctx)
         init = f"sessionStorage.setItem('dmpCoach.view', JSON.stringify({json.dumps({'sessionId': sid})}));"
         if tokens:
-            init += f"if (!localStorage.getItem('seeded')) {{ localStorage.setItem('seeded', '1');" \
-                    f" localStorage.setItem('dmpCoach.tokens', JSON.stringify({json.dumps(tokens)})); }}"
+            init += (
+                f"if (!localStorage.getItem('seeded')) {{ localStorage.setItem('seeded', '1');"
+                f" localStorage.setItem('dmpCoach.tokens', JSON.stringify({json.dumps(tokens)})); }}"
+            )
         ctx.add_init_script(init)
         page = ctx.new_page()
         page.console_log = ConsoleLog(page)
@@ -117,8 +129,9 @@ def test_a_watchers_controls_are_disabled_with_the_reason_and_drags_do_not_strea
     for testid in CONTROLS:
         button = page.get_by_test_id(testid)
         expect(button).to_be_disabled()
-        expect(button).to_have_attribute("title", "Read-only: you are watching without this session's coach token"
-                                                  " (paste it in “Take control”)")
+        expect(button).to_have_attribute(
+            "title", "Read-only: you are watching without this session's coach token (paste it in “Take control”)"
+        )
     expect(page.get_by_test_id("save-name")).to_be_disabled()
 
     # A drag: no gesture is streamed, the status line says why, the session does not move.
@@ -138,5 +151,8 @@ def test_a_watchers_controls_are_disabled_with_the_reason_and_drags_do_not_strea
     expect(page.locator(f'#activity li[data-seq="{n + 1}"]')).to_contain_text("Read-only")
     after = get_json(f"{stack.api_url}/api/sessions/{sid}")
     assert after["gestures_received"] == before["gestures_received"]
-    assert (after["coaching"], after["behaviour_version"], after["steps"]) == \
-        (before["coaching"], before["behaviour_version"], before["steps"])
+    assert (after["coaching"], after["behaviour_version"], after["steps"]) == (
+        before["coaching"],
+        before["behaviour_version"],
+        before["steps"],
+    )

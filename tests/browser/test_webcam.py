@@ -100,8 +100,11 @@ def person_video(tmp_path_factory) -> Path:
 def camera_browser(browser, person_video):
     """A second Chromium (of the same Playwright as ``browser``) whose camera shows the photo,
     the permission granted by the fake UI."""
-    b = browser.browser_type.launch(executable_path=CHROMIUM, headless=True,
-                                    args=CAMERA_ARGS + [f"--use-file-for-fake-video-capture={person_video}"])
+    b = browser.browser_type.launch(
+        executable_path=CHROMIUM,
+        headless=True,
+        args=CAMERA_ARGS + [f"--use-file-for-fake-video-capture={person_video}"],
+    )
     try:
         yield b
     finally:
@@ -123,7 +126,9 @@ class Requests:
         page.on("websocket", lambda ws: self.urls.append(ws.url))
 
     def foreign(self) -> list[str]:
-        return [u for u in self.urls if urlsplit(u).scheme not in ("data", "blob") and urlsplit(u).hostname != "127.0.0.1"]
+        return [
+            u for u in self.urls if urlsplit(u).scheme not in ("data", "blob") and urlsplit(u).hostname != "127.0.0.1"
+        ]
 
 
 def open_coach_page(browser, stack, sid, token, camera: bool):
@@ -144,7 +149,9 @@ def open_coach_page(browser, stack, sid, token, camera: bool):
     if sid is None:
         ready = "window.dmpCoachWebcam && window.dmpCoach.state.sessions.length > 0 && !window.dmpCoach.state.sid"
     else:
-        ready = f"window.dmpCoachWebcam && window.dmpCoach.state.session && window.dmpCoach.state.sid === {json.dumps(sid)}"
+        ready = (
+            f"window.dmpCoachWebcam && window.dmpCoach.state.session && window.dmpCoach.state.sid === {json.dumps(sid)}"
+        )
         if token is not None:
             ready += f" && window.dmpCoach.store.getToken({json.dumps(sid)})"
     page.wait_for_function(ready, timeout=POSE_TIMEOUT_MS, polling=100)
@@ -159,9 +166,14 @@ def shoot(page, name: str, testid: str | None = None, style: str | None = None) 
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
     clip = None
     if testid is not None:
-        clip = page.evaluate("id => { const r = document.querySelector(`[data-testid=${id}]`).getBoundingClientRect();"
-                             " return {x: r.x + scrollX, y: r.y + scrollY, width: r.width, height: r.height}; }", testid)
-    png = page.screenshot(full_page=clip is not None, clip=clip, animations="disabled", style=style, timeout=POSE_TIMEOUT_MS)
+        clip = page.evaluate(
+            "id => { const r = document.querySelector(`[data-testid=${id}]`).getBoundingClientRect();"
+            " return {x: r.x + scrollX, y: r.y + scrollY, width: r.width, height: r.height}; }",
+            testid,
+        )
+    png = page.screenshot(
+        full_page=clip is not None, clip=clip, animations="disabled", style=style, timeout=POSE_TIMEOUT_MS
+    )
     (SCREENSHOTS / f"{name}.png").write_bytes(png)
     return png
 
@@ -193,8 +205,10 @@ def wait_js(page, expression: str, what: str, timeout: float = POSE_TIMEOUT_MS):
         page.wait_for_function(expression, timeout=timeout, polling=100)  # not rAF: a busy page paints rarely
     except PlaywrightTimeout:
         try:
-            state = page.evaluate("({status: document.querySelector('[data-testid=webcam-status]').textContent,"
-                                  " stats: JSON.parse(JSON.stringify(window.dmpCoachWebcam.stats))})", )
+            state = page.evaluate(
+                "({status: document.querySelector('[data-testid=webcam-status]').textContent,"
+                " stats: JSON.parse(JSON.stringify(window.dmpCoachWebcam.stats))})",
+            )
         except Exception as exc:  # the page itself hangs
             state = f"page not answering: {exc}"
         pytest.fail(f"timed out waiting for {what}: {state}", pytrace=False)
@@ -224,8 +238,9 @@ def test_mediapipe_finds_the_pose_and_skeleton_gestures_reach_the_session(camera
               .observe(el, { attributes: true, attributeFilter: ['data-hand'] }); })()""")
         press(page, "webcam-start")
         # The camera's picture is live at once (the hint goes), the pose model's frames follow.
-        expect(page.get_by_test_id("webcam-view")).to_have_attribute("data-live", re.compile("^(video|canvas)$"),
-                                                                      timeout=POSE_TIMEOUT_MS)
+        expect(page.get_by_test_id("webcam-view")).to_have_attribute(
+            "data-live", re.compile("^(video|canvas)$"), timeout=POSE_TIMEOUT_MS
+        )
         expect(placeholder).to_be_hidden(timeout=UI_TIMEOUT_MS)
         # MediaPipe finds the person's shoulders and at least one arm ...
         wait_js(page, "window.dmpCoachWebcam.stats.poses > 0", "MediaPipe to find the pose")
@@ -235,33 +250,55 @@ def test_mediapipe_finds_the_pose_and_skeleton_gestures_reach_the_session(camera
         wait_js(page, "window.dmpCoachWebcam.stats.skeletons >= 3", "skeleton gestures to be sent")
         # ... which the service counts and interprets (eq. 18-21): a hand, not the pointer, is
         # active (session state and telemetry carry the same active_hand), none refused.
-        wait_until(lambda: (st := session_state(stack, sid))["gestures_received"] > before
-                   and st["active_hand"] in ("left", "right"), POSE_TIMEOUT_MS / 1000, 0.02,
-                   message="the session to apply a skeleton gesture of the webcam")
+        wait_until(
+            lambda: (
+                (st := session_state(stack, sid))["gestures_received"] > before
+                and st["active_hand"] in ("left", "right")
+            ),
+            POSE_TIMEOUT_MS / 1000,
+            0.02,
+            message="the session to apply a skeleton gesture of the webcam",
+        )
         drops = session_state(stack, sid)["drops"]
         assert not any(k.endswith("_gesture_invalid") for k in drops), drops
         # The latency, frame -> telemetry of the tick that applied its gesture, back in the page:
         # reported, not asserted (a loaded machine may starve the page of telemetry).
         try:
-            page.wait_for_function("window.dmpCoachWebcam.stats.latencyMs.length >= 3", timeout=POSE_TIMEOUT_MS / 2, polling=100)
+            page.wait_for_function(
+                "window.dmpCoachWebcam.stats.latencyMs.length >= 3", timeout=POSE_TIMEOUT_MS / 2, polling=100
+            )
         except Exception:
             pass
         stats = webcam_stats(page)
         lat = stats["latencyMs"]
-        measured = (f"median {statistics.median(lat):.0f} ms, min {min(lat):.0f} ms, max {max(lat):.0f} ms over "
-                    f"{len(lat)} frames") if lat else "not measured (no telemetry of an applied frame came back)"
-        print(f"\nwebcam frame -> gesture applied (telemetry back in the page): {measured}; "
-              f"{stats['frames']} frames processed, {stats['poses']} with a pose, {stats['skeletons']} skeletons sent; "
-              f"active hand in the page {stats['lastHand']}")
+        measured = (
+            (
+                f"median {statistics.median(lat):.0f} ms, min {min(lat):.0f} ms, max {max(lat):.0f} ms over "
+                f"{len(lat)} frames"
+            )
+            if lat
+            else "not measured (no telemetry of an applied frame came back)"
+        )
+        print(
+            f"\nwebcam frame -> gesture applied (telemetry back in the page): {measured}; "
+            f"{stats['frames']} frames processed, {stats['poses']} with a pose, {stats['skeletons']} skeletons sent; "
+            f"active hand in the page {stats['lastHand']}"
+        )
         assert page.get_by_test_id("webcam-status").get_attribute("data-state") in ("tracking", "lost")
         expect(placeholder).to_be_hidden()  # nothing over the live picture while it runs
         shoot(page, "10-webcam")
         # The README's picture of the panel: the photo tracked, the arms drawn, the active hand.
         expect(page.get_by_test_id("webcam-status")).to_have_attribute("data-state", "tracking", timeout=UI_TIMEOUT_MS)
-        wait_js(page, "window.handsShown.some((h) => h === 'left' || h === 'right')",
-                "the panel to show the active hand of the telemetry", timeout=UI_TIMEOUT_MS)
+        wait_js(
+            page,
+            "window.handsShown.some((h) => h === 'left' || h === 'right')",
+            "the panel to show the active hand of the telemetry",
+            timeout=UI_TIMEOUT_MS,
+        )
         # (Without the latency line: a loaded test machine's figure is none for the README.)
-        write_docs_image(shoot(page, "10-webcam-panel", "webcam", style="[data-testid=webcam-rate] { visibility: hidden; }"))
+        write_docs_image(
+            shoot(page, "10-webcam-panel", "webcam", style="[data-testid=webcam-rate] { visibility: hidden; }")
+        )
         # Everything (page, scripts, MediaPipe's wasm and models, API, sockets) from 127.0.0.1.
         assert any("/mediapipe/pose/" in u and u.endswith(".wasm") for u in page.requests.urls)
         assert page.requests.foreign() == []
@@ -281,21 +318,34 @@ def test_calibration_in_the_page_posts_the_held_points_and_shows_the_residual(ca
         wait_js(page, "window.dmpCoachWebcam.stats.poses > 0", "MediaPipe to find the pose")
         # Enabled: no reason line, the tooltip says what it does (read at one instant: the photo's
         # arms may flicker out of MediaPipe's confidence, and Calibrate with them).
-        wait_js(page, "(b => !b.disabled && document.querySelector('[data-testid=webcam-calibrate-reason]').hidden"
-                      " && b.title.startsWith('Hold a hand still'))(document.querySelector('[data-testid=webcam-calibrate]'))",
-                "Calibrate to be enabled, without a reason line")
-        with page.expect_response(lambda r: r.url.endswith(f"/api/sessions/{sid}/calibration"),
-                                  timeout=POSE_TIMEOUT_MS) as posted:
+        wait_js(
+            page,
+            "(b => !b.disabled && document.querySelector('[data-testid=webcam-calibrate-reason]').hidden"
+            " && b.title.startsWith('Hold a hand still'))(document.querySelector('[data-testid=webcam-calibrate]'))",
+            "Calibrate to be enabled, without a reason line",
+        )
+        with page.expect_response(
+            lambda r: r.url.endswith(f"/api/sessions/{sid}/calibration"), timeout=POSE_TIMEOUT_MS
+        ) as posted:
             press(page, "webcam-calibrate")
             # The targets are marked on the path view and listed (robot frame).
-            wait_js(page, "document.querySelectorAll('[data-testid=calibration-targets] li').length === 5", "5 targets listed")
-            wait_js(page, "document.querySelectorAll('[data-testid=pose-overlay] .target').length === 5", "5 targets drawn")
+            wait_js(
+                page,
+                "document.querySelectorAll('[data-testid=calibration-targets] li').length === 5",
+                "5 targets listed",
+            )
+            wait_js(
+                page, "document.querySelectorAll('[data-testid=pose-overlay] .target').length === 5", "5 targets drawn"
+            )
             # The photo holds still: every point is taken after a 1 s hold, then the pairs are posted.
         response = posted.value
         body = response.request.post_data_json
         assert len(body["sensor_points"]) == len(body["robot_points"]) == 5
-        wait_js(page, "document.querySelector('[data-testid=calibration-result]').dataset.state !== ''",
-                "the calibration's result")
+        wait_js(
+            page,
+            "document.querySelector('[data-testid=calibration-result]').dataset.state !== ''",
+            "the calibration's result",
+        )
         result = page.get_by_test_id("calibration-result")
         text = result.inner_text()
         answer = response.json()
@@ -319,7 +369,11 @@ def test_without_a_camera_the_page_says_so_and_the_pointer_still_coaches(browser
     try:
         press(page, "webcam-start")
         status = page.get_by_test_id("webcam-status")
-        wait_js(page, "document.querySelector('[data-testid=webcam-status]').dataset.state === 'error'", "the no-camera message")
+        wait_js(
+            page,
+            "document.querySelector('[data-testid=webcam-status]').dataset.state === 'error'",
+            "the no-camera message",
+        )
         assert "Pointer coaching still works" in status.inner_text()
         assert webcam_stats(page)["lastError"]["kind"] in ("no-camera", "refused")
         # what failed, over the (empty) view, and Calibrate still says it needs the camera
@@ -332,14 +386,19 @@ def test_without_a_camera_the_page_says_so_and_the_pointer_still_coaches(browser
         ctx.close()
 
 
-def test_a_pose_model_that_fails_to_load_is_reported_and_the_pointer_still_coaches(camera_browser, stack, coach_session):
+def test_a_pose_model_that_fails_to_load_is_reported_and_the_pointer_still_coaches(
+    camera_browser, stack, coach_session
+):
     sid, token = coach_session
     ctx, page = open_coach_page(camera_browser, stack, sid, token, camera=True)
     try:
         page.route("**/mediapipe/pose/*.wasm", lambda route: route.abort())
         press(page, "webcam-start")
-        wait_js(page, "document.querySelector('[data-testid=webcam-status]').dataset.state === 'error'",
-                "the model failure message")
+        wait_js(
+            page,
+            "document.querySelector('[data-testid=webcam-status]').dataset.state === 'error'",
+            "the model failure message",
+        )
         assert "pose model failed to load" in page.get_by_test_id("webcam-status").inner_text()
         assert webcam_stats(page)["lastError"]["kind"] == "model"
         assert_pointer_still_coaches(page, stack, sid)
@@ -385,8 +444,10 @@ def test_the_hint_leaves_the_live_picture_and_comes_back_when_the_camera_stops(c
         press(page, "webcam-start")
         expect(view).to_have_attribute("data-live", re.compile("^(video|canvas)$"), timeout=POSE_TIMEOUT_MS)
         expect(placeholder).to_be_hidden(timeout=UI_TIMEOUT_MS)
-        page.evaluate("(() => { const t = window.dmpCoachWebcam.tracker.stream.getVideoTracks()[0];"
-                      " t.stop(); t.dispatchEvent(new Event('ended')); })()")  # stop() alone fires no 'ended'
+        page.evaluate(
+            "(() => { const t = window.dmpCoachWebcam.tracker.stream.getVideoTracks()[0];"
+            " t.stop(); t.dispatchEvent(new Event('ended')); })()"
+        )  # stop() alone fires no 'ended'
         expect(status).to_have_attribute("data-state", "error", timeout=UI_TIMEOUT_MS)
         expect(status).to_have_text(re.compile("^The camera stopped"))
         expect(placeholder).to_be_visible()
@@ -426,7 +487,10 @@ def assert_pointer_still_coaches(page, stack, sid):
     page.mouse.move(start["x"], start["y"] - 60, steps=8)
     try:
         wait_js(page, f"window.dmpCoach.stats.gesturesSent > {sent0 + 5}", "the pointer's gestures to stream")
-        wait_until(lambda: (s := session_state(stack, sid))["gestures_received"] > before and s["active_hand"] == "point",
-                   15, message="the pointer's gestures to reach the session")
+        wait_until(
+            lambda: (s := session_state(stack, sid))["gestures_received"] > before and s["active_hand"] == "point",
+            15,
+            message="the pointer's gestures to reach the session",
+        )
     finally:
         page.mouse.up()

@@ -42,8 +42,9 @@ def setup(tmp_path_factory):
 
 
 def _ws(st, sid, **kw):
-    return ws_connect(f"ws://127.0.0.1:{st.api_port}/api/sessions/{sid}/ws", max_size=None, open_timeout=10,
-                      compression=None, **kw)
+    return ws_connect(
+        f"ws://127.0.0.1:{st.api_port}/api/sessions/{sid}/ws", max_size=None, open_timeout=10, compression=None, **kw
+    )
 
 
 def _gesture(k: int) -> str:
@@ -66,7 +67,9 @@ def metrics(st) -> dict[str, float]:
 
 def _ws_gestures(st) -> dict[str, float]:
     m = metrics(st)
-    return {o: m[f'dmp_coach_api_gestures_total{{door="ws",outcome="{o}"}}'] for o in ("forwarded", "refused", "dropped")}
+    return {
+        o: m[f'dmp_coach_api_gestures_total{{door="ws",outcome="{o}"}}'] for o in ("forwarded", "refused", "dropped")
+    }
 
 
 def _first(ws, kind: str, timeout: float = 10.0) -> dict:
@@ -105,8 +108,11 @@ def test_burst_of_gestures_is_answered_and_counted(setup):
     assert accepted > 0 and last_seq == N_BURST - 1  # the newest gesture always goes through
     # the socket closed holding a point gesture: the API's release follows it
     wait_until(lambda: _released(st) - released_before == 1, 20, message="the release for the closed socket")
-    wait_until(lambda: _received(st, sid) - before == accepted + 1, 20,
-               message=f"the service to count the {accepted} accepted gestures and the release")
+    wait_until(
+        lambda: _received(st, sid) - before == accepted + 1,
+        20,
+        message=f"the service to count the {accepted} accepted gestures and the release",
+    )
 
 
 def test_burst_then_close_loses_nothing(setup):
@@ -166,9 +172,13 @@ class RawWatcher:
         self.sock.settimeout(30)
         self.sock.connect(("127.0.0.1", port))
         key = base64.b64encode(os.urandom(16)).decode()
-        self.sock.sendall((f"GET /api/sessions/{sid}/ws HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
-                           f"Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
-                           "Sec-WebSocket-Version: 13\r\n\r\n").encode())
+        self.sock.sendall(
+            (
+                f"GET /api/sessions/{sid}/ws HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
+                f"Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                "Sec-WebSocket-Version: 13\r\n\r\n"
+            ).encode()
+        )
         head = b""
         while b"\r\n\r\n" not in head:
             head += self.sock.recv(1)
@@ -236,8 +246,12 @@ def test_slow_watcher_drops_only_its_own_frames(setup):
     reader = threading.Thread(target=read_fast, daemon=True)
     reader.start()
     try:
-        wait_until(lambda: metrics(st)["dmp_coach_api_telemetry_frames_dropped_total"] > dropped0, 90, 0.5,
-                   message="the slow watcher to drop telemetry")
+        wait_until(
+            lambda: metrics(st)["dmp_coach_api_telemetry_frames_dropped_total"] > dropped0,
+            90,
+            0.5,
+            message="the slow watcher to drop telemetry",
+        )
         # the others are not held up: the fast watcher receives new frames, the coach is acked
         n = len(fast_ticks)
         wait_until(lambda: len(fast_ticks) > n + 10, 20, message="the fast watcher to go on receiving")
@@ -307,8 +321,9 @@ def test_no_request_waits_behind_another(tmp_path):
             results: list = []
 
             def slow_request():
-                results.append(httpx.post(f"{st.api_url}/api/sessions", json={"robot_id": "held"},
-                                          timeout=120).status_code)
+                results.append(
+                    httpx.post(f"{st.api_url}/api/sessions", json={"robot_id": "held"}, timeout=120).status_code
+                )
 
             threads = [threading.Thread(target=slow_request) for _ in range(n)]
             for t in threads:
@@ -337,6 +352,9 @@ def test_bench_api_runs_the_deployment_and_reports_each_door():
     assert rest["statuses"] == {"200": 200}
     # the API sent at most one RPC per request (fewer when concurrent requests were joined)
     assert 1 <= rest["rpcs"] <= 200 and rest["requests_per_rpc"] == round(200 / rest["rpcs"], 2)
-    assert set(out["targets"]) == {"ws_gesture_to_command_p99_below_20ms", "rest_at_least_500_per_s",
-                                   "rest_p99_below_50ms"}
+    assert set(out["targets"]) == {
+        "ws_gesture_to_command_p99_below_20ms",
+        "rest_at_least_500_per_s",
+        "rest_p99_below_50ms",
+    }
     assert all(v is not None for v in out["api_rss_mib"].values())

@@ -46,8 +46,12 @@ def _assert_untouched(st, c, sid, w0):
     tel = StateRecorder(st, "r1", key=keys.robot_telemetry("r1"))
     try:
         first = wait_until(lambda: tel.samples and tel.samples[0][3]["tick"], 10, 0.002, message="telemetry")
-        later = wait_until(lambda: next((m for *_, m in list(tel.samples) if m["tick"] >= first + 25), None),
-                           10, 0.002, message="25 more control ticks")
+        later = wait_until(
+            lambda: next((m for *_, m in list(tel.samples) if m["tick"] >= first + 25), None),
+            10,
+            0.002,
+            message="25 more control ticks",
+        )
     finally:
         tel.close()
     assert not later["gesture_active"], "a bad gesture switched the field on"
@@ -78,7 +82,12 @@ REST_CASES = [
     ("string numbers", _gestures_body({**GOOD, "o": ["a", "b"]}), 422, "valid number"),
     ("unknown kind", _gestures_body({"kind": "wave"}), 422, "kind"),
     ("skeleton without hands", _gestures_body({"kind": "skeleton"}), 422, "at least one hand"),
-    ("zero-length forearm", _gestures_body({"kind": "skeleton", "right": {"wrist": [1, 0, 0], "elbow": [1, 0, 0]}}), 422, "zero length"),
+    (
+        "zero-length forearm",
+        _gestures_body({"kind": "skeleton", "right": {"wrist": [1, 0, 0], "elbow": [1, 0, 0]}}),
+        422,
+        "zero length",
+    ),
     ("unknown field", json.dumps({"gestures": [GOOD], "extra": 1}).encode(), 422, "extra"),
     ("empty batch", b'{"gestures": []}', 422, "at least 1"),
     ("too many gestures", json.dumps({"gestures": [GOOD] * 1001}).encode(), 422, "at most 1000"),
@@ -106,7 +115,11 @@ def test_rest_other_refusals(setup):
     cases = [
         (httpx.post(f"{api}/api/sessions/{sid}/gestures", json=body), 401, "token"),
         (httpx.post(f"{api}/api/sessions/{sid}/gestures", json=body, headers=auth("wrong")), 403, "wrong"),
-        (httpx.post(f"{api}/api/sessions/{sid}/gestures", json=body, headers={"Authorization": "Basic x"}), 401, "Bearer"),
+        (
+            httpx.post(f"{api}/api/sessions/{sid}/gestures", json=body, headers={"Authorization": "Basic x"}),
+            401,
+            "Bearer",
+        ),
         (c.post("/api/sessions/s-0000000000/gestures", json=body), 404, "unknown session"),
         (c.post("/api/sessions/bad*id/gestures", json=body), 404, "unknown session"),
         (c.get("/api/sessions/a.b"), 404, "unknown session"),
@@ -121,10 +134,37 @@ def test_rest_other_refusals(setup):
         (c.post(f"/api/sessions/{sid}/pattern", json={"pattern": "sideways"}), 422, "pattern"),
         (c.post(f"/api/sessions/{sid}/pattern", json={"pattern": "original"}), 409, "stop coaching"),
         (c.post(f"/api/sessions/{sid}/undo"), 409, "stop coaching"),
-        (c.post(f"/api/sessions/{sid}/calibration", json={"sensor_points": [[0, 0, 0]] * 3, "robot_points": [[0, 0, 0]] * 3}), 422, "at least 4"),
-        (c.post(f"/api/sessions/{sid}/calibration", json={"sensor_points": [[0, 0, 0]] * 4, "robot_points": [[0, 0, 0]] * 5}), 422, "robot_points has 5"),
-        (c.post(f"/api/sessions/{sid}/calibration", json={"sensor_points": [[0, 0]] * 4, "robot_points": [[0, 0]] * 4}), 422, "at least 3"),
-        (c.post(f"/api/sessions/{sid}/calibration", json={"sensor_points": [[0, 0, 0]] * 4, "robot_points": [[1, 1, 1]] * 4}), 422, ""),
+        (
+            c.post(
+                f"/api/sessions/{sid}/calibration",
+                json={"sensor_points": [[0, 0, 0]] * 3, "robot_points": [[0, 0, 0]] * 3},
+            ),
+            422,
+            "at least 4",
+        ),
+        (
+            c.post(
+                f"/api/sessions/{sid}/calibration",
+                json={"sensor_points": [[0, 0, 0]] * 4, "robot_points": [[0, 0, 0]] * 5},
+            ),
+            422,
+            "robot_points has 5",
+        ),
+        (
+            c.post(
+                f"/api/sessions/{sid}/calibration", json={"sensor_points": [[0, 0]] * 4, "robot_points": [[0, 0]] * 4}
+            ),
+            422,
+            "at least 3",
+        ),
+        (
+            c.post(
+                f"/api/sessions/{sid}/calibration",
+                json={"sensor_points": [[0, 0, 0]] * 4, "robot_points": [[1, 1, 1]] * 4},
+            ),
+            422,
+            "",
+        ),
         (c.post(f"/api/sessions/{sid}/behaviours", json={"name": ""}), 422, "at least 1"),
         (c.post(f"/api/sessions/{sid}/behaviours/b-0000000000/load"), 404, "unknown behaviour"),
         (c.post(f"/api/sessions/{sid}/coaching/jump"), 422, "start"),
@@ -224,13 +264,16 @@ def test_zenoh_refusals_are_counted_drops(setup):
         json.dumps({"v": 1, **GOOD, "d": [0, 0]}).encode(),
         json.dumps({"v": 2, **GOOD}).encode(),
         b"[" * 100_000,
-        b'{"v": 1, "kind": "point", "o": [' + b"1," * 700_000 + b"1], \"d\": [0, 1]}",  # > 1 MiB
+        b'{"v": 1, "kind": "point", "o": [' + b"1," * 700_000 + b'1], "d": [0, 1]}',  # > 1 MiB
     ]
     # BLOCK: zenoh's default for put is to drop under congestion, and each of these must arrive
     for payload in bad_gestures:
         z.put(keys.robot_gesture("r1"), payload, congestion_control=zenoh.CongestionControl.BLOCK)
-    bad_states = [b"{oops", b'{"v":1,"seq":1,"t":0,"q":[NaN,0,0],"qd":[0,0,0],"x":[0,0,0]}',
-                  b'{"v":1,"seq":1,"t":0,"q":[0,0],"qd":[0,0],"x":[0,0,0]}']
+    bad_states = [
+        b"{oops",
+        b'{"v":1,"seq":1,"t":0,"q":[NaN,0,0],"qd":[0,0,0],"x":[0,0,0]}',
+        b'{"v":1,"seq":1,"t":0,"q":[0,0],"qd":[0,0],"x":[0,0,0]}',
+    ]
 
     def state_drops():
         drops = c.get(f"/api/sessions/{sid}").json()["drops"]
@@ -263,7 +306,12 @@ def test_zenoh_refusals_are_counted_drops(setup):
     assert drops
     # a gesture for a robot without a session, and malformed RPCs: refused, not fatal
     z.put(keys.robot_gesture("ghost"), json.dumps({"v": 1, **GOOD}))
-    for payload in (b"{oops", b'{"v": 1, "op": "explode"}', b'{"v": 1, "op": "session.get", "args": []}', b"[" * 50_000):
+    for payload in (
+        b"{oops",
+        b'{"v": 1, "op": "explode"}',
+        b'{"v": 1, "op": "session.get", "args": []}',
+        b"[" * 50_000,
+    ):
         replies = [r for r in z.get(keys.service_rpc("main"), payload=payload, timeout=5) if r.ok is not None]
         assert replies, payload[:30]
         reply = json.loads(replies[0].ok.payload.to_bytes())
@@ -277,5 +325,8 @@ def test_zenoh_refusals_are_counted_drops(setup):
     wait_until(lambda: c.get(f"/api/sessions/{sid}").json()["gesture_seq"] == 7, 5, message="valid gesture applied")
     # released again, so the module's other tests start with the field off
     z.put(keys.robot_gesture("r1"), json.dumps({"v": 1, "kind": "release", "seq": 8}))
-    wait_until(lambda: (s := c.get(f"/api/sessions/{sid}").json())["gesture_seq"] == 8 and not s["gesture_active"], 5,
-               message="the gesture released")
+    wait_until(
+        lambda: (s := c.get(f"/api/sessions/{sid}").json())["gesture_seq"] == 8 and not s["gesture_active"],
+        5,
+        message="the gesture released",
+    )

@@ -54,7 +54,9 @@ class Doors:
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
         # BLOCK: zenoh's default for put drops under congestion, and each gesture must arrive
-        self.pub = st.zenoh().declare_publisher(keys.robot_gesture("r1"), congestion_control=zenoh.CongestionControl.BLOCK)
+        self.pub = st.zenoh().declare_publisher(
+            keys.robot_gesture("r1"), congestion_control=zenoh.CongestionControl.BLOCK
+        )
 
     def _read(self):
         while not self._stop.is_set():
@@ -96,12 +98,18 @@ def _applied(tel: StateRecorder, doors: Doors, door: str, gesture: dict, first_s
     for seq in range(first_seq, first_seq + 20):
         doors.send(door, {**gesture, "seq": seq})
         try:
-            message = wait_until(lambda: next((m for *_, m in list(tel.samples) if m.get("gesture_seq") == seq), None),
-                                 10, 0.002, message=f"gesture {seq} in the telemetry")
+            message = wait_until(
+                lambda: next((m for *_, m in list(tel.samples) if m.get("gesture_seq") == seq), None),
+                10,
+                0.002,
+                message=f"gesture {seq} in the telemetry",
+            )
         except TimeoutError:
             state = doors.c.get(f"/api/sessions/{doors.sid}").json()
-            pytest.fail(f"{door} gesture {seq} never reached the telemetry; session counters {state['counters']}, "
-                        f"drops {state['drops']}, last telemetry {tel.samples[-1][3] if tel.samples else None}")
+            pytest.fail(
+                f"{door} gesture {seq} never reached the telemetry; session counters {state['counters']}, "
+                f"drops {state['drops']}, last telemetry {tel.samples[-1][3] if tel.samples else None}"
+            )
         if message["gesture_active"]:
             return message
     pytest.fail(f"no {door} gesture was ever active in the telemetry")
@@ -114,7 +122,9 @@ def test_skeleton_gesture_interpreted_identically_over_each_door(setup, doors):
     t = np.array([1.0, 0.5, 0.2])
     sensor = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], dtype=float)
     robot = sensor @ R.T + t
-    r = c.post(f"/api/sessions/{sid}/calibration", json={"sensor_points": sensor.tolist(), "robot_points": robot.tolist()})
+    r = c.post(
+        f"/api/sessions/{sid}/calibration", json={"sensor_points": sensor.tolist(), "robot_points": robot.tolist()}
+    )
     assert r.status_code == 200, r.text
     assert r.json()["rms_residual"] < 1e-9
     np.testing.assert_allclose(r.json()["rotation"], R, atol=1e-9)
@@ -122,9 +132,11 @@ def test_skeleton_gesture_interpreted_identically_over_each_door(setup, doors):
     # right wrist in robot frame (1.8, -0.8, 0), forearm pointing +y: pushes in
     wrist_r = np.linalg.solve(R, np.array([1.8, -0.8, 0.0]) - t)
     elbow_r = np.linalg.solve(R, np.array([1.8, -1.1, 0.0]) - t)
-    skeleton = {"kind": "skeleton",
-                "right": {"wrist": wrist_r.tolist(), "elbow": elbow_r.tolist()},
-                "left": {"wrist": [9.0, 9.0, 0.0], "elbow": [9.0, 9.5, 0.0]}}
+    skeleton = {
+        "kind": "skeleton",
+        "right": {"wrist": wrist_r.tolist(), "elbow": elbow_r.tolist()},
+        "left": {"wrist": [9.0, 9.0, 0.0], "elbow": [9.0, 9.5, 0.0]},
+    }
     seen = {}
     tel = StateRecorder(st, "r1", key=keys.robot_telemetry("r1"))
     try:
@@ -134,8 +146,12 @@ def test_skeleton_gesture_interpreted_identically_over_each_door(setup, doors):
             # the next door starts from no gesture: its release applied first (the doors' paths
             # differ in speed, so a zenoh gesture could overtake a WebSocket release)
             doors.send(door, {"kind": "release", "seq": base + 50})
-            wait_until(lambda: any(m.get("gesture_seq") == base + 50 for *_, m in list(tel.samples)), 10, 0.002,
-                       message=f"the {door} release in the telemetry")
+            wait_until(
+                lambda: any(m.get("gesture_seq") == base + 50 for *_, m in list(tel.samples)),
+                10,
+                0.002,
+                message=f"the {door} release in the telemetry",
+            )
     finally:
         tel.close()
     assert seen["rest"] == seen["ws"] == seen["zenoh"], seen
@@ -159,8 +175,12 @@ def test_same_gesture_sequence_same_weights_over_each_door(setup, doors):
         for base, door in ((1000, "rest"), (5000, "ws"), (9000, "zenoh")):
             w0 = np.array(c.get(f"/api/sessions/{sid}/weights").json()["weights"])
             # from phase 0: the first telemetry of a new period (phase wrapped since the last one)
-            wait_until(lambda: len(tel.samples) > 1 and tel.samples[-1][3]["phase"] < tel.samples[-2][3]["phase"],
-                       10, 0.002, message="phase 0")
+            wait_until(
+                lambda: len(tel.samples) > 1 and tel.samples[-1][3]["phase"] < tel.samples[-2][3]["phase"],
+                10,
+                0.002,
+                message="phase 0",
+            )
             assert c.post(f"/api/sessions/{sid}/coaching/start").status_code == 200
             start_tick = _latest(tel)["tick"]
             k = 0

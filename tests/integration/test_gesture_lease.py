@@ -38,12 +38,17 @@ def test_a_rest_gesture_holds_for_its_lease_without_renewal(setup):
     seq = 7001
     r = client.post(f"/api/sessions/{sid}/gestures", json={"gestures": [{**POINT, "seq": seq, "lease_ms": 1000}]})
     assert r.status_code == 200, r.text
-    first = wait_until(lambda: [m for m in _telemetry_with(telemetry, seq) if m["gesture_active"]], 10,
-                       message="the gesture in the telemetry")[0]
+    first = wait_until(
+        lambda: [m for m in _telemetry_with(telemetry, seq) if m["gesture_active"]],
+        10,
+        message="the gesture in the telemetry",
+    )[0]
     # the telemetry HOLD_TICKS control ticks later, with no renewal sent: the field is still on
     later = wait_until(
         lambda: [m for m in _telemetry_with(telemetry, seq) if m["tick"] >= first["tick"] + HOLD_TICKS],
-        10, message=f"telemetry {HOLD_TICKS} ticks after the gesture")[0]
+        10,
+        message=f"telemetry {HOLD_TICKS} ticks after the gesture",
+    )[0]
     assert later["gesture_active"], "a gesture with a 1000 ms lease went off after 300 ms"
     r = client.post(f"/api/sessions/{sid}/gestures", json={"gestures": [{"kind": "release"}]})
     assert r.status_code == 200, r.text
@@ -58,13 +63,23 @@ def test_a_closing_coach_socket_releases_its_held_gesture(setup):
         while json.loads(ws.recv(timeout=10)).get("type") != "state":
             pass
         ws.send(json.dumps({"type": "gesture", "gesture": {**POINT, "seq": seq, "lease_ms": 1000}}))
-        wait_until(lambda: [m for m in _telemetry_with(telemetry, seq) if m["gesture_active"]], 10,
-                   message="the socket's gesture in the telemetry")
+        wait_until(
+            lambda: [m for m in _telemetry_with(telemetry, seq) if m["gesture_active"]],
+            10,
+            message="the socket's gesture in the telemetry",
+        )
     # applied, not only received: the next tick applies what the service queued (up to 2 ms later)
-    after = wait_until(lambda: (s := client.get(f"/api/sessions/{sid}").json())
-                       and s["counters"].get("gestures_ws", 0) >= before["counters"].get("gestures_ws", 0) + 2
-                       and s["counters"].get("gestures_applied", 0) >= before["counters"].get("gestures_applied", 0) + 2
-                       and s, 10, message="the release sent for the closed socket, applied")
+    after = wait_until(
+        lambda: (
+            (s := client.get(f"/api/sessions/{sid}").json())
+            and s["counters"].get("gestures_ws", 0) >= before["counters"].get("gestures_ws", 0) + 2
+            and s["counters"].get("gestures_applied", 0) >= before["counters"].get("gestures_applied", 0) + 2
+            and s
+        ),
+        10,
+        message="the release sent for the closed socket, applied",
+    )
     assert not after["gesture_active"]
-    assert after["counters"].get("gestures_stale", 0) == before["counters"].get("gestures_stale", 0), \
+    assert after["counters"].get("gestures_stale", 0) == before["counters"].get("gestures_stale", 0), (
         "the field went off by running out its lease, not by a release"
+    )

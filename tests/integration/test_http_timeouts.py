@@ -57,7 +57,7 @@ def _trickle(s: socket.socket, head: bytes, filler: bytes) -> tuple[bytes, int]:
             answer += chunk
             break
         try:
-            s.send(filler[i % len(filler):i % len(filler) + 1])
+            s.send(filler[i % len(filler) : i % len(filler) + 1])
             sent += 1
         except OSError:  # closed under us
             break
@@ -129,8 +129,12 @@ def test_a_silent_connection_and_a_slow_second_request_are_closed(api):
 
 def test_a_slow_body_is_answered_408_and_counted_on_its_route(api):
     with _connect(api) as s:
-        answer, sent = _trickle(s, b"POST /api/sessions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
-                                   b"Content-Length: 1000\r\n\r\n{", b"      ")  # fmt: skip
+        answer, sent = _trickle(
+            s,
+            b"POST /api/sessions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            b"Content-Length: 1000\r\n\r\n{",
+            b"      ",
+        )
     _closed_with_408(answer, sent, "body")
     samples = _scrape(api)
     assert _value(samples, "dmp_coach_api_read_timeouts_total", phase="body") >= 1
@@ -141,9 +145,12 @@ def test_an_abandoned_request_is_counted_as_499_not_500(api):
     before = _value(_scrape(api), "dmp_coach_api_requests_total", route="/api/sessions", status="499")
     for _ in range(3):
         with _connect(api) as s:  # half a body, then the client goes away
-            s.sendall(b"POST /api/sessions HTTP/1.1\r\nHost: x\r\nContent-Length: 100\r\n\r\n{\"robot_id\"")
-    wait_until(lambda: _value(_scrape(api), "dmp_coach_api_requests_total", route="/api/sessions",
-                              status="499") >= before + 3, 30, message="three requests counted as 499")
+            s.sendall(b'POST /api/sessions HTTP/1.1\r\nHost: x\r\nContent-Length: 100\r\n\r\n{"robot_id"')
+    wait_until(
+        lambda: _value(_scrape(api), "dmp_coach_api_requests_total", route="/api/sessions", status="499") >= before + 3,
+        30,
+        message="three requests counted as 499",
+    )
     assert _value(_scrape(api), "dmp_coach_api_requests_total", status="500") == 0
     # the doors still answer normally
     assert httpx.get(f"{api.api_url}/api/config", timeout=10).status_code == 200
@@ -153,9 +160,16 @@ def test_openapi_declares_the_coach_token_on_the_routes_that_change_a_session(ap
     """/docs gets "Authorize": a bearer scheme, required by every route that takes the token."""
     doc = httpx.get(f"{api.api_url}/openapi.json", timeout=120).json()  # built at the first request
     assert doc["components"]["securitySchemes"]["coachToken"] == {
-        **doc["components"]["securitySchemes"]["coachToken"], "type": "http", "scheme": "bearer"}
+        **doc["components"]["securitySchemes"]["coachToken"],
+        "type": "http",
+        "scheme": "bearer",
+    }
     secured = {(m, p) for p, ops in doc["paths"].items() for m, op in ops.items() if op.get("security")}
-    for m, p in [("post", "/api/sessions/{sid}/gestures"), ("post", "/api/sessions/{sid}/coaching/{action}"),
-                 ("post", "/api/sessions/{sid}/undo"), ("delete", "/api/sessions/{sid}")]:
+    for m, p in [
+        ("post", "/api/sessions/{sid}/gestures"),
+        ("post", "/api/sessions/{sid}/coaching/{action}"),
+        ("post", "/api/sessions/{sid}/undo"),
+        ("delete", "/api/sessions/{sid}"),
+    ]:
         assert (m, p) in secured, (m, p)
     assert ("post", "/api/sessions") not in secured and ("get", "/api/sessions/{sid}") not in secured

@@ -61,8 +61,11 @@ def _check_states(messages: dict[str, list], counters: dict) -> list[int]:
 def _recorded(c: httpx.Client, sid: str, messages: int) -> dict:
     """Wait until the session's recorder has written ``messages`` messages (states, commands,
     telemetry, ...) and return its counters."""
-    return wait_until(lambda: (rec := c.get(f"/api/sessions/{sid}").json()["recording"])["messages"] >= messages
-                      and rec, 60, message=f"{messages} recorded messages")  # fmt: skip
+    return wait_until(
+        lambda: (rec := c.get(f"/api/sessions/{sid}").json()["recording"])["messages"] >= messages and rec,
+        60,
+        message=f"{messages} recorded messages",
+    )
 
 
 def test_an_ended_sessions_recording_is_listed_downloaded_and_deleted(tmp_path):
@@ -144,10 +147,15 @@ def test_bad_input_is_a_clear_4xx(tmp_path):
         assert r.status_code == 403 and "by hand" in r.json()["detail"], r.text
         assert c.get("/api/recordings/s-orphan/recording.mcap").content == good.read_bytes()
 
-        for path in ("/api/recordings/%2E%2E/recording.mcap", "/api/recordings/..%2Foutside/recording.mcap",
-                     "/api/recordings/%2E%2E%2F%2E%2E%2Fetc/recording.mcap", f"/api/recordings/{'x' * 65}/recording.mcap",
-                     "/api/recordings/s-nothing/recording.mcap", "/api/recordings/outside/recording.mcap",
-                     "/api/recordings/s-orphan.mcap/recording.mcap"):
+        for path in (
+            "/api/recordings/%2E%2E/recording.mcap",
+            "/api/recordings/..%2Foutside/recording.mcap",
+            "/api/recordings/%2E%2E%2F%2E%2E%2Fetc/recording.mcap",
+            f"/api/recordings/{'x' * 65}/recording.mcap",
+            "/api/recordings/s-nothing/recording.mcap",
+            "/api/recordings/outside/recording.mcap",
+            "/api/recordings/s-orphan.mcap/recording.mcap",
+        ):
             r = c.get(path)
             assert r.status_code == 404, (path, r.status_code, r.text)
         for path in ("/api/recordings/%2E%2E", "/api/recordings/s-nothing", "/api/recordings/x%00y"):

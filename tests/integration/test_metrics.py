@@ -43,18 +43,31 @@ def test_tick_counter_grows_between_scrapes(setup):
     st, sid, c = setup
     first = _session_value(scrape(st), "dmp_coach_session_ticks", sid)
     assert first is not None and first > 0
-    wait_until(lambda: _session_value(scrape(st), "dmp_coach_session_ticks", sid) > first, 30, 0.2,
-               message="the tick counter to grow")
+    wait_until(
+        lambda: _session_value(scrape(st), "dmp_coach_session_ticks", sid) > first,
+        30,
+        0.2,
+        message="the tick counter to grow",
+    )
 
 
 def test_families_and_labels(setup):
     st, sid, c = setup
-    assert c.post(f"/api/sessions/{sid}/gestures", json={"gestures": [{"kind": "point", "o": [1.8, -0.6],
-                                                                       "d": [0, 1]}]}).status_code == 200
+    assert (
+        c.post(
+            f"/api/sessions/{sid}/gestures", json={"gestures": [{"kind": "point", "o": [1.8, -0.6], "d": [0, 1]}]}
+        ).status_code
+        == 200
+    )
     f = scrape(st)
     state = c.get(f"/api/sessions/{sid}").json()
-    for name in ("dmp_coach_session_ticks", "dmp_coach_session_late_ticks", "dmp_coach_session_gestures_received",
-                 "dmp_coach_session_lateness_max_seconds", "dmp_coach_session_commanding"):
+    for name in (
+        "dmp_coach_session_ticks",
+        "dmp_coach_session_late_ticks",
+        "dmp_coach_session_gestures_received",
+        "dmp_coach_session_lateness_max_seconds",
+        "dmp_coach_session_commanding",
+    ):
         samples = [s for s in f.get(name, []) if s.labels.get("session_id") == sid]
         assert samples, f"{name} missing"
         assert samples[0].labels["robot_id"] == "r1"
@@ -62,7 +75,7 @@ def test_families_and_labels(setup):
     for name in state.get("counters") or {}:
         assert _session_value(f, f"dmp_coach_session_{name}", sid) is not None, name
     for kind, per_joint in (state.get("limiter_hits") or {}).items():
-        for joint in state["joint_names"][:len(per_joint)]:
+        for joint in state["joint_names"][: len(per_joint)]:
             assert _session_value(f, "dmp_coach_session_limiter_hits", sid, joint=joint, kind=kind) is not None
     if "lateness_p99_ms" in state:
         assert _session_value(f, "dmp_coach_session_lateness_p99_seconds", sid) is not None
@@ -73,14 +86,20 @@ def test_families_and_labels(setup):
         assert sorted(s.labels["generation"] for s in f[name] if not s.name.endswith("_created")) == ["0", "1", "2"]
     # the API's own
     api = {s.name: s for fam in ("dmp_coach_api_requests", "dmp_coach_api_gestures") for s in f[fam]}
-    assert any(s.labels == {"method": "POST", "route": "/api/sessions/{sid}/gestures", "status": "200"}
-               for s in f["dmp_coach_api_requests"])
-    assert any(s.labels == {"door": "rest", "outcome": "forwarded"} and s.value >= 1
-               for s in f["dmp_coach_api_gestures"])
+    assert any(
+        s.labels == {"method": "POST", "route": "/api/sessions/{sid}/gestures", "status": "200"}
+        for s in f["dmp_coach_api_requests"]
+    )
+    assert any(
+        s.labels == {"door": "rest", "outcome": "forwarded"} and s.value >= 1 for s in f["dmp_coach_api_gestures"]
+    )
     assert any(s.labels == {"door": "rest"} and s.value >= 1 for s in f["dmp_coach_api_gesture_rpcs"])
     assert api
-    for name in ("dmp_coach_api_websockets", "dmp_coach_api_telemetry_frames_dropped",
-                 "dmp_coach_api_telemetry_subscriptions"):
+    for name in (
+        "dmp_coach_api_websockets",
+        "dmp_coach_api_telemetry_frames_dropped",
+        "dmp_coach_api_telemetry_subscriptions",
+    ):
         assert name in f, name
 
 
@@ -88,8 +107,10 @@ def test_refusals_are_counted_by_route_and_status(setup):
     st, sid, c = setup
     r = c.post(f"/api/sessions/{sid}/gestures", content=b'{"gestures": [')
     assert r.status_code == 400
-    assert any(s.labels == {"method": "POST", "route": "/api/sessions/{sid}/gestures", "status": "400"}
-               for s in scrape(st)["dmp_coach_api_requests"])
+    assert any(
+        s.labels == {"method": "POST", "route": "/api/sessions/{sid}/gestures", "status": "400"}
+        for s in scrape(st)["dmp_coach_api_requests"]
+    )
 
 
 def test_metrics_without_the_service(tmp_path):

@@ -103,8 +103,9 @@ def test_ur5_default_movement_coached_then_undone_and_an_upload(stack):
         # an upload: 3 periods of a movement, as a CSV file
         ur5 = load_robot(UR5)
         t, q = _periods(ur5, 3)
-        r = httpx.post(f"{api}/api/robots/ur5/demonstrations", files={"file": ("taught.csv", _csv(t, q), "text/csv")},
-                       timeout=60)  # fmt: skip
+        r = httpx.post(
+            f"{api}/api/robots/ur5/demonstrations", files={"file": ("taught.csv", _csv(t, q), "text/csv")}, timeout=60
+        )
         assert r.status_code == 201, r.text
         d = r.json()
         assert d["source"] == "upload" and d["name"] == "taught" and d["joint_units"] == ["rad"] * 6
@@ -128,8 +129,12 @@ def test_ur5_default_movement_coached_then_undone_and_an_upload(stack):
         for upload, status, words in cases:
             r = httpx.post(f"{api}/api/robots/ur5/demonstrations", files=upload, timeout=60)
             assert r.status_code == status and words in r.json()["detail"], r.text
-        r = httpx.post(f"{api}/api/robots/ur5/demonstrations", data={"joints": "elbow_joint,nose_joint"},
-                       files=files(_csv(t, q)), timeout=60)  # fmt: skip
+        r = httpx.post(
+            f"{api}/api/robots/ur5/demonstrations",
+            data={"joints": "elbow_joint,nose_joint"},
+            files=files(_csv(t, q)),
+            timeout=60,
+        )
         assert r.status_code == 422 and "nose_joint" in r.text, r.text
         r = httpx.post(f"{api}/api/robots/ur5/demonstrations", json={"time": [0.0, 0.1], "positions": [[0.0] * 6]})
         assert r.status_code == 422, r.text
@@ -161,8 +166,9 @@ def test_panda_recorded_while_it_replays_then_coached_with_its_fingers_held(stac
     r = httpx.post(f"{api}/api/robots/panda/demonstrations/record", json={"duration_s": 2.0}, timeout=60)
     assert r.status_code == 422 and "periods" in r.json()["detail"], r.text
     # a demonstration of another model, joints the model does not have
-    r = httpx.post(f"{api}/api/sessions", json={"robot_id": "ur5", "demonstration_id": d["demonstration_id"]},
-                   timeout=60)  # fmt: skip
+    r = httpx.post(
+        f"{api}/api/sessions", json={"robot_id": "ur5", "demonstration_id": d["demonstration_id"]}, timeout=60
+    )
     assert r.status_code == 409 and "model" in r.json()["detail"], r.text
     r = httpx.post(f"{api}/api/sessions", json={"robot_id": "panda", "joints": ["panda_joint1", "wing"]}, timeout=60)
     assert r.status_code == 422 and "wing" in r.text, r.text
@@ -191,14 +197,18 @@ def test_a_robot_that_leaves_during_a_recording_is_a_409(stack):
     result: dict = {}
 
     def record():
-        result["r"] = httpx.post(f"{stack.api_url}/api/robots/leaver/demonstrations/record",
-                                 json={"duration_s": 30.0}, timeout=120)  # fmt: skip
+        result["r"] = httpx.post(
+            f"{stack.api_url}/api/robots/leaver/demonstrations/record", json={"duration_s": 30.0}, timeout=120
+        )
 
     t = threading.Thread(target=record)
     t.start()
     try:
-        wait_until(lambda: "leaver" in stack.rpc("health")["result"]["demonstration_recordings"], 30,
-                   message="the recording to run")  # fmt: skip
+        wait_until(
+            lambda: "leaver" in stack.rpc("health")["result"]["demonstration_recordings"],
+            30,
+            message="the recording to run",
+        )
         stack.kill_sim("leaver")
     finally:
         t.join(timeout=120)

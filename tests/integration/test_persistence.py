@@ -75,11 +75,17 @@ def test_kill_9_and_restart_keeps_behaviours_and_steps(tmp_path):
         assert step1["summary"]["gestures"]["rest:point"] > 0
 
         # the session is back with both finished steps; the unfinished one is gone
-        s = wait_until(lambda: (r := httpx.get(f"{st.api_url}/api/sessions/{sid}")).status_code == 200 and r.json(),
-                       20, message="the restored session")
+        s = wait_until(
+            lambda: (r := httpx.get(f"{st.api_url}/api/sessions/{sid}")).status_code == 200 and r.json(),
+            20,
+            message="the restored session",
+        )
         assert s["steps"] == 2 and s["coaching"] == "off"
-        wait_until(lambda: httpx.get(f"{st.api_url}/api/sessions/{sid}").json()["commanding"], 20,
-                   message="the restored session commanding the robot again")
+        wait_until(
+            lambda: httpx.get(f"{st.api_url}/api/sessions/{sid}").json()["commanding"],
+            20,
+            message="the restored session commanding the robot again",
+        )
         np.testing.assert_array_equal(np.array(c.get(f"/api/sessions/{sid}/weights").json()["weights"]), w2)
 
         # the coach token still works; undo walks the restored history back
@@ -108,4 +114,5 @@ def test_kill_9_and_restart_keeps_behaviours_and_steps(tmp_path):
         # and a new session can start from it
         sid2, _ = create_session(st, "r1", behaviour_id=behaviour["id"])
         np.testing.assert_array_equal(
-            np.array(httpx.get(f"{st.api_url}/api/sessions/{sid2}/weights").json()["weights"]), w1)
+            np.array(httpx.get(f"{st.api_url}/api/sessions/{sid2}/weights").json()["weights"]), w1
+        )

@@ -11,8 +11,10 @@ import pytest
 
 from tests.support.stack import Stack, wait_until
 
-pytestmark = [pytest.mark.integration,
-              pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root or CAP_SYS_NICE")]
+pytestmark = [
+    pytest.mark.integration,
+    pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root or CAP_SYS_NICE"),
+]
 
 
 def thread_policies(pid: int) -> dict[int, tuple[int, int]]:
@@ -34,8 +36,11 @@ def test_service_threads_run_below_its_control_thread_at_a_realtime_priority(tmp
         before = set(thread_policies(pid))
         created = st.rpc("session.create", {"body": {"robot_id": "r1"}})  # its recorder's writer starts
         assert created["ok"], created
-        policies = wait_until(lambda: (p := thread_policies(pid)) and set(p) - before and p, 20,
-                              message="a thread started for the session")
+        policies = wait_until(
+            lambda: (p := thread_policies(pid)) and set(p) - before and p,
+            20,
+            message="a thread started for the session",
+        )
         fifo = os.SCHED_FIFO
         assert [tid for tid, p in policies.items() if p == (fifo, 50)], "no control thread at priority 50"
         normal = {tid: p for tid, p in policies.items() if p not in ((fifo, 50), (fifo, 1))}

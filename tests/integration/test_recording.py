@@ -93,12 +93,18 @@ def test_a_coached_session_downloads_as_mcap_with_every_channel(tmp_path):
             # the WebSocket gesture has reached the loop when the session's gesture_seq says so
             wait_until(lambda: c.get(f"/api/sessions/{sid}").json()["gesture_seq"] == 12, 20, message="ws gesture")
         # closed holding gesture 12: the API releases it; wait for that before the next door
-        wait_until(lambda: c.get(f"/api/sessions/{sid}").json()["counters"].get("gestures_ws") == 2, 20,
-                   message="the release for the closed socket")
+        wait_until(
+            lambda: c.get(f"/api/sessions/{sid}").json()["counters"].get("gestures_ws") == 2,
+            20,
+            message="the release for the closed socket",
+        )
         pub = stack.zenoh().declare_publisher(keys.robot_gesture("r1"))
         pub.put(json.dumps({"v": 1, **point, "seq": 13}))
         wait_until(lambda: c.get(f"/api/sessions/{sid}").json()["gesture_seq"] == 13, 20, message="zenoh gesture")
-        assert c.post(f"/api/sessions/{sid}/gestures", json={"gestures": [{"kind": "release", "seq": 14}]}).status_code == 200
+        assert (
+            c.post(f"/api/sessions/{sid}/gestures", json={"gestures": [{"kind": "release", "seq": 14}]}).status_code
+            == 200
+        )
         assert c.post(f"/api/sessions/{sid}/coaching/stop").status_code == 200
 
         r, first = _download(c, sid)
@@ -134,8 +140,10 @@ def test_a_coached_session_downloads_as_mcap_with_every_channel(tmp_path):
         assert c.post(f"/api/sessions/{sid}/pattern", json={"pattern": "original"}).status_code == 200
         r2, second = _download(c, sid)
         span = (second["/robot/state"][-1][0] - second["/robot/state"][0][0]) / 1e9
-        print(f"recording: {len(r2.content)} bytes for {span:.1f} s of session "
-              f"({len(r2.content) / span * 30 / 1e6:.2f} MB per 30 s)")
+        print(
+            f"recording: {len(r2.content)} bytes for {span:.1f} s of session "
+            f"({len(r2.content) / span * 30 / 1e6:.2f} MB per 30 s)"
+        )
         kinds = [body["kind"] for _, body in second["/events"]]
         assert "undo" in kinds and "pattern" in kinds
         undone = [body for _, body in second["/session/configuration"]][-1]
@@ -164,9 +172,14 @@ def write_push_recording(path: Path, o: np.ndarray, d: np.ndarray, xi: float, se
     wrist = o - xi * d
     elbow = wrist - 0.25 * d
     left_wrist = o + np.array([1.2, -0.6, -0.8])
-    joints = {"right_shoulder": to_sensor(elbow + [0.0, 0.0, 0.3]), "right_elbow": to_sensor(elbow),
-              "right_wrist": to_sensor(wrist), "left_shoulder": to_sensor(left_wrist + [0.0, 0.0, 0.6]),
-              "left_elbow": to_sensor(left_wrist + [0.0, 0.0, 0.3]), "left_wrist": to_sensor(left_wrist)}
+    joints = {
+        "right_shoulder": to_sensor(elbow + [0.0, 0.0, 0.3]),
+        "right_elbow": to_sensor(elbow),
+        "right_wrist": to_sensor(wrist),
+        "left_shoulder": to_sensor(left_wrist + [0.0, 0.0, 0.6]),
+        "left_elbow": to_sensor(left_wrist + [0.0, 0.0, 0.3]),
+        "left_wrist": to_sensor(left_wrist),
+    }
     n = int(seconds * hz)
     with open(path, "wb") as f:
         w = Writer(f)
@@ -189,10 +202,16 @@ def test_a_replayed_skeleton_recording_changes_the_talos_path_as_eq_18_21_say(tm
         center = before.mean(axis=0)
 
         # the stated calibration: robot points around the path, sensor points through R, t
-        robot_points = [center + off for off in ([0.3, 0, 0], [0, 0.3, 0], [0, 0, 0.3], [-0.2, -0.2, -0.2], [0.1, 0.2, -0.3])]
-        r = c.post(f"/api/sessions/{sid}/calibration",
-                   json={"sensor_points": [to_sensor(p) for p in robot_points],
-                         "robot_points": [p.tolist() for p in robot_points]})
+        robot_points = [
+            center + off for off in ([0.3, 0, 0], [0, 0.3, 0], [0, 0, 0.3], [-0.2, -0.2, -0.2], [0.1, 0.2, -0.3])
+        ]
+        r = c.post(
+            f"/api/sessions/{sid}/calibration",
+            json={
+                "sensor_points": [to_sensor(p) for p in robot_points],
+                "robot_points": [p.tolist() for p in robot_points],
+            },
+        )
         assert r.status_code == 200, r.text
         assert r.json()["rms_residual"] < 1e-6
 
@@ -203,9 +222,25 @@ def test_a_replayed_skeleton_recording_changes_the_talos_path_as_eq_18_21_say(tm
         n = write_push_recording(tmp_path / "push.mcap", o, d, xi, seconds=12.0)
 
         assert c.post(f"/api/sessions/{sid}/coaching/start").status_code == 200
-        result = subprocess.run([DMP_COACH, "gestures", "replay", str(tmp_path / "push.mcap"), "--session", sid,
-                                 "--token", token, "--api", stack.api_url, "--speed", "1"],
-                                capture_output=True, text=True, timeout=120)
+        result = subprocess.run(
+            [
+                DMP_COACH,
+                "gestures",
+                "replay",
+                str(tmp_path / "push.mcap"),
+                "--session",
+                sid,
+                "--token",
+                token,
+                "--api",
+                stack.api_url,
+                "--speed",
+                "1",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert result.returncode == 0, result.stderr + stack.logs()
         # every replayed gesture and the final release reached the loop
         wait_until(lambda: c.get(f"/api/sessions/{sid}").json()["gesture_seq"] == n + 1, 20, message="the release")
@@ -221,8 +256,10 @@ def test_a_replayed_skeleton_recording_changes_the_talos_path_as_eq_18_21_say(tm
         k_far = int(np.argmin(before[:, 1]))  # the opposite side of the circle, 0.2 m from o's side
         far = float(np.linalg.norm(change[k_far]))
         shift = float(near @ d)
-        print(f"replay: path moved {shift * 1000:.1f} mm along d near o ({near.round(4).tolist()}), "
-              f"{far * 1000:.1f} mm on the far side; {summary['learning_ticks']} learning ticks")
+        print(
+            f"replay: path moved {shift * 1000:.1f} mm along d near o ({near.round(4).tolist()}), "
+            f"{far * 1000:.1f} mm on the far side; {summary['learning_ticks']} learning ticks"
+        )
         assert shift > 0.01, f"the path near o moved only {shift:.4f} m along d\n{stack.logs()}"
         assert shift > 0.8 * np.linalg.norm(near), f"the change near o is not along d: {near}"
         assert far < 0.3 * shift, f"far side moved {far:.4f} m vs {shift:.4f} m near o"

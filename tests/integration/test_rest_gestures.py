@@ -58,8 +58,9 @@ def run(gw: Gateway, batches: list[tuple[str, str | None, list[dict]]], max_gest
 def test_batches_of_one_turn_go_as_one_rpc_and_each_gets_its_own_count(setup):
     st, sid, token, gw = setup
     before = received(st, sid)
-    replies, rpcs = run(gw, [(sid, token, [point(1)]), (sid, token, [point(2), point(3)]),
-                             (sid, token, [point(4), point(5), point(6)])])
+    replies, rpcs = run(
+        gw, [(sid, token, [point(1)]), (sid, token, [point(2), point(3)]), (sid, token, [point(4), point(5), point(6)])]
+    )
     assert [r.ok for r in replies] == [True, True, True], [r.error for r in replies]
     assert [r.result["accepted"] for r in replies] == [1, 2, 3]
     assert rpcs == 1
@@ -69,8 +70,9 @@ def test_batches_of_one_turn_go_as_one_rpc_and_each_gets_its_own_count(setup):
 def test_a_refused_batch_gets_its_own_refusal_and_the_others_go_through(setup):
     st, sid, token, gw = setup
     before = received(st, sid)
-    replies, rpcs = run(gw, [(sid, token, [point(11)]), (sid, token, [ZERO_DIRECTION]),
-                             (sid, token, [point(12), point(13)])])
+    replies, rpcs = run(
+        gw, [(sid, token, [point(11)]), (sid, token, [ZERO_DIRECTION]), (sid, token, [point(12), point(13)])]
+    )
     assert [r.ok for r in replies] == [True, False, True], [r.error for r in replies]
     assert replies[1].status == 422 and "zero vector" in replies[1].error
     assert [replies[0].result["accepted"], replies[2].result["accepted"]] == [1, 2]
@@ -81,9 +83,16 @@ def test_a_refused_batch_gets_its_own_refusal_and_the_others_go_through(setup):
 def test_batches_with_another_token_or_session_are_not_joined(setup):
     st, sid, token, gw = setup
     before = received(st, sid)
-    replies, rpcs = run(gw, [(sid, token, [point(21)]), (sid, "not-the-token", [point(22)]),
-                             ("no-such-session", token, [point(23)]), (sid, "not-the-token", [point(24)]),
-                             (sid, token, [point(25)])])
+    replies, rpcs = run(
+        gw,
+        [
+            (sid, token, [point(21)]),
+            (sid, "not-the-token", [point(22)]),
+            ("no-such-session", token, [point(23)]),
+            (sid, "not-the-token", [point(24)]),
+            (sid, token, [point(25)]),
+        ],
+    )
     assert [r.ok for r in replies] == [True, False, False, False, True], [r.error for r in replies]
     assert [r.status for r in replies] == [200, 403, 404, 403, 200]
     # one RPC per key: the right token's two, the wrong token's two (one refusal for both:
@@ -95,8 +104,11 @@ def test_batches_with_another_token_or_session_are_not_joined(setup):
 def test_a_joined_batch_never_exceeds_the_gesture_limit(setup):
     st, sid, token, gw = setup
     before = received(st, sid)
-    replies, rpcs = run(gw, [(sid, token, [point(31), point(32)]), (sid, token, [point(33), point(34)]),
-                             (sid, token, [point(35)])], max_gestures=3)
+    replies, rpcs = run(
+        gw,
+        [(sid, token, [point(31), point(32)]), (sid, token, [point(33), point(34)]), (sid, token, [point(35)])],
+        max_gestures=3,
+    )
     assert [r.result["accepted"] for r in replies] == [2, 2, 1]
     assert rpcs == 2  # 2 + 2 > 3: the first leaves alone, the second and third join
     assert received(st, sid) == before + 5

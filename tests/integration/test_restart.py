@@ -16,25 +16,62 @@ pytestmark = pytest.mark.integration
 
 def test_processes_started_before_the_router_wait_for_it(tmp_path):
     with Stack(tmp_path, router=False, service=False, api=False) as stack:
-        sim = stack._spawn("sim-early", ["sim", "--robot", "planar3", "--id", "early", "--connect",
-                                         stack.zenoh_endpoint, "--data-dir", str(stack.data_dir)])
-        service = stack._spawn("service", ["service", "--connect", stack.zenoh_endpoint, "--data-dir",
-                                           str(stack.data_dir), "--no-meshcat"])
+        sim = stack._spawn(
+            "sim-early",
+            [
+                "sim",
+                "--robot",
+                "planar3",
+                "--id",
+                "early",
+                "--connect",
+                stack.zenoh_endpoint,
+                "--data-dir",
+                str(stack.data_dir),
+            ],
+        )
+        service = stack._spawn(
+            "service", ["service", "--connect", stack.zenoh_endpoint, "--data-dir", str(stack.data_dir), "--no-meshcat"]
+        )
         line = f"waiting for the zenoh router at {stack.zenoh_endpoint}"
         for proc in (sim, service):
-            wait_until(lambda p=proc: stack._check_alive(p) and line in p.log_path.read_text(), 120,
-                       message=f"{proc.name} to say it waits for the router")
+            wait_until(
+                lambda p=proc: stack._check_alive(p) and line in p.log_path.read_text(),
+                120,
+                message=f"{proc.name} to say it waits for the router",
+            )
         stack.start_router()
         wait_until(lambda: stack.robot_alive("early"), 120, message="the early robot to become live")
-        wait_until(lambda: "early" in (stack.rpc("health", timeout=1.0).get("result") or {}).get("robots_alive", []),
-                   120, message="the early service to see the early robot")
+        wait_until(
+            lambda: "early" in (stack.rpc("health", timeout=1.0).get("result") or {}).get("robots_alive", []),
+            120,
+            message="the early service to see the early robot",
+        )
 
 
 def _up(data, api_port, zenoh_port):
-    return subprocess.Popen([sys.executable, "-m", "server.cli", "up", "--data-dir", str(data), "--api-port",
-                             str(api_port), "--zenoh-port", str(zenoh_port), "--no-meshcat", "--robots", "planar3"],
-                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "server.cli",
+            "up",
+            "--data-dir",
+            str(data),
+            "--api-port",
+            str(api_port),
+            "--zenoh-port",
+            str(zenoh_port),
+            "--no-meshcat",
+            "--robots",
+            "planar3",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
 
 
 def _wait_up(proc, api_port) -> None:

@@ -48,8 +48,9 @@ class Inbox:
 
     def wait(self, n: int, timeout: float = TIMEOUT_S):
         with self._cond:
-            assert self._cond.wait_for(lambda: len(self.items) >= n, timeout), \
+            assert self._cond.wait_for(lambda: len(self.items) >= n, timeout), (
                 f"{len(self.items)} of {n} samples arrived"
+            )
             return list(self.items)
 
 
@@ -79,8 +80,14 @@ def test_publisher_sample_reaches_plain_subscriber_on_the_data_key(fabric):
     node = Ros2Node(ours, "dmp_coach", namespace="/ur")
     publisher = node.publisher("forward_position_controller/commands", FLOAT64_MULTI_ARRAY, COMMAND_QOS)
     key = data_key(0, "/ur/forward_position_controller/commands", FLOAT64_MULTI_ARRAY)
-    assert publisher.key == key == ("0/ur/forward_position_controller/commands/std_msgs::msg::dds_::"
-                                    "Float64MultiArray_/" + FLOAT64_MULTI_ARRAY.type_hash)
+    assert (
+        publisher.key
+        == key
+        == (
+            "0/ur/forward_position_controller/commands/std_msgs::msg::dds_::"
+            "Float64MultiArray_/" + FLOAT64_MULTI_ARRAY.type_hash
+        )
+    )
     inbox = Inbox()
     subscriber = theirs.declare_subscriber(key, lambda s: inbox(s.payload.to_bytes(), s.attachment.to_bytes()))
     wait_until(lambda: publisher.matched, TIMEOUT_S, message="publisher matched")
@@ -104,8 +111,13 @@ def test_publisher_sample_reaches_plain_subscriber_on_the_data_key(fabric):
 def _rosbags_joint_state() -> bytes:
     T = TS.types
     header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=12, nanosec=34), frame_id="base")
-    msg = T[JOINT_STATE.name](header=header, name=[f"j{i}" for i in range(7)], position=np.linspace(0, 1, 7),
-                              velocity=np.zeros(7), effort=np.ones(7))
+    msg = T[JOINT_STATE.name](
+        header=header,
+        name=[f"j{i}" for i in range(7)],
+        position=np.linspace(0, 1, 7),
+        velocity=np.zeros(7),
+        effort=np.ones(7),
+    )
     return bytes(TS.serialize_cdr(msg, JOINT_STATE.name))
 
 
@@ -147,8 +159,11 @@ def test_liveliness_tokens_are_visible_and_go_away(fabric):
     zid = str(ours.zid())
 
     def tokens() -> set[str]:
-        return {str(reply.ok.key_expr) for reply in theirs.liveliness().get("@ros2_lv/**", timeout=5.0)
-                if reply.ok is not None}
+        return {
+            str(reply.ok.key_expr)
+            for reply in theirs.liveliness().get("@ros2_lv/**", timeout=5.0)
+            if reply.ok is not None
+        }
 
     expected = {node.token_key, pub.token_key, sub.token_key}
     assert wait_until(lambda: expected <= tokens(), TIMEOUT_S, message="tokens visible")

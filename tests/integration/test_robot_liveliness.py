@@ -38,8 +38,11 @@ def test_robot_gone_and_back(tmp_path):
             # wait for 20 such telemetry samples after the last command seen
             gone_at = time.monotonic()
             n = len(cmds.samples)
-            wait_until(lambda: sum(1 for x in telemetry.since(gone_at) if x[3].get("robot") == "gone") >= 20, 20,
-                       message="telemetry of the gone robot")
+            wait_until(
+                lambda: sum(1 for x in telemetry.since(gone_at) if x[3].get("robot") == "gone") >= 20,
+                20,
+                message="telemetry of the gone robot",
+            )
             assert len(cmds.samples) == n, "the service kept commanding a robot that is gone"
 
             # back: a fresh sim starts at its default pose; the session continues from there

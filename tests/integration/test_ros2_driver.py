@@ -25,8 +25,16 @@ from server.wire import keys
 from server.wire.fabric import open_router, open_session, source_info_of
 from server.wire.protocol import RobotInfo
 from tests.support import ros2_robot
-from tests.support.ros2_robot import (ARM3_JOINTS as MODEL_JOINTS, ARM3_PUBLISHED as PUBLISHED, ARM3_Q0 as Q0,
-                                      ARM3_URDF as URDF, JOINT_STATE, Ros2Arm, attachment, joint_state_bytes)
+from tests.support.ros2_robot import (
+    ARM3_JOINTS as MODEL_JOINTS,
+    ARM3_PUBLISHED as PUBLISHED,
+    ARM3_Q0 as Q0,
+    ARM3_URDF as URDF,
+    JOINT_STATE,
+    Ros2Arm,
+    attachment,
+    joint_state_bytes,
+)
 from tests.support.stack import Stack, commanding_session, free_port, get_json, wait_until
 
 pytestmark = pytest.mark.integration
@@ -63,9 +71,11 @@ class Link:
         self.coach = open_session(self.coach_ep)
         self.service = open_session(self.coach_ep)
         self.token = self.service.liveliness().declare_token(
-            keys.alive_service_instance("test", str(self.service.zid())))
-        self.driver = Ros2Driver(robot, "arm", self.coach, self.node, ros_session=self.ros_session,
-                                 namespace="/arm", description=str(path))
+            keys.alive_service_instance("test", str(self.service.zid()))
+        )
+        self.driver = Ros2Driver(
+            robot, "arm", self.coach, self.node, ros_session=self.ros_session, namespace="/arm", description=str(path)
+        )
         self.thread = threading.Thread(target=self.driver.run, daemon=True)
         self.thread.start()
         self.pub = self.service.declare_publisher(keys.robot_command("arm"))
@@ -83,8 +93,11 @@ class Link:
 
     def command(self, q, raw: bytes | None = None) -> None:
         self.seq += 1
-        payload = raw if raw is not None else json.dumps(
-            {"v": 1, "seq": self.seq, "t": 0.0, "q": list(q), "qd": [0.0] * len(q)})
+        payload = (
+            raw
+            if raw is not None
+            else json.dumps({"v": 1, "seq": self.seq, "t": 0.0, "q": list(q), "qd": [0.0] * len(q)})
+        )
         self.pub.put(payload, source_info=self.source)
 
     def dropped(self, cause: str) -> int:
@@ -114,6 +127,7 @@ def link(tmp_path_factory):
 
 def _commanded(link, q, timeout=20.0) -> list:
     """Put commands ``q`` until the arm has received one equal to it; returns it."""
+
     def arrived():
         if not link.driver.armed:  # back after a stall of the loaded machine: the service asks again
             link.info()
@@ -146,12 +160,12 @@ def test_states_in_model_order_and_commands_in_model_order(link):
         target = [0.3, -0.2, 0.25]
         at, data, att = _commanded(link, target)
         assert att is not None and len(att) == 33 and att[16] == 16  # rmw_zenoh's attachment
-        state = wait_until(lambda: (s := sub.try_recv()) and json.loads(s.payload.to_bytes()), 10,
-                           message="a state")
+        state = wait_until(lambda: (s := sub.try_recv()) and json.loads(s.payload.to_bytes()), 10, message="a state")
         measured = link.arm.measured()
         assert measured["finger"] == pytest.approx(0.01)  # not commanded
-        np.testing.assert_allclose(wait_until(
-            lambda: (s := sub.try_recv()) and json.loads(s.payload.to_bytes())["q"], 10), target, atol=1e-9)
+        np.testing.assert_allclose(
+            wait_until(lambda: (s := sub.try_recv()) and json.loads(s.payload.to_bytes())["q"], 10), target, atol=1e-9
+        )
         assert len(state["x"]) == 3
 
         def clamped():
@@ -165,20 +179,27 @@ def test_states_in_model_order_and_commands_in_model_order(link):
 
 BAD_STATES = {
     "cdr": lambda arm: arm.put_raw("joint_states", JOINT_STATE, b"\x00\x01\x00\x00\xff\xff\xff\x7f"),
-    "type_hash": lambda arm: arm.put_raw("joint_states", JOINT_STATE, joint_state_bytes(PUBLISHED, Q0),
-                                         type_hash="RIHS01_" + "0" * 64),
-    "non_finite": lambda arm: arm.put_raw("joint_states", JOINT_STATE,
-                                          joint_state_bytes(PUBLISHED, [math.nan, 0.0, 0.1, math.inf])),
+    "type_hash": lambda arm: arm.put_raw(
+        "joint_states", JOINT_STATE, joint_state_bytes(PUBLISHED, Q0), type_hash="RIHS01_" + "0" * 64
+    ),
+    "non_finite": lambda arm: arm.put_raw(
+        "joint_states", JOINT_STATE, joint_state_bytes(PUBLISHED, [math.nan, 0.0, 0.1, math.inf])
+    ),
     "length": lambda arm: arm.put_raw("joint_states", JOINT_STATE, joint_state_bytes(PUBLISHED, Q0[:3])),
-    "missing_joint": lambda arm: arm.put_raw("joint_states", JOINT_STATE,
-                                             joint_state_bytes(["wrist", "shoulder"], [0.0, 0.0])),
-    "attachment": lambda arm: (arm.put_raw("joint_states", JOINT_STATE, joint_state_bytes(PUBLISHED, Q0), att=None),
-                               arm.put_raw("joint_states", JOINT_STATE, joint_state_bytes(PUBLISHED, Q0),
-                                           att=b"\x01\x02\x03")),
+    "missing_joint": lambda arm: arm.put_raw(
+        "joint_states", JOINT_STATE, joint_state_bytes(["wrist", "shoulder"], [0.0, 0.0])
+    ),
+    "attachment": lambda arm: (
+        arm.put_raw("joint_states", JOINT_STATE, joint_state_bytes(PUBLISHED, Q0), att=None),
+        arm.put_raw("joint_states", JOINT_STATE, joint_state_bytes(PUBLISHED, Q0), att=b"\x01\x02\x03"),
+    ),
     # a gripper's broadcaster on the same topic: another GID, other joints
-    "other_publisher": lambda arm: arm.put_raw("joint_states", JOINT_STATE,
-                                               joint_state_bytes(["finger_left", "finger_right"], [0.0, 0.0]),
-                                               att=attachment(1, b"\x07" * 16)),
+    "other_publisher": lambda arm: arm.put_raw(
+        "joint_states",
+        JOINT_STATE,
+        joint_state_bytes(["finger_left", "finger_right"], [0.0, 0.0]),
+        att=attachment(1, b"\x07" * 16),
+    ),
 }
 
 
@@ -198,8 +219,14 @@ def test_a_bad_joint_state_is_counted_by_cause_and_never_commands(link, cause):
         assert np.all(np.asarray(data) >= LOWER) and np.all(np.asarray(data) <= UPPER)
 
 
-@pytest.mark.parametrize("payload", [b"{", b'{"v": 1, "seq": 1, "t": 0, "q": [NaN, 0, 0], "qd": [0, 0, 0]}',
-                                     b'{"v": 1, "seq": 1, "t": 0, "q": [0, 0], "qd": [0, 0]}'])
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"{",
+        b'{"v": 1, "seq": 1, "t": 0, "q": [NaN, 0, 0], "qd": [0, 0, 0]}',
+        b'{"v": 1, "seq": 1, "t": 0, "q": [0, 0], "qd": [0, 0]}',
+    ],
+)
 def test_a_bad_service_command_is_counted_and_not_forwarded(link, payload):
     before = link.dropped("command")
     n = len(link.arm.commands)
@@ -254,18 +281,47 @@ def stack(tmp_path_factory):
     base = tmp_path_factory.mktemp("ros2stack")
     ros_ep = f"tcp/127.0.0.1:{free_port()}"
     ros_router = ros2_robot.router(ros_ep)
-    arm = Ros2Arm(ros_ep, PUBLISHED, Q0, namespace="/arm1", controller_joints=MODEL_JOINTS,
-                  urdf="<sdf version='1.9'><model name='not_a_urdf'/></sdf>")
+    arm = Ros2Arm(
+        ros_ep,
+        PUBLISHED,
+        Q0,
+        namespace="/arm1",
+        controller_joints=MODEL_JOINTS,
+        urdf="<sdf version='1.9'><model name='not_a_urdf'/></sdf>",
+    )
     try:
         with Stack(base) as st:
-            proc = st._spawn("ros2-arm1", ["ros2", "--robot-id", "arm1", "--ros-connect", ros_ep,
-                                           "--connect", st.zenoh_endpoint, "--data-dir", str(st.data_dir),
-                                           "--namespace", "/arm1", "--state-timeout", "2"])
-            wait_until(lambda: st._check_alive(proc) and "dropped a message (description)" in proc.tail(200),
-                       120, 0.1, message="the driver to refuse the description that is not a URDF")
+            proc = st._spawn(
+                "ros2-arm1",
+                [
+                    "ros2",
+                    "--robot-id",
+                    "arm1",
+                    "--ros-connect",
+                    ros_ep,
+                    "--connect",
+                    st.zenoh_endpoint,
+                    "--data-dir",
+                    str(st.data_dir),
+                    "--namespace",
+                    "/arm1",
+                    "--state-timeout",
+                    "2",
+                ],
+            )
+            wait_until(
+                lambda: st._check_alive(proc) and "dropped a message (description)" in proc.tail(200),
+                120,
+                0.1,
+                message="the driver to refuse the description that is not a URDF",
+            )
             arm.publish_description(URDF)
-            wait_until(lambda: st._check_alive(proc) and st.robot_alive("arm1"), 120, 0.1,
-                       message="the driven robot on the fabric")
+            wait_until(
+                lambda: st._check_alive(proc) and st.robot_alive("arm1"),
+                120,
+                0.1,
+                message="the driven robot on the fabric",
+            )
             yield st, arm
     finally:
         arm.close()
@@ -274,9 +330,13 @@ def stack(tmp_path_factory):
 
 def test_a_session_coaches_the_ros2_arm_end_to_end(stack):
     st, arm = stack
-    robot = wait_until(lambda: next((r for r in get_json(f"{st.api_url}/api/robots")
-                                     if r["robot_id"] == "arm1" and r.get("link")), None), 30,
-                       message="arm1 with its link in GET /api/robots")
+    robot = wait_until(
+        lambda: next(
+            (r for r in get_json(f"{st.api_url}/api/robots") if r["robot_id"] == "arm1" and r.get("link")), None
+        ),
+        30,
+        message="arm1 with its link in GET /api/robots",
+    )
     assert robot["link"]["kind"] == "ros2" and robot["link"]["namespace"] == "/arm1"
     assert robot["link"]["joint_states"] == "/arm1/joint_states"
     assert robot["link"]["dropped"]["description"] >= 1
@@ -313,9 +373,14 @@ def test_a_session_coaches_the_ros2_arm_end_to_end(stack):
         wait_until(lambda: len(arm.commands) > n + 100, 30, message="commands at the arm")
         assert all(len(d) == 3 and np.all(np.isfinite(d)) for _, d, _ in arm.commands)
         labels = '{kind="ros2",namespace="/arm1",robot_id="arm1"}'
-        wait_until(lambda: next(r for r in get_json(f"{st.api_url}/api/robots")
-                                if r["robot_id"] == "arm1")["link"]["state_rate_hz"], 30, 0.2,
-                   message="a state rate in GET /api/robots")
+        wait_until(
+            lambda: next(r for r in get_json(f"{st.api_url}/api/robots") if r["robot_id"] == "arm1")["link"][
+                "state_rate_hz"
+            ],
+            30,
+            0.2,
+            message="a state rate in GET /api/robots",
+        )
 
         def scraped():
             text = c.get("/metrics").text
@@ -323,24 +388,31 @@ def test_a_session_coaches_the_ros2_arm_end_to_end(stack):
 
         metrics = wait_until(scraped, 30, 0.2, message="the link's state rate in /metrics")
         assert f"dmp_coach_robot_link_states_total{labels}" in metrics
-        assert 'dmp_coach_robot_link_dropped_total{cause="description",kind="ros2",namespace="/arm1",robot_id="arm1"}' in metrics
+        assert (
+            'dmp_coach_robot_link_dropped_total{cause="description",kind="ros2",namespace="/arm1",robot_id="arm1"}'
+            in metrics
+        )
     finally:
         c.delete(f"/api/sessions/{sid}")
         c.close()
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--robot-id", "arm", "--namespace", "not a name"], "is not a valid ROS name"),
-    (["--robot-id", "arm", "--urdf", "/nonexistent/arm.urdf"], "URDF file not found"),
-    (["--robot-id", "arm", "--domain", "300"], "the ROS 2 domain must be within [0, 232]"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--robot-id", "arm", "--namespace", "not a name"], "is not a valid ROS name"),
+        (["--robot-id", "arm", "--urdf", "/nonexistent/arm.urdf"], "URDF file not found"),
+        (["--robot-id", "arm", "--domain", "300"], "the ROS 2 domain must be within [0, 232]"),
+    ],
+)
 def test_bad_driver_arguments_are_one_line_before_anything_connects(args, message):
     import subprocess
 
     from tests.support.stack import DMP_COACH
 
-    result = subprocess.run([DMP_COACH, "ros2", "--ros-connect", "tcp/127.0.0.1:1", *args], capture_output=True,
-                            text=True, timeout=120)
+    result = subprocess.run(
+        [DMP_COACH, "ros2", "--ros-connect", "tcp/127.0.0.1:1", *args], capture_output=True, text=True, timeout=120
+    )
     assert result.returncode == 2, result.stderr
     assert message in result.stderr
     assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1

@@ -43,20 +43,44 @@ def world(tmp_path_factory):
     ros_router = ros2_robot.router(ros_ep)
     ros = ros2_robot.client(ros_ep)
     states = Tap(ros, data_key(0, "p/joint_states", JOINT_STATE), JOINT_STATE)
-    commands = Tap(ros, data_key(0, "p/forward_position_controller/commands", FLOAT64_MULTI_ARRAY),
-                   FLOAT64_MULTI_ARRAY)
+    commands = Tap(ros, data_key(0, "p/forward_position_controller/commands", FLOAT64_MULTI_ARRAY), FLOAT64_MULTI_ARRAY)
     try:
         with Stack(tmp_path_factory.mktemp("ros2sim")) as st:
-            sim = st._spawn("sim-p", ["sim", "--ros2", "--robot", "planar3", "--id", "p", "--ros-connect", ros_ep,
-                                      "--namespace", "/p"])
-            wait_until(lambda: st._check_alive(sim) and len(states.msgs) > 10, 120, 0.1,
-                       message="the simulated arm's joint states")
+            sim = st._spawn(
+                "sim-p",
+                ["sim", "--ros2", "--robot", "planar3", "--id", "p", "--ros-connect", ros_ep, "--namespace", "/p"],
+            )
+            wait_until(
+                lambda: st._check_alive(sim) and len(states.msgs) > 10,
+                120,
+                0.1,
+                message="the simulated arm's joint states",
+            )
             # a generous state timeout: a loaded test machine stalls the arm for longer than 0.25 s
-            driver = st._spawn("ros2-p", ["ros2", "--robot-id", "p", "--ros-connect", ros_ep, "--namespace", "/p",
-                                          "--state-timeout", "2",
-                                          "--connect", st.zenoh_endpoint, "--data-dir", str(st.data_dir)])
-            wait_until(lambda: st._check_alive(driver) and st.robot_alive("p"), 120, 0.1,
-                       message="the driven robot on the coach fabric")
+            driver = st._spawn(
+                "ros2-p",
+                [
+                    "ros2",
+                    "--robot-id",
+                    "p",
+                    "--ros-connect",
+                    ros_ep,
+                    "--namespace",
+                    "/p",
+                    "--state-timeout",
+                    "2",
+                    "--connect",
+                    st.zenoh_endpoint,
+                    "--data-dir",
+                    str(st.data_dir),
+                ],
+            )
+            wait_until(
+                lambda: st._check_alive(driver) and st.robot_alive("p"),
+                120,
+                0.1,
+                message="the driven robot on the coach fabric",
+            )
             yield st, ros, states, commands
     finally:
         states.close()
@@ -75,16 +99,22 @@ def test_the_simulated_arm_is_a_ros2_control_arm(world):
 
     got = []
     sub = zenoh.ext.declare_advanced_subscriber(
-        ros, data_key(0, "p/robot_description", STRING), lambda s: got.append(s.payload.to_bytes()),
-        history=zenoh.ext.HistoryConfig(detect_late_publishers=True))
+        ros,
+        data_key(0, "p/robot_description", STRING),
+        lambda s: got.append(s.payload.to_bytes()),
+        history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+    )
     try:
         wait_until(lambda: got, 20, message="the robot_description from the cache")
     finally:
         sub.undeclare()
     assert "<robot" in TYPESTORE.deserialize_cdr(got[0], STRING).data
     # both nodes are in the ROS graph (what `ros2 node list` reads)
-    nodes = {str(r.ok.key_expr).split("/")[8] for r in ros.liveliness().get("@ros2_lv/0/**", timeout=2.0)
-             if r.ok is not None and str(r.ok.key_expr).split("/")[5] == "NN"}
+    nodes = {
+        str(r.ok.key_expr).split("/")[8]
+        for r in ros.liveliness().get("@ros2_lv/0/**", timeout=2.0)
+        if r.ok is not None and str(r.ok.key_expr).split("/")[5] == "NN"
+    }
     assert {"dmp_coach_sim_p", "dmp_coach_p"} <= nodes
 
 
@@ -99,18 +129,38 @@ def test_a_session_commands_the_simulated_ros2_arm(world):
         cmd = np.array(commands.msgs[-1].data)
         assert cmd.shape == (3,) and np.all(np.isfinite(cmd))
         # the arm follows: its joint states come near the last command (a 20 ms time constant)
-        wait_until(lambda: np.abs(np.array(states.msgs[-1].position) - np.array(commands.msgs[-1].data)).max() < 0.05,
-                   30, message="the arm to follow its commands")
+        wait_until(
+            lambda: np.abs(np.array(states.msgs[-1].position) - np.array(commands.msgs[-1].data)).max() < 0.05,
+            30,
+            message="the arm to follow its commands",
+        )
     finally:
         c.delete(f"/api/sessions/{sid}")
         c.close()
 
 
 def test_up_ros2_plans_a_router_an_arm_and_a_driver_per_robot(tmp_path):
-    plan = build_plan(data_dir=tmp_path, api_port=1, zenoh_port=2, robots=["planar3", "arm-2"], meshcat=False,
-                      meshcat_port=3, models={"arm-2": "planar3"}, ros2_port=7448)
+    plan = build_plan(
+        data_dir=tmp_path,
+        api_port=1,
+        zenoh_port=2,
+        robots=["planar3", "arm-2"],
+        meshcat=False,
+        meshcat_port=3,
+        models={"arm-2": "planar3"},
+        ros2_port=7448,
+    )
     names = [c.name for c in plan]
-    assert names == ["router", "service", "ros2 router", "sim planar3", "ros2 planar3", "sim arm-2", "ros2 arm-2", "api"]
+    assert names == [
+        "router",
+        "service",
+        "ros2 router",
+        "sim planar3",
+        "ros2 planar3",
+        "sim arm-2",
+        "ros2 arm-2",
+        "api",
+    ]
     sim = next(c for c in plan if c.name == "sim arm-2").argv
     assert "--ros2" in sim and sim[sim.index("--namespace") + 1] == "/arm_2" == ros2_namespace("arm-2")
     drv = next(c for c in plan if c.name == "ros2 arm-2").argv

@@ -24,7 +24,9 @@ def test_bench_scale_runs_the_deployment_and_reports_every_figure():
     assert set(stages) == {"prepare", "engine", "limit", "finish", "publish", "states", "record"}
     assert stages["states"] > 0  # the robots' states were taken after the puts
     loop = r["service_loop"]
-    assert loop["ticks"] > 0 and all(isinstance(loop[k], int) and loop[k] >= 0 for k in ("late", "late_started", "overran"))
+    assert loop["ticks"] > 0 and all(
+        isinstance(loop[k], int) and loop[k] >= 0 for k in ("late", "late_started", "overran")
+    )
     gc = r["service_gc"]
     assert gc["frozen"] > 0 and len(gc["collections"]) == 3
     assert r["gesture_to_command"]["n"] > 0 and r["zenoh_round_trip"]["n"] > 0

@@ -147,8 +147,11 @@ def test_a_session_that_is_not_a_running_service_does_not_reach_the_robot(fabric
     wait_until(lambda: watch.count("/state") > 50, 30, message="the robot's states")
     intruder = stack.open_zenoh("service")
     attack_commands(intruder, 500)
-    wait_until(lambda: any(c["seq"] >= MARK for c in watch.of("/command")), 30,
-               message="the intruder's commands on the fabric (the ACL lets the service identity through)")
+    wait_until(
+        lambda: any(c["seq"] >= MARK for c in watch.of("/command")),
+        30,
+        message="the intruder's commands on the fabric (the ACL lets the service identity through)",
+    )
     n = watch.count("/state")
     wait_until(lambda: watch.count("/state") > n + 100, 30, message="more states")
     watch.close()
@@ -165,13 +168,21 @@ def test_gestures_only_from_the_coach_identity(fabric):
     for i, identity in enumerate(("robot", "observer", "api")):
         z = stack.open_zenoh(identity)
         for k in range(50):
-            z.put(keys.robot_gesture("r1"), json.dumps({**GOOD, "seq": 5000 + 100 * i + k}),
-                  congestion_control=zenoh.CongestionControl.BLOCK)
+            z.put(
+                keys.robot_gesture("r1"),
+                json.dumps({**GOOD, "seq": 5000 + 100 * i + k}),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
         z.close()
     coach = stack.open_zenoh("coach")
-    coach.put(keys.robot_gesture("r1"), json.dumps({**GOOD, "seq": 42}), congestion_control=zenoh.CongestionControl.BLOCK)
-    state = wait_until(lambda: (s := client.get(f"/api/sessions/{sid}").json())["gesture_seq"] == 42 and s, 30,
-                       message="the coach's gesture")
+    coach.put(
+        keys.robot_gesture("r1"), json.dumps({**GOOD, "seq": 42}), congestion_control=zenoh.CongestionControl.BLOCK
+    )
+    state = wait_until(
+        lambda: (s := client.get(f"/api/sessions/{sid}").json())["gesture_seq"] == 42 and s,
+        30,
+        message="the coach's gesture",
+    )
     assert state["gestures_received"] == before + 1
 
 
@@ -184,8 +195,9 @@ def test_rpc_queries_reach_only_the_service(fabric):
 
         def on_query(query, who=identity):  # no zenoh API but the reply of this query
             received.append((who, query.payload.to_bytes() if query.payload else b""))
-            query.reply(keys.service_rpc("main"), json.dumps({"v": 1, "ok": True, "status": 200,
-                                                              "result": {"accepted": 999}}))
+            query.reply(
+                keys.service_rpc("main"), json.dumps({"v": 1, "ok": True, "status": 200, "result": {"accepted": 999}})
+            )
 
         rogues.append(z.declare_queryable(keys.service_rpc("main"), on_query))
     for _ in range(5):
@@ -201,8 +213,9 @@ def test_the_api_takes_answers_only_from_the_running_service(fabric):
     stack, sid, token, client = fabric
     z = stack.open_zenoh("service")
     forged = {"v": 1, "ok": True, "status": 200, "result": {"accepted": 999}}
-    q = z.declare_queryable(keys.service_rpc("main"),
-                            lambda query: query.reply(keys.service_rpc("main"), json.dumps(forged)))
+    q = z.declare_queryable(
+        keys.service_rpc("main"), lambda query: query.reply(keys.service_rpc("main"), json.dumps(forged))
+    )
     try:
         for _ in range(10):
             r = client.post(f"/api/sessions/{sid}/gestures", json={"gestures": [GOOD]})
@@ -220,8 +233,16 @@ def test_no_session_for_a_robot_declared_by_a_non_robot(fabric, identity):
     z = stack.open_zenoh(identity)
     rid = f"ghost-{identity}"
     tok = z.liveliness().declare_token(keys.alive_robot(rid))
-    info = {"v": 1, "robot_id": rid, "model": "planar3", "n_joints": 3, "joint_names": ["a", "b", "c"],
-            "lower": [-3.0] * 3, "upper": [3.0] * 3, "velocity_limit": [10.0] * 3}
+    info = {
+        "v": 1,
+        "robot_id": rid,
+        "model": "planar3",
+        "n_joints": 3,
+        "joint_names": ["a", "b", "c"],
+        "lower": [-3.0] * 3,
+        "upper": [3.0] * 3,
+        "velocity_limit": [10.0] * 3,
+    }
     q = z.declare_queryable(keys.robot_info(rid), lambda query: query.reply(keys.robot_info(rid), json.dumps(info)))
     try:
         # the service's list of live robots is the sync point: r1 is in it, the ghost is not
@@ -238,27 +259,41 @@ def test_only_the_observer_roles_read_the_robots(fabric):
     stack = fabric[0]
     # a robot reads commands (its own: the shared robot identity covers every robot id), never
     # the others' states or the telemetry; the API reads telemetry (for its watchers) only
-    spies = {"robot": Recorder(stack.open_zenoh("robot"), keys.robot_state("r1"), keys.robot_telemetry("r1")),
-             "api": Recorder(stack.open_zenoh("api"), keys.robot_state("r1"), keys.robot_command("r1"))}
-    observer = Recorder(stack.open_zenoh("observer"), keys.robot_state("r1"), keys.robot_command("r1"),
-                        keys.robot_telemetry("r1"))
-    wait_until(lambda: observer.count("/state") > 200 and observer.count("/command") > 200
-               and observer.count("/telemetry") > 20, 30, message="the observer's streams")
+    spies = {
+        "robot": Recorder(stack.open_zenoh("robot"), keys.robot_state("r1"), keys.robot_telemetry("r1")),
+        "api": Recorder(stack.open_zenoh("api"), keys.robot_state("r1"), keys.robot_command("r1")),
+    }
+    observer = Recorder(
+        stack.open_zenoh("observer"), keys.robot_state("r1"), keys.robot_command("r1"), keys.robot_telemetry("r1")
+    )
+    wait_until(
+        lambda: (
+            observer.count("/state") > 200 and observer.count("/command") > 200 and observer.count("/telemetry") > 20
+        ),
+        30,
+        message="the observer's streams",
+    )
     assert {i: s.count() for i, s in spies.items()} == {"robot": 0, "api": 0}
 
 
 def test_strict_inputs_on_every_door(fabric):
     stack, sid, token, client = fabric
     before = client.get(f"/api/sessions/{sid}").json()
-    for body in ({"gestures": [{**GOOD, "force": 99}]}, {"gestures": [{**GOOD, "o": ["1.8", -0.6]}]},
-                 {"gestures": [{**GOOD, "o": [True, -0.6]}]}, {"gestures": [GOOD], "extra": 1}):
+    for body in (
+        {"gestures": [{**GOOD, "force": 99}]},
+        {"gestures": [{**GOOD, "o": ["1.8", -0.6]}]},
+        {"gestures": [{**GOOD, "o": [True, -0.6]}]},
+        {"gestures": [GOOD], "extra": 1},
+    ):
         r = client.post(f"/api/sessions/{sid}/gestures", json=body)
         assert r.status_code == 422, (body, r.text)
     r = client.post("/api/sessions", json={"robot_id": "r1", "force": 99})
     assert r.status_code == 422 and "force" in r.json()["detail"]
     pts = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]]
-    r = client.post(f"/api/sessions/{sid}/calibration",
-                    json={"sensor_points": pts, "robot_points": [[1e6 * c for c in p] for p in pts]})
+    r = client.post(
+        f"/api/sessions/{sid}/calibration",
+        json={"sensor_points": pts, "robot_points": [[1e6 * c for c in p] for p in pts]},
+    )
     assert r.status_code == 422 and "RMS residual" in r.json()["detail"], r.text
     from websockets.sync.client import connect
 
@@ -271,9 +306,17 @@ def test_strict_inputs_on_every_door(fabric):
                 break
         assert msg["status"] == 422 and "force" in msg["detail"]
     coach = stack.open_zenoh("coach")
-    coach.put(keys.robot_gesture("r1"), json.dumps({**GOOD, "force": 99}), congestion_control=zenoh.CongestionControl.BLOCK)
-    wait_until(lambda: client.get(f"/api/sessions/{sid}").json()["drops"].get("zenoh_gesture_invalid", 0)
-               > before["drops"].get("zenoh_gesture_invalid", 0), 30, message="the zenoh gesture counted as dropped")
+    coach.put(
+        keys.robot_gesture("r1"), json.dumps({**GOOD, "force": 99}), congestion_control=zenoh.CongestionControl.BLOCK
+    )
+    wait_until(
+        lambda: (
+            client.get(f"/api/sessions/{sid}").json()["drops"].get("zenoh_gesture_invalid", 0)
+            > before["drops"].get("zenoh_gesture_invalid", 0)
+        ),
+        30,
+        message="the zenoh gesture counted as dropped",
+    )
     after = client.get(f"/api/sessions/{sid}").json()
     assert after["gestures_received"] == before["gestures_received"]
     assert after["calibration"] == before["calibration"]
@@ -293,8 +336,22 @@ def test_wrong_or_missing_credentials_are_one_line_on_the_cli(fabric, tmp_path):
     wrong.write_text("not-the-password\n")
     cases = [
         (["sim", "--robot", "planar3", "--id", "x1", "--connect", ep, "--data-dir", str(tmp_path / "none")], None),
-        (["sim", "--robot", "planar3", "--id", "x2", "--connect", ep, "--zenoh-user", "robot",
-          "--zenoh-password", "wrong"], "robot"),
+        (
+            [
+                "sim",
+                "--robot",
+                "planar3",
+                "--id",
+                "x2",
+                "--connect",
+                ep,
+                "--zenoh-user",
+                "robot",
+                "--zenoh-password",
+                "wrong",
+            ],
+            "robot",
+        ),
         (["api", "--connect", ep, "--port", "1", "--zenoh-user", "api", "--zenoh-password-file", str(wrong)], "api"),
         (["service", "--connect", ep, "--no-meshcat", "--data-dir", str(tmp_path / "none")], None),
     ]

@@ -113,8 +113,11 @@ def test_push_in_over_rest_moves_the_robot_then_undo_and_switch_back(stack, r1):
         posted += 1
         time.sleep(0.05)  # the coach's pace (20 Hz); nothing is asserted on it
     # stale-gesture watchdog: without fresh gestures the field goes off by itself
-    wait_until(lambda: not c.get(f"/api/sessions/{sid}").json()["gesture_active"], 10,
-               message="the field to go off without fresh gestures")
+    wait_until(
+        lambda: not c.get(f"/api/sessions/{sid}").json()["gesture_active"],
+        10,
+        message="the field to go off without fresh gestures",
+    )
     stop = c.post(f"/api/sessions/{sid}/coaching/stop")
     assert stop.status_code == 200, stop.text
     step = stop.json()["step"]
@@ -217,6 +220,7 @@ def test_pause_suspends_learning_within_one_step(stack):
         def step():
             assert c.post(f"/api/sessions/{sid}/gestures", json=gesture).status_code == 200
             return predicate()
+
         return wait_until(step, 30, 0.05, message=message)
 
     try:
@@ -229,9 +233,18 @@ def test_pause_suspends_learning_within_one_step(stack):
         w_paused = weights()
         # the field stays on while paused, for a quarter period of control ticks, and nothing is learned
         paused_from = _tick(tel)
-        coach_until(lambda: sum(1 for *_, m in list(tel.samples) if m["tick"] > paused_from and m["gesture_active"]
-                                and m["coaching"] == "paused") >= 10 and _tick(tel) > paused_from + 250,
-                    "the field on while paused")
+        coach_until(
+            lambda: (
+                sum(
+                    1
+                    for *_, m in list(tel.samples)
+                    if m["tick"] > paused_from and m["gesture_active"] and m["coaching"] == "paused"
+                )
+                >= 10
+                and _tick(tel) > paused_from + 250
+            ),
+            "the field on while paused",
+        )
         np.testing.assert_array_equal(weights(), w_paused)
         assert c.post(f"/api/sessions/{sid}/coaching/start").status_code == 200  # resume, same step
         coach_until(lambda: not np.array_equal(weights(), w_paused), "learning again after the resume")

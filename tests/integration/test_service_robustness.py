@@ -43,11 +43,17 @@ def test_commands_batches_saves_and_delete(tmp_path):
             batch = [{**POINT, "seq": i} for i in range(999)] + [{**POINT, "o": [1.7, -0.6], "seq": 999}]
             r = c.post(f"/api/sessions/{sid}/gestures", json={"gestures": batch})
             assert r.status_code == 200 and r.json() == {"accepted": 1000}, r.text
-            s = wait_until(lambda: (s := c.get(f"/api/sessions/{sid}").json())["gesture_seq"] == 999 and s, 10,
-                           message="the batch applied")
+            s = wait_until(
+                lambda: (s := c.get(f"/api/sessions/{sid}").json())["gesture_seq"] == 999 and s,
+                10,
+                message="the batch applied",
+            )
             assert s["gestures_received"] >= 1000
-            wait_until(lambda: any((m.get("gesture_seq") or -1) >= 999 for *_, m in cmds.samples[-200:]), 10,
-                       message="a command reflecting the batch")
+            wait_until(
+                lambda: any((m.get("gesture_seq") or -1) >= 999 for *_, m in cmds.samples[-200:]),
+                10,
+                message="a command reflecting the batch",
+            )
 
             # behaviour saves while gestures stream in: never a 500
             errors = []
@@ -57,8 +63,9 @@ def test_commands_batches_saves_and_delete(tmp_path):
                 with httpx.Client(base_url=api, headers=auth(token), timeout=20) as g:
                     i = 0
                     while not stop.is_set():
-                        r = g.post(f"/api/sessions/{sid}/gestures",
-                                   json={"gestures": [{**POINT, "seq": 1000 + i}] * 20})
+                        r = g.post(
+                            f"/api/sessions/{sid}/gestures", json={"gestures": [{**POINT, "seq": 1000 + i}] * 20}
+                        )
                         if r.status_code != 200:
                             errors.append((r.status_code, r.text))
                         i += 1

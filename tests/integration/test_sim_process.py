@@ -64,13 +64,21 @@ def sim_cmd(*args: str) -> list[str]:
 
 
 #: The router of these tests is open: the sims must not pick up a stack's credentials.
-SIM_ENV = {**{k: v for k, v in os.environ.items() if not k.startswith("DMP_COACH_")},
-           "DMP_COACH_DATA_DIR": str(ROOT / ".no-such-data-dir")}
+SIM_ENV = {
+    **{k: v for k, v in os.environ.items() if not k.startswith("DMP_COACH_")},
+    "DMP_COACH_DATA_DIR": str(ROOT / ".no-such-data-dir"),
+}
 
 
 def start_sim(endpoint: str, robot: str, rid: str, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen(sim_cmd("--robot", robot, "--id", rid, "--connect", endpoint, *extra),
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=SIM_ENV)
+    return subprocess.Popen(
+        sim_cmd("--robot", robot, "--id", rid, "--connect", endpoint, *extra),
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=SIM_ENV,
+    )
 
 
 def stop(proc: subprocess.Popen, sig=signal.SIGTERM) -> int:
@@ -163,7 +171,9 @@ def test_sim_publishes_answers_and_goes_away(endpoint, client):
         assert info.robot_id == rid and info.model == "planar3" and info.n_joints == 3
 
         # Liveliness token.
-        assert keys.alive_robot(rid) in wait_for(lambda: keys.alive_robot(rid) in alive_robots(client) and alive_robots(client))
+        assert keys.alive_robot(rid) in wait_for(
+            lambda: keys.alive_robot(rid) in alive_robots(client) and alive_robots(client)
+        )
 
         # Invalid commands only: the robot does not move.
         put = commander(client, rid)
@@ -242,22 +252,26 @@ def test_sigint_is_a_clean_exit(endpoint, client):
     assert "Traceback" not in proc.stderr_text
 
 
-@pytest.mark.parametrize("args, message", [
-    (("--robot", "nope"), "unknown robot"),
-    (("--robot", "planar3", "--q0", "1,2"), "q0 must be 3 finite joint positions"),
-    (("--robot", "planar3", "--q0", "1,nan,2"), "q0 must be 3 finite joint positions"),
-    (("--robot", "planar3", "--q0", "1,x,2"), "--q0 must be 3 numbers"),
-    (("--robot", "planar3", "--rate", "0.5"), "rate must be within [1, 2000] Hz"),
-    (("--robot", "planar3", "--rate", "2001"), "rate must be within [1, 2000] Hz"),
-    (("--robot", "planar3", "--id", "bad/id"), "invalid robot id"),
-    (("--robot", "planar3", "--id", "bad/id", "--count", "3"), "invalid robot id"),
-    (("--robot", "planar3", "--count", "0"), "count must be within [1, 100]"),
-    (("--robot", "planar3", "--count", "101"), "count must be within [1, 100]"),
-    (("--robot", "planar3", "--id", "a" * 63, "--count", "10"), "is too long"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("--robot", "nope"), "unknown robot"),
+        (("--robot", "planar3", "--q0", "1,2"), "q0 must be 3 finite joint positions"),
+        (("--robot", "planar3", "--q0", "1,nan,2"), "q0 must be 3 finite joint positions"),
+        (("--robot", "planar3", "--q0", "1,x,2"), "--q0 must be 3 numbers"),
+        (("--robot", "planar3", "--rate", "0.5"), "rate must be within [1, 2000] Hz"),
+        (("--robot", "planar3", "--rate", "2001"), "rate must be within [1, 2000] Hz"),
+        (("--robot", "planar3", "--id", "bad/id"), "invalid robot id"),
+        (("--robot", "planar3", "--id", "bad/id", "--count", "3"), "invalid robot id"),
+        (("--robot", "planar3", "--count", "0"), "count must be within [1, 100]"),
+        (("--robot", "planar3", "--count", "101"), "count must be within [1, 100]"),
+        (("--robot", "planar3", "--id", "a" * 63, "--count", "10"), "is too long"),
+    ],
+)
 def test_bad_arguments_are_one_line_errors(args, message):
-    proc = subprocess.run(sim_cmd(*args, "--connect", "tcp/127.0.0.1:1"), cwd=ROOT,
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        sim_cmd(*args, "--connect", "tcp/127.0.0.1:1"), cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 2
     assert message in proc.stderr and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
@@ -268,8 +282,9 @@ def test_dmp_coach_sim_is_the_same_command():
     exe = str(exe) if exe.exists() else shutil.which("dmp-coach")
     if exe is None:
         pytest.skip("dmp-coach is not installed")
-    proc = subprocess.run([exe, "sim", "--robot", "nope"], capture_output=True, text=True, timeout=60,
-                          env={**os.environ})
+    proc = subprocess.run(
+        [exe, "sim", "--robot", "nope"], capture_output=True, text=True, timeout=60, env={**os.environ}
+    )
     assert proc.returncode == 2
     assert "unknown robot" in proc.stderr and "Traceback" not in proc.stderr
 
@@ -282,8 +297,9 @@ def test_one_process_hosts_many_robots_each_its_own(endpoint, client):
     proc = start_sim(endpoint, "planar3", "multi", "--count", "3", "--q0", "0,0,0")
     try:
         for rid in ids:
-            assert wait_for(lambda: states[rid].count() > 20), \
+            assert wait_for(lambda: states[rid].count() > 20), (
                 proc.stderr.read() if proc.poll() is not None else f"no states of {rid}"
+            )
         assert wait_for(lambda: set(map(keys.alive_robot, ids)) <= alive_robots(client))
         for rid in ids:
             replies = [r.ok for r in client.get(keys.robot_info(rid), timeout=5.0) if r.ok]
@@ -312,8 +328,14 @@ def test_one_process_hosts_many_robots_each_its_own(endpoint, client):
             assert np.all(np.abs(np.array([x.q for x in seen])) <= np.pi + 1e-9)
 
         # The same id from another process is refused before it is declared twice.
-        dup = subprocess.run(sim_cmd("--robot", "planar3", "--id", "multi-2", "--connect", endpoint), cwd=ROOT, env=SIM_ENV,
-                             capture_output=True, text=True, timeout=60)
+        dup = subprocess.run(
+            sim_cmd("--robot", "planar3", "--id", "multi-2", "--connect", endpoint),
+            cwd=ROOT,
+            env=SIM_ENV,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert dup.returncode == 2
         assert "'multi-2' is already on the fabric" in dup.stderr and "Traceback" not in dup.stderr
         assert len(dup.stderr.strip().splitlines()) == 1

@@ -32,7 +32,9 @@ def _coach_step(c: httpx.Client, sid: str) -> None:
     before = c.get(f"/api/sessions/{sid}").json()["gestures_received"]
 
     def pushed() -> bool:
-        r = c.post(f"/api/sessions/{sid}/gestures", json={"gestures": [{"kind": "point", "o": [1.8, -0.6], "d": [0, 1]}]})
+        r = c.post(
+            f"/api/sessions/{sid}/gestures", json={"gestures": [{"kind": "point", "o": [1.8, -0.6], "d": [0, 1]}]}
+        )
         assert r.status_code == 200, r.text
         return c.get(f"/api/sessions/{sid}").json()["gestures_received"] >= before + 10
 
@@ -75,8 +77,17 @@ def test_damage_is_refused_backup_restores_and_an_unrestorable_session_is_shown(
         err = r.stderr.strip()
         assert r.returncode == 1 and len(err.splitlines()) == 1 and "Traceback" not in err, err
         assert str(db) in err and "damaged" in err and "dmp-coach store restore" in err, err
-        r = _run(st, "up", "--data-dir", str(st.data_dir), "--zenoh-port", str(free_port()),
-                 "--api-port", str(free_port()), "--no-meshcat")
+        r = _run(
+            st,
+            "up",
+            "--data-dir",
+            str(st.data_dir),
+            "--zenoh-port",
+            str(free_port()),
+            "--api-port",
+            str(free_port()),
+            "--no-meshcat",
+        )
         assert r.returncode == 1 and str(db) in r.stderr and "damaged" in r.stderr, r.stdout + r.stderr
         assert "dmp-coach is up" not in r.stdout
 

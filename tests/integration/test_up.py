@@ -24,9 +24,25 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_up_starts_everything_and_stops_cleanly_on_ctrl_c(tmp_path):
     zport, aport, mport = free_port(), free_port(), free_port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "up", "--zenoh-port", str(zport), "--api-port", str(aport),
-         "--meshcat-port", str(mport), "--data-dir", str(tmp_path / "data"), "--no-meshcat"],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            "-m",
+            "server.cli",
+            "up",
+            "--zenoh-port",
+            str(zport),
+            "--api-port",
+            str(aport),
+            "--meshcat-port",
+            str(mport),
+            "--data-dir",
+            str(tmp_path / "data"),
+            "--no-meshcat",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
     lines: list[str] = []

@@ -21,7 +21,9 @@ from pathlib import Path
 
 def binaries() -> Path | None:
     """The newest ``/usr/lib/postgresql/<version>/bin`` that has ``initdb`` and ``pg_ctl``."""
-    found = [Path(p).parent for p in glob.glob("/usr/lib/postgresql/*/bin/initdb") if Path(p).with_name("pg_ctl").exists()]
+    found = [
+        Path(p).parent for p in glob.glob("/usr/lib/postgresql/*/bin/initdb") if Path(p).with_name("pg_ctl").exists()
+    ]
     return max(found, key=lambda p: int(p.parent.name) if p.parent.name.isdigit() else 0) if found else None
 
 
@@ -46,16 +48,28 @@ class PostgresServer:
 
     def _run(self, *argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
         prefix = ["runuser", "-u", "postgres", "--"] if self._as_postgres else []
-        result = subprocess.run([*prefix, *argv], capture_output=True, text=True, timeout=timeout,
-                                stdin=subprocess.DEVNULL, cwd=self.root)  # fmt: skip
+        result = subprocess.run(
+            [*prefix, *argv], capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL, cwd=self.root
+        )
         if result.returncode != 0:
             log = self.log.read_text(errors="replace")[-3000:] if self.log.exists() else ""
             raise RuntimeError(f"{' '.join(argv)} failed ({result.returncode}): {result.stderr.strip()}\n{log}")
         return result
 
     def start(self) -> "PostgresServer":
-        self._run(str(self.bin / "initdb"), "-D", str(self.data), "-U", "postgres", "-A", "trust", "-E", "UTF8",
-                  "--locale=C", "--no-sync")  # fmt: skip
+        self._run(
+            str(self.bin / "initdb"),
+            "-D",
+            str(self.data),
+            "-U",
+            "postgres",
+            "-A",
+            "trust",
+            "-E",
+            "UTF8",
+            "--locale=C",
+            "--no-sync",
+        )
         for attempt in range(3):  # a free port can be taken between the check and the start
             self.port = _free_port()
             try:
@@ -67,10 +81,23 @@ class PostgresServer:
         return self
 
     def _pg_ctl_start(self) -> None:
-        options = (f"-c listen_addresses=127.0.0.1 -c port={self.port} -c unix_socket_directories={self.root}"
-                   " -c max_connections=60")  # fmt: skip
-        self._run(str(self.bin / "pg_ctl"), "-D", str(self.data), "-l", str(self.log), "-o", options, "-w",
-                  "-t", "120", "start")  # fmt: skip
+        options = (
+            f"-c listen_addresses=127.0.0.1 -c port={self.port} -c unix_socket_directories={self.root}"
+            " -c max_connections=60"
+        )
+        self._run(
+            str(self.bin / "pg_ctl"),
+            "-D",
+            str(self.data),
+            "-l",
+            str(self.log),
+            "-o",
+            options,
+            "-w",
+            "-t",
+            "120",
+            "start",
+        )
 
     def restart(self, mode: str = "immediate") -> None:
         """Stop (``immediate``: no checkpoint, as a crash: the WAL is replayed at start) and start."""

@@ -86,9 +86,13 @@ def joint_state_bytes(names, positions, velocities=(), stamp_ns: int | None = No
     t = time.time_ns() if stamp_ns is None else stamp_ns
     msg = TYPESTORE.types[JOINT_STATE](
         header=TYPESTORE.types["std_msgs/msg/Header"](
-            stamp=TYPESTORE.types["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9), frame_id=""),
-        name=list(names), position=np.asarray(positions, dtype=np.float64),
-        velocity=np.asarray(velocities, dtype=np.float64), effort=np.zeros(0))
+            stamp=TYPESTORE.types["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9), frame_id=""
+        ),
+        name=list(names),
+        position=np.asarray(positions, dtype=np.float64),
+        velocity=np.asarray(velocities, dtype=np.float64),
+        effort=np.zeros(0),
+    )
     return bytes(TYPESTORE.serialize_cdr(msg, JOINT_STATE))
 
 
@@ -117,9 +121,19 @@ def client(endpoint: str) -> zenoh.Session:
 class Ros2Arm:
     """The arm (see the module docstring); ``close()`` ends it."""
 
-    def __init__(self, endpoint: str, joint_names, q0, *, namespace: str = "", domain: int = 0,
-                 rate: float = 500.0, urdf: str | None = None, controller_joints=None,
-                 controller: str = "forward_position_controller"):
+    def __init__(
+        self,
+        endpoint: str,
+        joint_names,
+        q0,
+        *,
+        namespace: str = "",
+        domain: int = 0,
+        rate: float = 500.0,
+        urdf: str | None = None,
+        controller_joints=None,
+        controller: str = "forward_position_controller",
+    ):
         self.names = list(joint_names)  # as the broadcaster publishes them
         self.q = np.asarray(q0, dtype=float).copy()  # in that order
         # the forward controller's joints (its ``joints`` parameter), in the order of its commands
@@ -138,7 +152,8 @@ class Ros2Arm:
         self._stop = threading.Event()
         self._state_pub = self.session.declare_publisher(self.key("joint_states", JOINT_STATE))
         self._command_sub = self.session.declare_subscriber(
-            self.key(f"{controller}/commands", FLOAT64_MULTI_ARRAY), self._on_command)
+            self.key(f"{controller}/commands", FLOAT64_MULTI_ARRAY), self._on_command
+        )
         self._description = None
         self._description_seq = 0
         if urdf is not None:
@@ -152,8 +167,11 @@ class Ros2Arm:
         if self._description is None:
             self._description_gid = os.urandom(16)
             self._description = zenoh.ext.declare_advanced_publisher(
-                self.session, self.key("robot_description", STRING),
-                cache=zenoh.ext.CacheConfig(max_samples=1), publisher_detection=True)
+                self.session,
+                self.key("robot_description", STRING),
+                cache=zenoh.ext.CacheConfig(max_samples=1),
+                publisher_detection=True,
+            )
         self._description_seq += 1
         self._description.put(string_bytes(text), attachment=attachment(self._description_seq, self._description_gid))
 
@@ -191,8 +209,9 @@ class Ros2Arm:
                 with self._lock:
                     q = self.q.copy()
                 try:
-                    self._state_pub.put(joint_state_bytes(self.names, q, np.zeros(len(q))),
-                                        attachment=attachment(seq, self.gid))
+                    self._state_pub.put(
+                        joint_state_bytes(self.names, q, np.zeros(len(q))), attachment=attachment(seq, self.gid)
+                    )
                     self.published += 1
                 except Exception:  # closing
                     return
@@ -208,8 +227,9 @@ class Ros2Arm:
     def resume(self) -> None:
         self._paused.clear()
 
-    def put_raw(self, topic: str, msg_type: str, payload: bytes, att: bytes | None = b"default",
-                type_hash: str | None = None) -> None:
+    def put_raw(
+        self, topic: str, msg_type: str, payload: bytes, att: bytes | None = b"default", type_hash: str | None = None
+    ) -> None:
         """Put raw bytes on a topic of this arm (``att`` default: a valid attachment of this arm's
         joint-state publisher; None: no attachment; ``type_hash``: another hash in the key)."""
         key = self.key(topic, msg_type)

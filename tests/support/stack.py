@@ -100,8 +100,9 @@ def in_own_thread(fn: Callable, *args, **kwargs):
         return pool.submit(fn, *args, **kwargs).result()
 
 
-def wait_until(predicate: Callable[[], object], timeout: float = 30.0, interval: float = 0.05,
-               message: str = "condition") -> object:
+def wait_until(
+    predicate: Callable[[], object], timeout: float = 30.0, interval: float = 0.05, message: str = "condition"
+) -> object:
     """Call ``predicate`` until it returns a truthy value (returned) or ``timeout`` passes.
 
     Exceptions from ``predicate`` are retried (the last one is named on timeout), except
@@ -136,8 +137,13 @@ class Proc:
         self._log.flush()
         try:
             self.popen = subprocess.Popen(
-                args, stdout=self._log, stderr=subprocess.STDOUT, env=env, cwd=str(ROOT),
-                start_new_session=True, preexec_fn=die_with_parent(),
+                args,
+                stdout=self._log,
+                stderr=subprocess.STDOUT,
+                env=env,
+                cwd=str(ROOT),
+                start_new_session=True,
+                preexec_fn=die_with_parent(),
             )
         except BaseException:
             self._log.close()
@@ -184,9 +190,19 @@ class Proc:
 class Stack:
     """Router, service, API and sims as separate processes (see the module docstring)."""
 
-    def __init__(self, base_dir, *, api: bool = True, service: bool = True, meshcat: bool = False,
-                 service_id: str = "main", env: dict | None = None, secure: bool = True,
-                 router: bool = True, users: dict | None = None):
+    def __init__(
+        self,
+        base_dir,
+        *,
+        api: bool = True,
+        service: bool = True,
+        meshcat: bool = False,
+        service_id: str = "main",
+        env: dict | None = None,
+        secure: bool = True,
+        router: bool = True,
+        users: dict | None = None,
+    ):
         self.base_dir = Path(base_dir)
         self.data_dir = self.base_dir / "data"
         self.log_dir = self.base_dir / "logs"
@@ -273,14 +289,23 @@ class Stack:
     def start_router(self) -> Proc:
         guard = ["--data-dir", str(self.data_dir)] if self.secure else ["--open"]
         proc = self._spawn("router", ["router", "--listen", self.zenoh_endpoint, *guard])
-        wait_until(lambda: self._check_alive(proc) and port_open("127.0.0.1", self.zenoh_port, timeout=0.2),
-                   START_TIMEOUT_S,
-                   message="the zenoh router")
+        wait_until(
+            lambda: self._check_alive(proc) and port_open("127.0.0.1", self.zenoh_port, timeout=0.2),
+            START_TIMEOUT_S,
+            message="the zenoh router",
+        )
         return proc
 
     def start_service(self, extra_args: list[str] | None = None) -> Proc:
-        args = ["service", "--connect", self.zenoh_endpoint, "--data-dir", str(self.data_dir),
-                "--service-id", self.service_id]
+        args = [
+            "service",
+            "--connect",
+            self.zenoh_endpoint,
+            "--data-dir",
+            str(self.data_dir),
+            "--service-id",
+            self.service_id,
+        ]
         args.append("--meshcat" if self.meshcat else "--no-meshcat")
         proc = self._spawn("service", args + list(extra_args or []))
 
@@ -295,9 +320,22 @@ class Stack:
         if self.api_port is None:
             self.api_port = free_port()
             self.api_url = f"http://127.0.0.1:{self.api_port}"
-        proc = self._spawn("api", ["api", "--connect", self.zenoh_endpoint, "--host", "127.0.0.1",
-                                   "--port", str(self.api_port), "--service-id", self.service_id,
-                                   "--data-dir", str(self.data_dir)])
+        proc = self._spawn(
+            "api",
+            [
+                "api",
+                "--connect",
+                self.zenoh_endpoint,
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(self.api_port),
+                "--service-id",
+                self.service_id,
+                "--data-dir",
+                str(self.data_dir),
+            ],
+        )
         import httpx
 
         def ready():
@@ -309,8 +347,21 @@ class Stack:
 
     def start_sim(self, robot: str = "planar3", rid: str = "r1", extra_args: list[str] | None = None) -> Proc:
         """Start a simulated robot and wait until the service sees it live."""
-        proc = self._spawn(f"sim-{rid}", ["sim", "--robot", robot, "--id", rid, "--connect", self.zenoh_endpoint,
-                                          "--data-dir", str(self.data_dir), *(extra_args or [])])
+        proc = self._spawn(
+            f"sim-{rid}",
+            [
+                "sim",
+                "--robot",
+                robot,
+                "--id",
+                rid,
+                "--connect",
+                self.zenoh_endpoint,
+                "--data-dir",
+                str(self.data_dir),
+                *(extra_args or []),
+            ],
+        )
 
         def live():
             self._check_alive(proc)
@@ -318,8 +369,12 @@ class Stack:
 
         wait_until(live, START_TIMEOUT_S, 0.1, message=f"robot {rid} on the fabric")
         if "service" in self.procs and self.procs["service"].alive():
-            wait_until(lambda: rid in (self.rpc("health", timeout=1.0).get("result") or {}).get("robots_alive", []),
-                       START_TIMEOUT_S, 0.1, message=f"the service to see robot {rid}")
+            wait_until(
+                lambda: rid in (self.rpc("health", timeout=1.0).get("result") or {}).get("robots_alive", []),
+                START_TIMEOUT_S,
+                0.1,
+                message=f"the service to see robot {rid}",
+            )
         return proc
 
     def kill_sim(self, rid: str, sig: int = signal.SIGKILL) -> None:
@@ -349,8 +404,7 @@ class Stack:
         c = self.credentials.of(identity)
         return {"DMP_COACH_ZENOH_USER": c.user, "DMP_COACH_ZENOH_PASSWORD": c.password}
 
-    def open_zenoh(self, identity: str | None = "service", *, user: str | None = None,
-                   password: str | None = None):
+    def open_zenoh(self, identity: str | None = "service", *, user: str | None = None, password: str | None = None):
         """A new client session as ``identity`` (None: without credentials), or as
         ``user``/``password``; closed with the stack. Raises if the router refuses it."""
         from server.wire.fabric import open_session

@@ -29,8 +29,12 @@ def _listed_modules() -> set[str]:
 
 
 def _code_modules() -> set[str]:
-    return {str(p.relative_to(ROOT)) for package in ("server", "robot_sim")
-            for p in (ROOT / package).rglob("*.py") if p.name != "__init__.py" and "__pycache__" not in p.parts}
+    return {
+        str(p.relative_to(ROOT))
+        for package in ("server", "robot_sim")
+        for p in (ROOT / package).rglob("*.py")
+        if p.name != "__init__.py" and "__pycache__" not in p.parts
+    }
 
 
 def test_every_listed_module_exists():

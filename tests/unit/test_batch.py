@@ -36,8 +36,11 @@ def _prepare(batch: LoopBatch) -> None:
 def test_batched_ticks_equal_loop_ticks_bit_for_bit(planar_loop):
     reference = [_clone(planar_loop, "planar3") for _ in range(3)]
     batched = [_clone(planar_loop, "planar3") for _ in range(3)]
-    gestures = [PointGesture(np.array([1.8, -0.6]), np.array([0.0, 1.0])), None,
-                PointGesture(np.array([1.8, 0.8]), np.array([0.0, 1.0]))]
+    gestures = [
+        PointGesture(np.array([1.8, -0.6]), np.array([0.0, 1.0])),
+        None,
+        PointGesture(np.array([1.8, 0.8]), np.array([0.0, 1.0])),
+    ]
     for loops in (reference, batched):
         for loop, g in zip(loops, gestures):
             loop.set_gesture(g)

@@ -9,17 +9,20 @@ from server.cli import app
 from server.bench.scale import check_duration, compare_fabrics, host_robot_ids, parse_robot_counts, split_robots
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--robots", "0"], "each count must be within [1, 200], got 0"),
-    (["--robots", "201"], "each count must be within [1, 200], got 201"),
-    (["--robots", "1,,3"], "--robots must be comma-separated robot counts"),
-    (["--robots", "1,x"], "--robots must be comma-separated robot counts"),
-    (["--robots", ""], "--robots must be comma-separated robot counts"),
-    (["--robots", "2.5"], "--robots must be comma-separated robot counts"),
-    (["--duration", "1"], "--duration must be within [2, 3600] s"),
-    (["--duration", "nan"], "--duration must be within [2, 3600] s"),
-    (["--duration", "inf"], "--duration must be within [2, 3600] s"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--robots", "0"], "each count must be within [1, 200], got 0"),
+        (["--robots", "201"], "each count must be within [1, 200], got 201"),
+        (["--robots", "1,,3"], "--robots must be comma-separated robot counts"),
+        (["--robots", "1,x"], "--robots must be comma-separated robot counts"),
+        (["--robots", ""], "--robots must be comma-separated robot counts"),
+        (["--robots", "2.5"], "--robots must be comma-separated robot counts"),
+        (["--duration", "1"], "--duration must be within [2, 3600] s"),
+        (["--duration", "nan"], "--duration must be within [2, 3600] s"),
+        (["--duration", "inf"], "--duration must be within [2, 3600] s"),
+    ],
+)
 def test_bad_arguments_are_one_line_errors_before_anything_starts(args, message):
     result = CliRunner().invoke(app, ["bench", "scale", *args])
     assert result.exit_code == 2, result.output
@@ -43,8 +46,14 @@ def test_the_open_fabric_comparison_takes_medians_of_each_fabric():
     def run(fabric, p50, p99):
         return {"fabric": fabric, "gesture_to_command": {"p50_ms": p50, "p99_ms": p99}}
 
-    runs = [run("closed", 3.0, 8.0), run("open", 2.0, 9.0), run("closed", 5.0, 6.0), run("open", 4.0, 5.0),
-            run("closed", 4.0, 7.0), run("open", 3.5, 6.0)]
+    runs = [
+        run("closed", 3.0, 8.0),
+        run("open", 2.0, 9.0),
+        run("closed", 5.0, 6.0),
+        run("open", 4.0, 5.0),
+        run("closed", 4.0, 7.0),
+        run("open", 3.5, 6.0),
+    ]
     out = compare_fabrics(runs)
     assert out["pairs"] == 3
     assert (out["closed_p50_ms"], out["open_p50_ms"], out["closed_minus_open_p50_ms"]) == (4.0, 3.5, 0.5)
@@ -61,13 +70,30 @@ def test_the_scheduler_figures_are_those_of_the_window_between_two_readings():
     start_up[0], start_up[-1] = 100, 50  # 50 ticks in the overflow while sessions were created
     window = [0] * bins
     window[0], window[20] = 980, 20  # 2 % late, all in bin 20 (upper edge LATENESS_EDGES_S[19])
-    before = {"session_ticks": 1000, "us_per_session_tick": 100.0, "cpu_us_per_session_tick": 90.0,
-              "stage_us_per_session_tick": {"prepare": 50.0}, "ticks": 150, "late": 50, "late_started": 40,
-              "overran": 10, "lateness_histogram": start_up}
-    after = {"session_ticks": 3000, "us_per_session_tick": 40.0, "cpu_us_per_session_tick": 35.0,
-             "stage_us_per_session_tick": {"prepare": 20.0}, "ticks": 1150, "late": 70, "late_started": 45,
-             "overran": 12, "step_max_us": 9000.0, "max_lateness_s": 1.0,
-             "lateness_histogram": [a + b for a, b in zip(start_up, window)]}
+    before = {
+        "session_ticks": 1000,
+        "us_per_session_tick": 100.0,
+        "cpu_us_per_session_tick": 90.0,
+        "stage_us_per_session_tick": {"prepare": 50.0},
+        "ticks": 150,
+        "late": 50,
+        "late_started": 40,
+        "overran": 10,
+        "lateness_histogram": start_up,
+    }
+    after = {
+        "session_ticks": 3000,
+        "us_per_session_tick": 40.0,
+        "cpu_us_per_session_tick": 35.0,
+        "stage_us_per_session_tick": {"prepare": 20.0},
+        "ticks": 1150,
+        "late": 70,
+        "late_started": 45,
+        "overran": 12,
+        "step_max_us": 9000.0,
+        "max_lateness_s": 1.0,
+        "lateness_histogram": [a + b for a, b in zip(start_up, window)],
+    }
     w = _scheduler_window(before, after)
     assert w["service_us_per_session_tick"] == pytest.approx((40.0 * 3000 - 100.0 * 1000) / 2000)
     assert w["service_cpu_us_per_session_tick"] == pytest.approx((35.0 * 3000 - 90.0 * 1000) / 2000)

@@ -19,8 +19,7 @@ def rotation_about(axis, angle):
 R_TRUE = rotation_about([0.3, -0.5, 0.8], 2.1)
 T_TRUE = np.array([0.4, -1.2, 0.75])
 SENSOR = np.array(
-    [[0.1, 0.2, 2.0], [0.5, -0.3, 1.8], [-0.4, 0.1, 2.4], [0.2, 0.6, 1.5], [0.0, -0.5, 2.2],
-     [0.6, 0.4, 2.6]]
+    [[0.1, 0.2, 2.0], [0.5, -0.3, 1.8], [-0.4, 0.1, 2.4], [0.2, 0.6, 1.5], [0.0, -0.5, 2.2], [0.6, 0.4, 2.6]]
 )
 
 
@@ -58,8 +57,7 @@ def test_residual_is_at_the_noise_level():
 def test_coplanar_points_related_by_a_mirror_give_the_proper_rotation():
     # Coplanar sensor points mirrored in x: the mirror equals a 180 deg turn about y on the
     # plane z = 0, so a proper rotation fits exactly; the naive SVD answer is the reflection.
-    sensor = np.array([[0.0, 0.0, 0.0], [1.0, 0.2, 0.0], [0.3, 1.0, 0.0], [-0.7, 0.4, 0.0],
-                       [0.5, -0.6, 0.0]])
+    sensor = np.array([[0.0, 0.0, 0.0], [1.0, 0.2, 0.0], [0.3, 1.0, 0.0], [-0.7, 0.4, 0.0], [0.5, -0.6, 0.0]])
     mirror = np.diag([-1.0, 1.0, 1.0])
     robot = sensor @ mirror.T + T_TRUE
     cal = fit_rigid_transform(sensor, robot)
@@ -127,8 +125,7 @@ def test_identity_and_dict_round_trip():
     back = Calibration.from_dict(data)
     np.testing.assert_array_equal(back.rotation, cal.rotation)
     np.testing.assert_array_equal(back.translation, cal.translation)
-    assert (back.rms_residual, back.max_residual, back.n_points) == (
-        cal.rms_residual, cal.max_residual, 6)
+    assert (back.rms_residual, back.max_residual, back.n_points) == (cal.rms_residual, cal.max_residual, 6)
     with pytest.raises(ValueError):
         back.rotation[0, 0] = 2.0  # read-only
 

@@ -29,9 +29,33 @@ def test_simulate_prints_the_design_figures_as_json_and_plots(tmp_path):
 
 
 def test_every_parameter_is_a_flag():
-    result = run("simulate", "--robot", "planar3", "--o", "1.8,0.8", "--d", "0,1", "--gamma", "50", "--eta", "20",
-                 "--r-m", "0.3", "--beta", "-2.5", "--coach-from", "2", "--coach-until", "12", "--duration", "14",
-                 "--learner", "global", "--json", "-")
+    result = run(
+        "simulate",
+        "--robot",
+        "planar3",
+        "--o",
+        "1.8,0.8",
+        "--d",
+        "0,1",
+        "--gamma",
+        "50",
+        "--eta",
+        "20",
+        "--r-m",
+        "0.3",
+        "--beta",
+        "-2.5",
+        "--coach-from",
+        "2",
+        "--coach-until",
+        "12",
+        "--duration",
+        "14",
+        "--learner",
+        "global",
+        "--json",
+        "-",
+    )
     figures = json.loads(result.stdout)
     assert figures["learner"] == "global" and figures["duration_s"] == 14.0
     follow = json.loads(run("simulate", "--follow", "--duration", "12", "--json", "-").stdout)
@@ -67,14 +91,23 @@ def test_bad_input_is_one_line_and_non_zero(args, message):
     assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
 
 
-@pytest.mark.parametrize("command, level", [("api", "warn"), ("api", "basic_format"), ("service", "basic_format"),
-                                            ("sim", "basic_format"), ("router", "basic_format")])
+@pytest.mark.parametrize(
+    "command, level",
+    [
+        ("api", "warn"),
+        ("api", "basic_format"),
+        ("service", "basic_format"),
+        ("sim", "basic_format"),
+        ("router", "basic_format"),
+    ],
+)
 def test_an_unknown_log_level_is_one_line_before_anything_starts(command, level):
     # a level uvicorn does not know ("warn") used to end the API with a traceback once the router
     # answered; a name of the logging module that is no level ("basic_format") at once
     connect = [] if command == "router" else ["--connect", "tcp/127.0.0.1:1"]  # nothing listens there
-    result = subprocess.run(DMP_COACH + [command, *connect, "--log-level", level], capture_output=True, text=True,
-                            timeout=60)
+    result = subprocess.run(
+        DMP_COACH + [command, *connect, "--log-level", level], capture_output=True, text=True, timeout=60
+    )
     assert result.returncode == 2, result.stderr
     assert "--log-level must be one of DEBUG, INFO, WARNING, ERROR, CRITICAL" in result.stderr
     assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
@@ -113,16 +146,28 @@ def test_recorded_demonstrations_load_and_bad_files_are_refused(tmp_path):
 def test_bench_tick_prints_coached_and_uncoached_medians():
     figures = json.loads(run("bench", "tick", "--robot", "planar3", "--json", "-").stdout)
     assert figures["coached_tick_us"] > figures["uncoached_tick_us"] > 0
-    assert set(figures["components"]) == {"phase_us", "dmp_step_us", "kinematics_us", "coupling_term_us",
-                                          "damped_inverse_us", "rls_update_us"}
+    assert set(figures["components"]) == {
+        "phase_us",
+        "dmp_step_us",
+        "kinematics_us",
+        "coupling_term_us",
+        "damped_inverse_us",
+        "rls_update_us",
+    }
 
 
 def test_paper_regenerates_every_figure(tmp_path):
     result = run("paper", str(tmp_path))
     summary = json.loads((tmp_path / "figures.json").read_text())
     names = {Path(f).name for f in summary["files"]}
-    assert {"fig1_coupling.png", "fig2_push_in.png", "fig3_push_out.png", "fig4_follow.png", "fig7_timeline.png",
-            "fig9_cases.png"} <= names
+    assert {
+        "fig1_coupling.png",
+        "fig2_push_in.png",
+        "fig3_push_out.png",
+        "fig4_follow.png",
+        "fig7_timeline.png",
+        "fig9_cases.png",
+    } <= names
     assert all((tmp_path / name).stat().st_size > 10_000 for name in names)
     timeline = summary["runs"]["talos_left_arm/timeline"]
     assert timeline["displacement_before_switch_m"] > 0.03

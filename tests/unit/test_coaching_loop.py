@@ -33,8 +33,9 @@ def runs(planar):
 @pytest.mark.parametrize("learner, bound", [("per_kernel", 0.025), ("global", 0.0025)])
 def test_imitation_error_on_the_planar_circle(planar, learner, bound):
     """At equal phase (200 phases, each exactly a demonstration sample): 2.0 cm and 1.7 mm measured."""
-    loop = CoachingLoop.from_demonstration(planar, default_demonstration(planar),
-                                           EngineParameters(learning=LearningParameters(learner=learner)))
+    loop = CoachingLoop.from_demonstration(
+        planar, default_demonstration(planar), EngineParameters(learning=LearningParameters(learner=learner))
+    )
     demo = default_demonstration(planar)
     learned = loop.path(200)
     index = np.arange(200) * demo.positions.shape[0] // 200
@@ -68,7 +69,7 @@ def test_follow_pulls_the_whole_circle_towards_its_centre(runs):
 def test_follow_shrinks_the_circle(planar):
     record = run_case(planar, named_cases(planar)["follow"])
     center = np.array([1.8, 0.1])
-    start = np.linalg.norm(record.x[: 1000, :2] - center, axis=1).mean()
+    start = np.linalg.norm(record.x[:1000, :2] - center, axis=1).mean()
     end = np.linalg.norm(record.x[-1000:, :2] - center, axis=1).mean()
     assert end < 0.5 * start
 

@@ -124,8 +124,15 @@ def test_angular_factor_uses_magnitude_of_beta_and_stays_in_unit_interval():
 def _kernel(x, x_dot, o, d, p: CouplingParameters):
     out = np.empty(len(x))
     s = coupling_term(
-        np.array(x, float), np.array(x_dot, float), np.array(o, float), np.array(d, float),
-        p.gamma, p.eta, p.r_m, p.beta, out,
+        np.array(x, float),
+        np.array(x_dot, float),
+        np.array(o, float),
+        np.array(d, float),
+        p.gamma,
+        p.eta,
+        p.r_m,
+        p.beta,
+        out,
     )
     return out, s
 
@@ -176,8 +183,7 @@ def test_zero_direction_gives_zero_coupling():
 
 def test_kernel_refuses_mismatched_lengths():
     with pytest.raises(ValueError):
-        coupling_term(np.zeros(3), np.zeros(3), np.zeros(2), np.zeros(3), 1.0, 1.0, 1.0, 1.0,
-                      np.empty(3))
+        coupling_term(np.zeros(3), np.zeros(3), np.zeros(2), np.zeros(3), 1.0, 1.0, 1.0, 1.0, np.empty(3))
 
 
 # --- GestureCouplingTerm ----------------------------------------------------------------------

@@ -19,8 +19,15 @@ from server.coaching.parameters import (
 from server.models.robots import example_robot_data_dir, load_robot
 
 
-@pytest.mark.parametrize("name", ["planar3", "talos_left_arm", "talos_left_arm#wrist_left_ft_tool_link",
-                                  "talos_left_arm[arm_left_1_joint,arm_left_2_joint; held 0]"])  # fmt: skip
+@pytest.mark.parametrize(
+    "name",
+    [
+        "planar3",
+        "talos_left_arm",
+        "talos_left_arm#wrist_left_ft_tool_link",
+        "talos_left_arm[arm_left_1_joint,arm_left_2_joint; held 0]",
+    ],
+)
 def test_the_paper_robots_keep_the_papers_values(name):
     base = name.partition("#")[0].partition("[")[0]
     assert coupling_defaults(name) == PAPER_COUPLING[base]
@@ -42,7 +49,10 @@ def test_at_the_paper_robots_reach_any_robot_gets_their_values():
 
 def test_ur5_and_panda_lie_between_the_paper_robots():
     robots = example_robot_data_dir()
-    for path, frame in (("ur_description/urdf/ur5_robot.urdf", "tool0"), ("panda_description/urdf/panda.urdf", "panda_hand")):
+    for path, frame in (
+        ("ur_description/urdf/ur5_robot.urdf", "tool0"),
+        ("panda_description/urdf/panda.urdf", "panda_hand"),
+    ):
         robot = load_robot(f"urdf:{os.path.join(robots, path)}#{frame}")
         assert PAPER_REACH["talos_left_arm"] < robot.reach < PAPER_REACH["planar3"]
         c = coupling_defaults(robot.name, robot.reach)

@@ -158,9 +158,24 @@ def test_duration_ends_the_run_and_stats_report_the_elapsed_time():
     assert s["ticks"] == 501  # ticks at 0, P, ..., 1.0 s
     assert s["elapsed_s"] == pytest.approx(1.0)
     assert not s["running"]
-    assert set(s) == {"period_s", "ticks", "late", "skipped", "tick_errors", "late_share", "late_started", "overran",
-                      "max_lateness_s", "lateness_p99_s", "busy_s", "step_mean_us", "step_max_us", "elapsed_s",
-                      "running", "lateness_histogram"}
+    assert set(s) == {
+        "period_s",
+        "ticks",
+        "late",
+        "skipped",
+        "tick_errors",
+        "late_share",
+        "late_started",
+        "overran",
+        "max_lateness_s",
+        "lateness_p99_s",
+        "busy_s",
+        "step_mean_us",
+        "step_max_us",
+        "elapsed_s",
+        "running",
+        "lateness_histogram",
+    }
     # every tick run or skipped is in the histogram once (two readings give a window's figures)
     assert sum(s["lateness_histogram"]) == s["ticks"] + s["skipped"]
 

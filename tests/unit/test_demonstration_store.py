@@ -20,9 +20,16 @@ from server.wire.protocol import MAX_DEMO_VALUES
 def _row(did: str, robot_id: str = "panda", model: str = "urdf:/x/panda.urdf#hand", n: int = 9) -> DemonstrationRow:
     t = np.arange(1500) * 0.002
     q = np.column_stack([np.sin(2 * np.pi * 0.5 * t + j) for j in range(n)])
-    meta = {"name": "taught", "joint_names": [f"j{j}" for j in range(n)], "joint_units": ["rad"] * (n - 2) + ["m"] * 2,
-            "active_joints": [f"j{j}" for j in range(n - 2)], "frequency_hz": 0.5, "frequency_given": False,
-            "periods": 1.5, "source": "recorded"}  # fmt: skip
+    meta = {
+        "name": "taught",
+        "joint_names": [f"j{j}" for j in range(n)],
+        "joint_units": ["rad"] * (n - 2) + ["m"] * 2,
+        "active_joints": [f"j{j}" for j in range(n - 2)],
+        "frequency_hz": 0.5,
+        "frequency_given": False,
+        "periods": 1.5,
+        "source": "recorded",
+    }
     return DemonstrationRow(id=did, robot_id=robot_id, model=model, time=t, positions=q, created_at=1.0, meta=meta)
 
 
@@ -84,10 +91,10 @@ def test_a_live_recording_interpolates_lost_states_and_refuses_a_stall():
     t = np.arange(0.0, 4.0, 0.002)
     q = np.column_stack([np.sin(2 * np.pi * 0.5 * t), np.cos(2 * np.pi * 0.5 * t)])
     seq = np.arange(1, t.size + 1)
-    lost = np.r_[0:1000, 1004:t.size]  # 4 states lost in 10 ms: a loaded network, interpolated
+    lost = np.r_[0:1000, 1004 : t.size]  # 4 states lost in 10 ms: a loaded network, interpolated
     grid, qg = _regular(t[lost], q[lost], seq[lost])
     assert np.allclose(np.diff(grid), 0.002) and np.allclose(qg, q[: grid.size], atol=1e-3)
-    stalled = np.r_[0:1000, 1000 + int(1.5 * LIVE_GAP_S / 0.002):t.size]  # 150 ms without a state
+    stalled = np.r_[0:1000, 1000 + int(1.5 * LIVE_GAP_S / 0.002) : t.size]  # 150 ms without a state
     with pytest.raises(StepError, match="has a gap at t = 1.998 s") as refused:
         _regular(t[stalled], q[stalled], seq[stalled])
     assert refused.value.status == 422

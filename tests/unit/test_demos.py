@@ -78,8 +78,7 @@ def test_planar_circle_periodic_inside_limits(planar, planar_demo):
     assert all(planar.within_limits(q) for q in planar_demo.positions)
     # Well inside, and far from the stretched singularity.
     assert np.abs(planar_demo.positions).max() < np.pi - 0.5
-    smin = min(np.linalg.svd(planar.kinematics(q)[1], compute_uv=False)[-1]
-               for q in planar_demo.positions[::10])
+    smin = min(np.linalg.svd(planar.kinematics(q)[1], compute_uv=False)[-1] for q in planar_demo.positions[::10])
     assert smin > 0.4
 
 
@@ -199,7 +198,9 @@ def _bad_cases(tmp_path):
     (tmp_path / "garbage.npz").write_bytes(b"not a zip file")
     np.savez(tmp_path / "keys.npz", a=np.zeros(3))
     np.savez(tmp_path / "wrongjoints.npz", time=np.arange(20.0), positions=np.zeros((20, 5)))
-    np.savez(tmp_path / "nan.npz", time=np.arange(20.0), positions=np.where(np.arange(40).reshape(20, 2) == 25, np.nan, 0.0))
+    np.savez(
+        tmp_path / "nan.npz", time=np.arange(20.0), positions=np.where(np.arange(40).reshape(20, 2) == 25, np.nan, 0.0)
+    )
     (tmp_path / "binary.csv").write_bytes(b"\xff\xfe\x00\x01\x80\x81")
     good = np.array(GOOD, dtype=float)
     np.savez(tmp_path / "complex.npz", time=good[:, 0] + 1j, positions=good[:, 1:])  # + 1j was dropped silently
@@ -208,15 +209,24 @@ def _bad_cases(tmp_path):
         "extension": (tmp_path / "demo.json", "unknown demonstration file type '.json'"),
         "empty": (_csv(tmp_path / "empty.csv", [], header=""), "empty"),
         "header only": (_csv(tmp_path / "header.csv", []), "no data rows"),
-        "text in data": (_csv(tmp_path / "text.csv", GOOD[:5] + [["0.5", "abc", "1"]] + GOOD[6:]), "line 7: not a number"),
-        "joint count": (_csv(tmp_path / "joints.csv", [r + [0.0] for r in GOOD], header=None), "expected 2 joints .*got 3"),
+        "text in data": (
+            _csv(tmp_path / "text.csv", GOOD[:5] + [["0.5", "abc", "1"]] + GOOD[6:]),
+            "line 7: not a number",
+        ),
+        "joint count": (
+            _csv(tmp_path / "joints.csv", [r + [0.0] for r in GOOD], header=None),
+            "expected 2 joints .*got 3",
+        ),
         "header count": (_csv(tmp_path / "hdr.csv", GOOD, header="time,a,b,c"), "expected 2 joints.*header has 3"),
         "ragged": (_csv(tmp_path / "ragged.csv", GOOD[:3] + [GOOD[3][:2]] + GOOD[4:]), "line 5: expected 2 joints"),
         "non-finite": (_csv(tmp_path / "nan.csv", rows_nan), "line 6: non-finite"),
         "too few": (_csv(tmp_path / "few.csv", GOOD[: MIN_SAMPLES - 1]), f"need at least {MIN_SAMPLES}"),
         "not increasing": (_csv(tmp_path / "back.csv", rows_back), "not strictly increasing at sample 7"),
         "gap": (_csv(tmp_path / "gap.csv", rows_gap), r"gap of 0\.06 s at t = 0\.11 s \(sample 12\)"),
-        "frozen robot": (_csv(tmp_path / "still.csv", rows_still), r"the robot never moves \(no active joint changes: joint 1, joint 2\)"),
+        "frozen robot": (
+            _csv(tmp_path / "still.csv", rows_still),
+            r"the robot never moves \(no active joint changes: joint 1, joint 2\)",
+        ),
         "binary": (tmp_path / "binary.csv", "unreadable CSV"),
         "garbage npz": (tmp_path / "garbage.npz", "unreadable NPZ"),
         "npz keys": (tmp_path / "keys.npz", "needs arrays 'time' and 'positions'"),
@@ -227,9 +237,25 @@ def _bad_cases(tmp_path):
 
 
 CASES = [
-    "missing", "extension", "empty", "header only", "text in data", "joint count", "header count",
-    "ragged", "non-finite", "too few", "not increasing", "gap", "frozen robot", "binary", "garbage npz", "npz keys",
-    "npz joints", "npz nan", "npz complex",
+    "missing",
+    "extension",
+    "empty",
+    "header only",
+    "text in data",
+    "joint count",
+    "header count",
+    "ragged",
+    "non-finite",
+    "too few",
+    "not increasing",
+    "gap",
+    "frozen robot",
+    "binary",
+    "garbage npz",
+    "npz keys",
+    "npz joints",
+    "npz nan",
+    "npz complex",
 ]
 
 
@@ -302,14 +328,20 @@ def test_still_joints_outside_the_active_ones_and_single_still_joints_are_taken(
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        (dict(positions=_wave(3, still=(0, 1, 2))), r"the robot never moves \(no active joint changes: joint 1 \(a\), joint 2 \(b\)"),
+        (
+            dict(positions=_wave(3, still=(0, 1, 2))),
+            r"the robot never moves \(no active joint changes: joint 1 \(a\), joint 2 \(b\)",
+        ),
         (dict(positions=_wave(3, still=(1,)), active=[1]), r"the robot never moves .*joint 2 \(b\)"),
         (dict(active=[0, 3]), r"active joints must be distinct indices in 0\.\.2, got \[0, 3\]"),
         (dict(active=[1, 1]), "distinct indices"),
         (dict(active=[]), "distinct indices"),
         (dict(active="ab"), "must be joint indices"),
         (dict(time=np.r_[WAVE_T[:200], WAVE_T[200:] + 0.5]), r"gap of 0\.51 s at t = 1\.99 s \(sample 200\)"),
-        (dict(positions=np.where(np.arange(1200).reshape(400, 3) == 700, np.inf, _wave())), "non-finite positions at sample 233"),
+        (
+            dict(positions=np.where(np.arange(1200).reshape(400, 3) == 700, np.inf, _wave())),
+            "non-finite positions at sample 233",
+        ),
         (dict(positions=_wave()[:, :2]), "3 joint names"),
         (dict(positions=_wave()[:300]), r"need time \(T,\) and positions \(T, n_joints\)"),
         (dict(positions=[["a"] * 3] * 400), "arrays of real numbers"),
@@ -341,8 +373,11 @@ def test_a_file_for_another_robot_is_refused_naming_the_mismatch(tmp_path, ext):
     demo = demonstration_from_samples(WAVE_T, _wave(), frequency_hz=0.5)
     path = tmp_path / f"ur5{ext}"
     save_demonstration(path, demo, joint_names=["shoulder_pan_joint", "b", "c"])
-    with pytest.raises(DemonstrationError, match=r"for other joints .*names shoulder_pan_joint, lacks a; "
-                                                   r"this robot's joints are a, b, c"):  # fmt: skip
+    with pytest.raises(
+        DemonstrationError,
+        match=r"for other joints .*names shoulder_pan_joint, lacks a; "
+        r"this robot's joints are a, b, c",
+    ):
         load_demonstration(path, 3, joint_names=["a", "b", "c"])
     with pytest.raises(DemonstrationError, match="expected 2 joints"):
         load_demonstration(path, 2, joint_names=["a", "b"])

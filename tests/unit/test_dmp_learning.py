@@ -65,8 +65,9 @@ def test_coaching_update_eq9_and_eq13_by_hand():
     coupling = np.array([0.3, -0.6])
     expected_w, expected_p = weights.copy(), np.full(3, p0)
     for _ in range(2):
-        expected_p = np.array([(p - p**2 * r**2 / (lam / s + p * r**2)) / lam if s > 0 else p / lam
-                               for p, s in zip(expected_p, psi)])  # eq. 9 as printed; psi = 0: P / lambda
+        expected_p = np.array(
+            [(p - p**2 * r**2 / (lam / s + p * r**2)) / lam if s > 0 else p / lam for p, s in zip(expected_p, psi)]
+        )  # eq. 9 as printed; psi = 0: P / lambda
         expected_w = expected_w + np.outer(coupling, psi * expected_p * r)
         assert learner.coach(weights, psi, coupling, r)
         assert learner.covariance == pytest.approx(expected_p)

@@ -26,8 +26,14 @@ def compose():
 @lru_cache(maxsize=None)
 def cli_help(cmd: str) -> str:
     env = {**os.environ, "COLUMNS": "250", "TERM": "dumb", "NO_COLOR": "1"}
-    proc = subprocess.run([sys.executable, "-m", "server.cli", cmd, "--help"], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "server.cli", cmd, "--help"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, f"`dmp-coach {cmd} --help` failed: {proc.stderr[-500:]}"
     return proc.stdout
 
@@ -41,8 +47,11 @@ def test_expected_containers(compose):
     assert services["zenohd"]["image"].startswith("eclipse/zenohd")
     commands = {name: svc["command"][0] for name, svc in python_services(compose).items()}
     assert sorted(commands.values()) == ["api", "service", "sim", "sim"]
-    robots = sorted(svc["command"][svc["command"].index("--robot") + 1]
-                    for svc in python_services(compose).values() if svc["command"][0] == "sim")
+    robots = sorted(
+        svc["command"][svc["command"].index("--robot") + 1]
+        for svc in python_services(compose).values()
+        if svc["command"][0] == "sim"
+    )
     assert robots == ["planar3", "talos_left_arm"]
 
 
@@ -54,8 +63,9 @@ def test_every_command_uses_real_subcommands_and_flags(compose):
         flags = [a for a in cmd[1:] if a.startswith("--")]
         assert flags, name
         for flag in flags:
-            assert re.search(rf"(?<![\w-]){re.escape(flag)}(?![\w-])", text), \
+            assert re.search(rf"(?<![\w-]){re.escape(flag)}(?![\w-])", text), (
                 f"{name}: `dmp-coach {cmd[0]}` has no flag {flag}"
+            )
 
 
 def test_endpoints_ports_and_credentials_agree(compose):
@@ -151,7 +161,6 @@ def test_router_config_really_requires_the_credentials(tmp_path):
                 s.close()
     finally:
         router.close()
-
 
 
 def test_router_config_has_the_access_control_list_of_up():

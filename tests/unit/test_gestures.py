@@ -139,7 +139,10 @@ def test_default_parameters_are_used():
         (lambda: push_gesture(RIGHT, -0.1), "xi"),
         (lambda: push_gesture(None, 0.1), "Hand"),
         (lambda: SkeletonGesture(left=[1, 2, 3]), "Hand"),
-        (lambda: interpret_skeleton(SkeletonGesture(right=RIGHT), [0.0, math.inf, 0.0], calibration=ROBOT_FRAME), "finite"),
+        (
+            lambda: interpret_skeleton(SkeletonGesture(right=RIGHT), [0.0, math.inf, 0.0], calibration=ROBOT_FRAME),
+            "finite",
+        ),
         (lambda: interpret_skeleton("skeleton", [0.0, 0.0, 0.0]), "SkeletonGesture"),
         (lambda: point_gesture([0.0, 0.0, 0.0], [0.0, 0.0, 0.0]), "zero length"),
         (lambda: point_gesture([0.0, 0.0], [0.0, 1.0, 0.0]), "same length"),

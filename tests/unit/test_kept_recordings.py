@@ -122,7 +122,7 @@ def _damage(data: bytes, how: str) -> bytes:
     # "summary": a byte of the summary section changed, so its CRC no longer fits
     footer_at = len(data) - 8 - 29
     at = struct.unpack_from("<Q", data, footer_at + 9)[0] + 20
-    return data[:at] + bytes([data[at] ^ 0xFF]) + data[at + 1:]
+    return data[:at] + bytes([data[at] ^ 0xFF]) + data[at + 1 :]
 
 
 @pytest.mark.parametrize("how", ["cut", "garbage", "empty", "summary"])
@@ -146,7 +146,7 @@ def test_a_chunk_overwritten_where_its_index_points_is_damage(tmp_path):
     path = _record(directory, "s-over", 1.0).close()
     data = bytearray(path.read_bytes())
     chunk = make_reader(io.BytesIO(bytes(data))).get_summary().chunk_indexes[-1]
-    data[chunk.chunk_start_offset:chunk.chunk_start_offset + 9] = bytes(9)  # the summary (and its CRC) intact
+    data[chunk.chunk_start_offset : chunk.chunk_start_offset + 9] = bytes(9)  # the summary (and its CRC) intact
     path.write_bytes(bytes(data))
     run = inspect(path)
     assert run.damaged and f"byte {chunk.chunk_start_offset}" in run.damaged
@@ -170,8 +170,15 @@ def test_bad_ranges_and_a_change_during_the_download_are_refused(tmp_path):
     _record(directory, "s-r", 0.5).close()
     kept = KeptRecordings(directory)
     first = kept.chunk("s-r", 0, 1000)
-    for kwargs in ({"offset": -1}, {"offset": 1.5}, {"length": 0}, {"length": 10**7}, {"offset": True},
-                   {"snapshot": 5}, {"offset": first["size"] + 1}):
+    for kwargs in (
+        {"offset": -1},
+        {"offset": 1.5},
+        {"length": 0},
+        {"length": 10**7},
+        {"offset": True},
+        {"snapshot": 5},
+        {"offset": first["size"] + 1},
+    ):
         with pytest.raises(ProtocolError) as exc:
             kept.chunk("s-r", **kwargs)
         assert exc.value.status == 422, kwargs

@@ -19,9 +19,14 @@ LINT_IMPORTS = Path(sys.executable).with_name("lint-imports")
 
 
 def _lint(tree: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([str(LINT_IMPORTS), "--config", str(tree / "pyproject.toml"), "--no-cache"],
-                          cwd=tree, env={"PYTHONPATH": str(tree), "PATH": "/usr/bin:/bin"},
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [str(LINT_IMPORTS), "--config", str(tree / "pyproject.toml"), "--no-cache"],
+        cwd=tree,
+        env={"PYTHONPATH": str(tree), "PATH": "/usr/bin:/bin"},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -39,11 +44,14 @@ def test_the_tree_keeps_the_layers(tree_copy):
     assert result.returncode == 0, result.stdout[-3000:]
 
 
-@pytest.mark.parametrize(("module", "higher"), [
-    ("server/models/robots.py", "robot_sim.sim"),         # the models below the simulator
-    ("server/coaching/dmp.py", "server.service.session"),  # the engine below the service
-    ("server/service/scheduler.py", "server.api.main"),    # the service below the API
-])
+@pytest.mark.parametrize(
+    ("module", "higher"),
+    [
+        ("server/models/robots.py", "robot_sim.sim"),  # the models below the simulator
+        ("server/coaching/dmp.py", "server.service.session"),  # the engine below the service
+        ("server/service/scheduler.py", "server.api.main"),  # the service below the API
+    ],
+)
 def test_an_import_from_a_lower_layer_to_a_higher_one_fails(tree_copy, module, higher):
     path = tree_copy / module
     original = path.read_text()

@@ -107,8 +107,12 @@ def measured_states(limits: JointLimits):
     return st.tuples(
         st.lists(where, min_size=k, max_size=k),
         st.lists(st.floats(-3.0, 3.0), min_size=k, max_size=k),  # fraction of v_max
-    ).map(lambda x: (limits.hard_lower + np.array(x[0]) * (limits.hard_upper - limits.hard_lower),
-                     np.array(x[1]) * limits.velocity))  # fmt: skip
+    ).map(
+        lambda x: (
+            limits.hard_lower + np.array(x[0]) * (limits.hard_upper - limits.hard_lower),
+            np.array(x[1]) * limits.velocity,
+        )
+    )
 
 
 # --------------------------------------------------------------------------- the limiter
@@ -373,8 +377,9 @@ def gesture_streams(draw):
 
 
 @settings(max_examples=12, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
-@given(gamma=in_range("gamma"), eta=in_range("eta"), r_m=in_range("r_m"), beta=in_range("beta"),
-       gestures=gesture_streams())  # fmt: skip
+@given(
+    gamma=in_range("gamma"), eta=in_range("eta"), r_m=in_range("r_m"), beta=in_range("beta"), gestures=gesture_streams()
+)
 def test_coaching_with_any_parameters_in_range_stays_inside_the_limits(planar_loop, gamma, eta, r_m, beta, gestures):
     base = planar_loop
     robot, limits = base.robot, LIMITS["planar3"]

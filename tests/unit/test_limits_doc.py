@@ -43,10 +43,16 @@ def _number(v: float) -> str:
 
 def _interval(bounds: dict) -> str:
     """``0 < x <= 1000`` style, from a JSON schema's bounds."""
-    low = (f"{_number(bounds['exclusiveMinimum'])} <" if "exclusiveMinimum" in bounds
-           else f"{_number(bounds['minimum'])} <=")
-    high = (f"< {_number(bounds['exclusiveMaximum'])}" if "exclusiveMaximum" in bounds
-            else f"<= {_number(bounds['maximum'])}")
+    low = (
+        f"{_number(bounds['exclusiveMinimum'])} <"
+        if "exclusiveMinimum" in bounds
+        else f"{_number(bounds['minimum'])} <="
+    )
+    high = (
+        f"< {_number(bounds['exclusiveMaximum'])}"
+        if "exclusiveMaximum" in bounds
+        else f"<= {_number(bounds['maximum'])}"
+    )
     return f"{low} x {high}"
 
 
@@ -54,8 +60,9 @@ def _schema_bounds(model) -> dict[str, dict]:
     out = {}
     for name, prop in model.model_json_schema()["properties"].items():
         number = next(p for p in prop.get("anyOf", [prop]) if p.get("type") == "number")
-        out[name] = {k: number[k] for k in ("minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum")
-                     if k in number}
+        out[name] = {
+            k: number[k] for k in ("minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum") if k in number
+        }
     return out
 
 
@@ -73,8 +80,14 @@ def render() -> str:
         rows.append((name, _interval(bounds), "API request (422 outside)", _number(getattr(GestureParameters(), name))))
     for name, (lo, hi) in LIMIT_RANGES.items():
         default = _number(getattr(LimitParameters(), name))
-        rows.append((name, _interval({"minimum": lo, "maximum": hi}), "limiter settings (not an API field)",
-                     f"default {default}"))
+        rows.append(
+            (
+                name,
+                _interval({"minimum": lo, "maximum": hi}),
+                "limiter settings (not an API field)",
+                f"default {default}",
+            )
+        )
     lines = [BEGIN, "| parameter | accepted values | where | paper / default |", "| --- | --- | --- | --- |"]
     lines += [f"| {LABELS.get(n, f'`{n}`')} | `{r}` | {w} | {p} |" for n, r, w, p in rows]
     lines.append(END)
@@ -91,8 +104,10 @@ def _split(text: str) -> tuple[str, str, str]:
 
 def test_the_ranges_table_of_docs_limits_is_the_codes():
     _, block, _ = _split(DOC.read_text())
-    assert block == render(), ("docs/limits.md's ranges table differs from the code: rewrite it with "
-                               "`.venv/bin/python -m tests.unit.test_limits_doc`")
+    assert block == render(), (
+        "docs/limits.md's ranges table differs from the code: rewrite it with "
+        "`.venv/bin/python -m tests.unit.test_limits_doc`"
+    )
 
 
 def test_the_table_says_what_the_api_refuses():

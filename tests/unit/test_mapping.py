@@ -70,8 +70,7 @@ def test_equals_pinv_away_from_singularities(m, n):
         if np.linalg.svd(J, compute_uv=False).min() < THR:
             continue
         checked += 1
-        np.testing.assert_allclose(damped_pseudo_inverse(J, THR, MAXD), np.linalg.pinv(J),
-                                   atol=1e-10)
+        np.testing.assert_allclose(damped_pseudo_inverse(J, THR, MAXD), np.linalg.pinv(J), atol=1e-10)
         c_y = rng.normal(size=m)
         out = np.empty(n)
         map_coupling_to_joints(J, c_y, THR, MAXD, out)
@@ -164,8 +163,9 @@ def test_object_matches_kernel_on_pinocchio_style_slices():
     assert c_q.shape == (7,)
     np.testing.assert_allclose(c_q, damped_pseudo_inverse(J, THR, MAXD) @ c_y, atol=1e-12)
     planar = planar_jacobian(np.array([0.3, 0.8, -0.5]))
-    np.testing.assert_allclose(mapping.coupling_to_joints(planar, np.array([0.0, 1.0])),
-                               np.linalg.pinv(planar) @ [0.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(
+        mapping.coupling_to_joints(planar, np.array([0.0, 1.0])), np.linalg.pinv(planar) @ [0.0, 1.0], atol=1e-12
+    )
 
 
 def test_object_validates_parameters():

@@ -22,8 +22,11 @@ def test_every_operation_has_a_handler_and_every_handler_an_operation():
 
 def test_the_api_serves_every_route_of_the_table():
     routes = _api_routes()
-    missing = [(op.name, op.method, op.path) for op in OPERATIONS.values()
-               if op.path is not None and (op.method, op.path) not in routes]  # fmt: skip
+    missing = [
+        (op.name, op.method, op.path)
+        for op in OPERATIONS.values()
+        if op.path is not None and (op.method, op.path) not in routes
+    ]
     assert not missing
 
 

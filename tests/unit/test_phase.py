@@ -46,16 +46,19 @@ def test_oscillator_locks_within_one_percent_in_30_s_and_stays(start):
     omega_true, dt = 2 * math.pi * 0.5, 0.002
     samples = np.array([two_harmonic(t, omega_true) for t in np.arange(0, 20, dt)])
     oscillator = AdaptiveFrequencyOscillator(
-        start * omega_true, OscillatorParameters(), signal_offset=samples.mean(), signal_scale=math.sqrt(2) * samples.std()
+        start * omega_true,
+        OscillatorParameters(),
+        signal_offset=samples.mean(),
+        signal_scale=math.sqrt(2) * samples.std(),
     )
     relative = []
     for k in range(int(60 / dt)):
         oscillator.step(dt, two_harmonic(k * dt, omega_true))
         relative.append(abs(oscillator.omega / omega_true - 1))
     relative = np.array(relative)
-    after_30_s = relative[int(30 / dt):]
+    after_30_s = relative[int(30 / dt) :]
     assert after_30_s.max() < 0.01, f"not locked after 30 s: worst {after_30_s.max():.4f}"
-    assert relative[-int(5 / dt):].max() < 1e-3  # and it stays, tighter still
+    assert relative[-int(5 / dt) :].max() < 1e-3  # and it stays, tighter still
 
 
 def test_oscillator_free_runs_without_a_signal():

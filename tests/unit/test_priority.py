@@ -45,8 +45,13 @@ stop.set()
 
 
 def test_every_thread_is_raised_below_the_control_thread_and_a_helper_process_resets_itself():
-    out = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True, timeout=60,
-                         cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))),
+    )
     assert out.returncode == 0, out.stderr
     got = json.loads(out.stdout.strip().splitlines()[-1])
     fifo, other = os.SCHED_FIFO, os.SCHED_OTHER

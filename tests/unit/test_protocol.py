@@ -16,9 +16,21 @@ from server.wire.protocol import (
     parse_json,
 )
 
-TELEMETRY = {"session_id": "s-1", "tick": 1, "phase": 0.0, "omega": 3.0, "c_y": [0.0, 0.0], "s": 0.0,
-             "behaviour_version": 0, "q": [0.0, 0.0, 0.0], "x": [1.0, 0.0, 0.0], "coaching": "off",
-             "pattern": "coached", "robot": "alive", "late_ticks": 0}
+TELEMETRY = {
+    "session_id": "s-1",
+    "tick": 1,
+    "phase": 0.0,
+    "omega": 3.0,
+    "c_y": [0.0, 0.0],
+    "s": 0.0,
+    "behaviour_version": 0,
+    "q": [0.0, 0.0, 0.0],
+    "x": [1.0, 0.0, 0.0],
+    "coaching": "off",
+    "pattern": "coached",
+    "robot": "alive",
+    "late_ticks": 0,
+}
 
 
 def _payloads(t):
@@ -79,8 +91,16 @@ from server.wire.protocol import (  # noqa: E402
 POINT = {"v": 1, "kind": "point", "o": [1.8, -0.6], "d": [0.0, 1.0], "seq": 3}
 STATE = {"v": 1, "seq": 1, "t": 0.5, "q": [0.1, 0.2], "qd": [0.0, 0.0], "x": [1.0, 0.0, 0.0]}
 COMMAND = {"v": 1, "seq": 1, "t": 0.5, "q": [0.1, 0.2], "qd": [0.0, 0.0], "gesture_seq": None}
-INFO = {"v": 1, "robot_id": "r1", "model": "planar3", "n_joints": 1, "joint_names": ["j"], "lower": [-1.0],
-        "upper": [1.0], "velocity_limit": [2.0]}
+INFO = {
+    "v": 1,
+    "robot_id": "r1",
+    "model": "planar3",
+    "n_joints": 1,
+    "joint_names": ["j"],
+    "lower": [-1.0],
+    "upper": [1.0],
+    "velocity_limit": [2.0],
+}
 HAND = {"wrist": [1.0, 0.0, 1.0], "elbow": [0.7, 0.0, 0.6]}
 
 INPUTS = [
@@ -95,8 +115,13 @@ INPUTS = [
     (lambda d: decode(GestureBatch, d), {"gestures": [POINT]}),
     (lambda d: decode(WsHello, d), {"token": None}),
     (lambda d: decode(WsGestureMessage, d), {"type": "gesture", "gesture": POINT}),
-    (lambda d: decode(CalibrationRequest, d), {"sensor_points": [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]],
-                                               "robot_points": [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]}),
+    (
+        lambda d: decode(CalibrationRequest, d),
+        {
+            "sensor_points": [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]],
+            "robot_points": [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]],
+        },
+    ),
 ]
 
 
@@ -115,13 +140,16 @@ def test_an_extra_field_inside_a_nested_input_is_refused():
         decode_gesture({"v": 1, "kind": "skeleton", "right": {**HAND, "force": 99}})
 
 
-@pytest.mark.parametrize("bad", [
-    {**POINT, "o": ["1.8", -0.6]},        # a string for a number
-    {**POINT, "o": [True, -0.6]},         # a boolean for a number
-    {**POINT, "seq": "3"},                # a string for an integer
-    {**POINT, "seq": 3.0},                # a float for an integer
-    {**POINT, "v": "1"},                  # a string for the version
-])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {**POINT, "o": ["1.8", -0.6]},  # a string for a number
+        {**POINT, "o": [True, -0.6]},  # a boolean for a number
+        {**POINT, "seq": "3"},  # a string for an integer
+        {**POINT, "seq": 3.0},  # a float for an integer
+        {**POINT, "v": "1"},  # a string for the version
+    ],
+)
 def test_no_coercion(bad):
     with pytest.raises(ProtocolError):
         decode_gesture(bad)

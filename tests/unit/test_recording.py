@@ -35,8 +35,13 @@ from server.recording.replay import ReplayError, TimedGesture, read_gestures, re
 from server.wire.protocol import ProtocolError
 
 DMP_COACH = str(Path(sys.executable).with_name("dmp-coach"))
-ROBOT = {"robot_id": "r1", "model": "talos_left_arm", "n_joints": 7,
-         "joint_names": [f"arm_left_{i}_joint" for i in range(1, 8)], "task_dim": 3}
+ROBOT = {
+    "robot_id": "r1",
+    "model": "talos_left_arm",
+    "n_joints": 7,
+    "joint_names": [f"arm_left_{i}_joint" for i in range(1, 8)],
+    "task_dim": 3,
+}
 T0 = 1_765_620_000.0  # wall clock of the first message
 
 
@@ -51,11 +56,28 @@ def _command(k: int, n: int = 7) -> dict:
 
 
 def _telemetry(k: int) -> dict:
-    return {"v": 1, "session_id": "s-test", "t": k * 0.002, "tick": k, "phase": (k * 0.002 * math.pi) % (2 * math.pi),
-            "omega": math.pi, "c_y": [3.0, 0.0, 4.0], "s": 0.5, "active_hand": "right", "gesture_active": True,
-            "gesture_o": [0.1, 0.3, 0.9], "gesture_d": [0.0, 0.0, -1.0], "gesture_seq": k // 10,
-            "behaviour_version": 1, "q": _state(k)["q"], "x": [0.1, 0.2, 0.9], "coaching": "on",
-            "pattern": "coached", "robot": "alive", "late_ticks": 0}
+    return {
+        "v": 1,
+        "session_id": "s-test",
+        "t": k * 0.002,
+        "tick": k,
+        "phase": (k * 0.002 * math.pi) % (2 * math.pi),
+        "omega": math.pi,
+        "c_y": [3.0, 0.0, 4.0],
+        "s": 0.5,
+        "active_hand": "right",
+        "gesture_active": True,
+        "gesture_o": [0.1, 0.3, 0.9],
+        "gesture_d": [0.0, 0.0, -1.0],
+        "gesture_seq": k // 10,
+        "behaviour_version": 1,
+        "q": _state(k)["q"],
+        "x": [0.1, 0.2, 0.9],
+        "coaching": "on",
+        "pattern": "coached",
+        "robot": "alive",
+        "late_ticks": 0,
+    }
 
 
 SKELETON = {"kind": "skeleton", "seq": 5, "right": {"wrist": [0.3, 0.3, 0.9], "elbow": [0.1, 0.3, 0.9]}}
@@ -71,7 +93,9 @@ def _coach(rec: SessionRecorder, seconds: float, start: int = 0) -> int:
         if k % 10 == 0:
             rec.telemetry(t, _telemetry(k))
             wrist = [0.3, 0.3 + 0.01 * math.sin(k * 0.002), 0.9]
-            rec.gesture(t, {"kind": "skeleton", "seq": k // 10, "right": {"wrist": wrist, "elbow": [0.1, 0.3, 0.9]}}, "ws")
+            rec.gesture(
+                t, {"kind": "skeleton", "seq": k // 10, "right": {"wrist": wrist, "elbow": [0.1, 0.3, 0.9]}}, "ws"
+            )
     return start + n
 
 
@@ -120,7 +144,9 @@ def test_every_channel_has_a_json_schema_and_every_message_validates_against_it(
     gestures = [body for _, body in by_topic[channels.GESTURE]]
     assert [(g["kind"], g["source"]) for g in gestures] == [("skeleton", "ws"), ("point", "rest"), ("release", "zenoh")]
     assert gestures[0]["right"] == SKELETON["right"] and gestures[0]["seq"] == 5
-    assert by_topic[channels.EVENTS] == [(int(round((T0 + 0.006) * 1e9)), {"kind": "coaching_start", "detail": {"step": 1}})]
+    assert by_topic[channels.EVENTS] == [
+        (int(round((T0 + 0.006) * 1e9)), {"kind": "coaching_start", "detail": {"step": 1}})
+    ]
 
     # a schema refuses what it should: the state schema needs q
     bad = {k: v for k, v in _state(0).items() if k != "q"}
@@ -128,7 +154,10 @@ def test_every_channel_has_a_json_schema_and_every_message_validates_against_it(
         jsonschema.validate(bad, json.loads(summary.schemas[topics[channels.STATE].schema_id].data))
 
     metadata = {m.name: m.metadata for m in reader.iter_metadata()}
-    assert metadata["robot"]["model"] == "talos_left_arm" and json.loads(metadata["robot"]["joint_names"]) == ROBOT["joint_names"]
+    assert (
+        metadata["robot"]["model"] == "talos_left_arm"
+        and json.loads(metadata["robot"]["joint_names"]) == ROBOT["joint_names"]
+    )
     assert metadata["session"]["session_id"] == "s-test"
 
 
@@ -178,8 +207,17 @@ def test_the_cap_drops_the_oldest_chunks_and_counts_them(tmp_path):
         rng = np.random.default_rng(0)
         for k in range(12_000):  # incompressible joint values: about 2 MB of chunks
             t = T0 + k * 0.002
-            rec.state(t, {"v": 1, "seq": k, "t": k * 0.002, "q": rng.normal(size=7).tolist(),
-                          "qd": rng.normal(size=7).tolist(), "x": rng.normal(size=3).tolist()})
+            rec.state(
+                t,
+                {
+                    "v": 1,
+                    "seq": k,
+                    "t": k * 0.002,
+                    "q": rng.normal(size=7).tolist(),
+                    "qd": rng.normal(size=7).tolist(),
+                    "x": rng.normal(size=3).tolist(),
+                },
+            )
             if k % 3000 == 0:
                 rec.flush()
                 assert rec.stats()["bytes_on_disk"] <= cap
@@ -207,12 +245,16 @@ def test_a_snapshot_keeps_its_segments_until_it_is_read(tmp_path):
     try:
         rng = np.random.default_rng(1)
         for k in range(3000):
-            rec.state(T0 + k * 0.002, {"v": 1, "seq": k, "t": 0.0, "q": rng.normal(size=7).tolist(),
-                                       "qd": [0.0] * 7, "x": [0.0, 0.0, 0.0]})
+            rec.state(
+                T0 + k * 0.002,
+                {"v": 1, "seq": k, "t": 0.0, "q": rng.normal(size=7).tolist(), "qd": [0.0] * 7, "x": [0.0, 0.0, 0.0]},
+            )
         first = recording_chunk(rec, 0, 1024)
         for k in range(3000, 12_000):  # far more than the cap while the download is open
-            rec.state(T0 + k * 0.002, {"v": 1, "seq": k, "t": 0.0, "q": rng.normal(size=7).tolist(),
-                                       "qd": [0.0] * 7, "x": [0.0, 0.0, 0.0]})
+            rec.state(
+                T0 + k * 0.002,
+                {"v": 1, "seq": k, "t": 0.0, "q": rng.normal(size=7).tolist(), "qd": [0.0] * 7, "x": [0.0, 0.0, 0.0]},
+            )
         rec.flush()
         stats = rec.stats()
         assert stats["dropped_chunks"] > 0  # the cap went on dropping, but not the snapshot's segments:
@@ -246,9 +288,13 @@ def test_ranges_reassemble_the_snapshot_and_bad_ranges_are_refused(rec):
         offset += reply["length"]
     assert reply["done"] and len(data) == size
     assert sum(1 for _ in _read(data)[1]) == rec.stats()["messages"]
-    for offset, length, snapshot, status in ((-1, 10, None, 422), (0, 0, None, 422),
-                                             (0, recorder_module.MAX_RANGE_BYTES + 1, None, 422),
-                                             (0, 10, "no-such-snapshot", 404), (True, 10, None, 422)):
+    for offset, length, snapshot, status in (
+        (-1, 10, None, 422),
+        (0, 0, None, 422),
+        (0, recorder_module.MAX_RANGE_BYTES + 1, None, 422),
+        (0, 10, "no-such-snapshot", 404),
+        (True, 10, None, 422),
+    ):
         with pytest.raises(ProtocolError) as exc:
             recording_chunk(rec, offset, length, snapshot)
         assert exc.value.status == status
@@ -306,16 +352,20 @@ def test_a_30_s_coaching_session_records_to_under_10_mb(rec, capsys):
     stats = rec.stats()
     size = sum(len(p) for p in rec.snapshot())
     with capsys.disabled():
-        print(f"\n30 s talos_left_arm session: {stats['messages']} messages, {stats['bytes_on_disk']} bytes on disk, "
-              f"download {size} bytes")
+        print(
+            f"\n30 s talos_left_arm session: {stats['messages']} messages, {stats['bytes_on_disk']} bytes on disk, "
+            f"download {size} bytes"
+        )
     assert stats["messages"] == 15000 * 2 + 1500 * 2 and stats["dropped_messages"] == 0
     assert size < 10_000_000
 
 
 def _sim_state(seq: int) -> bytes:
     """A state as the sim publishes it (``robot_sim.sim.state_format``: seq right after v)."""
-    return (b'{"v":1,"seq":%d,"t":%.17g,"q":[0.1,0.2,0.3,0.4,0.5,0.6,0.7],"qd":[0,0,0,0,0,0,0],"x":[0.1,0.2,0.3]}'
-            % (seq, seq * 0.002))
+    return b'{"v":1,"seq":%d,"t":%.17g,"q":[0.1,0.2,0.3,0.4,0.5,0.6,0.7],"qd":[0,0,0,0,0,0,0],"x":[0.1,0.2,0.3]}' % (
+        seq,
+        seq * 0.002,
+    )
 
 
 def test_missed_states_are_counted_and_recorded_by_the_robots_seq(rec):
@@ -329,8 +379,10 @@ def test_missed_states_are_counted_and_recorded_by_the_robots_seq(rec):
     assert states == [(seq, seq) for seq in recorded]  # the MCAP sequence is the robot's seq
     assert [m.sequence for _, c, m in messages if c.topic == channels.COMMAND] == recorded
     gaps = [(m.log_time, json.loads(m.data)) for _, c, m in messages if c.topic == channels.STATE_MISSED]
-    assert [g for _, g in gaps] == [{"first_seq": 110, "last_seq": 112, "missed": 3, "missed_total": 3},
-                                    {"first_seq": 120, "last_seq": 249, "missed": 130, "missed_total": 133}]
+    assert [g for _, g in gaps] == [
+        {"first_seq": 110, "last_seq": 112, "missed": 3, "missed_total": 3},
+        {"first_seq": 120, "last_seq": 249, "missed": 130, "missed_total": 133},
+    ]
     assert gaps[0][0] == round((T0 + 10 * 0.002) * 1e9)  # logged with the state that ends the gap
     stats = rec.stats()
     assert (stats["missed_states"], stats["state_gaps"], stats["state_seq_restarts"]) == (133, 2, 1)
@@ -342,12 +394,25 @@ def test_missed_states_are_counted_and_recorded_by_the_robots_seq(rec):
 
 
 def test_the_configuration_is_written_at_start_and_at_each_step(tmp_path):
-    start = {"learner": "per_kernel", "coupling": {"gamma": 10.0, "eta": 10.0, "r_m": 0.15, "beta": -3.18},
-             "gesture": {"xi": 0.1}, "weights": np.arange(14.0).reshape(7, 2), "behaviour_version": 0}
+    start = {
+        "learner": "per_kernel",
+        "coupling": {"gamma": 10.0, "eta": 10.0, "r_m": 0.15, "beta": -3.18},
+        "gesture": {"xi": 0.1},
+        "weights": np.arange(14.0).reshape(7, 2),
+        "behaviour_version": 0,
+    }
     rec = SessionRecorder(tmp_path, "s-conf", robot=ROBOT, configuration=start)
     try:
-        rec.configuration(rec.started_at + 1.0, {**start, "reason": "step", "weights": np.ones((7, 2)), "behaviour_version": 1,
-                                     "step": {"id": 1, "kind": "coaching"}})
+        rec.configuration(
+            rec.started_at + 1.0,
+            {
+                **start,
+                "reason": "step",
+                "weights": np.ones((7, 2)),
+                "behaviour_version": 1,
+                "step": {"id": 1, "kind": "coaching"},
+            },
+        )
         rec.configuration(rec.started_at + 2.0, {"reason": "step", "weights": [[float("nan")]]})  # refused, counted
         reader, messages = _read(b"".join(rec.snapshot()))
         bodies = [json.loads(m.data) for _, c, m in messages if c.topic == channels.CONFIGURATION]
@@ -386,13 +451,16 @@ def test_recorder_refuses_a_bad_session_id_or_cap(tmp_path):
 # ----------------------------------------------------------------------------- replay: reading
 
 
-def write_skeleton_file(path: Path, frames, topic: str = channels.SKELETON, encoding: str = "json",
-                        raw: list[bytes] | None = None) -> Path:
+def write_skeleton_file(
+    path: Path, frames, topic: str = channels.SKELETON, encoding: str = "json", raw: list[bytes] | None = None
+) -> Path:
     """A plain skeleton recording as any tool writes it: ``frames`` = [(log time s, joints)]."""
     with open(path, "wb") as f:
         w = Writer(f)
         w.start()
-        schema = w.register_schema("dmp_coach.Skeleton", "jsonschema", channels.schema_bytes(channels.skeleton_schema()))
+        schema = w.register_schema(
+            "dmp_coach.Skeleton", "jsonschema", channels.schema_bytes(channels.skeleton_schema())
+        )
         cid = w.register_channel(topic, encoding, schema)
         for i, (t, joints) in enumerate(frames):
             data = raw[i] if raw is not None else json.dumps({"joints": joints}).encode()
@@ -402,8 +470,14 @@ def write_skeleton_file(path: Path, frames, topic: str = channels.SKELETON, enco
 
 
 def _joints(dx: float = 0.0) -> dict:
-    return {"left_shoulder": [0.2, -0.2, 1.4], "left_elbow": [0.2, -0.3, 1.1], "left_wrist": [0.2, -0.3, 0.85],
-            "right_shoulder": [0.2, 0.2, 1.4], "right_elbow": [0.0 + dx, 0.3, 1.2], "right_wrist": [0.25 + dx, 0.3, 1.2]}
+    return {
+        "left_shoulder": [0.2, -0.2, 1.4],
+        "left_elbow": [0.2, -0.3, 1.1],
+        "left_wrist": [0.2, -0.3, 0.85],
+        "right_shoulder": [0.2, 0.2, 1.4],
+        "right_elbow": [0.0 + dx, 0.3, 1.2],
+        "right_wrist": [0.25 + dx, 0.3, 1.2],
+    }
 
 
 def test_a_plain_skeleton_recording_becomes_skeleton_gestures(tmp_path):
@@ -416,7 +490,9 @@ def test_a_plain_skeleton_recording_becomes_skeleton_gestures(tmp_path):
     g = gestures[3].gesture
     assert set(g) == {"kind", "left", "right"} and g["kind"] == "skeleton"  # no seq: the replay numbers them
     assert g["left"] == {"wrist": [0.2, -0.3, 0.85], "elbow": [0.2, -0.3, 1.1]}
-    assert g["right"]["wrist"] == pytest.approx([0.28, 0.3, 1.2]) and g["right"]["elbow"] == pytest.approx([0.03, 0.3, 1.2])
+    assert g["right"]["wrist"] == pytest.approx([0.28, 0.3, 1.2]) and g["right"]["elbow"] == pytest.approx(
+        [0.03, 0.3, 1.2]
+    )
     assert gestures[30].gesture == {"kind": "release"}
     assert "left" not in gestures[31].gesture and gestures[31].gesture["right"]["elbow"] == [0.0, 0.3, 1.2]
 
@@ -439,21 +515,24 @@ def _nan_frames():
     return [(1.0, _joints()), (1.1, _joints())]
 
 
-@pytest.mark.parametrize("case, expected", [
-    ("not-mcap", "does not start with the MCAP magic"),
-    ("truncated", "not a valid MCAP file"),
-    ("no-gesture-channel", "no gesture channel"),
-    ("bad-json", "malformed JSON"),
-    ("nan-literal", "not a valid JSON number"),
-    ("overflow", "is not finite"),
-    ("no-joints", 'expected {"joints"'),
-    ("wrist-without-elbow", "joints.right_wrist without joints.right_elbow"),
-    ("zero-forearm", "zero length"),
-    ("three-strings", "is not a number"),
-    ("not-json-encoding", "message encoding 'cdr'"),
-    ("empty-channel", "has no gestures"),
-    ("bad-session-gesture", "Input should be a finite number"),
-])
+@pytest.mark.parametrize(
+    "case, expected",
+    [
+        ("not-mcap", "does not start with the MCAP magic"),
+        ("truncated", "not a valid MCAP file"),
+        ("no-gesture-channel", "no gesture channel"),
+        ("bad-json", "malformed JSON"),
+        ("nan-literal", "not a valid JSON number"),
+        ("overflow", "is not finite"),
+        ("no-joints", 'expected {"joints"'),
+        ("wrist-without-elbow", "joints.right_wrist without joints.right_elbow"),
+        ("zero-forearm", "zero length"),
+        ("three-strings", "is not a number"),
+        ("not-json-encoding", "message encoding 'cdr'"),
+        ("empty-channel", "has no gestures"),
+        ("bad-session-gesture", "Input should be a finite number"),
+    ],
+)
 def test_malformed_files_are_refused_with_a_message_naming_the_problem(tmp_path, case, expected):
     path = tmp_path / f"{case}.mcap"
     frames = _nan_frames()
@@ -467,11 +546,18 @@ def test_malformed_files_are_refused_with_a_message_naming_the_problem(tmp_path,
     elif case == "bad-json":
         write_skeleton_file(path, frames, raw=[b'{"joints": {', b"{}"])
     elif case == "nan-literal":
-        write_skeleton_file(path, frames, raw=[json.dumps({"joints": _joints()}).encode(),
-                                               b'{"joints": {"right_wrist": [NaN, 0, 0], "right_elbow": [0, 0, 0]}}'])
+        write_skeleton_file(
+            path,
+            frames,
+            raw=[
+                json.dumps({"joints": _joints()}).encode(),
+                b'{"joints": {"right_wrist": [NaN, 0, 0], "right_elbow": [0, 0, 0]}}',
+            ],
+        )
     elif case == "overflow":
-        write_skeleton_file(path, frames, raw=[b'{"joints": {"right_wrist": [1e999, 0, 0], "right_elbow": [0, 0, 0]}}',
-                                               b"{}"])
+        write_skeleton_file(
+            path, frames, raw=[b'{"joints": {"right_wrist": [1e999, 0, 0], "right_elbow": [0, 0, 0]}}', b"{}"]
+        )
     elif case == "no-joints":
         write_skeleton_file(path, frames, raw=[b'{"right_wrist": [0, 0, 0]}', b"{}"])
     elif case == "wrist-without-elbow":
@@ -485,8 +571,12 @@ def test_malformed_files_are_refused_with_a_message_naming_the_problem(tmp_path,
     elif case == "empty-channel":
         write_skeleton_file(path, [])
     elif case == "bad-session-gesture":
-        write_skeleton_file(path, frames, topic=channels.GESTURE,
-                            raw=[b'{"kind": "point", "o": [1e999, 0], "d": [0, 1], "source": "rest"}', b"{}"])
+        write_skeleton_file(
+            path,
+            frames,
+            topic=channels.GESTURE,
+            raw=[b'{"kind": "point", "o": [1e999, 0], "d": [0, 1], "source": "rest"}', b"{}"],
+        )
     with pytest.raises(ReplayError) as exc:
         read_gestures(path)
     message = str(exc.value)
@@ -519,8 +609,10 @@ class FakeClock:
 
 
 def test_replay_sends_at_the_recorded_times_scaled_by_speed_in_batches_when_behind():
-    gestures = [TimedGesture(int((50 + 0.1 * k) * 1e9), {"kind": "point", "o": [0, 0, k], "d": [1, 0, 0]}, "x")
-                for k in range(5)]
+    gestures = [
+        TimedGesture(int((50 + 0.1 * k) * 1e9), {"kind": "point", "o": [0, 0, k], "d": [1, 0, 0]}, "x")
+        for k in range(5)
+    ]
     clock, sent = FakeClock(), []
     replay(gestures, lambda batch: sent.append((clock.now, batch)), speed=2.0, clock=clock, sleep=clock.sleep)
     assert [round(t, 9) for t, _ in sent] == [0.0, 0.05, 0.1, 0.15, 0.2, 0.2]
@@ -602,15 +694,30 @@ def test_cli_replays_every_gesture_in_order_then_releases(tmp_path, api):
     assert {auth for auth, _ in handler.posts} == {"Bearer tok"}
 
 
-@pytest.mark.parametrize("problem", ["malformed", "speed", "unknown-session", "refused", "speed-tiny", "token-newline",
-                                     "token-unicode", "api-port", "api-ipv6"])
+@pytest.mark.parametrize(
+    "problem",
+    [
+        "malformed",
+        "speed",
+        "unknown-session",
+        "refused",
+        "speed-tiny",
+        "token-newline",
+        "token-unicode",
+        "api-port",
+        "api-ipv6",
+    ],
+)
 def test_cli_errors_are_one_line_non_zero_and_send_nothing_for_a_bad_file(tmp_path, api, problem):
     url, handler = api
     good = write_skeleton_file(tmp_path / "good.mcap", [(1.0, _joints()), (1.1, _joints())])
     args = [str(good), "--session", "s-1", "--token", "tok", "--api", url]
     if problem == "malformed":
-        bad = write_skeleton_file(tmp_path / "bad.mcap", [(1.0, _joints()), (1.1, _joints())],
-                                  raw=[json.dumps({"joints": _joints()}).encode(), b'{"joints": {"right_wrist": [NaN'])
+        bad = write_skeleton_file(
+            tmp_path / "bad.mcap",
+            [(1.0, _joints()), (1.1, _joints())],
+            raw=[json.dumps({"joints": _joints()}).encode(), b'{"joints": {"right_wrist": [NaN'],
+        )
         args[0] = str(bad)
     elif problem == "speed":
         args += ["--speed", "0"]

@@ -15,8 +15,13 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from server.models.demos import (Demonstration, DemonstrationError, default_demonstration, load_demonstration,
-                             save_demonstration)
+from server.models.demos import (
+    Demonstration,
+    DemonstrationError,
+    default_demonstration,
+    load_demonstration,
+    save_demonstration,
+)
 from server.models.robots import load_robot
 from server.cli import app
 from server.coaching.imitation import MAX_PASSES, estimate_frequency, imitate
@@ -67,8 +72,9 @@ def test_frequency_from_two_or_more_periods_within_one_percent(planar, periods, 
 @pytest.mark.parametrize("periods", [2.5, 3.0, 12.0])
 @pytest.mark.parametrize("noisy", [False, True], ids=["clean", "noisy"])
 @pytest.mark.parametrize("frequency", [0.5, None], ids=["given", "extracted"])
-def test_a_recording_learns_and_coaches_like_the_built_in_demonstration(planar, built_in, tmp_path, periods, noisy,
-                                                                         frequency):  # fmt: skip
+def test_a_recording_learns_and_coaches_like_the_built_in_demonstration(
+    planar, built_in, tmp_path, periods, noisy, frequency
+):
     path = tmp_path / "recording.csv"
     save_demonstration(path, recording(planar, periods, noisy))
     demo = load_demonstration(path, 3, frequency)
@@ -128,13 +134,16 @@ def test_imitation_passes_are_bounded(planar):
     assert imitate(loop, demo, loop.imitation) == MAX_PASSES
 
 
-@pytest.mark.parametrize("problem, message", [
-    ("short", "1.50 periods of 0.5 Hz; record at least 2"),
-    ("short-extracted", "1.50 periods of 0.5 Hz; record at least 2"),
-    ("gap", "gap of 0.502 s at t = 1.998 s"),
-    ("backwards", "time not strictly increasing at sample 1000 (1.998 s then 1.997 s)"),
-    ("still", "the robot never moves"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "problem, message",
+    [
+        ("short", "1.50 periods of 0.5 Hz; record at least 2"),
+        ("short-extracted", "1.50 periods of 0.5 Hz; record at least 2"),
+        ("gap", "gap of 0.502 s at t = 1.998 s"),
+        ("backwards", "time not strictly increasing at sample 1000 (1.998 s then 1.997 s)"),
+        ("still", "the robot never moves"),
+    ],
+)
 def test_bad_recordings_give_one_line_and_exit_2(planar, tmp_path, problem, message):
     demo = recording(planar, 1.5 if problem.startswith("short") else 3.0)
     t, q = demo.time.copy(), demo.positions.copy()

@@ -39,11 +39,16 @@ doubles = st.floats(allow_nan=True, allow_infinity=True)
 
 def rosbags_joint_state(msg: JointState):
     sec, nanosec = divmod(msg.stamp_ns, 1_000_000_000)
-    header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec),
-                                      frame_id=msg.frame_id)
-    return T[JS](header=header, name=list(msg.name), position=np.asarray(msg.position, dtype=np.float64),
-                 velocity=np.asarray(msg.velocity, dtype=np.float64),
-                 effort=np.asarray(msg.effort, dtype=np.float64))
+    header = T["std_msgs/msg/Header"](
+        stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec), frame_id=msg.frame_id
+    )
+    return T[JS](
+        header=header,
+        name=list(msg.name),
+        position=np.asarray(msg.position, dtype=np.float64),
+        velocity=np.asarray(msg.velocity, dtype=np.float64),
+        effort=np.asarray(msg.effort, dtype=np.float64),
+    )
 
 
 @st.composite
@@ -62,15 +67,26 @@ def joint_states(draw):
 
 
 def same(a: JointState, b: JointState) -> bool:
-    return (a.stamp_ns == b.stamp_ns and a.frame_id == b.frame_id and list(a.name) == list(b.name)
-            and all(np.array_equal(np.asarray(x, dtype=float), np.asarray(y, dtype=float), equal_nan=True)
-                    for x, y in ((a.position, b.position), (a.velocity, b.velocity), (a.effort, b.effort))))
+    return (
+        a.stamp_ns == b.stamp_ns
+        and a.frame_id == b.frame_id
+        and list(a.name) == list(b.name)
+        and all(
+            np.array_equal(np.asarray(x, dtype=float), np.asarray(y, dtype=float), equal_nan=True)
+            for x, y in ((a.position, b.position), (a.velocity, b.velocity), (a.effort, b.effort))
+        )
+    )
 
 
 def seven_joints(**overrides) -> JointState:
-    fields = dict(stamp_ns=1_700_000_000_123_456_789, frame_id="base_link",
-                  name=[f"joint_{i}" for i in range(1, 8)], position=np.linspace(-1, 1, 7),
-                  velocity=np.linspace(0, 0.6, 7), effort=np.linspace(5, 11, 7))
+    fields = dict(
+        stamp_ns=1_700_000_000_123_456_789,
+        frame_id="base_link",
+        name=[f"joint_{i}" for i in range(1, 8)],
+        position=np.linspace(-1, 1, 7),
+        velocity=np.linspace(0, 0.6, 7),
+        effort=np.linspace(5, 11, 7),
+    )
     fields.update(overrides)
     return JointState(**fields)
 
@@ -106,8 +122,11 @@ def test_float64_multi_array_bytes_equal_rosbags(values):
 
 
 @settings(max_examples=50, deadline=None)
-@given(st.lists(st.tuples(texts, st.integers(0, 2**32 - 1), st.integers(0, 2**32 - 1)), max_size=3),
-       st.integers(0, 2**32 - 1), st.lists(doubles, max_size=8))
+@given(
+    st.lists(st.tuples(texts, st.integers(0, 2**32 - 1), st.integers(0, 2**32 - 1)), max_size=3),
+    st.integers(0, 2**32 - 1),
+    st.lists(doubles, max_size=8),
+)
 def test_float64_multi_array_with_a_layout_decodes(dims, offset, values):
     dim = [T["std_msgs/msg/MultiArrayDimension"](label=label, size=size, stride=stride) for label, size, stride in dims]
     layout = T["std_msgs/msg/MultiArrayLayout"](dim=dim, data_offset=offset)
@@ -138,8 +157,9 @@ def test_type_hashes_are_rosbags():
 def test_literal_float64_multi_array_layout():
     # header, dim count 0, data_offset 0, data count 2, 4 bytes of padding, 1.0 and 2.0
     assert encode_float64_multi_array([1.0, 2.0]).hex() == (
-        "00010000" "00000000" "00000000" "02000000" "00000000" "000000000000f03f" "0000000000000040")
-    assert encode_float64_multi_array([]).hex() == "00010000" "00000000" "00000000" "00000000"
+        "0001000000000000000000000200000000000000000000000000f03f0000000000000040"
+    )
+    assert encode_float64_multi_array([]).hex() == "00010000000000000000000000000000"
 
 
 # -- what the decoder gives back -----------------------------------------------------------------
@@ -186,19 +206,23 @@ def test_states_of_one_layout_are_read_afresh_and_checked():
 
 
 def test_empty_velocity_and_effort_and_nan_pass_through():
-    msg = seven_joints(velocity=np.empty(0), effort=np.empty(0),
-                       position=np.array([np.nan, np.inf, -np.inf, 0.0, -0.0, 1e308, 5e-324]))
+    msg = seven_joints(
+        velocity=np.empty(0), effort=np.empty(0), position=np.array([np.nan, np.inf, -np.inf, 0.0, -0.0, 1e308, 5e-324])
+    )
     assert same(decode_joint_state(encode_joint_state(msg)), msg)
 
 
 # -- malformed input: CdrError, never another exception --------------------------------------------
 
 
-@pytest.mark.parametrize("payload", [
-    encode_joint_state(seven_joints()),
-    encode_joint_state(seven_joints(velocity=np.empty(0), frame_id="")),
-    encode_joint_state(JointState()),
-])
+@pytest.mark.parametrize(
+    "payload",
+    [
+        encode_joint_state(seven_joints()),
+        encode_joint_state(seven_joints(velocity=np.empty(0), frame_id="")),
+        encode_joint_state(JointState()),
+    ],
+)
 def test_every_truncation_of_a_joint_state_is_refused(payload):
     for cut in range(len(payload)):
         with pytest.raises(CdrError):
@@ -206,8 +230,10 @@ def test_every_truncation_of_a_joint_state_is_refused(payload):
 
 
 def test_every_truncation_of_the_others_is_refused():
-    for payload, decode in ((encode_float64_multi_array(np.arange(7.0)), decode_float64_multi_array),
-                            (encode_string("robot"), decode_string)):
+    for payload, decode in (
+        (encode_float64_multi_array(np.arange(7.0)), decode_float64_multi_array),
+        (encode_string("robot"), decode_string),
+    ):
         for cut in range(len(payload)):
             with pytest.raises(CdrError):
                 decode(payload[:cut])
@@ -218,7 +244,7 @@ def _js() -> bytes:
 
 
 def _patch_u32(buf: bytes, offset: int, value: int) -> bytes:
-    return buf[:offset] + struct.pack("<I", value) + buf[offset + 4:]
+    return buf[:offset] + struct.pack("<I", value) + buf[offset + 4 :]
 
 
 def test_huge_lengths_are_refused_at_once():
@@ -275,19 +301,22 @@ def test_bad_strings_are_refused():
     buf = _js()
     frame = buf.index(b"base_link")
     with pytest.raises(CdrError, match="UTF-8"):
-        decode_joint_state(buf[:frame] + b"\xff" + buf[frame + 1:])
+        decode_joint_state(buf[:frame] + b"\xff" + buf[frame + 1 :])
     name = buf.index(b"joint_3")
     with pytest.raises(CdrError, match="UTF-8"):
-        decode_joint_state(buf[:name] + b"\xc3\x28" + buf[name + 2:])
+        decode_joint_state(buf[:name] + b"\xc3\x28" + buf[name + 2 :])
     nul = frame + len("base_link")
     with pytest.raises(CdrError, match="NUL"):
-        decode_joint_state(buf[:nul] + b"x" + buf[nul + 1:])
+        decode_joint_state(buf[:nul] + b"x" + buf[nul + 1 :])
     assert decode_string(b"\x00\x01\x00\x00" + b"\x00" * 4) == ""  # length 0: empty, as Fast-CDR reads it
 
 
 def test_trailing_bytes_policy():
-    for payload, decode in ((_js(), decode_joint_state), (encode_float64_multi_array([1.0]), decode_float64_multi_array),
-                            (encode_string("ab"), decode_string)):
+    for payload, decode in (
+        (_js(), decode_joint_state),
+        (encode_float64_multi_array([1.0]), decode_float64_multi_array),
+        (encode_string("ab"), decode_string),
+    ):
         decode(payload + b"\x00\x00\x00")  # padding to 4: accepted
         for extra in (b"\x00" * 4, b"\x01", b"\x00\x00\x07", b"garbage!"):
             with pytest.raises(CdrError, match="unexpected bytes"):
@@ -347,14 +376,20 @@ def test_corrupted_joint_states_raise_only_cdr_error(data):
 
 def test_bench_ros2_codec_prints_ours_and_rosbags_medians():
     dmp_coach = str(Path(sys.executable).with_name("dmp-coach"))
-    result = subprocess.run([dmp_coach, "bench", "ros2-codec", "--iterations", "20", "--batches", "2", "--json", "-"],
-                            capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [dmp_coach, "bench", "ros2-codec", "--iterations", "20", "--batches", "2", "--json", "-"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr
     figures = json.loads(result.stdout)
     assert figures["joints"] == 7 and figures["rosbags"]["same_bytes"] is True and figures["speedup"] > 0
     for side in ("ours", "rosbags"):
         assert figures[side]["tick_us"] == pytest.approx(
-            figures[side]["decode_joint_state_us"] + figures[side]["encode_float64_multi_array_us"])
-    bad = subprocess.run([dmp_coach, "bench", "ros2-codec", "--joints", "0"], capture_output=True, text=True,
-                         timeout=300)
+            figures[side]["decode_joint_state_us"] + figures[side]["encode_float64_multi_array_us"]
+        )
+    bad = subprocess.run(
+        [dmp_coach, "bench", "ros2-codec", "--joints", "0"], capture_output=True, text=True, timeout=300
+    )
     assert bad.returncode == 2 and "Traceback" not in bad.stderr

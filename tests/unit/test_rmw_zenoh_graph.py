@@ -35,23 +35,29 @@ STRING_HASH = "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f
 
 
 def test_node_token_of_design_md():
-    assert (node_token(0, "aac3178e146ba6f1fc6e6a4085e77f21", 0, "", "", "listener")
-            == "@ros2_lv/0/aac3178e146ba6f1fc6e6a4085e77f21/0/0/NN/%/%/listener")
+    assert (
+        node_token(0, "aac3178e146ba6f1fc6e6a4085e77f21", 0, "", "", "listener")
+        == "@ros2_lv/0/aac3178e146ba6f1fc6e6a4085e77f21/0/0/NN/%/%/listener"
+    )
     assert node_token(0, "z", 0, "/", "/", "listener") == "@ros2_lv/0/z/0/0/NN/%/%/listener"
 
 
 def test_publisher_token_of_design_md():
-    token = endpoint_token(0, "8b20917502ee955ac4476e0266340d5c", 0, 10, "MP", "", "", "talker", "/chatter",
-                           STRING, Qos(depth=7))
-    assert token == ("@ros2_lv/0/8b20917502ee955ac4476e0266340d5c/0/10/MP/%/%/talker/%chatter/"
-                     f"std_msgs::msg::dds_::String_/{STRING_HASH}/::,7:,:,:,,")
+    token = endpoint_token(
+        0, "8b20917502ee955ac4476e0266340d5c", 0, 10, "MP", "", "", "talker", "/chatter", STRING, Qos(depth=7)
+    )
+    assert token == (
+        "@ros2_lv/0/8b20917502ee955ac4476e0266340d5c/0/10/MP/%/%/talker/%chatter/"
+        f"std_msgs::msg::dds_::String_/{STRING_HASH}/::,7:,:,:,,"
+    )
 
 
 def test_data_keys_of_design_md():
     assert data_key(0, "/chatter", STRING) == f"0/chatter/std_msgs::msg::dds_::String_/{STRING_HASH}"
     assert data_key(0, "/robot1/chatter", STRING) == f"0/robot1/chatter/std_msgs::msg::dds_::String_/{STRING_HASH}"
     assert data_key(3, "/ur/joint_states", JOINT_STATE) == (
-        "3/ur/joint_states/sensor_msgs::msg::dds_::JointState_/" + JOINT_STATE.type_hash)
+        "3/ur/joint_states/sensor_msgs::msg::dds_::JointState_/" + JOINT_STATE.type_hash
+    )
     with pytest.raises(ValueError):
         data_key(233, "/x", STRING)
     with pytest.raises(ValueError):
@@ -59,10 +65,23 @@ def test_data_keys_of_design_md():
 
 
 def test_namespaced_tokens_mangle_every_slash():
-    token = endpoint_token(1, "ab", 2, 5, "MS", "/secure/enclave", "/ur/left", "fwd", "/ur/left/fwd/commands",
-                           FLOAT64_MULTI_ARRAY, COMMAND_QOS)
-    assert token == ("@ros2_lv/1/ab/2/5/MS/%secure%enclave/%ur%left/fwd/%ur%left%fwd%commands/"
-                     f"std_msgs::msg::dds_::Float64MultiArray_/{FLOAT64_MULTI_ARRAY.type_hash}/::,10:,:,:,,")
+    token = endpoint_token(
+        1,
+        "ab",
+        2,
+        5,
+        "MS",
+        "/secure/enclave",
+        "/ur/left",
+        "fwd",
+        "/ur/left/fwd/commands",
+        FLOAT64_MULTI_ARRAY,
+        COMMAND_QOS,
+    )
+    assert token == (
+        "@ros2_lv/1/ab/2/5/MS/%secure%enclave/%ur%left/fwd/%ur%left%fwd%commands/"
+        f"std_msgs::msg::dds_::Float64MultiArray_/{FLOAT64_MULTI_ARRAY.type_hash}/::,10:,:,:,,"
+    )
     assert mangle("/") == "%" and mangle("") == "%"
     with pytest.raises(ValueError):
         endpoint_token(0, "z", 0, 1, "XX", "", "", "n", "/t", STRING, COMMAND_QOS)
@@ -88,26 +107,40 @@ def test_qos_token_text():
 # -- topic names ----------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("topic, namespace, node, expected", [
-    ("joint_states", "/ur", "drv", "/ur/joint_states"),
-    ("joint_states", "ur", "drv", "/ur/joint_states"),
-    ("joint_states", "", "drv", "/joint_states"),
-    ("joint_states", "/", "drv", "/joint_states"),
-    ("/joint_states", "/ur", "drv", "/joint_states"),
-    ("~/commands", "/ns", "node", "/ns/node/commands"),
-    ("~/commands", "", "forward_position_controller", "/forward_position_controller/commands"),
-    ("~", "/a/b", "n", "/a/b/n"),
-    ("controller/commands", "/a/b", "n", "/a/b/controller/commands"),
-])
+@pytest.mark.parametrize(
+    "topic, namespace, node, expected",
+    [
+        ("joint_states", "/ur", "drv", "/ur/joint_states"),
+        ("joint_states", "ur", "drv", "/ur/joint_states"),
+        ("joint_states", "", "drv", "/joint_states"),
+        ("joint_states", "/", "drv", "/joint_states"),
+        ("/joint_states", "/ur", "drv", "/joint_states"),
+        ("~/commands", "/ns", "node", "/ns/node/commands"),
+        ("~/commands", "", "forward_position_controller", "/forward_position_controller/commands"),
+        ("~", "/a/b", "n", "/a/b/n"),
+        ("controller/commands", "/a/b", "n", "/a/b/controller/commands"),
+    ],
+)
 def test_resolve_topic(topic, namespace, node, expected):
     assert resolve_topic(topic, namespace, node) == expected
 
 
-@pytest.mark.parametrize("topic, namespace, node", [
-    ("", "", "n"), ("a//b", "", "n"), ("a/", "", "n"), ("1abc", "", "n"), ("a b", "", "n"),
-    ("{node}/x", "", "n"), ("x", "/bad ns", "n"), ("x", "", "bad-node"), ("x", "", "9node"), ("~x", "", "n"),
-    (None, "", "n"),
-])
+@pytest.mark.parametrize(
+    "topic, namespace, node",
+    [
+        ("", "", "n"),
+        ("a//b", "", "n"),
+        ("a/", "", "n"),
+        ("1abc", "", "n"),
+        ("a b", "", "n"),
+        ("{node}/x", "", "n"),
+        ("x", "/bad ns", "n"),
+        ("x", "", "bad-node"),
+        ("x", "", "9node"),
+        ("~x", "", "n"),
+        (None, "", "n"),
+    ],
+)
 def test_resolve_topic_refuses_invalid_names(topic, namespace, node):
     with pytest.raises(ValueError):
         resolve_topic(topic, namespace, node)
@@ -119,11 +152,14 @@ def test_resolve_topic_refuses_invalid_names(topic, namespace, node):
 def test_gid_of_a_captured_jazzy_talker():
     # a Jazzy talker's /chatter publisher (rmw_zenoh_cpp 0.2.13, domain 87) and the GID in the
     # attachment of one of its samples
-    token = ("@ros2_lv/87/78cf7f7f723020cd89f943acf3eb2710/0/11/MP/%/%/talker/%chatter/std_msgs::msg::dds_::"
-             f"String_/{STRING_HASH}/::,7:,:,:,,")
+    token = (
+        "@ros2_lv/87/78cf7f7f723020cd89f943acf3eb2710/0/11/MP/%/%/talker/%chatter/std_msgs::msg::dds_::"
+        f"String_/{STRING_HASH}/::,7:,:,:,,"
+    )
     assert gid_of(token) == bytes.fromhex("31b1bb10e2fda68e3b7018e216540748")
-    assert token == endpoint_token(87, "78cf7f7f723020cd89f943acf3eb2710", 0, 11, "MP", "", "", "talker",
-                                   "/chatter", STRING, Qos(depth=7))
+    assert token == endpoint_token(
+        87, "78cf7f7f723020cd89f943acf3eb2710", 0, 11, "MP", "", "", "talker", "/chatter", STRING, Qos(depth=7)
+    )
 
 
 def test_gid_is_xxh3_128_low_then_high_little_endian():
@@ -146,8 +182,10 @@ def test_parse_token_round_trips():
     n = parse_token(node_token(0, "abc", 3, "", "", "n"))
     assert n.kind == "NN" and n.topic is None and n.node_name == "n" and n.namespace == "/"
     # Rolling's optional buffer-backends part (rmw_zenoh's test_graph_cache.cpp) is tolerated
-    rolling = parse_token("@ros2_lv/0/session99/0/1/MP/%/%/my_test_node/%test_pub_removal_topic/"
-                          "std_msgs::msg::dds_::String_/RIHS01_abc123/::,10:,:,:,/backends:cpu:;cuda:meta")
+    rolling = parse_token(
+        "@ros2_lv/0/session99/0/1/MP/%/%/my_test_node/%test_pub_removal_topic/"
+        "std_msgs::msg::dds_::String_/RIHS01_abc123/::,10:,:,:,/backends:cpu:;cuda:meta"
+    )
     assert rolling.topic == "/test_pub_removal_topic" and rolling.qos_text == "::,10:,:,:,"
 
 
@@ -155,8 +193,16 @@ ros_tokens = st.from_regex(r"[A-Za-z_][A-Za-z0-9_]{0,8}", fullmatch=True)
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.integers(0, 232), st.lists(ros_tokens, max_size=3), ros_tokens, st.lists(ros_tokens, min_size=1, max_size=3),
-       st.sampled_from(["MP", "MS"]), st.booleans(), st.booleans(), st.integers(0, 5000))
+@given(
+    st.integers(0, 232),
+    st.lists(ros_tokens, max_size=3),
+    ros_tokens,
+    st.lists(ros_tokens, min_size=1, max_size=3),
+    st.sampled_from(["MP", "MS"]),
+    st.booleans(),
+    st.booleans(),
+    st.integers(0, 5000),
+)
 def test_tokens_round_trip_through_parse(domain, ns_parts, node, topic_parts, kind, reliable, latched, depth):
     namespace = "/" + "/".join(ns_parts)
     topic = resolve_topic("/".join(topic_parts), namespace, node)
@@ -168,10 +214,18 @@ def test_tokens_round_trip_through_parse(domain, ns_parts, node, topic_parts, ki
     assert data_key(domain, topic, JOINT_STATE).split("/")[1:-2] == topic.strip("/").split("/")
 
 
-@pytest.mark.parametrize("key", [
-    "", "@ros2_lv/0/z", "@other/0/z/0/0/NN/%/%/n", "@ros2_lv/x/z/0/0/NN/%/%/n", "@ros2_lv/0/z/0/0/XX/%/%/n",
-    "@ros2_lv/0/z/0/0/MP/%/%/n", "@ros2_lv/0/z/0//NN/%/%/n",
-])
+@pytest.mark.parametrize(
+    "key",
+    [
+        "",
+        "@ros2_lv/0/z",
+        "@other/0/z/0/0/NN/%/%/n",
+        "@ros2_lv/x/z/0/0/NN/%/%/n",
+        "@ros2_lv/0/z/0/0/XX/%/%/n",
+        "@ros2_lv/0/z/0/0/MP/%/%/n",
+        "@ros2_lv/0/z/0//NN/%/%/n",
+    ],
+)
 def test_parse_token_refuses_other_keys(key):
     with pytest.raises(ValueError):
         parse_token(key)
@@ -188,7 +242,7 @@ def test_attachment_33_bytes_is_zenoh_ext_serialization():
     raw = encode_attachment(a)
     assert len(raw) == 33 and raw[16] == 0x10
     assert raw == z_serialize((Int64(1), Int64(1_700_000_000_000_000_000), GID)).to_bytes()
-    assert raw.hex() == "0100000000000000" "00002a36fe9c9717" "10" + GID.hex()
+    assert raw.hex() == "010000000000000000002a36fe9c971710" + GID.hex()
     assert decode_attachment(raw) == a
     assert decode_attachment(memoryview(raw)) == a
 

@@ -283,9 +283,9 @@ def test_built_in_name_with_urdf(two_link):
 
 # --------------------------------------------------------------- joint kinds, units, reach
 
-SLIDER_URDF = TWO_LINK_URDF.replace(
-    '<joint name="j2" type="revolute">', '<joint name="j2" type="prismatic">'
-).replace('<limit lower="-1.5" upper="1.5" velocity="4"', '<limit lower="-0.1" upper="0.25" velocity="0.5"')
+SLIDER_URDF = TWO_LINK_URDF.replace('<joint name="j2" type="revolute">', '<joint name="j2" type="prismatic">').replace(
+    '<limit lower="-1.5" upper="1.5" velocity="4"', '<limit lower="-0.1" upper="0.25" velocity="0.5"'
+)
 
 
 def test_joint_kinds_and_units(planar, talos, tmp_path):

@@ -50,9 +50,19 @@ def world(fabric, tmp_path):
     sessions, subs = [], {}
     for i, model in enumerate(("planar3", "planar3", "talos_left_arm")):
         rid = f"unit-{model}-{i}-{time.monotonic_ns()}"
-        row = SessionRow(id=f"s-{i}", robot_id=rid, model=model, params={}, token_hash=hash_token("t"),
-                         created_at=0.0, updated_at=0.0, coached_weights=[], pattern="coached", behaviour_id=None,
-                         calibration=None)  # fmt: skip
+        row = SessionRow(
+            id=f"s-{i}",
+            robot_id=rid,
+            model=model,
+            params={},
+            token_hash=hash_token("t"),
+            created_at=0.0,
+            updated_at=0.0,
+            coached_weights=[],
+            pattern="coached",
+            behaviour_id=None,
+            calibration=None,
+        )
         s = Session(row, [], store, scheduler.lock, control_period=DT, gesture_timeout=0.2)
         rt = s.runtime
         rt.cmd_pub = fabric.declare_publisher(keys.robot_command(rid))
@@ -68,8 +78,10 @@ def world(fabric, tmp_path):
 
 
 def _publish_state(z, s, q, seq=1):
-    z.put(keys.robot_state(s.robot_id), json.dumps({"v": 1, "seq": seq, "t": 0.0, "q": list(q),
-                                                    "qd": [0.0] * len(q), "x": [0.0, 0.0, 0.0]}))
+    z.put(
+        keys.robot_state(s.robot_id),
+        json.dumps({"v": 1, "seq": seq, "t": 0.0, "q": list(q), "qd": [0.0] * len(q), "x": [0.0, 0.0, 0.0]}),
+    )
 
 
 def _wait_state_taken(s, clock, scheduler, after: int = 0):
@@ -161,8 +173,9 @@ def test_recordings_are_encoded_by_the_scheduler_in_the_slack_of_its_ticks(world
 
     clock, scheduler, sessions, subs, z = world
     s = sessions[0]
-    rec = SessionRecorder(tmp_path / "rec", s.id, robot={"robot_id": s.robot_id, "model": "planar3"},
-                          encode_in_writer=False)
+    rec = SessionRecorder(
+        tmp_path / "rec", s.id, robot={"robot_id": s.robot_id, "model": "planar3"}, encode_in_writer=False
+    )
     try:
         s.runtime.recorder = rec
         s.runtime.robot_status = "waiting"

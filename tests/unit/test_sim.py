@@ -76,8 +76,9 @@ def test_default_q0_is_first_demo_sample_inside_limits(robot):
     from server.models.demos import default_demonstration
 
     q0 = default_q0(robot)
-    np.testing.assert_allclose(q0, np.clip(default_demonstration(robot).positions[0],
-                                           robot.lower_limits, robot.upper_limits))
+    np.testing.assert_allclose(
+        q0, np.clip(default_demonstration(robot).positions[0], robot.lower_limits, robot.upper_limits)
+    )
     assert robot.within_limits(q0)
 
 
@@ -166,8 +167,10 @@ def test_bad_commands_are_dropped_and_counted_per_reason(payload, reason):
 def test_the_schema_rejects_what_parse_command_rejects():
     # parse_command is a fast path of the CommandPayload schema, a little stricter: it does not
     # coerce strings or booleans to numbers. Every other payload above the schema refuses too.
-    stricter = {b'{"v": 1, "seq": 0, "t": 0, "q": ["1", "2", "3"], "qd": [0, 0, 0]}',
-                b'{"v": true, "seq": 0, "t": 0, "q": [0, 0, 0], "qd": [0, 0, 0]}'}
+    stricter = {
+        b'{"v": 1, "seq": 0, "t": 0, "q": ["1", "2", "3"], "qd": [0, 0, 0]}',
+        b'{"v": true, "seq": 0, "t": 0, "q": [0, 0, 0], "qd": [0, 0, 0]}',
+    }
     for payload, reason in BAD_PAYLOADS:
         if reason == "n_joints" or (reason == "size" and payload) or payload in stricter:
             continue  # the joint count is the robot's rule; the size cap is the sim's own

@@ -9,17 +9,27 @@ import pytest
 from typer.testing import CliRunner
 
 from server.bench import soak
-from server.bench.soak import Minutes, _annotate, _Gaps, _minute_figures, _recording_rate, command_summary, \
-    sim_command_figures
+from server.bench.soak import (
+    Minutes,
+    _annotate,
+    _Gaps,
+    _minute_figures,
+    _recording_rate,
+    command_summary,
+    sim_command_figures,
+)
 from server.cli import app
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--minutes", "0"], "--minutes"),
-    (["--minutes", "601"], "--minutes"),
-    (["--rate", "0"], "--rate"),
-    (["--cap-mb", "0.01"], "--cap-mb"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--minutes", "0"], "--minutes"),
+        (["--minutes", "601"], "--minutes"),
+        (["--rate", "0"], "--rate"),
+        (["--cap-mb", "0.01"], "--cap-mb"),
+    ],
+)
 def test_bad_arguments_are_refused_before_anything_starts(args, message):
     result = CliRunner().invoke(app, ["bench", "soak", *args])
     assert result.exit_code == 2
@@ -38,7 +48,9 @@ def test_requests_and_gaps_land_in_their_minute_and_long_ones_are_stalls():
     assert m.bins[0]["rest_s"] == [0.02] and m.bins[0]["command_gap_s"] == 1.2 and m.bins[0]["commands"] == 1
     assert m.bins[1]["rest_errors"] == 1 and m.bins[1]["rest_status"] == {"503": 1}
     assert [(s["minute"], s["source"], s["session"], s["duration_ms"]) for s in m.stalls] == [
-        (1, "rest", "s-a", 350.0), (0, "command", "talos_left_arm", 1200.0)]
+        (1, "rest", "s-a", 350.0),
+        (0, "command", "talos_left_arm", 1200.0),
+    ]
     assert m.stalls[0]["t_s"] == pytest.approx(69.65)
 
 
@@ -53,15 +65,35 @@ def test_gaps_are_between_consecutive_events(monkeypatch):
 
 
 def test_the_sims_commands_per_tick_come_from_their_last_stats_line():
-    first = {"ticks": 10, "commands_per_tick": {"0": 5, "1": 5, "2": 0, "3+": 0}, "fresh_share": 0.5,
-             "superseded": 0, "robots": {"p": 0.5}}
-    last = {"ticks": 100, "commands_per_tick": {"0": 4, "1": 90, "2": 6, "3+": 0}, "fresh_share": 0.96,
-            "superseded": 6, "robots": {"p": 0.96}}
-    talos = {"ticks": 100, "commands_per_tick": {"0": 16, "1": 70, "2": 10, "3+": 4}, "fresh_share": 0.84,
-             "superseded": 18, "robots": {"t": 0.84}}
-    text = "\n".join([f"[sim p] INFO robot_sim.sim: sim stats {json.dumps(first)}", "[api] noise sim stats {bad",
-                      f"[sim p] INFO robot_sim.sim: sim stats {json.dumps(last)}",
-                      f"[sim t] INFO robot_sim.sim: sim stats {json.dumps(talos)}"])
+    first = {
+        "ticks": 10,
+        "commands_per_tick": {"0": 5, "1": 5, "2": 0, "3+": 0},
+        "fresh_share": 0.5,
+        "superseded": 0,
+        "robots": {"p": 0.5},
+    }
+    last = {
+        "ticks": 100,
+        "commands_per_tick": {"0": 4, "1": 90, "2": 6, "3+": 0},
+        "fresh_share": 0.96,
+        "superseded": 6,
+        "robots": {"p": 0.96},
+    }
+    talos = {
+        "ticks": 100,
+        "commands_per_tick": {"0": 16, "1": 70, "2": 10, "3+": 4},
+        "fresh_share": 0.84,
+        "superseded": 18,
+        "robots": {"t": 0.84},
+    }
+    text = "\n".join(
+        [
+            f"[sim p] INFO robot_sim.sim: sim stats {json.dumps(first)}",
+            "[api] noise sim stats {bad",
+            f"[sim p] INFO robot_sim.sim: sim stats {json.dumps(last)}",
+            f"[sim t] INFO robot_sim.sim: sim stats {json.dumps(talos)}",
+        ]
+    )
     robots = sim_command_figures(text)
     assert robots["p"]["ticks"] == 100 and robots["t"]["fresh_share"] == 0.84
     summary = command_summary(robots)
@@ -73,17 +105,23 @@ def test_the_sims_commands_per_tick_come_from_their_last_stats_line():
 
 def _sample(t, ticks, late, on_disk, dropped=0, segments=1, gc=(0, 0, 0)):
     rec = {"bytes_on_disk": on_disk, "dropped_chunks": dropped, "segments": segments, "missed_states": late}
-    return {"t": t, "processes": {"service": {"rss_mib": 280.0, "fds": 23}},
-            "gc": {"collections": list(gc), "pause_ms_max": [1.0, 2.0, 0.0]},
-            "sessions": {"planar3": {"ticks": ticks, "late_ticks": late, "recording": rec}}}
+    return {
+        "t": t,
+        "processes": {"service": {"rss_mib": 280.0, "fds": 23}},
+        "gc": {"collections": list(gc), "pause_ms_max": [1.0, 2.0, 0.0]},
+        "sessions": {"planar3": {"ticks": ticks, "late_ticks": late, "recording": rec}},
+    }
 
 
 def test_minute_figures_are_the_change_over_each_minute_and_the_recording_rate_is_before_the_cap():
     m = Minutes(t0=0.0)
     m.request(10.0, 0.01, 200, "s")
     m.request(70.0, 0.2, 200, "s")
-    samples = [_sample(0.0, 0, 0, 0), _sample(60.0, 30000, 3, 6_000_000, gc=(5, 1, 0)),
-               _sample(120.0, 60000, 3, 8_000_000, dropped=2, segments=8, gc=(9, 1, 0))]
+    samples = [
+        _sample(0.0, 0, 0, 0),
+        _sample(60.0, 30000, 3, 6_000_000, gc=(5, 1, 0)),
+        _sample(120.0, 60000, 3, 8_000_000, dropped=2, segments=8, gc=(9, 1, 0)),
+    ]
     figures = _minute_figures(m, samples)
     assert [f["rest"]["n"] for f in figures] == [1, 1]
     s0, s1 = figures[0]["sessions"]["planar3"], figures[1]["sessions"]["planar3"]
@@ -91,8 +129,13 @@ def test_minute_figures_are_the_change_over_each_minute_and_the_recording_rate_i
     assert (s1["late_ticks"], s1["recording_dropped_chunks"], s1["recording_segments"]) == (0, 2, 8)
     assert figures[1]["service_gc"]["collections"] == [4, 0, 0]
     assert _recording_rate(samples) == {"planar3": 3.0}  # MB per 30 s over the first minute
-    stalls = _annotate(m.stalls, [{"t_s": 71.0, "session": "planar3", "segments": 8, "dropped_chunks": 2},
-                                  {"t_s": 90.0, "session": "planar3", "segments": 8, "dropped_chunks": 3}])
+    stalls = _annotate(
+        m.stalls,
+        [
+            {"t_s": 71.0, "session": "planar3", "segments": 8, "dropped_chunks": 2},
+            {"t_s": 90.0, "session": "planar3", "segments": 8, "dropped_chunks": 3},
+        ],
+    )
     assert [len(s["recording_events_near"]) for s in stalls] == [1]
 
 

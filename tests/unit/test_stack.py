@@ -22,9 +22,11 @@ ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
 
 SLEEPER = "import time\nprint('hello', flush=True)\nwhile True: time.sleep(0.05)"
-STUBBORN = ("import signal, time\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\n"
-            "signal.signal(signal.SIGTERM, signal.SIG_IGN)\nprint('ready', flush=True)\n"
-            "while True: time.sleep(0.05)")
+STUBBORN = (
+    "import signal, time\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+    "signal.signal(signal.SIGTERM, signal.SIG_IGN)\nprint('ready', flush=True)\n"
+    "while True: time.sleep(0.05)"
+)
 
 
 def test_start_output_and_clean_stop():
@@ -54,8 +56,9 @@ def test_a_dead_child_is_reported():
 def test_a_stubborn_child_is_killed():
     out = io.StringIO()
     sup = Supervisor(out=out, stop_timeout=1)
-    p = sup.start(ChildSpec("stubborn", [PY, "-c", STUBBORN], ready=lambda: "ready" in out.getvalue(),
-                            ready_timeout=20))
+    p = sup.start(
+        ChildSpec("stubborn", [PY, "-c", STUBBORN], ready=lambda: "ready" in out.getvalue(), ready_timeout=20)
+    )
     t0 = time.monotonic()
     sup.stop_all()
     assert p.poll() is not None and time.monotonic() - t0 < 10
@@ -72,8 +75,14 @@ def test_readiness_timeout_and_death_while_waiting():
 
 
 def test_plan_uses_explicit_loopback_endpoints(tmp_path):
-    plan = build_plan(data_dir=tmp_path, api_port=8123, zenoh_port=7999, robots=["planar3", "talos_left_arm"],
-                      meshcat=True, meshcat_port=7100)
+    plan = build_plan(
+        data_dir=tmp_path,
+        api_port=8123,
+        zenoh_port=7999,
+        robots=["planar3", "talos_left_arm"],
+        meshcat=True,
+        meshcat_port=7100,
+    )
     names = [s.name for s in plan]
     assert names == ["router", "service", "sim planar3", "sim talos_left_arm", "api"]
     text = [" ".join(s.argv) for s in plan]
@@ -82,15 +91,23 @@ def test_plan_uses_explicit_loopback_endpoints(tmp_path):
     assert "--meshcat-port 7100" in text[1] and "--meshcat-host 127.0.0.1" in text[1]
     assert "--host 127.0.0.1 --port 8123" in text[4]
     assert "--robot planar3 --id planar3" in text[2]
-    off = build_plan(data_dir=tmp_path, api_port=8123, zenoh_port=7999, robots=["planar3"], meshcat=False,
-                     meshcat_port=7100)
+    off = build_plan(
+        data_dir=tmp_path, api_port=8123, zenoh_port=7999, robots=["planar3"], meshcat=False, meshcat_port=7100
+    )
     assert "--no-meshcat" in off[1].argv
     # every child takes its zenoh identity from the data dir; the router its users and ACL
     assert all(f"--data-dir {tmp_path}" in t for t in text)
     assert "--open" not in text[0] and "--zenoh-user" not in " ".join(text)
     # the benchmarks' comparison only: an open router
-    opened = build_plan(data_dir=tmp_path, api_port=8123, zenoh_port=7999, robots=["planar3"], meshcat=False,
-                        meshcat_port=7100, open_fabric=True)
+    opened = build_plan(
+        data_dir=tmp_path,
+        api_port=8123,
+        zenoh_port=7999,
+        robots=["planar3"],
+        meshcat=False,
+        meshcat_port=7100,
+        open_fabric=True,
+    )
     assert opened[0].argv[-1] == "--open" and all("--open" not in s.argv for s in opened[1:])
 
 
@@ -120,8 +137,9 @@ def test_a_port_left_in_time_wait_is_free(tmp_path):
 
 
 def run_up(*args, timeout=60):
-    return subprocess.run([PY, "-m", "server.cli", "up", *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=timeout)
+    return subprocess.run(
+        [PY, "-m", "server.cli", "up", *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+    )
 
 
 def test_up_refuses_unknown_robots():
@@ -174,9 +192,14 @@ def _gone(pid: int) -> bool:
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux only")
 @pytest.mark.parametrize("script", [SUPERVISOR_PARENT, STACK_PARENT], ids=["supervisor", "test-stack"])
 def test_children_die_when_their_parent_is_sigkilled(script, tmp_path):
-    parent = subprocess.Popen([PY, "-c", script, SLEEPER, str(tmp_path / "child.log")], cwd=ROOT,
-                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                              env={**os.environ, "PYTHONPATH": str(ROOT)})
+    parent = subprocess.Popen(
+        [PY, "-c", script, SLEEPER, str(tmp_path / "child.log")],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
     child = None
     try:
         line = parent.stdout.readline()
@@ -204,13 +227,12 @@ def test_die_with_parent_is_a_preexec_fn_or_none():
     if sys.platform.startswith("linux"):
         assert callable(fn)
     # Usable as given (None or a function), and the child runs normally.
-    out = subprocess.run([PY, "-c", "print('ok')"], preexec_fn=fn, capture_output=True, text=True,
-                         timeout=30)
+    out = subprocess.run([PY, "-c", "print('ok')"], preexec_fn=fn, capture_output=True, text=True, timeout=30)
     assert out.returncode == 0 and out.stdout.strip() == "ok"
 
 
-
 # -- the shared test helpers (tests/support/stack.py) without a stack ---------------------------
+
 
 def test_wait_until_retries_errors_but_not_a_dead_child():
     from tests.support.stack import ChildExited, wait_until
@@ -285,9 +307,11 @@ def test_get_json(tmp_path):
 
 # -- healing: a crashed child is restarted, one failing at start stops the stack ----------------
 
-CRASH_ONCE = ("import os, sys, time\nflag = sys.argv[1]\nprint('up', flush=True)\n"
-              "if not os.path.exists(flag):\n    open(flag, 'w').close()\n    os._exit(9)\n"
-              "while True: time.sleep(0.05)")
+CRASH_ONCE = (
+    "import os, sys, time\nflag = sys.argv[1]\nprint('up', flush=True)\n"
+    "if not os.path.exists(flag):\n    open(flag, 'w').close()\n    os._exit(9)\n"
+    "while True: time.sleep(0.05)"
+)
 
 
 def test_a_crashed_child_is_restarted_and_the_status_file_says_so(tmp_path):

@@ -27,8 +27,9 @@ class FakeStore:
             self.fail = False
             raise OSError("disk full")
 
-    def add_step(self, session_id, kind, weights_before, weights_after, started_at, finished_at, summary,
-                 **session_fields):  # fmt: skip
+    def add_step(
+        self, session_id, kind, weights_before, weights_after, started_at, finished_at, summary, **session_fields
+    ):
         self._write()
         step_id = len(self.steps) + 1
         self.steps[step_id] = {"kind": kind, "before": weights_before, "after": weights_after, "undone": False}

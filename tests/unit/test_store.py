@@ -14,9 +14,19 @@ from server.store import SessionRow, Store
 
 def _row(sid: str = "s-1") -> SessionRow:
     now = time.time()
-    return SessionRow(id=sid, robot_id="r1", model="planar3", params={}, token_hash="h", created_at=now,
-                      updated_at=now, coached_weights=[[0.0]], pattern="coached", behaviour_id=None,
-                      calibration=None)
+    return SessionRow(
+        id=sid,
+        robot_id="r1",
+        model="planar3",
+        params={},
+        token_hash="h",
+        created_at=now,
+        updated_at=now,
+        coached_weights=[[0.0]],
+        pattern="coached",
+        behaviour_id=None,
+        calibration=None,
+    )
 
 
 def test_add_step_returns_the_id_and_updates_the_session_atomically(backend):
@@ -24,8 +34,18 @@ def test_add_step_returns_the_id_and_updates_the_session_atomically(backend):
     try:
         store.save_session(_row())
         a = store.add_step("s-1", "coaching", [[0.0]], [[1.0]], 1.0, 2.0, {"n": 1}, coached_weights=[[1.0]])
-        b = store.add_step("s-1", "load", [[1.0]], [[2.0]], 3.0, 3.0, {"behaviour_id": "b-1"},
-                           coached_weights=[[2.0]], pattern="coached", behaviour_id="b-1")
+        b = store.add_step(
+            "s-1",
+            "load",
+            [[1.0]],
+            [[2.0]],
+            3.0,
+            3.0,
+            {"behaviour_id": "b-1"},
+            coached_weights=[[2.0]],
+            pattern="coached",
+            behaviour_id="b-1",
+        )
         assert b > a
         assert [s.id for s in store.steps("s-1")] == [a, b]
         row = store.sessions()[0]
@@ -67,6 +87,7 @@ def test_orphan_steps_of_an_older_database_are_removed(backend):
 
 # --- damage, check, backup, restore (docs/store.md) ----------------------------------------------
 
+
 def _filled(tmp_path, steps: int = 60, behaviours: int = 30):
     """A closed database with one session, ``steps`` steps and ``behaviours`` behaviours."""
     from server.store import BehaviourRow
@@ -77,8 +98,19 @@ def _filled(tmp_path, steps: int = 60, behaviours: int = 30):
     for i in range(steps):
         store.add_step("s-1", "coaching", w, w, 1.0, 2.0, {"n": i})
     for i in range(behaviours):
-        store.add_behaviour(BehaviourRow(id=f"b-{i}", name=f"b{i}", robot_model="planar3", n_joints=3, n_kernels=25,
-                                         weights=w, parameters={}, provenance={}, created_at=float(i)))
+        store.add_behaviour(
+            BehaviourRow(
+                id=f"b-{i}",
+                name=f"b{i}",
+                robot_model="planar3",
+                n_joints=3,
+                n_kernels=25,
+                weights=w,
+                parameters={},
+                provenance={},
+                created_at=float(i),
+            )
+        )
     path = store.path
     store.close()
     return path

@@ -17,16 +17,32 @@ from server.store.integrity import StoreDamaged
 from server.store.location import StoreUnavailable, parse, redact
 from server.store.migrations import MIGRATIONS, SCHEMA_VERSION, Migration, SchemaTooNew
 
-EXTRA = Migration(2, "a test table", sqlite=("CREATE TABLE extra (x INTEGER)",),
-                  postgresql=("CREATE TABLE extra (x INTEGER)",))  # fmt: skip
-FAILING = Migration(2, "fails half-way", sqlite=("CREATE TABLE extra (x INTEGER)", "INSERT INTO no_such_table VALUES (1)"),
-                    postgresql=("CREATE TABLE extra (x INTEGER)", "INSERT INTO no_such_table VALUES (1)"))  # fmt: skip
+EXTRA = Migration(
+    2, "a test table", sqlite=("CREATE TABLE extra (x INTEGER)",), postgresql=("CREATE TABLE extra (x INTEGER)",)
+)
+FAILING = Migration(
+    2,
+    "fails half-way",
+    sqlite=("CREATE TABLE extra (x INTEGER)", "INSERT INTO no_such_table VALUES (1)"),
+    postgresql=("CREATE TABLE extra (x INTEGER)", "INSERT INTO no_such_table VALUES (1)"),
+)
 
 
 def _row(sid: str = "s-1", **kw) -> SessionRow:
     now = time.time()
-    fields = dict(id=sid, robot_id="r1", model="planar3", params={"n_kernels": 25}, token_hash="h", created_at=now,
-                  updated_at=now, coached_weights=[[0.0]], pattern="coached", behaviour_id=None, calibration=None)
+    fields = dict(
+        id=sid,
+        robot_id="r1",
+        model="planar3",
+        params={"n_kernels": 25},
+        token_hash="h",
+        created_at=now,
+        updated_at=now,
+        coached_weights=[[0.0]],
+        pattern="coached",
+        behaviour_id=None,
+        calibration=None,
+    )
     fields.update(kw)
     return SessionRow(**fields)
 
@@ -50,6 +66,7 @@ def _no_store_from_the_environment(monkeypatch):
 
 # --- the same interface and behaviour on both ------------------------------------------------
 
+
 def test_both_backends_are_one_interface_at_the_current_schema(backend):
     store = backend.open()
     assert isinstance(store, StoreInterface) and store.backend == backend.name
@@ -62,8 +79,17 @@ def test_undo_redo_and_the_redo_stack_survive_a_reopen(backend):
     store.save_session(_row())
     a = store.add_step("s-1", "coaching", [[0.0]], [[1.0]], 1.0, 2.0, {"n": 1}, coached_weights=[[1.0]])
     b = store.add_step("s-1", "coaching", [[1.0]], [[2.0]], 3.0, 4.0, {"n": 2}, coached_weights=[[2.0]])
-    c = store.add_step("s-1", "load", [[2.0]], [[3.0]], 5.0, 5.0, {"previous_behaviour_id": None},
-                       coached_weights=[[3.0]], behaviour_id="b-1")
+    c = store.add_step(
+        "s-1",
+        "load",
+        [[2.0]],
+        [[3.0]],
+        5.0,
+        5.0,
+        {"previous_behaviour_id": None},
+        coached_weights=[[3.0]],
+        behaviour_id="b-1",
+    )
     store.undo_step(c, "s-1", [[2.0]], behaviour_id=None)
     store.undo_step(b, "s-1", [[1.0]])
     assert [st.id for st in store.steps("s-1")] == [a]
@@ -80,7 +106,12 @@ def test_undo_redo_and_the_redo_stack_survive_a_reopen(backend):
     assert d > c and store.redo_stack("s-1") == []  # a new step discards the undone ones for redo
     step = store.steps("s-1")[-1]
     assert (step.kind, step.weights_before, step.weights_after, step.started_at, step.finished_at) == (
-        "coaching", [[2.0]], [[4.0]], 6.0, 7.0)
+        "coaching",
+        [[2.0]],
+        [[4.0]],
+        6.0,
+        7.0,
+    )
 
 
 def test_sessions_are_replaced_updated_and_read_back_exactly(backend):
@@ -89,8 +120,9 @@ def test_sessions_are_replaced_updated_and_read_back_exactly(backend):
     first = _row(coached_weights=weights)
     store.save_session(first)
     store.save_session(_row("s-2"))
-    store.save_session(_row(robot_id="r9", calibration={"rotation": [[1, 0], [0, 1]], "rms_m": 0.001},
-                            created_at=first.created_at))  # the same id again: replaced, not added
+    store.save_session(
+        _row(robot_id="r9", calibration={"rotation": [[1, 0], [0, 1]], "rms_m": 0.001}, created_at=first.created_at)
+    )  # the same id again: replaced, not added
     rows = {r.id: r for r in store.sessions()}
     assert sorted(rows) == ["s-1", "s-2"] and rows["s-1"].robot_id == "r9"
     assert rows["s-1"].calibration == {"rotation": [[1, 0], [0, 1]], "rms_m": 0.001}
@@ -112,9 +144,19 @@ def test_behaviours_round_trip(backend):
     store = backend.open()
     w = [[0.01 * i for i in range(5)] for _ in range(3)]
     for i, name in enumerate(["second", "first"]):
-        store.add_behaviour(BehaviourRow(id=f"b-{i}", name=name, robot_model="planar3", n_joints=3, n_kernels=5,
-                                         weights=w, parameters={"alpha": 8.0}, created_at=10.0 - i,
-                                         provenance={"session_id": "s-1", "steps": [1, 2]}))  # fmt: skip
+        store.add_behaviour(
+            BehaviourRow(
+                id=f"b-{i}",
+                name=name,
+                robot_model="planar3",
+                n_joints=3,
+                n_kernels=5,
+                weights=w,
+                parameters={"alpha": 8.0},
+                created_at=10.0 - i,
+                provenance={"session_id": "s-1", "steps": [1, 2]},
+            )
+        )
     with pytest.raises(Exception):  # the id is the primary key
         store.add_behaviour(store.behaviour("b-0"))
     assert [b.name for b in store.behaviours()] == ["first", "second"]  # oldest first
@@ -126,8 +168,10 @@ def test_behaviours_round_trip(backend):
 def _refuse_pattern(backend, pattern: str) -> None:
     """A database-side refusal of one session update (the second statement of a transaction)."""
     if backend.name == "sqlite":
-        backend.sql(f"CREATE TRIGGER refuse BEFORE UPDATE ON sessions WHEN NEW.pattern = '{pattern}'"
-                    " BEGIN SELECT RAISE(ABORT, 'refused by the test'); END")  # fmt: skip
+        backend.sql(
+            f"CREATE TRIGGER refuse BEFORE UPDATE ON sessions WHEN NEW.pattern = '{pattern}'"
+            " BEGIN SELECT RAISE(ABORT, 'refused by the test'); END"
+        )
     else:
         backend.sql(f"ALTER TABLE sessions ADD CONSTRAINT refuse CHECK (pattern <> '{pattern}')")
 
@@ -149,6 +193,7 @@ def test_a_transaction_the_database_refuses_half_way_writes_nothing(backend):
 
 # --- migrations ------------------------------------------------------------------------------
 
+
 def test_a_new_migration_is_applied_once_at_open_and_an_older_dmp_coach_refuses_the_result(backend):
     store = backend.open()
     store.save_session(_row())
@@ -160,7 +205,9 @@ def test_a_new_migration_is_applied_once_at_open_and_an_older_dmp_coach_refuses_
     backend.open(migrations=MIGRATIONS + (EXTRA,)).close()  # not applied twice (CREATE TABLE would fail)
     with pytest.raises(SchemaTooNew, match="schema version 2, newer than this dmp-coach knows"):
         backend.open()
-    result = _check("check", "--data-dir", str(backend.data_dir), *(["--store", backend.store] if backend.store else []))
+    result = _check(
+        "check", "--data-dir", str(backend.data_dir), *(["--store", backend.store] if backend.store else [])
+    )
     assert result.exit_code == 1 and "newer than this dmp-coach" in result.output
 
 
@@ -209,10 +256,12 @@ def _snapshot(path) -> dict:
     db = sqlite3.connect(path)
     try:
         tables = [r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name")]
-        return {"schema": db.execute("SELECT type, name, sql FROM sqlite_master ORDER BY name").fetchall(),
-                "cookie": db.execute("PRAGMA schema_version").fetchone()[0],
-                "user_version": db.execute("PRAGMA user_version").fetchone()[0],
-                "rows": {t: db.execute(f"SELECT * FROM {t} ORDER BY 1").fetchall() for t in tables}}  # fmt: skip
+        return {
+            "schema": db.execute("SELECT type, name, sql FROM sqlite_master ORDER BY name").fetchall(),
+            "cookie": db.execute("PRAGMA schema_version").fetchone()[0],
+            "user_version": db.execute("PRAGMA user_version").fetchone()[0],
+            "rows": {t: db.execute(f"SELECT * FROM {t} ORDER BY 1").fetchall() for t in tables},
+        }
     finally:
         db.close()
 
@@ -235,10 +284,13 @@ def test_a_sqlite_database_made_before_migrations_opens_unchanged(tmp_path):
     # older still: version 1 before its demonstrations table, which the code then added at open
     sqlite3.connect(path, isolation_level=None).execute("DROP TABLE demonstrations").connection.close()
     Store(tmp_path).close()
-    assert _snapshot(path)["rows"]["demonstrations"] == [] and _snapshot(path)["rows"]["meta"] == [("schema_version", "1")]
+    assert _snapshot(path)["rows"]["demonstrations"] == [] and _snapshot(path)["rows"]["meta"] == [
+        ("schema_version", "1")
+    ]
 
 
 # --- choosing the store ----------------------------------------------------------------------
+
 
 def _free_port() -> int:
     with socket.socket() as s:
@@ -276,8 +328,12 @@ def test_up_hands_the_store_to_the_service_in_its_environment(tmp_path):
     from server.stack.commands import build_plan
 
     url = "postgresql://coach:sekret@db/dmp"
-    plan = {s.name: s for s in build_plan(data_dir=tmp_path, api_port=1, zenoh_port=2, robots=["planar3"],
-                                          meshcat=False, meshcat_port=3, store=url)}  # fmt: skip
+    plan = {
+        s.name: s
+        for s in build_plan(
+            data_dir=tmp_path, api_port=1, zenoh_port=2, robots=["planar3"], meshcat=False, meshcat_port=3, store=url
+        )
+    }
     assert plan["service"].env["DMP_COACH_STORE"] == url
     assert all("sekret" not in " ".join(s.argv) for s in plan.values())
     default = build_plan(data_dir=tmp_path, api_port=1, zenoh_port=2, robots=["planar3"], meshcat=False, meshcat_port=3)
@@ -293,6 +349,7 @@ def test_backup_and_restore_send_a_postgresql_store_to_pg_dump(tmp_path):
 
 
 # --- PostgreSQL's own ------------------------------------------------------------------------
+
 
 @pytest.fixture
 def pg_url(postgres_server):
@@ -423,8 +480,9 @@ def test_a_postgresql_database_of_another_program_is_refused(pg_url):
     with pytest.raises(StoreDamaged, match="no meta table"):
         PostgresStore(pg_url)
     with psycopg.connect(pg_url, autocommit=True) as conn:  # refused before anything was created
-        tables = {r[0] for r in conn.execute("SELECT table_name FROM information_schema.tables"
-                                             " WHERE table_schema = 'public'")}  # fmt: skip
+        tables = {
+            r[0] for r in conn.execute("SELECT table_name FROM information_schema.tables WHERE table_schema = 'public'")
+        }
     assert tables == {"sessions"}
 
 
@@ -445,8 +503,10 @@ def test_two_stores_in_one_database_each_in_its_own_schema(pg_url):
         b.save_session(_row("s-b"))
         assert [r.id for r in a.sessions()] == ["s-a"] and [r.id for r in b.sessions()] == ["s-b"]
         with psycopg.connect(pg_url, autocommit=True) as conn:
-            schemas = {r[0] for r in conn.execute("SELECT table_schema FROM information_schema.tables"
-                                                  " WHERE table_name = 'steps'")}  # fmt: skip
+            schemas = {
+                r[0]
+                for r in conn.execute("SELECT table_schema FROM information_schema.tables WHERE table_name = 'steps'")
+            }
         assert schemas == {"coach_a", "coach_b"}
     finally:
         a.close()
@@ -464,14 +524,22 @@ def test_a_pg_dump_of_a_running_store_restores_into_one_that_checks_ok_and_goes_
     store.save_session(_row())
     ids = [store.add_step("s-1", "coaching", [[0.0]], [[float(i)]], 1.0, 2.0, {"i": i}) for i in range(3)]
     dump = tmp_path / "dmp-coach.dump"
-    subprocess.run([str(postgres_server.bin / "pg_dump"), "--format=custom", f"--file={dump}", pg_url],
-                   check=True, capture_output=True, timeout=120)  # fmt: skip
+    subprocess.run(
+        [str(postgres_server.bin / "pg_dump"), "--format=custom", f"--file={dump}", pg_url],
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
     store.close()
     restored = postgres_server.database()
     try:
         url = postgres_server.url(restored)
-        subprocess.run([str(postgres_server.bin / "pg_restore"), "--no-owner", f"--dbname={url}", str(dump)],
-                       check=True, capture_output=True, timeout=120)  # fmt: skip
+        subprocess.run(
+            [str(postgres_server.bin / "pg_restore"), "--no-owner", f"--dbname={url}", str(dump)],
+            check=True,
+            capture_output=True,
+            timeout=120,
+        )
         ok = _check("check", "--store", url)
         assert ok.exit_code == 0 and "1 session(s), 3 step(s)" in ok.output, ok.output
         again = PostgresStore(url)

@@ -61,14 +61,29 @@ def test_updates_with_paths_and_marker_do_not_raise(planar):
         q = np.zeros(3)
         for k in range(40):
             q = q + 0.01
-            assert viewer.update(q, original_path=path, current_path=path + [0.0, 0.01 * k, 0.0],
-                                 origin=[1.8, -0.6, 0.0], direction=[0.0, 1.0, 0.0], r_m=0.35)
+            assert viewer.update(
+                q,
+                original_path=path,
+                current_path=path + [0.0, 0.01 * k, 0.0],
+                origin=[1.8, -0.6, 0.0],
+                direction=[0.0, 1.0, 0.0],
+                r_m=0.35,
+            )
         # Gesture gone -> hidden; 2-D inputs, None paths keep the last ones.
         assert viewer.update(q, origin=None, direction=None, r_m=None)
         assert viewer.update(q, original_path=path[:, :2], origin=[1.8, -0.6], direction=[0, 1], r_m=0.35)
         # Garbage never raises.
-        assert viewer.update([float("nan")] * 3, original_path=[[1, 2]], current_path="x",
-                             origin=[np.inf, 0, 0], direction=[0, 0, 0], r_m=-1) is not None
+        assert (
+            viewer.update(
+                [float("nan")] * 3,
+                original_path=[[1, 2]],
+                current_path="x",
+                origin=[np.inf, 0, 0],
+                direction=[0, 0, 0],
+                r_m=-1,
+            )
+            is not None
+        )
         assert viewer.update(np.zeros(5)) is not None
         assert viewer.update("junk", origin="o", direction={}, r_m="r") is not None
         scene = viewer._vis.static_html()
@@ -94,8 +109,13 @@ def test_update_after_the_server_died_does_not_raise_or_hang(planar):
 def test_talos_meshes_load():
     robot = load_robot("talos_left_arm")
     with SessionViewer(robot) as viewer:
-        assert viewer.update(np.zeros(7), original_path=circle(r=0.1, c=(0.3, 0.4)),
-                             origin=[0.3, 0.4, 0.9], direction=[0, 0, 1], r_m=0.15)
+        assert viewer.update(
+            np.zeros(7),
+            original_path=circle(r=0.1, c=(0.3, 0.4)),
+            origin=[0.3, 0.4, 0.9],
+            direction=[0, 0, 1],
+            r_m=0.15,
+        )
         assert all(c.laddr.ip == "127.0.0.1" for c in listening(viewer._proc.pid))
 
 
@@ -110,8 +130,9 @@ def test_a_server_that_hangs_before_printing_times_out():
         start_meshcat_server(command=[PY, "-c", "import time; time.sleep(600)"], timeout=0.5)
     # Half an answer, then silence, is the same.
     with pytest.raises(RuntimeError, match="in time"):
-        start_meshcat_server(command=[PY, "-c", "import time; print('zmq_url=tcp://x:1', flush=True); "
-                                      "time.sleep(600)"], timeout=0.5)
+        start_meshcat_server(
+            command=[PY, "-c", "import time; print('zmq_url=tcp://x:1', flush=True); time.sleep(600)"], timeout=0.5
+        )
 
 
 def test_read_startup_lines_reports_errors_and_early_exits():
@@ -125,8 +146,10 @@ def test_read_startup_lines_reports_errors_and_early_exits():
 
 
 def test_read_startup_lines_returns_the_urls_and_leaves_the_child_running():
-    script = ("import sys, time\nsys.stdout.write('noise\\nzmq_url=tcp://127.0.0.1:1\\n'); sys.stdout.flush()\n"
-              "time.sleep(0.2)\nprint('web_url=http://127.0.0.1:2/static/', flush=True)\ntime.sleep(600)")
+    script = (
+        "import sys, time\nsys.stdout.write('noise\\nzmq_url=tcp://127.0.0.1:1\\n'); sys.stdout.flush()\n"
+        "time.sleep(0.2)\nprint('web_url=http://127.0.0.1:2/static/', flush=True)\ntime.sleep(600)"
+    )
     proc = subprocess.Popen([PY, "-c", script], stdout=subprocess.PIPE)
     try:
         urls = read_startup_lines(proc, ("zmq_url", "web_url"), time.monotonic() + 60)

@@ -8,6 +8,7 @@ from fastapi import Depends, Path, Request
 
 from server.api.auth import bearer_token
 from server.api.gateway import Gateway
+
 # no pattern here: the service checks ids, so a malformed id is an unknown one (404), as on
 # the WebSocket, not a 422
 SessionId = Annotated[str, Path(description="session id")]

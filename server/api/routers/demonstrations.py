@@ -94,16 +94,22 @@ def _read_file(data: bytes, filename: str, robot: dict, frequency_hz, joints) ->
 
     ext = os.path.splitext(filename or "")[1].lower()
     if ext not in _FILE_TYPES:
-        raise HTTPException(422, f"file {filename!r}: use a .csv (time, q1 ... qn per line) or an .npz "
-                                 f"(arrays time, positions) file")  # fmt: skip
+        raise HTTPException(
+            422, f"file {filename!r}: use a .csv (time, q1 ... qn per line) or an .npz (arrays time, positions) file"
+        )
     with tempfile.TemporaryDirectory(prefix="dmp-coach-upload-") as tmp:
         path = os.path.join(tmp, f"upload{ext}")
         with open(path, "wb") as f:
             f.write(data)
         names = list(robot["joint_names"])
         try:
-            demo = load_demonstration(path, int(robot["n_joints"]), frequency_hz, joint_names=names,
-                                      active=[names.index(j) for j in joints if j in names] if joints else None)
+            demo = load_demonstration(
+                path,
+                int(robot["n_joints"]),
+                frequency_hz,
+                joint_names=names,
+                active=[names.index(j) for j in joints if j in names] if joints else None,
+            )
         except DemonstrationError as exc:
             raise HTTPException(422, str(exc).replace(path, filename)) from None
     return demo.time, demo.positions
@@ -140,14 +146,33 @@ async def _upload_body(request: Request, rid: str, gw) -> tuple[dict, int]:
     return body, k
 
 
-_UPLOAD_DOC = {"requestBody": {"required": True, "content": {
-    "multipart/form-data": {"schema": {"type": "object", "required": ["file"], "properties": {
-        "file": {"type": "string", "format": "binary", "description": "CSV (time, q1 ... qn) or NPZ (time, positions)"},
-        "frequency_hz": {"type": "number", "description": "if known; otherwise extracted"},
-        "joints": {"type": "string", "description": "comma-separated names of the joints that take part"},
-        "name": {"type": "string"}}}},
-    "application/json": {"schema": DemonstrationUpload.model_json_schema()},
-}}}  # fmt: skip
+_UPLOAD_DOC = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {
+                        "file": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "CSV (time, q1 ... qn) or NPZ (time, positions)",
+                        },
+                        "frequency_hz": {"type": "number", "description": "if known; otherwise extracted"},
+                        "joints": {
+                            "type": "string",
+                            "description": "comma-separated names of the joints that take part",
+                        },
+                        "name": {"type": "string"},
+                    },
+                }
+            },
+            "application/json": {"schema": DemonstrationUpload.model_json_schema()},
+        },
+    }
+}
 
 
 @router.post("/{rid}/demonstrations", status_code=201, response_model=DemonstrationOut, openapi_extra=_UPLOAD_DOC)
@@ -162,8 +187,11 @@ async def upload_demonstration(rid: str, request: Request, gw: GatewayDep):
 async def record_demonstration(rid: str, body: DemonstrationRecord, gw: GatewayDep):
     """Record the live robot's joint states for ``duration_s`` (2-120 s; move the arm by hand, or
     let a simulated robot replay), then store them as a demonstration. Answers when done."""
-    return await gw.result("demonstration.record", {"robot_id": rid, "body": body.model_dump(exclude_none=True)},
-                           timeout=body.duration_s + 60.0)  # fmt: skip
+    return await gw.result(
+        "demonstration.record",
+        {"robot_id": rid, "body": body.model_dump(exclude_none=True)},
+        timeout=body.duration_s + 60.0,
+    )
 
 
 @router.get("/{rid}/demonstrations", response_model=list[DemonstrationOut])

@@ -70,7 +70,8 @@ async def _download(gw: Gateway, op: str, sid: str) -> StreamingResponse:
             yield piece
 
     return StreamingResponse(
-        body(), media_type="application/octet-stream",
+        body(),
+        media_type="application/octet-stream",
         headers={"Content-Disposition": f'attachment; filename="{sid}.mcap"', "Content-Length": str(size)},
     )
 
@@ -79,8 +80,11 @@ def _mcap(description: str) -> dict:
     return {200: {"content": {"application/octet-stream": {}}, "description": description}}
 
 
-@router.get("/api/sessions/{sid}/recording.mcap", response_class=StreamingResponse,
-            responses=_mcap("the session's recording so far, one MCAP file"))
+@router.get(
+    "/api/sessions/{sid}/recording.mcap",
+    response_class=StreamingResponse,
+    responses=_mcap("the session's recording so far, one MCAP file"),
+)
 async def download_recording(sid: SessionId, gw: GatewayDep):
     """The session's recording (MCAP: states, commands, telemetry, gestures, events), as kept now."""
     return await _download(gw, "recording.get", sid)
@@ -93,8 +97,11 @@ async def list_kept_recordings(gw: GatewayDep):
     return await gw.result("kept_recording.list")
 
 
-@router.get("/api/recordings/{sid}/recording.mcap", response_class=StreamingResponse,
-            responses=_mcap("the session's kept recording, one MCAP file"))
+@router.get(
+    "/api/recordings/{sid}/recording.mcap",
+    response_class=StreamingResponse,
+    responses=_mcap("the session's kept recording, one MCAP file"),
+)
 async def download_kept_recording(sid: SessionId, gw: GatewayDep):
     """A session's kept recording, one MCAP file (several service runs joined); 404 when none is
     kept, 409 when its file is damaged."""

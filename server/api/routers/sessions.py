@@ -56,8 +56,12 @@ async def delete_session(sid: SessionId, gw: GatewayDep, token: TokenDep):
 
 
 @router.post("/{sid}/coaching/{action}")
-async def coaching(sid: SessionId, gw: GatewayDep, token: TokenDep,
-                   action: Literal["start", "pause", "stop"] = Path(description="start, pause or stop")):
+async def coaching(
+    sid: SessionId,
+    gw: GatewayDep,
+    token: TokenDep,
+    action: Literal["start", "pause", "stop"] = Path(description="start, pause or stop"),
+):
     """Start, pause (learning suspended, the step goes on) or stop (the step is recorded)."""
     return await gw.result(f"coaching.{action}", {"session_id": sid}, token)
 

@@ -145,8 +145,14 @@ async def session_socket(ws: WebSocket, sid: str):
                 continue
             if forwarder is None:
                 counters.gestures["ws", "refused"] += 1
-                await box.answer(error_frame(401, "watchers cannot send gestures: open the socket with the "
-                                                  "coach token", refused=1, seq=msg.gesture.seq))
+                await box.answer(
+                    error_frame(
+                        401,
+                        "watchers cannot send gestures: open the socket with the coach token",
+                        refused=1,
+                        seq=msg.gesture.seq,
+                    )
+                )
                 continue
             forwarder.offer(msg.gesture.model_dump(mode="json"), msg.gesture.seq)
 
