@@ -48,6 +48,7 @@ CAMERA_ARGS = CHROMIUM_ARGS + [
     "--use-fake-ui-for-media-stream",
 ]
 POSE_TIMEOUT_MS = 300_000  # first frame: wasm compile + model load on a software GPU, loaded machine
+LATENCY_WAIT_MS = 20_000  # the latency figure is printed when it comes, never asserted
 UI_TIMEOUT_MS = 180_000  # the page answering at all: a loaded machine starves it for a minute or more
 DOCS_IMAGE = ROOT / "docs" / "img" / "body-coaching.png"  # docs/img: the committed images (.gitignore)
 HINT = re.compile(r"^Start the camera, stand facing it with both arms in view")
@@ -230,12 +231,6 @@ def test_mediapipe_finds_the_pose_and_skeleton_gestures_reach_the_session(camera
         placeholder = page.get_by_test_id("webcam-placeholder")
         expect(placeholder).to_be_visible()
         expect(placeholder).to_have_text(HINT)
-        # Every active hand the label shows, recorded as it changes: on a starved page a skeleton
-        # may outlast its lease between two slow frames, so the label is on only at moments
-        page.evaluate("""(() => { const el = document.querySelector('[data-testid=webcam-hand]');
-            window.handsShown = [];
-            new MutationObserver(() => window.handsShown.push(el.dataset.hand))
-              .observe(el, { attributes: true, attributeFilter: ['data-hand'] }); })()""")
         press(page, "webcam-start")
         # The camera's picture is live at once (the hint goes), the pose model's frames follow.
         expect(page.get_by_test_id("webcam-view")).to_have_attribute(
@@ -265,9 +260,9 @@ def test_mediapipe_finds_the_pose_and_skeleton_gestures_reach_the_session(camera
         # reported, not asserted (a loaded machine may starve the page of telemetry).
         try:
             page.wait_for_function(
-                "window.dmpCoachWebcam.stats.latencyMs.length >= 3", timeout=POSE_TIMEOUT_MS / 2, polling=100
+                "window.dmpCoachWebcam.stats.latencyMs.length >= 3", timeout=LATENCY_WAIT_MS, polling=100
             )
-        except Exception:
+        except Exception:  # a figure, not a behaviour: then none is reported
             pass
         stats = webcam_stats(page)
         lat = stats["latencyMs"]
@@ -289,12 +284,8 @@ def test_mediapipe_finds_the_pose_and_skeleton_gestures_reach_the_session(camera
         shoot(page, "10-webcam")
         # The README's picture of the panel: the photo tracked, the arms drawn, the active hand.
         expect(page.get_by_test_id("webcam-status")).to_have_attribute("data-state", "tracking", timeout=UI_TIMEOUT_MS)
-        wait_js(
-            page,
-            "window.handsShown.some((h) => h === 'left' || h === 'right')",
-            "the panel to show the active hand of the telemetry",
-            timeout=UI_TIMEOUT_MS,
-        )
+        # (The label naming the active hand is checked apart, on a page that paints:
+        # test_the_active_hand_label_follows_the_telemetry.)
         # (Without the latency line: a loaded test machine's figure is none for the README.)
         write_docs_image(
             shoot(page, "10-webcam-panel", "webcam", style="[data-testid=webcam-rate] { visibility: hidden; }")
@@ -494,3 +485,24 @@ def assert_pointer_still_coaches(page, stack, sid):
         )
     finally:
         page.mouse.up()
+
+
+def test_the_active_hand_label_follows_the_telemetry(browser, stack, coach_session):
+    """The panel names the hand the service applied (the telemetry's ``active_hand``), checked
+    with telemetry handed to the page as its socket would, and the panel's once-a-frame update
+    run at once: a page running the pose model on a software GPU paints too rarely to wait on."""
+    sid, token = coach_session
+    ctx, page = open_coach_page(browser, stack, sid, token, camera=False)
+    try:
+        for active, label in (("right", "right (pushes)"), ("left", "left (pulls)"), ("point", "pointer"), (None, "—")):
+            shown = page.evaluate(
+                "(hand) => { const last = window.dmpCoach.state.telemetry || {};"
+                " window.dmpCoach.receive({ ...last, type: 'telemetry', active_hand: hand });"
+                " window.dmpCoachWebcam.update();"
+                " const el = document.querySelector('[data-testid=webcam-hand]');"
+                " return [el.dataset.hand, el.textContent]; }",
+                active,
+            )
+            assert shown == [active or "", f"active hand: {label}"], (active, shown)
+    finally:
+        ctx.close()
