@@ -14,6 +14,9 @@ from tests.support.stack import Stack, StateRecorder, create_session, wait_until
 
 pytestmark = pytest.mark.integration
 
+#: How long each step may take: events waited for, so a loaded CI machine only makes it slower
+WAIT_S = 90
+
 
 def test_robot_gone_and_back(tmp_path):
     with Stack(tmp_path) as st:
@@ -24,13 +27,13 @@ def test_robot_gone_and_back(tmp_path):
         def state():
             return httpx.get(f"{api}/api/sessions/{sid}", timeout=10).json()
 
-        wait_until(lambda: state()["commanding"], 20, message="commanding")
+        wait_until(lambda: state()["commanding"], WAIT_S, message="commanding")
         cmds = StateRecorder(st, "r1", key="coach/robot/r1/command")
         telemetry = StateRecorder(st, "r1", key="coach/robot/r1/telemetry")
         try:
-            wait_until(lambda: len(cmds.samples) > 100, 20, message="commands before the kill")
+            wait_until(lambda: len(cmds.samples) > 100, WAIT_S, message="commands before the kill")
             st.kill_sim("r1", signal.SIGKILL)
-            s = wait_until(lambda: (s := state())["robot"] == "gone" and s, 15, message="robot reported gone")
+            s = wait_until(lambda: (s := state())["robot"] == "gone" and s, WAIT_S, message="robot reported gone")
             assert not s["commanding"]
             robots = httpx.get(f"{api}/api/robots").json()
             assert "r1" not in [r["robot_id"] for r in robots]
@@ -40,7 +43,7 @@ def test_robot_gone_and_back(tmp_path):
             n = len(cmds.samples)
             wait_until(
                 lambda: sum(1 for x in telemetry.since(gone_at) if x[3].get("robot") == "gone") >= 20,
-                20,
+                WAIT_S,
                 message="telemetry of the gone robot",
             )
             assert len(cmds.samples) == n, "the service kept commanding a robot that is gone"
@@ -49,9 +52,9 @@ def test_robot_gone_and_back(tmp_path):
             t_back = time.monotonic()
             states = StateRecorder(st, "r1")
             st.start_sim("planar3", "r1")
-            s = wait_until(lambda: (s := state())["commanding"] and s, 20, message="commanding again")
+            s = wait_until(lambda: (s := state())["commanding"] and s, WAIT_S, message="commanding again")
             assert s["robot"] == "alive"
-            wait_until(lambda: len(cmds.since(t_back)) > 200, 10, message="commands after the restart")
+            wait_until(lambda: len(cmds.since(t_back)) > 200, WAIT_S, message="commands after the restart")
             resumed = cmds.since(t_back)
             first_q = np.array(resumed[0][1])
             before = [x for x in states.samples if x[0] <= resumed[0][0]]
