@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import socket
-import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -64,17 +64,5 @@ def run_coroutine(coroutine):
         asyncio.get_running_loop()
     except RuntimeError:
         return asyncio.run(coroutine)
-    outcome: dict = {}
-
-    def run() -> None:
-        try:
-            outcome["result"] = asyncio.run(coroutine)
-        except BaseException as exc:  # re-raised in the caller's thread
-            outcome["error"] = exc
-
-    worker = threading.Thread(target=run, name="bench-loop")
-    worker.start()
-    worker.join()
-    if "error" in outcome:
-        raise outcome["error"]
-    return outcome["result"]
+    with ThreadPoolExecutor(1, thread_name_prefix="bench-loop") as worker:
+        return worker.submit(asyncio.run, coroutine).result()  # re-raises the coroutine's error here

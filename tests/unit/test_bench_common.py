@@ -1,7 +1,7 @@
 """The benchmarks' shared helpers."""
 
 import asyncio
-import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
@@ -20,20 +20,8 @@ async def _fail():
 def _run_in_a_loop_of_its_own(coroutine):
     # a thread of its own: in a suite that ran a browser test first, this thread already runs
     # Playwright's loop, and neither asyncio.run nor run_until_complete may start another here
-    outcome = {}
-
-    def run():
-        try:
-            outcome["result"] = asyncio.run(coroutine)
-        except BaseException as exc:
-            outcome["error"] = exc
-
-    caller = threading.Thread(target=run)
-    caller.start()
-    caller.join()
-    if "error" in outcome:
-        raise outcome["error"]
-    return outcome["result"]
+    with ThreadPoolExecutor(1) as caller:
+        return caller.submit(asyncio.run, coroutine).result()
 
 
 def test_run_coroutine_returns_the_result_without_a_running_loop():
