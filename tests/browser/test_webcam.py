@@ -12,13 +12,14 @@ and comes back when the camera stops; a disabled Calibrate says why in a line un
 first test writes the README's picture of the panel, ``docs/img/body-coaching.png``, when
 it is missing or ``DMP_COACH_DOCS_IMAGES=1``.
 
-Screenshots here wait up to ``POSE_TIMEOUT_MS``. MediaPipe runs on the page's main thread, on
-a software GPU here: with the load at 6-15 on the 2 cores each frame was one task of 13-15 s
-(its start one of 55 s; long tasks filled 89 % of 7 minutes), so any script Playwright runs in
-the page waits behind one, and a page screenshot took 47-83 s. Playwright's "waiting for
-fonts" step is the first such script of a screenshot (the page has no web fonts:
-``document.fonts.ready`` answers at once when it runs): that is where the former 60 s time-out
-expired.
+Screenshots that a test needs wait up to ``POSE_TIMEOUT_MS``; the others are artefacts, given
+``ARTEFACT_TIMEOUT_MS`` and left out (said on stdout) if the page paints none in that time.
+MediaPipe runs on the page's main thread, on a software GPU here: with the load at 6-15 on the
+2 cores each frame was one task of 13-15 s (its start one of 55 s; long tasks filled 89 % of 7
+minutes), so any script Playwright runs in the page waits behind one, and a page screenshot
+took 47-83 s (in one CI run more than 300 s). Playwright's "waiting for fonts" step is the
+first such script of a screenshot (the page has no web fonts: ``document.fonts.ready`` answers
+at once when it runs): that is where a screenshot's time-out expires.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from urllib.parse import urlsplit
 import numpy as np
 import pytest
 
+from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
 from playwright.sync_api import expect
 
 from tests.browser.conftest import CHROMIUM, CHROMIUM_ARGS, SCREENSHOTS, VIEWPORT, _unavailable
@@ -48,6 +50,7 @@ CAMERA_ARGS = CHROMIUM_ARGS + [
     "--use-fake-ui-for-media-stream",
 ]
 POSE_TIMEOUT_MS = 300_000  # first frame: wasm compile + model load on a software GPU, loaded machine
+ARTEFACT_TIMEOUT_MS = 60_000  # a screenshot that is only an artefact
 LATENCY_WAIT_MS = 20_000  # the latency figure is printed when it comes, never asserted
 UI_TIMEOUT_MS = 180_000  # the page answering at all: a loaded machine starves it for a minute or more
 DOCS_IMAGE = ROOT / "docs" / "img" / "body-coaching.png"  # docs/img: the committed images (.gitignore)
@@ -159,11 +162,22 @@ def open_coach_page(browser, stack, sid, token, camera: bool):
     return ctx, page
 
 
-def shoot(page, name: str, testid: str | None = None, style: str | None = None) -> bytes:
+def shoot(page, name: str, testid: str | None = None, style: str | None = None, required: bool = True) -> bytes | None:
     """artifacts/screenshots/<name>.png of the page, or of the box of the element ``testid``
     in the full page. Not an element screenshot, and the box read by a plain evaluate: those
     wait for the element through animation frames, which a starved page may not paint for
-    minutes. Animations off, a generous time-out."""
+    minutes. Animations off, a generous time-out; when not ``required`` (an artefact only), at
+    most ``ARTEFACT_TIMEOUT_MS``, and None (said on stdout) if the page painted none by then."""
+    if not required:
+        try:
+            return _shoot(page, name, testid, style, ARTEFACT_TIMEOUT_MS)
+        except PlaywrightTimeoutError:
+            print(f"\nscreenshot {name} not taken: the page painted no frame in {ARTEFACT_TIMEOUT_MS / 1000:.0f} s")
+            return None
+    return _shoot(page, name, testid, style, POSE_TIMEOUT_MS)
+
+
+def _shoot(page, name: str, testid: str | None, style: str | None, timeout_ms: float) -> bytes:
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
     clip = None
     if testid is not None:
@@ -172,17 +186,20 @@ def shoot(page, name: str, testid: str | None = None, style: str | None = None) 
             " return {x: r.x + scrollX, y: r.y + scrollY, width: r.width, height: r.height}; }",
             testid,
         )
-    png = page.screenshot(
-        full_page=clip is not None, clip=clip, animations="disabled", style=style, timeout=POSE_TIMEOUT_MS
-    )
+    png = page.screenshot(full_page=clip is not None, clip=clip, animations="disabled", style=style, timeout=timeout_ms)
     (SCREENSHOTS / f"{name}.png").write_bytes(png)
     return png
 
 
+def docs_image_wanted(path: Path = DOCS_IMAGE) -> bool:
+    """The README's picture is written when missing or asked for (``DMP_COACH_DOCS_IMAGES=1``),
+    so a test run does not rewrite a committed file."""
+    return not path.exists() or os.environ.get("DMP_COACH_DOCS_IMAGES") == "1"
+
+
 def write_docs_image(png: bytes, path: Path = DOCS_IMAGE) -> None:
-    """The README's picture: written when missing or asked for (``DMP_COACH_DOCS_IMAGES=1``),
-    so a test run does not rewrite a committed file; 256 colours keep the photo small."""
-    if path.exists() and os.environ.get("DMP_COACH_DOCS_IMAGES") != "1":
+    """The README's picture (when ``docs_image_wanted``); 256 colours keep the photo small."""
+    if not docs_image_wanted(path):
         return
     from PIL import Image
 
@@ -200,11 +217,9 @@ def press(page, testid: str):
 
 def wait_js(page, expression: str, what: str, timeout: float = POSE_TIMEOUT_MS):
     """Wait for a page condition; on time-out fail naming it, with the panel's state."""
-    from playwright.sync_api import TimeoutError as PlaywrightTimeout
-
     try:
         page.wait_for_function(expression, timeout=timeout, polling=100)  # not rAF: a busy page paints rarely
-    except PlaywrightTimeout:
+    except PlaywrightTimeoutError:
         try:
             state = page.evaluate(
                 "({status: document.querySelector('[data-testid=webcam-status]').textContent,"
@@ -281,18 +296,26 @@ def test_mediapipe_finds_the_pose_and_skeleton_gestures_reach_the_session(camera
         )
         assert page.get_by_test_id("webcam-status").get_attribute("data-state") in ("tracking", "lost")
         expect(placeholder).to_be_hidden()  # nothing over the live picture while it runs
-        shoot(page, "10-webcam")
-        # The README's picture of the panel: the photo tracked, the arms drawn, the active hand.
-        expect(page.get_by_test_id("webcam-status")).to_have_attribute("data-state", "tracking", timeout=UI_TIMEOUT_MS)
-        # (The label naming the active hand is checked apart, on a page that paints:
-        # test_the_active_hand_label_follows_the_telemetry.)
-        # (Without the latency line: a loaded test machine's figure is none for the README.)
-        write_docs_image(
-            shoot(page, "10-webcam-panel", "webcam", style="[data-testid=webcam-rate] { visibility: hidden; }")
-        )
         # Everything (page, scripts, MediaPipe's wasm and models, API, sockets) from 127.0.0.1.
         assert any("/mediapipe/pose/" in u and u.endswith(".wasm") for u in page.requests.urls)
         assert page.requests.foreign() == []
+        # The pictures come last: artefacts, not behaviours (a screenshot of a page that paints
+        # a frame every few seconds can take minutes), taken within ARTEFACT_TIMEOUT_MS unless
+        # the README's picture must be written.
+        shoot(page, "10-webcam", required=False)
+        # The README's picture of the panel: the photo tracked, the arms drawn, the active hand.
+        # (The label naming the active hand is checked apart, on a page that paints:
+        # test_the_active_hand_label_follows_the_telemetry.)
+        # (Without the latency line: a loaded test machine's figure is none for the README.)
+        if docs_image_wanted():
+            expect(page.get_by_test_id("webcam-status")).to_have_attribute(
+                "data-state", "tracking", timeout=UI_TIMEOUT_MS
+            )
+            write_docs_image(
+                shoot(page, "10-webcam-panel", "webcam", style="[data-testid=webcam-rate] { visibility: hidden; }")
+            )
+        else:
+            shoot(page, "10-webcam-panel", "webcam", required=False)
     finally:
         ctx.close()
 
