@@ -27,8 +27,9 @@ token, docs/security.md), is at most ``MAX_COMMAND_BYTES`` long, valid JSON of t
 ``CommandPayload`` schema (no unknown field), with ``n_joints`` finite values (at most
 ``MAX_ABS``) in ``q`` and ``qd``; its ``q`` is clamped to the position limits and its ``qd`` to
 the velocity limits. Anything else is dropped, counted per robot and reason (``size``,
-``schema``, ``non_finite``, ``n_joints``, ``error``, ``source``; ``stats()``) and logged at a
-limited rate. States are published with the publisher's ``source_info``. Whatever
+``schema``, ``non_finite``, ``n_joints``, ``error``, ``source``, ``fence``: a command of a
+service whose ownership of the session has ended, ``CommandFence``; ``stats()``) and logged at
+a limited rate. States are published with the publisher's ``source_info``. Whatever
 arrives, the state stays finite and inside the limits: the initial position, every accepted
 command, the gain and the velocity limits are finite (checked once, on receipt or at
 construction), so the control tick itself needs no check.
@@ -80,6 +81,7 @@ from server.wire.robot_io import (  # noqa: F401
     DROP_REASONS,
     FALLBACK_VELOCITY_LIMIT,
     MAX_COMMAND_BYTES,
+    CommandFence,
     CommandRejected,
     effective_velocity_limits,
     encode_state,
@@ -247,6 +249,8 @@ class RobotSimulator:
         self.superseded = np.zeros(m, dtype=np.int64)
         self._stats_logged_at = self.t0
         self._drops = [dict.fromkeys(DROP_REASONS, 0) for _ in range(m)]
+        #: per robot, the highest fencing number its commands carried (docs/fleet.md)
+        self.fences = [CommandFence() for _ in range(m)]
         self.publish_errors = 0
         self._drop_log_at = -np.inf
         self._drop_log_pending = 0
@@ -285,12 +289,15 @@ class RobotSimulator:
     def on_command(self, data, i: int = 0, now: float | None = None) -> bool:
         """Validate one raw command for robot ``i``; keep it as its latest if valid. Never raises."""
         try:
-            q, qd, seq = parse_command(data, self.n_joints)
+            q, qd, seq, fence = parse_command(data, self.n_joints)
         except CommandRejected as exc:
             self._drop(i, exc.reason, exc)
             return False
         except Exception as exc:  # anything unexpected from a hostile payload
             self._drop(i, "error", exc)
+            return False
+        if not self.fences[i].admit(fence):  # from a service whose ownership has ended
+            self._drop(i, "fence", ProtocolError(f"fence {fence} is older than {self.fences[i].highest}"))
             return False
         try:
             self._q_raw[i] = q  # clamped to the limits in ``step``, all robots at once
@@ -431,6 +438,7 @@ class RobotSimulator:
                 "holding": bool(self.holding[i]),
                 "commands_per_tick": dict(zip(PER_TICK_COLUMNS, map(int, self.commands_per_tick[i]))),
                 "superseded": int(self.superseded[i]),
+                "fence": self.fences[i].highest,
             }
         loop = self.loop.stats()
         return {

@@ -7,9 +7,10 @@ the event loop with ``loop.call_soon_threadsafe``. Zenoh callbacks must not call
 API, and these do not. So any number of requests wait concurrently, each only for its own
 round trip.
 
-An answer counts only if it comes from a running instance of the service (its zenoh id holds
-a ``coach/alive/service/<sid>/<zid>`` token, which only the service identity may declare);
-any other answer is dropped and counted (``foreign_replies``), docs/security.md.
+Where a query goes follows the operation's ``route`` (``server.wire.operations``,
+docs/fleet.md). An answer counts only if it comes from a running service instance (its zenoh
+id holds a ``coach/alive/service/<sid>/<zid>`` token, which only the service identity may
+declare); any other answer is dropped and counted (``foreign_replies``), docs/security.md.
 
 REST gesture batches go through ``GestureCoalescer``: the batches of one session and token
 that reach the API in the same event-loop turn become one ``gestures`` RPC (docs/protocol.md,
@@ -27,7 +28,7 @@ from fastapi import HTTPException
 
 from server.wire import keys
 from server.wire.fabric import ServiceInstances, replier_zid
-from server.wire.operations import timeout_of
+from server.wire.operations import OPERATIONS, timeout_of
 from server.wire.protocol import MAX_PAYLOAD_BYTES, ProtocolError, RpcReply, decode
 
 log = logging.getLogger(__name__)
@@ -44,18 +45,25 @@ def _callback(on_item, on_drop) -> zenoh.handlers.Callback:
         return zenoh.handlers.Callback(on_item, on_drop)
 
 
-class Gateway:
-    """Turns calls into RPC queries on ``coach/service/<sid>/rpc``."""
+#: The reply of a query that no queryable answered (503 to a caller that does not look further).
+NOBODY = RpcReply(ok=False, status=503, error="nobody answers on this key (no service declares it)")
 
-    def __init__(self, zsession, service_id: str):
+
+class Gateway:
+    """Turns calls into RPC queries, routed by the operation's ``route`` (docs/fleet.md,
+    "Routing"): an operation of one session goes to ``coach/session/<id>/rpc``, which only the
+    service owning the session now declares, so the API needs no service id; the others go to
+    the live services' ``coach/service/<sid>/rpc`` (one of them, each of them merged, each in
+    turn until one has it, or the one the placement rule picks for a new session)."""
+
+    def __init__(self, zsession):
         self.zsession = zsession
-        self.service_id = keys.check_id(service_id)
-        self.key = keys.service_rpc(service_id)
-        self.instances = ServiceInstances(zsession, service_id)
+        self.instances = ServiceInstances(zsession)
         self.foreign_replies = 0
 
-    def _unreachable(self, why: str) -> RpcReply:
-        return RpcReply(ok=False, status=503, error=f"coaching service {self.service_id} {why}")
+    @staticmethod
+    def _unreachable(who: str, why: str) -> RpcReply:
+        return RpcReply(ok=False, status=503, error=f"{who} {why}")
 
     async def call(
         self, op: str, args: dict | None = None, token: str | None = None, timeout: float | None = None
@@ -77,14 +85,72 @@ class Gateway:
                     f"full (1e5 as 100000.0); the limit is {MAX_PAYLOAD_BYTES} bytes"
                 ),
             )
+        operation = OPERATIONS.get(op)
+        route = operation.route if operation is not None else "one"  # an unknown op: a service refuses it
+        if route == "session":
+            sid = (args or {}).get("session_id")
+            if not keys.valid_id(sid):
+                return RpcReply(ok=False, status=404, error=f"unknown session {sid!r}")
+            reply = await self._query(keys.session_rpc(sid), payload, timeout, f"the service of session {sid}")
+            if reply is not NOBODY:
+                return reply
+            # no service holds it now (unknown, ended, or being taken over): one of them says
+            # which, from the store; never a second try of an operation a holder may have run
+            route = "one"
+        services = await self._services()
+        if not services:
+            return self._unreachable("no coaching service", "is up (none has a liveliness token on the fabric)")
+        if route == "one":
+            for sid in services:  # the first that is there (a refusal or a time-out is the answer)
+                reply = await self._query(keys.service_rpc(sid), payload, timeout, f"coaching service {sid}")
+                if reply is not NOBODY:
+                    break
+            return reply
+        if route == "find":
+            for sid in services:
+                reply = await self._query(keys.service_rpc(sid), payload, timeout, f"coaching service {sid}")
+                if reply is not NOBODY and reply.status != 404:
+                    return reply
+            return reply
+        if route == "place":
+            sid = await self._placed(services)
+            return await self._query(keys.service_rpc(sid), payload, timeout, f"coaching service {sid}")
+        replies = await asyncio.gather(
+            *(self._query(keys.service_rpc(sid), payload, timeout, f"coaching service {sid}") for sid in services)
+        )
+        return merged(op, dict(zip(services, replies)))
+
+    async def _services(self) -> list[str]:
+        """The live services' ids; asked of the fabric when none is known yet (just started)."""
+        services = self.instances.service_ids
+        if not services:
+            await asyncio.to_thread(self.instances.refresh)
+            services = self.instances.service_ids
+        return services
+
+    async def _placed(self, services: list[str]) -> str:
+        """The placement rule (docs/fleet.md): the service holding the fewest sessions, the
+        first by id among equals; one that does not answer its health is not a candidate."""
+        if len(services) == 1:
+            return services[0]
+        payload = json.dumps({"v": 1, "op": "health", "token": None, "args": {}})
+        healths = await asyncio.gather(
+            *(self._query(keys.service_rpc(sid), payload, 2.0, f"coaching service {sid}") for sid in services)
+        )
+        load = {sid: h.result.get("sessions", 0) for sid, h in zip(services, healths) if h.ok}
+        return min(load, key=lambda sid: (load[sid], sid)) if load else services[0]
+
+    async def _query(self, key: str, payload: str, timeout: float, who: str) -> RpcReply:
+        """One query on ``key``; its reply, 503 when none came (``NOBODY`` when the query ended
+        before its timeout without an answer: no queryable for ``key``), 502 when the answer is
+        invalid or not from a running service instance."""
         loop = asyncio.get_running_loop()
+        started = loop.time()
         fut: asyncio.Future = loop.create_future()
 
         def settle(value) -> None:  # event loop
             if not fut.done():
                 fut.set_result(value)
-
-        foreign: list[str | None] = []
 
         def on_reply(reply) -> None:  # zenoh thread: copy the bytes, nothing else
             try:
@@ -96,8 +162,7 @@ class Gateway:
             if data is None:
                 return
             if zid not in self.instances:
-                foreign.append(zid)  # checked again on the event loop: the token may be new
-                loop.call_soon_threadsafe(settle, (zid, data))
+                loop.call_soon_threadsafe(settle, (zid, data))  # checked again on the event loop: the token may be new
                 return
             loop.call_soon_threadsafe(settle, data)
 
@@ -109,11 +174,11 @@ class Gateway:
 
         try:
             self.zsession.get(
-                self.key, _callback(on_reply, on_done), payload=payload, timeout=timeout, express=True
+                key, _callback(on_reply, on_done), payload=payload, timeout=timeout, express=True
             )  # sent at once, not batched with other traffic
         except Exception as exc:
-            log.warning("RPC %s failed: %s", op, exc)
-            return self._unreachable(f"not reachable: {exc}")
+            log.warning("RPC on %s failed: %s", key, exc)
+            return self._unreachable(who, f"is not reachable: {exc}")
         try:
             data = await asyncio.wait_for(fut, timeout + GRACE_S)
         except asyncio.TimeoutError:
@@ -122,21 +187,19 @@ class Gateway:
             zid, data = data
             if zid is None or zid not in await asyncio.to_thread(self.instances.refresh):
                 self.foreign_replies += 1
-                log.warning(
-                    "dropped an RPC answer from zenoh id %s: not a running instance of service %s", zid, self.service_id
-                )
+                log.warning("dropped an RPC answer on %s from zenoh id %s: not a running service instance", key, zid)
                 return RpcReply(
-                    ok=False,
-                    status=502,
-                    error=f"the answer did not come from coaching service {self.service_id} (zenoh id {zid})",
+                    ok=False, status=502, error=f"the answer did not come from a coaching service (zenoh id {zid})"
                 )
         if data is None:
-            return self._unreachable("did not answer (not running, or timeout)")
+            if loop.time() - started < timeout:  # finished unanswered at once: nobody declares ``key``
+                return NOBODY
+            return self._unreachable(who, "did not answer (not running, or timeout)")
         try:
             return decode(RpcReply, data)
         except ProtocolError as exc:
-            log.warning("invalid RPC reply from the service: %s", exc)
-            return RpcReply(ok=False, status=502, error=f"invalid reply from the service: {exc}")
+            log.warning("invalid RPC reply on %s: %s", key, exc)
+            return RpcReply(ok=False, status=502, error=f"invalid reply from {who}: {exc}")
 
     async def gestures(self, sid: str, token: str | None, gestures: list[dict], source: str) -> RpcReply:
         """One ``gestures`` RPC: the batch applied in order at the session's next tick."""
@@ -220,6 +283,38 @@ class GestureCoalescer:
         for (_, fut), reply in zip(joined, replies):
             if not fut.done():  # a request whose client went away is cancelled: nobody to answer
                 fut.set_result(reply)
+
+
+def merged(op: str, replies: dict[str, RpcReply]) -> RpcReply:
+    """The answers of every service to an ``every`` operation as one (docs/fleet.md): lists
+    joined (robots once each, the one with a session first), the health of the first service
+    by id with every service's summary under ``services``. The first refusal when none answered."""
+    answered = {sid: r for sid, r in replies.items() if r.ok}
+    if not answered:
+        return next(iter(replies.values()))
+    if op == "health":
+        first = dict(next(iter(answered.values())).result)
+        first["services"] = [
+            {"service_id": sid, "status": r.result.get("status"), "sessions": r.result.get("sessions")}
+            if r.ok
+            else {"service_id": sid, "status": "unreachable", "error": r.error}
+            for sid, r in replies.items()
+        ]
+        first["sessions"] = sum(int(r.result.get("sessions") or 0) for r in answered.values())
+        if len(answered) < len(replies) and first.get("status") == "ok":
+            first["status"] = "degraded"
+        return RpcReply(ok=True, status=200, result=first)
+    rows = [row for r in answered.values() for row in (r.result or [])]
+    if op == "robots.list":  # every service sees every robot: one entry each, its session's if any
+        by_robot: dict[str, dict] = {}
+        for row in rows:
+            seen = by_robot.get(row.get("robot_id"))
+            if seen is None or (row.get("session_id") and not seen.get("session_id")):
+                by_robot[row.get("robot_id")] = row
+        rows = sorted(by_robot.values(), key=lambda row: str(row.get("robot_id")))
+    elif op == "kept_recording.list":  # newest first, as each service lists them
+        rows.sort(key=lambda e: (e.get("ended_at") or 0.0, str(e.get("session_id"))), reverse=True)
+    return RpcReply(ok=True, status=200, result=rows)
 
 
 def http_status(status: int) -> int:

@@ -276,7 +276,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             password=settings.zenoh_password,
             tls=Tls.from_settings(settings),
         )
-        app.state.gateway = Gateway(zsession, settings.service_id)
+        app.state.gateway = Gateway(zsession)
         app.state.rest_gestures = GestureCoalescer(app.state.gateway, app.state.counters, MAX_GESTURES)
         app.state.hub = TelemetryHub(zsession, app.state.gateway, app.state.counters)
         try:

@@ -44,7 +44,13 @@ from server.ros2.link import LinkStats
 from server.wire import keys
 from server.wire.fabric import ServiceInstances, source_info_of, source_zid
 from server.wire.protocol import MAX_ABS, RobotInfo, RobotLink, encode
-from server.wire.robot_io import CommandRejected, effective_velocity_limits, parse_command, state_format
+from server.wire.robot_io import (
+    CommandFence,
+    CommandRejected,
+    effective_velocity_limits,
+    parse_command,
+    state_format,
+)
 from server.wire.robot_io import active_joints as announced_joints
 
 log = logging.getLogger(__name__)
@@ -167,6 +173,8 @@ class Ros2Driver:
         self.held = 0  # commands not forwarded: ROS 2 side silent, or before the service's reset
         self.silences = 0
         self.superseded = 0  # valid commands a newer one of the same batch replaced (a backlog)
+        #: the highest fencing number of the commands taken (docs/fleet.md)
+        self.fence = CommandFence()
         self._silence_logged_at, self._silence_logged = -math.inf, 0
         self._token = self._state_pub = self._source = self._command_sub = self._info = None
         self._services = self._ros_sub = self._ros_pub = None
@@ -286,9 +294,12 @@ class Ros2Driver:
             self.stats.drop("command", f"not from a running coaching service (source {source})")
             return False
         try:
-            q, _, _ = parse_command(data, self.robot.n_joints)
+            q, _, _, fence = parse_command(data, self.robot.n_joints)
         except CommandRejected as exc:
             self.stats.drop("command", f"{exc.reason}: {exc}")
+            return False
+        if not self.fence.admit(fence):  # from a service whose ownership has ended (docs/fleet.md)
+            self.stats.drop("command", f"fence: {fence} is older than {self.fence.highest}")
             return False
         if not (self.live and self.armed):
             self.held += 1

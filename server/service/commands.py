@@ -23,6 +23,18 @@ def router(
     listen: Optional[str] = typer.Option(
         None, "--listen", help="endpoint(s) to listen on, comma-separated [DMP_COACH_ZENOH_LISTEN, tcp/127.0.0.1:7447]"
     ),
+    link: Optional[str] = typer.Option(
+        None,
+        "--connect",
+        help="other routers to link with (router to router: a fleet's hosts, docs/fleet.md), comma-separated",
+    ),
+    lease_ms: Optional[int] = typer.Option(
+        None,
+        "--lease-ms",
+        min=100,
+        max=600_000,
+        help="the lease this router announces, ms (zenoh's default 10000): shorter, a host that is gone is noticed sooner",
+    ),
     data_dir: Optional[Path] = typer.Option(
         None,
         "--data-dir",
@@ -78,7 +90,7 @@ def router(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2)
     try:
-        run_router(settings.zenoh_listen, tls=tls, **kwargs)
+        run_router(settings.zenoh_listen, tls=tls, connect=link, lease_ms=lease_ms, **kwargs)
     except Exception as exc:
         typer.echo(
             f"error: cannot start the zenoh router on {settings.zenoh_listen}: {str(exc).splitlines()[0]}", err=True

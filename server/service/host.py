@@ -5,7 +5,11 @@ Scheduler` that steps every session in one thread. It keeps the sessions (one pe
 builds them from the store at start, and serves
 
 - the RPC queryable ``coach/service/<sid>/rpc`` (operations: :mod:`server.service.rpc`, the
-  table :mod:`server.wire.operations`) and the session-state queryable;
+  table :mod:`server.wire.operations`), the same RPC on ``coach/session/<id>/rpc`` for each
+  session it owns, and the session-state queryable;
+- the ownership of its sessions in a fleet (:mod:`server.service.ownership`, docs/fleet.md):
+  it watches the other services' tokens, confirms its sessions in the store every
+  ``LEASE_CHECK_S``, gives up those another service claimed, and takes over the orphans;
 - the gesture subscriber (every robot's gesture key: validated, queued in its session);
 - the robots' liveliness tokens (a robot's session stops commanding while it is gone).
 
@@ -41,10 +45,11 @@ from server.realtime.collector import GcPauses, freeze_start_up
 from server.service import demonstrations, rpc
 from server.service.rpc import RpcError
 from server.service.behaviours import Behaviours, new_id
+from server.service.ownership import LEASE_CHECK_S, LEASE_S, TAKEOVER_GRACE_S, review
 from server.service.runtime import STATE_RING
 from server.service.scheduler import Scheduler
 from server.service.session import Session, engine_parameters, hash_token
-from server.store import SessionRow
+from server.store import SessionRow, StaleOwner
 from server.store.location import open_store, parse as parse_store
 from server.wire import keys
 from server.wire.fabric import payload_bytes, replier_zid, source_info_of
@@ -128,6 +133,17 @@ class SessionsHost:
         #: robot id -> zenoh id of the session that answered its info query (its states' source)
         self.robot_zids: dict[str, str] = {}
         self.drops: Counter = Counter()
+        self.clock = clock
+        #: the other services whose tokens are up, and since when each gone one is gone (docs/fleet.md)
+        self.services_alive: set[str] = set()
+        self.service_gone_at: dict[str, float] = {}
+        #: when the store last confirmed this service's ownerships (``ownership.LEASE_S``)
+        self.lease_confirmed_at = clock()
+        self.lease_held = True
+        #: the sessions this service took over from another, oldest first (health; bench failover)
+        self.takeovers: list[dict] = []
+        self._ownership_wake = threading.Event()
+        self._linked_since: float | None = clock() - TAKEOVER_GRACE_S  # linked at start (else open_session fails)
         self._lock = threading.RLock()
         self._create_lock = threading.Lock()
         self._events: queue.Queue = queue.Queue()
@@ -198,6 +214,12 @@ class SessionsHost:
         z = self.zsession
         import zenoh
 
+        # the services up now, before any session is claimed: a live peer's sessions stay its own
+        for reply in z.liveliness().get(keys.ALIVE_SERVICES, timeout=1.0):
+            sid = keys.service_id_of(reply.ok.key_expr) if reply.ok is not None else None
+            if sid is not None and sid != self.service_id:
+                self.services_alive.add(sid)
+        self._session_rpcs: queue.Queue = queue.Queue()
         self._restore()
 
         def on_gesture(sample) -> None:
@@ -216,7 +238,10 @@ class SessionsHost:
                 self.log_drop(f"session {s.id}: dropped a zenoh gesture ({type(exc).__name__}): {exc}")
 
         def on_alive(sample) -> None:
-            self._events.put(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+            self._events.put(("robot", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+        def on_service(sample) -> None:
+            self._events.put(("service", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
 
         self._entities.append(z.declare_subscriber(keys.ALL_GESTURES, on_gesture))
         # robots take commands and the API RPC answers only from the zenoh id named here: declared
@@ -226,10 +251,13 @@ class SessionsHost:
         self._session_q = z.declare_queryable(keys.ALL_SESSIONS, zenoh.handlers.FifoChannel(256))
         self._entities += [self._rpc_q, self._session_q]
         self._entities.append(z.liveliness().declare_subscriber(keys.ALIVE_ROBOTS, on_alive, history=True))
+        self._entities.append(z.liveliness().declare_subscriber(keys.ALIVE_SERVICES, on_service, history=True))
         for name, target in (
             ("rpc", lambda: self._serve(self._rpc_q, self._handle_rpc)),
+            ("session-rpc", lambda: self._serve(self._session_rpcs, self._handle_rpc)),
             ("session-q", lambda: self._serve(self._session_q, self._handle_session_query)),
             ("events", self._events_run),
+            ("ownership", self._ownership_run),
         ):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -259,6 +287,9 @@ class SessionsHost:
             except Exception:
                 pass
         self._events.put(None)
+        self._ownership_wake.set()
+        if hasattr(self, "_session_rpcs"):
+            self._session_rpcs.put(None)
         for t in self._threads:
             t.join(timeout=2.0)
         self._pool.shutdown(wait=False, cancel_futures=True)
@@ -297,7 +328,7 @@ class SessionsHost:
         rt.state_sub = z.declare_subscriber(keys.robot_state(s.robot_id), zenoh.handlers.RingChannel(STATE_RING))
         rt.cmd_source = source_info_of(rt.cmd_pub)
         rt.robot_zid = self.robot_zids.get(s.robot_id)
-        self._session_entities[s.id] = [rt.cmd_pub, rt.tel_pub, rt.state_sub]
+        self._session_entities[s.id] = [rt.cmd_pub, rt.tel_pub, rt.state_sub, self._declare_session_rpc(s.id)]
         if self.record:
             try:
                 from server.recording.recorder import SessionRecorder
@@ -323,6 +354,12 @@ class SessionsHost:
             s.open_viewer(self.meshcat_host, self.claim_meshcat_port())
         self.scheduler.add(rt)
 
+    def _declare_session_rpc(self, session_id: str):
+        """``coach/session/<id>/rpc``, answered like the service's own RPC key: the API reaches
+        the session there wherever it lives (docs/fleet.md). Its queries join the service's
+        worker pool through one queue (the callback only queues: it never calls zenoh)."""
+        return self.zsession.declare_queryable(keys.session_rpc(session_id), self._session_rpcs.put)
+
     def _detach(self, s: Session) -> None:
         self.scheduler.remove(s.runtime)
         s.close()
@@ -340,27 +377,180 @@ class SessionsHost:
                 write_owner(kept.parent, s.id, s.token_hash)
 
     def _restore(self) -> None:
+        """At start, the sessions this service takes (``ownership.review``: its own, those of
+        no owner, and orphans the rendezvous rule gives it), each claimed in the store."""
         rows, unreadable = self.store.readable_sessions()
-        for entry in unreadable:
-            self._not_restored(entry)
-        for row in rows:
-            try:
-                s = self._build(row, self.store.steps(row.id), self.store.redo_stack(row.id))
-            except Exception as exc:
-                self._not_restored(
-                    {
-                        "session_id": row.id,
-                        "robot_id": row.robot_id,
-                        "model": row.model,
-                        "token_hash": row.token_hash,
-                        "error": f"{type(exc).__name__}: {exc}",
-                    }
-                )
-                continue
-            s.runtime.robot_status = "gone"  # until its liveliness token is seen
+        ownerships = {r.id: (r.owner, r.fence) for r in rows}
+        for entry in unreadable:  # kept by the service that would hold it
+            owner = self.store.ownership(entry["session_id"])
+            if owner is None or owner[0] in (None, self.service_id) or owner[0] not in self.services_alive:
+                self._not_restored(entry)
+        now = self.clock()
+        taken = review(self.service_id, {}, ownerships, self.services_alive, {}, now)
+        by_id = {r.id: r for r in rows}
+        for sid, fence in taken.claim:
+            self._take(by_id[sid], fence, robot_status="gone")  # "gone" until its token is seen
+        for sid in self.unrestored:
+            self._session_entities[sid] = [self._declare_session_rpc(sid)]
+
+    def _take(self, row: SessionRow, fence: int, *, robot_status: str) -> Session | None:
+        """Claim ``row`` in the store (it holds ``fence`` there now) and run it; None when
+        another service claimed it first. A session that cannot be built is kept as unrestored."""
+        new_fence = self.store.claim_session(row.id, self.service_id, fence)
+        if new_fence is None:
+            return None
+        try:
+            s = self._build(row, self.store.steps(row.id), self.store.redo_stack(row.id))
+        except Exception as exc:
+            self._not_restored(
+                {
+                    "session_id": row.id,
+                    "robot_id": row.robot_id,
+                    "model": row.model,
+                    "token_hash": row.token_hash,
+                    "error": f"{type(exc).__name__}: {exc}",
+                }
+            )
+            self._session_entities[row.id] = [self._declare_session_rpc(row.id)]
+            return None
+        s.own(new_fence)
+        s.runtime.robot_status = robot_status
+        with self._lock:
             self.sessions[s.id] = s
             self.by_robot[s.robot_id] = s
-            self._attach(s)
+        self._attach(s)
+        return s
+
+    # ------------------------------------------------------------------ ownership (docs/fleet.md)
+    def _ownership_run(self) -> None:
+        while not self._stop.is_set():
+            self._ownership_wake.wait(LEASE_CHECK_S)
+            self._ownership_wake.clear()
+            if self._stop.is_set():
+                return
+            try:
+                self.review_ownership()
+            except Exception:  # never let the check die: the next one runs anyway
+                log.exception("the ownership check failed")
+
+    def review_ownership(self) -> None:
+        """Confirm this service's sessions in the store, give up those another service claimed,
+        take over the orphans (``ownership.review``); stop commanding while the store has not
+        confirmed the ownership for ``LEASE_S``."""
+        now = self.clock()
+        try:
+            ownerships = self.store.ownerships()
+        except Exception as exc:
+            if self.lease_held and now - self.lease_confirmed_at > LEASE_S:
+                log.error(
+                    "the store has not confirmed this service's sessions for %.1f s: commands stopped (%s)",
+                    now - self.lease_confirmed_at,
+                    exc,
+                )
+                self._hold_lease(False)
+            return
+        self.lease_confirmed_at = now
+        if not self.lease_held:
+            log.info("the store confirms this service's sessions again: commanding from the robots' states")
+            self._hold_lease(True)
+        with self._lock:
+            held = {sid: s.runtime.fence for sid, s in self.sessions.items()}
+        decision = review(
+            self.service_id,
+            held,
+            ownerships,
+            set(self.services_alive),
+            dict(self.service_gone_at),
+            now,
+            skip=set(self.unrestored),
+        )
+        for sid in decision.give_up:
+            self._give_up(sid, ownerships.get(sid))
+        if not decision.claim:
+            return
+        if not self._fabric_settled(now):
+            return  # cut off, or just back: the peers' tokens may not all be known yet
+        rows = {r.id: r for r in self.store.readable_sessions()[0]}
+        owners_up = {
+            owner: self._service_up(owner)
+            for owner in {rows[sid].owner for sid, _ in decision.claim if sid in rows}
+            if owner not in (None, self.service_id)
+        }
+        for sid, fence in decision.claim:
+            row = rows.get(sid)
+            if row is None or (row.owner, row.fence) != ownerships[sid]:
+                continue  # changed meanwhile: the next check sees it
+            alive = row.robot_id in self.alive
+            if row.owner not in (None, self.service_id) and (not alive or owners_up.get(row.owner)):
+                # only a service that sees the robot takes over (one cut off from the fabric sees
+                # every peer gone), and only from an owner the fabric confirms gone (a service
+                # that reconnects may be told of a peer's going late, after it came back)
+                continue
+            s = self._take(row, fence, robot_status="waiting" if alive else "gone")
+            if s is not None:
+                self.takeovers.append(
+                    {"session_id": sid, "from": row.owner, "fence": s.runtime.fence, "at": time.time()}
+                )
+                del self.takeovers[:-100]
+                log.warning(
+                    "session %s (robot %s) taken over from service %s (fence %d)",
+                    sid,
+                    row.robot_id,
+                    row.owner,
+                    s.runtime.fence,
+                )
+
+    def _fabric_settled(self, now: float) -> bool:
+        """Whether this service has been linked to the fabric (a router or a peer) for at least
+        ``TAKEOVER_GRACE_S``: a service cut off sees every peer gone, and one just back learns
+        the tokens of the others one by one, so neither takes over sessions."""
+        try:
+            info = self.zsession.info
+            linked = bool(list(info.routers_zid()) or list(info.peers_zid()))
+        except Exception:
+            linked = False
+        if not linked:
+            self._linked_since = None
+            return False
+        if self._linked_since is None:
+            self._linked_since = now
+        return now - self._linked_since >= TAKEOVER_GRACE_S
+
+    def _service_up(self, sid: str) -> bool:
+        """Whether the fabric has service ``sid``'s token now (asked, not from the events)."""
+        try:
+            for reply in self.zsession.liveliness().get(keys.alive_service(sid), timeout=1.0):
+                if reply.ok is not None:
+                    self._events.put(("service", str(reply.ok.key_expr), True))
+                    return True
+        except Exception as exc:
+            log.debug("liveliness query for service %s failed: %s", sid, exc)
+            return True  # not known to be gone: leave its sessions
+        return False
+
+    def _hold_lease(self, held: bool) -> None:
+        self.lease_held = held
+        with self._lock:
+            sessions = list(self.sessions.values())
+        for s in sessions:
+            with s.lock:
+                s.runtime.lease_held = held
+
+    def _give_up(self, sid: str, stored) -> None:
+        """Stop running a session another service holds now (nothing of it is deleted)."""
+        with self._lock:
+            s = self.sessions.pop(sid, None)
+            if s is not None and self.by_robot.get(s.robot_id) is s:
+                self.by_robot.pop(s.robot_id, None)
+        if s is None:
+            return
+        self._detach(s)
+        owner, fence = stored if stored is not None else (None, None)
+        log.warning(
+            "session %s given up: %s",
+            sid,
+            "it was deleted" if stored is None else f"service {owner} holds it now (fence {fence})",
+        )
 
     def _not_restored(self, entry: dict) -> None:
         """Keep a stored session that cannot run: shown in health and by the API, and its robot
@@ -377,6 +567,11 @@ class SessionsHost:
     def delete_unrestored(self, sid: str) -> None:
         self.store.delete_session(sid)
         self.unrestored.pop(sid, None)
+        for e in self._session_entities.pop(sid, []):
+            try:
+                e.undeclare()
+            except Exception:
+                pass
         log.info("unrestorable session %s deleted", sid)
 
     def create_session(self, req: SessionCreate) -> dict:
@@ -394,6 +589,9 @@ class SessionsHost:
                     )
             if rid not in self.alive:
                 raise RpcError(404, f"robot {rid} is not on the fabric (no liveliness token)")
+            other = self.store.session_of_robot(rid)
+            if other is not None:  # of another service of the fleet (docs/fleet.md)
+                raise RpcError(409, f"robot {rid} already has a session ({other}) on another service")
             info = self.robot_info(rid)
             try:
                 robot = load_robot(info.model)
@@ -431,6 +629,8 @@ class SessionsHost:
                 pattern="coached",
                 behaviour_id=behaviour_id,
                 calibration=None,
+                owner=self.service_id,
+                fence=1,
             )
             try:
                 s = self._build(row, [], robot=robot)
@@ -444,6 +644,7 @@ class SessionsHost:
                 ) from None
             row.coached_weights = s.steps.coached_weights.tolist()
             self.store.save_session(row)
+            s.own(row.fence)
             s.runtime.robot_status = "waiting" if rid in self.alive else "gone"
             with self._lock:
                 self.sessions[s.id] = s
@@ -467,7 +668,10 @@ class SessionsHost:
             ev = self._events.get()
             if ev is None:
                 return
-            _, key, alive = ev
+            kind, key, alive = ev
+            if kind == "service":
+                self._service_seen(keys.service_id_of(key), alive)
+                continue
             rid = keys.robot_id_of(key)
             if rid is None:
                 continue
@@ -485,6 +689,21 @@ class SessionsHost:
                 s.runtime.robot_alive(alive)
             if alive:
                 self._refresh_info(rid)
+
+    def _service_seen(self, sid: str | None, alive: bool) -> None:
+        """Another service's token came or went; its going starts the takeover of its sessions."""
+        if sid is None or sid == self.service_id:
+            return
+        if alive:
+            if sid not in self.services_alive:
+                log.info("service %s is up", sid)
+            self.services_alive.add(sid)
+            self.service_gone_at.pop(sid, None)
+        else:
+            self.services_alive.discard(sid)
+            self.service_gone_at[sid] = self.clock()
+            log.warning("service %s is gone: its sessions are taken over", sid)
+            self._ownership_wake.set()
 
     def _refresh_info(self, rid: str) -> None:
         """Query a robot's info on the info pool (one query per robot at a time)."""
@@ -589,6 +808,11 @@ class SessionsHost:
             "status": "degraded" if self.unrestored else "ok",  # a stored session does not run
             "service_id": self.service_id,
             "sessions": len(self.sessions),
+            "fleet": {
+                "services_alive": sorted(self.services_alive),
+                "lease_held": self.lease_held,
+                "takeovers": list(self.takeovers[-10:]),
+            },
             "unrestored_sessions": self.unrestored_public(),
             "robots_alive": sorted(self.alive),
             "demonstration_recordings": demonstrations.recording_now(),
@@ -602,12 +826,17 @@ class SessionsHost:
         }
 
     # ------------------------------------------------------------------ queries
-    def _serve(self, queryable, handler: Callable) -> None:
+    def _serve(self, queries, handler: Callable) -> None:
+        """Hand each query of ``queries`` (a zenoh FIFO channel, or the queue of the session
+        RPC keys) to the worker pool, until it closes."""
+        receive = queries.get if isinstance(queries, queue.Queue) else queries.recv
         while not self._stop.is_set():
             try:
-                query = queryable.recv()
+                query = receive()
             except Exception:
                 return  # channel closed
+            if query is None:
+                return
             self._pool.submit(self._answer, query, handler)
 
     def _answer(self, query, handler: Callable) -> None:
@@ -648,6 +877,9 @@ class SessionsHost:
             reply = RpcReply(ok=True, status=status, result=result)
         except RpcError as exc:
             reply = RpcReply(ok=False, status=exc.status, error=exc.message)
+        except StaleOwner as exc:  # another service holds the session now: this one gives it up
+            self._ownership_wake.set()
+            reply = RpcReply(ok=False, status=409, error=f"{exc}; nothing was changed, ask again")
         except ProtocolError as exc:
             reply = RpcReply(ok=False, status=exc.status, error=str(exc))
         except Exception as exc:

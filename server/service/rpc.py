@@ -59,6 +59,13 @@ def _session(host: SessionsHost, args: dict) -> Session:
                 f"session {sid} (robot {lost['robot_id']}) could not be restored at the service's "
                 f"start: {lost['error']}; only deleting it is possible (docs/store.md)",
             )
+        owner = host.store.ownership(sid)
+        if owner is not None:  # stored, held by another service that did not answer for it
+            raise RpcError(
+                503,
+                f"session {sid} is held by service {owner[0]}, which does not answer for it now (it may be "
+                f"being taken over by another service): ask again (docs/fleet.md)",
+            )
         raise RpcError(404, f"unknown session {sid}")
     return s
 

@@ -160,6 +160,10 @@ class SessionRuntime:
         self.state_count_at_wait = 0
         self.need_reset = True
         self.commanding = False
+        #: this service's fencing number for the session, carried by every command (docs/fleet.md)
+        self.fence = 0
+        #: False while the store has not confirmed the ownership for ``LEASE_S``: no commands
+        self.lease_held = True
 
         # gesture
         self.gesture_active = False
@@ -420,8 +424,9 @@ class SessionRuntime:
         if self.robot_status == "waiting" and self.state_count > self.state_count_at_wait:
             if self._decoded_state() is not None:
                 self.robot_status = "alive"
-        if self.robot_status != "alive":
+        if self.robot_status != "alive" or not self.lease_held:  # the robot holds its position
             self.commanding = False
+            self.need_reset = True  # commanding again starts from its measured state
             return IDLE, None, None
         if self.need_reset:
             state = self._decoded_state()
@@ -464,6 +469,7 @@ class SessionRuntime:
                     "q": q_out,
                     "qd": qd_out,
                     "gesture_seq": self.gesture_seq,
+                    "fence": self.fence,
                 }
             )
             self._last_q = q

@@ -308,9 +308,16 @@ class Session:
         if not hmac.compare_digest(hash_token(token), self.token_hash):
             raise StepError(403, "wrong coach token for this session")
 
+    def own(self, fence: int) -> None:
+        """Hold the session under fencing number ``fence`` (docs/fleet.md): every command and
+        every store write from now on carries it."""
+        with self.lock:
+            self.steps.fence = int(fence)
+            self.runtime.fence = int(fence)
+
     def set_calibration(self, cal) -> None:
         with self.steps.rpc_lock:
-            self.store.update_session(self.id, calibration=cal.to_dict())
+            self.store.update_session(self.id, **self.steps.fenced({"calibration": cal.to_dict()}))
             with self.lock:
                 self.runtime.calibration = cal
 

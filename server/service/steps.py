@@ -106,6 +106,9 @@ class StepMachine:
         self.behaviour_id = behaviour_id
         self.bound = bound or (lambda w: w)  # the weight bound applied to loaded weights
         self.behaviour_version = 0
+        #: the owning service's fencing number (docs/fleet.md): every write is refused
+        #: (``StaleOwner``) once another service has claimed the session; None: unfenced
+        self.fence: int | None = None
         self.coaching = "off"
         self.learned_ticks = 0  # counted by the control tick
         self.step_log: Counter = Counter()  # gestures by "source:hand" during the running step
@@ -179,6 +182,10 @@ class StepMachine:
                 self._push(step, after)
             return step.public()
 
+    def fenced(self, fields: dict) -> dict:
+        """``fields`` of a store write, with this service's fence when it has one."""
+        return fields if self.fence is None else {**fields, "fence": self.fence}
+
     def _store_step(self, kind: str, before, after, started: float, summary: dict, **session_fields) -> StepRow:
         before_l, after_l = np.asarray(before).tolist(), np.asarray(after).tolist()
         finished = time.time()
@@ -191,7 +198,7 @@ class StepMachine:
             finished,
             summary,
             coached_weights=after_l,
-            **session_fields,
+            **self.fenced(session_fields),
         )
         return StepRow(
             id=step_id,
@@ -222,7 +229,7 @@ class StepMachine:
                     raise StepError(409, "there is no finished step to undo")
                 step = self.steps[-1]
             fields = self._behaviour_fields(step, undo=True)
-            self.store.undo_step(step.id, self.session_id, step.weights_before, **fields)
+            self.store.undo_step(step.id, self.session_id, step.weights_before, **self.fenced(fields))
             with self.lock:
                 self.steps.pop()
                 self.undone.append(step)
@@ -238,7 +245,7 @@ class StepMachine:
                     raise StepError(409, "there is no undone step to redo")
                 step = self.undone[-1]
             fields = self._behaviour_fields(step, undo=False)
-            self.store.redo_step(step.id, self.session_id, step.weights_after, **fields)
+            self.store.redo_step(step.id, self.session_id, step.weights_after, **self.fenced(fields))
             with self.lock:
                 self.undone.pop()
                 self.steps.append(step)
@@ -269,7 +276,9 @@ class StepMachine:
                     return
                 self._require_off("switching the pattern")
                 coached = self.loop.target_weights.copy() if pattern == "original" else self.coached_weights
-            self.store.update_session(self.session_id, pattern=pattern, coached_weights=coached.tolist())
+            self.store.update_session(
+                self.session_id, **self.fenced({"pattern": pattern, "coached_weights": coached.tolist()})
+            )
             with self.lock:
                 self.coached_weights = coached
                 self.loop.blend_weights(self.loop.original_weights if pattern == "original" else coached)

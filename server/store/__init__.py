@@ -3,6 +3,6 @@ the embedded default) or PostgreSQL (``server.store.postgres.PostgresStore``, a 
 interface (``StoreInterface``); ``server.store.location`` picks one from ``--store``."""
 
 from server.store.db import DB_NAME, BehaviourRow, SessionRow, StepRow, Store
-from server.store.sql import StoreInterface
+from server.store.sql import StaleOwner, StoreInterface
 
-__all__ = ["DB_NAME", "BehaviourRow", "SessionRow", "StepRow", "Store", "StoreInterface"]
+__all__ = ["DB_NAME", "BehaviourRow", "SessionRow", "StaleOwner", "StepRow", "Store", "StoreInterface"]

@@ -84,7 +84,7 @@ class Store(SqlStore):
     backend = "sqlite"
     _UPSERT_SESSION = (
         "INSERT OR REPLACE INTO sessions(id, robot_id, model, params, token_hash, created_at, updated_at,"
-        " coached_weights, pattern, behaviour_id, calibration) VALUES (?,?,?,?,?,?,?,?,?,?,?)"
+        " coached_weights, pattern, behaviour_id, calibration, owner, fence) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)"
     )
 
     def __init__(self, data_dir: str | Path, *, migrations: tuple[Migration, ...] = MIGRATIONS):
@@ -125,21 +125,23 @@ class Store(SqlStore):
         with self._lock:
             return self._db.execute(f"PRAGMA {name}").fetchone()[0]
 
-    def _tx(self, statements: list[tuple[str, tuple]], *, returning_id: bool = False) -> int | None:
-        """Run ``statements`` in one transaction; the ``lastrowid`` of the first one (an INSERT's id)."""
+    def _in_transaction(self, work):
+        """``work(run)`` between ``BEGIN IMMEDIATE`` (the write lock, taken before anything is
+        read: another process's write waits) and ``COMMIT``; ``ROLLBACK`` when it raises."""
+
+        def run(sql: str, args: tuple = (), *, returning_id: bool = False) -> tuple[int, int | None]:
+            cur = self._db.execute(sql, args)
+            return cur.rowcount, cur.lastrowid if returning_id else None
+
         with self._lock:
             self._db.execute("BEGIN IMMEDIATE")
             try:
-                rowid = None
-                for i, (sql, args) in enumerate(statements):
-                    cur = self._db.execute(sql, args)
-                    if i == 0:
-                        rowid = cur.lastrowid
+                result = work(run)
                 self._db.execute("COMMIT")
             except BaseException:
                 self._db.execute("ROLLBACK")
                 raise
-            return rowid
+            return result
 
     def _fetchall(self, sql: str, args: tuple = ()) -> list:
         with self._lock:

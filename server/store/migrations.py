@@ -2,7 +2,7 @@
 
 The schema version lives in the ``meta`` table (``key = 'schema_version'``, the number as
 text) in SQLite and in PostgreSQL alike: the SQLite files that dmp-coach wrote before there
-were migrations already have it (version 1), so they open unchanged.
+were migrations already have it (version 1): they are migrated from there like any other.
 
 Migration *n* takes a database from version *n - 1* to *n* (1: from nothing). At open, the
 store applies every migration above the stored version in order, each one together with the
@@ -108,8 +108,21 @@ _POSTGRESQL_1 = tuple(
     for s in _SQLITE_1
 )
 
+# Session ownership for a fleet sharing one store (docs/store.md, "Ownership and fencing"): the
+# service that owns a session, NULL until one claims it (every session of a version-1 database),
+# and its fencing number, raised by one at every claim.
+_SQLITE_2 = (
+    "ALTER TABLE sessions ADD COLUMN owner TEXT",
+    "ALTER TABLE sessions ADD COLUMN fence INTEGER NOT NULL DEFAULT 0",
+)
+_POSTGRESQL_2 = (
+    "ALTER TABLE sessions ADD COLUMN owner TEXT",
+    "ALTER TABLE sessions ADD COLUMN fence BIGINT NOT NULL DEFAULT 0",
+)
+
 MIGRATIONS: tuple[Migration, ...] = (
     Migration(1, "sessions, steps, behaviours, demonstrations", sqlite=_SQLITE_1, postgresql=_POSTGRESQL_1),
+    Migration(2, "session ownership", sqlite=_SQLITE_2, postgresql=_POSTGRESQL_2),
 )
 
 #: The tables that version 1 made and every later version keeps.

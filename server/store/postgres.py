@@ -279,11 +279,13 @@ class PostgresStore(SqlStore):
     backend = "postgresql"
     _UPSERT_SESSION = (
         "INSERT INTO sessions(id, robot_id, model, params, token_hash, created_at, updated_at, coached_weights,"
-        " pattern, behaviour_id, calibration) VALUES (?,?,?,?,?,?,?,?,?,?,?) ON CONFLICT (id) DO UPDATE SET"
+        " pattern, behaviour_id, calibration, owner, fence) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)"
+        " ON CONFLICT (id) DO UPDATE SET"
         " robot_id = EXCLUDED.robot_id, model = EXCLUDED.model, params = EXCLUDED.params,"
         " token_hash = EXCLUDED.token_hash, created_at = EXCLUDED.created_at, updated_at = EXCLUDED.updated_at,"
         " coached_weights = EXCLUDED.coached_weights, pattern = EXCLUDED.pattern,"
-        " behaviour_id = EXCLUDED.behaviour_id, calibration = EXCLUDED.calibration"
+        " behaviour_id = EXCLUDED.behaviour_id, calibration = EXCLUDED.calibration,"
+        " owner = EXCLUDED.owner, fence = EXCLUDED.fence"
     )
 
     def __init__(self, url: str, *, migrations: tuple[Migration, ...] = MIGRATIONS):
@@ -350,17 +352,19 @@ class PostgresStore(SqlStore):
                         raise
             raise AssertionError("unreachable")  # pragma: no cover
 
-    def _tx(self, statements: list[tuple[str, tuple]], *, returning_id: bool = False) -> int | None:
-        def work(conn):
-            rowid = None
-            for i, (sql, args) in enumerate(statements):
-                if i == 0 and returning_id:
-                    rowid = conn.execute(_pg(sql) + " RETURNING id", args).fetchone()["id"]
-                else:
-                    conn.execute(_pg(sql), args)
-            return rowid
+    def _in_transaction(self, work):
+        """``work(run)`` in one transaction (``_write``: once more on a new connection when the
+        first was lost before ``COMMIT``); an INSERT's id is its ``RETURNING id``."""
 
-        return self._write(work)
+        def on(conn):
+            def run(sql: str, args: tuple = (), *, returning_id: bool = False) -> tuple[int, int | None]:
+                if returning_id:
+                    return 1, conn.execute(_pg(sql) + " RETURNING id", args).fetchone()["id"]
+                return conn.execute(_pg(sql), args).rowcount, None
+
+            return work(run)
+
+        return self._write(on)
 
     def _fetchall(self, sql: str, args: tuple = ()) -> list:
         return self._read(sql, args)

@@ -14,6 +14,9 @@ from typing import Any
 
 @dataclass
 class SessionRow:
+    """A stored session. ``owner`` is the service that owns it (None: not claimed yet) and
+    ``fence`` its fencing number, raised at every change of owner (``SqlStore.claim_session``)."""
+
     id: str
     robot_id: str
     model: str
@@ -25,6 +28,8 @@ class SessionRow:
     pattern: str
     behaviour_id: str | None
     calibration: dict | None
+    owner: str | None = None
+    fence: int = 0
 
 
 @dataclass

@@ -11,7 +11,7 @@ identity   may
 ========== ===========================================================================
 service    everything under ``coach/**``: put commands and telemetry, answer the RPC and
            session queryables, query robot infos, declare its liveliness tokens
-api        query ``coach/service/*/rpc`` (and receive the replies), subscribe to
+api        query ``coach/service/*/rpc`` and ``coach/session/*/rpc`` (and receive the replies), subscribe to
            telemetry, watch the services' liveliness tokens
 robot      put ``coach/robot/*/state``, subscribe to ``coach/robot/*/command``, answer
            ``coach/robot/*/info``, declare ``coach/alive/robot/*``, watch the services'
@@ -35,6 +35,7 @@ GESTURES = f"{_ROBOT}/gesture"
 TELEMETRY = f"{_ROBOT}/telemetry"
 INFOS = f"{_ROBOT}/info"
 RPCS = f"{PREFIX}/service/*/rpc"
+SESSION_RPCS = f"{PREFIX}/session/*/rpc"
 ALIVE_ROBOTS = f"{PREFIX}/alive/robot/*"
 ALIVE_SERVICES = f"{PREFIX}/alive/service/**"
 EVERYTHING = f"{PREFIX}/**"
@@ -82,8 +83,8 @@ def _watch_services(prefix: str) -> list[dict]:
 RULES: dict[str, list[dict]] = {
     "service": [_rule("service_all", ALL_MESSAGES, BOTH, [EVERYTHING])],
     "api": [
-        _rule("api_query_rpc", ["query"], IN, [RPCS]),
-        _rule("api_rpc_replies", ["reply"], OUT, [RPCS]),
+        _rule("api_query_rpc", ["query"], IN, [RPCS, SESSION_RPCS]),
+        _rule("api_rpc_replies", ["reply"], OUT, [RPCS, SESSION_RPCS]),
         *_watch("api", [TELEMETRY]),
         *_watch_services("api"),
     ],

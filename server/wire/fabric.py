@@ -154,14 +154,18 @@ def router_config(
     dictionary_file: str | os.PathLike | None = None,
     access_control: dict | None = None,
     tls: Tls | None = None,
+    lease_ms: int | None = None,
 ) -> zenoh.Config:
-    """Config of a router listening on explicit ``listen`` endpoints.
+    """Config of a router listening on explicit ``listen`` endpoints, linked to the routers
+    at ``connect`` (router to router: a fleet's hosts, docs/fleet.md).
 
     With a ``dictionary_file`` of ``user:password`` lines the router requires usrpwd
     authentication from every session that connects; ``user``/``password`` are the router's
     own credentials when it connects out. ``access_control`` is zenoh's ACL config
     (``server.wire.acl.access_control``). (:func:`open_router` writes a dictionary for a
-    single ``user``/``password`` pair itself.)
+    single ``user``/``password`` pair itself.) ``lease_ms`` is the lease it announces to the
+    sessions and routers linked to it (zenoh's default: 10 s): a shorter one lets the others
+    notice sooner that this host is gone.
     """
     endpoints = split_endpoints(listen)
     if not endpoints:
@@ -174,6 +178,10 @@ def router_config(
         config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(Path(dictionary_file))))
     if access_control is not None:
         config.insert_json5("access_control", json.dumps(access_control))
+    if lease_ms is not None:
+        if not 100 <= int(lease_ms) <= 600_000:
+            raise ValueError(f"the zenoh lease must be within [100, 600000] ms, got {lease_ms}")
+        config.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     _tls(config, tls, listening=True)
     return config
 
@@ -299,6 +307,8 @@ def open_router(
     dictionary_file: str | os.PathLike | None = None,
     access_control: dict | None = None,
     tls: Tls | None = None,
+    connect: Iterable[str] | str | None = None,
+    lease_ms: int | None = None,
 ) -> zenoh.Session:
     """Open an in-process router session (the caller closes it).
 
@@ -319,11 +329,13 @@ def open_router(
         return zenoh.open(
             router_config(
                 listen,
+                connect=connect,
                 user=user,
                 password=password,
                 dictionary_file=dictionary_file,
                 access_control=access_control,
                 tls=tls,
+                lease_ms=lease_ms,
             )
         )
     finally:
@@ -364,13 +376,24 @@ def run_router(
     access_control: dict | None = None,
     tls: Tls | None = None,
     stop: threading.Event | None = None,
+    connect: Iterable[str] | str | None = None,
+    lease_ms: int | None = None,
 ) -> None:
     """Run a router until SIGINT / SIGTERM (or ``stop`` is set)."""
     stop = stop_on_signal(stop)
     session = open_router(
-        listen, user=user, password=password, dictionary_file=dictionary_file, access_control=access_control, tls=tls
+        listen,
+        user=user,
+        password=password,
+        dictionary_file=dictionary_file,
+        access_control=access_control,
+        tls=tls,
+        connect=connect,
+        lease_ms=lease_ms,
     )
     where = ", ".join(split_endpoints(listen))
+    if split_endpoints(connect):
+        where += f", linked to {', '.join(split_endpoints(connect))}"
     guard = (
         "access control on"
         if access_control
@@ -429,44 +452,54 @@ def source_info_of(publisher):
 class ServiceInstances:
     """The zenoh ids of the running instances of a service (``"*"``: of every service), from
     their ``coach/alive/service/<sid>/<zid>`` liveliness tokens, which only the service
-    identity may declare. ``zid in instances`` is safe in zenoh callbacks (no zenoh call)."""
+    identity may declare; and so which services are up (``service_ids``). ``zid in instances``
+    is safe in zenoh callbacks (no zenoh call)."""
 
     def __init__(self, session, service_id: str = "*"):
         from server.wire import keys
 
         self.session = session
         self.key = keys.alive_service_instance(service_id, "*")
-        self._zids: set[str] = set()
+        self._services: dict[str, str] = {}  # zid -> service id
         self._lock = threading.Lock()
         self._sub = session.liveliness().declare_subscriber(self.key, self._on_token, history=True)
 
     @staticmethod
-    def _zid_of(key) -> str:
-        return str(key).rsplit("/", 1)[-1]
+    def _ids_of(key) -> tuple[str, str]:
+        """(service id, zenoh id) of a ``coach/alive/service/<sid>/<zid>`` key."""
+        sid, zid = str(key).rsplit("/", 2)[-2:]
+        return sid, zid
 
     def _on_token(self, sample) -> None:  # zenoh thread
-        zid = self._zid_of(sample.key_expr)
+        sid, zid = self._ids_of(sample.key_expr)
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
-                self._zids.add(zid)
+                self._services[zid] = sid
             else:
-                self._zids.discard(zid)
+                self._services.pop(zid, None)
 
     def __contains__(self, zid) -> bool:
-        return zid is not None and zid in self._zids
+        return zid is not None and zid in self._services
 
     @property
     def zids(self) -> frozenset[str]:
-        return frozenset(self._zids)
+        return frozenset(self._services)
+
+    @property
+    def service_ids(self) -> list[str]:
+        """The ids of the services with a running instance, sorted."""
+        with self._lock:
+            return sorted(set(self._services.values()))
 
     def refresh(self, timeout: float = 1.0) -> frozenset[str]:
         """Ask the fabric for the tokens now (not from a zenoh callback); returns the ids."""
-        found = set()
+        found = {}
         for reply in self.session.liveliness().get(self.key, timeout=timeout):
             if reply.ok is not None:
-                found.add(self._zid_of(reply.ok.key_expr))
+                sid, zid = self._ids_of(reply.ok.key_expr)
+                found[zid] = sid
         with self._lock:
-            self._zids |= found
+            self._services.update(found)
         return frozenset(found)
 
     def close(self) -> None:

@@ -94,10 +94,21 @@ def service_rpc(sid: str) -> str:
     return f"{PREFIX}/service/{check_id(sid)}/rpc"
 
 
+# --- sessions -------------------------------------------------------------------------------
+
+
+def session_rpc(session_id: str) -> str:
+    """Queryable of the service that owns the session now (docs/fleet.md): the same RPC as
+    ``service_rpc``, so a caller reaches a session without knowing which service holds it."""
+    return f"{PREFIX}/session/{check_id(session_id)}/rpc"
+
+
 # --- liveliness -----------------------------------------------------------------------------
 
 ALIVE_PREFIX = f"{PREFIX}/alive"
 ALIVE_ROBOTS = f"{ALIVE_PREFIX}/robot/*"
+#: every service's own token (``alive_service``; not the per-instance ones, a level deeper)
+ALIVE_SERVICES = f"{ALIVE_PREFIX}/service/*"
 
 
 def alive_robot(rid: str) -> str:
@@ -121,6 +132,14 @@ def alive_service_instance(sid: str, zid: str) -> str:
 ALL_STATES = f"{PREFIX}/robot/*/state"
 ALL_GESTURES = f"{PREFIX}/robot/*/gesture"
 ALL_SESSIONS = f"{PREFIX}/robot/*/session"
+
+
+def service_id_of(key: str) -> str | None:
+    """The service id in ``coach/alive/service/<sid>``, else None."""
+    parts = str(key).split("/")
+    if len(parts) == 4 and parts[0] == PREFIX and parts[1] == "alive" and parts[2] == "service":
+        return parts[3] if valid_id(parts[3]) else None
+    return None
 
 
 def robot_id_of(key: str) -> str | None:

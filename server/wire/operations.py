@@ -1,12 +1,14 @@
-"""The table of the service's RPC operations (``coach/service/<sid>/rpc``).
+"""The table of the service's RPC operations (``coach/service/<sid>/rpc``, and
+``coach/session/<session_id>/rpc`` for the operations of one session).
 
 One row per operation: its name (the request's ``op``), whether it addresses one session
 (``args.session_id``), whether it needs that session's coach token, how long the caller
-waits for it, and the REST route the API serves it at. From this table come
+waits for it, where the API sends it in a fleet of services (``route``, docs/fleet.md), and
+the REST route the API serves it at. From this table come
 
 - the service's dispatch and token rule (:mod:`server.service.rpc` binds a handler to every
   name and checks the token before calling it),
-- the API gateway's timeouts (:mod:`server.api.gateway`),
+- the API gateway's timeouts and routing (:mod:`server.api.gateway`),
 - the REST routes: ``tests/unit/test_operations.py`` checks that the API serves every route
   of the table, and that the service handles every operation.
 """
@@ -17,6 +19,13 @@ from dataclasses import dataclass
 
 #: Caller's wait for an operation without its own timeout, seconds.
 DEFAULT_TIMEOUT_S = 10.0
+
+#: Where the API sends an operation when several services are up (docs/fleet.md, "Routing"):
+#: ``session`` to the owner of ``args.session_id`` (``coach/session/<id>/rpc``); ``one`` to one
+#: live service (any answers alike: the store is shared); ``every`` to each, the answers merged;
+#: ``find`` to each in turn until one answers other than 404 (what lives on one host's disk);
+#: ``place`` to the service the placement rule picks (a new session).
+ROUTES = ("session", "one", "every", "find", "place")
 
 
 @dataclass(frozen=True)
@@ -30,6 +39,13 @@ class Operation:
     token: bool = False  # needs that session's coach token (the handler checks it when not ``session``)
     timeout_s: float = DEFAULT_TIMEOUT_S
     summary: str = ""
+    route: str = ""  # one of ROUTES; "" means "session" for a session operation, else "one"
+
+    def __post_init__(self):
+        if not self.route:
+            object.__setattr__(self, "route", "session" if self.session else "one")
+        if self.route not in ROUTES or (self.route == "session") != self.session:
+            raise ValueError(f"operation {self.name}: route {self.route!r} does not fit session={self.session}")
 
 
 _S = "/api/sessions/{sid}"
@@ -39,17 +55,20 @@ _K = "/api/recordings"
 OPERATIONS: dict[str, Operation] = {
     op.name: op
     for op in (
-        Operation("health", "GET", "/api/health", session=False, summary="service status and counters"),
-        Operation("robots.list", "GET", "/api/robots", session=False, summary="live robots"),
+        Operation("health", "GET", "/api/health", session=False, route="every", summary="service status and counters"),
+        Operation("robots.list", "GET", "/api/robots", session=False, route="every", summary="live robots"),
         Operation(
             "session.create",
             "POST",
             "/api/sessions",
             session=False,
+            route="place",
             timeout_s=60.0,
             summary="create a session for a live robot (learns its demonstration first)",
         ),
-        Operation("session.list", "GET", "/api/sessions", session=False, summary="every session's state"),
+        Operation(
+            "session.list", "GET", "/api/sessions", session=False, route="every", summary="every session's state"
+        ),
         Operation("session.get", "GET", _S, summary="one session's state"),
         Operation("session.delete", "DELETE", _S, token=True, summary="end a session"),
         Operation("auth", "GET", f"{_S}/role", token=True, summary="check a coach token"),
@@ -109,6 +128,7 @@ OPERATIONS: dict[str, Operation] = {
             "GET",
             _K,
             session=False,
+            route="every",
             summary="the recordings kept on disk (of ended sessions too), newest first",
         ),
         Operation(
@@ -116,6 +136,7 @@ OPERATIONS: dict[str, Operation] = {
             "GET",
             f"{_K}/{{sid}}/recording.mcap",
             session=False,
+            route="find",
             timeout_s=20.0,
             summary="a chunk of a session's kept recording, one MCAP file",
         ),
@@ -124,6 +145,7 @@ OPERATIONS: dict[str, Operation] = {
             "DELETE",
             f"{_K}/{{sid}}",
             session=False,
+            route="find",
             token=True,
             summary="delete a session's kept recording (its coach token)",
         ),

@@ -150,6 +150,11 @@ class CommandPayload(_Input):
     q: JointVector
     qd: JointVector
     gesture_seq: SeqNo | None = None
+    fence: SeqNo = Field(
+        0,
+        description="the sending service's fencing number for this session (docs/fleet.md): a robot drops "
+        "commands of a number below the highest it has taken",
+    )
 
     @model_validator(mode="after")
     def _same_length(self):

@@ -21,9 +21,9 @@ MAX_COMMAND_BYTES = 16 * 1024
 #: Speed used for joints whose model has no (or a non-positive) velocity limit.
 FALLBACK_VELOCITY_LIMIT = 2.0 * np.pi
 #: Why a command was dropped (the keys of ``stats()["dropped"]``).
-DROP_REASONS = ("size", "schema", "non_finite", "n_joints", "error", "source")
+DROP_REASONS = ("size", "schema", "non_finite", "n_joints", "error", "source", "fence")
 #: The fields of a ``CommandPayload`` (any other one is refused: strict inputs).
-COMMAND_FIELDS = frozenset(("v", "seq", "t", "q", "qd", "gesture_seq"))
+COMMAND_FIELDS = frozenset(("v", "seq", "t", "q", "qd", "gesture_seq", "fence"))
 
 
 def active_joints(robot, names) -> list[str] | None:
@@ -74,14 +74,15 @@ def _check_numbers(name: str, values: list) -> None:
         raise CommandRejected("schema", f"{name} has a value beyond {MAX_ABS:g} in magnitude")
 
 
-def parse_command(data, n_joints: int) -> tuple[list, list, int]:
-    """Check one raw ``CommandPayload``; return ``(q, qd, seq)`` or raise ``CommandRejected``.
+def parse_command(data, n_joints: int) -> tuple[list, list, int, int]:
+    """Check one raw ``CommandPayload``; return ``(q, qd, seq, fence)`` or raise ``CommandRejected``.
 
     The rules of the schema (version 1, ``seq`` a non-negative integer, ``t`` a finite
     non-negative number, ``q`` and ``qd`` lists of finite numbers of magnitude at most
     ``MAX_ABS``; a little stricter: no string or boolean is taken for a number), plus the
     robot's joint count, checked with plain ``json`` and built-ins (no schema object: this
-    runs for every command of every robot). ``q`` and ``qd`` are returned as lists.
+    runs for every command of every robot). ``q`` and ``qd`` are returned as lists; ``fence``
+    is the command's fencing number, 0 when it has none (``CommandFence``).
     """
     if data is None or len(data) == 0:
         raise CommandRejected("size", "empty payload")
@@ -118,9 +119,37 @@ def parse_command(data, n_joints: int) -> tuple[list, list, int]:
         raise CommandRejected("schema", "q and qd must be lists of numbers")
     if len(q) != n_joints or len(qd) != n_joints:
         raise CommandRejected("n_joints", f"q/qd have {len(q)}/{len(qd)} entries, the robot has {n_joints} joints")
+    fence = obj.get("fence", 0)
+    if type(fence) is not int or not 0 <= fence < 2**63:
+        raise CommandRejected("schema", f"fence must be a non-negative integer, got {fence!r}")
     _check_numbers("q", q)
     _check_numbers("qd", qd)
-    return q, qd, seq
+    return q, qd, seq, fence
+
+
+class CommandFence:
+    """The robot's half of session ownership (docs/fleet.md, "Fencing"): the highest fencing
+    number its commands have carried. A service that takes a session over claims it in the
+    store with the next number, and every command it sends carries that number; a command
+    with a lower one comes from a service whose ownership has ended (a stale service, across
+    a partition) and is dropped (reason ``fence``). Commands without a number count as 0 (a
+    single service that never hands over).
+
+    Invariant: once a command of fence ``f`` has been admitted, no command of a fence below
+    ``f`` is admitted again (until the robot process restarts).
+    """
+
+    __slots__ = ("highest",)
+
+    def __init__(self) -> None:
+        self.highest = 0
+
+    def admit(self, fence: int) -> bool:
+        """True when a command of ``fence`` may be followed (and ``fence`` is then the highest)."""
+        if fence < self.highest:
+            return False
+        self.highest = fence
+        return True
 
 
 def state_format(n_joints: int) -> str:

@@ -34,7 +34,7 @@ def setup(tmp_path_factory):
         st.start_sim("planar3", "r1")
         sid, token, client = commanding_session(st, "r1")
         z = st.open_zenoh("api")
-        gw = Gateway(z, st.service_id)
+        gw = Gateway(z)
         wait_until(lambda: gw.instances.refresh(), 10, message="the service instance token")
         yield st, sid, token, gw
 

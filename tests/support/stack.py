@@ -296,22 +296,23 @@ class Stack:
         )
         return proc
 
-    def start_service(self, extra_args: list[str] | None = None) -> Proc:
-        args = [
-            "service",
-            "--connect",
-            self.zenoh_endpoint,
-            "--data-dir",
-            str(self.data_dir),
-            "--service-id",
-            self.service_id,
-        ]
+    def start_service(
+        self, extra_args: list[str] | None = None, *, service_id: str | None = None, name: str = "service"
+    ) -> Proc:
+        """The coaching service ``service_id`` (the stack's own by default) as process ``name``;
+        another one (a fleet, docs/fleet.md) keeps its data in ``<base>/<name>-data``."""
+        service_id = service_id or self.service_id
+        data_dir = self.data_dir if name == "service" else self.base_dir / f"{name}-data"
+        data_dir.mkdir(parents=True, exist_ok=True)
+        args = ["service", "--connect", self.zenoh_endpoint, "--data-dir", str(data_dir), "--service-id", service_id]
         args.append("--meshcat" if self.meshcat else "--no-meshcat")
-        proc = self._spawn("service", args + list(extra_args or []))
+        # another data dir holds no credentials: the service identity's come in its environment
+        env = self.identity_env("service") if name != "service" else None
+        proc = self._spawn(name, args + list(extra_args or []), env=env)
 
         def ready():
             self._check_alive(proc)
-            return self.rpc("health", timeout=1.0).get("ok")
+            return self.rpc("health", timeout=1.0, service_id=service_id).get("ok")
 
         wait_until(ready, START_TIMEOUT_S, 0.2, message="the coaching service")
         return proc
@@ -429,12 +430,21 @@ class Stack:
         replies = self.zenoh().liveliness().get(keys.alive_robot(rid), timeout=1.0)
         return any(r.ok is not None for r in replies)
 
-    def rpc(self, op: str, args: dict | None = None, token: str | None = None, timeout: float = 10.0) -> dict:
-        """One RPC to the service; returns the reply as a dict ({"ok": False, "status": 503} if none)."""
+    def rpc(
+        self,
+        op: str,
+        args: dict | None = None,
+        token: str | None = None,
+        timeout: float = 10.0,
+        service_id: str | None = None,
+    ) -> dict:
+        """One RPC to the service (the stack's own, or ``service_id``); returns the reply as a
+        dict ({"ok": False, "status": 503} if none)."""
         from server.wire import keys
 
         payload = json.dumps({"v": 1, "op": op, "token": token, "args": args or {}})
-        for reply in self.zenoh().get(keys.service_rpc(self.service_id), payload=payload, timeout=timeout):
+        key = keys.service_rpc(service_id or self.service_id)
+        for reply in self.zenoh().get(key, payload=payload, timeout=timeout):
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())
         return {"ok": False, "status": 503, "error": "no reply"}

@@ -8,47 +8,12 @@ cases are skipped locally and FAIL under ``CI=true`` (the suite must not pass on
 
 from __future__ import annotations
 
-import os
-import pwd
-import shutil
 import sqlite3
 from pathlib import Path
 
 import pytest
 
-from tests.support.postgres import PostgresServer, binaries
-
-IN_CI = os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
-
-
-def _unavailable(message: str):
-    """A missing prerequisite: skip locally, fail in CI."""
-    if IN_CI:
-        pytest.fail(f"{message} (CI=true: a missing store test prerequisite is a failure)", pytrace=False)
-    pytest.skip(message)
-
-
-@pytest.fixture(scope="session")
-def postgres_server():
-    """One PostgreSQL cluster for the session, removed at the end."""
-    bin_dir = binaries()
-    if bin_dir is None:
-        _unavailable("no PostgreSQL server binaries (/usr/lib/postgresql/*/bin/initdb): apt-get install postgresql")
-    if os.geteuid() == 0:
-        try:
-            pwd.getpwnam("postgres")
-        except KeyError:
-            _unavailable("running as root, but there is no postgres user for initdb (apt-get install postgresql)")
-        if shutil.which("runuser") is None:
-            _unavailable("running as root, but runuser (util-linux) is missing to run initdb as postgres")
-    server = PostgresServer(bin_dir)
-    try:
-        server.start()
-    except BaseException:
-        server.stop()
-        raise
-    yield server
-    server.stop()
+from tests.support.postgres import PostgresServer, postgres_server  # noqa: F401 (a fixture)
 
 
 class Backend:

@@ -6,11 +6,14 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from server.models.robots import load_robot
 from robot_sim.sim import (
     DROP_REASONS,
     MAX_COMMAND_BYTES,
+    CommandFence,
     CommandRejected,
     RobotSimulator,
     default_q0,
@@ -41,9 +44,12 @@ def make_sim(robot, **kw):
     return sim, clock
 
 
-def cmd(q, qd=None, seq=0):
+def cmd(q, qd=None, seq=0, fence=None):
     q = list(map(float, q))
-    return json.dumps({"v": 1, "seq": seq, "t": 0.0, "q": q, "qd": [0.0] * len(q) if qd is None else list(qd)})
+    c = {"v": 1, "seq": seq, "t": 0.0, "q": q, "qd": [0.0] * len(q) if qd is None else list(qd)}
+    if fence is not None:
+        c["fence"] = fence
+    return json.dumps(c)
 
 
 def step(sim, i=0):
@@ -177,9 +183,14 @@ def test_the_schema_rejects_what_parse_command_rejects():
         with pytest.raises(ProtocolError):
             decode(CommandPayload, payload)
     good = cmd([0.1, -0.2, 0.3], qd=[1.0, 2.0, -3.0], seq=7)
-    q, qd, seq = parse_command(good, 3)
+    q, qd, seq, fence = parse_command(good, 3)
     ref = decode(CommandPayload, good)
-    assert q == ref.q and qd == ref.qd and seq == ref.seq == 7
+    assert q == ref.q and qd == ref.qd and seq == ref.seq == 7 and fence == ref.fence == 0
+    assert parse_command(cmd([0.0] * 3, fence=4), 3)[3] == 4
+    for bad_fence in (-1, 1.5, "2", True, None, 2**63):
+        with pytest.raises(CommandRejected) as err:
+            parse_command(json.dumps({**json.loads(good), "fence": bad_fence}), 3)
+        assert err.value.reason == "schema", bad_fence
     with pytest.raises(CommandRejected) as err:
         parse_command(good, 4)
     assert err.value.reason == "n_joints"
@@ -404,3 +415,36 @@ def test_encoded_states_are_the_protocol_and_exact():
         back = json.loads(encode_state(1, 1e6 + 0.123456789, v[:7], v[7:14], v[14:]))
         np.testing.assert_allclose(back["q"] + back["qd"] + back["x"], v, rtol=5e-12, atol=0)
         assert back["t"] == 1e6 + 0.123456789  # the time stamp is exact
+
+
+def test_a_command_of_an_older_fence_is_dropped_and_the_newer_owner_followed(robot):
+    """The robot's half of session ownership (docs/fleet.md): once a command of fence 2 (the
+    service that took the session over) was taken, commands of fence 1 (the stale owner) and of
+    none (0) are dropped as ``fence``, and the robot goes on following the fence-2 commands."""
+    sim, clock = make_sim(robot)
+    n = robot.n_joints
+    new_owner = np.clip(sim.q[0] + 0.2, sim.lower, sim.upper)
+    stale_owner = np.clip(sim.q[0] - 0.2, sim.lower, sim.upper)
+    assert sim.on_command(cmd(stale_owner, fence=1))
+    assert sim.on_command(cmd(new_owner, seq=1, fence=2))
+    assert not sim.on_command(cmd(stale_owner, seq=2, fence=1))
+    assert not sim.on_command(cmd(stale_owner, seq=3))
+    stats = sim.stats("r1")
+    assert stats["dropped"]["fence"] == 2 and stats["fence"] == 2
+    states = run(sim, clock, 1500, cmd(new_owner, seq=5, fence=2))
+    np.testing.assert_allclose(states[-1]["q"], new_owner, atol=1e-3)
+    assert sim.on_command(cmd(new_owner, seq=4, fence=3))  # a later owner again
+    assert sim.stats("r1")["fence"] == 3 and n == len(states[-1]["q"])
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.integers(min_value=0, max_value=6), max_size=40))
+def test_command_fence_invariant(fences):
+    """``CommandFence``: an admitted fence is never below one admitted before it, and every
+    fence at least the highest so far is admitted."""
+    fence, highest = CommandFence(), 0
+    for f in fences:
+        admitted = fence.admit(f)
+        assert admitted == (f >= highest)
+        highest = max(highest, f) if admitted else highest
+        assert fence.highest == highest

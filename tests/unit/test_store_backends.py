@@ -17,11 +17,13 @@ from server.store.integrity import StoreDamaged
 from server.store.location import StoreUnavailable, parse, redact
 from server.store.migrations import MIGRATIONS, SCHEMA_VERSION, Migration, SchemaTooNew
 
+#: a migration after the last one (what a newer dmp-coach would add)
+NEXT = SCHEMA_VERSION + 1
 EXTRA = Migration(
-    2, "a test table", sqlite=("CREATE TABLE extra (x INTEGER)",), postgresql=("CREATE TABLE extra (x INTEGER)",)
+    NEXT, "a test table", sqlite=("CREATE TABLE extra (x INTEGER)",), postgresql=("CREATE TABLE extra (x INTEGER)",)
 )
 FAILING = Migration(
-    2,
+    NEXT,
     "fails half-way",
     sqlite=("CREATE TABLE extra (x INTEGER)", "INSERT INTO no_such_table VALUES (1)"),
     postgresql=("CREATE TABLE extra (x INTEGER)", "INSERT INTO no_such_table VALUES (1)"),
@@ -199,11 +201,11 @@ def test_a_new_migration_is_applied_once_at_open_and_an_older_dmp_coach_refuses_
     store.save_session(_row())
     store.close()
     store = backend.open(migrations=MIGRATIONS + (EXTRA,))
-    assert store.schema_version() == 2 and "extra" in _tables(backend)
+    assert store.schema_version() == NEXT and "extra" in _tables(backend)
     assert [r.id for r in store.sessions()] == ["s-1"]
     store.close()
     backend.open(migrations=MIGRATIONS + (EXTRA,)).close()  # not applied twice (CREATE TABLE would fail)
-    with pytest.raises(SchemaTooNew, match="schema version 2, newer than this dmp-coach knows"):
+    with pytest.raises(SchemaTooNew, match=f"schema version {NEXT}, newer than this dmp-coach knows"):
         backend.open()
     result = _check(
         "check", "--data-dir", str(backend.data_dir), *(["--store", backend.store] if backend.store else [])
@@ -219,12 +221,58 @@ def test_a_failing_migration_leaves_the_version_it_had(backend):
         backend.open(migrations=MIGRATIONS + (FAILING,))
     assert "extra" not in _tables(backend)  # its first statement was rolled back with it
     store = backend.open()
-    assert store.schema_version() == 1 and [r.id for r in store.sessions()] == ["s-1"]
+    assert store.schema_version() == SCHEMA_VERSION and [r.id for r in store.sessions()] == ["s-1"]
 
 
 def test_a_new_database_is_made_by_all_the_migrations(backend):
     store = backend.open(migrations=MIGRATIONS + (EXTRA,))
-    assert store.schema_version() == 2 and "extra" in _tables(backend)
+    assert store.schema_version() == NEXT and "extra" in _tables(backend)
+
+
+def _columns(backend, table: str) -> list[str]:
+    if backend.name == "sqlite":
+        return [r[1] for r in backend.sql(f"PRAGMA table_info({table})")]
+    return [
+        r[0]
+        for r in backend.sql(
+            "SELECT column_name FROM information_schema.columns WHERE table_schema = current_schema()"
+            " AND table_name = ? ORDER BY ordinal_position",
+            (table,),
+        )
+    ]
+
+
+def test_a_version_1_database_is_migrated_to_session_ownership_keeping_its_rows(backend):
+    """Migration 2: every session of a version-1 store is kept, unclaimed (owner NULL, fence 0);
+    a dmp-coach that knows only version 1 then refuses the store."""
+    backend.open(migrations=MIGRATIONS[:1]).close()
+    assert "owner" not in _columns(backend, "sessions")
+    for sid, robot in (("s-1", "r1"), ("s-2", "r2")):  # as version 1 wrote them (no owner, fence)
+        backend.sql(
+            "INSERT INTO sessions(id, robot_id, model, params, token_hash, created_at, updated_at, coached_weights,"
+            " pattern, behaviour_id, calibration) VALUES (?, ?, 'planar3', '{}', 'h', 1.0, 2.0, '[[0.5]]',"
+            " 'coached', 'b-1', '{\"rms_m\": 0.001}')",
+            (sid, robot),
+        )
+    backend.sql(
+        "INSERT INTO steps(session_id, kind, weights_before, weights_after, started_at, finished_at, summary)"
+        " VALUES ('s-1', 'coaching', '[[0.0]]', '[[0.5]]', 1.0, 2.0, '{\"n\": 1}')"
+    )
+    store = backend.open()
+    assert store.schema_version() == SCHEMA_VERSION == 2
+    assert _columns(backend, "sessions")[-2:] == ["owner", "fence"]
+    rows = store.sessions()
+    assert [(r.id, r.robot_id, r.owner, r.fence) for r in rows] == [("s-1", "r1", None, 0), ("s-2", "r2", None, 0)]
+    assert (rows[0].coached_weights, rows[0].behaviour_id, rows[0].calibration) == ([[0.5]], "b-1", {"rms_m": 0.001})
+    assert [st.summary for st in store.steps("s-1")] == [{"n": 1}]
+    assert store.ownerships() == {"s-1": (None, 0), "s-2": (None, 0)}
+    assert store.claim_session("s-1", "svc-a", 0) == 1  # unclaimed sessions are claimed from fence 0
+    store.close()
+    store = backend.open()  # migrated once: the claim is still there
+    assert store.schema_version() == 2 and store.ownership("s-1") == ("svc-a", 1)
+    store.close()
+    with pytest.raises(SchemaTooNew, match="schema version 2, newer than this dmp-coach knows \\(1\\)"):
+        backend.open(migrations=MIGRATIONS[:1])
 
 
 #: version 1 as dmp-coach wrote it before there were migrations (its _SCHEMA), frozen here
@@ -266,26 +314,46 @@ def _snapshot(path) -> dict:
         db.close()
 
 
-def test_a_sqlite_database_made_before_migrations_opens_unchanged(tmp_path):
+def _v1_file(data_dir):
     import sqlite3
 
-    from server.store import Store
-
-    path = tmp_path / "dmp-coach.sqlite3"
+    data_dir.mkdir(parents=True, exist_ok=True)
+    path = data_dir / "dmp-coach.sqlite3"
     db = sqlite3.connect(path, isolation_level=None)
     db.executescript(_V1_SCHEMA)
     db.execute("PRAGMA journal_mode=WAL")
     db.close()
+    return path
+
+
+def test_a_sqlite_database_made_before_migrations_is_migrated_keeping_every_row(tmp_path):
+    import sqlite3
+
+    from server.store import Store
+
+    path = _v1_file(tmp_path)
     before = _snapshot(path)
     store = Store(tmp_path)
-    assert store.schema_version() == 1 and [s.id for s in store.steps("s-1")] == [1]
+    assert store.schema_version() == SCHEMA_VERSION and [s.id for s in store.steps("s-1")] == [1]
+    assert [(r.id, r.owner, r.fence) for r in store.sessions()] == [("s-1", None, 0)]
     store.close()
-    assert _snapshot(path) == before  # not one table, index, row or schema cookie changed
-    # older still: version 1 before its demonstrations table, which the code then added at open
-    sqlite3.connect(path, isolation_level=None).execute("DROP TABLE demonstrations").connection.close()
+    after = _snapshot(path)
+    # every row kept as it was, the sessions' with migration 2's two columns (unclaimed)
+    assert after["rows"]["sessions"] == [(*row, None, 0) for row in before["rows"]["sessions"]]
+    assert {t: r for t, r in after["rows"].items() if t not in ("sessions", "meta")} == {
+        t: r for t, r in before["rows"].items() if t not in ("sessions", "meta")
+    }
+    assert after["rows"]["meta"] == [("schema_version", str(SCHEMA_VERSION))]
+    # not a table or index but the sessions table changed, nor is anything changed at the next open
+    assert [e for e in after["schema"] if e[1] != "sessions"] == [e for e in before["schema"] if e[1] != "sessions"]
     Store(tmp_path).close()
-    assert _snapshot(path)["rows"]["demonstrations"] == [] and _snapshot(path)["rows"]["meta"] == [
-        ("schema_version", "1")
+    assert _snapshot(path) == after
+    # older still: version 1 before its demonstrations table, which the code then added at open
+    older = _v1_file(tmp_path / "older")
+    sqlite3.connect(older, isolation_level=None).execute("DROP TABLE demonstrations").connection.close()
+    Store(older.parent).close()
+    assert _snapshot(older)["rows"]["demonstrations"] == [] and _snapshot(older)["rows"]["meta"] == [
+        ("schema_version", str(SCHEMA_VERSION))
     ]
 
 
@@ -442,7 +510,8 @@ def test_store_check_of_a_postgresql_store(postgres_server, pg_url):
     with_password = pg_url.replace("postgres@", "postgres:sekret@")  # trust authentication ignores it
     ok = _check("check", "--store", with_password)
     assert ok.exit_code == 0, ok.output
-    assert "(PostgreSQL 1" in ok.output and "schema 1; 1 session(s), 3 step(s), 0 behaviour(s)" in ok.output
+    assert "(PostgreSQL 1" in ok.output
+    assert f"schema {SCHEMA_VERSION}; 1 session(s), 3 step(s), 0 behaviour(s)" in ok.output
     assert "sekret" not in ok.output and "postgres:***@" in ok.output
     # a restore that left the step id sequence behind its steps: the next step would be refused
     import psycopg
