@@ -192,3 +192,23 @@ def bench_heal(
     except BenchError as error:
         fail(str(error))
     write_json(result, json_out)
+
+
+@bench_app.command("failover")
+def bench_failover(
+    kills: Annotated[int, typer.Option(min=0, max=1000, help="rounds that kill the owner's whole host")] = 20,
+    cuts: Annotated[int, typer.Option(min=0, max=1000, help="rounds that cut the owner's host off the network")] = 5,
+    json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
+) -> None:
+    """A fleet on three namespaced hosts (root): the session's service killed or cut off, time to
+    the survivor's first command, steps lost, commands of two owners (docs/fleet.md)."""
+    from server.bench.common import BenchError
+    from server.bench.failover import failover_benchmark
+
+    if kills + cuts == 0:
+        fail("--kills and --cuts are both 0: nothing to measure")
+    try:
+        result = failover_benchmark(kills, cuts)
+    except BenchError as error:
+        fail(str(error))
+    write_json(result, json_out)

@@ -450,9 +450,6 @@ class SessionsHost:
                 self._hold_lease(False)
             return
         self.lease_confirmed_at = now
-        if not self.lease_held:
-            log.info("the store confirms this service's sessions again: commanding from the robots' states")
-            self._hold_lease(True)
         with self._lock:
             held = {sid: s.runtime.fence for sid, s in self.sessions.items()}
         decision = review(
@@ -464,8 +461,11 @@ class SessionsHost:
             now,
             skip=set(self.unrestored),
         )
-        for sid in decision.give_up:
+        for sid in decision.give_up:  # before commanding again: a session taken over sends nothing more
             self._give_up(sid, ownerships.get(sid))
+        if not self.lease_held:
+            log.info("the store confirms this service's sessions again: commanding from the robots' states")
+            self._hold_lease(True)
         if not decision.claim:
             return
         if not self._fabric_settled(now):
