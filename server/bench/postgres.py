@@ -104,7 +104,14 @@ class PostgresServer:
 
     def restart(self, mode: str = "immediate") -> None:
         """Stop (``immediate``: no checkpoint, as a crash: the WAL is replayed at start) and start."""
+        self.halt(mode)
+        self._pg_ctl_start()
+
+    def halt(self, mode: str = "immediate") -> None:
+        """Stop the server, keeping its data (``resume`` starts it again on the same port)."""
         self._run(str(self.bin / "pg_ctl"), "-D", str(self.data), "-m", mode, "-w", "stop")
+
+    def resume(self) -> None:
         self._pg_ctl_start()
 
     def stop(self) -> None:

@@ -8,7 +8,7 @@ builds them from the store at start, and serves
   table :mod:`server.wire.operations`), the same RPC on ``coach/session/<id>/rpc`` for each
   session it owns, and the session-state queryable;
 - the ownership of its sessions in a fleet (:mod:`server.service.ownership`, docs/fleet.md):
-  it watches the other services' tokens, confirms its sessions in the store every
+  it watches the other services' tokens, checks its sessions in the store every
   ``LEASE_CHECK_S``, gives up those another service claimed, and takes over the orphans;
 - the gesture subscriber (every robot's gesture key: validated, queued in its session);
 - the robots' liveliness tokens (a robot's session stops commanding while it is gone).
@@ -45,12 +45,12 @@ from server.realtime.collector import GcPauses, freeze_start_up
 from server.service import demonstrations, rpc
 from server.service.rpc import RpcError
 from server.service.behaviours import Behaviours, new_id
-from server.service.ownership import LEASE_CHECK_S, LEASE_S, TAKEOVER_GRACE_S, review
+from server.service.ownership import LEASE_CHECK_S, TAKEOVER_GRACE_S, review
 from server.service.runtime import STATE_RING
 from server.service.scheduler import Scheduler
 from server.service.session import Session, engine_parameters, hash_token
 from server.store import SessionRow, StaleOwner
-from server.store.location import open_store, parse as parse_store
+from server.store.location import is_unreachable, open_store, parse as parse_store
 from server.wire import keys
 from server.wire.fabric import payload_bytes, replier_zid, source_info_of
 from server.wire.protocol import ProtocolError, RobotInfo, RpcReply, RpcRequest, SessionCreate, decode, encode
@@ -137,9 +137,9 @@ class SessionsHost:
         #: the other services whose tokens are up, and since when each gone one is gone (docs/fleet.md)
         self.services_alive: set[str] = set()
         self.service_gone_at: dict[str, float] = {}
-        #: when the store last confirmed this service's ownerships (``ownership.LEASE_S``)
-        self.lease_confirmed_at = clock()
-        self.lease_held = True
+        #: whether the last ownership check could read the store, and when one last did
+        self.store_reachable = True
+        self.store_confirmed_at = clock()
         #: the sessions this service took over from another, oldest first (health; bench failover)
         self.takeovers: list[dict] = []
         self._ownership_wake = threading.Event()
@@ -435,21 +435,21 @@ class SessionsHost:
 
     def review_ownership(self) -> None:
         """Confirm this service's sessions in the store, give up those another service claimed,
-        take over the orphans (``ownership.review``); stop commanding while the store has not
-        confirmed the ownership for ``LEASE_S``."""
+        take over the orphans (``ownership.review``). While the store cannot be read nothing
+        changes: the sessions go on with their last behaviour (the robots' fences keep a stale
+        owner off them, docs/fleet.md)."""
         now = self.clock()
         try:
             ownerships = self.store.ownerships()
         except Exception as exc:
-            if self.lease_held and now - self.lease_confirmed_at > LEASE_S:
-                log.error(
-                    "the store has not confirmed this service's sessions for %.1f s: commands stopped (%s)",
-                    now - self.lease_confirmed_at,
-                    exc,
-                )
-                self._hold_lease(False)
+            if self.store_reachable:
+                log.error("the store cannot be read (%s): the sessions go on, new steps fail until it is back", exc)
+            self.store_reachable = False
             return
-        self.lease_confirmed_at = now
+        if not self.store_reachable:
+            log.info("the store answers again")
+        self.store_reachable = True
+        self.store_confirmed_at = now
         with self._lock:
             held = {sid: s.runtime.fence for sid, s in self.sessions.items()}
         decision = review(
@@ -461,11 +461,8 @@ class SessionsHost:
             now,
             skip=set(self.unrestored),
         )
-        for sid in decision.give_up:  # before commanding again: a session taken over sends nothing more
+        for sid in decision.give_up:
             self._give_up(sid, ownerships.get(sid))
-        if not self.lease_held:
-            log.info("the store confirms this service's sessions again: commanding from the robots' states")
-            self._hold_lease(True)
         if not decision.claim:
             return
         if not self._fabric_settled(now):
@@ -527,14 +524,6 @@ class SessionsHost:
             log.debug("liveliness query for service %s failed: %s", sid, exc)
             return True  # not known to be gone: leave its sessions
         return False
-
-    def _hold_lease(self, held: bool) -> None:
-        self.lease_held = held
-        with self._lock:
-            sessions = list(self.sessions.values())
-        for s in sessions:
-            with s.lock:
-                s.runtime.lease_held = held
 
     def _give_up(self, sid: str, stored) -> None:
         """Stop running a session another service holds now (nothing of it is deleted)."""
@@ -810,7 +799,7 @@ class SessionsHost:
             "sessions": len(self.sessions),
             "fleet": {
                 "services_alive": sorted(self.services_alive),
-                "lease_held": self.lease_held,
+                "store_reachable": self.store_reachable,
                 "takeovers": list(self.takeovers[-10:]),
             },
             "unrestored_sessions": self.unrestored_public(),
@@ -883,8 +872,17 @@ class SessionsHost:
         except ProtocolError as exc:
             reply = RpcReply(ok=False, status=exc.status, error=str(exc))
         except Exception as exc:
-            log.exception("rpc %s failed", op)
-            reply = RpcReply(ok=False, status=500, error=f"internal error in {op}: {type(exc).__name__}: {exc}")
+            if is_unreachable(exc):  # nothing of it was stored; running sessions go on
+                log.error("rpc %s: the store %s cannot be used: %s", op, self.store.where, exc)
+                reply = RpcReply(
+                    ok=False,
+                    status=503,
+                    error=f"the store cannot be used now ({str(exc).splitlines()[0][:200]}): {op} was not stored; "
+                    "coaching goes on with the last behaviour, try again when the store is back",
+                )
+            else:
+                log.exception("rpc %s failed", op)
+                reply = RpcReply(ok=False, status=500, error=f"internal error in {op}: {type(exc).__name__}: {exc}")
         try:
             return encode(reply)
         except Exception as exc:  # e.g. a NaN in a result: never expected

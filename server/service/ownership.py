@@ -10,7 +10,7 @@ robot nor change a session that another service holds.
 
 This module is the decision, without I/O: :func:`review` compares what a service holds with
 what the store says and with which services are up (their liveliness tokens), and says what to
-give up, what to claim, and whether the lease is still held. The sessions host runs it every
+give up and what to claim. The sessions host runs it every
 ``LEASE_CHECK_S`` and at once when a service's token goes.
 """
 
@@ -21,9 +21,6 @@ from dataclasses import dataclass, field
 
 #: How often a service compares its sessions with the store's owners (seconds).
 LEASE_CHECK_S = 0.5
-#: A service whose store has not confirmed its ownership for this long stops commanding (the
-#: robots hold) until it is confirmed again: it may have been taken over behind a partition.
-LEASE_S = 2.0
 #: A survivor that the rendezvous rule did not pick claims an orphan after this long (the one
 #: it picked may be gone as well).
 TAKEOVER_GRACE_S = 1.5

@@ -162,8 +162,6 @@ class SessionRuntime:
         self.commanding = False
         #: this service's fencing number for the session, carried by every command (docs/fleet.md)
         self.fence = 0
-        #: False while the store has not confirmed the ownership for ``LEASE_S``: no commands
-        self.lease_held = True
 
         # gesture
         self.gesture_active = False
@@ -424,9 +422,8 @@ class SessionRuntime:
         if self.robot_status == "waiting" and self.state_count > self.state_count_at_wait:
             if self._decoded_state() is not None:
                 self.robot_status = "alive"
-        if self.robot_status != "alive" or not self.lease_held:  # the robot holds its position
+        if self.robot_status != "alive":
             self.commanding = False
-            self.need_reset = True  # commanding again starts from its measured state
             return IDLE, None, None
         if self.need_reset:
             state = self._decoded_state()

@@ -29,6 +29,21 @@ class StoreUnavailable(RuntimeError):
     it (without its password) and what the server or libpq said."""
 
 
+def is_unreachable(exc: BaseException) -> bool:
+    """Whether ``exc`` says the store cannot be used now (PostgreSQL down or its connection
+    lost, SQLite locked or its disk failing): the operation was not stored, and the caller is
+    told so with a 503 (service unavailable), not a 500."""
+    import sqlite3
+
+    if isinstance(exc, (StoreUnavailable, sqlite3.OperationalError)):
+        return True
+    try:
+        import psycopg
+    except ImportError:  # pragma: no cover - psycopg is a dependency
+        return False
+    return isinstance(exc, psycopg.OperationalError)
+
+
 def redact(url: str) -> str:
     """``url`` with the password of its user part and any ``password=`` parameter as ``***``."""
     try:

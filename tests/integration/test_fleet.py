@@ -18,6 +18,7 @@ import httpx
 import numpy as np
 import pytest
 
+from tests.support.postgres import PostgresServer, binaries, unavailable
 from tests.support.stack import Stack, StateRecorder, create_session, get_json, wait_until
 
 pytestmark = pytest.mark.integration
@@ -123,3 +124,50 @@ def test_a_session_survives_its_service_and_a_stale_service_is_fenced_off(tmp_pa
         finally:
             cmds.close()
             states.close()
+
+
+def test_a_store_that_goes_away_fails_new_steps_with_503_and_coaching_goes_on(tmp_path):
+    """PostgreSQL stopped during coaching: the step of that moment is refused with 503 (not
+    stored, nothing acknowledged lost), the robot is commanded all along, and once the store is
+    back the next step is stored beside the first."""
+    if binaries() is None:
+        unavailable("no PostgreSQL server binaries (/usr/lib/postgresql/*/bin/initdb): apt-get install postgresql")
+    pg = PostgresServer(binaries()).start()  # its own server: this test stops it
+    try:
+        with Stack(tmp_path, service=False) as st:
+            st.start_service(["--store", pg.url(pg.database())])
+            st.start_sim("planar3", "r1")
+            sid, token = create_session(st, "r1")
+            api, auth = st.api_url, {"Authorization": f"Bearer {token}"}
+            cmds = StateRecorder(st, "r1", key="coach/robot/r1/command")
+            try:
+                wait_until(lambda: get_json(f"{api}/api/sessions/{sid}")["commanding"], WAIT_S, message="commanding")
+                _coach_one_step(api, sid, token)
+                pg.halt()
+                assert (
+                    httpx.post(f"{api}/api/sessions/{sid}/coaching/start", headers=auth, timeout=30).status_code == 200
+                )
+                r = httpx.post(f"{api}/api/sessions/{sid}/coaching/stop", headers=auth, timeout=30)
+                assert r.status_code == 503 and "was not stored" in r.json()["detail"], r.text
+                n = len(cmds.samples)
+                wait_until(lambda: len(cmds.samples) > n + 500, WAIT_S, message="commands while the store is away")
+                s = get_json(f"{api}/api/sessions/{sid}")
+                assert s["commanding"] and s["steps"] == 1, s
+                pg.resume()
+                r = wait_until(
+                    lambda: (
+                        (
+                            r := httpx.post(f"{api}/api/sessions/{sid}/coaching/stop", headers=auth, timeout=30)
+                        ).status_code
+                        != 503
+                        and r
+                    ),
+                    WAIT_S,
+                    message="the step stored once the store is back",
+                )
+                assert r.status_code == 200, r.text
+                assert get_json(f"{api}/api/sessions/{sid}")["steps"] == 2
+            finally:
+                cmds.close()
+    finally:
+        pg.stop()
