@@ -104,7 +104,7 @@ class Watch:
         with self._lock:
             return sum(1 for c in self.commands if c[0] > t and c[1] <= fence)
 
-    def jump(self, q, t: float, window_s: float = 0.1) -> float | None:
+    def jump(self, q, t: float, window_s: float = 0.5) -> float | None:
         """How far (rad, the largest joint) ``q`` is from the nearest state received within
         ``window_s`` of ``t``: 0 when it is one of them. (This process may miss a state the
         service read: zenoh drops samples for a congested subscriber; then it is the robot's

@@ -7,9 +7,9 @@ builds them from the store at start, and serves
 - the RPC queryable ``coach/service/<sid>/rpc`` (operations: :mod:`server.service.rpc`, the
   table :mod:`server.wire.operations`), the same RPC on ``coach/session/<id>/rpc`` for each
   session it owns, and the session-state queryable;
-- the ownership of its sessions in a fleet (:mod:`server.service.ownership`, docs/fleet.md):
-  it watches the other services' tokens, checks its sessions in the store every
-  ``LEASE_CHECK_S``, gives up those another service claimed, and takes over the orphans;
+- its membership of a fleet (:class:`~server.service.fleet.FleetMember`, docs/fleet.md): the
+  other services' tokens, and the check that gives up the sessions another service claimed
+  and takes over the orphans (``take``, ``give_up``);
 - the gesture subscriber (every robot's gesture key: validated, queued in its session);
 - the robots' liveliness tokens (a robot's session stops commanding while it is gone).
 
@@ -45,7 +45,8 @@ from server.realtime.collector import GcPauses, freeze_start_up
 from server.service import demonstrations, rpc
 from server.service.rpc import RpcError
 from server.service.behaviours import Behaviours, new_id
-from server.service.ownership import LEASE_CHECK_S, TAKEOVER_GRACE_S, review
+from server.service.fleet import FleetMember
+from server.service.ownership import review
 from server.service.runtime import STATE_RING
 from server.service.scheduler import Scheduler
 from server.service.session import Session, engine_parameters, hash_token
@@ -134,16 +135,6 @@ class SessionsHost:
         self.robot_zids: dict[str, str] = {}
         self.drops: Counter = Counter()
         self.clock = clock
-        #: the other services whose tokens are up, and since when each gone one is gone (docs/fleet.md)
-        self.services_alive: set[str] = set()
-        self.service_gone_at: dict[str, float] = {}
-        #: whether the last ownership check could read the store, and when one last did
-        self.store_reachable = True
-        self.store_confirmed_at = clock()
-        #: the sessions this service took over from another, oldest first (health; bench failover)
-        self.takeovers: list[dict] = []
-        self._ownership_wake = threading.Event()
-        self._linked_since: float | None = clock() - TAKEOVER_GRACE_S  # linked at start (else open_session fails)
         self._lock = threading.RLock()
         self._create_lock = threading.Lock()
         self._events: queue.Queue = queue.Queue()
@@ -158,6 +149,8 @@ class SessionsHost:
         self._entities: list = []
         self._session_entities: dict[str, list] = {}
         self.started_at = time.time()
+        #: the other services of the fleet and this one's ownership of its sessions (docs/fleet.md)
+        self.fleet = FleetMember(self)
 
     # ------------------------------------------------------------------ helpers
     def log_drop(self, message: str) -> None:
@@ -214,11 +207,7 @@ class SessionsHost:
         z = self.zsession
         import zenoh
 
-        # the services up now, before any session is claimed: a live peer's sessions stay its own
-        for reply in z.liveliness().get(keys.ALIVE_SERVICES, timeout=1.0):
-            sid = keys.service_id_of(reply.ok.key_expr) if reply.ok is not None else None
-            if sid is not None and sid != self.service_id:
-                self.services_alive.add(sid)
+        self.fleet.look_up_peers()  # before any session is claimed: a live peer's sessions stay its own
         self._session_rpcs: queue.Queue = queue.Queue()
         self._restore()
 
@@ -257,7 +246,7 @@ class SessionsHost:
             ("session-rpc", lambda: self._serve(self._session_rpcs, self._handle_rpc)),
             ("session-q", lambda: self._serve(self._session_q, self._handle_session_query)),
             ("events", self._events_run),
-            ("ownership", self._ownership_run),
+            ("ownership", lambda: self.fleet.run(self._stop)),
         ):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -287,7 +276,7 @@ class SessionsHost:
             except Exception:
                 pass
         self._events.put(None)
-        self._ownership_wake.set()
+        self.fleet.wake()
         if hasattr(self, "_session_rpcs"):
             self._session_rpcs.put(None)
         for t in self._threads:
@@ -383,17 +372,22 @@ class SessionsHost:
         ownerships = {r.id: (r.owner, r.fence) for r in rows}
         for entry in unreadable:  # kept by the service that would hold it
             owner = self.store.ownership(entry["session_id"])
-            if owner is None or owner[0] in (None, self.service_id) or owner[0] not in self.services_alive:
+            if owner is None or owner[0] in (None, self.service_id) or owner[0] not in self.fleet.services_alive:
                 self._not_restored(entry)
         now = self.clock()
-        taken = review(self.service_id, {}, ownerships, self.services_alive, {}, now)
+        taken = review(self.service_id, {}, ownerships, self.fleet.services_alive, {}, now)
         by_id = {r.id: r for r in rows}
         for sid, fence in taken.claim:
-            self._take(by_id[sid], fence, robot_status="gone")  # "gone" until its token is seen
+            self.take(by_id[sid], fence, robot_status="gone")  # "gone" until its token is seen
         for sid in self.unrestored:
             self._session_entities[sid] = [self._declare_session_rpc(sid)]
 
-    def _take(self, row: SessionRow, fence: int, *, robot_status: str) -> Session | None:
+    def held_fences(self) -> dict[str, int]:
+        """The sessions this service runs, each with its fence (``FleetMember``)."""
+        with self._lock:
+            return {sid: s.runtime.fence for sid, s in self.sessions.items()}
+
+    def take(self, row: SessionRow, fence: int, *, robot_status: str) -> Session | None:
         """Claim ``row`` in the store (it holds ``fence`` there now) and run it; None when
         another service claimed it first. A session that cannot be built is kept as unrestored."""
         new_fence = self.store.claim_session(row.id, self.service_id, fence)
@@ -421,111 +415,7 @@ class SessionsHost:
         self._attach(s)
         return s
 
-    # ------------------------------------------------------------------ ownership (docs/fleet.md)
-    def _ownership_run(self) -> None:
-        while not self._stop.is_set():
-            self._ownership_wake.wait(LEASE_CHECK_S)
-            self._ownership_wake.clear()
-            if self._stop.is_set():
-                return
-            try:
-                self.review_ownership()
-            except Exception:  # never let the check die: the next one runs anyway
-                log.exception("the ownership check failed")
-
-    def review_ownership(self) -> None:
-        """Confirm this service's sessions in the store, give up those another service claimed,
-        take over the orphans (``ownership.review``). While the store cannot be read nothing
-        changes: the sessions go on with their last behaviour (the robots' fences keep a stale
-        owner off them, docs/fleet.md)."""
-        now = self.clock()
-        try:
-            ownerships = self.store.ownerships()
-        except Exception as exc:
-            if self.store_reachable:
-                log.error("the store cannot be read (%s): the sessions go on, new steps fail until it is back", exc)
-            self.store_reachable = False
-            return
-        if not self.store_reachable:
-            log.info("the store answers again")
-        self.store_reachable = True
-        self.store_confirmed_at = now
-        with self._lock:
-            held = {sid: s.runtime.fence for sid, s in self.sessions.items()}
-        decision = review(
-            self.service_id,
-            held,
-            ownerships,
-            set(self.services_alive),
-            dict(self.service_gone_at),
-            now,
-            skip=set(self.unrestored),
-        )
-        for sid in decision.give_up:
-            self._give_up(sid, ownerships.get(sid))
-        if not decision.claim:
-            return
-        if not self._fabric_settled(now):
-            return  # cut off, or just back: the peers' tokens may not all be known yet
-        rows = {r.id: r for r in self.store.readable_sessions()[0]}
-        owners_up = {
-            owner: self._service_up(owner)
-            for owner in {rows[sid].owner for sid, _ in decision.claim if sid in rows}
-            if owner not in (None, self.service_id)
-        }
-        for sid, fence in decision.claim:
-            row = rows.get(sid)
-            if row is None or (row.owner, row.fence) != ownerships[sid]:
-                continue  # changed meanwhile: the next check sees it
-            alive = row.robot_id in self.alive
-            if row.owner not in (None, self.service_id) and (not alive or owners_up.get(row.owner)):
-                # only a service that sees the robot takes over (one cut off from the fabric sees
-                # every peer gone), and only from an owner the fabric confirms gone (a service
-                # that reconnects may be told of a peer's going late, after it came back)
-                continue
-            s = self._take(row, fence, robot_status="waiting" if alive else "gone")
-            if s is not None:
-                self.takeovers.append(
-                    {"session_id": sid, "from": row.owner, "fence": s.runtime.fence, "at": time.time()}
-                )
-                del self.takeovers[:-100]
-                log.warning(
-                    "session %s (robot %s) taken over from service %s (fence %d)",
-                    sid,
-                    row.robot_id,
-                    row.owner,
-                    s.runtime.fence,
-                )
-
-    def _fabric_settled(self, now: float) -> bool:
-        """Whether this service has been linked to the fabric (a router or a peer) for at least
-        ``TAKEOVER_GRACE_S``: a service cut off sees every peer gone, and one just back learns
-        the tokens of the others one by one, so neither takes over sessions."""
-        try:
-            info = self.zsession.info
-            linked = bool(list(info.routers_zid()) or list(info.peers_zid()))
-        except Exception:
-            linked = False
-        if not linked:
-            self._linked_since = None
-            return False
-        if self._linked_since is None:
-            self._linked_since = now
-        return now - self._linked_since >= TAKEOVER_GRACE_S
-
-    def _service_up(self, sid: str) -> bool:
-        """Whether the fabric has service ``sid``'s token now (asked, not from the events)."""
-        try:
-            for reply in self.zsession.liveliness().get(keys.alive_service(sid), timeout=1.0):
-                if reply.ok is not None:
-                    self._events.put(("service", str(reply.ok.key_expr), True))
-                    return True
-        except Exception as exc:
-            log.debug("liveliness query for service %s failed: %s", sid, exc)
-            return True  # not known to be gone: leave its sessions
-        return False
-
-    def _give_up(self, sid: str, stored) -> None:
+    def give_up(self, sid: str, stored) -> None:
         """Stop running a session another service holds now (nothing of it is deleted)."""
         with self._lock:
             s = self.sessions.pop(sid, None)
@@ -659,7 +549,7 @@ class SessionsHost:
                 return
             kind, key, alive = ev
             if kind == "service":
-                self._service_seen(keys.service_id_of(key), alive)
+                self.fleet.service_seen(keys.service_id_of(key), alive)
                 continue
             rid = keys.robot_id_of(key)
             if rid is None:
@@ -678,21 +568,6 @@ class SessionsHost:
                 s.runtime.robot_alive(alive)
             if alive:
                 self._refresh_info(rid)
-
-    def _service_seen(self, sid: str | None, alive: bool) -> None:
-        """Another service's token came or went; its going starts the takeover of its sessions."""
-        if sid is None or sid == self.service_id:
-            return
-        if alive:
-            if sid not in self.services_alive:
-                log.info("service %s is up", sid)
-            self.services_alive.add(sid)
-            self.service_gone_at.pop(sid, None)
-        else:
-            self.services_alive.discard(sid)
-            self.service_gone_at[sid] = self.clock()
-            log.warning("service %s is gone: its sessions are taken over", sid)
-            self._ownership_wake.set()
 
     def _refresh_info(self, rid: str) -> None:
         """Query a robot's info on the info pool (one query per robot at a time)."""
@@ -797,11 +672,7 @@ class SessionsHost:
             "status": "degraded" if self.unrestored else "ok",  # a stored session does not run
             "service_id": self.service_id,
             "sessions": len(self.sessions),
-            "fleet": {
-                "services_alive": sorted(self.services_alive),
-                "store_reachable": self.store_reachable,
-                "takeovers": list(self.takeovers[-10:]),
-            },
+            "fleet": self.fleet.health(),
             "unrestored_sessions": self.unrestored_public(),
             "robots_alive": sorted(self.alive),
             "demonstration_recordings": demonstrations.recording_now(),
@@ -867,7 +738,7 @@ class SessionsHost:
         except RpcError as exc:
             reply = RpcReply(ok=False, status=exc.status, error=exc.message)
         except StaleOwner as exc:  # another service holds the session now: this one gives it up
-            self._ownership_wake.set()
+            self.fleet.wake()
             reply = RpcReply(ok=False, status=409, error=f"{exc}; nothing was changed, ask again")
         except ProtocolError as exc:
             reply = RpcReply(ok=False, status=exc.status, error=str(exc))
