@@ -212,3 +212,21 @@ def bench_failover(
     except BenchError as error:
         fail(str(error))
     write_json(result, json_out)
+
+
+@bench_app.command("fleet-load")
+def bench_fleet_load(
+    robots: Annotated[int, typer.Option(min=1, max=50, help="robots per service (planar3, 500 Hz)")] = 10,
+    duration: Annotated[float, typer.Option(min=2.0, max=600.0, help="seconds of each measured window")] = 20.0,
+    json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
+) -> None:
+    """Two services on two namespaced hosts (root), ROBOTS each: their late-tick share side by side
+    against the first one alone (docs/fleet.md)."""
+    from server.bench.common import BenchError
+    from server.bench.failover import fleet_load_benchmark
+
+    try:
+        result = fleet_load_benchmark(robots, duration)
+    except BenchError as error:
+        fail(str(error))
+    write_json(result, json_out)

@@ -15,6 +15,9 @@ is from the robot's states around it (0: one of them, no jump), the acknowledged
 the old owner on the robot's key after the new owner's first (two owners; the robot drops them:
 their fence is older). Then the host is started again (or its link healed), and the next round
 ends the other service.
+
+``dmp-coach bench fleet-load`` (``fleet_load_benchmark``) runs the same hosts with many robots:
+N sessions on service ``a`` alone, then N more on ``b``, each service's late-tick share.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ import numpy as np
 from server.bench.common import BenchError, percentiles
 from server.bench.hosts import Host, NamespaceHosts
 from server.bench.postgres import PostgresServer, binaries
+from server.wire import keys
 
 ROBOT, ROBOT_ID = "planar3", "r1"
 LEASE_MS = 1000
@@ -62,8 +66,6 @@ class Watch:
     or None, q, seq)."""
 
     def __init__(self, zsession, robot_id: str):
-        from server.wire import keys
-
         self._lock = threading.Lock()
         self.commands: list[tuple[float, int, list]] = []
         self.states: list[tuple[float, list]] = []
@@ -126,8 +128,10 @@ class Watch:
 class FleetOnHosts:
     """Routers, two services, PostgreSQL and the robot on three namespaced hosts."""
 
-    def __init__(self, run_dir: Path):
+    def __init__(self, run_dir: Path, robots: int = 1):
         self.run_dir = Path(run_dir)
+        #: the simulated robots on h3 (one process): ``r1``, or ``r-1 ... r-<robots>``
+        self.robot_ids = [ROBOT_ID] if robots == 1 else keys.robot_ids("r", robots)
         self.hosts = NamespaceHosts(self.run_dir)
         self.h1, self.h2, self.h3 = (self.hosts.add(n) for n in ("h1", "h2", "h3"))
         self.service_host = {"a": self.h1, "b": self.h2}
@@ -152,9 +156,21 @@ class FleetOnHosts:
         self.start_router(self.h3)
         for sid in ("a", "b"):
             self.start_host(sid)
+        base, count = (ROBOT_ID, 1) if self.robot_ids == [ROBOT_ID] else ("r", len(self.robot_ids))
         self.hosts.popen(
             self.h3,
-            [_dmp_coach(), "sim", "--robot", ROBOT, "--id", ROBOT_ID, "--connect", self.h3.endpoint()],
+            [
+                _dmp_coach(),
+                "sim",
+                "--robot",
+                ROBOT,
+                "--id",
+                base,
+                "--count",
+                str(count),
+                "--connect",
+                self.h3.endpoint(),
+            ],
             self._log("sim"),
         )
         from server.wire.fabric import open_session
@@ -199,6 +215,18 @@ class FleetOnHosts:
         if self.zsession is not None:
             self.wait_service(sid)
 
+    def wait_robots_seen(self) -> None:
+        """Until both services see every robot."""
+        _wait(
+            lambda: all(
+                set(self.robot_ids)
+                <= set((self.rpc(s, "health", timeout=1.0).get("result") or {}).get("robots_alive", []))
+                for s in ("a", "b")
+            ),
+            START_TIMEOUT_S,
+            "both services to see the robots",
+        )
+
     def wait_service(self, sid: str) -> None:
         """Until service ``sid`` answers its RPC key; a BenchError with its log if it exited."""
 
@@ -213,8 +241,6 @@ class FleetOnHosts:
 
     def rpc(self, sid: str | None, op: str, args: dict | None = None, token: str | None = None, timeout=10.0) -> dict:
         """One RPC to service ``sid``, or (``sid`` None) to the owner of ``args.session_id``."""
-        from server.wire import keys
-
         key = keys.service_rpc(sid) if sid is not None else keys.session_rpc(args["session_id"])
         payload = json.dumps({"v": 1, "op": op, "token": token, "args": args or {}})
         try:
@@ -265,14 +291,7 @@ def failover_benchmark(kills: int = 20, cuts: int = 5, run_dir: str | None = Non
     rounds: list[dict] = []
     try:
         fleet.start()
-        _wait(
-            lambda: all(
-                ROBOT_ID in (fleet.rpc(s, "health", timeout=1.0).get("result") or {}).get("robots_alive", [])
-                for s in ("a", "b")
-            ),
-            START_TIMEOUT_S,
-            "both services to see the robot",
-        )
+        fleet.wait_robots_seen()
         created = fleet.rpc("a", "session.create", {"body": {"robot_id": ROBOT_ID}}, timeout=60.0)
         if not created.get("ok"):
             raise BenchError(f"session.create refused: {created}")
@@ -337,3 +356,60 @@ def failover_benchmark(kills: int = 20, cuts: int = 5, run_dir: str | None = Non
         }
     out["steps_acknowledged"] = len(rounds)
     return out
+
+
+def fleet_load_benchmark(per_service: int = 10, duration_s: float = 20.0, run_dir: str | None = None) -> dict:
+    """``per_service`` planar3 robots at 500 Hz on service ``a`` alone, then as many more on
+    ``b`` (two namespaced hosts): each service's late-tick share over ``duration_s``, alone and
+    side by side. On one machine the "hosts" share its cores, so side by side is an upper bound
+    of what two real hosts would show."""
+    own_dir = run_dir is None
+    run = Path(run_dir or tempfile.mkdtemp(prefix="dmp-coach-fleet-load-"))
+    fleet = FleetOnHosts(run, robots=2 * per_service)
+    try:
+        fleet.start()
+        fleet.wait_robots_seen()
+
+        def place(sid: str, robot_ids: list[str]) -> None:
+            for rid in robot_ids:
+                created = fleet.rpc(sid, "session.create", {"body": {"robot_id": rid}}, timeout=60.0)
+                if not created.get("ok"):
+                    raise BenchError(f"session.create for {rid} on {sid} refused: {created}")
+            _wait(
+                lambda: (
+                    sum(s["commanding"] for s in fleet.rpc(sid, "session.list", timeout=5.0).get("result") or [])
+                    == len(robot_ids)
+                ),
+                START_TIMEOUT_S,
+                f"the sessions of {sid} to command",
+            )
+
+        def late_shares(sids: list[str]) -> dict:
+            def counters(sid):
+                scheduler = fleet.rpc(sid, "health", timeout=5.0)["result"]["scheduler"]
+                return scheduler["ticks"], scheduler["late"]
+
+            before = {sid: counters(sid) for sid in sids}
+            time.sleep(duration_s)  # the measured window
+            out = {}
+            for sid in sids:
+                (t0, l0), (t1, l1) = before[sid], counters(sid)
+                out[sid] = {"ticks": t1 - t0, "late": l1 - l0, "late_share": (l1 - l0) / max(t1 - t0, 1)}
+            return out
+
+        half = len(fleet.robot_ids) // 2
+        place("a", fleet.robot_ids[:half])
+        alone = late_shares(["a"])
+        place("b", fleet.robot_ids[half:])
+        side_by_side = late_shares(["a", "b"])
+    finally:
+        fleet.close()
+        if own_dir:
+            shutil.rmtree(run, ignore_errors=True)
+    return {
+        "benchmark": "fleet-load",
+        "robots_per_service": per_service,
+        "duration_s": duration_s,
+        "alone": alone,
+        "side_by_side": side_by_side,
+    }

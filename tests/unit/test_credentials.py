@@ -256,3 +256,34 @@ def test_tls_with_mutual_authentication(tmp_path):
             open_session(ep.replace("tls/", "tcp/"), user=robot.user, password=robot.password)
     finally:
         r.close()
+
+
+def test_a_fleets_routers_link_over_tls_with_mutual_authentication(tmp_path):
+    """docs/fleet.md's two-host layout: two ``--open`` routers, B linked to A over ``tls/``
+    (both with a certificate of the fleet's CA): a state put on B reaches a subscriber on A. A
+    router whose certificate another CA signed gets no link: nothing it puts arrives."""
+    make_ca(tmp_path, "ca")
+    make_ca(tmp_path, "rogue-ca")
+    tls_a, tls_b = make_cert(tmp_path, "ca", "lab1"), make_cert(tmp_path, "ca", "lab2")
+    rogue = make_cert(tmp_path, "rogue-ca", "rogue")
+    rogue = Tls(tls_a.root_ca, rogue.certificate, rogue.private_key)  # trusts A, is not trusted
+    link_a, local_a, local_b, local_r = (f"127.0.0.1:{free_port()}" for _ in range(4))
+    a = open_router([f"tls/localhost:{link_a.split(':')[1]}", f"tcp/{local_a}"], tls=tls_a, lease_ms=1000)
+    b = open_router(f"tcp/{local_b}", connect=f"tls/localhost:{link_a.split(':')[1]}", tls=tls_b, lease_ms=1000)
+    r = open_router(f"tcp/{local_r}", connect=f"tls/localhost:{link_a.split(':')[1]}", tls=rogue)
+    try:
+        on_a, on_b, on_r = (open_session(f"tcp/{ep}") for ep in (local_a, local_b, local_r))
+        got: dict[str, threading.Event] = {"b": threading.Event(), "rogue": threading.Event()}
+        on_a.declare_subscriber(keys.ALL_STATES, lambda s: got[str(s.key_expr).split("/")[2]].set())
+        for _ in range(100):  # until the link and the subscription are known on B (bounded)
+            on_b.put(keys.robot_state("b"), b"{}")
+            on_r.put(keys.robot_state("rogue"), b"{}")
+            if got["b"].wait(0.1):
+                break
+        assert got["b"].is_set(), "a state put on B did not cross the TLS link to A"
+        assert not got["rogue"].is_set(), "a router of another CA linked to A"
+        for s in (on_a, on_b, on_r):
+            s.close()
+    finally:
+        for router in (r, b, a):
+            router.close()
