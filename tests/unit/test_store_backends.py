@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import socket
 import threading
-import time
 
 import pytest
 from typer.testing import CliRunner
@@ -16,6 +15,7 @@ from server.store import BehaviourRow, SessionRow, StoreInterface
 from server.store.integrity import StoreDamaged
 from server.store.location import StoreUnavailable, parse, redact
 from server.store.migrations import MIGRATIONS, SCHEMA_VERSION, Migration, SchemaTooNew
+from tests.support.rows import session_row
 
 #: a migration after the last one (what a newer dmp-coach would add)
 NEXT = SCHEMA_VERSION + 1
@@ -31,22 +31,7 @@ FAILING = Migration(
 
 
 def _row(sid: str = "s-1", **kw) -> SessionRow:
-    now = time.time()
-    fields = dict(
-        id=sid,
-        robot_id="r1",
-        model="planar3",
-        params={"n_kernels": 25},
-        token_hash="h",
-        created_at=now,
-        updated_at=now,
-        coached_weights=[[0.0]],
-        pattern="coached",
-        behaviour_id=None,
-        calibration=None,
-    )
-    fields.update(kw)
-    return SessionRow(**fields)
+    return session_row(sid, **{"params": {"n_kernels": 25}, **kw})
 
 
 def _tables(backend) -> set[str]:

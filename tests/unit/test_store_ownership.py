@@ -12,25 +12,11 @@ import time
 import pytest
 
 from server.store import SessionRow, StaleOwner
+from tests.support.rows import session_row
 
 
 def _row(sid: str = "s-1", robot_id: str = "r1", **kw) -> SessionRow:
-    now = time.time()
-    fields = dict(
-        id=sid,
-        robot_id=robot_id,
-        model="planar3",
-        params={},
-        token_hash="h",
-        created_at=now,
-        updated_at=now,
-        coached_weights=[[0.0]],
-        pattern="coached",
-        behaviour_id=None,
-        calibration=None,
-    )
-    fields.update(kw)
-    return SessionRow(**fields)
+    return session_row(sid, robot_id=robot_id, **kw)
 
 
 def _state(store, sid: str = "s-1"):
@@ -202,10 +188,10 @@ def _hold_a_claim(backend):
 
 
 def _waits_for_a_lock(backend, pid: int | None) -> bool:
-    """True once the server process ``pid`` waits for a lock (PostgreSQL, up to 30 s); SQLite's
-    busy handler cannot be seen from outside: a short wait there."""
+    """True once the server process ``pid`` waits for a lock (PostgreSQL, up to 30 s, polling
+    the server's own view). SQLite's busy handler cannot be seen from outside: there the write
+    may wait for the claim's lock or start after its commit, and either way it must be refused."""
     if pid is None:
-        time.sleep(0.3)
         return True
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
