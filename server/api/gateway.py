@@ -45,6 +45,11 @@ def _callback(on_item, on_drop) -> zenoh.handlers.Callback:
         return zenoh.handlers.Callback(on_item, on_drop)
 
 
+def rpc_request(op: str, args: dict | None = None, token: str | None = None) -> str:
+    """The JSON of an ``RpcRequest`` (``ValueError`` for a non-finite number in ``args``)."""
+    return json.dumps({"v": 1, "op": op, "token": token, "args": args or {}}, allow_nan=False, separators=(",", ":"))
+
+
 #: The reply of a query that no queryable answered (503 to a caller that does not look further).
 NOBODY = RpcReply(ok=False, status=503, error="nobody answers on this key (no service declares it)")
 
@@ -71,9 +76,7 @@ class Gateway:
         """One RPC; the reply, or a 503 (unreachable, timeout) / 502 (invalid reply) ``RpcReply``."""
         timeout = timeout or timeout_of(op)
         try:
-            payload = json.dumps(
-                {"v": 1, "op": op, "token": token, "args": args or {}}, allow_nan=False, separators=(",", ":")
-            )
+            payload = rpc_request(op, args, token)
         except ValueError as exc:  # a non-finite number in args: never sent
             return RpcReply(ok=False, status=422, error=f"request not encodable: {exc}")
         if len(payload) > MAX_PAYLOAD_BYTES:  # the service would refuse it with the size of its own message
@@ -133,7 +136,7 @@ class Gateway:
         first by id among equals; one that does not answer its health is not a candidate."""
         if len(services) == 1:
             return services[0]
-        payload = json.dumps({"v": 1, "op": "health", "token": None, "args": {}})
+        payload = rpc_request("health")
         healths = await asyncio.gather(
             *(self._query(keys.service_rpc(sid), payload, 2.0, f"coaching service {sid}") for sid in services)
         )

@@ -34,6 +34,7 @@ import numpy as np
 from server.bench.common import BenchError, percentiles
 from server.bench.hosts import Host, NamespaceHosts
 from server.bench.postgres import PostgresServer, binaries
+from server.stack.commands import dmp_coach_argv
 from server.wire import keys
 
 ROBOT, ROBOT_ID = "planar3", "r1"
@@ -41,13 +42,6 @@ LEASE_MS = 1000
 START_TIMEOUT_S = 180.0
 FAILOVER_TIMEOUT_S = 60.0
 POINT = {"kind": "point", "o": [1.8, -0.6], "d": [0.0, 1.0]}
-
-
-def _dmp_coach() -> str:
-    import sys
-
-    exe = Path(sys.executable).with_name("dmp-coach")
-    return str(exe) if exe.exists() else shutil.which("dmp-coach") or "dmp-coach"
 
 
 def _wait(condition, timeout_s: float, what: str, poll_s: float = 0.05):
@@ -160,7 +154,7 @@ class FleetOnHosts:
         self.hosts.popen(
             self.h3,
             [
-                _dmp_coach(),
+                *dmp_coach_argv(),
                 "sim",
                 "--robot",
                 ROBOT,
@@ -182,7 +176,7 @@ class FleetOnHosts:
     def start_router(self, host: Host) -> None:
         sock = self.socket(host)
         sock.unlink(missing_ok=True)
-        argv = [_dmp_coach(), "router", "--open", "--lease-ms", str(LEASE_MS)]
+        argv = [*dmp_coach_argv(), "router", "--open", "--lease-ms", str(LEASE_MS)]
         argv += ["--listen", f"{host.endpoint()},unixsock-stream/{sock}"]
         if host is not self.h3:  # a star around the robots' host: h1 and h2 reach each other through it
             argv += ["--connect", self.h3.endpoint()]
@@ -197,7 +191,7 @@ class FleetOnHosts:
         self.services[sid] = self.hosts.popen(
             host,
             [
-                _dmp_coach(),
+                *dmp_coach_argv(),
                 "service",
                 "--service-id",
                 sid,

@@ -20,7 +20,7 @@ HOST = "127.0.0.1"
 STATUS_FILE = "stack-status.json"
 
 
-def _dmp_coach(*args: str) -> list[str]:
+def dmp_coach_argv(*args: str) -> list[str]:
     """argv running a dmp-coach subcommand with this interpreter (no PATH lookup)."""
     return [sys.executable, "-m", "server.cli", *args]
 
@@ -110,7 +110,7 @@ def build_plan(
     plan = [
         ChildSpec(
             "router",
-            _dmp_coach(
+            dmp_coach_argv(
                 "router", "--listen", endpoint, "--data-dir", str(data_dir), *(["--open"] if open_fabric else [])
             ),
             env=clean,
@@ -120,7 +120,7 @@ def build_plan(
         ),
         ChildSpec(
             "service",
-            _dmp_coach(*service),
+            dmp_coach_argv(*service),
             env={**clean, "DMP_COACH_STORE": store or ""},
             ready_line=f"service {service_id} ready",
         ),
@@ -134,7 +134,7 @@ def build_plan(
         plan.append(
             ChildSpec(
                 f"sim {name}",
-                _dmp_coach(
+                dmp_coach_argv(
                     "sim",
                     "--robot",
                     (models or {}).get(name, name),
@@ -152,7 +152,7 @@ def build_plan(
     plan.append(
         ChildSpec(
             "api",
-            _dmp_coach(
+            dmp_coach_argv(
                 "api",
                 "--connect",
                 endpoint,
@@ -192,7 +192,7 @@ def _ros2_children(
     children = [
         ChildSpec(
             "ros2 router",
-            _dmp_coach("router", "--open", "--listen", ros_ep),
+            dmp_coach_argv("router", "--open", "--listen", ros_ep),
             env=env,
             ready=lambda: port_open(HOST, port),
             ready_timeout=30,
@@ -204,7 +204,7 @@ def _ros2_children(
         children.append(
             ChildSpec(
                 f"sim {name}",
-                _dmp_coach(
+                dmp_coach_argv(
                     "sim",
                     "--ros2",
                     "--robot",
@@ -223,7 +223,7 @@ def _ros2_children(
         children.append(
             ChildSpec(
                 f"ros2 {name}",
-                _dmp_coach(
+                dmp_coach_argv(
                     "ros2",
                     "--robot-id",
                     name,

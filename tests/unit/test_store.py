@@ -5,28 +5,15 @@ check, backup and restore."""
 from __future__ import annotations
 
 import sqlite3
-import time
 
 import pytest
 
 from server.store import SessionRow, Store
+from tests.support.rows import session_row
 
 
 def _row(sid: str = "s-1") -> SessionRow:
-    now = time.time()
-    return SessionRow(
-        id=sid,
-        robot_id="r1",
-        model="planar3",
-        params={},
-        token_hash="h",
-        created_at=now,
-        updated_at=now,
-        coached_weights=[[0.0]],
-        pattern="coached",
-        behaviour_id=None,
-        calibration=None,
-    )
+    return session_row(sid)
 
 
 def test_add_step_returns_the_id_and_updates_the_session_atomically(backend):
