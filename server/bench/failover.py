@@ -56,36 +56,52 @@ def _wait(condition, timeout_s: float, what: str, poll_s: float = 0.05):
 
 
 class Watch:
-    """The robot's commands and states as this process receives them: (monotonic time, fence
-    or None, q, seq)."""
+    """The robot's commands ``(monotonic time, fence, q)`` and states ``(monotonic time, q)`` as
+    this process receives them.
+
+    Each key has a zenoh FIFO channel, filled on zenoh's side without Python, and a thread that
+    takes its samples and stamps them: a starved interpreter delays the stamps a little but
+    loses no sample (a Python callback would hold zenoh's reader, and the router then drops
+    samples for this congested subscriber)."""
+
+    #: states kept (a minute at 500 Hz; the benchmark looks back a second)
+    STATES_KEPT = 30_000
+    #: samples a channel holds before zenoh waits for its reader (minutes of 500 Hz samples)
+    CHANNEL = 1 << 20
 
     def __init__(self, zsession, robot_id: str):
+        import zenoh
+
         self._lock = threading.Lock()
         self.commands: list[tuple[float, int, list]] = []
         self.states: list[tuple[float, list]] = []
+        self._subs, self._threads = [], []
+        for key, keep in ((keys.robot_command(robot_id), self._command), (keys.robot_state(robot_id), self._state)):
+            sub = zsession.declare_subscriber(key, zenoh.handlers.FifoChannel(self.CHANNEL))
+            thread = threading.Thread(target=self._take, args=(sub, keep), daemon=True, name=f"watch {key}")
+            thread.start()
+            self._subs.append(sub)
+            self._threads.append(thread)
 
-        def on_command(sample) -> None:  # zenoh thread: parse and keep only
+    def _take(self, sub, keep) -> None:
+        while True:
             try:
-                c = json.loads(sample.payload.to_bytes())
-                item = (time.monotonic(), int(c.get("fence", 0)), c["q"])
-            except Exception:
+                sample = sub.recv()
+            except Exception:  # undeclared: the channel is closed
                 return
-            with self._lock:
-                self.commands.append(item)
-
-        def on_state(sample) -> None:
             try:
-                item = (time.monotonic(), json.loads(sample.payload.to_bytes())["q"])
-            except Exception:
-                return
-            with self._lock:
-                self.states.append(item)
-                del self.states[:-5000]
+                keep(time.monotonic(), json.loads(sample.payload.to_bytes()))
+            except Exception:  # not a payload of ours: not kept
+                continue
 
-        self._subs = [
-            zsession.declare_subscriber(keys.robot_command(robot_id), on_command),
-            zsession.declare_subscriber(keys.robot_state(robot_id), on_state),
-        ]
+    def _command(self, t: float, c: dict) -> None:
+        with self._lock:
+            self.commands.append((t, int(c.get("fence", 0)), c["q"]))
+
+    def _state(self, t: float, state: dict) -> None:
+        with self._lock:
+            self.states.append((t, state["q"]))
+            del self.states[: -self.STATES_KEPT]
 
     def highest_fence(self) -> int:
         with self._lock:
@@ -100,13 +116,11 @@ class Watch:
         with self._lock:
             return sum(1 for c in self.commands if c[0] > t and c[1] <= fence)
 
-    def jump(self, q, t: float, window_s: float = 0.5) -> float | None:
-        """How far (rad, the largest joint) ``q`` is from the nearest state received within
-        ``window_s`` of ``t``: 0 when it is one of them. (This process may miss a state the
-        service read: zenoh drops samples for a congested subscriber; then it is the robot's
-        motion in a tick or two.)"""
+    def jump(self, q, since: float, until: float) -> float | None:
+        """How far (rad, the largest joint) ``q`` is from the nearest state received between
+        ``since`` and ``until``: 0 when it is one of them."""
         with self._lock:
-            near = [s[1] for s in self.states if abs(s[0] - t) <= window_s]
+            near = [s[1] for s in self.states if since <= s[0] <= until]
         if not near:
             return None
         return float(min(np.max(np.abs(np.asarray(q) - np.asarray(x))) for x in near))
@@ -117,6 +131,8 @@ class Watch:
                 s.undeclare()
             except Exception:
                 pass
+        for thread in self._threads:
+            thread.join(timeout=5)
 
 
 class FleetOnHosts:
@@ -315,6 +331,11 @@ def failover_benchmark(kills: int = 20, cuts: int = 5, run_dir: str | None = Non
                     FAILOVER_TIMEOUT_S,
                     "the session on its new owner",
                 )
+                # the state the survivor started from came between a second before the end and
+                # its first command (20 ms more for the two paths; not longer: the robot moves
+                # toward a command that jumped, and later states would hide the jump). Measured
+                # now, before the states of that span are let go.
+                jump = watch.jump(first[2], t0 - 1.0, first[0] + 0.02)
                 if kind == "kill":
                     fleet.start_host(owner)
                 else:
@@ -328,7 +349,7 @@ def failover_benchmark(kills: int = 20, cuts: int = 5, run_dir: str | None = Non
                         "from": owner,
                         "failover_s": first[0] - t0,
                         "fence": first[1],
-                        "first_command_jump_rad": watch.jump(first[2], first[0]),
+                        "first_command_jump_rad": jump,
                         "steps_lost": acknowledged - int(steps),
                         "old_owner_commands_after": watch.stale_after(fence, first[0]),
                     }
