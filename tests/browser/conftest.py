@@ -117,12 +117,18 @@ class ConsoleLog:
     """Console messages and uncaught page errors of one page."""
 
     def __init__(self, page):
-        self.messages: list[tuple[str, str]] = []
-        page.on("console", lambda m: self.messages.append((m.type, m.text)))
-        page.on("pageerror", lambda e: self.messages.append(("pageerror", str(e))))
+        #: (type, text, url): the url is where the message came from; for Chromium's "Failed to
+        #: load resource" it is the request's, so a test can tell which request failed
+        self.messages: list[tuple[str, str, str]] = []
+        page.on("console", lambda m: self.messages.append((m.type, m.text, (m.location or {}).get("url", ""))))
+        page.on("pageerror", lambda e: self.messages.append(("pageerror", str(e), "")))
 
     def errors(self) -> list[str]:
-        return [f"{t}: {text}" for t, text in self.messages if t in ("error", "pageerror")]
+        return [
+            f"{t}: {text}" + (f" ({url})" if url else "")
+            for t, text, url in self.messages
+            if t in ("error", "pageerror")
+        ]
 
     def clear(self) -> None:
         self.messages.clear()

@@ -178,10 +178,12 @@ def undo_restores(page, stack, sid: str) -> None:
     )
 
 
-def record_and_use(page, rid: str, attempts: int = 5) -> dict:
+def record_and_use(page, rid: str, attempts: int = 5) -> tuple[dict, int]:
     """Record RECORD_S s of the live robot from the form, check the preview, Use it. A
     recording refused for a gap (a robot stalled by a loaded machine) is recorded again, as
-    its message says to do."""
+    its message says to do. Returns the demonstration and how many recordings were refused
+    (each one a 422 that Chromium logs)."""
+    refused = 0
     for attempt in range(attempts):
         page.get_by_test_id("demo-duration").fill(str(RECORD_S))
         page.get_by_test_id("demo-record").click()
@@ -203,6 +205,7 @@ def record_and_use(page, rid: str, attempts: int = 5) -> dict:
         text = msg.text_content() or ""
         if "has a gap" not in text or attempt == attempts - 1:
             pytest.fail(f"the recording was refused: {text}")
+        refused += 1
     preview = page.get_by_test_id("demo-preview")
     expect(preview).to_be_visible()
     expect(preview).to_have_attribute("data-pending", "true")
@@ -218,7 +221,7 @@ def record_and_use(page, rid: str, attempts: int = 5) -> dict:
     page.get_by_test_id("demo-use").click()
     expect(page.get_by_test_id("demo-select")).to_have_value(d["demonstration_id"])
     expect(page.get_by_test_id("demo-use")).to_be_hidden()
-    return d
+    return d, refused
 
 
 @pytest.mark.parametrize("rid", ["ur5", "panda"])
@@ -245,7 +248,7 @@ def test_own_robot_default_then_recorded_movement_push_and_undo(coach, stack, sc
     )
 
     # 2. Record the robot moving its default movement; Use it; a new session learns it.
-    demo = record_and_use(page, rid)
+    demo, refused = record_and_use(page, rid)
     if rid == "panda":
         screenshot(page, "own-robot-recorded")
         DOCS_IMG.parent.mkdir(parents=True, exist_ok=True)
@@ -261,8 +264,11 @@ def test_own_robot_default_then_recorded_movement_push_and_undo(coach, stack, sc
     screenshot(page, f"own-robot-{rid}-pushed")
     undo_restores(page, stack, sid)
     end_session(page, stack, sid)
-    # a poll of the session just ended may meet its 404 (Chromium logs it); nothing else went wrong
-    assert [e for e in page.console_log.errors() if "status of 404" not in e] == []
+    # a poll of the session just ended may meet its 404 and each recording refused for a gap is
+    # a 422 of the record request (Chromium logs both); nothing else went wrong
+    errors = [e for e in page.console_log.errors() if "status of 404" not in e]
+    gaps = [e for e in errors if "status of 422" in e and f"/api/robots/{rid}/demonstrations/record" in e]
+    assert len(gaps) == refused and [e for e in errors if e not in gaps] == [], (refused, errors)
 
 
 # Issue #18's bad input in the form: each refusal is one message saying what to do, and a bad

@@ -59,8 +59,10 @@ def test_families_and_labels(setup):
         ).status_code
         == 200
     )
-    f = scrape(st)
+    # the state before the scrape: a counter appears when it first counts and never goes, so every
+    # counter of this state is in the scrape after it (in the other order one may appear between)
     state = c.get(f"/api/sessions/{sid}").json()
+    f = scrape(st)
     for name in (
         "dmp_coach_session_ticks",
         "dmp_coach_session_late_ticks",
