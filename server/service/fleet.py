@@ -134,7 +134,7 @@ class FleetMember:
                 # every peer gone), and only from an owner the fabric confirms gone (a service
                 # that reconnects may be told of a peer's going late, after it came back)
                 continue
-            s = host.take(row, fence, robot_status="waiting" if alive else "gone")
+            s = host.take(row, fence, robot_alive=alive)
             if s is not None:
                 self.takeovers.append(
                     {"session_id": sid, "from": row.owner, "fence": s.runtime.fence, "at": time.time()}

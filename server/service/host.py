@@ -378,7 +378,7 @@ class SessionsHost:
         taken = review(self.service_id, {}, ownerships, self.fleet.services_alive, {}, now)
         by_id = {r.id: r for r in rows}
         for sid, fence in taken.claim:
-            self.take(by_id[sid], fence, robot_status="gone")  # "gone" until its token is seen
+            self.take(by_id[sid], fence, robot_alive=False)  # gone until its token is seen
         for sid in self.unrestored:
             self._session_entities[sid] = [self._declare_session_rpc(sid)]
 
@@ -387,7 +387,7 @@ class SessionsHost:
         with self._lock:
             return {sid: s.runtime.fence for sid, s in self.sessions.items()}
 
-    def take(self, row: SessionRow, fence: int, *, robot_status: str) -> Session | None:
+    def take(self, row: SessionRow, fence: int, *, robot_alive: bool) -> Session | None:
         """Claim ``row`` in the store (it holds ``fence`` there now) and run it; None when
         another service claimed it first. A session that cannot be built is kept as unrestored."""
         new_fence = self.store.claim_session(row.id, self.service_id, fence)
@@ -408,7 +408,7 @@ class SessionsHost:
             self._session_entities[row.id] = [self._declare_session_rpc(row.id)]
             return None
         s.own(new_fence)
-        s.runtime.robot_status = robot_status
+        s.runtime.robot_alive_at_start(robot_alive)
         with self._lock:
             self.sessions[s.id] = s
             self.by_robot[s.robot_id] = s
@@ -524,7 +524,7 @@ class SessionsHost:
             row.coached_weights = s.steps.coached_weights.tolist()
             self.store.save_session(row)
             s.own(row.fence)
-            s.runtime.robot_status = "waiting" if rid in self.alive else "gone"
+            s.runtime.robot_alive_at_start(rid in self.alive)
             with self._lock:
                 self.sessions[s.id] = s
                 self.by_robot[rid] = s

@@ -34,7 +34,14 @@ from server.coaching.limiter import hit_counts
 from server.coaching.gestures import GestureError, Hand, interpret_skeleton, point_gesture, to_task_space
 from server.coaching.gestures import SkeletonGesture as EngineSkeleton
 from server.wire.fabric import source_zid
-from server.wire.protocol import MAX_PAYLOAD_BYTES, PointGesture, ProtocolError, SkeletonGesture, StatePayload
+from server.wire.protocol import (
+    MAX_PAYLOAD_BYTES,
+    PointGesture,
+    ProtocolError,
+    RobotStatus,
+    SkeletonGesture,
+    StatePayload,
+)
 from server.wire.protocol import check_task_vector, decode, decode_gesture
 
 log = logging.getLogger(__name__)
@@ -150,7 +157,7 @@ class SessionRuntime:
         self.gesture_times: deque = deque(maxlen=4096)  # receipt times (monotonic), for the rate
 
         # robot link
-        self.robot_status = "waiting"  # waiting (for a state), alive, gone
+        self.robot_status = RobotStatus.WAITING
         self.state_sub = None  # zenoh subscriber with a RingChannel(STATE_RING) handler (set by the host)
         #: zenoh id of the session that answered the robot's info query: only its states count
         self.robot_zid: str | None = None
@@ -325,19 +332,25 @@ class SessionRuntime:
             self.active_hand, self.gesture_o, self.gesture_d = last.hand, last.o, last.d
 
     # ------------------------------------------------------------------ robot link
+    def robot_alive_at_start(self, alive: bool) -> None:
+        """Before the first tick: the robot's liveliness token is seen (``WAITING`` for its
+        state) or not (``GONE`` until the token comes)."""
+        with self.lock:
+            self.robot_status = RobotStatus.WAITING if alive else RobotStatus.GONE
+
     def robot_alive(self, alive: bool) -> None:
         """The robot's liveliness token appeared (again) or went away."""
         with self.lock:
             if alive:
-                if self.robot_status == "gone":
+                if self.robot_status == RobotStatus.GONE:
                     log.info("session %s: robot %s is back, waiting for its state", self.session_id, self.robot_id)
-                    self.robot_status = "waiting"
+                    self.robot_status = RobotStatus.WAITING
                     self.state_count_at_wait = self.state_count
                     self.need_reset = True
             else:
-                if self.robot_status != "gone":
+                if self.robot_status != RobotStatus.GONE:
                     log.info("session %s: robot %s is gone, commands stopped", self.session_id, self.robot_id)
-                self.robot_status = "gone"
+                self.robot_status = RobotStatus.GONE
                 self.commanding = False
                 self.need_reset = True
 
@@ -417,12 +430,12 @@ class SessionRuntime:
             self.active_hand = None
             self.counters["gestures_stale"] += 1
         self.ticks += 1
-        if self.robot_status != "alive" or self.need_reset:  # to start commanding it needs a state
+        if self.robot_status != RobotStatus.ALIVE or self.need_reset:  # to start commanding it needs a state
             self.take_states()
-        if self.robot_status == "waiting" and self.state_count > self.state_count_at_wait:
+        if self.robot_status == RobotStatus.WAITING and self.state_count > self.state_count_at_wait:
             if self._decoded_state() is not None:
-                self.robot_status = "alive"
-        if self.robot_status != "alive":
+                self.robot_status = RobotStatus.ALIVE
+        if self.robot_status != RobotStatus.ALIVE:
             self.commanding = False
             return IDLE, None, None
         if self.need_reset:

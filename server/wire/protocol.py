@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+from enum import StrEnum
 from typing import Annotated, Any, Literal, Union
 
 from pydantic import (
@@ -303,7 +304,16 @@ GestureAdapter: TypeAdapter = TypeAdapter(Gesture)
 
 CoachingStatus = Literal["off", "on", "paused"]
 PatternName = Literal["original", "coached"]
-RobotStatus = Literal["waiting", "alive", "gone"]
+
+
+class RobotStatus(StrEnum):
+    """A session's robot, as the session sees it: ``WAITING`` for a state (at the start, and
+    after its liveliness token came back), ``ALIVE`` (a state came: the session may command it),
+    ``GONE`` (its token went: no commands until it is back)."""
+
+    WAITING = "waiting"
+    ALIVE = "alive"
+    GONE = "gone"
 
 
 class TelemetryPayload(_Model):

@@ -116,7 +116,7 @@ def test_one_tick_commands_every_session_and_starts_at_the_robot_state(world):
     for s in sessions:
         q0 = np.array(s.loop.dmp.y) + 0.01
         starts.append(q0)
-        s.runtime.robot_status = "waiting"
+        s.runtime.robot_alive_at_start(True)
         _publish_state(z, s, q0)
     for s in sessions:
         _wait_state_taken(s, clock, scheduler)
@@ -178,7 +178,7 @@ def test_recordings_are_encoded_by_the_scheduler_in_the_slack_of_its_ticks(world
     )
     try:
         s.runtime.recorder = rec
-        s.runtime.robot_status = "waiting"
+        s.runtime.robot_alive_at_start(True)
         _publish_state(z, s, np.array(s.loop.dmp.y))
         _wait_state_taken(s, clock, scheduler)
         # a tick that began a period late has no slack: what it queued waits
