@@ -180,6 +180,10 @@ class FleetOnHosts:
                 str(count),
                 "--connect",
                 self.h3.endpoint(),
+                # its own data dir, as the services have: without one it would log in with the
+                # credentials of the user's default data dir, which the open routers refuse
+                "--data-dir",
+                str(self.run_dir / "data-sim"),
             ],
             self._log("sim"),
         )
