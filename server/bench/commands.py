@@ -171,6 +171,26 @@ def bench_ros2_codec(
     write_json(result, json_out)
 
 
+@bench_app.command("ros2-driver")
+def bench_ros2_driver(
+    robot: Annotated[str, typer.Option(help="the robot model (its joints make the messages)")] = "talos_left_arm",
+    rate: Annotated[float, typer.Option(min=10.0, max=2000.0, help="joint states per second (Hz)")] = 500.0,
+    seconds: Annotated[float, typer.Option(min=1.0, max=600.0, help="measuring window of each child, s")] = 8.0,
+    rounds: Annotated[int, typer.Option(min=1, max=50, help="driver/relay rounds; medians are printed")] = 3,
+    json_out: Annotated[str, typer.Option("--json", help="FILE, or - for stdout")] = "-",
+) -> None:
+    """The ROS 2 driver's CPU (cores, us per state) on a ros2_control arm's rate, beside a bare
+    zenoh-python relay of the same messages (the floor), alternating on the same peers."""
+    from server.bench.ros2_driver import ros2_driver_benchmark
+    from server.models.robots import RobotError
+
+    try:
+        result = ros2_driver_benchmark(robot, rate, seconds, rounds)
+    except (RobotError, RuntimeError) as error:
+        fail(str(error))
+    write_json(result, json_out)
+
+
 def register(app: typer.Typer) -> None:
     """Add ``bench`` to the ``dmp-coach`` application."""
     app.add_typer(bench_app, name="bench")

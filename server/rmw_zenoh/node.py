@@ -200,9 +200,22 @@ class Ros2Subscription:
     ``error`` is None for a sample with a valid attachment; otherwise ``attachment`` is None and
     ``error`` says why (no attachment, or a malformed one), and the sample is counted in
     ``dropped``: rmw_zenoh itself would drop it, the callback decides.
+
+    With ``other_type_hashes`` (volatile only) the subscriber takes the topic's samples of every
+    type and hash, and one of another type or hash comes to ``on_sample`` as ``(None, None,
+    "type hash ...")``: a ROS 2 peer of another distribution or message definition is reported
+    instead of unheard. One subscriber does it, so each sample is delivered once.
     """
 
-    def __init__(self, session: zenoh.Session, key: str, token_key: str, qos: Qos, on_sample: OnSample):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        token_key: str,
+        qos: Qos,
+        on_sample: OnSample,
+        other_type_hashes: bool = False,
+    ):
         if not callable(on_sample):
             raise ValueError(f"on_sample must be callable, got {on_sample!r}")
         self.key = key
@@ -214,8 +227,13 @@ class Ros2Subscription:
         self.callback_errors = 0
         self._on_sample = on_sample
         self._closed = False
+        if other_type_hashes and qos.transient_local:
+            raise ValueError("other_type_hashes is for volatile subscriptions")
+        self._any_type = other_type_hashes
         try:
-            if qos.transient_local:
+            if other_type_hashes:  # <domain>/<topic>/<type>/<hash>: any type and hash of the topic
+                self._subscriber = session.declare_subscriber(key.rsplit("/", 2)[0] + "/*/*", self._handle)
+            elif qos.transient_local:
                 recovery = zext.RecoveryConfig(periodic_queries=None, heartbeat=True) if qos.reliable else None
                 history = zext.HistoryConfig(detect_late_publishers=True, max_samples=qos.depth)
                 self._subscriber = zext.declare_advanced_subscriber(
@@ -232,16 +250,7 @@ class Ros2Subscription:
         if self._closed or sample.kind != zenoh.SampleKind.PUT:
             return
         self.received += 1
-        payload = sample.payload.to_bytes()
-        attachment, error = None, None
-        raw = sample.attachment
-        if raw is None:
-            error = "sample without attachment (rmw_zenoh drops these)"
-        else:
-            try:
-                attachment = decode_attachment(raw.to_bytes())
-            except AttachmentError as exc:
-                error = str(exc)
+        payload, attachment, error = self._checked(sample)
         if error is not None:
             self.dropped += 1
         try:
@@ -250,6 +259,24 @@ class Ros2Subscription:
             self.callback_errors += 1
             if self.callback_errors == 1:
                 log.exception("on_sample of the subscription on %s raised (counted from now on)", self.key)
+
+    def _checked(self, sample: zenoh.Sample) -> tuple[bytes | None, Attachment | None, str | None]:
+        """``(payload, attachment, None)`` for a sample rmw_zenoh would take, else ``error`` says why."""
+        if self._any_type and (key := str(sample.key_expr)) != self.key:
+            topic = key.split("/", 1)[-1].rsplit("/", 2)[0]
+            return (
+                None,
+                None,
+                f"type hash {key.rsplit('/', 1)[-1][:80]} on /{topic[:80]}, expected "
+                f"{self.key.rsplit('/', 1)[-1]} (another ROS 2 distribution or message definition?)",
+            )
+        payload, raw = sample.payload.to_bytes(), sample.attachment
+        if raw is None:
+            return payload, None, "sample without attachment (rmw_zenoh drops these)"
+        try:
+            return payload, decode_attachment(raw.to_bytes()), None
+        except AttachmentError as exc:
+            return payload, None, str(exc)
 
     def close(self) -> None:
         """Undeclare the token and the subscriber (idempotent)."""
@@ -327,10 +354,13 @@ class Ros2Node:
         _, key, token = self._endpoint(topic, msg_type, qos, "MP")
         return self._keep(Ros2Publisher(self._session, key, token, qos))
 
-    def subscription(self, topic: str, msg_type: MessageType, qos: Qos, on_sample: OnSample) -> Ros2Subscription:
-        """Declare a subscription; ``on_sample(payload, attachment, error)`` from zenoh's thread."""
+    def subscription(
+        self, topic: str, msg_type: MessageType, qos: Qos, on_sample: OnSample, other_type_hashes: bool = False
+    ) -> Ros2Subscription:
+        """Declare a subscription; ``on_sample(payload, attachment, error)`` from zenoh's thread
+        (``other_type_hashes``: see :class:`Ros2Subscription`)."""
         _, key, token = self._endpoint(topic, msg_type, qos, "MS")
-        return self._keep(Ros2Subscription(self._session, key, token, qos, on_sample))
+        return self._keep(Ros2Subscription(self._session, key, token, qos, on_sample, other_type_hashes))
 
     def close(self) -> None:
         """Undeclare every endpoint, then the node token (idempotent)."""

@@ -180,7 +180,6 @@ def ros2(
                 robot_id,
                 coach,
                 node,
-                ros_session=ros_session,
                 namespace=namespace,
                 joint_states=joint_states,
                 controller=controller,

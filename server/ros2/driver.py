@@ -25,21 +25,24 @@ sent. When states come back the token is declared again; commands are forwarded 
 service has asked for the robot's info since then, so the first one is the service's reset
 command, which equals the measured state.
 
-One thread (``run``) does all of it; the zenoh callbacks only put on its queue.
+Threads: each message is handled in the zenoh callback that brings it (a put from there never
+blocks: both publishers drop on congestion), under one lock, so a state and a command never
+interleave; ``run``'s thread only checks for silence and answers info queries, every ``POLL_S``.
+A queue between the callbacks and one thread cost a third more CPU at 500 Hz (docs/ros2.md).
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import queue
 import threading
 import time
 
 import numpy as np
 
-from server.ros2.joints import JointMatcher, JointMatchError
+from server.rmw_zenoh.messages import CdrError, decode_joint_state, encode_float64_multi_array
 from server.rmw_zenoh.node import undeclare
+from server.ros2.joints import JointMatcher, JointMatchError
 from server.ros2.link import LinkStats
 from server.wire import keys
 from server.wire.fabric import ServiceInstances, source_info_of, source_zid
@@ -63,9 +66,8 @@ DEFAULT_STATE_TIMEOUT_S = 0.25
 SILENCE_LOG_PERIOD_S = 5.0
 #: Commands that may go out ahead of the states (absorbs the jitter of two unsynchronised clocks).
 MAX_CREDITS = 2
-#: How long ``run`` waits for a message before it checks for silence and info queries, s.
+#: How often ``run`` checks for silence and answers info queries, s.
 POLL_S = 0.01
-_STATE, _COMMAND = 0, 1
 
 
 def topic_name(namespace: str, topic: str) -> str:
@@ -127,7 +129,6 @@ class Ros2Driver:
         session,
         node,
         *,
-        ros_session=None,
         namespace: str = "",
         joint_states: str = "joint_states",
         controller: str = DEFAULT_CONTROLLER,
@@ -159,7 +160,7 @@ class Ros2Driver:
         self.upper = np.asarray(robot.upper_limits, dtype=float)
         self._matcher = JointMatcher(robot.joint_names)
         self._fmt = state_format(robot.n_joints)
-        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()  # the callbacks' and run's: one message or check at a time
         self._stop = threading.Event()
         self._t0 = clock()
         self.seq = 0
@@ -172,13 +173,13 @@ class Ros2Driver:
         self._reset_due = False  # armed, and nothing sent since: the next command is the reset
         self.held = 0  # commands not forwarded: ROS 2 side silent, or before the service's reset
         self.silences = 0
-        self.superseded = 0  # valid commands a newer one of the same batch replaced (a backlog)
+        self.superseded = 0  # valid commands a newer one replaced while waiting for a credit
         #: the highest fencing number of the commands taken (docs/fleet.md)
         self.fence = CommandFence()
         self._silence_logged_at, self._silence_logged = -math.inf, 0
         self._token = self._state_pub = self._source = self._command_sub = self._info = None
         self._services = self._ros_sub = self._ros_pub = None
-        self.domain, self._ros_session, self._hash_watch, self._state_key = int(domain), ros_session, None, ""
+        self.domain = int(domain)
 
     # -- the link's figures ----------------------------------------------------------------------
     def info(self) -> RobotInfo:
@@ -197,39 +198,29 @@ class Ros2Driver:
             "superseded": self.superseded,
         }
 
-    # -- inputs (zenoh threads: queue only) ------------------------------------------------------
+    # -- inputs (zenoh threads) ------------------------------------------------------------------
     def _on_state(self, payload, attachment, error) -> None:
-        self._inbox.put((_STATE, payload, attachment, error, self._clock()))
-
-    def _on_any_state(self, sample) -> None:
-        """Every sample on the joint-state topic, of any type and hash: only those of another
-        type hash are reported (the node's subscription takes the right ones)."""
-        key = str(sample.key_expr)
-        if key != self._state_key:
-            self._inbox.put(
-                (
-                    _STATE,
-                    None,
-                    None,
-                    f"type hash {key.rsplit('/', 1)[-1][:80]} on "
-                    f"{self.joint_states_topic}, expected {self._state_key.rsplit('/', 1)[-1]} "
-                    "(another ROS 2 distribution or message definition?)",
-                    self._clock(),
-                )
-            )
+        with self._lock:
+            try:
+                self.on_state(payload, attachment, error, self._clock())
+            except Exception as exc:  # never stop the driver on one message
+                self.stats.drop("cdr", f"unexpected: {exc!r}")
 
     def _on_command(self, sample) -> None:
         try:
             data = sample.payload.to_bytes()
         except Exception:  # pragma: no cover - a payload zenoh cannot hand over
             data = b""
-        self._inbox.put((_COMMAND, data, source_zid(sample), None, self._clock()))
+        source = source_zid(sample)
+        with self._lock:
+            try:
+                self.on_command(data, source)
+            except Exception as exc:  # never stop the driver on one message
+                self.stats.drop("command", f"unexpected: {exc!r}")
 
     # -- joint states ----------------------------------------------------------------------------
     def on_state(self, payload, attachment, error, now: float) -> bool:
         """Check one JointState; publish it as the robot's state if valid. Never raises."""
-        from server.rmw_zenoh.messages import CdrError, decode_joint_state
-
         stats = self.stats
         if error is not None:
             stats.drop("type_hash" if "hash" in str(error).lower() else "attachment", error)
@@ -259,11 +250,11 @@ class Ros2Driver:
             stats.drop("missing_joint", exc)
             return False
         q = np.asarray(position, dtype=float)[idx]
-        if not np.all(np.abs(q) <= MAX_ABS):  # NaN fails the comparison too
+        if not (np.abs(q) <= MAX_ABS).all():  # NaN fails the comparison too
             stats.drop("non_finite", f"positions {q.tolist()[:8]}")
             return False
         qd = np.asarray(velocity, dtype=float)[idx] if len(velocity) else np.zeros(len(idx))
-        if not np.all(np.abs(qd) <= MAX_ABS):
+        if not (np.abs(qd) <= MAX_ABS).all():
             qd = np.zeros(len(idx))  # unknown velocities: 0 (the service starts from q)
         self._gid = gid
         self._accept(q, qd, now)
@@ -286,9 +277,8 @@ class Ros2Driver:
             self._send(self._pending)
 
     # -- commands --------------------------------------------------------------------------------
-    def on_command(self, data: bytes, source: str | None, forward: bool = True) -> bool:
-        """Check one service command; forward it (or keep it for the next credit) unless a newer
-        one came with it (``forward=False``: checked and counted only). Never raises."""
+    def on_command(self, data: bytes, source: str | None) -> bool:
+        """Check one service command; forward it, or keep it for the next credit. Never raises."""
         services = self._services
         if services is not None and source not in services:
             self.stats.drop("command", f"not from a running coaching service (source {source})")
@@ -305,10 +295,11 @@ class Ros2Driver:
             self.held += 1
             return False
         # the first command after (re)arming is the service's reset to the measured state: it goes
-        # out before any newer one, whatever came with it
-        if (not forward and not self._reset_due) or (self._pending_is_reset and self._pending is not None):
+        # out before any newer one
+        if self._pending is not None:
             self.superseded += 1
-            return True
+            if self._pending_is_reset:
+                return True
         q = np.clip(np.asarray(q, dtype=float), self.lower, self.upper).tolist()
         if self._credits > 0:
             self._send(q)
@@ -317,8 +308,6 @@ class Ros2Driver:
         return True
 
     def _send(self, q: list) -> None:
-        from server.rmw_zenoh.messages import encode_float64_multi_array
-
         self._pending, self._pending_is_reset, self._reset_due = None, False, False
         self._credits -= 1
         if self._ros_pub is None:
@@ -398,13 +387,9 @@ class Ros2Driver:
             self._info = s.declare_queryable(keys.robot_info(self.robot_id), zenoh.handlers.FifoChannel(64))
         if self.node is not None:
             self._ros_pub = self.node.publisher(self.commands_topic, FLOAT64_MULTI_ARRAY, COMMAND_QOS)
-            self._ros_sub = self.node.subscription(self.joint_states_topic, JOINT_STATE, SENSOR_QOS, self._on_state)
-        if self._ros_session is not None:
-            from server.rmw_zenoh.graph import data_key
-
-            self._state_key = data_key(self.domain, self.joint_states_topic, JOINT_STATE)
-            any_type = self._state_key.rsplit("/", 2)[0] + "/*/*"
-            self._hash_watch = self._ros_session.declare_subscriber(any_type, self._on_any_state)
+            self._ros_sub = self.node.subscription(
+                self.joint_states_topic, JOINT_STATE, SENSOR_QOS, self._on_state, other_type_hashes=True
+            )
 
     def stop(self) -> None:
         """Ask ``run`` to return (thread- and signal-safe)."""
@@ -421,37 +406,18 @@ class Ros2Driver:
             self.close()
 
     def step(self, timeout: float) -> None:
-        """Handle the messages that came (waiting up to ``timeout`` for the first), then the
-        silence check and the info queries."""
-        inbox, batch = self._inbox, []
-        try:
-            batch.append(inbox.get(timeout=timeout))
-            while True:
-                batch.append(inbox.get_nowait())
-        except queue.Empty:
-            pass
-        # after a stall only the newest command is worth sending: the older ones are checked only
-        last_command = max((i for i, item in enumerate(batch) if item[0] == _COMMAND), default=-1)
-        for i, (kind, data, extra, error, at) in enumerate(batch):
-            try:
-                if kind == _STATE:
-                    self.on_state(data, extra, error, at)
-                else:
-                    self.on_command(data, extra, forward=i == last_command)
-            except Exception as exc:  # never stop the driver on one message
-                self.stats.drop("cdr" if kind == _STATE else "command", f"unexpected: {exc!r}")
-        now = self._clock()
-        if self.live and now - (self.stats.last_state_at or now) > self.state_timeout:
-            self._go_silent(now)
-        self._answer_queries()
+        """Wait up to ``timeout`` (or until ``stop()``), then the silence check and the info queries."""
+        self._stop.wait(timeout)
+        with self._lock:
+            now = self._clock()
+            if self.live and now - (self.stats.last_state_at or now) > self.state_timeout:
+                self._go_silent(now)
+            self._answer_queries()
 
     def close(self) -> None:
         """Undeclare everything (the sessions belong to the caller)."""
-        undeclare(
-            self._token, self._info, self._command_sub, self._state_pub, self._hash_watch, self._ros_sub, self._ros_pub
-        )
+        undeclare(self._token, self._info, self._command_sub, self._state_pub, self._ros_sub, self._ros_pub)
         self._token = self._info = self._command_sub = self._state_pub = self._ros_sub = self._ros_pub = None
-        self._hash_watch = None
         if self._services is not None:
             self._services.close()
             self._services = None

@@ -151,6 +151,36 @@ def test_plain_put_reaches_subscription_and_bad_attachments_are_reported(fabric)
     publisher.undeclare()
 
 
+def test_other_type_hashes_are_reported_and_each_sample_comes_once(fabric):
+    ours, theirs = fabric(), fabric()
+    node = Ros2Node(ours, "dmp_coach")
+    inbox = Inbox()
+    subscription = node.subscription("/joint_states", JOINT_STATE, SENSOR_QOS, inbox, other_type_hashes=True)
+    key = data_key(0, "/joint_states", JOINT_STATE)
+    right = theirs.declare_publisher(key)
+    other_hash = theirs.declare_publisher(key.rsplit("/", 1)[0] + "/RIHS01_" + "0" * 64)
+    other_type = theirs.declare_publisher(data_key(0, "/joint_states", STRING))
+    for publisher in (right, other_hash, other_type):
+        wait_until(lambda p=publisher: p.matching_status.matching, TIMEOUT_S, message="subscription matched")
+    payload, gid = _rosbags_joint_state(), bytes(range(16))
+    right.put(payload, attachment=encode_attachment(Attachment(1, 1_000, gid)))
+    other_hash.put(payload, attachment=encode_attachment(Attachment(1, 1_000, gid)))
+    other_type.put(encode_string("x"), attachment=encode_attachment(Attachment(1, 1_000, gid)))
+    right.put(payload, attachment=encode_attachment(Attachment(2, 2_000, gid)))
+    received = inbox.wait(4)
+    (p1, a1, e1), (p2, a2, e2), (p3, a3, e3), (p4, a4, e4) = received[:4]
+    assert p1 == p4 == payload and e1 is None is e4 and (a1.sequence_number, a4.sequence_number) == (1, 2)
+    assert p2 is a2 is None and e2.startswith("type hash RIHS01_" + "0" * 64 + " on /joint_states, expected ")
+    assert p3 is a3 is None and e3.startswith(f"type hash {STRING.type_hash} on /joint_states")
+    # the right samples came once each (one subscriber for all types), in order with the others
+    assert subscription.received == 4 and subscription.dropped == 2
+    with pytest.raises(ValueError, match="volatile"):
+        node.subscription("/x", STRING, LATCHED_QOS, inbox, other_type_hashes=True)
+    for publisher in (right, other_hash, other_type):
+        publisher.undeclare()
+    node.close()
+
+
 def test_liveliness_tokens_are_visible_and_go_away(fabric):
     ours, theirs = fabric(), fabric()
     node = Ros2Node(ours, "dmp_coach", namespace="/ur", domain=7)

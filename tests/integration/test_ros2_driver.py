@@ -74,7 +74,7 @@ class Link:
             keys.alive_service_instance("test", str(self.service.zid()))
         )
         self.driver = Ros2Driver(
-            robot, "arm", self.coach, self.node, ros_session=self.ros_session, namespace="/arm", description=str(path)
+            robot, "arm", self.coach, self.node, namespace="/arm", description=str(path)
         )
         self.thread = threading.Thread(target=self.driver.run, daemon=True)
         self.thread.start()
