@@ -3,9 +3,9 @@
 The control thread calls :class:`SessionRecorder`'s ``state`` / ``command`` / ``telemetry`` /
 ``gesture`` / ``event`` at up to 500 Hz; each call only appends a tuple to a bounded queue
 (O(1), never blocks, never raises: a full queue drops the message and counts it). The queued
-messages are encoded as JSON into MCAP chunks of about ``CHUNK_BYTES`` (or ``CHUNK_SECONDS`` of
-data); a writer thread compresses each finished chunk (zstd) and appends it, with its message
-indexes, to the current *segment* file of the session's directory. Who encodes: the writer
+messages are encoded as JSON into MCAP chunks of about ``writer.CHUNK_BYTES`` (or
+``CHUNK_SECONDS`` of data); a writer thread compresses each finished chunk (zstd) and appends
+it, with its message indexes, to the current *segment* file of the session's directory. Who encodes: the writer
 thread by default; in the service, the scheduler, in the slack after each tick
 (``encode_in_writer=False``, :meth:`SessionRecorder.encode_pending`), so that no other Python
 thread holds the interpreter lock while the control thread needs it.
@@ -16,8 +16,9 @@ adds a ``/robot/state_missed`` message (first and last missing seq) and counts t
 ``state_seq_restarts``). :meth:`SessionRecorder.configuration` writes the session's coaching
 parameters, learner and weights (``/session/configuration``; the first also as metadata).
 
-The parts: chunk encoding (:mod:`server.recording.chunks`), the segment files with the disk
-cap (:mod:`server.recording.segments`), snapshots (:mod:`server.recording.snapshots`).
+The parts: chunk encoding (:mod:`server.recording.chunks`), the writer side that encodes the
+queue into chunks and writes them (:mod:`server.recording.writer`), the segment files with the
+disk cap (:mod:`server.recording.segments`), snapshots (:mod:`server.recording.snapshots`).
 
 Bounded on disk: a segment is closed at ``cap_bytes / SEGMENTS_PER_CAP``; when the segments
 together exceed ``cap_bytes`` the oldest are deleted, and their chunks and messages counted
@@ -28,8 +29,9 @@ progress and freezes the list of chunks kept; the snapshot is a complete MCAP fi
 the fly from a prefix (magic, header, schemas, channels, metadata), the chunk bytes read from
 the segment files, and a summary section (schemas, channels, statistics, chunk and metadata
 indexes, footer) computed for exactly those chunks. Segments a snapshot uses are not deleted
-until it is released (its last byte read, or idle for ``SNAPSHOT_TTL_S``). :func:`recording_chunk`
-serves one byte range of a snapshot to the service's RPC (``recording.get``).
+until it is released (its last byte read, or idle for ``snapshots.SNAPSHOT_TTL_S``).
+:func:`recording_chunk` serves one byte range of a snapshot to the service's RPC
+(``recording.get``).
 
 Log time of every message, on every channel, is the wall-clock time ``t`` given by the caller
 (ns since the Unix epoch); the payload's own ``t`` (robot / session clock) is kept inside the
@@ -40,30 +42,24 @@ from __future__ import annotations
 
 import collections
 import logging
-import math
 import os
 import shutil
 import threading
 import time
-import uuid
 from pathlib import Path
 from typing import Iterator
 
-import zstandard
-
 from server.recording import channels
-from server.recording.chunks import ENCODERS, ChunkBuilder, publisher_seq
 from server.recording.kept import kept_name
 from server.recording.segments import Segments
 from server.recording.snapshots import (  # noqa: F401  (re-exported: the recorder's API)
     MAX_RANGE_BYTES,
+    OpenSnapshots,
     RecordingClosed,
-    Snapshot,
     build_layout,
-    build_summary,
     recording_chunk,
-    snapshot_parts,
 )
+from server.recording.writer import ChunkWriter
 from server.wire.keys import valid_id
 
 log = logging.getLogger(__name__)
@@ -74,10 +70,6 @@ DEFAULT_CAP_BYTES = 64 * 1024 * 1024
 CAP_ENV = "DMP_COACH_RECORDING_CAP_MB"
 #: Segments per cap: the granularity of what is dropped when the cap is reached.
 SEGMENTS_PER_CAP = 8
-#: A chunk is finished at this many uncompressed bytes ...
-CHUNK_BYTES = 512 * 1024
-#: ... or when its oldest message is this old (wall clock of the writer), seconds.
-CHUNK_SECONDS = 5.0
 #: Messages waiting for the writer, at most (about 10 s of a 500 Hz session).
 QUEUE_LIMIT = 20_000
 #: Messages the writer encodes per turn before letting a snapshot in.
@@ -86,16 +78,10 @@ DRAIN_BATCH = 2_000
 POLL_S = 0.1
 #: Without ``encode_in_writer``, the writer wakes at least this often (time-based chunk ends), s.
 WRITER_WAKE_S = 1.0
-#: A snapshot nobody read for this long is released, seconds.
-SNAPSHOT_TTL_S = 120.0
-#: Snapshots alive at once (the oldest is released when another is opened).
-MAX_SNAPSHOTS = 4
-ZSTD_LEVEL = 3
 
 _ID = channels.CHANNEL_IDS
 _STATE, _COMMAND, _TELEMETRY = _ID[channels.STATE], _ID[channels.COMMAND], _ID[channels.TELEMETRY]
-_GESTURE, _EVENTS = _ID[channels.GESTURE], _ID[channels.EVENTS]
-_MISSED, _CONFIGURATION = _ID[channels.STATE_MISSED], _ID[channels.CONFIGURATION]
+_GESTURE, _EVENTS, _CONFIGURATION = _ID[channels.GESTURE], _ID[channels.EVENTS], _ID[channels.CONFIGURATION]
 
 
 def default_cap_bytes() -> int:
@@ -107,27 +93,6 @@ def default_cap_bytes() -> int:
         return int(float(text) * 1e6)
     except ValueError:
         raise ValueError(f"{CAP_ENV} must be a number of MB, got {text!r}") from None
-
-
-class StateGaps:
-    """Missed robot states by ``seq``: :meth:`check` returns the ``/robot/state_missed``
-    message for a state that does not follow the last one (None otherwise)."""
-
-    def __init__(self):
-        self.last: int | None = None
-        self.missed = self.gaps = self.restarts = 0
-
-    def check(self, seq: int | None) -> dict | None:
-        last, self.last = self.last, seq if seq is not None else self.last
-        if seq is None or last is None or seq == last + 1:
-            return None
-        if seq <= last:  # the robot restarted (or a duplicate): a new count from here
-            self.restarts += 1
-            return None
-        n = seq - last - 1
-        self.missed += n
-        self.gaps += 1
-        return {"first_seq": last + 1, "last_seq": seq - 1, "missed": n, "missed_total": self.missed}
 
 
 class SessionRecorder:
@@ -174,15 +139,12 @@ class SessionRecorder:
             raise ValueError(f"cap_bytes must be at least 65536, got {cap_bytes}")
         self.session_id = session_id
         self.cap_bytes = cap_bytes
-        self.segment_bytes = cap_bytes // SEGMENTS_PER_CAP
-        self.chunk_bytes = min(CHUNK_BYTES, max(16 * 1024, self.segment_bytes // 4))
         self.directory = Path(directory) / session_id
         if self.directory.exists():
             shutil.rmtree(self.directory)
         self.directory.mkdir(parents=True)
         self.started_at = time.time()
-        self._topics = channels.SESSION_CHANNELS
-        self._layout = build_layout(self._topics, self._metadata(robot, configuration))
+        self._layout = build_layout(channels.SESSION_CHANNELS, self._metadata(robot, configuration))
 
         # producer side: lock-free appends (deque.append is atomic); the lock only for drops
         self._queue: collections.deque = collections.deque()
@@ -191,13 +153,9 @@ class SessionRecorder:
 
         # writer side, guarded by self._lock
         self._lock = threading.Lock()
-        self._compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
-        self._segments = Segments(self.directory, cap_bytes, self.segment_bytes, session_id)
-        self._chunk = ChunkBuilder(len(self._topics))
-        self._encoders = [None] + [ENCODERS[topic] for topic in self._topics]  # by channel id
-        self._gaps = StateGaps()
-        self._messages = self._invalid = 0
-        self._snapshots: dict[str, Snapshot] = {}
+        self._segments = Segments(self.directory, cap_bytes, cap_bytes // SEGMENTS_PER_CAP, session_id)
+        self._writer = ChunkWriter(self._segments, self._publish_stats)
+        self._snapshots = OpenSnapshots()
         self._stats: dict = {}
         self._publish_stats()
 
@@ -264,27 +222,29 @@ class SessionRecorder:
         """Encode up to ``limit`` queued messages into the chunk in progress, if that can be done
         at once: never waits for the lock, never compresses (a full chunk is left to the writer
         thread). Returns how many were encoded (0: nothing to do now)."""
-        if not self._queue or len(self._chunk) >= self.chunk_bytes:
+        writer = self._writer
+        if not self._queue or writer.full:
             return 0
         if not self._lock.acquire(blocking=False):
             return 0
         try:
-            n = self._drain(limit, finish=False)
+            n = writer.drain(self._queue, limit, finish=False)
         finally:
             self._lock.release()
-        if len(self._chunk) >= self.chunk_bytes:
+        if writer.full:
             self._chunk_full.set()  # the writer finishes it
         return n
 
     def _run(self) -> None:
+        writer = self._writer
         while not self._stop.is_set():
             try:
                 if self.encode_in_writer and self._queue:
                     with self._lock:
-                        self._drain(DRAIN_BATCH)
-                elif len(self._chunk) >= self.chunk_bytes:  # filled by ``encode_pending``
+                        writer.drain(self._queue, DRAIN_BATCH)
+                elif writer.full:  # filled by ``encode_pending``
                     with self._lock:
-                        self._finish_chunk()
+                        writer.finish_chunk()
                 elif self.encode_in_writer:
                     time.sleep(POLL_S)
                     self._expire_snapshots()
@@ -292,62 +252,13 @@ class SessionRecorder:
                     self._chunk_full.wait(WRITER_WAKE_S)
                     self._chunk_full.clear()
                     self._expire_snapshots()
-                if self._chunk.messages and time.monotonic() - self._chunk.opened > CHUNK_SECONDS:
+                if writer.due:
                     with self._lock:
-                        self._finish_chunk()
+                        writer.finish_chunk()
                 self._segments.delete_dropped()
             except Exception:  # never let the writer die: the recording would silently stop
                 log.exception("recording %s: writer error", self.session_id)
                 time.sleep(1.0)
-
-    def _drain(self, limit: int | None = None, finish: bool = True) -> int:
-        """Encode queued messages into the current chunk (caller holds the lock); with
-        ``finish`` False, stop when the chunk is full instead of finishing it. Returns how many."""
-        n = 0
-        queue = self._queue
-        while queue and (limit is None or n < limit):
-            channel_id, t, payload = queue.popleft()
-            n += 1
-            try:
-                self._add(channel_id, t, payload)
-            except Exception as exc:  # bad payload: counted, never raised to anyone
-                self._invalid += 1
-                if self._invalid <= 5 or self._invalid % 1000 == 0:
-                    log.warning(
-                        "recording %s: %s message not recorded (%d so far): %s",
-                        self.session_id,
-                        self._topics[channel_id - 1],
-                        self._invalid,
-                        exc,
-                    )
-            if len(self._chunk) >= self.chunk_bytes:
-                if not finish:
-                    break
-                self._finish_chunk()
-        return n
-
-    def _add(self, channel_id: int, t: float, payload) -> None:
-        if not 0.0 <= t < math.inf:  # False for NaN too; a non-number raises (counted invalid)
-            raise ValueError(f"log time {t!r} is not a finite time >= 0")
-        data = self._encoders[channel_id](payload)
-        log_time = round(t * 1e9)
-        seq = None
-        if channel_id == _STATE or channel_id == _COMMAND:
-            seq = publisher_seq(payload)
-            if channel_id == _STATE:
-                gap = self._gaps.check(seq)
-                if gap is not None:  # recorded before the state that ends it, at its log time
-                    self._chunk.add(_MISSED, log_time, self._encoders[_MISSED](gap))
-                    self._messages += 1
-        self._chunk.add(channel_id, log_time, data, seq)
-        self._messages += 1
-
-    def _finish_chunk(self) -> None:
-        """Compress the chunk in progress and append it to the current segment (lock held)."""
-        finished = self._chunk.finish(self._compressor)
-        if finished is not None:
-            self._segments.append(*finished)
-        self._publish_stats()
 
     # ------------------------------------------------------------------ snapshots
     def open_snapshot(self) -> tuple[str, int]:
@@ -361,18 +272,12 @@ class SessionRecorder:
         with self._lock:
             if self._closed and not self._segments.items:
                 raise RecordingClosed(f"the recording of {self.session_id} is closed")
-            self._drain()
-            self._finish_chunk()
-            used = [seg for seg in self._segments.items if seg.chunks]
-            for seg in used:
-                seg.pins += 1
-            parts, refs, data_end = snapshot_parts(self._layout, used)
+            self._writer.drain(self._queue)
+            self._writer.finish_chunk()
             counters = {k: v for k, v in self._stats_locked().items() if k != "queued"}
-            parts.append(build_summary(self._layout, data_end, refs, counters))
-            snap = Snapshot(uuid.uuid4().hex[:16], parts, data_end + len(parts[-1]), used, time.monotonic())
-            self._snapshots[snap.id] = snap
-            while len(self._snapshots) > MAX_SNAPSHOTS:
-                self._release_locked(next(iter(self._snapshots)))
+            snap = self._snapshots.open(self._layout, self._segments.items, counters)
+            for sid in self._snapshots.over_limit():
+                self._release_locked(sid)
         return snap.id, snap.size
 
     def snapshot_size(self, snapshot_id: str) -> int | None:
@@ -384,8 +289,7 @@ class SessionRecorder:
     def read_snapshot(self, snapshot_id: str, offset: int, length: int) -> bytes:
         """Bytes ``[offset, offset + length)`` of a snapshot (``KeyError`` if unknown or released)."""
         with self._lock:
-            snap = self._snapshots[snapshot_id]
-            snap.last_access = time.monotonic()
+            snap = self._snapshots.read(snapshot_id)
         data = snap.read(offset, length)
         if offset + len(data) >= snap.size:
             self.release_snapshot(snapshot_id)
@@ -397,21 +301,15 @@ class SessionRecorder:
         self._segments.delete_dropped()
 
     def _release_locked(self, snapshot_id: str) -> None:
-        snap = self._snapshots.pop(snapshot_id, None)
-        if snap is None or snap.released:
-            return
-        snap.released = True
-        for seg in snap.segments:
-            seg.pins -= 1
-        self._segments.enforce_cap()
-        self._publish_stats()
+        if self._snapshots.release(snapshot_id):  # its segments unpinned: the cap applies to them
+            self._segments.enforce_cap()
+            self._publish_stats()
 
     def _expire_snapshots(self) -> None:
-        now = time.monotonic()
         if not self._snapshots:
             return
         with self._lock:
-            for sid in [s.id for s in self._snapshots.values() if now - s.last_access > SNAPSHOT_TTL_S]:
+            for sid in self._snapshots.expired():
                 self._release_locked(sid)
         self._segments.delete_dropped()
 
@@ -442,14 +340,15 @@ class SessionRecorder:
         (deleted by the cap or lost to a write error), ``missed_states`` / ``state_gaps`` (robot
         states not in the recording, by ``seq``) and ``state_seq_restarts``, ``queued``,
         ``cap_bytes``, ``segments`` (kept) and ``segments_opened``."""
+        writer, gaps = self._writer, self._writer.gaps
         return {
             **self._stats,
-            "messages": self._messages,
+            "messages": writer.messages,
             "dropped_messages": self._dropped_messages,
-            "invalid_messages": self._invalid,
-            "missed_states": self._gaps.missed,
-            "state_gaps": self._gaps.gaps,
-            "state_seq_restarts": self._gaps.restarts,
+            "invalid_messages": writer.invalid,
+            "missed_states": gaps.missed,
+            "state_gaps": gaps.gaps,
+            "state_seq_restarts": gaps.restarts,
             "queued": len(self._queue),
         }
 
@@ -457,17 +356,17 @@ class SessionRecorder:
         self._stats = self._stats_locked()  # one reference assignment: readers see old or new
 
     def _stats_locked(self) -> dict:
-        seg = self._segments
+        seg, writer, gaps = self._segments, self._writer, self._writer.gaps
         return {
             "bytes_on_disk": seg.bytes_on_disk,
-            "messages": self._messages,
+            "messages": writer.messages,
             "dropped_messages": self._dropped_messages,
-            "invalid_messages": self._invalid,
+            "invalid_messages": writer.invalid,
             "dropped_chunks": seg.dropped_chunks,
             "dropped_chunk_messages": seg.dropped_chunk_messages,
-            "missed_states": self._gaps.missed,
-            "state_gaps": self._gaps.gaps,
-            "state_seq_restarts": self._gaps.restarts,
+            "missed_states": gaps.missed,
+            "state_gaps": gaps.gaps,
+            "state_seq_restarts": gaps.restarts,
             "chunks": seg.chunks,
             "segments": len(seg.items),
             "segments_opened": seg.opened,
@@ -479,8 +378,8 @@ class SessionRecorder:
     def flush(self) -> None:
         """Write everything queued so far and finish the chunk in progress."""
         with self._lock:
-            self._drain()
-            self._finish_chunk()
+            self._writer.drain(self._queue)
+            self._writer.finish_chunk()
         self._segments.delete_dropped()
 
     def _kept_path(self) -> Path:
@@ -519,7 +418,7 @@ class SessionRecorder:
             log.warning("recording %s: could not keep the recording: %s", self.session_id, exc)
             kept = None
         with self._lock:
-            for sid in list(self._snapshots):
+            for sid in self._snapshots.ids():
                 self._release_locked(sid)
             self._segments.close()
             self._publish_stats()

@@ -3,7 +3,9 @@
 A snapshot is a prefix (magic, header, schemas, channels, metadata), the chunk bytes read
 from the segment files, and a summary section (the recorder's counters as metadata,
 schemas, channels, statistics, chunk and metadata indexes, footer) computed for exactly those
-chunks. :func:`recording_chunk` serves one byte range of a snapshot to the service's RPC
+chunks. :class:`OpenSnapshots` keeps a recorder's snapshots while they are read (at most
+``MAX_SNAPSHOTS``, each released after ``SNAPSHOT_TTL_S`` without a read), pinning the segments
+they read. :func:`recording_chunk` serves one byte range of a snapshot to the service's RPC
 (``recording.get``).
 """
 
@@ -13,6 +15,8 @@ import base64
 import collections
 import json
 import struct
+import time
+import uuid
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +42,10 @@ from server.wire.protocol import ProtocolError
 
 #: Largest byte range one ``recording.get`` returns (base64 of it fits a 1 MiB RPC reply).
 MAX_RANGE_BYTES = 512 * 1024
+#: A snapshot nobody read for this long is released, seconds.
+SNAPSHOT_TTL_S = 120.0
+#: Snapshots alive at once (the oldest is released when another is opened).
+MAX_SNAPSHOTS = 4
 
 
 class RecordingClosed(RuntimeError):
@@ -80,6 +88,63 @@ def _read_file(part: tuple[Path, int, int], at: int, n: int) -> bytes:
     return data
 
 
+class OpenSnapshots:
+    """The snapshots open on one recording, by id, oldest first (see the module docstring).
+
+    Not thread-safe: the recorder's lock guards it. Releasing a snapshot unpins its segments;
+    the recorder then applies the cap again.
+    """
+
+    def __init__(self):
+        self._open: dict[str, Snapshot] = {}
+
+    def __len__(self) -> int:
+        return len(self._open)
+
+    def open(self, layout: Layout, segments, counters: dict) -> Snapshot:
+        """A snapshot of the chunks of ``segments`` now (those segments pinned); ``counters``:
+        its ``recording`` metadata."""
+        used = [seg for seg in segments if seg.chunks]
+        for seg in used:
+            seg.pins += 1
+        parts, refs, data_end = snapshot_parts(layout, used)
+        parts.append(build_summary(layout, data_end, refs, counters))
+        snap = Snapshot(uuid.uuid4().hex[:16], parts, data_end + len(parts[-1]), used, time.monotonic())
+        self._open[snap.id] = snap
+        return snap
+
+    def get(self, snapshot_id: str) -> Snapshot | None:
+        return self._open.get(snapshot_id)
+
+    def read(self, snapshot_id: str) -> Snapshot:
+        """The snapshot, its last read now (``KeyError`` if unknown or released)."""
+        snap = self._open[snapshot_id]
+        snap.last_access = time.monotonic()
+        return snap
+
+    def release(self, snapshot_id: str) -> bool:
+        """Forget a snapshot and unpin its segments; False if it was not open."""
+        snap = self._open.pop(snapshot_id, None)
+        if snap is None or snap.released:
+            return False
+        snap.released = True
+        for seg in snap.segments:
+            seg.pins -= 1
+        return True
+
+    def over_limit(self) -> list[str]:
+        """The oldest snapshots beyond ``MAX_SNAPSHOTS``, to release."""
+        return list(self._open)[: max(0, len(self._open) - MAX_SNAPSHOTS)]
+
+    def expired(self) -> list[str]:
+        """The snapshots nobody read for ``SNAPSHOT_TTL_S``, to release."""
+        now = time.monotonic()
+        return [s.id for s in self._open.values() if now - s.last_access > SNAPSHOT_TTL_S]
+
+    def ids(self) -> list[str]:
+        return list(self._open)
+
+
 @dataclass
 class Layout:
     """What every snapshot of one recording shares: its prefix and the records it indexes."""
@@ -116,24 +181,15 @@ def build_layout(topics, metadata: list[tuple[str, dict]]) -> Layout:
 
 
 def build_summary(layout: Layout, data_end: int, refs: list[tuple[int, ChunkRef]], counters: dict) -> bytes:
-    """DataEnd, the summary section, footer and magic for chunks at the given file offsets;
-    ``counters`` (the recorder's, when the snapshot was taken) as the ``recording`` metadata."""
+    """The ``recording`` metadata (``counters``, the recorder's when the snapshot was taken),
+    then DataEnd, the summary section, footer and magic for chunks at the given file offsets."""
     rb = RecordBuilder()
     Metadata(name=channels.METADATA_RECORDING, metadata={k: str(v) for k, v in counters.items()}).write(rb)
+    recording = rb.end()
     metadata_index = [
         *layout.metadata_index,
-        MetadataIndex(offset=data_end, length=rb.count, name=channels.METADATA_RECORDING),
+        MetadataIndex(offset=data_end, length=len(recording), name=channels.METADATA_RECORDING),
     ]
-    DataEnd(data_section_crc=0).write(rb)
-    summary_start = data_end + rb.count
-    offsets = []
-
-    def group(opcode, records):
-        start = rb.count
-        for r in records:
-            r.write(rb)
-        offsets.append(SummaryOffset(group_opcode=opcode, group_start=data_end + start, group_length=rb.count - start))
-
     counts: dict[int, int] = collections.defaultdict(int)
     for _, ref in refs:
         for cid, n in ref.counts.items():
@@ -163,17 +219,39 @@ def build_summary(layout: Layout, data_end: int, refs: list[tuple[int, ChunkRef]
         )
         for off, r in refs
     ]
-    group(Opcode.SCHEMA, layout.schema_records)
-    group(Opcode.CHANNEL, layout.channel_records)
-    group(Opcode.STATISTICS, [stats])
-    group(Opcode.CHUNK_INDEX, chunk_indexes)
-    group(Opcode.METADATA_INDEX, metadata_index)
+    records = (layout.schema_records, layout.channel_records, stats, chunk_indexes, metadata_index)
+    return recording + summary_section(data_end + len(recording), *records, empty_groups=True)
+
+
+def summary_section(
+    data_end: int, schema_records, channel_records, statistics, chunk_indexes, metadata_index, empty_groups=False
+) -> bytes:
+    """DataEnd, the summary section (its offsets), footer (with the summary's CRC) and magic of
+    a file whose data section ends at ``data_end``. With ``empty_groups`` an empty group (no
+    chunks) has its summary offset too (as the recorder has always written them)."""
+    rb = RecordBuilder()
+    DataEnd(data_section_crc=0).write(rb)
+    summary_start = data_end + rb.count
+    offsets = []
+    for opcode, records in (
+        (Opcode.SCHEMA, schema_records),
+        (Opcode.CHANNEL, channel_records),
+        (Opcode.STATISTICS, [statistics]),
+        (Opcode.CHUNK_INDEX, chunk_indexes),
+        (Opcode.METADATA_INDEX, metadata_index),
+    ):
+        start = rb.count
+        for rec in records:
+            rec.write(rb)
+        if empty_groups or rb.count > start:
+            offsets.append(
+                SummaryOffset(group_opcode=opcode, group_start=data_end + start, group_length=rb.count - start)
+            )
     summary_offset_start = data_end + rb.count
     for o in offsets:
         o.write(rb)
     body = rb.end()
-    summary = body[summary_start - data_end :]
-    crc = zlib.crc32(summary)
+    crc = zlib.crc32(body[summary_start - data_end :])
     crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start), crc)
     rb2 = RecordBuilder()
     Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=crc).write(rb2)
@@ -213,10 +291,7 @@ def recording_chunk(recorder, offset: int = 0, length: int = MAX_RANGE_BYTES, sn
         422 for a bad offset / length, 404 for an unknown or expired snapshot, 410 when the
         recording is closed.
     """
-    if isinstance(offset, bool) or not isinstance(offset, int) or offset < 0:
-        raise ProtocolError(f"offset must be an integer >= 0, got {offset!r}")
-    if isinstance(length, bool) or not isinstance(length, int) or not 0 < length <= MAX_RANGE_BYTES:
-        raise ProtocolError(f"length must be an integer in 1..{MAX_RANGE_BYTES}, got {length!r}")
+    check_range(offset, length)
     if snapshot is None:
         try:
             snapshot, _ = recorder.open_snapshot()
@@ -235,8 +310,22 @@ def recording_chunk(recorder, offset: int = 0, length: int = MAX_RANGE_BYTES, sn
         raise _expired(snapshot) from None
     except OSError as exc:  # the recording was closed (session deleted) during the download
         raise ProtocolError(f"the recording is no longer available: {exc}", 410) from None
+    return range_reply(snapshot, size, offset, data)
+
+
+def check_range(offset, length) -> None:
+    """``ProtocolError`` (422) unless ``offset`` >= 0 and ``length`` in 1..``MAX_RANGE_BYTES``."""
+    if isinstance(offset, bool) or not isinstance(offset, int) or offset < 0:
+        raise ProtocolError(f"offset must be an integer >= 0, got {offset!r}")
+    if isinstance(length, bool) or not isinstance(length, int) or not 0 < length <= MAX_RANGE_BYTES:
+        raise ProtocolError(f"length must be an integer in 1..{MAX_RANGE_BYTES}, got {length!r}")
+
+
+def range_reply(snapshot_id: str, size: int, offset: int, data: bytes) -> dict:
+    """The reply to one byte range of a download: ``{"snapshot", "size", "offset", "length",
+    "data" (base64), "done"}``."""
     return {
-        "snapshot": snapshot,
+        "snapshot": snapshot_id,
         "size": size,
         "offset": offset,
         "length": len(data),

@@ -24,8 +24,9 @@ import pytest
 from mcap.reader import NonSeekingReader, make_reader
 
 from server.recording import channels
-from server.recording.kept import FILE_RE, KeptRecordings, inspect, write_owner
+from server.recording.kept import FILE_RE, KeptRecordings, write_owner
 from server.recording.recorder import SessionRecorder
+from server.recording.runs import inspect
 from server.wire.protocol import ProtocolError
 
 ROBOT = {"robot_id": "r1", "model": "planar3", "n_joints": 3, "joint_names": ["j1", "j2", "j3"], "task_dim": 2}
