@@ -15,10 +15,16 @@ from dataclasses import asdict
 import numpy as np
 from pydantic import ValidationError
 
-from server.service.steps import StepError
 from server.store import BehaviourRow
 from server.wire import keys
-from server.wire.protocol import MAX_PAYLOAD_BYTES, BehaviourDocument, RpcReply, encode, validation_message
+from server.wire.protocol import (
+    MAX_PAYLOAD_BYTES,
+    BehaviourDocument,
+    ProtocolError,
+    RpcReply,
+    encode,
+    validation_message,
+)
 
 DOCUMENT_FORMAT = "dmp-coach.behaviour"
 
@@ -37,7 +43,7 @@ class Behaviours:
     def get(self, bid) -> BehaviourRow:
         b = self.store.behaviour(bid) if isinstance(bid, str) and keys.valid_id(bid) else None
         if b is None:
-            raise StepError(404, f"unknown behaviour {bid!r}")
+            raise ProtocolError(f"unknown behaviour {bid!r}", 404)
         return b
 
     @staticmethod
@@ -45,13 +51,13 @@ class Behaviours:
         """A behaviour's weights for a session of robot ``model`` with weights of ``shape``
         (409 if they do not fit: another model, another shape, not finite)."""
         if b.robot_model != model:
-            raise StepError(409, f"behaviour {b.id} is for robot model {b.robot_model}, the session's is {model}")
+            raise ProtocolError(f"behaviour {b.id} is for robot model {b.robot_model}, the session's is {model}", 409)
         w = np.asarray(b.weights, dtype=float)
         if w.shape != tuple(shape) or not np.all(np.isfinite(w)):
-            raise StepError(
-                409,
+            raise ProtocolError(
                 f"behaviour {b.id} has weights of shape {w.shape} (finite "
                 f"{bool(np.all(np.isfinite(w)))}), expected finite weights of shape {tuple(shape)}",
+                409,
             )
         return w
 
@@ -111,11 +117,11 @@ class Behaviours:
     def import_document(self, body) -> dict:
         """Save an exported behaviour document as a new behaviour (new id, provenance kept)."""
         if not isinstance(body, dict):
-            raise StepError(422, "the request body must be an exported behaviour document (a JSON object)")
+            raise ProtocolError("the request body must be an exported behaviour document (a JSON object)", 422)
         try:
             doc = BehaviourDocument.model_validate(body)
         except ValidationError as exc:
-            raise StepError(422, validation_message(exc)) from None
+            raise ProtocolError(validation_message(exc), 422) from None
         provenance = dict(doc.provenance or {})
         provenance["imported_from"] = {"id": doc.id, "created_at": doc.created_at}
         row = BehaviourRow(
@@ -139,10 +145,10 @@ class Behaviours:
             )
         )
         if size > MAX_PAYLOAD_BYTES:
-            raise StepError(
-                413,
+            raise ProtocolError(
                 f"the imported behaviour would be {size} bytes when exported, above the limit of "
                 f"{MAX_PAYLOAD_BYTES} bytes: make its provenance or parameters smaller",
+                413,
             )
         self.store.add_behaviour(row)
         return {**row.summary(), "provenance": row.provenance}

@@ -36,8 +36,8 @@ from server.models.demos import (
     demonstration_from_samples,
 )
 from server.models.robots import ROBOT_NAMES, RobotError, load_robot
+from server.rmw_zenoh.node import undeclare
 from server.service.behaviours import new_id
-from server.service.steps import StepError
 from server.store.demonstrations import (
     DemonstrationRow,
     add_demonstration,
@@ -47,7 +47,7 @@ from server.store.demonstrations import (
 )
 from server.wire import keys
 from server.wire.fabric import source_zid
-from server.wire.protocol import MAX_PAYLOAD_BYTES, DemonstrationRecord, DemonstrationUpload
+from server.wire.protocol import MAX_PAYLOAD_BYTES, DemonstrationRecord, DemonstrationUpload, ProtocolError
 
 log = logging.getLogger(__name__)
 
@@ -63,8 +63,6 @@ MAX_RECORDINGS = 2
 LIVE_GAP_S = 0.1
 #: How long to wait for a robot's joint state (to hold joints, or to centre the default movement).
 STATE_WAIT_S = 2.0
-
-RpcError = StepError
 
 
 # ----------------------------------------------------------------------- robot facts
@@ -101,11 +99,11 @@ def active_joints(joint_names: list[str], joints) -> list[str] | None:
         return None
     unknown = [j for j in joints if j not in joint_names]
     if unknown:
-        raise RpcError(
-            422, f"the robot has no joint {', '.join(map(repr, unknown))}; its joints: {', '.join(joint_names)}"
+        raise ProtocolError(
+            f"the robot has no joint {', '.join(map(repr, unknown))}; its joints: {', '.join(joint_names)}", 422
         )
     if len(set(joints)) != len(joints):
-        raise RpcError(422, f"joints named twice in {list(joints)}")
+        raise ProtocolError(f"joints named twice in {list(joints)}", 422)
     chosen = [j for j in joint_names if j in joints]
     return None if len(chosen) == len(joint_names) else chosen
 
@@ -148,10 +146,7 @@ class StateTap:
         return out
 
     def close(self) -> None:
-        try:
-            self._sub.undeclare()
-        except Exception:
-            pass
+        undeclare(self._sub)
 
 
 def measured_q(host, rid: str, info, timeout: float = STATE_WAIT_S) -> np.ndarray:
@@ -166,7 +161,7 @@ def measured_q(host, rid: str, info, timeout: float = STATE_WAIT_S) -> np.ndarra
             time.sleep(0.01)
     finally:
         tap.close()
-    raise RpcError(409, f"robot {rid} sends no joint states (none in {timeout:g} s): is it running?")
+    raise ProtocolError(f"robot {rid} sends no joint states (none in {timeout:g} s): is it running?", 409)
 
 
 _recording_lock = threading.Lock()
@@ -183,9 +178,9 @@ def record_states(host, rid: str, info, duration_s: float) -> tuple[np.ndarray, 
     """Record robot ``rid``'s states for ``duration_s``: its clock, q and sequence numbers."""
     with _recording_lock:
         if rid in _recording:
-            raise RpcError(409, f"robot {rid} is being recorded already: wait for that recording to end")
+            raise ProtocolError(f"robot {rid} is being recorded already: wait for that recording to end", 409)
         if len(_recording) >= MAX_RECORDINGS:
-            raise RpcError(409, f"{MAX_RECORDINGS} recordings are running: try again when one has ended")
+            raise ProtocolError(f"{MAX_RECORDINGS} recordings are running: try again when one has ended", 409)
         _recording.add(rid)
     tap = StateTap(host.zsession, rid, host.robot_zids.get(rid), info.n_joints)
     states: list = []
@@ -195,10 +190,10 @@ def record_states(host, rid: str, info, duration_s: float) -> tuple[np.ndarray, 
             time.sleep(TAP_POLL_S)
             states += tap.take()
             if rid not in host.alive:
-                raise RpcError(
-                    409,
+                raise ProtocolError(
                     f"robot {rid} left the fabric during the recording (after {len(states)} "
                     f"states): nothing was stored; record again once it is back",
+                    409,
                 )
         states += tap.take()
     finally:
@@ -206,7 +201,7 @@ def record_states(host, rid: str, info, duration_s: float) -> tuple[np.ndarray, 
         with _recording_lock:
             _recording.discard(rid)
     if len(states) < 2:
-        raise RpcError(409, f"robot {rid} sent {len(states)} joint states in {duration_s:g} s: is it publishing?")
+        raise ProtocolError(f"robot {rid} sent {len(states)} joint states in {duration_s:g} s: is it publishing?", 409)
     states.sort(key=lambda s: s[3])  # by the robot's sequence number
     return (
         np.array([s[0] for s in states]),
@@ -220,11 +215,11 @@ def _require_motion(q: np.ndarray, joint_names: list[str], active: list[str] | N
     cols = [joint_names.index(j) for j in active] if active else list(range(len(joint_names)))
     span = np.ptp(q[:, cols], axis=0)
     if np.all(span <= STILL_JOINT * np.maximum(1.0, np.abs(q[:, cols]).max(axis=0))):
-        raise RpcError(
-            422,
+        raise ProtocolError(
             f"the robot never moves (no joint that takes part changed: "
             f"{', '.join(joint_names[c] for c in cols[:4])}{', ...' if len(cols) > 4 else ''}): "
             f"move the arm while it records, or check that its joint states arrive",
+            422,
         )
 
 
@@ -241,11 +236,11 @@ def _regular(t: np.ndarray, q: np.ndarray, seq: np.ndarray) -> tuple[np.ndarray,
     long = np.diff(t) > max(MAX_GAP * step, LIVE_GAP_S)
     if np.any(long) or np.any(np.diff(t) <= 0):
         i = int(np.argmax(long | (np.diff(t) <= 0)))
-        raise RpcError(
-            422,
+        raise ProtocolError(
             f"the recording has a gap at t = {t[i] - t[0]:.3f} s ({int(lost[i])} states lost, "
             f"{t[i + 1] - t[i]:.3f} s without a state; the robot's step is {step:.4f} s): the robot "
             f"or the network stalled; record again",
+            422,
         )
     grid = t[0] + step * np.arange(int((t[-1] - t[0]) / step) + 1)
     return grid - t[0], np.column_stack([np.interp(grid, t, q[:, j]) for j in range(q.shape[1])])
@@ -263,7 +258,7 @@ def _extract(
         )
         pattern = fit_pattern(Demonstration(demo.time, demo.positions[:, cols], frequency_hz), 12)
     except DemonstrationError as exc:
-        raise RpcError(422, str(exc)) from None
+        raise ProtocolError(str(exc), 422) from None
     return demo, pattern.omega / (2.0 * math.pi), pattern.periods
 
 
@@ -293,9 +288,9 @@ def _store(host, rid: str, info, demo: Demonstration, meta: dict) -> dict:
 
 def _live_info(host, rid):
     if not isinstance(rid, str) or not keys.valid_id(rid):
-        raise RpcError(404, f"unknown robot {rid!r}")
+        raise ProtocolError(f"unknown robot {rid!r}", 404)
     if rid not in host.alive:
-        raise RpcError(404, f"robot {rid} is not on the fabric (no liveliness token)")
+        raise ProtocolError(f"robot {rid} is not on the fabric (no liveliness token)", 404)
     return host.robot_info(rid)
 
 
@@ -304,13 +299,13 @@ def create(host, rid: str, body: DemonstrationUpload, decimated: int = 1) -> dic
     info = _live_info(host, rid)
     positions = body.positions
     if len(body.time) != len(positions):
-        raise RpcError(422, f"time has {len(body.time)} samples but positions has {len(positions)} rows")
+        raise ProtocolError(f"time has {len(body.time)} samples but positions has {len(positions)} rows", 422)
     bad = next((i for i, row in enumerate(positions) if len(row) != info.n_joints), None)
     if bad is not None:
-        raise RpcError(
-            422,
+        raise ProtocolError(
             f"positions row {bad} has {len(positions[bad])} joints; robot {rid} ({info.model}) has "
             f"{info.n_joints}: {', '.join(info.joint_names)}",
+            422,
         )
     active = active_joints(info.joint_names, body.joints or info.active_joints)
     demo, frequency, periods = _extract(
@@ -360,7 +355,7 @@ def record(host, rid: str, body: DemonstrationRecord) -> dict:
 def _get(host, rid, did) -> DemonstrationRow:
     row = demonstration(host.store, did) if isinstance(did, str) and keys.valid_id(did) else None
     if row is None:
-        raise RpcError(404, f"unknown demonstration {did!r}")
+        raise ProtocolError(f"unknown demonstration {did!r}", 404)
     return row
 
 
@@ -387,7 +382,7 @@ def delete(host, rid: str, did: str) -> dict:
     row = _get(host, rid, did)
     users = [s.id for s in list(host.sessions.values()) if s.demonstration_id == row.id]
     if users:
-        raise RpcError(409, f"demonstration {row.id} is what session {users[0]} learned: delete the session first")
+        raise ProtocolError(f"demonstration {row.id} is what session {users[0]} learned: delete the session first", 409)
     delete_demonstration(host.store, row.id)
     return {"deleted": row.id}
 
@@ -408,9 +403,9 @@ def session_demonstration(store, model: str, params: dict, robot) -> Demonstrati
     if did:
         row = demonstration(store, did)
         if row is None:
-            raise RpcError(404, f"unknown demonstration {did!r}")
+            raise ProtocolError(f"unknown demonstration {did!r}", 404)
         if row.model != model:
-            raise RpcError(409, f"demonstration {did} is for robot model {row.model}, this robot is {model}")
+            raise ProtocolError(f"demonstration {did} is for robot model {row.model}, this robot is {model}", 409)
         names = list(row.meta.get("joint_names", []))
         cols = [names.index(j) for j in robot.joint_names]
         # the service's batched engine runs fixed-frequency phase sources only: the stored
@@ -419,14 +414,14 @@ def session_demonstration(store, model: str, params: dict, robot) -> Demonstrati
         try:
             return Demonstration(row.time, row.positions[:, cols], frequency, False, did)
         except DemonstrationError as exc:
-            raise RpcError(422, f"demonstration {did}: {exc}") from None
+            raise ProtocolError(f"demonstration {did}: {exc}", 422) from None
     if model.partition("#")[0] in ROBOT_NAMES and not params.get("joints"):
         return default_demonstration(robot)
     q_start = params.get("q_start")
     try:
         return default_movement(robot, None if q_start is None else np.asarray(q_start, dtype=float))
     except (DemonstrationError, RobotError) as exc:
-        raise RpcError(422, f"no default movement for robot model {model}: {exc}") from None
+        raise ProtocolError(f"no default movement for robot model {model}: {exc}", 422) from None
 
 
 def session_plan(host, rid: str, info, robot, req) -> dict:
@@ -442,13 +437,13 @@ def session_plan(host, rid: str, info, robot, req) -> dict:
     if req.demonstration_id is not None:
         row = _get(host, rid, req.demonstration_id)
         if row.model != info.model:
-            raise RpcError(
-                409, f"demonstration {row.id} was made for robot model {row.model}; robot {rid} is {info.model}"
+            raise ProtocolError(
+                f"demonstration {row.id} was made for robot model {row.model}; robot {rid} is {info.model}", 409
             )
         if list(row.meta.get("joint_names", [])) != list(info.joint_names):
-            raise RpcError(
-                409,
+            raise ProtocolError(
                 f"demonstration {row.id} has joints {row.meta.get('joint_names')}; robot {rid} has {info.joint_names}",
+                409,
             )
         plan["demonstration_id"] = row.id
     elif q is not None:

@@ -32,9 +32,9 @@ from server.coaching.parameters import EngineParameters, GestureParameters, Lear
 from server.coaching.session import CoachingLoop
 from server.service.demonstrations import narrowed, session_demonstration
 from server.service.runtime import SessionRuntime
-from server.service.steps import StepError, StepMachine
+from server.service.steps import StepMachine
 from server.store import SessionRow
-from server.wire.protocol import SessionState
+from server.wire.protocol import ProtocolError, SessionState
 
 log = logging.getLogger(__name__)
 
@@ -304,9 +304,9 @@ class Session:
     # ------------------------------------------------------------------ operations
     def check_token(self, token: str | None) -> None:
         if not token:
-            raise StepError(401, "this operation needs the session's coach token (Authorization: Bearer <token>)")
+            raise ProtocolError("this operation needs the session's coach token (Authorization: Bearer <token>)", 401)
         if not hmac.compare_digest(hash_token(token), self.token_hash):
-            raise StepError(403, "wrong coach token for this session")
+            raise ProtocolError("wrong coach token for this session", 403)
 
     def own(self, fence: int) -> None:
         """Hold the session under fencing number ``fence`` (docs/fleet.md): every command and

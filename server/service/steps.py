@@ -29,15 +29,7 @@ from typing import Protocol
 import numpy as np
 
 from server.store import StepRow
-
-
-class StepError(Exception):
-    """An operation the state machine refuses: HTTP-like ``status`` and a message."""
-
-    def __init__(self, status: int, message: str):
-        super().__init__(message)
-        self.status = int(status)
-        self.message = message
+from server.wire.protocol import ProtocolError
 
 
 class StepStore(Protocol):
@@ -127,17 +119,17 @@ class StepMachine:
 
     def _require_off(self, what: str) -> None:
         if self.coaching != "off":
-            raise StepError(409, f"stop coaching before {what}")
+            raise ProtocolError(f"stop coaching before {what}", 409)
 
     def _require_coached(self, what: str) -> None:
         if self.pattern != "coached":
-            raise StepError(409, f'switch to the "coached" pattern before {what}')
+            raise ProtocolError(f'switch to the "coached" pattern before {what}', 409)
 
     # ------------------------------------------------------------------ coaching
     def start(self) -> None:
         with self.rpc_lock, self.lock:
             if self.pattern != "coached":
-                raise StepError(409, 'the original pattern is playing: switch to "coached" before coaching')
+                raise ProtocolError('the original pattern is playing: switch to "coached" before coaching', 409)
             if self.coaching == "on":
                 return
             if self.coaching == "off":
@@ -151,7 +143,7 @@ class StepMachine:
     def pause(self) -> None:
         with self.rpc_lock, self.lock:
             if self.coaching == "off":
-                raise StepError(409, "coaching is not running")
+                raise ProtocolError("coaching is not running", 409)
             self.coaching = "paused"
             self.loop.coaching = False
 
@@ -160,7 +152,7 @@ class StepMachine:
         with self.rpc_lock:
             with self.lock:
                 if self.coaching == "off":
-                    raise StepError(409, "coaching is not running")
+                    raise ProtocolError("coaching is not running", 409)
                 self.loop.coaching = False  # no more learning: the step ends with these weights
                 before, after = self._weights_before, self.loop.target_weights.copy()
                 started = self._started_at
@@ -226,7 +218,7 @@ class StepMachine:
                 self._require_off("undoing a step")
                 self._require_coached("undoing a step")
                 if not self.steps:
-                    raise StepError(409, "there is no finished step to undo")
+                    raise ProtocolError("there is no finished step to undo", 409)
                 step = self.steps[-1]
             fields = self._behaviour_fields(step, undo=True)
             self.store.undo_step(step.id, self.session_id, step.weights_before, **self.fenced(fields))
@@ -242,7 +234,7 @@ class StepMachine:
                 self._require_off("redoing a step")
                 self._require_coached("redoing a step")
                 if not self.undone:
-                    raise StepError(409, "there is no undone step to redo")
+                    raise ProtocolError("there is no undone step to redo", 409)
                 step = self.undone[-1]
             fields = self._behaviour_fields(step, undo=False)
             self.store.redo_step(step.id, self.session_id, step.weights_after, **self.fenced(fields))

@@ -80,10 +80,13 @@ LeaseMs = Annotated[
 
 
 class ProtocolError(ValueError):
-    """A payload that cannot be accepted (too large, not JSON, NaN, invalid schema, ...).
+    """A refusal, with the HTTP-like ``status`` every door answers it with: the one error type
+    of a payload or request that cannot be accepted (too large, not JSON, NaN, invalid schema,
+    ...) and of an operation the service refuses (unknown session, wrong token, "stop coaching
+    first", ...). The RPC replies with ``status``, the API's HTTP and WebSocket doors pass it on.
 
-    ``status`` is the HTTP-like status of the refusal: 400 for a payload that is not
-    (UTF-8, size-capped) JSON at all, 422 for JSON that is not valid input.
+    400 for a payload that is not (UTF-8, size-capped) JSON at all, 422 (the default) for
+    JSON that is not valid input; 401 / 403 / 404 / 409 / 503 for refused operations.
     """
 
     def __init__(self, message: str, status: int = 422):

@@ -86,7 +86,7 @@ def test_a_live_recording_interpolates_lost_states_and_refuses_a_stall():
     import pytest
 
     from server.service.demonstrations import LIVE_GAP_S, _regular
-    from server.service.steps import StepError
+    from server.wire.protocol import ProtocolError
 
     t = np.arange(0.0, 4.0, 0.002)
     q = np.column_stack([np.sin(2 * np.pi * 0.5 * t), np.cos(2 * np.pi * 0.5 * t)])
@@ -95,6 +95,6 @@ def test_a_live_recording_interpolates_lost_states_and_refuses_a_stall():
     grid, qg = _regular(t[lost], q[lost], seq[lost])
     assert np.allclose(np.diff(grid), 0.002) and np.allclose(qg, q[: grid.size], atol=1e-3)
     stalled = np.r_[0:1000, 1000 + int(1.5 * LIVE_GAP_S / 0.002) : t.size]  # 150 ms without a state
-    with pytest.raises(StepError, match="has a gap at t = 1.998 s") as refused:
+    with pytest.raises(ProtocolError, match="has a gap at t = 1.998 s") as refused:
         _regular(t[stalled], q[stalled], seq[stalled])
     assert refused.value.status == 422

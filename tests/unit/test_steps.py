@@ -11,7 +11,8 @@ from server.models.robots import load_robot
 from server.coaching.dmp import PeriodicDMP
 from server.coaching.phase import FixedFrequency
 from server.coaching.session import CoachingLoop
-from server.service.steps import StepError, StepMachine
+from server.service.steps import StepMachine
+from server.wire.protocol import ProtocolError
 
 
 class FakeStore:
@@ -97,7 +98,7 @@ def test_undo_then_redo_then_a_new_step_empties_the_redo_stack(machine):
     machine.undo()
     _coach(machine, 5.0)
     assert not machine.can_redo
-    with pytest.raises(StepError) as exc:
+    with pytest.raises(ProtocolError) as exc:
         machine.redo()
     assert exc.value.status == 409
     assert machine.behaviour_version == 6
@@ -117,7 +118,7 @@ def test_the_original_pattern_refuses_coaching_undo_and_redo(machine):
     machine.switch_pattern("original")
     assert np.allclose(machine.loop.target_weights, 0.0)
     for op in (machine.start, machine.undo, machine.redo):
-        with pytest.raises(StepError) as exc:
+        with pytest.raises(ProtocolError) as exc:
             op()
         assert exc.value.status == 409
     machine.switch_pattern("coached")
@@ -137,8 +138,8 @@ def test_a_step_that_cannot_be_stored_goes_on(machine):
 def test_changes_need_coaching_off(machine):
     machine.start()
     for op in (machine.undo, lambda: machine.switch_pattern("original"), lambda: machine.load(np.zeros((3, 25)), "b")):
-        with pytest.raises(StepError) as exc:
+        with pytest.raises(ProtocolError) as exc:
             op()
         assert exc.value.status == 409
-    with pytest.raises(StepError):
+    with pytest.raises(ProtocolError):
         StepMachine("s", machine.loop, FakeStore(), threading.RLock()).stop()
