@@ -13,16 +13,22 @@ $(STAMP): pyproject.toml requirements.lock
 	touch $(STAMP)
 
 # The browser dashboard (client_web/): npm packages from the lock file, then the Vite build
-# that the API serves at /. Neither node_modules nor dist/ is committed.
+# that the API serves at /, and the test build (with the test hook, dist-test/) that the
+# browser tests serve. Neither node_modules nor the builds are committed.
 WEB_DEPS := client_web/node_modules/.package-lock.json
 WEB_DIST := client_web/dist/index.html
+WEB_TEST_DIST := client_web/dist-test/index.html
+WEB_SRC := client_web/index.html client_web/vite.config.js $(wildcard client_web/src/*) $(wildcard client_web/src/pose/*)
 
 $(WEB_DEPS): client_web/package.json client_web/package-lock.json
 	cd client_web && npm ci --no-audit --no-fund
 	touch $(WEB_DEPS)
 
-$(WEB_DIST): $(WEB_DEPS) client_web/index.html client_web/vite.config.js $(wildcard client_web/src/*) $(wildcard client_web/src/pose/*)
+$(WEB_DIST): $(WEB_DEPS) $(WEB_SRC)
 	cd client_web && npm run build
+
+$(WEB_TEST_DIST): $(WEB_DEPS) $(WEB_SRC)
+	cd client_web && npm run build:test
 
 web: $(WEB_DIST)
 
@@ -34,7 +40,7 @@ run: $(STAMP) $(WEB_DIST)
 browser:
 	@command -v chromium >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq chromium fonts-liberation; }
 
-test: $(STAMP) $(WEB_DIST) browser
+test: $(STAMP) $(WEB_DIST) $(WEB_TEST_DIST) browser
 	$(BIN)/ruff check server robot_sim tests
 	$(BIN)/ruff format --check server robot_sim tests
 	$(BIN)/lint-imports

@@ -3,8 +3,11 @@ import { dirname, join } from 'node:path';
 import { fileURLToPath } from 'node:url';
 import { defineConfig } from 'vite';
 
-// `npm run build` writes dist/, which the API serves at /. `npm run dev` proxies /api
-// (REST and WebSocket) to a running API (default http://127.0.0.1:8000).
+// `npm run build` writes dist/, which the API serves at /. `npm run build:test` (mode "test")
+// writes dist-test/, the same page with the test hook (src/testhook.js: window.dmpCoach) that
+// the browser tests drive; `__DMP_COACH_TEST_HOOK__` is true only there and in the dev server,
+// so the production bundle has no hook (test/testhook.test.js checks both). `npm run dev`
+// proxies /api (REST and WebSocket) to a running API (default http://127.0.0.1:8000).
 const api = process.env.DMP_COACH_API || 'http://127.0.0.1:8000';
 
 // MediaPipe Pose (src/pose/tracker.js) loads its script, wasm and models at run time from
@@ -57,9 +60,14 @@ function mediapipeAssets() {
   };
 }
 
-export default defineConfig({
+/** The test build's mode (`vite build --mode test`) and where it goes. */
+const TEST_MODE = 'test';
+const TEST_OUT_DIR = 'dist-test';
+
+export default defineConfig(({ command, mode }) => ({
   base: './',
-  build: { outDir: 'dist', emptyOutDir: true, target: 'es2020', sourcemap: false },
+  build: { outDir: mode === TEST_MODE ? TEST_OUT_DIR : 'dist', emptyOutDir: true, target: 'es2020', sourcemap: false },
+  define: { __DMP_COACH_TEST_HOOK__: JSON.stringify(command === 'serve' || mode === TEST_MODE) },
   server: { proxy: { '/api': { target: api, ws: true, changeOrigin: true } } },
   plugins: [mediapipeAssets()],
-});
+}));

@@ -55,6 +55,9 @@ class Settings(BaseSettings):
     #: a request's headers / its body must arrive within these many seconds, or 408 and closed
     api_header_timeout_s: float = Field(10.0, gt=0.0, le=3600.0)
     api_body_timeout_s: float = Field(20.0, gt=0.0, le=3600.0)
+    #: the built dashboard the API serves at /: unset, client_web/dist (`npm run build`); the
+    #: browser tests set client_web/dist-test, the build with the test hook (client_web/README.md)
+    dashboard_dir: Path | None = Field(None, description="the built dashboard served at / (unset: client_web/dist)")
 
     # Calibration: point sets that no rigid transform fits are refused
     calibration_max_rms_m: float = Field(0.05, gt=0.0, description="largest RMS residual of a calibration, metres")

@@ -166,3 +166,19 @@ export function setMode(mode) {
   store.updateView({ mode });
   for (const b of document.querySelectorAll('#mode-seg button')) b.classList.toggle('active', b.dataset.mode === mode);
 }
+
+/** The coaching view's tools: the plane, Push / Pull, Fit. */
+export function initCoachView() {
+  $('#plane-seg').addEventListener('click', (e) => {
+    const b = e.target.closest('button[data-plane]');
+    if (b) setPlane(b.dataset.plane);
+  });
+  $('#mode-seg').addEventListener('click', (e) => {
+    const b = e.target.closest('button[data-mode]');
+    if (b) setMode(b.dataset.mode);
+  });
+  $('#fit').addEventListener('click', () => {
+    pathView.fit(true);
+    pathView.render();
+  });
+}

@@ -38,6 +38,14 @@ export const state = {
   typed: null, // the typed gesture being applied {kind: 'point', o, d}
 };
 
+/** Telemetry older than this is stale: the robot is gone or the stream stalled. */
+export const TELEMETRY_STALE_MS = 2000;
+
+/** The latest telemetry while it is fresh (robot there, stream flowing), else null. */
+export function freshTelemetry() {
+  return state.telemetry && performance.now() - state.telemetryAt < TELEMETRY_STALE_MS ? state.telemetry : null;
+}
+
 /** The open session's coach token (null: watching). */
 export const token = () => store.getToken(state.sid);
 

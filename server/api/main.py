@@ -359,8 +359,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(recordings.router)
     app.include_router(demonstrations.router)
 
-    if (DASHBOARD_DIST / "index.html").exists():
-        app.mount("/", DashboardFiles(directory=str(DASHBOARD_DIST), html=True), name="dashboard")
+    dashboard = settings.dashboard_dir or DASHBOARD_DIST
+    if (dashboard / "index.html").exists():
+        app.mount("/", DashboardFiles(directory=str(dashboard), html=True), name="dashboard")
     else:
 
         @app.get("/", response_class=HTMLResponse, include_in_schema=False)

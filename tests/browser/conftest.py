@@ -4,7 +4,8 @@ against a real stack (router, service, sim, API as separate processes on free po
 
 Playwright's own browser download does not work here: the tests launch ``/usr/bin/chromium``
 (Debian's package, installed by ``.ci/run``). Without it, or without the built dashboard, the
-tests are skipped locally and FAIL under ``CI=true``.
+tests are skipped locally and FAIL under ``CI=true``. The pages are the dashboard's test build
+(client_web/dist-test, with the ``window.dmpCoach`` hook), not the production one.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.support.stack import ROOT, Stack
+from tests.support.stack import ROOT, TEST_DASHBOARD, Stack
 
 CHROMIUM = os.environ.get("DMP_COACH_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = [
@@ -61,18 +62,20 @@ def _newest_source() -> float:
 
 @pytest.fixture(scope="session")
 def dashboard_dist() -> Path:
-    """The built dashboard, rebuilt here when it is missing or older than any of its sources
-    (so ``pytest`` without ``make`` never tests a stale bundle)."""
-    index = WEB_DIR / "dist" / "index.html"
+    """The dashboard's test build (``npm run build:test``: the page with the ``window.dmpCoach``
+    test hook, in client_web/dist-test, which every ``Stack``'s API serves), rebuilt here when it
+    is missing or older than any of its sources (so ``pytest`` without ``make`` never tests a
+    stale bundle)."""
+    index = TEST_DASHBOARD / "index.html"
     if not index.exists() or index.stat().st_mtime < _newest_source():
         npm = shutil.which("npm")
         if npm is None:
-            _unavailable("client_web/dist is missing or stale and npm is not installed")
+            _unavailable("client_web/dist-test is missing or stale and npm is not installed")
         installed = WEB_DIR / "node_modules" / ".package-lock.json"
         lock = WEB_DIR / "package-lock.json"
         if not installed.exists() or installed.stat().st_mtime < lock.stat().st_mtime:
             subprocess.run([npm, "ci", "--no-audit", "--no-fund"], cwd=WEB_DIR, check=True)
-        subprocess.run([npm, "run", "build"], cwd=WEB_DIR, check=True)
+        subprocess.run([npm, "run", "build:test"], cwd=WEB_DIR, check=True)
     return index.parent
 
 

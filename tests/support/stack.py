@@ -65,6 +65,9 @@ ROOT = Path(__file__).resolve().parents[2]
 DMP_COACH = str(Path(sys.executable).with_name("dmp-coach"))
 if not Path(DMP_COACH).exists():  # pragma: no cover - fall back to the project venv
     DMP_COACH = str(ROOT / ".venv" / "bin" / "dmp-coach")
+#: the dashboard the stack's API serves: the test build, with the test hook (window.dmpCoach;
+#: ``npm run build:test``, rebuilt by tests/browser/conftest.py)
+TEST_DASHBOARD = ROOT / "client_web" / "dist-test"
 
 # How long a process may take to start (it is waited for, not slept on): a loaded 2-core machine
 # compiling the service's numba kernels beside other stacks has taken over 60 s.
@@ -237,6 +240,7 @@ class Stack:
             if k.startswith("DMP_COACH_"):
                 del self.env[k]
         self.env["DMP_COACH_DATA_DIR"] = str(self.data_dir)
+        self.env["DMP_COACH_DASHBOARD_DIR"] = str(TEST_DASHBOARD)
         self.env["DMP_COACH_ZENOH_CONNECT"] = self.zenoh_endpoint
 
     # ------------------------------------------------------------------ context manager

@@ -382,10 +382,8 @@ export class WebcamPanel {
   }
 }
 
-/** The main.js hook: builds the panel in container and returns it (also window.dmpCoachWebcam,
- * for tests). */
+/** The main.js hook: builds the panel in container and returns it (the test build exposes it
+ * as window.dmpCoachWebcam, src/testhook.js). */
 export function initWebcam(container, opts) {
-  const panel = new WebcamPanel(container, opts);
-  window.dmpCoachWebcam = panel;
-  return panel;
+  return new WebcamPanel(container, opts);
 }
