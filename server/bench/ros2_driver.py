@@ -56,68 +56,90 @@ def _command_payload(seq: int, n_joints: int) -> bytes:
 
 
 # -- the child: one driver or one relay ------------------------------------------------------------
-def serve(mode: str, robot_name: str, coach: str, ros: str, seconds: float) -> dict:
-    """Serve the peers as ``mode`` (``driver`` or ``relay``) for ``seconds`` after the warm-up;
-    the process CPU of the window and the message counts."""
-    import zenoh
+class DriverChild:
+    """The ROS 2 driver on the child's two sessions, as ``dmp-coach ros2`` runs it."""
 
-    from server.models.robots import load_robot
-    from server.wire.fabric import open_session
-
-    coach_session, ros_session = open_session(coach), open_session(ros)
-    robot = load_robot(robot_name)
-    if mode == "driver":
+    def __init__(self, robot, coach_session, ros_session):
         from server.rmw_zenoh.node import Ros2Node
         from server.ros2.driver import Ros2Driver
 
         node = Ros2Node(ros_session, "dmp_coach", namespace=NAMESPACE)
-        driver = Ros2Driver(robot, ROBOT_ID, coach_session, node, namespace=NAMESPACE)
-        thread = threading.Thread(target=driver.run, daemon=True)
-        thread.start()
-        count = lambda: (driver.stats.states, driver.stats.commands_sent)  # noqa: E731
-    else:
+        self.driver = Ros2Driver(robot, ROBOT_ID, coach_session, node, namespace=NAMESPACE)
+        self._thread = threading.Thread(target=self.driver.run, daemon=True)
+        self._thread.start()
+
+    def counts(self) -> tuple[int, int]:
+        """States taken and commands sent so far."""
+        return self.driver.stats.states, self.driver.stats.commands_sent
+
+    def close(self) -> dict:
+        """Stop; what the driver held back or refused."""
+        self.driver.stop()
+        self._thread.join(5.0)
+        link = self.driver.link_stats()
+        return {"held": link["held"], "superseded": link["superseded"], "dropped": link["dropped"]}
+
+
+class RelayChild:
+    """The floor: a constant payload put for each sample, on the driver's keys and QoS."""
+
+    def __init__(self, robot, coach_session, ros_session):
+        import zenoh
+
         js_key, cmd_key, state_key, command_key = _keys()
-        state_pub = coach_session.declare_publisher(
-            state_key, express=False, congestion_control=zenoh.CongestionControl.DROP
-        )
-        ros_pub = ros_session.declare_publisher(cmd_key, congestion_control=zenoh.CongestionControl.DROP)
+        drop = zenoh.CongestionControl.DROP
+        state_pub = coach_session.declare_publisher(state_key, express=False, congestion_control=drop)
+        ros_pub = ros_session.declare_publisher(cmd_key, congestion_control=drop)
         state = json.dumps({"v": 1, "seq": 1, "t": 0.0, "q": [0.0] * robot.n_joints}).encode()
         command = bytes(24 + 8 * robot.n_joints)
-        counts = [0, 0]
+        self._counts = [0, 0]
 
         def on_state(_sample) -> None:
-            counts[0] += 1
+            self._counts[0] += 1
             state_pub.put(state)
 
         def on_command(_sample) -> None:
-            counts[1] += 1
+            self._counts[1] += 1
             ros_pub.put(command)
 
-        subscribers = [
+        self._entities = [
             ros_session.declare_subscriber(js_key, on_state),
             coach_session.declare_subscriber(command_key, on_command),
+            state_pub,
+            ros_pub,
         ]
-        count = lambda: tuple(counts)  # noqa: E731
+
+    def counts(self) -> tuple[int, int]:
+        return self._counts[0], self._counts[1]
+
+    def close(self) -> dict:
+        for entity in self._entities:
+            entity.undeclare()
+        return {}
+
+
+CHILDREN = {"driver": DriverChild, "relay": RelayChild}
+
+
+def serve(mode: str, robot_name: str, coach: str, ros: str, seconds: float) -> dict:
+    """Serve the peers as ``mode`` (a key of ``CHILDREN``) for ``seconds`` after the warm-up;
+    the process CPU of the window and the message rates."""
+    from server.models.robots import load_robot
+    from server.wire.fabric import open_session
+
+    sessions = open_session(coach), open_session(ros)  # held here: a dropped session closes
+    child = CHILDREN[mode](load_robot(robot_name), *sessions)
     time.sleep(WARM_UP_S)  # the peers see the child's subscribers, the driver is armed
-    (s0, c0), cpu0, t0 = count(), time.process_time(), time.monotonic()
+    (s0, c0), cpu0, t0 = child.counts(), time.process_time(), time.monotonic()
     time.sleep(seconds)
-    (s1, c1), cpu1, t1 = count(), time.process_time(), time.monotonic()
+    (s1, c1), cpu1, t1 = child.counts(), time.process_time(), time.monotonic()
     window = t1 - t0
-    extra = {}
-    if mode == "driver":
-        driver.stop()
-        thread.join(5.0)
-        link = driver.link_stats()
-        extra = {"held": link["held"], "superseded": link["superseded"], "dropped": link["dropped"]}
-    else:
-        for subscriber in subscribers:
-            subscriber.undeclare()
     return {
         "cpu_cores": round((cpu1 - cpu0) / window, 4),
         "states_per_s": round((s1 - s0) / window, 1),
         "commands_per_s": round((c1 - c0) / window, 1),
         "cpu_us_per_state": round(1e6 * (cpu1 - cpu0) / max(1, s1 - s0), 1),
-        **extra,
+        **child.close(),
     }
 
 
@@ -209,7 +231,7 @@ def ros2_driver_benchmark(
 
     robot = load_robot(robot_name)
     peers = Peers(robot, rate_hz)
-    runs: dict[str, list[dict]] = {"driver": [], "relay": []}
+    runs: dict[str, list[dict]] = {mode: [] for mode in CHILDREN}
     try:
         for _ in range(rounds):
             for mode in runs:

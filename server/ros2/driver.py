@@ -13,9 +13,7 @@ is alive. On the ROS 2 side it is a node (``server.rmw_zenoh.node.Ros2Node``) th
   Pinocchio);
 - publishes ``std_msgs/msg/Float64MultiArray`` on ``<ns>/<controller>/commands``: the
   service's command ``q`` in the model's joint order, clamped to the URDF's limits, at the
-  state rate of the robot: a command goes out at once while it has a *credit*; each accepted
-  state gives one (at most ``MAX_CREDITS``), so a 100 Hz arm gets 100 commands a second (the
-  newest) and a 500 Hz arm each of the service's 500 without waiting.
+  state rate of the robot (``server.ros2.gate.CommandGate``: credits, the reset first, the fence).
 
 Faults (docs/ros2.md, "Faults"): every refused message is counted by cause
 (``LinkStats``) and never becomes a command. When no valid joint state came for
@@ -42,18 +40,13 @@ import numpy as np
 
 from server.rmw_zenoh.messages import CdrError, decode_joint_state, encode_float64_multi_array
 from server.rmw_zenoh.node import undeclare
+from server.ros2.gate import CommandGate
 from server.ros2.joints import JointMatcher, JointMatchError
 from server.ros2.link import LinkStats
 from server.wire import keys
 from server.wire.fabric import ServiceInstances, source_info_of, source_zid
 from server.wire.protocol import MAX_ABS, RobotInfo, RobotLink, encode
-from server.wire.robot_io import (
-    CommandFence,
-    CommandRejected,
-    effective_velocity_limits,
-    parse_command,
-    state_format,
-)
+from server.wire.robot_io import CommandRejected, effective_velocity_limits, parse_command, state_format
 from server.wire.robot_io import active_joints as announced_joints
 
 log = logging.getLogger(__name__)
@@ -62,10 +55,6 @@ DEFAULT_CONTROLLER = "forward_position_controller"
 #: No valid joint state for this long: the ROS 2 side is silent (s). Commands stop at once
 #: anyway (they need the states' credits); this is when the session is told to wait and reset.
 DEFAULT_STATE_TIMEOUT_S = 0.25
-#: A flapping link logs its silences at most this often (s).
-SILENCE_LOG_PERIOD_S = 5.0
-#: Commands that may go out ahead of the states (absorbs the jitter of two unsynchronised clocks).
-MAX_CREDITS = 2
 #: How often ``run`` checks for silence and answers info queries, s.
 POLL_S = 0.01
 
@@ -97,6 +86,23 @@ def robot_info(robot, robot_id: str, link: RobotLink | None = None, active_joint
 def _gid(attachment) -> bytes | None:
     gid = getattr(attachment, "gid", None)
     return None if gid is None else bytes(gid)
+
+
+class DriverEndpoints:
+    """The driver's zenoh entities on its two sessions (declared by ``Ros2Driver.declare``)."""
+
+    def __init__(self, session, node):
+        self.session, self.node = session, node  # the coach fabric's session, the ROS 2 node
+        self.token = self.state_pub = self.source = self.command_sub = self.info = None
+        self.services = self.ros_sub = self.ros_pub = None
+
+    def close(self) -> None:
+        """Undeclare everything (the sessions belong to the caller)."""
+        undeclare(self.token, self.info, self.command_sub, self.state_pub, self.ros_sub, self.ros_pub)
+        self.token = self.info = self.command_sub = self.state_pub = self.ros_sub = self.ros_pub = None
+        if self.services is not None:
+            self.services.close()
+            self.services = None
 
 
 class Ros2Driver:
@@ -142,7 +148,8 @@ class Ros2Driver:
         self.active_joints = announced_joints(robot, active_joints)
         if not (math.isfinite(state_timeout) and 0.005 <= state_timeout <= 60.0):
             raise ValueError(f"state timeout must be within [0.005, 60] s, got {state_timeout}")
-        self.robot, self.robot_id, self.session, self.node = robot, robot_id, session, node
+        self.robot, self.robot_id = robot, robot_id
+        self.endpoints = DriverEndpoints(session, node)
         self.joint_states_topic = topic_name(namespace, joint_states)
         self.commands_topic = topic_name(namespace, f"{controller.strip('/')}/commands")
         self.state_timeout = float(state_timeout)
@@ -156,8 +163,7 @@ class Ros2Driver:
             commands=self.commands_topic,
             description=description,
         )
-        self.lower = np.asarray(robot.lower_limits, dtype=float)
-        self.upper = np.asarray(robot.upper_limits, dtype=float)
+        self.gate = CommandGate(robot.lower_limits, robot.upper_limits)
         self._matcher = JointMatcher(robot.joint_names)
         self._fmt = state_format(robot.n_joints)
         self._lock = threading.Lock()  # the callbacks' and run's: one message or check at a time
@@ -167,21 +173,13 @@ class Ros2Driver:
         self.live = False  # the ROS 2 side sends valid states (the liveliness token is up)
         self.armed = False  # a service asked for the info since the token came up
         self._gid: bytes | None = None  # the joint-state publisher bound to
-        self._credits = 0
-        self._pending: list | None = None
-        self._pending_is_reset = False
-        self._reset_due = False  # armed, and nothing sent since: the next command is the reset
-        self.held = 0  # commands not forwarded: ROS 2 side silent, or before the service's reset
-        self.silences = 0
-        self.superseded = 0  # valid commands a newer one replaced while waiting for a credit
-        #: the highest fencing number of the commands taken (docs/fleet.md)
-        self.fence = CommandFence()
-        self._silence_logged_at, self._silence_logged = -math.inf, 0
-        self._token = self._state_pub = self._source = self._command_sub = self._info = None
-        self._services = self._ros_sub = self._ros_pub = None
-        self.domain = int(domain)
 
     # -- the link's figures ----------------------------------------------------------------------
+    @property
+    def held(self) -> int:
+        """Commands not forwarded: the ROS 2 side silent, or before the service's reset."""
+        return self.gate.held
+
     def info(self) -> RobotInfo:
         return robot_info(
             self.robot, self.robot_id, RobotLink(**self._link, **self.stats.snapshot()), self.active_joints
@@ -193,9 +191,9 @@ class Ros2Driver:
             **self.stats.snapshot(),
             "live": self.live,
             "armed": self.armed,
-            "held": self.held,
-            "silences": self.silences,
-            "superseded": self.superseded,
+            "held": self.gate.held,
+            "silences": self.stats.silences,
+            "superseded": self.gate.superseded,
         }
 
     # -- inputs (zenoh threads) ------------------------------------------------------------------
@@ -267,19 +265,19 @@ class Ros2Driver:
         x = self.robot.ee_position_unchecked(np.ascontiguousarray(q))
         self.seq += 1
         payload = (self._fmt % (self.seq, now - self._t0, *q.tolist(), *qd.tolist(), *x.tolist())).encode()
-        if self._state_pub is not None:
+        endpoints = self.endpoints
+        if endpoints.state_pub is not None:
             try:
-                self._state_pub.put(payload, source_info=self._source)
+                endpoints.state_pub.put(payload, source_info=endpoints.source)
             except Exception as exc:  # a closed session during shutdown
                 log.debug("publishing a state failed: %s", exc)
-        self._credits = min(MAX_CREDITS, self._credits + 1)
-        if self._pending is not None:
-            self._send(self._pending)
+        if (q := self.gate.credit()) is not None:
+            self._send(q)
 
     # -- commands --------------------------------------------------------------------------------
     def on_command(self, data: bytes, source: str | None) -> bool:
         """Check one service command; forward it, or keep it for the next credit. Never raises."""
-        services = self._services
+        services = self.endpoints.services
         if services is not None and source not in services:
             self.stats.drop("command", f"not from a running coaching service (source {source})")
             return False
@@ -288,32 +286,23 @@ class Ros2Driver:
         except CommandRejected as exc:
             self.stats.drop("command", f"{exc.reason}: {exc}")
             return False
-        if not self.fence.admit(fence):  # from a service whose ownership has ended (docs/fleet.md)
-            self.stats.drop("command", f"fence: {fence} is older than {self.fence.highest}")
+        gate = self.gate
+        if not gate.fence.admit(fence):  # from a service whose ownership has ended (docs/fleet.md)
+            self.stats.drop("command", f"fence: {fence} is older than {gate.fence.highest}")
             return False
         if not (self.live and self.armed):
-            self.held += 1
+            gate.held += 1
             return False
-        # the first command after (re)arming is the service's reset to the measured state: it goes
-        # out before any newer one
-        if self._pending is not None:
-            self.superseded += 1
-            if self._pending_is_reset:
-                return True
-        q = np.clip(np.asarray(q, dtype=float), self.lower, self.upper).tolist()
-        if self._credits > 0:
+        if (q := gate.offer(q)) is not None:
             self._send(q)
-        else:
-            self._pending, self._pending_is_reset = q, self._reset_due
         return True
 
     def _send(self, q: list) -> None:
-        self._pending, self._pending_is_reset, self._reset_due = None, False, False
-        self._credits -= 1
-        if self._ros_pub is None:
+        ros_pub = self.endpoints.ros_pub
+        if ros_pub is None:
             return
         try:
-            self._ros_pub.put(encode_float64_multi_array(q))
+            ros_pub.put(encode_float64_multi_array(q))
             self.stats.commands_sent += 1
         except Exception as exc:  # a closed session during shutdown
             log.debug("publishing a command failed: %s", exc)
@@ -321,40 +310,31 @@ class Ros2Driver:
     # -- silence and return ----------------------------------------------------------------------
     def _come_back(self) -> None:
         self.live, self.armed = True, False
-        if self.session is not None and self._token is None:
-            self._token = self.session.liveliness().declare_token(keys.alive_robot(self.robot_id))
+        endpoints = self.endpoints
+        if endpoints.session is not None and endpoints.token is None:
+            endpoints.token = endpoints.session.liveliness().declare_token(keys.alive_robot(self.robot_id))
         log.info("robot %s: joint states on %s: on the coach fabric", self.robot_id, self.joint_states_topic)
 
     def _go_silent(self, now: float) -> None:
         self.live = self.armed = False
-        self._gid, self._pending, self._credits = None, None, 0
-        self._pending_is_reset = self._reset_due = False
-        self.stats.silent()
-        if self._token is not None:
+        self._gid = None
+        self.gate.clear()
+        endpoints = self.endpoints
+        if endpoints.token is not None:
             try:
-                self._token.undeclare()
+                endpoints.token.undeclare()
             except Exception as exc:
                 log.debug("undeclaring the liveliness token failed: %s", exc)
-            self._token = None
-        self.silences += 1
-        if now - self._silence_logged_at >= SILENCE_LOG_PERIOD_S:
-            more = self.silences - self._silence_logged - 1
-            log.warning(
-                "robot %s: no valid joint state on %s for %.0f ms: commands stopped, robot off the "
-                "coach fabric until its states come back%s",
-                self.robot_id,
-                self.joint_states_topic,
-                1000 * (self.stats.age(now) or 0.0),
-                f" ({more} more silences since the last report)" if more else "",
-            )
-            self._silence_logged_at, self._silence_logged = now, self.silences
+            endpoints.token = None
+        self.stats.silent(now, self.joint_states_topic)
 
     def _answer_queries(self) -> None:
-        if self._info is None:
+        info = self.endpoints.info
+        if info is None:
             return
         while True:
             try:
-                query = self._info.try_recv()
+                query = info.try_recv()
             except Exception:
                 return
             if query is None:
@@ -363,7 +343,8 @@ class Ros2Driver:
                 with query:
                     query.reply(keys.robot_info(self.robot_id), encode(self.info()))
                 if self.live and not self.armed:
-                    self.armed = self._reset_due = True  # the service's next command is its reset to our state
+                    self.armed = True
+                    self.gate.arm()  # the service's next command is its reset to our state
             except Exception as exc:
                 log.debug("info reply failed: %s", exc)
 
@@ -376,18 +357,17 @@ class Ros2Driver:
         from server.rmw_zenoh.graph import COMMAND_QOS, SENSOR_QOS
         from server.rmw_zenoh.messages import FLOAT64_MULTI_ARRAY, JOINT_STATE
 
-        s = self.session
+        e, s, rid = self.endpoints, self.endpoints.session, self.robot_id
         if s is not None:
-            self._services = ServiceInstances(s)
-            self._state_pub = s.declare_publisher(
-                keys.robot_state(self.robot_id), express=False, congestion_control=zenoh.CongestionControl.DROP
-            )
-            self._source = source_info_of(self._state_pub)
-            self._command_sub = s.declare_subscriber(keys.robot_command(self.robot_id), self._on_command)
-            self._info = s.declare_queryable(keys.robot_info(self.robot_id), zenoh.handlers.FifoChannel(64))
-        if self.node is not None:
-            self._ros_pub = self.node.publisher(self.commands_topic, FLOAT64_MULTI_ARRAY, COMMAND_QOS)
-            self._ros_sub = self.node.subscription(
+            e.services = ServiceInstances(s)
+            drop = zenoh.CongestionControl.DROP
+            e.state_pub = s.declare_publisher(keys.robot_state(rid), express=False, congestion_control=drop)
+            e.source = source_info_of(e.state_pub)
+            e.command_sub = s.declare_subscriber(keys.robot_command(rid), self._on_command)
+            e.info = s.declare_queryable(keys.robot_info(rid), zenoh.handlers.FifoChannel(64))
+        if e.node is not None:
+            e.ros_pub = e.node.publisher(self.commands_topic, FLOAT64_MULTI_ARRAY, COMMAND_QOS)
+            e.ros_sub = e.node.subscription(
                 self.joint_states_topic, JOINT_STATE, SENSOR_QOS, self._on_state, other_type_hashes=True
             )
 
@@ -416,18 +396,14 @@ class Ros2Driver:
 
     def close(self) -> None:
         """Undeclare everything (the sessions belong to the caller)."""
-        undeclare(self._token, self._info, self._command_sub, self._state_pub, self._ros_sub, self._ros_pub)
-        self._token = self._info = self._command_sub = self._state_pub = self._ros_sub = self._ros_pub = None
-        if self._services is not None:
-            self._services.close()
-            self._services = None
+        self.endpoints.close()
         st = self.stats.snapshot()
         log.info(
             "robot %s stopped: %d states, %d commands sent, %d held, %d silences, dropped %s",
             self.robot_id,
             st["states"],
             st["commands_sent"],
-            self.held,
-            self.silences,
+            self.gate.held,
+            self.stats.silences,
             {k: v for k, v in st["dropped"].items() if v},
         )

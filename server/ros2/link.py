@@ -8,6 +8,7 @@ the driver's info reply, ``GET /api/robots`` and ``/metrics`` show).
 from __future__ import annotations
 
 import logging
+import math
 import time
 
 from server.wire.protocol import LINK_DROP_CAUSES
@@ -16,6 +17,8 @@ log = logging.getLogger(__name__)
 
 #: The state rate is the count of states over windows of this length, s.
 RATE_WINDOW_S = 1.0
+#: A flapping link logs its silences at most this often (s).
+SILENCE_LOG_PERIOD_S = 5.0
 
 
 class LinkStats:
@@ -39,6 +42,8 @@ class LinkStats:
         self.rate_hz: float | None = None
         self._window_start = clock()
         self._window_count = 0
+        self.silences = 0
+        self._silence_logged_at, self._silence_logged = -math.inf, 0
 
     def drop(self, cause: str, detail: str) -> None:
         """Count one dropped message; the first of each cause is logged."""
@@ -70,10 +75,24 @@ class LinkStats:
             return None
         return max(0.0, (self._clock() if now is None else now) - self.last_state_at)
 
-    def silent(self) -> None:
-        """The states stopped: the rate is unknown until a window is full again."""
+    def silent(self, now: float, topic: str) -> None:
+        """The states on ``topic`` stopped: counted, logged (at most every
+        ``SILENCE_LOG_PERIOD_S``); the rate is unknown until a window is full again."""
         self.rate_hz = None
         self._window_start, self._window_count = self._clock(), 0
+        self.silences += 1
+        if now - self._silence_logged_at < SILENCE_LOG_PERIOD_S:
+            return
+        more = self.silences - self._silence_logged - 1
+        log.warning(
+            "robot %s: no valid joint state on %s for %.0f ms: commands stopped, robot off the "
+            "coach fabric until its states come back%s",
+            self.robot_id,
+            topic,
+            1000 * (self.age(now) or 0.0),
+            f" ({more} more silences since the last report)" if more else "",
+        )
+        self._silence_logged_at, self._silence_logged = now, self.silences
 
     def snapshot(self) -> dict:
         """The fields of ``RobotLink`` this object knows (rate, age, counts)."""

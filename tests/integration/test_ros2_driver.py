@@ -73,9 +73,7 @@ class Link:
         self.token = self.service.liveliness().declare_token(
             keys.alive_service_instance("test", str(self.service.zid()))
         )
-        self.driver = Ros2Driver(
-            robot, "arm", self.coach, self.node, namespace="/arm", description=str(path)
-        )
+        self.driver = Ros2Driver(robot, "arm", self.coach, self.node, namespace="/arm", description=str(path))
         self.thread = threading.Thread(target=self.driver.run, daemon=True)
         self.thread.start()
         self.pub = self.service.declare_publisher(keys.robot_command("arm"))
