@@ -256,7 +256,7 @@ def credential_for(
 
 def login(settings, identity: str):
     """``(Credential | None, Tls | None)`` of a command from its settings (``CredentialsError``)."""
-    from server.wire.fabric import Tls
+    from server.wire.fabric_config import Tls
 
     cred = credential_for(
         identity,

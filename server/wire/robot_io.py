@@ -14,7 +14,8 @@ import re
 import numpy as np
 import orjson
 
-from server.wire.protocol import MAX_ABS, ProtocolError
+from server.wire.envelope import ProtocolError
+from server.wire.schema import MAX_ABS
 
 #: Commands are small (two vectors of at most 64 numbers); anything bigger is refused unparsed.
 MAX_COMMAND_BYTES = 16 * 1024
