@@ -6,8 +6,9 @@ Scheduler` that steps every session in one thread. It keeps the sessions (one pe
 creates, deletes, takes and gives them up. It declares the gesture subscriber (every robot's
 gesture key: validated, queued in its session), the service's liveliness tokens, and per session
 the command and telemetry publishers and a subscriber on the robot's state key with a
-``RingChannel``: states wait in zenoh until the scheduler takes them at its next tick, so no
-Python callback runs per state sample. Its parts are objects of their own:
+``RingChannel`` (a :class:`~server.service.robot_link.RobotChannel`, declared before the session
+is built and passed to it): states wait in zenoh until the scheduler takes them at its next
+tick, so no Python callback runs per state sample. Its parts are objects of their own:
 
 - :class:`~server.service.queries.QueryServer`: the RPC and session-state queryables and their
   workers; the RPC handlers see the host only as a :class:`~server.service.rpc.Service`;
@@ -42,13 +43,13 @@ from server.service.ownership import review
 from server.service.queries import QueryServer
 from server.service.registry import SessionRegistry
 from server.service.robot_directory import RobotDirectory
-from server.service.runtime import STATE_RING
+from server.service.robot_link import RobotChannel
 from server.service.scheduler import Scheduler
 from server.service.session import Session, engine_parameters, hash_token
 from server.store import SessionRow
 from server.store.location import open_store, parse as parse_store
 from server.wire import keys
-from server.wire.fabric import payload_bytes, source_info_of
+from server.wire.fabric import payload_bytes
 from server.wire.protocol import ProtocolError, RobotInfo, SessionCreate
 
 log = logging.getLogger(__name__)
@@ -248,30 +249,30 @@ class SessionsHost:
 
     # ------------------------------------------------------------------ sessions on the fabric
     def _build(self, row: SessionRow, steps: list, undone: list = (), robot=None) -> Session:
-        return Session(
-            row,
-            steps,
-            self.store,
-            self.scheduler.lock,
-            control_period=self.options.control_period,
-            gesture_timeout=self.options.gesture_timeout,
-            undone=undone,
-            robot=robot,
-        )
+        """The session of ``row`` on its robot's publishers and state subscriber (declared here,
+        undeclared again when the session cannot be built)."""
+        link = RobotChannel.declare(self.zsession, row.robot_id)
+        try:
+            return Session(
+                row,
+                steps,
+                self.store,
+                self.scheduler.lock,
+                control_period=self.options.control_period,
+                gesture_timeout=self.options.gesture_timeout,
+                link=link,
+                undone=undone,
+                robot=robot,
+            )
+        except BaseException:
+            link.close()
+            raise
 
     def _attach(self, s: Session) -> None:
-        """Declare the session's publishers, state subscriber and RPC key, start recording and
-        its viewer, and hand it to the scheduler."""
-        import zenoh
-
-        z, rt = self.zsession, s.runtime
-        # not express: an express put is a synchronous send (about 25 us of the scheduler thread
-        # per command, measured); zenoh's transmit task sends queued commands as fast (docs/architecture.md)
-        rt.cmd_pub = z.declare_publisher(keys.robot_command(s.robot_id), express=False)
-        rt.tel_pub = z.declare_publisher(keys.robot_telemetry(s.robot_id))
-        rt.state_sub = z.declare_subscriber(keys.robot_state(s.robot_id), zenoh.handlers.RingChannel(STATE_RING))
-        rt.cmd_source = source_info_of(rt.cmd_pub)
-        rt.robot_zid = self.robots.zids.get(s.robot_id)
+        """Open the session's RPC key, start recording and its viewer, and hand it to the
+        scheduler (registered already: the robot directory tells it its robot's zenoh id)."""
+        rt = s.runtime
+        rt.robot_source(self.robots.zids.get(s.robot_id))
         self.queries.open_session(s.id)
         if self.options.record:
             session_recording.start(s, self.options.data_dir / "recordings")
@@ -282,8 +283,7 @@ class SessionsHost:
         self.scheduler.remove(s.runtime)
         s.close()
         self.meshcat.release(s.meshcat_port)
-        rt = s.runtime
-        undeclare(rt.cmd_pub, rt.tel_pub, rt.state_sub)
+        s.runtime.link.close()
         self.queries.close_session(s.id)
         session_recording.stop(s)
 

@@ -122,7 +122,7 @@ class RobotDirectory:
                 self.zids.pop(rid, None)
             s = self._session_of(rid)
         if s is not None and not alive:
-            s.runtime.robot_zid = None
+            s.runtime.robot_source(None)
         if s is not None:
             s.runtime.robot_alive(alive)
         if alive:
@@ -169,7 +169,7 @@ class RobotDirectory:
                     self.zids[rid] = zid
                     s = self._session_of(rid)
                     if s is not None:
-                        s.runtime.robot_zid = zid
+                        s.runtime.robot_source(zid)
         return info
 
     def model_of(self, rid: str) -> tuple[RobotInfo, Robot]:

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from server.service.robot_link import RobotChannel
 from server.service.scheduler import Scheduler
 from server.service.session import Session, hash_token
 from server.store import SessionRow, Store
@@ -63,17 +64,17 @@ def world(fabric, tmp_path):
             behaviour_id=None,
             calibration=None,
         )
-        s = Session(row, [], store, scheduler.lock, control_period=DT, gesture_timeout=0.2)
-        rt = s.runtime
-        rt.cmd_pub = fabric.declare_publisher(keys.robot_command(rid))
-        rt.tel_pub = fabric.declare_publisher(keys.robot_telemetry(rid))
-        rt.state_sub = fabric.declare_subscriber(keys.robot_state(rid), zenoh.handlers.RingChannel(16))
+        link = RobotChannel.declare(fabric, rid)  # as the host does, before the session is built
+        s = Session(row, [], store, scheduler.lock, control_period=DT, gesture_timeout=0.2, link=link)
         subs[rid] = fabric.declare_subscriber(keys.robot_command(rid), zenoh.handlers.FifoChannel(100000))
-        scheduler.add(rt)
+        scheduler.add(s.runtime)
         sessions.append(s)
     yield clock, scheduler, sessions, subs, fabric
     for s in sessions:
         scheduler.remove(s.runtime)
+        s.runtime.link.close()
+    for sub in subs.values():
+        sub.undeclare()
     store.close()
 
 
@@ -88,7 +89,7 @@ def _wait_state_taken(s, clock, scheduler, after: int = 0):
     """Tick until the scheduler took a robot state beyond the first ``after`` (zenoh delivers
     asynchronously)."""
     for _ in range(2000):
-        if s.runtime.state_count > after:
+        if s.runtime.feed.count > after:
             return
         clock.t += DT
         scheduler.tick(0, clock.t)
@@ -127,7 +128,7 @@ def test_one_tick_commands_every_session_and_starts_at_the_robot_state(world):
         cmds = _commands(subs[s.robot_id], 50)
         assert np.allclose(cmds[0]["q"], np.clip(q0, s.limits.hard_lower, s.limits.hard_upper))
         assert [c["seq"] for c in cmds] == list(range(1, 51))
-        assert s.runtime.commanding
+        assert s.runtime.feed.commanding
 
 
 def test_late_ticks_are_counted_per_session(world):
@@ -204,12 +205,12 @@ def test_a_gesture_holds_for_its_lease_then_goes_stale(world, lease_ms, holds_s,
     clock, scheduler, sessions, _, _ = world
     rt = sessions[0].runtime
     rt.submit_gestures([PointGesture(o=[1.8, -0.6], d=[0.0, 1.0], lease_ms=lease_ms)], "rest")
-    received = rt.inbox[-1].received
+    received = rt.gestures.queue[-1].received
     stale = rt.counters["gestures_stale"]
     for at, active in ((0.001, True), (holds_s, True), (stale_s, False)):
         clock.t = received + at
         scheduler.tick()
-        assert rt.gesture_active is active, f"{at * 1e3:.0f} ms after a gesture with lease_ms={lease_ms}"
+        assert rt.gestures.active is active, f"{at * 1e3:.0f} ms after a gesture with lease_ms={lease_ms}"
     assert rt.counters["gestures_stale"] == stale + 1
 
 
@@ -239,17 +240,17 @@ def test_a_commanding_session_takes_its_robot_states_after_its_command_is_out(wo
     clock.t += DT
     scheduler.tick(0, clock.t)
     for s in sessions[:2]:
-        assert s.runtime.commanding
+        assert s.runtime.feed.commanding
         mine = [what for sid, what in log if sid == s.id]
         assert mine == ["publish", "states"], mine
     mine = [what for sid, what in log if sid == waiting.session_id]
     assert mine[0] == "states", mine  # it needs one to start: taken before its (idle) tick
     # a state that arrives while commanding is taken (after the next command), still counted
     s = sessions[0]
-    count = s.runtime.state_count
+    count = s.runtime.feed.count
     _publish_state(z, s, s.loop.dmp.y, seq=2)
     _wait_state_taken(s, clock, scheduler, after=count)
-    assert s.runtime.state_count == count + 1
+    assert s.runtime.feed.count == count + 1
 
 
 def test_without_slack_every_session_still_takes_its_states_within_state_turns_ticks(world):
