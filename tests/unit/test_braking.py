@@ -8,7 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from robot_sim.sim import RobotSimulator, brake
+from robot_sim.braking import brake
+from robot_sim.sim import RobotSimulator
 from server.coaching.parameters import LimitParameters
 from server.models.robots import load_robot
 
@@ -60,14 +61,14 @@ def make_sim(robot):
     clock = FakeClock()
     sim = RobotSimulator(robot, "r1", None, clock=clock)
     sub = FakeSubscriber()
-    sim._subs = [sub]  # the fabric's ring, without the fabric
+    sim.commands.rings = [sub]  # the fabric's ring, without the fabric
     return sim, clock, sub
 
 
 def tick(sim, clock) -> dict:
     clock.t += sim.period
     now = clock()
-    sim._take_commands(now)
+    sim.commands.take(now)
     return json.loads(sim.step(now)[0])
 
 
@@ -88,39 +89,39 @@ def test_brake_kernel_bounds_the_deceleration_and_stops():
 def test_a_robot_brakes_within_its_acceleration_bound_when_commands_stop(robot):
     sim, clock, sub = make_sim(robot)
     n = robot.n_joints
-    amax = sim.vmax / LimitParameters().acceleration_time
-    np.testing.assert_allclose(sim.amax, amax)
+    amax = sim.tracking.vmax / LimitParameters().acceleration_time
+    np.testing.assert_allclose(sim.braking.amax, amax)
     # drive every joint at half speed away from its nearer limit, then stop commanding
     q = sim.q[0].copy()
-    direction = np.where(q - sim.lower > sim.upper - q, -0.5, 0.5)
+    direction = np.where(q - sim.tracking.lower > sim.tracking.upper - q, -0.5, 0.5)
     for k in range(50):
-        q = q + direction * sim.vmax * sim.period
-        sub.put(cmd(np.clip(q, sim.lower, sim.upper), direction * sim.vmax, seq=k))
+        q = q + direction * sim.tracking.vmax * sim.period
+        sub.put(cmd(np.clip(q, sim.tracking.lower, sim.tracking.upper), direction * sim.tracking.vmax, seq=k))
         tick(sim, clock)
     states = [tick(sim, clock) for _ in range(200)]
     qd = np.array([s["qd"] for s in states])
     qs = np.array([s["q"] for s in states])
     acc = np.diff(qd, axis=0) / sim.period
     assert np.all(np.abs(acc) <= amax * (1 + 1e-9) + 1e-6)  # the stop keeps the bound ...
-    assert np.max(np.abs(qd[:45])) > 0.4 * np.min(sim.vmax)  # ... so the robot is still moving at first
-    assert sim.holding[0]
+    assert np.max(np.abs(qd[:45])) > 0.4 * np.min(sim.tracking.vmax)  # ... so the robot is still moving at first
+    assert sim.braking.holding[0]
     np.testing.assert_array_equal(qs[-1], qs[-20])  # at rest, holding the position it stopped at
     assert np.all(qd[-1] == 0.0)
-    assert np.all(qs >= sim.lower - 1e-12) and np.all(qs <= sim.upper + 1e-12)
+    assert np.all(qs >= sim.tracking.lower - 1e-12) and np.all(qs <= sim.tracking.upper + 1e-12)
     # a new command resumes tracking
-    target = np.clip(qs[-1] - 0.1 * direction, sim.lower, sim.upper)
+    target = np.clip(qs[-1] - 0.1 * direction, sim.tracking.lower, sim.tracking.upper)
     for k in range(1500):
         sub.put(cmd(target, np.zeros(n), seq=1000 + k))
         tick(sim, clock)
     np.testing.assert_allclose(sim.q[0], target, atol=1e-6)
-    assert not sim.holding[0]
+    assert not sim.braking.holding[0]
 
 
 def test_the_newest_valid_command_of_a_tick_is_followed_and_the_rest_counted(robot):
     sim, clock, sub = make_sim(robot)
     n = robot.n_joints
-    a = np.clip(sim.q[0] + 0.2, sim.lower, sim.upper)
-    b = np.clip(sim.q[0] - 0.2, sim.lower, sim.upper)
+    a = np.clip(sim.q[0] + 0.2, sim.tracking.lower, sim.tracking.upper)
+    b = np.clip(sim.q[0] - 0.2, sim.tracking.lower, sim.tracking.upper)
     for k in range(1000):  # each valid command is followed, in the same tick, by invalid ones
         sub.put(cmd(a, np.zeros(n), seq=2 * k))
         sub.put(cmd(b, np.zeros(n), seq=2 * k + 1))
@@ -142,11 +143,11 @@ def test_a_tick_without_a_command_steps_on_the_commands_own_time(robot):
     sim, clock, sub = make_sim(robot)
     ref, ref_clock, ref_sub = make_sim(robot)
     n = robot.n_joints
-    v = 0.2 * np.min(sim.vmax) * np.ones(n)
+    v = 0.2 * np.min(sim.tracking.vmax) * np.ones(n)
     q0 = sim.q[0].copy()
     missed, gaps = [], []
     for k in range(400):
-        c = cmd(np.clip(q0 + v * k * sim.period, sim.lower, sim.upper), v, seq=k)
+        c = cmd(np.clip(q0 + v * k * sim.period, sim.tracking.lower, sim.tracking.upper), v, seq=k)
         ref_sub.put(c)
         if k % 4 == 3:
             missed.append(c)  # late: arrives with the next one
@@ -167,15 +168,15 @@ def test_until_the_brake_the_robot_follows_the_last_command_on_its_own_time(robo
     sim, clock, sub = make_sim(robot)
     n = robot.n_joints
     q0 = sim.q[0].copy()
-    v = 0.1 * np.min(sim.vmax) * np.ones(n)
+    v = 0.1 * np.min(sim.tracking.vmax) * np.ones(n)
     sub.put(cmd(q0, v))
     tick(sim, clock)
-    ticks = int(round(sim.hold_after_s / sim.period))
+    ticks = int(round(sim.braking.hold_after_s / sim.period))
     for _ in range(ticks - 1):
         tick(sim, clock)
-    assert not sim.holding[0]
+    assert not sim.braking.holding[0]
     np.testing.assert_allclose(sim.q[0], q0 + v * ticks * sim.period, atol=1e-9)
     tick(sim, clock)
     tick(sim, clock)
-    assert sim.holding[0]  # braking: slower than the command, never faster
+    assert sim.braking.holding[0]  # braking: slower than the command, never faster
     assert np.all(np.abs(sim.qd[0]) < np.abs(v))

@@ -19,8 +19,8 @@ from robot_sim.sim import (
     default_q0,
     encode_state,
     parse_command,
-    track,
 )
+from robot_sim.tracking import track, tracking_gain
 from server.wire.keys import robot_ids
 from server.wire.protocol import CommandPayload, ProtocolError, RobotInfo, StatePayload, decode
 
@@ -71,11 +71,11 @@ def assert_safe(sim, states):
     q = np.array([s["q"] for s in states])
     qd = np.array([s["qd"] for s in states])
     assert np.all(np.isfinite(q)) and np.all(np.isfinite(qd))
-    assert np.all(q >= sim.lower - 1e-12) and np.all(q <= sim.upper + 1e-12)
-    assert np.all(np.abs(qd) <= sim.vmax * (1 + 1e-9))
+    assert np.all(q >= sim.tracking.lower - 1e-12) and np.all(q <= sim.tracking.upper + 1e-12)
+    assert np.all(np.abs(qd) <= sim.tracking.vmax * (1 + 1e-9))
     # Published velocity is consistent with the positions (no hidden jumps).
     dq = np.diff(q, axis=0) / sim.period
-    assert np.all(np.abs(dq) <= sim.vmax * (1 + 1e-9))
+    assert np.all(np.abs(dq) <= sim.tracking.vmax * (1 + 1e-9))
 
 
 def test_default_q0_is_first_demo_sample_inside_limits(robot):
@@ -95,10 +95,10 @@ def test_far_out_of_range_commands_respect_position_and_velocity_limits(robot):
     states = run(sim, clock, 3000, cmd(far, qd=np.sign(far) * 1e5))
     assert_safe(sim, states)
     # It ends at the (clamped) target: the limits themselves.
-    np.testing.assert_allclose(states[-1]["q"], np.clip(far, sim.lower, sim.upper), atol=1e-6)
+    np.testing.assert_allclose(states[-1]["q"], np.clip(far, sim.tracking.lower, sim.tracking.upper), atol=1e-6)
     # And going back the other way at full speed, still within velocity limits.
     states = run(sim, clock, 3000, cmd(-far, qd=-np.sign(far) * 1e5))
-    np.testing.assert_allclose(states[-1]["q"], np.clip(-far, sim.lower, sim.upper), atol=1e-6)
+    np.testing.assert_allclose(states[-1]["q"], np.clip(-far, sim.tracking.lower, sim.tracking.upper), atol=1e-6)
     # Inconsistent feed-forward (pushing the other way) still cannot leave the limits.
     states = run(sim, clock, 1000, cmd(far, qd=-np.sign(far) * 1e5))
     assert_safe(sim, states)
@@ -200,7 +200,7 @@ def test_the_schema_rejects_what_parse_command_rejects():
 def test_bad_commands_between_good_ones_do_not_disturb(robot):
     sim, clock = make_sim(robot)
     n = robot.n_joints
-    target = np.clip(sim.q[0] + 0.3, sim.lower, sim.upper)
+    target = np.clip(sim.q[0] + 0.3, sim.tracking.lower, sim.tracking.upper)
     good = cmd(target)
     bad = [b"{", cmd([float("nan")] * n), cmd([float("inf")] * n), cmd([0.0] * (n + 1)), None, b"x" * 10**6]
     states = []
@@ -219,19 +219,19 @@ def test_holds_position_when_commands_stop(robot):
     sim, clock = make_sim(robot)
     n = robot.n_joints
     # Command a motion towards a far target (velocity-saturated), then stop commanding.
-    target = np.clip(sim.q[0] + 2.0, sim.lower, sim.upper)
+    target = np.clip(sim.q[0] + 2.0, sim.tracking.lower, sim.tracking.upper)
     run(sim, clock, 20, cmd(target, qd=np.zeros(n)))
-    assert not sim.holding[0]
+    assert not sim.braking.holding[0]
     moving_q = sim.q[0].copy()
     states = run(sim, clock, int(0.1 / sim.period) + 1)  # within the hold timeout it still moves
-    assert sim.holding[0]
+    assert sim.braking.holding[0]
     held = np.array(states[-1]["q"])
     assert not np.allclose(held, moving_q)
     later = run(sim, clock, 500)
     q_later = np.array([s["q"] for s in later])
     # Holding: a braking stop of at most v_max / a_max (0.1 s), then no motion at all
     # (the brake itself: tests/unit/test_braking.py).
-    stopped = int(np.ceil(np.max(sim.vmax / sim.amax) / sim.period)) + 1
+    stopped = int(np.ceil(np.max(sim.tracking.vmax / sim.braking.amax) / sim.period)) + 1
     np.testing.assert_allclose(q_later[-1], q_later[stopped], atol=1e-12)
     assert np.allclose(later[-1]["qd"], 0.0)
     assert_safe(sim, states + later)
@@ -246,7 +246,7 @@ def test_state_and_info_match_the_protocol(robot):
     state = StatePayload.model_validate_json(sim.step()[0])
     assert len(state.q) == robot.n_joints
     np.testing.assert_allclose(state.x, robot.ee_position(np.array(state.q)))
-    info = RobotInfo.model_validate_json(sim._info_bytes[0])
+    info = RobotInfo.model_validate_json(sim.fabric.info_bytes[0])
     assert info.model == robot.name and info.n_joints == robot.n_joints
     assert load_robot(info.model).n_joints == robot.n_joints
 
@@ -273,9 +273,9 @@ def test_track_is_pure_and_saturates():
 def test_low_rates_converge_monotonically_without_overshoot(robot, rate):
     # kp * dt = 10 and 2.5: an Euler step of the error (1 - kp dt < -1) would oscillate.
     sim, clock = make_sim(robot, rate=rate)
-    assert sim.kp * sim.period > 2
+    assert sim.tracking.kp * sim.period > 2
     for offset in (0.3, -1.5):  # one step inside the speed limit, one saturated
-        target = np.clip(sim.q[0] + offset, sim.lower, sim.upper)
+        target = np.clip(sim.q[0] + offset, sim.tracking.lower, sim.tracking.upper)
         e0 = target - sim.q[0]
         states = run(sim, clock, 60, cmd(target))
         assert_safe(sim, states)
@@ -286,8 +286,6 @@ def test_low_rates_converge_monotonically_without_overshoot(robot, rate):
 
 
 def test_tracking_step_is_the_exact_first_order_decay():
-    from robot_sim.sim import tracking_gain
-
     lo, hi, v = np.array([-10.0]), np.array([10.0]), np.array([100.0])
     for dt in (0.002, 0.05, 0.2, 1.0):
         q, _ = track(np.array([0.0]), np.array([1.0]), np.array([0.0]), dt, 50.0, lo, hi, v)
@@ -309,7 +307,7 @@ def test_info_queries_are_polled_every_few_ticks_spread_over_the_robots():
             polls.append((ticks[0], self.i))
             return None
 
-    sim._queryables = [Queryable(i) for i in range(3)]
+    sim.fabric.queryables = [Queryable(i) for i in range(3)]
     ticks = [0]
     tick = sim._tick
 
@@ -377,7 +375,7 @@ def test_a_batch_steps_each_robot_exactly_as_a_robot_alone(robot):
     alone = [RobotSimulator(robot, rid, None, clock=clock) for rid in ids]
     n = robot.n_joints
     rng = np.random.default_rng(3)
-    targets = [np.clip(batch.q[0] + rng.uniform(-1, 1, n), batch.lower, batch.upper) for _ in ids]
+    targets = [np.clip(batch.q[0] + rng.uniform(-1, 1, n), batch.tracking.lower, batch.tracking.upper) for _ in ids]
     for k in range(400):
         clock.t += batch.period
         for i, target in enumerate(targets):
@@ -392,13 +390,13 @@ def test_a_batch_steps_each_robot_exactly_as_a_robot_alone(robot):
         got = batch.step()
         for i in range(3):
             assert got[i] == alone[i].step()[0]
-    assert batch.holding.tolist() == [False, True, False]
+    assert batch.braking.holding.tolist() == [False, True, False]
     states = [StatePayload.model_validate_json(p) for p in batch.step()]
     assert [s.seq for s in states] == [401] * 3
     assert not np.allclose(states[0].q, states[2].q)  # different commands, different robots
     assert batch.stats("b-3")["dropped"]["schema"] == 58 and batch.stats("b-1")["dropped_total"] == 0
     assert [batch.stats(r)["accepted"] for r in ids] == [400, 100, 400]
-    infos = [RobotInfo.model_validate_json(b) for b in batch._info_bytes]
+    infos = [RobotInfo.model_validate_json(b) for b in batch.fabric.info_bytes]
     assert [i.robot_id for i in infos] == ids
 
 
@@ -423,8 +421,8 @@ def test_a_command_of_an_older_fence_is_dropped_and_the_newer_owner_followed(rob
     none (0) are dropped as ``fence``, and the robot goes on following the fence-2 commands."""
     sim, clock = make_sim(robot)
     n = robot.n_joints
-    new_owner = np.clip(sim.q[0] + 0.2, sim.lower, sim.upper)
-    stale_owner = np.clip(sim.q[0] - 0.2, sim.lower, sim.upper)
+    new_owner = np.clip(sim.q[0] + 0.2, sim.tracking.lower, sim.tracking.upper)
+    stale_owner = np.clip(sim.q[0] - 0.2, sim.tracking.lower, sim.tracking.upper)
     assert sim.on_command(cmd(stale_owner, fence=1))
     assert sim.on_command(cmd(new_owner, seq=1, fence=2))
     assert not sim.on_command(cmd(stale_owner, seq=2, fence=1))
