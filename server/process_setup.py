@@ -1,4 +1,5 @@
-"""What every dmp-coach process command shares: logging, the port option, fabric login.
+"""What every dmp-coach process command shares: logging, the options they have in common,
+fabric login.
 
 Below both the service's commands and the simulator's (docs/architecture.md, "Layers"), so a
 process command of any layer takes its set-up from here.
@@ -8,6 +9,8 @@ from __future__ import annotations
 
 import logging
 import sys
+from pathlib import Path
+from typing import Annotated, NoReturn, Optional
 
 import typer
 
@@ -15,12 +18,18 @@ import typer
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
 
+def fail(message: str, code: int = 2) -> NoReturn:
+    """The CLI's refusal: ``error: <message>`` on stderr, exit ``code`` (2: bad arguments, 1: the
+    environment; every dmp-coach command words its errors so)."""
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
 def setup_logging(level: str) -> None:
     """Log to stderr at ``level`` (every dmp-coach process command shares this format); another
     level is a one-line error, exit code 2."""
     if level.upper() not in LOG_LEVELS:
-        typer.echo(f"error: --log-level must be one of {', '.join(LOG_LEVELS)}, got {level!r}", err=True)
-        raise typer.Exit(2)
+        fail(f"--log-level must be one of {', '.join(LOG_LEVELS)}, got {level!r}", 2)
     logging.basicConfig(
         level=getattr(logging, level.upper()),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
@@ -40,6 +49,40 @@ def zenoh_options(identity: str):
     }
 
 
+def zenoh_credential_options(identity: str):
+    """The ``Annotated`` types of ``--zenoh-user``, ``--zenoh-password`` and
+    ``--zenoh-password-file`` for a command that logs in as ``identity`` (help: ``zenoh_options``)."""
+    text = zenoh_options(identity)
+    return (
+        Annotated[Optional[str], typer.Option("--zenoh-user", help=text["user"])],
+        Annotated[Optional[str], typer.Option("--zenoh-password", help=text["password"])],
+        Annotated[Optional[Path], typer.Option("--zenoh-password-file", help=text["password_file"])],
+    )
+
+
+def data_dir_option(help: str):
+    """The ``Annotated`` type of ``--data-dir``; ``help`` says what the command takes from it."""
+    return Annotated[Optional[Path], typer.Option("--data-dir", help=help)]
+
+
+def connect_option(help: str):
+    """The ``Annotated`` type of ``--connect`` (zenoh endpoints); ``help`` says which router."""
+    return Annotated[Optional[str], typer.Option("--connect", help=help)]
+
+
+#: ``--log-level`` of the robot-side commands (``sim``, ``ros2``); ``setup_logging`` checks it.
+LogLevelOption = Annotated[str, typer.Option("--log-level", help="DEBUG, INFO, WARNING, ERROR")]
+
+#: ``--joints`` of a robot (``sim``, ``ros2``), parsed by ``server.wire.robot_io.parse_joint_names``.
+JointsOption = Annotated[
+    Optional[str],
+    typer.Option(
+        "--joints",
+        help="the joints coaching moves, comma-separated names (announced in the robot's info; a session holds the others where they are, e.g. a gripper's fingers); default: all",
+    ),
+]
+
+
 def fabric_login(settings, identity: str):
     """``(Credential | None, Tls | None)`` for a command, or one error line and exit 2."""
     from server.wire.credentials import CredentialsError, login
@@ -47,8 +90,7 @@ def fabric_login(settings, identity: str):
     try:
         return login(settings, identity)
     except CredentialsError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2)
+        fail(f"{exc}", 2)
 
 
 def join_fabric(settings, cred, tls, stop) -> bool:
@@ -67,13 +109,9 @@ def join_fabric(settings, cred, tls, stop) -> bool:
             source=cred.source if cred else "",
         )
     except FabricAuthError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1)
+        fail(f"{exc}", 1)
     except Exception as exc:
-        typer.echo(
-            f"error: cannot reach the zenoh router at {settings.zenoh_connect}: {str(exc).splitlines()[0]}", err=True
-        )
-        raise typer.Exit(1)
+        fail(f"cannot reach the zenoh router at {settings.zenoh_connect}: {str(exc).splitlines()[0]}", 1)
 
 
 #: The zenoh client config `dmp-coach up` writes in its data dir (the observer's; its endpoints

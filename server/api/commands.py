@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from server.process_setup import PORT, fabric_login, join_fabric, setup_logging, zenoh_options
+from server.process_setup import PORT, fabric_login, fail, join_fabric, setup_logging, zenoh_options
 
 _Z = zenoh_options("api")
 
@@ -44,8 +44,7 @@ def api(
         zenoh_password_file=zenoh_password_file,
     )
     if not keys.valid_id(settings.service_id):
-        typer.echo(f"error: invalid service id {settings.service_id!r}", err=True)
-        raise typer.Exit(2)
+        fail(f"invalid service id {settings.service_id!r}", 2)
     cred, tls = fabric_login(settings, "api")
     from server.wire.fabric import stop_on_signal
 
@@ -60,8 +59,7 @@ def api(
     try:
         serve(app, settings.api_host, settings.api_port, log_level)
     except OSError as exc:  # the port is taken, or the address is not this host's
-        typer.echo(f"error: cannot listen on {settings.api_host}:{settings.api_port}: {exc.strerror or exc}", err=True)
-        raise typer.Exit(1)
+        fail(f"cannot listen on {settings.api_host}:{settings.api_port}: {exc.strerror or exc}", 1)
 
 
 def register(app: typer.Typer) -> None:

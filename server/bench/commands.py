@@ -6,7 +6,8 @@ from typing import Annotated
 
 import typer
 
-from server.experiments.commands import LEARNERS, fail, write_json
+from server.experiments.commands import LEARNERS, write_json
+from server.process_setup import fail
 
 bench_app = typer.Typer(help="Benchmarks; each prints JSON (medians).", no_args_is_help=True)
 

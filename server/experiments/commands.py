@@ -10,6 +10,8 @@ from typing import Annotated, Optional
 
 import typer
 
+from server.process_setup import fail
+
 LEARNERS = ("per_kernel", "global")
 #: Longest simulated run, seconds (its records are held in memory: 1 h is 1.8 M ticks).
 MAX_DURATION_S = 3600.0
@@ -17,11 +19,6 @@ MAX_DURATION_S = 3600.0
 
 class CommandError(Exception):
     """A problem with the user's input: printed as one line, exit code 2."""
-
-
-def fail(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
 
 
 def parse_vector(text: str | None, name: str) -> tuple[float, ...] | None:
@@ -58,52 +55,69 @@ def write_json(figures: dict, target: str) -> None:
             fail(f"cannot write --json {target}: {error.strerror or error}")
 
 
+#: ``--learner`` of ``simulate`` and ``paper`` (one of ``LEARNERS``).
+LearnerOption = Annotated[str, typer.Option(help="per_kernel (the paper's) or global")]
+ScenarioOption = Annotated[
+    Optional[str],
+    typer.Option(
+        help="a named case: push-in, push-out, follow (planar3); xy-push, xy-pull, yz-push, yz-pull, timeline (talos_left_arm)"
+    ),
+]
+FollowOption = Annotated[
+    bool, typer.Option("--follow", help="Fig. 4: o follows the end-effector, d towards the path centre")
+]
+FollowDistanceOption = Annotated[float, typer.Option(help="distance of o from the end-effector with --follow [m]")]
+CoachUntilOption = Annotated[
+    Optional[float], typer.Option(help="coaching off at this time, seconds (default: the end)")
+]
+SwitchBackAtOption = Annotated[
+    Optional[float], typer.Option(help="switch back to the original pattern at this time, seconds")
+]
+DurationOption = Annotated[
+    Optional[float], typer.Option(help="length of the run in seconds, at most 3600 (held in memory)")
+]
+DemoOption = Annotated[
+    Optional[Path],
+    typer.Option(
+        help="recorded demonstration (CSV or NPZ: time, one column per joint; at least 2 periods, see README)"
+    ),
+]
+FrequencyOption = Annotated[
+    Optional[float], typer.Option(help="frequency of --demo [Hz]; omitted: the oscillator extracts it")
+]
+JsonOption = Annotated[Optional[str], typer.Option("--json", help="write the figures as JSON to FILE, or - for stdout")]
+
+
 def simulate(
     robot: Annotated[str, typer.Option(help="planar3, talos_left_arm, or urdf:PATH#FRAME")] = "planar3",
-    scenario: Annotated[
-        Optional[str],
-        typer.Option(
-            help="a named case: push-in, push-out, follow (planar3); xy-push, xy-pull, yz-push, yz-pull, timeline (talos_left_arm)"
-        ),
-    ] = None,
+    scenario: ScenarioOption = None,
     o: Annotated[Optional[str], typer.Option("--o", help="coaching point o, e.g. 1.8,-0.6")] = None,
     d: Annotated[Optional[str], typer.Option("--d", help="coaching direction d, e.g. 0,1")] = None,
-    follow: Annotated[
-        bool, typer.Option("--follow", help="Fig. 4: o follows the end-effector, d towards the path centre")
-    ] = False,
-    follow_distance: Annotated[float, typer.Option(help="distance of o from the end-effector with --follow [m]")] = 0.1,
+    follow: FollowOption = False,
+    follow_distance: FollowDistanceOption = 0.1,
     gamma: Annotated[Optional[float], typer.Option(help="field strength gamma (eq. 14)")] = None,
     eta: Annotated[Optional[float], typer.Option(help="gate steepness eta (eq. 16)")] = None,
     r_m: Annotated[Optional[float], typer.Option("--r-m", help="field radius r_m (eq. 16) [m]")] = None,
     beta: Annotated[Optional[float], typer.Option(help="angular factor beta (A = exp(-|beta| phi_x))")] = None,
     coach_from: Annotated[Optional[float], typer.Option(help="coaching on at this time, seconds")] = None,
-    coach_until: Annotated[
-        Optional[float], typer.Option(help="coaching off at this time, seconds (default: the end)")
-    ] = None,
-    switch_back_at: Annotated[
-        Optional[float], typer.Option(help="switch back to the original pattern at this time, seconds")
-    ] = None,
-    duration: Annotated[
-        Optional[float], typer.Option(help="length of the run in seconds, at most 3600 (held in memory)")
-    ] = None,
-    learner: Annotated[str, typer.Option(help="per_kernel (the paper's) or global")] = "per_kernel",
-    demo: Annotated[
-        Optional[Path],
-        typer.Option(
-            help="recorded demonstration (CSV or NPZ: time, one column per joint; at least 2 periods, see README)"
-        ),
-    ] = None,
-    frequency: Annotated[
-        Optional[float], typer.Option(help="frequency of --demo [Hz]; omitted: the oscillator extracts it")
-    ] = None,
-    json_out: Annotated[
-        Optional[str], typer.Option("--json", help="write the figures as JSON to FILE, or - for stdout")
-    ] = None,
+    coach_until: CoachUntilOption = None,
+    switch_back_at: SwitchBackAtOption = None,
+    duration: DurationOption = None,
+    learner: LearnerOption = "per_kernel",
+    demo: DemoOption = None,
+    frequency: FrequencyOption = None,
+    json_out: JsonOption = None,
     plot: Annotated[Optional[Path], typer.Option(help="draw the paper-style figure to FILE.png")] = None,
 ) -> None:
     """Run one coaching case in simulated time and report its figures (README: "Measured here")."""
+    coupling = dict(gamma=gamma, eta=eta, r_m=r_m, beta=beta)
+    timing = dict(coach_from=coach_from, coach_until=coach_until, switch_back_at=switch_back_at, duration=duration)
     try:
-        figures = _simulate(**locals())
+        _check_numbers(learner, coupling, timing, follow_distance, frequency)
+        model, demonstration, cases = _load(robot, demo, frequency)
+        case = _case(cases, model, scenario, o, d, follow, follow_distance, timing)
+        _check_case(case, model, frequency)
+        figures = _run(model, case, _parameters(model, coupling, learner), demonstration, plot)
     except CommandError as error:
         fail(str(error))
     if json_out is not None:
@@ -113,57 +127,34 @@ def simulate(
             typer.echo(f"{key:>30}: {value}")
 
 
-def _simulate(
-    robot,
-    scenario,
-    o,
-    d,
-    follow,
-    follow_distance,
-    gamma,
-    eta,
-    r_m,
-    beta,
-    coach_from,
-    coach_until,
-    switch_back_at,
-    duration,
-    learner,
-    demo,
-    frequency,
-    json_out,
-    plot,
-) -> dict:
-    from server.models.demos import DemonstrationError, load_demonstration
-    from server.models.robots import RobotError, load_robot
-    from server.coaching.gestures import GestureError
-    from server.coaching.parameters import COUPLING_RANGES, EngineParameters, LearningParameters, coupling_defaults
-    from server.experiments.metrics import figures
-    from server.experiments.plots import run_figure
-    from server.experiments.scenarios import CoachingCase, named_cases, run_case
+def _check_numbers(learner: str, coupling: dict, timing: dict, follow_distance: float, frequency) -> None:
+    """``--learner`` one of ``LEARNERS``, the numbers finite and the coupling's within its ranges."""
+    from server.coaching.parameters import COUPLING_RANGES
     from server.wire.protocol import MAX_ABS
 
     if learner not in LEARNERS:
         raise CommandError(f"--learner must be one of {', '.join(LEARNERS)}, got {learner!r}")
-    for name, value in (
-        ("gamma", gamma),
-        ("eta", eta),
-        ("r-m", r_m),
-        ("beta", beta),
-        ("coach-from", coach_from),
-        ("coach-until", coach_until),
-        ("duration", duration),
-        ("follow-distance", follow_distance),
-        ("frequency", frequency),
-        ("switch-back-at", switch_back_at),
+    given = {**coupling, **timing, "follow_distance": follow_distance, "frequency": frequency}
+    for name in (
+        *("gamma", "eta", "r_m", "beta", "coach_from", "coach_until", "duration"),
+        *("follow_distance", "frequency", "switch_back_at"),
     ):
-        finite(value, name)
-    for name, value in (("gamma", gamma), ("eta", eta), ("r_m", r_m), ("beta", beta)):
+        finite(given[name], name.replace("_", "-"))
+    for name, value in coupling.items():
         lo, hi = COUPLING_RANGES[name]
         if value is not None and not lo <= value <= hi:
             raise CommandError(f"--{name.replace('_', '-')} must be within [{lo:g}, {hi:g}], got {value!r}")
     if not abs(follow_distance) <= MAX_ABS:
         raise CommandError(f"--follow-distance must be within +-{MAX_ABS:g} m, got {follow_distance!r}")
+
+
+def _load(robot: str, demo: Path | None, frequency: float | None):
+    """``(model, demonstration, cases)``: the robot, ``--demo`` (None without it) and the named
+    cases of the two."""
+    from server.models.demos import DemonstrationError, load_demonstration
+    from server.models.robots import RobotError, load_robot
+    from server.experiments.scenarios import named_cases
+
     try:
         model = load_robot(robot)
     except RobotError as error:
@@ -174,9 +165,15 @@ def _simulate(
             if frequency is not None and frequency <= 0:
                 raise CommandError("--frequency must be positive")
             demonstration = load_demonstration(demo, model.n_joints, frequency)
-        cases = named_cases(model, demonstration)
+        return model, demonstration, named_cases(model, demonstration)
     except (DemonstrationError, RobotError) as error:
         raise CommandError(str(error)) from None
+
+
+def _case(cases: dict, model, scenario, o, d, follow: bool, follow_distance: float, timing: dict):
+    """The ``CoachingCase``: ``--scenario``'s (else the default one) changed by the options given."""
+    from server.experiments.scenarios import CoachingCase
+
     if scenario is not None:
         if scenario not in cases:
             known = ", ".join(cases) or "none"
@@ -185,23 +182,16 @@ def _simulate(
     else:
         case = CoachingCase()
     origin, direction = parse_vector(o, "o"), parse_vector(d, "d")
-    changes = {
-        k: v
-        for k, v in dict(
-            origin=origin,
-            direction=direction,
-            coach_from=coach_from,
-            coach_until=coach_until,
-            switch_back_at=switch_back_at,
-            duration=duration,
-        ).items()
-        if v is not None
-    }
+    changes = {k: v for k, v in dict(origin=origin, direction=direction, **timing).items() if v is not None}
     if follow:
         changes.update(follow=follow_distance, origin=None, direction=None, skeleton=None)
     elif origin is not None or direction is not None:
         changes["skeleton"] = None
-    case = replace(case, **changes)
+    return replace(case, **changes)
+
+
+def _check_case(case, model, frequency: float | None) -> None:
+    """A case that can run: where and which way to coach, and a timeline that leaves time to."""
     if case.follow is None and (case.origin is None or case.direction is None):
         raise CommandError("give --scenario, or --o and --d, or --follow")
     if case.origin is not None and (len(case.origin) != model.task_dim or len(case.direction) != model.task_dim):
@@ -216,13 +206,27 @@ def _simulate(
         raise CommandError(f"--coach-until ({case.coach_until:g} s) must be after --coach-from ({case.coach_from:g} s)")
     if case.duration < case.coach_from + 2 * (1 / (frequency or 0.5)):
         raise CommandError("--duration must leave at least two periods of coaching after --coach-from")
-    coupling = coupling_defaults(model.name, model.reach)
-    coupling = replace(
-        coupling, **{k: v for k, v in dict(gamma=gamma, eta=eta, r_m=r_m, beta=beta).items() if v is not None}
+
+
+def _parameters(model, coupling: dict, learner: str):
+    """The engine's parameters: the model's coupling defaults, changed by the options given."""
+    from server.coaching.parameters import EngineParameters, LearningParameters, coupling_defaults
+
+    changed = replace(
+        coupling_defaults(model.name, model.reach), **{k: v for k, v in coupling.items() if v is not None}
     )
-    if coupling.eta < 0 or coupling.r_m < 0:
+    if changed.eta < 0 or changed.r_m < 0:
         raise CommandError("--eta and --r-m must not be negative")
-    parameters = EngineParameters(coupling=coupling, learning=LearningParameters(learner=learner))
+    return EngineParameters(coupling=changed, learning=LearningParameters(learner=learner))
+
+
+def _run(model, case, parameters, demonstration, plot: Path | None) -> dict:
+    """Run ``case`` in simulated time: its figures (and ``plot``'s path, the figure drawn there)."""
+    from server.coaching.gestures import GestureError
+    from server.experiments.metrics import figures
+    from server.experiments.plots import run_figure
+    from server.experiments.scenarios import run_case
+
     try:
         record = run_case(model, case, parameters, demonstration)
     except (GestureError, ValueError) as error:
@@ -236,7 +240,7 @@ def _simulate(
 
 def paper(
     outdir: Annotated[Path, typer.Argument(help="folder for the PNG files and figures.json")],
-    learner: Annotated[str, typer.Option(help="per_kernel (the paper's) or global")] = "per_kernel",
+    learner: LearnerOption = "per_kernel",
 ) -> None:
     """Regenerate the paper's figures: Fig. 1-4 on planar3, Fig. 7 and 9 on talos_left_arm."""
     if learner not in LEARNERS:

@@ -9,6 +9,8 @@ from typing import Optional
 
 import typer
 
+from server.process_setup import fail
+
 #: Accepted ``--speed`` (slower than 1/1000 a gesture's wait overflows the clock for a long
 #: recording; faster than 1000 every gesture is due at once).
 MIN_SPEED, MAX_SPEED = 1e-3, 1e3
@@ -44,8 +46,7 @@ def replay_command(
     from server.recording.replay import ReplayError, RestSender, read_gestures, replay
 
     if not (math.isfinite(speed) and MIN_SPEED <= speed <= MAX_SPEED):
-        typer.echo(f"error: --speed must be within [{MIN_SPEED:g}, {MAX_SPEED:g}], got {speed}", err=True)
-        raise typer.Exit(2)
+        fail(f"--speed must be within [{MIN_SPEED:g}, {MAX_SPEED:g}], got {speed}", 2)
     if api is None:
         from server.settings import get_settings
 
@@ -69,11 +70,9 @@ def replay_command(
                 sender([{"kind": "release"}])
             except ReplayError:
                 pass
-            typer.echo("error: interrupted (released the field)", err=True)
-            raise typer.Exit(130)
+            fail("interrupted (released the field)", 130)
     except ReplayError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1)
+        fail(f"{exc}", 1)
     finally:
         if sender is not None:
             sender.close()

@@ -11,9 +11,11 @@ import signal
 import sys
 import threading
 from pathlib import Path
-from typing import Optional
+from typing import Annotated, Optional
 
 import typer
+
+from server.process_setup import data_dir_option, fail
 
 HOST = "127.0.0.1"
 #: The supervisor's view of its children (restarts, last exits), in the data dir; /api/health shows it.
@@ -86,92 +88,96 @@ def build_plan(
     authentication, no access control; the benchmarks' comparison only, ``data_dir`` must
     then hold no credentials).
     """
-    from server.stack.supervisor import ChildSpec, http_json, port_open
-
-    def everything_up() -> bool:
-        """The API answers, the service behind it answers, and every simulated robot is alive."""
-        health = http_json(f"http://{HOST}:{api_port}/api/health", timeout=2.0) or {}
-        alive = set((health.get("service") or {}).get("robots_alive") or [])
-        return health.get("service") is not None and set(robots) <= alive
-
     endpoint = f"tcp/{HOST}:{zenoh_port}"
-    service = ["service", "--connect", endpoint, "--data-dir", str(data_dir), "--service-id", service_id]
-    if meshcat:
-        service += ["--meshcat", "--meshcat-host", HOST, "--meshcat-port", str(meshcat_port)]
-    else:
-        service.append("--no-meshcat")
-    # the children's settings come from their flags and the data dir, not from this environment
-    clean = {
+    env = _child_env(data_dir)
+    plan = [
+        _router_child(endpoint, zenoh_port, data_dir, open_fabric, env),
+        _service_child(endpoint, data_dir, service_id, meshcat, meshcat_port, store, env),
+    ]
+    if ros2_port is not None:
+        plan += _ros2_children(robots, models or {}, endpoint, data_dir, ros2_port, env)
+    else:  # robot ids; their model is ``models[name]`` (default: the id, a built-in name)
+        plan += [_sim_child(name, (models or {}).get(name, name), endpoint, data_dir, env) for name in robots]
+    plan.append(_api_child(endpoint, api_port, service_id, data_dir, robots, env))
+    return plan
+
+
+def _child_env(data_dir: Path) -> dict[str, str]:
+    """The environment ``up`` sets for its children: their settings come from their flags and
+    the data dir, not from this environment."""
+    return {
         "DMP_COACH_ZENOH_USER": "",
         "DMP_COACH_ZENOH_PASSWORD": "",
         "DMP_COACH_ZENOH_PASSWORD_FILE": "",
         "DMP_COACH_DATA_DIR": str(data_dir),
     }
-    plan = [
-        ChildSpec(
-            "router",
-            dmp_coach_argv(
-                "router", "--listen", endpoint, "--data-dir", str(data_dir), *(["--open"] if open_fabric else [])
-            ),
-            env=clean,
-            ready=lambda: port_open(HOST, zenoh_port),
-            ready_timeout=30,
-            ready_line="zenoh router listening",
+
+
+def _router_child(endpoint: str, port: int, data_dir: Path, open_fabric: bool, env: dict):
+    """The coach fabric's router (with the credentials of ``data_dir``, or ``--open``)."""
+    from server.stack.supervisor import ChildSpec, port_open
+
+    return ChildSpec(
+        "router",
+        dmp_coach_argv(
+            "router", "--listen", endpoint, "--data-dir", str(data_dir), *(["--open"] if open_fabric else [])
         ),
-        ChildSpec(
-            "service",
-            dmp_coach_argv(*service),
-            env={**clean, "DMP_COACH_STORE": store or ""},
-            ready_line=f"service {service_id} ready",
-        ),
-    ]
-    if ros2_port is not None:
-        plan += _ros2_children(robots, models or {}, endpoint, data_dir, ros2_port, clean)
-        robots_simulated: list[str] = []
-    else:
-        robots_simulated = robots
-    for name in robots_simulated:  # robot ids; their model is ``models[name]`` (default: the id, a built-in name)
-        plan.append(
-            ChildSpec(
-                f"sim {name}",
-                dmp_coach_argv(
-                    "sim",
-                    "--robot",
-                    (models or {}).get(name, name),
-                    "--id",
-                    name,
-                    "--connect",
-                    endpoint,
-                    "--data-dir",
-                    str(data_dir),
-                ),
-                env=clean,
-                ready_line=f"robot {name} (",
-            )
-        )
-    plan.append(
-        ChildSpec(
-            "api",
-            dmp_coach_argv(
-                "api",
-                "--connect",
-                endpoint,
-                "--host",
-                HOST,
-                "--port",
-                str(api_port),
-                "--service-id",
-                service_id,
-                "--data-dir",
-                str(data_dir),
-            ),
-            env={**clean, "DMP_COACH_SUPERVISOR_STATUS": str(data_dir / STATUS_FILE)},
-            ready=everything_up,
-            ready_timeout=180,
-            ready_line="Application startup complete",
-        )
+        env=env,
+        ready=lambda: port_open(HOST, port),
+        ready_timeout=30,
+        ready_line="zenoh router listening",
     )
-    return plan
+
+
+def _service_child(
+    endpoint: str, data_dir: Path, service_id: str, meshcat: bool, meshcat_port: int, store: str | None, env: dict
+):
+    """The coaching service; its store in its environment (a URL's password not in ``ps``)."""
+    from server.stack.supervisor import ChildSpec
+
+    argv = ["service", "--connect", endpoint, "--data-dir", str(data_dir), "--service-id", service_id]
+    if meshcat:
+        argv += ["--meshcat", "--meshcat-host", HOST, "--meshcat-port", str(meshcat_port)]
+    else:
+        argv.append("--no-meshcat")
+    return ChildSpec(
+        "service",
+        dmp_coach_argv(*argv),
+        env={**env, "DMP_COACH_STORE": store or ""},
+        ready_line=f"service {service_id} ready",
+    )
+
+
+def _sim_child(name: str, model: str, endpoint: str, data_dir: Path, env: dict):
+    """The simulated robot ``name`` (a robot of model ``model`` on the coach fabric)."""
+    from server.stack.supervisor import ChildSpec
+
+    return ChildSpec(
+        f"sim {name}",
+        dmp_coach_argv("sim", "--robot", model, "--id", name, "--connect", endpoint, "--data-dir", str(data_dir)),
+        env=env,
+        ready_line=f"robot {name} (",
+    )
+
+
+def _api_child(endpoint: str, api_port: int, service_id: str, data_dir: Path, robots: list[str], env: dict):
+    """The API: ready when it answers, the service behind it answers, and every robot is alive."""
+    from server.stack.supervisor import ChildSpec, http_json
+
+    def everything_up() -> bool:
+        health = http_json(f"http://{HOST}:{api_port}/api/health", timeout=2.0) or {}
+        alive = set((health.get("service") or {}).get("robots_alive") or [])
+        return health.get("service") is not None and set(robots) <= alive
+
+    argv = ["api", "--connect", endpoint, "--host", HOST, "--port", str(api_port), "--service-id", service_id]
+    return ChildSpec(
+        "api",
+        dmp_coach_argv(*argv, "--data-dir", str(data_dir)),
+        env={**env, "DMP_COACH_SUPERVISOR_STATUS": str(data_dir / STATUS_FILE)},
+        ready=everything_up,
+        ready_timeout=180,
+        ready_line="Application startup complete",
+    )
 
 
 def ros2_namespace(robot_id: str) -> str:
@@ -243,44 +249,64 @@ def _ros2_children(
     return children
 
 
-def up(
-    data_dir: Optional[Path] = typer.Option(
-        None,
-        "--data-dir",
-        help="behaviours database and zenoh credentials (created at the first start) [DMP_COACH_DATA_DIR]",
-    ),
-    api_port: Optional[int] = typer.Option(None, "--api-port", help="API and dashboard port [8000]", min=1, max=65535),
-    zenoh_port: Optional[int] = typer.Option(None, "--zenoh-port", help="zenoh router port [7447]", min=1, max=65535),
-    robots: Optional[str] = typer.Option(
-        None,
+DataDirOption = data_dir_option(
+    "behaviours database and zenoh credentials (created at the first start) [DMP_COACH_DATA_DIR]"
+)
+ApiPortOption = Annotated[
+    Optional[int], typer.Option("--api-port", help="API and dashboard port [8000]", min=1, max=65535)
+]
+ZenohPortOption = Annotated[
+    Optional[int], typer.Option("--zenoh-port", help="zenoh router port [7447]", min=1, max=65535)
+]
+RobotsOption = Annotated[
+    Optional[str],
+    typer.Option(
         "--robots",
         help="robots to simulate, comma-separated: built-in names, urdf:PATH#FRAME (id: the file's stem) or ID=MODEL \\[planar3,talos_left_arm]",
     ),
-    no_meshcat: bool = typer.Option(False, "--no-meshcat", help="do not start Meshcat viewers"),
-    meshcat_port: Optional[int] = typer.Option(
-        None, "--meshcat-port", help="first Meshcat port (one per session) [7000]", min=1, max=65535
-    ),
-    ros2: bool = typer.Option(
-        False,
+]
+NoMeshcatOption = Annotated[bool, typer.Option("--no-meshcat", help="do not start Meshcat viewers")]
+MeshcatPortOption = Annotated[
+    Optional[int], typer.Option("--meshcat-port", help="first Meshcat port (one per session) [7000]", min=1, max=65535)
+]
+Ros2Option = Annotated[
+    bool,
+    typer.Option(
         "--ros2",
         help="the robots ROS 2-style: a ROS 2 zenoh router, each robot a simulated ros2_control arm on it and a `dmp-coach ros2` driver (docs/ros2.md)",
     ),
-    ros2_port: int = typer.Option(
-        7448,
+]
+Ros2PortOption = Annotated[
+    int,
+    typer.Option(
         "--ros2-port",
         help="with --ros2: the ROS 2 router's port (rmw_zenohd's default 7447 is the coach router's)",
         min=1,
         max=65535,
     ),
-    store: Optional[str] = typer.Option(
-        None,
+]
+StoreOption = Annotated[
+    Optional[str],
+    typer.Option(
         "--store",
         help="the service's store: 'sqlite' (DATA_DIR/dmp-coach.sqlite3) or a postgresql://[user@]host[:port]/dbname URL (docs/store.md) [DMP_COACH_STORE, sqlite]",
     ),
+]
+
+
+def up(
+    data_dir: DataDirOption = None,
+    api_port: ApiPortOption = None,
+    zenoh_port: ZenohPortOption = None,
+    robots: RobotsOption = None,
+    no_meshcat: NoMeshcatOption = False,
+    meshcat_port: MeshcatPortOption = None,
+    ros2: Ros2Option = False,
+    ros2_port: Ros2PortOption = 7448,
+    store: StoreOption = None,
 ) -> None:
     """Start the embedded default (router, service, simulated robots, API) until Ctrl-C."""
     from server.settings import get_settings
-    from server.stack.supervisor import ChildDied, Supervisor, port_free
 
     settings = get_settings(
         data_dir=data_dir, api_port=api_port, meshcat_port=meshcat_port, default_robots=robots, store=store
@@ -289,46 +315,13 @@ def up(
     try:
         models = parse_robots(settings.default_robots)
     except ValueError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2)
-    names = list(models)
-    for what, port in (("zenoh", zport), ("API", settings.api_port), *((("ros2", ros2_port),) if ros2 else ())):
-        if not port_free(HOST, port):
-            typer.echo(
-                f"error: {HOST}:{port} ({what}) is in use - is dmp-coach already running? "
-                f"(choose another with --{what.lower()}-port)",
-                err=True,
-            )
-            raise typer.Exit(1)
+        fail(str(exc), 2)
+    names, ros2_router = list(models), ros2_port if ros2 else None
+    _check_ports_free((("zenoh", zport), ("API", settings.api_port), *((("ros2", ros2_port),) if ros2 else ())))
     data = Path(settings.data_dir).expanduser()
-    from server.wire.credentials import CredentialsError, ensure_credentials, write_client_config
-
-    try:
-        creds = ensure_credentials(data)  # created at the first start, read afterwards
-        client_config = write_client_config(creds, [f"tcp/{HOST}:{zport}"])
-    except (CredentialsError, OSError) as exc:
-        typer.echo(f"error: cannot set up the zenoh credentials in {data}: {exc}", err=True)
-        raise typer.Exit(1)
+    client_config = _client_config(data, zport)
     meshcat = settings.meshcat_enabled and not no_meshcat
-    from server.store.integrity import StoreDamaged
-    from server.store.location import StoreUnavailable, check_at_start, parse as parse_store
-    from server.store.migrations import SchemaTooNew
-
-    try:
-        location = parse_store(settings.store, data)
-    except ValueError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2)
-    try:  # the service would refuse it: say so before starting anything
-        check_at_start(location)
-    except (StoreDamaged, SchemaTooNew, StoreUnavailable) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1)
-
-    sup = Supervisor(name_width=max(len(f"ros2 {n}") for n in names + ["service"]), status_file=data / STATUS_FILE)
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: sup.request_stop())
+    location = _check_store(settings.store, data)
     plan = build_plan(
         data_dir=data,
         api_port=settings.api_port,
@@ -338,9 +331,91 @@ def up(
         meshcat_port=settings.meshcat_port,
         service_id=settings.service_id,
         models=models,
-        ros2_port=ros2_port if ros2 else None,
+        ros2_port=ros2_router,
         store=None if location.is_sqlite else location.url,
     )
+    banner = _banner(settings, zport, client_config, names, ros2_router, data, location, meshcat)
+    raise typer.Exit(_supervise(plan, banner, names, data))
+
+
+def _check_ports_free(ports) -> None:
+    """``(what, port)`` pairs each free on ``HOST``, else one line and exit 1 for the first one taken."""
+    from server.stack.supervisor import port_free
+
+    for what, port in ports:
+        if not port_free(HOST, port):
+            fail(
+                f"{HOST}:{port} ({what}) is in use - is dmp-coach already running? "
+                f"(choose another with --{what.lower()}-port)",
+                1,
+            )
+
+
+def _client_config(data: Path, zport: int):
+    """The stack's zenoh credentials in ``data`` (created at the first start, read afterwards)
+    and the observer's client config for the router on ``zport``: its path; exit 1 if it fails."""
+    from server.wire.credentials import CredentialsError, ensure_credentials, write_client_config
+
+    try:
+        return write_client_config(ensure_credentials(data), [f"tcp/{HOST}:{zport}"])
+    except (CredentialsError, OSError) as exc:
+        fail(f"cannot set up the zenoh credentials in {data}: {exc}", 1)
+
+
+def _check_store(store: str | None, data: Path):
+    """The location of the service's store; one line and exit 2 when ``--store`` is not one,
+    exit 1 when the service would refuse it (said before starting anything)."""
+    from server.store.integrity import StoreDamaged
+    from server.store.location import StoreUnavailable, check_at_start, parse as parse_store
+    from server.store.migrations import SchemaTooNew
+
+    try:
+        location = parse_store(store, data)
+    except ValueError as exc:
+        fail(str(exc), 2)
+    try:
+        check_at_start(location)
+    except (StoreDamaged, SchemaTooNew, StoreUnavailable) as exc:
+        fail(str(exc), 1)
+    return location
+
+
+def _banner(
+    settings, zport: int, client_config, names: list[str], ros2_port: int | None, data: Path, location, meshcat: bool
+) -> str:
+    """What ``up`` says when everything is up: where the dashboard, the fabric and the data are."""
+    base = f"http://{HOST}:{settings.api_port}"
+    arms = f" (ROS 2 arms on tcp/{HOST}:{ros2_port}, namespaces {', '.join(ros2_namespace(n) for n in names)})"
+    lines = [
+        "",
+        "dmp-coach is up:",
+        f"  dashboard  {base}/",
+        f"  API docs   {base}/docs",
+        f"  zenoh      tcp/{HOST}:{zport} (authenticated, access control on)",
+        f"  observer   {client_config} (read-only zenoh client config)",
+        f"  robots     {', '.join(names)}" + (arms if ros2_port is not None else ""),
+        f"  data       {data}",
+    ]
+    if not location.is_sqlite:
+        lines.append(f"  store      {location.where}")
+    if meshcat:
+        lines.append(
+            f"  Meshcat    one viewer per session on ports from {settings.meshcat_port} "
+            f"(http://{HOST}:<port>/static/; the session's URL is in GET /api/sessions/<id>)"
+        )
+    lines += ["Press Ctrl-C to stop.", ""]
+    return "\n".join(lines)
+
+
+def _supervise(plan: list, banner: str, names: list[str], data: Path) -> int:
+    """Start ``plan``'s children in order, say ``banner`` and watch them until Ctrl-C (SIGINT,
+    SIGTERM) or a child dies; then stop them all. The exit code of ``up``: 0, or 1 on a failure."""
+    from server.stack.supervisor import ChildDied, Supervisor
+
+    sup = Supervisor(name_width=max(len(f"ros2 {n}") for n in names + ["service"]), status_file=data / STATUS_FILE)
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: sup.request_stop())
     code = 0
     try:
         for spec in plan:
@@ -348,31 +423,7 @@ def up(
                 break
             sup.start(spec)
         if not sup.stopping:
-            base = f"http://{HOST}:{settings.api_port}"
-            lines = [
-                "",
-                "dmp-coach is up:",
-                f"  dashboard  {base}/",
-                f"  API docs   {base}/docs",
-                f"  zenoh      tcp/{HOST}:{zport} (authenticated, access control on)",
-                f"  observer   {client_config} (read-only zenoh client config)",
-                f"  robots     {', '.join(names)}"
-                + (
-                    f" (ROS 2 arms on tcp/{HOST}:{ros2_port}, namespaces {', '.join(ros2_namespace(n) for n in names)})"
-                    if ros2
-                    else ""
-                ),
-                f"  data       {data}",
-            ]
-            if not location.is_sqlite:
-                lines.append(f"  store      {location.where}")
-            if meshcat:
-                lines.append(
-                    f"  Meshcat    one viewer per session on ports from {settings.meshcat_port} "
-                    f"(http://{HOST}:<port>/static/; the session's URL is in GET /api/sessions/<id>)"
-                )
-            lines += ["Press Ctrl-C to stop.", ""]
-            sup.say("\n".join(lines))
+            sup.say(banner)
             sup.watch()
     except ChildDied as exc:
         sup.say(f"error: {exc}; stopping the others")
@@ -390,7 +441,7 @@ def up(
             sup.say("stopped; exit codes: " + ", ".join(f"{n}={c}" for n, c in bad_exit.items()))
         else:
             sup.say("stopped.")
-    raise typer.Exit(code)
+    return code
 
 
 def register(app: typer.Typer) -> None:

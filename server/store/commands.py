@@ -12,6 +12,8 @@ from typing import Optional
 
 import typer
 
+from server.process_setup import fail
+
 store_app = typer.Typer(
     name="store",
     help="Check, back up and restore the database (docs/store.md).",
@@ -38,19 +40,14 @@ def _location(data_dir: Path | None, store: str | None):
     try:
         return parse(settings.store, settings.data_dir)
     except ValueError as exc:
-        _fail(str(exc), 2)
+        fail(str(exc), 2)
 
 
 def _database(data_dir: Path | None, store: str | None = None) -> Path:
     location = _location(data_dir, store)
     if not location.is_sqlite:
-        _fail(_PG_BACKUP, 2)
+        fail(_PG_BACKUP, 2)
     return location.path
-
-
-def _fail(message: str, code: int = 1) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(code)
 
 
 def _counts(s: dict) -> str:
@@ -62,13 +59,13 @@ def _check_postgresql(url: str) -> None:
 
     report = inspect(url)
     if not report.reachable:
-        _fail(report.problems[0])
+        fail(report.problems[0], 1)
     for note in report.notes:
         typer.echo(f"note: {note}")
     if report.problems:
         for p in report.problems:
             typer.echo(f"damaged: {report.where}: {p}", err=True)
-        _fail(f"{report.where} is not usable: restore a pg_dump of it or repair it by hand (docs/store.md)")
+        fail(f"{report.where} is not usable: restore a pg_dump of it or repair it by hand (docs/store.md)", 1)
     s = report.summary
     typer.echo(
         f"ok: {report.where} ({s['server']}; schema {s['schema_version']}; {_counts(s)}, "
@@ -98,13 +95,14 @@ def check(
     if problems:
         for p in problems:
             typer.echo(f"damaged: {path}: {p}", err=True)
-        _fail(f"{path} is damaged: restore a backup (dmp-coach store restore BACKUP) or move it away (docs/store.md)")
+        fail(f"{path} is damaged: restore a backup (dmp-coach store restore BACKUP) or move it away (docs/store.md)", 1)
     s = summary(path)
     version = int(s["schema_version"])
     if version > SCHEMA_VERSION:
-        _fail(
+        fail(
             f"{path} has schema version {version}, newer than this dmp-coach knows ({SCHEMA_VERSION}): it was "
-            f"written by a newer dmp-coach"
+            f"written by a newer dmp-coach",
+            1,
         )
     if version < SCHEMA_VERSION:
         typer.echo(f"note: schema version {version}: the next start migrates it to {SCHEMA_VERSION}")
@@ -123,11 +121,11 @@ def backup(
 
     path = _database(data_dir, store)
     if not path.exists():
-        _fail(f"no database at {path} (is --data-dir right?)")
+        fail(f"no database at {path} (is --data-dir right?)", 1)
     try:
         s = run_backup(path, file, overwrite=overwrite)
     except (StoreDamaged, FileExistsError, ValueError, OSError) as exc:
-        _fail(str(exc))
+        fail(str(exc), 1)
     typer.echo(f"backed up {path} to {file} ({_counts(s)})")
 
 
@@ -142,11 +140,11 @@ def restore(
 
     path = _database(data_dir, store)
     if not file.exists():
-        _fail(f"no backup at {file}")
+        fail(f"no backup at {file}", 1)
     try:
         aside = run_restore(file, path)
     except (StoreDamaged, RuntimeError, OSError) as exc:
-        _fail(str(exc))
+        fail(str(exc), 1)
     kept = f"; the previous file is kept as {aside}" if aside is not None else ""
     typer.echo(f"restored {path} from {file} ({_counts(summary(path))}){kept}")
 
