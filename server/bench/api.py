@@ -31,7 +31,8 @@ import threading
 import time
 from pathlib import Path
 
-from server.bench.common import HOST, BenchError, cpu_seconds, free_port, percentiles, run_coroutine
+from server.bench.common import HOST, BenchError, cpu_seconds, percentiles, run_coroutine
+from server.bench.up import Http, api_call, machine_figures, poll_until, up_processes
 
 _GESTURE_SEQ = re.compile(rb'"gesture_seq":\s*(\d+)')
 _REST_RPCS = re.compile(rb'^dmp_coach_api_gesture_rpcs_total\{door="rest"\} (\S+)$', re.M)
@@ -68,71 +69,12 @@ class _CpuMeter:
         }
 
 
-class _Http:
-    """A minimal HTTP/1.1 keep-alive client (one connection, one request at a time)."""
-
-    def __init__(self, port: int, headers: dict[str, str] | None = None):
-        self.port = port
-        self.extra = "".join(f"{k}: {v}\r\n" for k, v in (headers or {}).items())
-
-    async def __aenter__(self):
-        self.reader, self.writer = await asyncio.open_connection(HOST, self.port)
-        return self
-
-    async def __aexit__(self, *exc):
-        self.writer.close()
-
-    async def request(self, method: str, path: str, body=None) -> tuple[int, bytes]:
-        data = b"" if body is None else json.dumps(body).encode()
-        head = (
-            f"{method} {path} HTTP/1.1\r\nHost: {HOST}:{self.port}\r\n{self.extra}"
-            f"Content-Type: application/json\r\nContent-Length: {len(data)}\r\n\r\n"
-        )
-        self.writer.write(head.encode() + data)
-        line = await self.reader.readline()
-        if not line:
-            raise ConnectionResetError(f"{method} {path}: the API closed the connection")
-        status = int(line.split()[1])
-        length = None
-        while True:
-            line = await self.reader.readline()
-            if line in (b"\r\n", b""):
-                break
-            name, _, value = line.partition(b":")
-            if name.strip().lower() == b"content-length":
-                length = int(value)
-        if length is None:
-            raise BenchError(f"{method} {path}: answer without Content-Length")
-        return status, await self.reader.readexactly(length)
-
-
-async def _json(port: int, method: str, path: str, body=None, token: str | None = None):
-    async with _Http(port, {"Authorization": f"Bearer {token}"} if token else None) as http:
-        status, data = await http.request(method, path, body)
-    if status >= 300:
-        raise BenchError(f"{method} {path}: {status} {data[:200].decode(errors='replace')}")
-    return json.loads(data)
-
-
 async def _rest_rpcs(port: int) -> float | None:
     """The API's count of REST gesture RPCs (``/metrics``), None if not there."""
-    async with _Http(port) as http:
+    async with Http(port) as http:
         status, data = await http.request("GET", "/metrics")
     m = _REST_RPCS.search(data) if status == 200 else None
     return float(m.group(1)) if m else None
-
-
-async def _until(predicate, timeout: float, what: str, period: float = 0.2):
-    end = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if asyncio.iscoroutine(value):
-            value = await value
-        if value:
-            return value
-        if time.monotonic() > end:
-            raise BenchError(f"timed out after {timeout:g} s waiting for {what}")
-        await asyncio.sleep(period)
 
 
 def _gesture(seq: int) -> dict:
@@ -153,73 +95,92 @@ async def _watch(url: str, stats: dict):
                 stats["dropped"] = json.loads(text)["telemetry_dropped_total"]
 
 
-async def _websocket_phase(
-    api_port: int, sid: str, token: str, commands: dict, n_watchers: int, rate_hz: float, duration_s: float
-) -> dict:
-    import websockets
-
-    url = f"ws://{HOST}:{api_port}/api/sessions/{sid}/ws"
+async def _connected_watchers(url: str, n_watchers: int) -> tuple[list, list[dict]]:
+    """``n_watchers`` watchers of the session at ``url``, once all are connected: their tasks
+    and their counts (cancelled if they do not all connect)."""
     stats = [{"connected": 0, "telemetry": 0, "dropped": 0} for _ in range(n_watchers)]
     watchers = [asyncio.create_task(_watch(url, s)) for s in stats]
+
+    async def all_connected():
+        for w in watchers:
+            if w.done() and w.exception() is not None:
+                raise BenchError(f"a watcher failed: {w.exception()!r}")
+        return all(s["connected"] for s in stats)
+
     try:
-
-        async def all_connected():
-            for w in watchers:
-                if w.done() and w.exception() is not None:
-                    raise BenchError(f"a watcher failed: {w.exception()!r}")
-            return all(s["connected"] for s in stats)
-
-        await _until(all_connected, 60, f"{n_watchers} watchers to connect")
-        answers = {"accepted": 0, "dropped": 0, "refused": 0, "acks": 0}
-        sent: dict[int, float] = {}
-        async with websockets.connect(url, compression=None, max_size=None, open_timeout=30) as coach:
-            await coach.send(json.dumps({"token": token}))
-            hello = json.loads(await coach.recv())
-            if hello.get("role") != "coach":
-                raise BenchError(f"the coach socket was not accepted as coach: {hello}")
-
-            async def read_answers():
-                async for text in coach:
-                    if text.startswith('{"type":"gestures"'):
-                        msg = json.loads(text)
-                        answers["accepted"] += msg["accepted"]
-                        answers["dropped"] += msg["dropped"]
-                        answers["acks"] += 1
-                    elif text.startswith('{"type":"error"'):
-                        answers["refused"] += json.loads(text).get("refused", 0)
-
-            reader = asyncio.create_task(read_answers())
-            period = 1.0 / rate_hz
-            n = max(int(duration_s * rate_hz), 1)
-            t0 = time.perf_counter()
-            for k in range(n):
-                delay = t0 + k * period - time.perf_counter()
-                if delay > 0:
-                    await asyncio.sleep(delay)
-                sent[k] = time.perf_counter()
-                await coach.send(json.dumps({"type": "gesture", "gesture": _gesture(k)}))
-            await _until(
-                lambda: answers["accepted"] + answers["dropped"] + answers["refused"] >= n,
-                30,
-                "the answers to every gesture",
-                0.05,
-            )
-            await asyncio.sleep(0.2)  # the last commands
-            reader.cancel()
-        latencies = [commands[k] - t for k, t in sent.items() if k in commands and commands[k] >= t]
-        frames = [s["telemetry"] for s in stats]
-        return {
-            "gestures_sent": len(sent),
-            "answers": answers,
-            "commands_matched": len(latencies),
-            "gesture_to_command": percentiles(latencies),
-            "watcher_telemetry_frames": {"min": min(frames), "median": statistics.median(frames), "max": max(frames)},
-            "watcher_frames_dropped_reported": sum(s["dropped"] for s in stats),
-        }, watchers
+        await poll_until(all_connected, 60, f"{n_watchers} watchers to connect")
     except BaseException:
         for w in watchers:
             w.cancel()
         raise
+    return watchers, stats
+
+
+async def _stream_gestures(url: str, token: str, rate_hz: float, duration_s: float) -> tuple[dict, dict[int, float]]:
+    """A coach socket streams gestures with ``seq`` at ``rate_hz`` for ``duration_s``: the
+    answers it got, and when each gesture was sent (``time.perf_counter``)."""
+    import websockets
+
+    answers = {"accepted": 0, "dropped": 0, "refused": 0, "acks": 0}
+    sent: dict[int, float] = {}
+    async with websockets.connect(url, compression=None, max_size=None, open_timeout=30) as coach:
+        await coach.send(json.dumps({"token": token}))
+        hello = json.loads(await coach.recv())
+        if hello.get("role") != "coach":
+            raise BenchError(f"the coach socket was not accepted as coach: {hello}")
+
+        async def read_answers():
+            async for text in coach:
+                if text.startswith('{"type":"gestures"'):
+                    msg = json.loads(text)
+                    answers["accepted"] += msg["accepted"]
+                    answers["dropped"] += msg["dropped"]
+                    answers["acks"] += 1
+                elif text.startswith('{"type":"error"'):
+                    answers["refused"] += json.loads(text).get("refused", 0)
+
+        reader = asyncio.create_task(read_answers())
+        period = 1.0 / rate_hz
+        n = max(int(duration_s * rate_hz), 1)
+        t0 = time.perf_counter()
+        for k in range(n):
+            delay = t0 + k * period - time.perf_counter()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            sent[k] = time.perf_counter()
+            await coach.send(json.dumps({"type": "gesture", "gesture": _gesture(k)}))
+        await poll_until(
+            lambda: answers["accepted"] + answers["dropped"] + answers["refused"] >= n,
+            30,
+            "the answers to every gesture",
+            0.05,
+        )
+        await asyncio.sleep(0.2)  # the last commands
+        reader.cancel()
+    return answers, sent
+
+
+async def _websocket_phase(
+    api_port: int, sid: str, token: str, commands: dict, n_watchers: int, rate_hz: float, duration_s: float
+) -> dict:
+    url = f"ws://{HOST}:{api_port}/api/sessions/{sid}/ws"
+    watchers, stats = await _connected_watchers(url, n_watchers)
+    try:
+        answers, sent = await _stream_gestures(url, token, rate_hz, duration_s)
+    except BaseException:
+        for w in watchers:
+            w.cancel()
+        raise
+    latencies = [commands[k] - t for k, t in sent.items() if k in commands and commands[k] >= t]
+    frames = [s["telemetry"] for s in stats]
+    return {
+        "gestures_sent": len(sent),
+        "answers": answers,
+        "commands_matched": len(latencies),
+        "gesture_to_command": percentiles(latencies),
+        "watcher_telemetry_frames": {"min": min(frames), "median": statistics.median(frames), "max": max(frames)},
+        "watcher_frames_dropped_reported": sum(s["dropped"] for s in stats),
+    }, watchers
 
 
 async def _rest_phase(api_port: int, sid: str, token: str, clients: int, count: int) -> dict:
@@ -233,7 +194,7 @@ async def _rest_phase(api_port: int, sid: str, token: str, clients: int, count: 
     async def client(n: int, base: int):
         i = 0
         while i < n:
-            async with _Http(api_port, {"Authorization": f"Bearer {token}"}) as http:
+            async with Http(api_port, {"Authorization": f"Bearer {token}"}) as http:
                 try:
                     while i < n:
                         t = time.perf_counter()
@@ -260,63 +221,82 @@ async def _rest_phase(api_port: int, sid: str, token: str, clients: int, count: 
     }
 
 
-async def _bench(
-    api_port: int,
-    zsession,
-    robot_id: str,
-    pids: dict[str, int],
-    watchers: int,
-    rate_hz: float,
-    duration_s: float,
-    rest_clients: int,
-    rest_count: int,
-) -> dict:
-    from server.api.gateway import _callback
-    from server.wire import keys
+class _FirstCommands:
+    """When the first command of each ``gesture_seq`` reached this process (``time.perf_counter``),
+    from a zenoh subscriber to the robot's commands until ``close``."""
 
-    created = await _json(api_port, "POST", "/api/sessions", {"robot_id": robot_id})
-    sid, token = created["session"]["session_id"], created["coach_token"]
+    def __init__(self, zsession, robot_id: str):
+        from server.api.gateway import _callback
+        from server.wire import keys
 
-    async def commanding():
-        return (await _json(api_port, "GET", f"/api/sessions/{sid}"))["commanding"]
+        self.at: dict[int, float] = {}
+        self._lock = threading.Lock()
+        self._sub = zsession.declare_subscriber(keys.robot_command(robot_id), _callback(self._command, None))
 
-    await _until(commanding, 60, "the session to command its robot")
-    await _json(api_port, "POST", f"/api/sessions/{sid}/coaching/start", token=token)
-    commands: dict[int, float] = {}
-    lock = threading.Lock()
-
-    def on_command(sample) -> None:  # zenoh thread: the first command of each gesture_seq
+    def _command(self, sample) -> None:  # zenoh thread
         t = time.perf_counter()
         m = _GESTURE_SEQ.search(sample.payload.to_bytes())
         if m is not None:
             k = int(m.group(1))
-            if k not in commands:
-                with lock:
-                    commands.setdefault(k, t)
+            if k not in self.at:
+                with self._lock:
+                    self.at.setdefault(k, t)
 
-    sub = zsession.declare_subscriber(keys.robot_command(robot_id), _callback(on_command, None))
-    rss = {"start": _rss_mb(pids["api"])}
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+async def _coached_session(api_port: int, robot_id: str) -> tuple[str, str]:
+    """A session of ``robot_id``, commanding it and coached: its id and coach token."""
+    created = await api_call(api_port, "POST", "/api/sessions", {"robot_id": robot_id})
+    sid, token = created["session"]["session_id"], created["coach_token"]
+
+    async def commanding():
+        return (await api_call(api_port, "GET", f"/api/sessions/{sid}"))["commanding"]
+
+    await poll_until(commanding, 60, "the session to command its robot")
+    await api_call(api_port, "POST", f"/api/sessions/{sid}/coaching/start", token=token)
+    return sid, token
+
+
+async def _phases(
+    api_port: int, sid: str, token: str, commands: dict, pids: dict[str, int], rss: dict, load: dict
+) -> tuple[dict, dict]:
+    """The WebSocket phase, then the REST phase with the watchers still connected; ``rss``
+    takes the API's memory between them and at the end."""
     cpu = _CpuMeter(pids)
+    cpu.start()
+    ws, watcher_tasks = await _websocket_phase(
+        api_port, sid, token, commands, load["watchers"], load["rate_hz"], load["duration_s"]
+    )
+    ws["cpu_cores"] = cpu.stop()
+    rss["middle"] = _rss_mb(pids["api"])
+    rpcs0 = await _rest_rpcs(api_port)
+    cpu.start()
+    rest = await _rest_phase(api_port, sid, token, load["rest_clients"], load["rest_count"])
+    rest["cpu_cores"] = cpu.stop()
+    rpcs1 = await _rest_rpcs(api_port)
+    # concurrent requests of one session joined into one RPC by the API (GestureCoalescer)
+    rest["rpcs"] = None if rpcs0 is None or rpcs1 is None else int(rpcs1 - rpcs0)
+    rest["requests_per_rpc"] = round(load["rest_count"] / rest["rpcs"], 2) if rest["rpcs"] else None
+    rest["watchers_connected"] = sum(1 for w in watcher_tasks if not w.done())
+    rss["end"] = _rss_mb(pids["api"])
+    for w in watcher_tasks:
+        w.cancel()
+    await asyncio.gather(*watcher_tasks, return_exceptions=True)
+    return ws, rest
+
+
+async def _bench(api_port: int, zsession, robot_id: str, pids: dict[str, int], load: dict) -> dict:
+    """Both phases on a coached session of ``robot_id``; ``load``: ``api_benchmark``'s
+    ``watchers``, ``rate_hz``, ``duration_s``, ``rest_clients`` and ``rest_count``."""
+    sid, token = await _coached_session(api_port, robot_id)
+    commands = _FirstCommands(zsession, robot_id)
+    rss = {"start": _rss_mb(pids["api"])}
     try:
-        cpu.start()
-        ws, watcher_tasks = await _websocket_phase(api_port, sid, token, commands, watchers, rate_hz, duration_s)
-        ws["cpu_cores"] = cpu.stop()
-        rss["middle"] = _rss_mb(pids["api"])
-        rpcs0 = await _rest_rpcs(api_port)
-        cpu.start()
-        rest = await _rest_phase(api_port, sid, token, rest_clients, rest_count)
-        rest["cpu_cores"] = cpu.stop()
-        rpcs1 = await _rest_rpcs(api_port)
-        # concurrent requests of one session joined into one RPC by the API (GestureCoalescer)
-        rest["rpcs"] = None if rpcs0 is None or rpcs1 is None else int(rpcs1 - rpcs0)
-        rest["requests_per_rpc"] = round(rest_count / rest["rpcs"], 2) if rest["rpcs"] else None
-        rest["watchers_connected"] = sum(1 for w in watcher_tasks if not w.done())
-        rss["end"] = _rss_mb(pids["api"])
-        for w in watcher_tasks:
-            w.cancel()
-        await asyncio.gather(*watcher_tasks, return_exceptions=True)
+        ws, rest = await _phases(api_port, sid, token, commands.at, pids, rss, load)
     finally:
-        sub.undeclare()
+        commands.close()
     p99 = ws["gesture_to_command"].get("p99_ms")
     return {
         "websocket": ws,
@@ -340,55 +320,14 @@ def api_benchmark(
     timeout_s: float = 600.0,
 ) -> dict:
     """Run the benchmark (see the module docstring); ``BenchError`` when it cannot run."""
-    from server.stack.commands import build_plan
-    from server.stack.supervisor import ChildDied, Supervisor
-    from server.wire.credentials import ensure_credentials
-    from server.wire.fabric import open_session
-
     load_start = os.getloadavg()
-    with tempfile.TemporaryDirectory(prefix="dmp-coach-bench-api-") as tmp:
-        data = Path(tmp) / "data"
-        creds = ensure_credentials(data)  # as `up` does at its first start
-        zport, aport = free_port(), free_port()
-        plan = build_plan(
-            data_dir=data, api_port=aport, zenoh_port=zport, robots=[robot], meshcat=False, meshcat_port=7000
-        )
-        log_path = Path(tmp) / "stack.log"
-        with open(log_path, "w") as log:
-            sup = Supervisor(out=log)
-            zsession = None
-            try:
-                for spec in plan:
-                    sup.start(spec)
-                pids = {spec.name.split()[0]: proc.pid for spec, proc in sup.children}
-                observer = creds.of("observer")
-                zsession = open_session(f"tcp/{HOST}:{zport}", user=observer.user, password=observer.password)
-                figures = run_coroutine(
-                    asyncio.wait_for(
-                        _bench(
-                            aport,
-                            zsession,
-                            robot,
-                            {k: pids[k] for k in ("api", "service", "sim", "router")},
-                            watchers,
-                            rate_hz,
-                            duration_s,
-                            rest_clients,
-                            rest_count,
-                        ),
-                        timeout_s,
-                    )
-                )
-            except (ChildDied, TimeoutError, asyncio.TimeoutError, OSError, BenchError, ValueError) as exc:
-                log.flush()
-                import shutil
-
-                shutil.copy(log_path, FAILED_LOG)
-                raise BenchError(f"{type(exc).__name__}: {exc} (the processes' log: {FAILED_LOG})") from None
-            finally:
-                if zsession is not None:
-                    zsession.close()
-                sup.stop_all()
+    load = dict(
+        watchers=watchers, rate_hz=rate_hz, duration_s=duration_s, rest_clients=rest_clients, rest_count=rest_count
+    )
+    with up_processes([robot], "dmp-coach-bench-api-", FAILED_LOG) as up:
+        by_kind = {name.split()[0]: pid for name, pid in up.pids.items()}
+        pids = {k: by_kind[k] for k in ("api", "service", "sim", "router")}
+        figures = run_coroutine(asyncio.wait_for(_bench(up.api_port, up.observer, robot, pids, load), timeout_s))
     return {
         "benchmark": "api",
         "robot": robot,
@@ -396,9 +335,5 @@ def api_benchmark(
         "rate_hz": rate_hz,
         "duration_s": duration_s,
         **figures,
-        "machine": {
-            "cpus": os.cpu_count(),
-            "loadavg_start": [round(v, 2) for v in load_start],
-            "loadavg_end": [round(v, 2) for v in os.getloadavg()],
-        },
+        "machine": machine_figures(load_start),
     }

@@ -297,69 +297,77 @@ def _coach_step(fleet: FleetOnHosts, session_id: str, token: str) -> None:
             raise BenchError(f"{op} refused: {reply}")
 
 
+def _end_owner(fleet: FleetOnHosts, watch: Watch, session_id: str, owner: str, kind: str, acknowledged: int) -> dict:
+    """One round after its step: ``owner`` killed or cut off, the survivor's first command and
+    the session's steps on it, then ``owner`` back (holding nothing); the round's figures."""
+    fence = watch.highest_fence()
+    host = fleet.service_host[owner]
+    t0 = time.monotonic()
+    if kind == "kill":
+        fleet.hosts.kill(host)
+    else:
+        fleet.hosts.cut(host)
+    first = _wait(lambda: watch.first_above(fence, t0), FAILOVER_TIMEOUT_S, "the survivor's first command")
+    steps = _wait(
+        lambda: (
+            (r := fleet.rpc(None, "session.get", {"session_id": session_id}, timeout=2.0)).get("ok")
+            and r["result"]["steps"]
+        ),
+        FAILOVER_TIMEOUT_S,
+        "the session on its new owner",
+    )
+    # the state the survivor started from came between a second before the end and
+    # its first command (20 ms more for the two paths; not longer: the robot moves
+    # toward a command that jumped, and later states would hide the jump). Measured
+    # now, before the states of that span are let go.
+    jump = watch.jump(first[2], t0 - 1.0, first[0] + 0.02)
+    if kind == "kill":
+        fleet.start_host(owner)
+    else:
+        fleet.hosts.heal(host)
+        fleet.wait_service(owner)
+    # the old owner, back, holds nothing: it has given the session up (or never had it)
+    _wait(lambda: fleet.holder(session_id) not in (None, owner), FAILOVER_TIMEOUT_S, "one owner again")
+    return {
+        "kind": kind,
+        "from": owner,
+        "failover_s": first[0] - t0,
+        "fence": first[1],
+        "first_command_jump_rad": jump,
+        "steps_lost": acknowledged - int(steps),
+        "old_owner_commands_after": watch.stale_after(fence, first[0]),
+    }
+
+
+def _rounds(fleet: FleetOnHosts, kills: int, cuts: int) -> list[dict]:
+    """A session on the fleet, then ``kills`` rounds of kills and ``cuts`` of cuts of its owner."""
+    created = fleet.rpc("a", "session.create", {"body": {"robot_id": ROBOT_ID}}, timeout=60.0)
+    if not created.get("ok"):
+        raise BenchError(f"session.create refused: {created}")
+    session_id, token = created["result"]["session"]["session_id"], created["result"]["coach_token"]
+    watch = Watch(fleet.zsession, ROBOT_ID)
+    rounds: list[dict] = []
+    try:
+        _wait(lambda: watch.highest_fence() >= 1, START_TIMEOUT_S, "the first commands")
+        for i in range(kills + cuts):
+            kind = "kill" if i < kills else "cut"
+            owner = _wait(lambda: fleet.holder(session_id), FAILOVER_TIMEOUT_S, "the session's owner")
+            _coach_step(fleet, session_id, token)
+            rounds.append(_end_owner(fleet, watch, session_id, owner, kind, acknowledged=i + 1))
+    finally:
+        watch.close()
+    return rounds
+
+
 def failover_benchmark(kills: int = 20, cuts: int = 5, run_dir: str | None = None) -> dict:
     """Rounds of kills, then cuts, of the session's owner; figures (see the module docstring)."""
     own_dir = run_dir is None
     run = Path(run_dir or tempfile.mkdtemp(prefix="dmp-coach-failover-"))
     fleet = FleetOnHosts(run)
-    rounds: list[dict] = []
     try:
         fleet.start()
         fleet.wait_robots_seen()
-        created = fleet.rpc("a", "session.create", {"body": {"robot_id": ROBOT_ID}}, timeout=60.0)
-        if not created.get("ok"):
-            raise BenchError(f"session.create refused: {created}")
-        session_id, token = created["result"]["session"]["session_id"], created["result"]["coach_token"]
-        watch = Watch(fleet.zsession, ROBOT_ID)
-        acknowledged = 0
-        try:
-            _wait(lambda: watch.highest_fence() >= 1, START_TIMEOUT_S, "the first commands")
-            for i in range(kills + cuts):
-                kind = "kill" if i < kills else "cut"
-                owner = _wait(lambda: fleet.holder(session_id), FAILOVER_TIMEOUT_S, "the session's owner")
-                _coach_step(fleet, session_id, token)
-                acknowledged += 1
-                fence = watch.highest_fence()
-                host = fleet.service_host[owner]
-                t0 = time.monotonic()
-                if kind == "kill":
-                    fleet.hosts.kill(host)
-                else:
-                    fleet.hosts.cut(host)
-                first = _wait(lambda: watch.first_above(fence, t0), FAILOVER_TIMEOUT_S, "the survivor's first command")
-                steps = _wait(
-                    lambda: (
-                        (r := fleet.rpc(None, "session.get", {"session_id": session_id}, timeout=2.0)).get("ok")
-                        and r["result"]["steps"]
-                    ),
-                    FAILOVER_TIMEOUT_S,
-                    "the session on its new owner",
-                )
-                # the state the survivor started from came between a second before the end and
-                # its first command (20 ms more for the two paths; not longer: the robot moves
-                # toward a command that jumped, and later states would hide the jump). Measured
-                # now, before the states of that span are let go.
-                jump = watch.jump(first[2], t0 - 1.0, first[0] + 0.02)
-                if kind == "kill":
-                    fleet.start_host(owner)
-                else:
-                    fleet.hosts.heal(host)
-                    fleet.wait_service(owner)
-                # the old owner, back, holds nothing: it has given the session up (or never had it)
-                _wait(lambda: fleet.holder(session_id) not in (None, owner), FAILOVER_TIMEOUT_S, "one owner again")
-                rounds.append(
-                    {
-                        "kind": kind,
-                        "from": owner,
-                        "failover_s": first[0] - t0,
-                        "fence": first[1],
-                        "first_command_jump_rad": jump,
-                        "steps_lost": acknowledged - int(steps),
-                        "old_owner_commands_after": watch.stale_after(fence, first[0]),
-                    }
-                )
-        finally:
-            watch.close()
+        rounds = _rounds(fleet, kills, cuts)
     finally:
         fleet.close()
         if own_dir:

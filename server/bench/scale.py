@@ -44,10 +44,9 @@ import threading
 import time
 from pathlib import Path
 
-from server.realtime.deadline import LATENESS_EDGES_S, histogram_quantile
 from server.bench.common import HOST, BenchError, cpu_seconds, free_port
 from server.bench.latency import gesture_latencies, latency_figures, zenoh_round_trips
-from server.bench.soak import command_summary, sim_command_figures
+from server.bench.reports import command_summary, scheduler_window, session_window, sim_command_figures
 
 #: Most robots of one count: two sim hosts of at most 100 robots each.
 MAX_ROBOTS = 200
@@ -312,130 +311,55 @@ class Deployment:
         raise BenchError(f"no state from robot {rid} within {timeout:g} s")
 
 
-def _window(before: dict[str, dict], after: dict[str, dict]) -> dict:
-    ticks = late = skipped = 0
-    p99 = worst = None
-    for rid, a in after.items():
-        b = before.get(rid, {})
-        ticks += a.get("ticks", 0) - b.get("ticks", 0)
-        late += a.get("late_ticks", 0) - b.get("late_ticks", 0)  # skipped ticks count as late
-        skipped += (a.get("counters") or {}).get("skipped_ticks", 0) - (b.get("counters") or {}).get("skipped_ticks", 0)
-        if a.get("lateness_p99_ms") is not None:
-            p99 = max(p99 or 0.0, float(a["lateness_p99_ms"]))
-        if a.get("max_lateness_ms") is not None:
-            worst = max(worst or 0.0, float(a["max_lateness_ms"]))
-    due = ticks + skipped
-    return {
-        "session_ticks": ticks,
-        "skipped_ticks": skipped,
-        "late_ticks": late,
-        "late_share": late / due if due else None,
-        "lateness_p99_ms": p99,
-        "max_lateness_ms": worst,
-    }
-
-
-def _scheduler_window(before: dict | None, after: dict | None) -> dict:
-    """The service scheduler's figures over the window between two ``health`` readings: the
-    time per session-tick (wall and the scheduler thread's CPU) and per stage, the loop's counts
-    of late starts and overruns, and the lateness p99 and worst bin from its histogram. Empty
-    when the service did not answer."""
-    if not isinstance(before, dict) or not isinstance(after, dict):
-        return {}
-    n = after.get("session_ticks", 0) - before.get("session_ticks", 0)
-
-    def per_tick(a, b) -> float | None:  # a mean per session-tick over the window
-        if a is None or b is None or n <= 0:
-            return None
-        return (a * after["session_ticks"] - b * before["session_ticks"]) / n
-
-    stages_a, stages_b = after.get("stage_us_per_session_tick") or {}, before.get("stage_us_per_session_tick") or {}
-    loop = {k: after.get(k, 0) - before.get(k, 0) for k in ("ticks", "late", "late_started", "overran")}
-    out = {
-        "service_us_per_session_tick": per_tick(after.get("us_per_session_tick"), before.get("us_per_session_tick")),
-        # the scheduler thread's CPU time of it (the rest: waiting for the interpreter lock, preempted)
-        "service_cpu_us_per_session_tick": per_tick(
-            after.get("cpu_us_per_session_tick"), before.get("cpu_us_per_session_tick")
-        ),
-        # the same, stage by stage (server/service/scheduler.py STAGES), wall time in the tick
-        "service_stage_us_per_session_tick": {
-            k: round(v, 1) for k in stages_a if (v := per_tick(stages_a[k], stages_b.get(k, 0.0))) is not None
-        },
-        # the service loop's own counts of the two causes of a late tick (DeadlineLoop.stats), and
-        # its longest step and stages since start-up
-        "service_loop": {
-            **loop,
-            "step_max_us": after.get("step_max_us"),
-            "stage_max_us": {k: round(v) for k, v in (after.get("stage_max_us") or {}).items()},
-        },
-    }
-    hist_a, hist_b = after.get("lateness_histogram"), before.get("lateness_histogram")
-    if hist_a and hist_b and len(hist_a) == len(hist_b):
-        hist = [x - y for x, y in zip(hist_a, hist_b)]
-        out["lateness_p99_ms"] = 1e3 * histogram_quantile(hist, LATENESS_EDGES_S, 0.99)
-        top = max((i for i, c in enumerate(hist) if c > 0), default=0)  # the highest bin reached
-        out["max_lateness_ms"] = (
-            0.0
-            if top == 0
-            else 1e3
-            * min(
-                LATENESS_EDGES_S[top - 1] if top <= len(LATENESS_EDGES_S) else math.inf,
-                float(after.get("max_lateness_s", math.inf)),
-            )
-        )
-    return out
-
-
-def run_count(n: int, duration_s: float, open_fabric: bool = False, ros2: bool = False) -> dict:
-    """Measure one robot count (see the module docstring); ``open_fabric``: on a router without
-    authentication and access control (the comparison of ``bench latency --compare-open``);
-    ``ros2``: one robot, ROS 2-style (``bench latency --ros2``, ``server.bench.ros2``)."""
+def _measure(dep: Deployment, n: int, duration_s: float, ros2: bool) -> dict:
+    """The first robot coached, then the measured window on ``dep``'s started sessions: what
+    was read before and after it, the gesture latencies in it and the raw round trips after it."""
+    coached = dep.robot_ids[0]
+    dep.coach(coached)
+    x = dep.ee_position(coached)
+    o, d = [x[0], x[1] - 0.2, x[2]], [0.0, 1.0, 0.0]
+    time.sleep(WARM_UP_S)
+    dep.check()
+    _say(f"{n} robot(s): measuring for {duration_s:g} s")
+    pids = dep.pids()
+    health0 = dep.health()
+    before, cpu0, t0 = dep.states(), cpu_seconds(pids), time.monotonic()
+    n_gestures = max(1, int(duration_s / GESTURE_PERIOD_S))
     tap = None
-    with tempfile.TemporaryDirectory(prefix="dmp-coach-scale-") as tmp:
-        dep = Deployment(n, Path(tmp), open_fabric=open_fabric, ros2=ros2)
-        try:
-            _say(f"{n} robot(s): starting router, service and {len(dep.hosts)} sim host(s)")
-            dep.start()
-            _say(f"{n} robot(s): creating {n} session(s)")
-            dep.create_sessions()
-            coached = dep.robot_ids[0]
-            dep.coach(coached)
-            x = dep.ee_position(coached)
-            o, d = [x[0], x[1] - 0.2, x[2]], [0.0, 1.0, 0.0]
-            time.sleep(WARM_UP_S)
-            dep.check()
-            _say(f"{n} robot(s): measuring for {duration_s:g} s")
-            pids = dep.pids()
-            health0 = dep.health()
-            before, cpu0, t0 = dep.states(), cpu_seconds(pids), time.monotonic()
-            n_gestures = max(1, int(duration_s / GESTURE_PERIOD_S))
-            if ros2:
-                from server.bench.ros2 import ros_command_key, RosCommandTap
+    if ros2:
+        from server.bench.ros2 import ros_command_key, RosCommandTap
 
-                tap = RosCommandTap(dep.client, dep.ros, coached, ros_command_key(coached))
-            service = gesture_latencies(dep.client, coached, o, d, n_gestures, GESTURE_PERIOD_S)
-            if tap is not None:
-                tap.close()
-            cpu1, t1 = cpu_seconds(pids), time.monotonic()
-            after, health = dep.states(), dep.health()
-            dep.check()
-            raw = zenoh_round_trips(dep.client, dep.echo, max(200, n_gestures // 4), GESTURE_PERIOD_S)
-            dep.check()
-        except KeyboardInterrupt:
-            _say("interrupted: stopping every process")
-            raise
-        finally:
-            dep.close()
-            sim_log = dep.log_path.read_text(errors="replace") if dep.log_path.exists() else ""
+        tap = RosCommandTap(dep.client, dep.ros, coached, ros_command_key(coached))
+    service = gesture_latencies(dep.client, coached, o, d, n_gestures, GESTURE_PERIOD_S)
+    if tap is not None:
+        tap.close()
+    cpu1, t1 = cpu_seconds(pids), time.monotonic()
+    after, health = dep.states(), dep.health()
+    dep.check()
+    raw = zenoh_round_trips(dep.client, dep.echo, max(200, n_gestures // 4), GESTURE_PERIOD_S)
+    dep.check()
     wall = t1 - t0
     cores = {
         name: (None if cpu0[name] is None or cpu1[name] is None else round((cpu1[name] - cpu0[name]) / wall, 3))
         for name in pids
     }
     cores["total"] = round(sum(v for v in cores.values() if v is not None), 3)
-    scheduler = _scheduler_window(health0.get("scheduler"), health.get("scheduler"))
-    latency = latency_figures(service, raw, n_gestures)
-    figures = _window(before, after)
+    return {
+        "coached": coached,
+        "wall": wall,
+        "cores": cores,
+        "states": (before, after),
+        "health": (health0, health),
+        "latency": latency_figures(service, raw, n_gestures),
+        "tap": tap,
+    }
+
+
+def _count_figures(n: int, open_fabric: bool, ros2: bool, window: dict, sim_log: str) -> dict:
+    """One count's figures (see the module docstring) from its ``_measure`` and the sims' log."""
+    wall, (health0, health), tap = window["wall"], window["health"], window["tap"]
+    scheduler = scheduler_window(health0.get("scheduler"), health.get("scheduler"))
+    figures = session_window(*window["states"])
     if scheduler.get("lateness_p99_ms") is not None:  # the window's, from the loop's histogram
         figures["lateness_p99_ms"] = scheduler.pop("lateness_p99_ms")
         figures["max_lateness_ms"] = scheduler.pop("max_lateness_ms")
@@ -451,18 +375,39 @@ def run_count(n: int, duration_s: float, open_fabric: bool = False, ros2: bool =
         **figures,
         # below the control rate when ticks were skipped
         "session_tick_rate_hz": round(figures["session_ticks"] / wall / n, 1),
-        "cpu_cores": cores,
+        "cpu_cores": window["cores"],
         **scheduler,
         # the collector's runs in the service since its start-up, per generation
         # (server/realtime/collector.py)
         "service_gc": health.get("gc"),
-        "coached_robot": coached,
-        **latency,
+        "coached_robot": window["coached"],
+        **window["latency"],
         # each robot's ticks with 0, 1, 2, 3+ new commands since its sim started (its ``sim stats``
         # line when it stopped; docs/simulator.md, "Commands per robot tick")
         "sim_commands_per_tick": command_summary(sim_command_figures(sim_log)),
         **({"ros2": tap.figures()} if tap is not None else {}),
     }
+
+
+def run_count(n: int, duration_s: float, open_fabric: bool = False, ros2: bool = False) -> dict:
+    """Measure one robot count (see the module docstring); ``open_fabric``: on a router without
+    authentication and access control (the comparison of ``bench latency --compare-open``);
+    ``ros2``: one robot, ROS 2-style (``bench latency --ros2``, ``server.bench.ros2``)."""
+    with tempfile.TemporaryDirectory(prefix="dmp-coach-scale-") as tmp:
+        dep = Deployment(n, Path(tmp), open_fabric=open_fabric, ros2=ros2)
+        try:
+            _say(f"{n} robot(s): starting router, service and {len(dep.hosts)} sim host(s)")
+            dep.start()
+            _say(f"{n} robot(s): creating {n} session(s)")
+            dep.create_sessions()
+            window = _measure(dep, n, duration_s, ros2)
+        except KeyboardInterrupt:
+            _say("interrupted: stopping every process")
+            raise
+        finally:
+            dep.close()
+            sim_log = dep.log_path.read_text(errors="replace") if dep.log_path.exists() else ""
+    return _count_figures(n, open_fabric, ros2, window, sim_log)
 
 
 def scale_benchmark(counts: list[int], duration_s: float, runs=None) -> dict:

@@ -28,21 +28,20 @@ from __future__ import annotations
 import asyncio
 import json
 import os
-import re
 import tempfile
 import threading
 import time
 from pathlib import Path
 
-from server.bench.api import _Http, _json, _until
-from server.bench.common import HOST, BenchError, free_port, percentiles, run_coroutine
+from server.bench.common import HOST, BenchError, percentiles, run_coroutine
+from server.bench.reports import command_summary, sim_command_figures
+from server.bench.up import Http, api_call, machine_figures, poll_until, up_processes
 
 #: A request or a gap longer than this is a stall, s.
 STALL_S = 0.1
 MINUTE_S = 60.0
 MIN_MINUTES, MAX_MINUTES = 0.05, 600.0
 ROBOTS = ("planar3", "talos_left_arm")
-_SIM_STATS = re.compile(r"sim stats (\{.*\})")
 FAILED_LOG = Path(tempfile.gettempdir()) / "dmp-coach-bench-soak.log"
 
 
@@ -152,35 +151,6 @@ def dirty_pages_mb() -> dict[str, float | None]:
     return out
 
 
-def sim_command_figures(log_text: str) -> dict[str, dict]:
-    """Each robot's commands per tick from the last ``sim stats`` line its sim logged."""
-    robots: dict[str, dict] = {}
-    for m in _SIM_STATS.finditer(log_text):
-        try:
-            figures = json.loads(m.group(1))
-        except ValueError:
-            continue
-        for rid in figures.get("robots", {}):
-            robots[rid] = {k: figures.get(k) for k in ("ticks", "commands_per_tick", "fresh_share", "superseded")}
-    return robots
-
-
-def command_summary(robots: dict[str, dict]) -> dict:
-    """The robots' commands per tick together: ticks with 0, 1, 2, 3+ new commands, the share
-    with at least one (``fresh_share``), superseded commands, and the robot with the least."""
-    columns = ("0", "1", "2", "3+")
-    total = {c: sum((r.get("commands_per_tick") or {}).get(c, 0) for r in robots.values()) for c in columns}
-    ticks = sum(total.values())
-    worst = min(robots, key=lambda rid: robots[rid].get("fresh_share") or 0.0, default=None)
-    return {
-        "ticks": ticks,
-        "commands_per_tick": total,
-        "fresh_share": round(1 - total["0"] / ticks, 6) if ticks else None,
-        "superseded": sum(r.get("superseded") or 0 for r in robots.values()),
-        "least_fresh": None if worst is None else {"robot_id": worst, "fresh_share": robots[worst].get("fresh_share")},
-    }
-
-
 async def _coach(port: int, sid: str, token: str, rate_hz: float, until: float, minutes: Minutes) -> None:
     """Point gestures at ``rate_hz`` on absolute times, each request timed."""
     body = {"gestures": [{"kind": "point", "o": [1.8, -0.6], "d": [0.0, 1.0]}]}
@@ -191,7 +161,7 @@ async def _coach(port: int, sid: str, token: str, rate_hz: float, until: float, 
             t0 = time.monotonic()
             try:
                 if http is None:  # (again) after the API closed the connection: counted as 599
-                    http = await _Http(port, {"Authorization": f"Bearer {token}"}).__aenter__()
+                    http = await Http(port, {"Authorization": f"Bearer {token}"}).__aenter__()
                 status, _ = await http.request("POST", f"/api/sessions/{sid}/gestures", body)
             except (OSError, BenchError, ValueError, IndexError):
                 status, http = 599, None
@@ -227,7 +197,7 @@ async def _steps(port: int, sessions: dict[str, dict], step_s: float, until: flo
         for s in sessions.values():
             for action in ("stop", "start"):
                 try:
-                    await _json(
+                    await api_call(
                         port, "POST", f"/api/sessions/{s['session_id']}/coaching/{action}", token=s["coach_token"]
                     )
                 except (OSError, BenchError, ValueError) as exc:
@@ -239,8 +209,8 @@ async def _steps(port: int, sessions: dict[str, dict], step_s: float, until: flo
 
 async def _sample(port: int, sessions: dict[str, dict], pids: dict[str, int]) -> dict:
     """What the service and the processes report now."""
-    states = {rid: await _json(port, "GET", f"/api/sessions/{s['session_id']}") for rid, s in sessions.items()}
-    health = await _json(port, "GET", "/api/health")
+    states = {rid: await api_call(port, "GET", f"/api/sessions/{s['session_id']}") for rid, s in sessions.items()}
+    health = await api_call(port, "GET", "/api/health")
     return {
         "t": time.monotonic(),
         "processes": process_figures(pids),
@@ -285,7 +255,7 @@ async def _recording_events(port: int, sessions: dict[str, dict], until: float, 
         await asyncio.sleep(1.0)
         for rid, s in sessions.items():
             try:
-                rec = (await _json(port, "GET", f"/api/sessions/{s['session_id']}")).get("recording") or {}
+                rec = (await api_call(port, "GET", f"/api/sessions/{s['session_id']}")).get("recording") or {}
             except (OSError, BenchError, ValueError):
                 continue
             now = (rec.get("segments_opened", rec.get("segments")), rec.get("dropped_chunks"))
@@ -375,6 +345,47 @@ def _recording_rate(samples: list) -> dict[str, float | None]:
     return out
 
 
+async def _coached_sessions(port: int, robots: list[str]) -> dict[str, dict]:
+    """A session per robot, each commanding its robot and coached: ``{"session_id",
+    "coach_token"}`` by robot id."""
+    sessions = {}
+    for rid in robots:
+        created = await api_call(port, "POST", "/api/sessions", {"robot_id": rid})
+        sessions[rid] = {"session_id": created["session"]["session_id"], "coach_token": created["coach_token"]}
+    for rid, s in sessions.items():
+
+        async def commanding(sid=s["session_id"]):
+            return (await api_call(port, "GET", f"/api/sessions/{sid}"))["commanding"]
+
+        await poll_until(commanding, 90, f"the session of {rid} to command its robot")
+        await api_call(port, "POST", f"/api/sessions/{s['session_id']}/coaching/start", token=s["coach_token"])
+    return sessions
+
+
+def _command_gaps(zsession, robots: list[str], minutes: Minutes) -> list:
+    """Subscribers that time every joint command of every robot into ``minutes`` (to undeclare)."""
+    from server.api.gateway import _callback
+    from server.wire import keys
+
+    gaps = {rid: _Gaps(minutes, "command", rid) for rid in robots}
+    return [
+        zsession.declare_subscriber(keys.robot_command(rid), _callback(lambda _s, g=gaps[rid]: g(), None))
+        for rid in robots
+    ]
+
+
+def _watchers(port: int, sessions: dict[str, dict], robots: list[str], watchers: int, minutes: Minutes) -> list:
+    """``watchers`` WebSocket watchers spread over the sessions, as tasks (to cancel)."""
+    return [
+        asyncio.create_task(
+            _watch(
+                f"ws://{HOST}:{port}/api/sessions/{sessions[rid]['session_id']}/ws", _Gaps(minutes, "telemetry", rid)
+            )
+        )
+        for i, rid in zip(range(watchers), robots * watchers)
+    ]
+
+
 async def _soak(
     port: int,
     zsession,
@@ -386,35 +397,11 @@ async def _soak(
     step_s: float,
     minute_s: float,
 ) -> dict:
-    from server.api.gateway import _callback
-    from server.wire import keys
-
-    sessions = {}
-    for rid in robots:
-        created = await _json(port, "POST", "/api/sessions", {"robot_id": rid})
-        sessions[rid] = {"session_id": created["session"]["session_id"], "coach_token": created["coach_token"]}
-    for rid, s in sessions.items():
-
-        async def commanding(sid=s["session_id"]):
-            return (await _json(port, "GET", f"/api/sessions/{sid}"))["commanding"]
-
-        await _until(commanding, 90, f"the session of {rid} to command its robot")
-        await _json(port, "POST", f"/api/sessions/{s['session_id']}/coaching/start", token=s["coach_token"])
+    sessions = await _coached_sessions(port, robots)
     minutes = Minutes(time.monotonic(), minute_s)
     until = minutes.t0 + minutes_n * 60.0 * (minute_s / MINUTE_S)
-    gaps = {rid: _Gaps(minutes, "command", rid) for rid in robots}
-    subs = [
-        zsession.declare_subscriber(keys.robot_command(rid), _callback(lambda _s, g=gaps[rid]: g(), None))
-        for rid in robots
-    ]
-    tasks = [
-        asyncio.create_task(
-            _watch(
-                f"ws://{HOST}:{port}/api/sessions/{sessions[rid]['session_id']}/ws", _Gaps(minutes, "telemetry", rid)
-            )
-        )
-        for i, rid in zip(range(watchers), robots * watchers)
-    ]
+    subs = _command_gaps(zsession, robots, minutes)
+    tasks = _watchers(port, sessions, robots, watchers, minutes)
     samples: list = []
     errors: list = []
     try:
@@ -456,49 +443,16 @@ def soak_benchmark(
     ``cap_mb`` sets each session's recording cap (``DMP_COACH_RECORDING_CAP_MB``) to reach it
     sooner; ``minute_s`` shortens the "minute" of the figures (tests).
     """
-    from server.stack.commands import build_plan
-    from server.stack.supervisor import ChildDied, Supervisor
-    from server.wire.credentials import ensure_credentials
-    from server.wire.fabric import open_session
-
     check_minutes(minutes)
     load_start = os.getloadavg()
-    with tempfile.TemporaryDirectory(prefix="dmp-coach-bench-soak-") as tmp:
-        data = Path(tmp) / "data"
-        creds = ensure_credentials(data)
-        zport, aport = free_port(), free_port()
-        plan = build_plan(
-            data_dir=data, api_port=aport, zenoh_port=zport, robots=list(robots), meshcat=False, meshcat_port=7000
+    service_env = {} if cap_mb is None else {"DMP_COACH_RECORDING_CAP_MB": f"{cap_mb:g}"}
+    with up_processes(robots, "dmp-coach-bench-soak-", FAILED_LOG, service_env) as up:
+        figures = run_coroutine(
+            _soak(up.api_port, up.observer, list(robots), up.pids, minutes, watchers, rate_hz, step_s, minute_s)
         )
-        for spec in plan:
-            if cap_mb is not None and spec.name.split()[0] == "service":
-                spec.env["DMP_COACH_RECORDING_CAP_MB"] = f"{cap_mb:g}"
-        log_path = Path(tmp) / "stack.log"
-        with open(log_path, "w") as log:
-            sup = Supervisor(out=log)
-            zsession = None
-            try:
-                for spec in plan:
-                    sup.start(spec)
-                pids = {spec.name: proc.pid for spec, proc in sup.children}
-                observer = creds.of("observer")
-                zsession = open_session(f"tcp/{HOST}:{zport}", user=observer.user, password=observer.password)
-                figures = run_coroutine(
-                    _soak(aport, zsession, list(robots), pids, minutes, watchers, rate_hz, step_s, minute_s)
-                )
-                sup.check()
-            except (ChildDied, TimeoutError, asyncio.TimeoutError, OSError, BenchError, ValueError) as exc:
-                log.flush()
-                import shutil
-
-                shutil.copy(log_path, FAILED_LOG)
-                raise BenchError(f"{type(exc).__name__}: {exc} (the processes' log: {FAILED_LOG})") from None
-            finally:
-                if zsession is not None:
-                    zsession.close()
-                sup.stop_all()
-        robots_figures = sim_command_figures(log_path.read_text(errors="replace"))
-        figures["commands_per_robot_tick"] = {"robots": robots_figures, **command_summary(robots_figures)}
+        up.check()
+    robots_figures = sim_command_figures(up.log_text)
+    figures["commands_per_robot_tick"] = {"robots": robots_figures, **command_summary(robots_figures)}
     return {
         "benchmark": "soak",
         "minutes": minutes,
@@ -509,9 +463,5 @@ def soak_benchmark(
         "recording_cap_mb": cap_mb,
         "stall_threshold_ms": 1000 * STALL_S,
         **figures,
-        "machine": {
-            "cpus": os.cpu_count(),
-            "loadavg_start": [round(v, 2) for v in load_start],
-            "loadavg_end": [round(v, 2) for v in os.getloadavg()],
-        },
+        "machine": machine_figures(load_start),
     }

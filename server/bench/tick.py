@@ -28,24 +28,20 @@ def _median_us(fn, batches: int, batch_size: int) -> float:
     return float(np.median(samples))
 
 
-def tick_benchmark(
-    robot_name: str = "talos_left_arm", learner: str = "per_kernel", batches: int = 21, batch_size: int = 2000
-) -> dict:
-    """Median microseconds per coached and uncoached control tick, with a breakdown.
-
-    The coached tick is what the service runs while a coach points: phase, DMP step,
-    Jacobian (Pinocchio), coupling term, damped inverse and RLS update. The gesture sits on
-    the path so the field is active.
-    """
-    robot = load_robot(robot_name)
+def _coached_loop(robot, learner: str):
+    """The robot's coaching loop on its default demonstration, and a point gesture on its path
+    (so the field is active)."""
     parameters = EngineParameters(
         coupling=coupling_defaults(robot.name, robot.reach), learning=LearningParameters(learner=learner)
     )
     loop = CoachingLoop.from_demonstration(robot, default_demonstration(robot), parameters)
     path = loop.path(100)[:, : robot.task_dim]
     origin = path[0] + 0.05 * (path[0] - path.mean(axis=0)) / np.linalg.norm(path[0] - path.mean(axis=0))
-    gesture = point_gesture(origin, path.mean(axis=0) - path[0])
+    return loop, point_gesture(origin, path.mean(axis=0) - path[0])
 
+
+def _tick_us(loop, gesture, batches: int, batch_size: int) -> tuple[float, float]:
+    """Median us of an uncoached tick, then of a coached one (``gesture`` set), each after a warm-up."""
     for _ in range(2000):  # compile and warm caches
         loop.tick()
     uncoached = _median_us(loop.tick, batches, batch_size)
@@ -53,9 +49,11 @@ def tick_benchmark(
     loop.coaching = True
     for _ in range(2000):
         loop.tick()
-    coached = _median_us(loop.tick, batches, batch_size)
+    return _median_us(loop.tick, batches, batch_size), uncoached
 
-    # components, each measured alone on the loop's own objects
+
+def _components_us(robot, loop, gesture, batches: int, batch_size: int) -> tuple[dict, float]:
+    """The coached tick's parts, each measured alone on the loop's own objects, and the baseline."""
     q, qd = loop.dmp.y.copy(), loop.dmp.y_dot.copy()
     x, jacobian = robot.kinematics(q)
     x_dot = jacobian @ qd
@@ -74,7 +72,22 @@ def tick_benchmark(
         "damped_inverse_us": _median_us(lambda: loop.mapping.coupling_to_joints(jacobian, c_y), **small),
         "rls_update_us": _median_us(lambda: loop.learner.coach(weights, psi, c_q, 1.0), **small),
     }
-    baseline = _median_us(lambda: jacobian @ qd, **small)
+    return components, _median_us(lambda: jacobian @ qd, **small)
+
+
+def tick_benchmark(
+    robot_name: str = "talos_left_arm", learner: str = "per_kernel", batches: int = 21, batch_size: int = 2000
+) -> dict:
+    """Median microseconds per coached and uncoached control tick, with a breakdown.
+
+    The coached tick is what the service runs while a coach points: phase, DMP step,
+    Jacobian (Pinocchio), coupling term, damped inverse and RLS update. The gesture sits on
+    the path so the field is active.
+    """
+    robot = load_robot(robot_name)
+    loop, gesture = _coached_loop(robot, learner)
+    coached, uncoached = _tick_us(loop, gesture, batches, batch_size)
+    components, baseline = _components_us(robot, loop, gesture, batches, batch_size)
     return {
         "benchmark": "tick",
         "robot": robot.name,

@@ -43,6 +43,54 @@ def imitation_error(record: RunRecord) -> float:
     return float(np.linalg.norm(record.learned_path - record.demonstration_path, axis=1).max())
 
 
+def _first_coached_gesture(record: RunRecord, grid: np.ndarray) -> tuple[slice, np.ndarray, np.ndarray]:
+    """The ticks of the first coached period, and o and unit d at each phase of ``grid`` over
+    them (constant unless o follows the hand)."""
+    case, dt = record.case, record.dt
+    start = int(round(case.coach_from / dt))
+    coached = slice(start, min(start + int(round(2 * math.pi / record.omega / dt)), record.t.shape[0]))
+    wrapped = record.phase[coached] % (2 * math.pi)
+    order = np.argsort(wrapped)
+
+    def on_grid(values: np.ndarray) -> np.ndarray:
+        return np.column_stack(
+            [
+                np.interp(grid, wrapped[order], values[coached][order, a], period=2 * math.pi)
+                for a in range(record.robot.task_dim)
+            ]
+        )
+
+    direction = on_grid(record.direction)
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    return coached, on_grid(record.origin), direction
+
+
+def _far_figures(record: RunRecord, first: np.ndarray, last: np.ndarray, far: np.ndarray) -> tuple:
+    """``far_change_m`` and ``far_path_deviation_m`` of the far phases ``far`` (None without any)."""
+    if not np.any(far):
+        return None, None
+    change = _task(last, record) - _task(first, record)
+    far_change = float(np.linalg.norm(change[far], axis=1).max())
+    # The same locality seen geometrically: how far the far points of the first period are
+    # from the last period's path (equal-phase changes also count sliding along the path).
+    far_deviation = float(max(np.linalg.norm(_task(last, record) - p, axis=1).min() for p in _task(first, record)[far]))
+    return far_change, far_deviation
+
+
+def _switch_back_figures(record: RunRecord, first: np.ndarray, last: np.ndarray, toward: np.ndarray, nearest: int):
+    """Fig. 7: what coaching achieved before the switch back (along ``toward`` at the phase
+    ``nearest``), and how far the last period is from the first; empty without a switch back."""
+    case = record.case
+    if case.switch_back_at is None:
+        return {}
+    coached_end = case.switch_back_at if case.coach_until is None else min(case.coach_until, case.switch_back_at)
+    before, _ = period_at(record, coached_end)
+    return {
+        "displacement_before_switch_m": float((_task(before, record) - _task(first, record))[nearest] @ toward),
+        "switch_back_error_m": float(np.linalg.norm(last - first, axis=1).max()),
+    }
+
+
 def figures(record: RunRecord) -> dict:
     """``imitation_error_m``, ``displacement_m``, ``far_change_m``, ``coupling_decay``, ``max_joint_jerk``.
 
@@ -55,49 +103,19 @@ def figures(record: RunRecord) -> dict:
     first, _ = period_at(record, case.coach_from)
     last, _ = period_at(record, case.duration)
     grid = np.linspace(0.0, 2 * math.pi, PHASE_GRID, endpoint=False)
-
-    # o and d at each phase of the first coached period (constant unless o follows the hand)
-    start = int(round(case.coach_from / dt))
-    coached = slice(start, min(start + int(round(period / dt)), record.t.shape[0]))
-    wrapped = record.phase[coached] % (2 * math.pi)
-    order = np.argsort(wrapped)
-    m = record.robot.task_dim
-    origin = np.column_stack(
-        [np.interp(grid, wrapped[order], record.origin[coached][order, a], period=2 * math.pi) for a in range(m)]
-    )
-    direction = np.column_stack(
-        [np.interp(grid, wrapped[order], record.direction[coached][order, a], period=2 * math.pi) for a in range(m)]
-    )
-    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    coached, origin, direction = _first_coached_gesture(record, grid)
 
     distance = np.linalg.norm(_task(first, record) - origin, axis=1)
     nearest = int(np.argmin(distance))
-    change = _task(last, record) - _task(first, record)
-    displacement = float(change[nearest] @ direction[nearest])
-    far = distance > 2 * record.parameters.coupling.r_m
-    far_change = float(np.linalg.norm(change[far], axis=1).max()) if np.any(far) else None
-    # The same locality seen geometrically: how far the far points of the first period are
-    # from the last period's path (equal-phase changes also count sliding along the path).
-    far_deviation = (
-        float(max(np.linalg.norm(_task(last, record) - p, axis=1).min() for p in _task(first, record)[far]))
-        if np.any(far)
-        else None
-    )
+    displacement = float((_task(last, record) - _task(first, record))[nearest] @ direction[nearest])
+    far_change, far_deviation = _far_figures(record, first, last, distance > 2 * record.parameters.coupling.r_m)
 
     first_peak = float(record.coupling[coached].max())
     last_window = record.t >= case.duration - period
     coupling_decay = float(record.coupling[last_window].max() / first_peak) if first_peak > 0 else None
 
     jerk = np.diff(record.q, n=3, axis=0) / dt**3
-    extra = {}
-    if case.switch_back_at is not None:  # Fig. 7: what coaching achieved before the switch back
-        coached_end = case.switch_back_at if case.coach_until is None else min(case.coach_until, case.switch_back_at)
-        before, _ = period_at(record, coached_end)
-        extra["displacement_before_switch_m"] = float(
-            (_task(before, record) - _task(first, record))[nearest] @ direction[nearest]
-        )
-        extra["switch_back_error_m"] = float(np.linalg.norm(last - first, axis=1).max())
-    return extra | {
+    return _switch_back_figures(record, first, last, direction[nearest], nearest) | {
         "robot": record.robot.name,
         "case": case.name,
         "learner": record.parameters.learning.learner,

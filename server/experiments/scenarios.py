@@ -198,6 +198,74 @@ def skeleton_for(
 
 
 # --------------------------------------------------------------------------- running
+class _Coach:
+    """The coach of a case tick by tick: the gesture held (kept while coaching is off) and the
+    hand the tracker saw at each skeleton frame."""
+
+    def __init__(self, robot: Robot, case: CoachingCase, parameters: EngineParameters, center: np.ndarray, dt: float):
+        self.robot, self.case, self.parameters, self.center = robot, case, parameters, center
+        skeleton = case.skeleton
+        self.rng = np.random.default_rng(skeleton.seed if skeleton else 0)
+        self.frame_ticks = max(1, int(round(1.0 / (skeleton.rate_hz * dt)))) if skeleton else 1
+        self.gesture = None
+        self.hands: list[str] = []
+
+    def step(self, loop: CoachingLoop, k: int, coaching: bool) -> None:
+        """Give ``loop`` the gesture of tick ``k`` while coaching, take it away once it stops."""
+        if coaching:
+            self.gesture = self._gesture(loop, k)
+            loop.set_gesture(self.gesture)
+            loop.coaching = True
+        elif loop.gesture is not None:
+            loop.set_gesture(None)
+            loop.coaching = False
+
+    def _gesture(self, loop: CoachingLoop, k: int):
+        case = self.case
+        if case.follow is not None:
+            here = self.robot.kinematics(loop.dmp.y)[0]
+            outward = (here - self.center) / max(np.linalg.norm(here - self.center), 1e-9)
+            return point_gesture(here + case.follow * outward, -outward)
+        if case.skeleton is not None:
+            return self._tracked(loop) if k % self.frame_ticks == 0 or self.gesture is None else self.gesture
+        return self.gesture if self.gesture is not None else point_gesture(case.origin, case.direction)
+
+    def _tracked(self, loop: CoachingLoop):
+        """The gesture read from a new skeleton frame, through the calibration."""
+        coach, gesture_parameters = self.case.skeleton, self.parameters.gesture
+        xi = gesture_parameters.xi_push if coach.hand == "right" else gesture_parameters.xi_pull
+        skeleton = skeleton_for(coach, np.array(self.case.origin), np.array(self.case.direction), xi, self.rng)
+        gesture = interpret_skeleton(
+            skeleton, self.robot.ee_position(loop.dmp.y), gesture_parameters, coach.calibration
+        )
+        self.hands.append(gesture.active_hand)
+        return gesture
+
+
+class _Ticks:
+    """The arrays of a run, filled one tick at a time; the phase unwrapped as it goes."""
+
+    def __init__(self, robot: Robot, n: int):
+        self.robot = robot
+        self.t, self.phase, self.coupling, self.gate = (np.empty(n) for _ in range(4))
+        self.q = np.empty((n, robot.n_joints))
+        self.x = np.empty((n, 3))
+        self.origin = np.full((n, robot.task_dim), np.nan)
+        self.direction = np.full((n, robot.task_dim), np.nan)
+        self.unwrapped = self.previous = 0.0
+
+    def record(self, k: int, t: float, state, gesture) -> None:
+        """Tick ``k`` at time ``t``: the loop's ``state`` after it and the ``gesture`` it held."""
+        self.unwrapped += (state.phase - self.previous) % (2 * math.pi) if k else 0.0
+        self.previous = state.phase
+        self.t[k], self.phase[k] = t, self.unwrapped
+        self.coupling[k], self.gate[k] = float(np.linalg.norm(state.coupling)), state.gate
+        self.q[k] = state.q
+        self.x[k] = self.robot.ee_position(state.q)
+        if gesture is not None:
+            self.origin[k], self.direction[k] = gesture.origin, gesture.direction
+
+
 def run_case(
     robot: Robot,
     case: CoachingCase,
@@ -216,79 +284,35 @@ def run_case(
     demo_path = demonstration_path(robot, demonstration, loop.imitation, learned_path)
     dt = loop.dt
     n = int(round(case.duration / dt))
-    m = robot.task_dim
-    rec = {k: np.empty(n) for k in ("t", "phase", "coupling", "gate")}
-    q = np.empty((n, robot.n_joints))
-    x = np.empty((n, 3))
-    origins = np.full((n, m), np.nan)
-    directions = np.full((n, m), np.nan)
-    hands: list[str] = []
-    rng = np.random.default_rng(case.skeleton.seed if case.skeleton else 0)
-    center = learned_path.mean(axis=0)[:m]
+    coach = _Coach(robot, case, parameters, learned_path.mean(axis=0)[: robot.task_dim], dt)
+    ticks = _Ticks(robot, n)
     coach_until = case.duration if case.coach_until is None else case.coach_until
-    frame_ticks = max(1, int(round(1.0 / (case.skeleton.rate_hz * dt)))) if case.skeleton else 1
-    unwrapped, previous = 0.0, loop.phase_source.phase
-    gesture = None
     for k in range(n):
         t = k * dt
-        coaching = case.coach_from <= t < coach_until
         if case.switch_back_at is not None and abs(t - case.switch_back_at) < dt / 2:
             loop.blend_weights(loop.original_weights)
-        if coaching:
-            if case.follow is not None:
-                here = robot.kinematics(loop.dmp.y)[0]
-                outward = (here - center) / max(np.linalg.norm(here - center), 1e-9)
-                gesture = point_gesture(here + case.follow * outward, -outward)
-            elif case.skeleton is not None:
-                if k % frame_ticks == 0 or gesture is None:
-                    skeleton = skeleton_for(
-                        case.skeleton,
-                        np.array(case.origin),
-                        np.array(case.direction),
-                        parameters.gesture.xi_push if case.skeleton.hand == "right" else parameters.gesture.xi_pull,
-                        rng,
-                    )
-                    gesture = interpret_skeleton(
-                        skeleton, robot.ee_position(loop.dmp.y), parameters.gesture, case.skeleton.calibration
-                    )
-                    hands.append(gesture.active_hand)
-            elif gesture is None:
-                gesture = point_gesture(case.origin, case.direction)
-            loop.set_gesture(gesture)
-            loop.coaching = True
-        elif loop.gesture is not None:
-            loop.set_gesture(None)
-            loop.coaching = False
-        st = loop.tick()
-        phase = st.phase
-        unwrapped += (phase - previous) % (2 * math.pi) if k else 0.0
-        previous = phase
-        rec["t"][k], rec["phase"][k] = t, unwrapped
-        rec["coupling"][k], rec["gate"][k] = float(np.linalg.norm(st.coupling)), st.gate
-        q[k] = st.q
-        x[k] = robot.ee_position(st.q)
-        if loop.gesture is not None:
-            origins[k], directions[k] = loop.gesture.origin, loop.gesture.direction
+        coach.step(loop, k, coaching=case.coach_from <= t < coach_until)
+        ticks.record(k, t, loop.tick(), loop.gesture)
         if progress is not None and k % 500 == 0:
             progress(t / case.duration)
     return RunRecord(
-        robot,
-        case,
-        parameters,
-        dt,
-        loop.phase_source.omega,
-        rec["t"],
-        rec["phase"],
-        q,
-        x,
-        rec["coupling"],
-        rec["gate"],
-        origins,
-        directions,
-        demo_path,
-        learned_path,
-        hands,
-        loop.imitation,
+        robot=robot,
+        case=case,
+        parameters=parameters,
+        dt=dt,
+        omega=loop.phase_source.omega,
+        t=ticks.t,
+        phase=ticks.phase,
+        q=ticks.q,
+        x=ticks.x,
+        coupling=ticks.coupling,
+        gate=ticks.gate,
+        origin=ticks.origin,
+        direction=ticks.direction,
+        demonstration_path=demo_path,
+        learned_path=learned_path,
+        active_hand=coach.hands,
+        imitation=loop.imitation,
     )
 
 

@@ -63,7 +63,7 @@ def test_the_open_fabric_comparison_takes_medians_of_each_fabric():
 
 def test_the_scheduler_figures_are_those_of_the_window_between_two_readings():
     from server.realtime.deadline import LATENESS_EDGES_S
-    from server.bench.scale import _scheduler_window
+    from server.bench.reports import scheduler_window
 
     bins = len(LATENESS_EDGES_S) + 2
     start_up = [0] * bins
@@ -94,7 +94,7 @@ def test_the_scheduler_figures_are_those_of_the_window_between_two_readings():
         "max_lateness_s": 1.0,
         "lateness_histogram": [a + b for a, b in zip(start_up, window)],
     }
-    w = _scheduler_window(before, after)
+    w = scheduler_window(before, after)
     assert w["service_us_per_session_tick"] == pytest.approx((40.0 * 3000 - 100.0 * 1000) / 2000)
     assert w["service_cpu_us_per_session_tick"] == pytest.approx((35.0 * 3000 - 90.0 * 1000) / 2000)
     assert w["service_stage_us_per_session_tick"] == {"prepare": 5.0}
@@ -103,4 +103,23 @@ def test_the_scheduler_figures_are_those_of_the_window_between_two_readings():
     # the start-up's overflow does not count: the window's p99 and worst are bin 20's upper edge
     assert w["lateness_p99_ms"] == pytest.approx(1e3 * LATENESS_EDGES_S[19])
     assert w["max_lateness_ms"] == pytest.approx(1e3 * LATENESS_EDGES_S[19])
-    assert _scheduler_window(None, after) == {}
+    assert scheduler_window(None, after) == {}
+
+
+def test_the_session_figures_are_the_change_of_every_session_over_the_window():
+    from server.bench.reports import session_window
+
+    before = {
+        "p-1": {"ticks": 100, "late_ticks": 2, "counters": {"skipped_ticks": 1}},
+        "t-1": {"ticks": 100, "late_ticks": 0},
+    }
+    after = {
+        "p-1": {"ticks": 1100, "late_ticks": 12, "counters": {"skipped_ticks": 6}, "lateness_p99_ms": 1.5},
+        "t-1": {"ticks": 1095, "late_ticks": 5, "lateness_p99_ms": 2.5, "max_lateness_ms": 9.0},
+        "t-2": {"ticks": 5, "late_ticks": 0},  # a session that began in the window counts from 0
+    }
+    w = session_window(before, after)
+    assert (w["session_ticks"], w["skipped_ticks"], w["late_ticks"]) == (2000, 5, 15)
+    assert w["late_share"] == pytest.approx(15 / 2005)  # skipped ticks were due too
+    assert (w["lateness_p99_ms"], w["max_lateness_ms"]) == (2.5, 9.0)
+    assert session_window({}, {})["late_share"] is None

@@ -9,15 +9,8 @@ import pytest
 from typer.testing import CliRunner
 
 from server.bench import soak
-from server.bench.soak import (
-    Minutes,
-    _annotate,
-    _Gaps,
-    _minute_figures,
-    _recording_rate,
-    command_summary,
-    sim_command_figures,
-)
+from server.bench.reports import command_summary, sim_command_figures
+from server.bench.soak import Minutes, _annotate, _Gaps, _minute_figures, _recording_rate
 from server.cli import app
 
 
