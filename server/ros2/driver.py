@@ -23,16 +23,15 @@ sent. When states come back the token is declared again; commands are forwarded 
 service has asked for the robot's info since then, so the first one is the service's reset
 command, which equals the measured state.
 
-Threads: each message is handled in the zenoh callback that brings it (a put from there never
-blocks: both publishers drop on congestion), under one lock, so a state and a command never
-interleave; ``run``'s thread only checks for silence and answers info queries, every ``POLL_S``.
-A queue between the callbacks and one thread cost a third more CPU at 500 Hz (docs/ros2.md).
+One thread (``run``) does all of it; the zenoh callbacks only put on its queue (docs/ros2.md,
+"Threads": handling each message in its callback cost less CPU but doubled the tail latency).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import queue
 import threading
 import time
 
@@ -55,8 +54,9 @@ DEFAULT_CONTROLLER = "forward_position_controller"
 #: No valid joint state for this long: the ROS 2 side is silent (s). Commands stop at once
 #: anyway (they need the states' credits); this is when the session is told to wait and reset.
 DEFAULT_STATE_TIMEOUT_S = 0.25
-#: How often ``run`` checks for silence and answers info queries, s.
+#: How long ``run`` waits for a message before it checks for silence and info queries, s.
 POLL_S = 0.01
+_STATE, _COMMAND = 0, 1
 
 
 def topic_name(namespace: str, topic: str) -> str:
@@ -166,7 +166,7 @@ class Ros2Driver:
         self.gate = CommandGate(robot.lower_limits, robot.upper_limits)
         self._matcher = JointMatcher(robot.joint_names)
         self._fmt = state_format(robot.n_joints)
-        self._lock = threading.Lock()  # the callbacks' and run's: one message or check at a time
+        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
         self._t0 = clock()
         self.seq = 0
@@ -196,25 +196,16 @@ class Ros2Driver:
             "superseded": self.gate.superseded,
         }
 
-    # -- inputs (zenoh threads) ------------------------------------------------------------------
+    # -- inputs (zenoh threads: queue only) ------------------------------------------------------------------
     def _on_state(self, payload, attachment, error) -> None:
-        with self._lock:
-            try:
-                self.on_state(payload, attachment, error, self._clock())
-            except Exception as exc:  # never stop the driver on one message
-                self.stats.drop("cdr", f"unexpected: {exc!r}")
+        self._inbox.put((_STATE, payload, attachment, error, self._clock()))
 
     def _on_command(self, sample) -> None:
         try:
             data = sample.payload.to_bytes()
         except Exception:  # pragma: no cover - a payload zenoh cannot hand over
             data = b""
-        source = source_zid(sample)
-        with self._lock:
-            try:
-                self.on_command(data, source)
-            except Exception as exc:  # never stop the driver on one message
-                self.stats.drop("command", f"unexpected: {exc!r}")
+        self._inbox.put((_COMMAND, data, source_zid(sample), None, self._clock()))
 
     # -- joint states ----------------------------------------------------------------------------
     def on_state(self, payload, attachment, error, now: float) -> bool:
@@ -275,8 +266,9 @@ class Ros2Driver:
             self._send(q)
 
     # -- commands --------------------------------------------------------------------------------
-    def on_command(self, data: bytes, source: str | None) -> bool:
-        """Check one service command; forward it, or keep it for the next credit. Never raises."""
+    def on_command(self, data: bytes, source: str | None, newest: bool = True) -> bool:
+        """Check one service command; forward it, or keep it for the next credit, unless a newer
+        one came with it (``newest=False``: checked and counted only). Never raises."""
         services = self.endpoints.services
         if services is not None and source not in services:
             self.stats.drop("command", f"not from a running coaching service (source {source})")
@@ -293,7 +285,7 @@ class Ros2Driver:
         if not (self.live and self.armed):
             gate.held += 1
             return False
-        if (q := gate.offer(q)) is not None:
+        if (q := gate.offer(q, newest)) is not None:
             self._send(q)
         return True
 
@@ -386,13 +378,29 @@ class Ros2Driver:
             self.close()
 
     def step(self, timeout: float) -> None:
-        """Wait up to ``timeout`` (or until ``stop()``), then the silence check and the info queries."""
-        self._stop.wait(timeout)
-        with self._lock:
-            now = self._clock()
-            if self.live and now - (self.stats.last_state_at or now) > self.state_timeout:
-                self._go_silent(now)
-            self._answer_queries()
+        """Handle the messages that came (waiting up to ``timeout`` for the first), then the
+        silence check and the info queries."""
+        inbox, batch = self._inbox, []
+        try:
+            batch.append(inbox.get(timeout=timeout))
+            while True:
+                batch.append(inbox.get_nowait())
+        except queue.Empty:
+            pass
+        # after a stall only the newest command is worth sending: the older ones are checked only
+        last_command = max((i for i, item in enumerate(batch) if item[0] == _COMMAND), default=-1)
+        for i, (kind, data, extra, error, at) in enumerate(batch):
+            try:
+                if kind == _STATE:
+                    self.on_state(data, extra, error, at)
+                else:
+                    self.on_command(data, extra, newest=i == last_command)
+            except Exception as exc:  # never stop the driver on one message
+                self.stats.drop("cdr" if kind == _STATE else "command", f"unexpected: {exc!r}")
+        now = self._clock()
+        if self.live and now - (self.stats.last_state_at or now) > self.state_timeout:
+            self._go_silent(now)
+        self._answer_queries()
 
     def close(self) -> None:
         """Undeclare everything (the sessions belong to the caller)."""

@@ -53,9 +53,13 @@ class CommandGate:
         self.credits = min(MAX_CREDITS, self.credits + 1)
         return None if self.pending is None else self._take(self.pending)
 
-    def offer(self, q) -> list | None:
+    def offer(self, q, newest: bool = True) -> list | None:
         """A checked command: clamped, to send now (a credit is taken), or None (it waits for
-        the next credit, or the waiting reset goes first)."""
+        the next credit, the waiting reset goes first, or a newer one came with it: ``newest``
+        False, unless the reset is due)."""
+        if not newest and not self.reset_due:
+            self.superseded += 1
+            return None
         if self.pending is not None:
             self.superseded += 1
             if self.pending_is_reset:
