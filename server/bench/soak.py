@@ -6,7 +6,7 @@ temporary data dir under a ``Supervisor`` that always stops them. In this proces
 ``minutes``:
 
 - every session (one per robot) is coached over REST: a point gesture every ``1/rate_hz`` s
-  on absolute times (a late request skips the slots it missed, it does not burst), each
+  (a push in fitted to its own path and task space, :func:`push_in_gesture`) on absolute times (a late request skips the slots it missed, it does not burst), each
   request timed;
 - ``watchers`` WebSocket watchers (spread over the sessions) read everything they are sent;
 - every ``step_s`` seconds each session's step ends (``coaching/stop``) and the next begins;
@@ -32,6 +32,8 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+
+import numpy as np
 
 from server.bench.common import HOST, BenchError, percentiles, run_coroutine
 from server.bench.reports import command_summary, sim_command_figures
@@ -151,9 +153,21 @@ def dirty_pages_mb() -> dict[str, float | None]:
     return out
 
 
-async def _coach(port: int, sid: str, token: str, rate_hz: float, until: float, minutes: Minutes) -> None:
-    """Point gestures at ``rate_hz`` on absolute times, each request timed."""
-    body = {"gestures": [{"kind": "point", "o": [1.8, -0.6], "d": [0.0, 1.0]}]}
+def push_in_gesture(path: list[list[float]]) -> dict:
+    """A point gesture for a session whose movement is ``path`` (task-space points, of the
+    robot's own dimension): from half the path's radius outside its first point, towards its
+    centre (a push in, as the paper's scenarios coach)."""
+    points = np.asarray(path, dtype=float)
+    centre = points.mean(axis=0)
+    outward = points[0] - centre
+    o = points[0] + 0.5 * outward
+    d = -outward / (np.linalg.norm(outward) or 1.0)
+    return {"kind": "point", "o": [round(float(v), 6) for v in o], "d": [round(float(v), 6) for v in d]}
+
+
+async def _coach(port: int, session: dict, rate_hz: float, until: float, minutes: Minutes) -> None:
+    """``session``'s gesture at ``rate_hz`` on absolute times, each request timed."""
+    sid, token, body = session["session_id"], session["coach_token"], {"gestures": [session["gesture"]]}
     period, k, t_start = 1.0 / rate_hz, 0, time.monotonic()
     http = None
     try:
@@ -347,7 +361,7 @@ def _recording_rate(samples: list) -> dict[str, float | None]:
 
 async def _coached_sessions(port: int, robots: list[str]) -> dict[str, dict]:
     """A session per robot, each commanding its robot and coached: ``{"session_id",
-    "coach_token"}`` by robot id."""
+    "coach_token", "gesture"}`` by robot id (the gesture fits the robot's task space)."""
     sessions = {}
     for rid in robots:
         created = await api_call(port, "POST", "/api/sessions", {"robot_id": rid})
@@ -359,6 +373,9 @@ async def _coached_sessions(port: int, robots: list[str]) -> dict[str, dict]:
 
         await poll_until(commanding, 90, f"the session of {rid} to command its robot")
         await api_call(port, "POST", f"/api/sessions/{s['session_id']}/coaching/start", token=s["coach_token"])
+        s["gesture"] = push_in_gesture(
+            (await api_call(port, "GET", f"/api/sessions/{s['session_id']}/path"))["current"]
+        )
     return sessions
 
 
@@ -405,7 +422,7 @@ async def _soak(
     samples: list = []
     errors: list = []
     try:
-        coaches = [_coach(port, s["session_id"], s["coach_token"], rate_hz, until, minutes) for s in sessions.values()]
+        coaches = [_coach(port, s, rate_hz, until, minutes) for s in sessions.values()]
         results = await asyncio.gather(
             _sampler(port, sessions, pids, minutes, until, samples),
             _steps(port, sessions, step_s, until, errors),

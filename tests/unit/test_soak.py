@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -133,6 +134,17 @@ def test_minute_figures_are_the_change_over_each_minute_and_the_recording_rate_i
 
 
 @pytest.mark.integration
+def test_the_push_in_gesture_fits_the_path_in_its_own_dimension():
+    circle = [[1.0 + np.cos(a), np.sin(a)] for a in np.linspace(0, 2 * np.pi, 50, endpoint=False)]
+    gesture = soak.push_in_gesture(circle)
+    assert gesture["kind"] == "point"
+    assert gesture["o"] == pytest.approx([2.5, 0.0], abs=1e-3) and gesture["d"] == pytest.approx([-1.0, 0.0])
+    arm = [[0.3, 0.1 * np.cos(a), 0.8 + 0.1 * np.sin(a)] for a in np.linspace(0, 2 * np.pi, 40, endpoint=False)]
+    o, d = soak.push_in_gesture(arm)["o"], soak.push_in_gesture(arm)["d"]
+    assert len(o) == len(d) == 3 and np.linalg.norm(d) == pytest.approx(1.0)
+    assert o == pytest.approx([0.3, 0.15, 0.8], abs=1e-3)  # outside the path, pointing at its centre
+
+
 def test_a_short_soak_on_the_processes_of_up_reports_every_figure():
     result = soak.soak_benchmark(minutes=2.0, watchers=2, rate_hz=20.0, step_s=4.0, cap_mb=1.0, minute_s=6.0)
     assert result["benchmark"] == "soak" and result["errors"] == []
@@ -141,6 +153,7 @@ def test_a_short_soak_on_the_processes_of_up_reports_every_figure():
     for minute in result["minutes"]:
         assert set(minute["sessions"]) == {"planar3", "talos_left_arm"}
         assert minute["rest"]["n"] > 0
+        assert minute["rest"]["non_2xx_status"].get("422", 0) == 0  # each gesture fits its robot
         assert {"service", "api", "router"} <= {name.split()[0] for name in minute["processes"]}
         assert all(p["rss_mib"] and p["fds"] for p in minute["processes"].values())
     per_tick = result["commands_per_robot_tick"]
