@@ -95,17 +95,11 @@ def bench_scale(
     try:
         result = scale_benchmark(counts, duration)
     except BenchError as error:
-        typer.echo(f"error: {str(error).splitlines()[0]}", err=True)
-        raise typer.Exit(1)
+        fail(str(error).splitlines()[0], 1)
     except KeyboardInterrupt:
-        typer.echo("error: interrupted (every process stopped)", err=True)
-        raise typer.Exit(130)
+        fail("interrupted (every process stopped)", 130)
     except Exception as error:  # e.g. the fabric: one line, the processes are stopped already
-        typer.echo(
-            f"error: bench scale failed: {type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}",
-            err=True,
-        )
-        raise typer.Exit(1)
+        fail(f"bench scale failed: {type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}", 1)
     write_json(result, json_out)
 
 
