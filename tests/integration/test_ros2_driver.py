@@ -161,9 +161,14 @@ def test_states_in_model_order_and_commands_in_model_order(link):
         state = wait_until(lambda: (s := sub.try_recv()) and json.loads(s.payload.to_bytes()), 10, message="a state")
         measured = link.arm.measured()
         assert measured["finger"] == pytest.approx(0.01)  # not commanded
-        np.testing.assert_allclose(
-            wait_until(lambda: (s := sub.try_recv()) and json.loads(s.payload.to_bytes())["q"], 10), target, atol=1e-9
-        )
+
+        # states measured before the arm took the command may still be on their way (a loaded
+        # machine): the arm's state in the model's order comes to equal the target
+        def at_target():
+            s = sub.try_recv()
+            return s is not None and np.allclose(json.loads(s.payload.to_bytes())["q"], target, atol=1e-9)
+
+        wait_until(at_target, 10, message=f"a state at {target} in the model's order")
         assert len(state["x"]) == 3
 
         def clamped():
