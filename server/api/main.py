@@ -28,17 +28,9 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from server.api import metrics
 from server.api.gateway import Gateway, GestureCoalescer
 from server.api.hub import ApiCounters, TelemetryHub
-from server.api.routers import behaviours, demonstrations, recordings, robots, sessions, websocket
-from server.api.schemas import Config, Health
+from server.api.routers import behaviours, demonstrations, recordings, robots, service, sessions, websocket
 from server.api.timeouts import BODY_TIMEOUT_S, timed_protocol
-from server.wire.protocol import (
-    MAX_CALIBRATION_POINTS,
-    MAX_GESTURES,
-    MAX_JOINTS,
-    MAX_PAYLOAD_BYTES,
-    ProtocolError,
-    parse_json,
-)
+from server.wire.protocol import MAX_GESTURES, MAX_PAYLOAD_BYTES, ProtocolError, parse_json
 from server.settings import Settings, get_settings
 
 log = logging.getLogger(__name__)
@@ -236,18 +228,6 @@ class RequestCounter:
 CLIENT_CLOSED = 499
 
 
-def supervisor_status(path: Path | None) -> dict | None:
-    """What ``dmp-coach up`` reports of its children (restarts per process, last exit), or None
-    when the API does not run under ``up`` (or the file cannot be read)."""
-    if path is None:
-        return None
-    try:
-        body = json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return None
-    return body if isinstance(body, dict) else None
-
-
 def _validation_detail(exc: RequestValidationError) -> tuple[str, list]:
     errors = []
     parts = []
@@ -262,32 +242,105 @@ def _validation_detail(exc: RequestValidationError) -> tuple[str, list]:
     return "; ".join(parts) or "invalid request", errors
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    """The API app for ``settings`` (zenoh endpoints, service id)."""
-    settings = settings or get_settings()
+@asynccontextmanager
+async def lifespan(app: FastAPI):
+    """Start-up and shutdown: one zenoh client session, the gateway, the REST gestures' coalescer
+    and the telemetry hub over it (``app.state``)."""
+    from server.wire.fabric import Tls, open_session
 
-    @asynccontextmanager
-    async def lifespan(app: FastAPI):
-        from server.wire.fabric import Tls, open_session
-
-        zsession = open_session(
-            settings.zenoh_connect,
-            user=settings.zenoh_user,
-            password=settings.zenoh_password,
-            tls=Tls.from_settings(settings),
-        )
-        app.state.gateway = Gateway(zsession)
-        app.state.rest_gestures = GestureCoalescer(app.state.gateway, app.state.counters, MAX_GESTURES)
-        app.state.hub = TelemetryHub(zsession, app.state.gateway, app.state.counters)
+    settings = app.state.settings
+    zsession = open_session(
+        settings.zenoh_connect,
+        user=settings.zenoh_user,
+        password=settings.zenoh_password,
+        tls=Tls.from_settings(settings),
+    )
+    app.state.gateway = Gateway(zsession)
+    app.state.rest_gestures = GestureCoalescer(app.state.gateway, app.state.counters, MAX_GESTURES)
+    app.state.hub = TelemetryHub(zsession, app.state.gateway, app.state.counters)
+    try:
+        yield
+    finally:
+        app.state.hub.close()
         try:
-            yield
-        finally:
-            app.state.hub.close()
-            try:
-                zsession.close()
-            except Exception:
-                pass
+            zsession.close()
+        except Exception:
+            pass
 
+
+async def on_validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+    """An invalid request: 422, its first errors in one ``detail`` line and all of them in ``errors``."""
+    detail, errors = _validation_detail(exc)
+    return JSONResponse({"detail": detail, "errors": errors}, status_code=422)
+
+
+async def on_http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    """An HTTP error: its status and headers, its detail as one string."""
+    detail = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail, default=str)
+    return JSONResponse({"detail": detail}, status_code=exc.status_code, headers=getattr(exc, "headers", None))
+
+
+async def on_error(request: Request, exc: Exception) -> JSONResponse:
+    """The last resort: logged, a 500 that names the exception's type, never a traceback out."""
+    log.exception("unexpected error on %s %s", request.method, request.url.path)
+    return JSONResponse({"detail": f"internal error: {type(exc).__name__}"}, status_code=500)
+
+
+def _add_exception_handlers(app: FastAPI) -> None:
+    """Every error answered as ``{"detail": "<message>"}``."""
+    app.add_exception_handler(RequestValidationError, on_validation)
+    app.add_exception_handler(StarletteHTTPException, on_http)
+    app.add_exception_handler(Exception, on_error)
+
+
+def _add_middleware(app: FastAPI, settings: Settings) -> None:
+    """The body limit, and outside it the request counter (so it counts the limit's refusals too)."""
+    app.add_middleware(
+        BodyLimitMiddleware,
+        limit=MAX_PAYLOAD_BYTES,
+        timeout=settings.api_body_timeout_s,
+        timeouts=app.state.read_timeouts,
+    )
+    app.add_middleware(RequestCounter, counters=app.state.counters, router=app.router)
+
+
+def _include_routers(app: FastAPI) -> None:
+    """One router per resource (``server.api.routers``), and ``/metrics``."""
+    app.include_router(service.router)
+    app.include_router(robots.router)
+    app.include_router(sessions.router)
+    app.include_router(behaviours.router)
+    app.include_router(websocket.router)
+    app.include_router(metrics.router)
+    app.include_router(recordings.router)
+    app.include_router(demonstrations.router)
+
+
+def _serve_dashboard(app: FastAPI, directory: Path) -> None:
+    """The built dashboard in ``directory`` at ``/``; without it, a page that says how to build it."""
+    if (directory / "index.html").exists():
+        app.mount("/", DashboardFiles(directory=str(directory), html=True), name="dashboard")
+    else:
+
+        @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+        async def no_dashboard():
+            return _NO_DASHBOARD
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The API app for ``settings`` (zenoh endpoints, service id).
+
+    Parameters
+    ----------
+    settings : Settings, optional
+        Default: :func:`server.settings.get_settings`.
+
+    Returns
+    -------
+    FastAPI
+        The app; its lifespan opens the zenoh session (:func:`lifespan`).
+    """
+    settings = settings or get_settings()
     app = FastAPIOffline(  # Swagger UI and ReDoc from the package's files, no CDN
         title="dmp-coach",
         version="0.1.0",
@@ -299,75 +352,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.counters = ApiCounters()
     app.state.read_timeouts = Counter()  # requests closed for slow headers / body (server.api.timeouts)
-    app.add_middleware(
-        BodyLimitMiddleware,
-        limit=MAX_PAYLOAD_BYTES,
-        timeout=settings.api_body_timeout_s,
-        timeouts=app.state.read_timeouts,
-    )
-    app.add_middleware(RequestCounter, counters=app.state.counters, router=app.router)  # outermost: counts refusals too
-
-    @app.exception_handler(RequestValidationError)
-    async def on_validation(request: Request, exc: RequestValidationError):
-        detail, errors = _validation_detail(exc)
-        return JSONResponse({"detail": detail, "errors": errors}, status_code=422)
-
-    @app.exception_handler(StarletteHTTPException)
-    async def on_http(request: Request, exc: StarletteHTTPException):
-        detail = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail, default=str)
-        return JSONResponse({"detail": detail}, status_code=exc.status_code, headers=getattr(exc, "headers", None))
-
-    @app.exception_handler(Exception)
-    async def on_error(request: Request, exc: Exception):  # last resort: logged, never a traceback out
-        log.exception("unexpected error on %s %s", request.method, request.url.path)
-        return JSONResponse({"detail": f"internal error: {type(exc).__name__}"}, status_code=500)
-
-    @app.get("/api/health", response_model=Health, tags=["service"])
-    async def health(request: Request):
-        """The API is up; ``service`` is the coaching service's health (null if unreachable)."""
-        reply = await request.app.state.gateway.call("health", timeout=2.0)
-        return {
-            "status": "ok",
-            "service": reply.result if reply.ok else None,
-            "service_error": None if reply.ok else reply.error,
-            "supervisor": supervisor_status(settings.supervisor_status),
-        }
-
-    @app.get("/api/config", response_model=Config, tags=["service"])
-    async def config(request: Request):
-        """What a client needs to know: service id, Meshcat, input limits."""
-        reply = await request.app.state.gateway.call("health", timeout=2.0)
-        meshcat = reply.result.get("meshcat") if reply.ok else None
-        return {
-            "service_id": settings.service_id,
-            "service_reachable": reply.ok,
-            "meshcat": meshcat,
-            "limits": {
-                "max_body_bytes": MAX_PAYLOAD_BYTES,
-                "max_gestures": MAX_GESTURES,
-                "max_joints": MAX_JOINTS,
-                "max_calibration_points": MAX_CALIBRATION_POINTS,
-            },
-            "gesture_timeout_s": settings.gesture_timeout_s,
-        }
-
-    app.include_router(robots.router)
-    app.include_router(sessions.router)
-    app.include_router(behaviours.router)
-    app.include_router(websocket.router)
-    app.include_router(metrics.router)
-    app.include_router(recordings.router)
-    app.include_router(demonstrations.router)
-
-    dashboard = settings.dashboard_dir or DASHBOARD_DIST
-    if (dashboard / "index.html").exists():
-        app.mount("/", DashboardFiles(directory=str(dashboard), html=True), name="dashboard")
-    else:
-
-        @app.get("/", response_class=HTMLResponse, include_in_schema=False)
-        async def no_dashboard():
-            return _NO_DASHBOARD
-
+    _add_middleware(app, settings)
+    _add_exception_handlers(app)
+    _include_routers(app)
+    _serve_dashboard(app, settings.dashboard_dir or DASHBOARD_DIST)
     return app
 
 

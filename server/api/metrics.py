@@ -208,13 +208,20 @@ class ApiCollector:
         self.read_timeouts = read_timeouts or {}
 
     def collect(self):
-        c = self.c
+        """The metric families of the API's own counters (prometheus_client's collector protocol)."""
+        yield from self._requests()
+        yield from self._websockets()
+        yield from self._telemetry()
+        yield from self._gestures()
+
+    def _requests(self):
+        """HTTP requests answered, per method, route and status; those closed for a slow read (408)."""
         req = CounterMetricFamily(
             "dmp_coach_api_requests",
             "HTTP requests answered (status 499: the client went away before the answer)",
             labels=["method", "route", "status"],
         )
-        for (method, route, status), n in sorted(c.requests.items()):
+        for (method, route, status), n in sorted(self.c.requests.items()):
             req.add_metric([method, route, str(status)], n)
         yield req
         slow = CounterMetricFamily(
@@ -225,6 +232,10 @@ class ApiCollector:
         for phase in ("headers", "body"):
             slow.add_metric([phase], self.read_timeouts.get(phase, 0))
         yield slow
+
+    def _websockets(self):
+        """WebSockets open and accepted, per role."""
+        c = self.c
         open_ = GaugeMetricFamily("dmp_coach_api_websockets", "WebSockets open, per role", labels=["role"])
         opened = CounterMetricFamily(
             "dmp_coach_api_websockets_opened", "WebSockets accepted, per role", labels=["role"]
@@ -234,6 +245,10 @@ class ApiCollector:
             opened.add_metric([role], c.sockets_opened[role])
         yield open_
         yield opened
+
+    def _telemetry(self):
+        """The telemetry subscriptions, the frames sent to WebSockets and those dropped."""
+        c = self.c
         subs = GaugeMetricFamily(
             "dmp_coach_api_telemetry_subscriptions",
             "Sessions with WebSockets, each one zenoh subscriber and one state poll",
@@ -248,6 +263,10 @@ class ApiCollector:
         )
         dropped.add_metric([], c.telemetry_dropped)
         yield dropped
+
+    def _gestures(self):
+        """Gestures per door and outcome; gesture RPCs per door."""
+        c = self.c
         g = CounterMetricFamily(
             "dmp_coach_api_gestures",
             "Gestures per door and outcome: forwarded (accepted by the service), refused "

@@ -2,8 +2,10 @@
 
 A :class:`LoopBatch` holds the state of S :class:`~server.coaching.session.CoachingLoop`
 objects of one robot model in stacked arrays, ``(S, k)`` for joints, ``(S, k, N)`` for the
-weights, ``(S, N)`` for kernels and per-kernel covariances, and re-points every loop's arrays
-at its rows (numpy views). The loops keep working as before (``weights``, ``blend_weights``,
+weights, ``(S, N)`` for kernels and per-kernel covariances, grouped as
+:mod:`server.coaching.batch_state` defines them (the batch's parameters, the rows of phase and
+DMP, of the gesture field, the tick's flags), and re-points every loop's arrays at its rows
+(numpy views). The loops keep working as before (``weights``, ``blend_weights``,
 ``reset_state``, ``path`` all write in place), while one control period of all S loops is
 three kernel calls instead of S Python-level ticks:
 
@@ -25,14 +27,11 @@ import math
 import numpy as np
 from numba import njit
 
-from server.coaching.coupling import coupling_term
+from server.coaching.batch_state import DMP_ARRAYS, BatchParameters, GestureFieldRows, PeriodicDMPRows, TickFlags
 from server.coaching.dmp import periodic_dmp_step
 from server.coaching.learning import per_kernel_coaching_update
-from server.coaching.mapping import map_coupling_to_joints
 from server.coaching.phase import TWO_PI, FixedFrequency
-
-#: Field parameters per loop, in this order (columns of ``LoopBatch.field_parameters``).
-FIELD_PARAMETERS = ("gamma", "eta", "r_m", "beta", "singular_value_threshold", "max_damping")
+from server.coaching.session import field_to_joints
 
 
 @njit(cache=True)
@@ -97,6 +96,20 @@ def batch_dmp_step(
 
 
 @njit(cache=True)
+def gesture_field_row(jacobian, x, y_dot, origin, direction, field_parameters, x_dot, c_y, c_q):
+    """``x' = J y'``, the coupling term ``C_y`` (eq. 14-16) and ``C_q = J# C_y`` (eq. 17) of one row.
+
+    What a loop's own tick computes (:func:`~server.coaching.session.field_to_joints`), with the
+    row's field parameters as one array (in :data:`~server.coaching.batch_state.FIELD_PARAMETERS`'
+    order). Returns the field gate s (eq. 16).
+    """
+    p = field_parameters
+    return field_to_joints(
+        jacobian, x, y_dot, origin, direction, p[0], p[1], p[2], p[3], p[4], p[5], x_dot, c_y, c_q, True
+    )
+
+
+@njit(cache=True)
 def batch_coaching_step(
     gesture,
     learn,
@@ -148,15 +161,9 @@ def batch_coaching_step(
         learned[s] = False
         if not gesture[s]:
             continue
-        J = jacobian[s]
-        for a in range(J.shape[0]):
-            acc = 0.0
-            for j in range(J.shape[1]):
-                acc += J[a, j] * y_dot[s, j]
-            x_dot[s, a] = acc
-        p = field_parameters[s]
-        gate[s] = coupling_term(x[s], x_dot[s], origin[s], direction[s], p[0], p[1], p[2], p[3], c_y[s])
-        map_coupling_to_joints(J, c_y[s], p[4], p[5], c_q[s])
+        gate[s] = gesture_field_row(
+            jacobian[s], x[s], y_dot[s], origin[s], direction[s], field_parameters[s], x_dot[s], c_y[s], c_q[s]
+        )
         if learn[s]:
             learned[s] = per_kernel_coaching_update(
                 weights[s], covariance[s], psi[s], c_q[s], amplitude, forgetting_factor, p_min, p_max
@@ -175,79 +182,55 @@ class LoopBatch:
     ----------
     loops : list of CoachingLoop
         Row s of every array is ``loops[s]``.
-    ticking, gesture, learn, learned : ndarray of bool, shape (S,)
-        Set per tick by the caller (``ticking``, ``gesture``, ``learn``); ``learned`` is output.
-    origin, direction : ndarray, shape (S, m)
-        The active gesture of each loop (rows of loops without a gesture are ignored).
+    parameters : BatchParameters
+        What every row shares: dt, kernels, gains, RLS bounds, sizes.
+    dmp : PeriodicDMPRows
+        Phase, frequency and periodic DMP of each row (eq. 1, 4-7).
+    covariance : ndarray, shape (S, N)
+        Per-kernel covariance P of the per-kernel RLS (eq. 10; rows of other learners unused).
+    field : GestureFieldRows
+        The active gesture of each row, its field and joint mapping (eq. 14-17).
+    flags : TickFlags
+        Set per tick by the caller (:meth:`arm`); ``flags.learned`` is the step's output.
+    per_kernel : ndarray of bool, shape (S,)
+        Rows whose learner is the per-kernel RLS (updated in the batch kernel).
     """
 
     def __init__(self, loops: list) -> None:
-        if not loops:
-            raise ValueError("a batch needs at least one loop")
-        first = loops[0]
-        p = first.parameters.dmp
-        for loop in loops:
-            if (
-                loop.parameters.dmp != p
-                or loop.robot.n_joints != first.robot.n_joints
-                or loop.robot.task_dim != first.robot.task_dim
-            ):
-                raise ValueError("every loop of a batch must have the same robot dimensions and DMP parameters")
-            if not batchable(loop):
-                raise ValueError("only loops with a fixed-frequency phase source can be batched")
+        _check_batchable(loops)
         self.loops = list(loops)
-        self.dt = float(first.dt)
-        self.centers = first.dmp.centers
-        self.width = float(first.dmp.width)
-        self.amplitude = float(p.amplitude)
-        self.alpha_z, self.beta_z = float(p.alpha_z), float(p.beta_z)
-        lp = first.parameters.learning
-        self.forgetting_factor = float(lp.forgetting_factor)
-        self.p_min, self.p_max = float(lp.min_covariance), float(lp.max_covariance)
-        S, k, m, N = len(loops), first.robot.n_joints, first.robot.task_dim, p.n_kernels
-        self.size, self.n_joints, self.task_dim, self.n_kernels = S, k, m, N
-        z = np.zeros
-        self.weights, self.goal = z((S, k, N)), z((S, k))
-        self.y, self.z, self.y_dot, self.forcing = z((S, k)), z((S, k)), z((S, k)), z((S, k))
-        self.psi, self.covariance = z((S, N)), np.ones((S, N))
-        self.phase, self.omega, self.tick_phase, self.gate = z(S), z(S), z(S), z(S)
-        self.x, self.x_dot, self.c_y, self.origin, self.direction = (
-            z((S, m)),
-            z((S, m)),
-            z((S, m)),
-            z((S, m)),
-            z((S, m)),
-        )
-        self.jacobian, self.c_q = z((S, m, k)), z((S, k))
-        self.field_parameters = z((S, len(FIELD_PARAMETERS)))
-        self.ticking, self.gesture = np.zeros(S, dtype=bool), np.zeros(S, dtype=bool)
-        self.learn, self.learned = np.zeros(S, dtype=bool), np.zeros(S, dtype=bool)
+        self.parameters = BatchParameters.of(loops[0], len(loops))
+        p = self.parameters
+        self.dmp = PeriodicDMPRows.zeros(p.size, p.n_joints, p.n_kernels)
+        self.covariance = np.ones((p.size, p.n_kernels))
+        self.field = GestureFieldRows.zeros(p.size, p.task_dim, p.n_joints)
+        self.flags = TickFlags.zeros(p.size)
         self.per_kernel = np.array([loop.learner.name == "per_kernel" for loop in loops])
         for s, loop in enumerate(loops):
             self._adopt(s, loop)
 
     def _adopt(self, s: int, loop) -> None:
         """Copy loop ``s``'s state into row s and point its arrays at that row."""
-        dmp, st = loop.dmp, loop.state
-        for name in ("weights", "goal", "y", "z", "y_dot", "psi", "forcing"):
-            row = getattr(self, name)[s]
+        dmp, st, rows, field = loop.dmp, loop.state, self.dmp, self.field
+        for name in DMP_ARRAYS:
+            row = getattr(rows, name)[s]
             row[...] = getattr(dmp, name)
             setattr(dmp, name, row)
         if loop.learner.name == "per_kernel":
             self.covariance[s] = loop.learner.covariance
             loop.learner.covariance = self.covariance[s]
-        self.x[s], self.c_y[s], self.c_q[s] = st.x, st.coupling, st.coupling_joints
-        st.q, st.qd, st.x, st.coupling, st.coupling_joints = dmp.y, dmp.y_dot, self.x[s], self.c_y[s], self.c_q[s]
-        self.phase[s], self.omega[s] = loop.phase_source.phase, loop.phase_source.omega
+        field.x[s], field.c_y[s], field.c_q[s] = st.x, st.coupling, st.coupling_joints
+        st.q, st.qd, st.x, st.coupling, st.coupling_joints = dmp.y, dmp.y_dot, field.x[s], field.c_y[s], field.c_q[s]
+        rows.phase[s], rows.omega[s] = loop.phase_source.phase, loop.phase_source.omega
         c, mp = loop.parameters.coupling, loop.parameters.mapping
-        self.field_parameters[s] = (c.gamma, c.eta, c.r_m, c.beta, mp.singular_value_threshold, mp.max_damping)
+        field.parameters[s] = (c.gamma, c.eta, c.r_m, c.beta, mp.singular_value_threshold, mp.max_damping)
 
     def release(self) -> None:
         """Give every loop its own arrays back (copies of its rows): the batch is dropped."""
         for s, loop in enumerate(self.loops):
             self.sync_phase(s)
             dmp, st = loop.dmp, loop.state
-            for name in ("weights", "goal", "y", "z", "y_dot", "psi", "forcing"):
+            for name in DMP_ARRAYS:
                 setattr(dmp, name, getattr(dmp, name).copy())
             if loop.learner.name == "per_kernel":
                 loop.learner.covariance = loop.learner.covariance.copy()
@@ -256,90 +239,115 @@ class LoopBatch:
 
     def sync_phase(self, s: int) -> None:
         """Write row s's phase back to its loop's phase source (what ``state()`` reports)."""
-        self.loops[s].phase_source.phase = float(self.phase[s])
+        self.loops[s].phase_source.phase = float(self.dmp.phase[s])
 
     def sync_phases(self) -> None:
         """:meth:`sync_phase` of every row (rows that did not tick keep their phase)."""
-        for loop, phase in zip(self.loops, self.phase.tolist()):
+        for loop, phase in zip(self.loops, self.dmp.phase.tolist()):
             loop.phase_source.phase = phase
 
     def set_phase(self, s: int, phase: float) -> None:
-        self.phase[s] = phase
+        self.dmp.phase[s] = phase
         self.loops[s].phase_source.phase = float(phase)
 
     def arm(self, s: int) -> None:
         """Ready row ``s`` for this tick as ``CoachingLoop.tick`` would: a blend step, the
         gesture's o and d, and whether it learns (coaching, and no blend running)."""
-        loop = self.loops[s]
+        loop, flags = self.loops[s], self.flags
         if loop.blending:
             loop._blend_step()
-        self.ticking[s] = True
+        flags.ticking[s] = True
         g = loop.gesture
-        self.gesture[s] = g is not None
+        flags.gesture[s] = g is not None
         if g is not None:
-            self.origin[s] = g.origin
-            self.direction[s] = g.direction
-        self.learn[s] = loop.coaching and not loop.blending
+            field = self.field
+            field.origin[s] = g.origin
+            field.direction[s] = g.direction
+        flags.learn[s] = loop.coaching and not loop.blending
 
     def step(self) -> None:
-        """One control period of every loop whose ``ticking`` flag is set (steps 1-3 above).
+        """One control period of every loop whose ``flags.ticking`` is set (steps 1-3 above).
 
-        The caller arms the rows that tick first (:meth:`arm`); a learning loop whose learner is not the per-kernel RLS is updated here with its
-        own learner, after the batched field.
+        The caller arms the rows that tick first (:meth:`arm`); a learning loop whose learner is
+        not the per-kernel RLS is updated here with its own learner, after the batched field.
         """
+        p, dmp, field, flags = self.parameters, self.dmp, self.field, self.flags
         batch_dmp_step(
-            self.ticking,
-            self.phase,
-            self.omega,
-            self.dt,
-            self.weights,
-            self.centers,
-            self.width,
-            self.amplitude,
-            self.goal,
-            self.alpha_z,
-            self.beta_z,
-            self.y,
-            self.z,
-            self.y_dot,
-            self.psi,
-            self.forcing,
-            self.tick_phase,
+            flags.ticking,
+            dmp.phase,
+            dmp.omega,
+            p.dt,
+            dmp.weights,
+            p.centers,
+            p.width,
+            p.amplitude,
+            dmp.goal,
+            p.alpha_z,
+            p.beta_z,
+            dmp.y,
+            dmp.z,
+            dmp.y_dot,
+            dmp.psi,
+            dmp.forcing,
+            dmp.tick_phase,
         )
-        gesture = self.gesture & self.ticking
+        gesture = flags.gesture & flags.ticking
         if not gesture.any():
-            self.learned[:] = False
+            flags.learned[:] = False
             return
-        for s in np.flatnonzero(gesture):
-            x, J = self.loops[s].robot.kinematics(self.y[s])
-            self.x[s] = x
-            self.jacobian[s] = J
-        learn = self.learn & gesture
+        self._kinematics(gesture)
+        learn = flags.learn & gesture
         batch_coaching_step(
             gesture,
             learn & self.per_kernel,
-            self.jacobian,
-            self.x,
-            self.y_dot,
-            self.origin,
-            self.direction,
-            self.field_parameters,
-            self.x_dot,
-            self.c_y,
-            self.c_q,
-            self.gate,
-            self.weights,
+            field.jacobian,
+            field.x,
+            dmp.y_dot,
+            field.origin,
+            field.direction,
+            field.parameters,
+            field.x_dot,
+            field.c_y,
+            field.c_q,
+            field.gate,
+            dmp.weights,
             self.covariance,
-            self.psi,
-            self.amplitude,
-            self.forgetting_factor,
-            self.p_min,
-            self.p_max,
-            self.learned,
+            dmp.psi,
+            p.amplitude,
+            p.forgetting_factor,
+            p.p_min,
+            p.p_max,
+            flags.learned,
         )
         for s in np.flatnonzero(learn & ~self.per_kernel):
             loop = self.loops[s]
-            self.learned[s] = loop.learner.coach(self.weights[s], self.psi[s], self.c_q[s], self.amplitude)
+            flags.learned[s] = loop.learner.coach(dmp.weights[s], dmp.psi[s], field.c_q[s], p.amplitude)
+
+    def _kinematics(self, gesture: np.ndarray) -> None:
+        """Step 2: end-effector position x and Jacobian J at the new y of each row with a gesture
+        (Pinocchio, on each loop's own robot instance)."""
+        y, field = self.dmp.y, self.field
+        for s in np.flatnonzero(gesture):
+            x, jacobian = self.loops[s].robot.kinematics(y[s])
+            field.x[s] = x
+            field.jacobian[s] = jacobian
+
+
+def _check_batchable(loops: list) -> None:
+    """Raise ValueError unless ``loops`` can be one :class:`LoopBatch` (same robot dimensions
+    and DMP parameters, fixed-frequency phase sources)."""
+    if not loops:
+        raise ValueError("a batch needs at least one loop")
+    first = loops[0]
+    for loop in loops:
+        if (
+            loop.parameters.dmp != first.parameters.dmp
+            or loop.robot.n_joints != first.robot.n_joints
+            or loop.robot.task_dim != first.robot.task_dim
+        ):
+            raise ValueError("every loop of a batch must have the same robot dimensions and DMP parameters")
+        if not batchable(loop):
+            raise ValueError("only loops with a fixed-frequency phase source can be batched")
 
 
 def batchable(loop) -> bool:

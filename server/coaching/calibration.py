@@ -174,6 +174,54 @@ class Calibration:
         )
 
 
+def _point_pairs(sensor_points, robot_points) -> tuple[np.ndarray, np.ndarray]:
+    """Both point sets checked: ``(N, 3)`` each, finite, the same ``N >= MIN_POINTS``."""
+    sensor = _points(sensor_points, "sensor_points")
+    robot = _points(robot_points, "robot_points")
+    if sensor.shape[0] != robot.shape[0]:
+        raise CalibrationError(
+            f"need as many sensor points as robot points, got {sensor.shape[0]} and {robot.shape[0]}"
+        )
+    n = sensor.shape[0]
+    if n < MIN_POINTS:
+        raise CalibrationError(f"need at least {MIN_POINTS} point pairs, got {n}")
+    return sensor, robot
+
+
+def _require_spread(s_c: np.ndarray) -> None:
+    """Refuse coincident or collinear centred sensor points (the rotation about their line is undefined)."""
+    spread = np.linalg.svd(s_c, compute_uv=False)
+    if spread[0] < _MIN_SPREAD or spread[1] < _RANK_RTOL * spread[0]:
+        raise CalibrationError(
+            "sensor points are degenerate (coincident or collinear), record points spread in a plane or in space"
+        )
+
+
+def _least_squares_rotation(s_c: np.ndarray, r_c: np.ndarray) -> np.ndarray:
+    """Proper rotation minimising ``sum_i |R s_i - r_i|^2`` for centred points (Arun et al. 1987).
+
+    ``H = sum_i s_i r_i^T = U S V^T`` and ``R = V diag(1, 1, sign det(V U^T)) U^T``: the
+    correction of Kabsch (1976) and Umeyama (1991) turns the reflection the plain SVD solution
+    gives for coplanar or noisy points into the best rotation.
+    """
+    u, _, vt = np.linalg.svd(s_c.T @ r_c)
+    v = vt.T
+    correction = np.diag([1.0, 1.0, 1.0 if np.linalg.det(v @ u.T) >= 0.0 else -1.0])
+    return v @ correction @ u.T
+
+
+def _rms_residual(residuals: np.ndarray, max_rms_residual: float | None) -> float:
+    """RMS of the fit's residuals; refused above ``max_rms_residual`` (no bound if None)."""
+    rms = float(np.sqrt(np.mean(residuals**2)))
+    if max_rms_residual is not None and not rms <= max_rms_residual:
+        raise CalibrationError(
+            f"no rigid transform fits these points: the RMS residual of the best fit is {rms:.4g} m "
+            f"(largest {float(residuals.max()):.4g} m), above the bound of {max_rms_residual:g} m; "
+            "check that both point sets are in metres and that the pairs match"
+        )
+    return rms
+
+
 def fit_rigid_transform(sensor_points, robot_points, max_rms_residual: float | None = None) -> Calibration:
     """Least-squares rigid transform from sensor points to robot points (Arun/Kabsch, SVD).
 
@@ -203,43 +251,20 @@ def fit_rigid_transform(sensor_points, robot_points, max_rms_residual: float | N
         sensor points (all coincident or collinear: the rotation about the line is undefined),
         or an RMS residual above ``max_rms_residual`` (the message names it).
     """
-    sensor = _points(sensor_points, "sensor_points")
-    robot = _points(robot_points, "robot_points")
-    if sensor.shape[0] != robot.shape[0]:
-        raise CalibrationError(
-            f"need as many sensor points as robot points, got {sensor.shape[0]} and {robot.shape[0]}"
-        )
-    n = sensor.shape[0]
-    if n < MIN_POINTS:
-        raise CalibrationError(f"need at least {MIN_POINTS} point pairs, got {n}")
+    sensor, robot = _point_pairs(sensor_points, robot_points)
     s_bar = sensor.mean(axis=0)
     r_bar = robot.mean(axis=0)
     s_c = sensor - s_bar
-    r_c = robot - r_bar
-    spread = np.linalg.svd(s_c, compute_uv=False)
-    if spread[0] < _MIN_SPREAD or spread[1] < _RANK_RTOL * spread[0]:
-        raise CalibrationError(
-            "sensor points are degenerate (coincident or collinear), record points spread in a plane or in space"
-        )
-    u, _, vt = np.linalg.svd(s_c.T @ r_c)
-    v = vt.T
-    correction = np.diag([1.0, 1.0, 1.0 if np.linalg.det(v @ u.T) >= 0.0 else -1.0])
-    rotation = v @ correction @ u.T
+    _require_spread(s_c)
+    rotation = _least_squares_rotation(s_c, robot - r_bar)
     translation = r_bar - rotation @ s_bar
     residuals = np.linalg.norm(sensor @ rotation.T + translation - robot, axis=1)
-    rms = float(np.sqrt(np.mean(residuals**2)))
-    if max_rms_residual is not None and not rms <= max_rms_residual:
-        raise CalibrationError(
-            f"no rigid transform fits these points: the RMS residual of the best fit is {rms:.4g} m "
-            f"(largest {float(residuals.max()):.4g} m), above the bound of {max_rms_residual:g} m; "
-            "check that both point sets are in metres and that the pairs match"
-        )
     return Calibration(
         rotation,
         translation,
-        rms_residual=rms,
+        rms_residual=_rms_residual(residuals, max_rms_residual),
         max_residual=float(residuals.max()),
-        n_points=n,
+        n_points=sensor.shape[0],
     )
 
 

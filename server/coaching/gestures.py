@@ -232,6 +232,30 @@ def pull_gesture(hand: Hand, xi: float) -> PointGesture:
     return PointGesture(hand.wrist - xi * d, d)
 
 
+def _to_robot_frame(hand: Hand | None, calibration: Calibration) -> Hand | None:
+    """A tracked arm mapped from the sensor frame to the robot's base frame (None stays None)."""
+    if hand is None:
+        return None
+    return Hand(calibration.apply(hand.wrist), calibration.apply(hand.elbow))
+
+
+def _active_hand(left: Hand | None, right: Hand | None, ee: np.ndarray) -> HandName:
+    """The hand whose wrist is nearer to the end-effector ``ee`` (compared in its 2 or 3 dims).
+
+    The only hand if the other is missing, the right hand on an exact tie.
+    """
+    if left is None and right is None:
+        raise GestureError("skeleton has neither a left nor a right hand")
+    if left is None:
+        return "right"
+    if right is None:
+        return "left"
+    k = ee.shape[0]
+    dist_left = float(np.linalg.norm(left.wrist[:k] - ee))
+    dist_right = float(np.linalg.norm(right.wrist[:k] - ee))
+    return "left" if dist_left < dist_right else "right"
+
+
 def interpret_skeleton(
     skeleton: SkeletonGesture,
     ee_position,
@@ -272,25 +296,9 @@ def interpret_skeleton(
     if calibration is None:
         calibration = default_calibration()
     ee = _vector(ee_position, "ee_position", (2, 3))
-    k = ee.shape[0]
-
-    def to_robot(hand: Hand | None) -> Hand | None:
-        if hand is None:
-            return hand
-        return Hand(calibration.apply(hand.wrist), calibration.apply(hand.elbow))
-
-    left = to_robot(skeleton.left)
-    right = to_robot(skeleton.right)
-    if left is None and right is None:
-        raise GestureError("skeleton has neither a left nor a right hand")
-    if left is None:
-        active: HandName = "right"
-    elif right is None:
-        active = "left"
-    else:
-        dist_left = float(np.linalg.norm(left.wrist[:k] - ee))
-        dist_right = float(np.linalg.norm(right.wrist[:k] - ee))
-        active = "left" if dist_left < dist_right else "right"
+    left = _to_robot_frame(skeleton.left, calibration)
+    right = _to_robot_frame(skeleton.right, calibration)
+    active = _active_hand(left, right, ee)
     if active == "right":
         point = push_gesture(right, params.xi_push)
     else:

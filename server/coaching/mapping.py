@@ -94,8 +94,8 @@ def _damped_gram_inverse_2(J, threshold, max_damping):
 
 
 @numba.njit(cache=True, inline="always")
-def _damped_gram_inverse_3(J, threshold, max_damping):
-    """Inverse of ``J J^T + lambda^2 I`` for ``m = 3`` (6 symmetric entries) and ``sigma_min``."""
+def _gram_3(J):
+    """The 6 distinct entries ``a00, a01, a02, a11, a12, a22`` of the symmetric ``J J^T``, ``m = 3``."""
     a00 = 0.0
     a01 = 0.0
     a02 = 0.0
@@ -112,54 +112,70 @@ def _damped_gram_inverse_3(J, threshold, max_damping):
         a11 += j1 * j1
         a12 += j1 * j2
         a22 += j2 * j2
-    # Smallest eigenvalue of the symmetric 3x3 J J^T, trigonometric solution (Smith 1961).
+    return a00, a01, a02, a11, a12, a22
+
+
+@numba.njit(cache=True, inline="always")
+def _smallest_eigenvalue_3(a00, a01, a02, a11, a12, a22):
+    """Smallest eigenvalue of a symmetric 3x3 matrix: ``sigma_min^2`` for ``J J^T`` (eq. 17).
+
+    The trigonometric solution of the characteristic cubic (Smith 1961): with ``q`` the mean of
+    the eigenvalues and ``B = (A - q I) / p``, the eigenvalues are
+    ``q + 2 p cos(acos(det(B) / 2) / 3 + 2 pi i / 3)``; ``i = 1`` is the smallest.
+    """
     q = (a00 + a11 + a22) / 3.0
     p1 = a01 * a01 + a02 * a02 + a12 * a12
     d0 = a00 - q
     d1 = a11 - q
     d2 = a22 - q
     p2 = d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * p1
-    if p2 > 0.0:
-        p = math.sqrt(p2 / 6.0)
-        ip = 1.0 / p
-        c0 = d0 * ip
-        c1 = d1 * ip
-        c2 = d2 * ip
-        e01 = a01 * ip
-        e02 = a02 * ip
-        e12 = a12 * ip
-        half_det = 0.5 * (c0 * (c1 * c2 - e12 * e12) - e01 * (e01 * c2 - e12 * e02) + e02 * (e01 * e12 - c1 * e02))
-        if half_det > 1.0:
-            half_det = 1.0
-        elif half_det < -1.0:
-            half_det = -1.0
-        lmin = q + 2.0 * p * math.cos(math.acos(half_det) / 3.0 + _TWO_PI_OVER_3)
-    else:  # a multiple of the identity
-        lmin = q
+    if not p2 > 0.0:  # a multiple of the identity
+        return q
+    p = math.sqrt(p2 / 6.0)
+    ip = 1.0 / p
+    c0 = d0 * ip
+    c1 = d1 * ip
+    c2 = d2 * ip
+    e01 = a01 * ip
+    e02 = a02 * ip
+    e12 = a12 * ip
+    half_det = 0.5 * (c0 * (c1 * c2 - e12 * e12) - e01 * (e01 * c2 - e12 * e02) + e02 * (e01 * e12 - c1 * e02))
+    if half_det > 1.0:
+        half_det = 1.0
+    elif half_det < -1.0:
+        half_det = -1.0
+    return q + 2.0 * p * math.cos(math.acos(half_det) / 3.0 + _TWO_PI_OVER_3)
+
+
+@numba.njit(cache=True, inline="always")
+def _symmetric_inverse_3(b00, b01, b02, b11, b12, b22):
+    """Inverse of a symmetric 3x3 matrix by its adjugate, its 6 distinct entries.
+
+    Zeros if the determinant is not positive: ``J J^T + lambda^2 I`` exactly singular and
+    undamped, where no direction is defined.
+    """
+    c00 = b11 * b22 - b12 * b12
+    c01 = b02 * b12 - b01 * b22
+    c02 = b01 * b12 - b02 * b11
+    det = b00 * c00 + b01 * c01 + b02 * c02
+    if not det > 0.0:
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    inv_det = 1.0 / det
+    c11 = b00 * b22 - b02 * b02
+    c12 = b01 * b02 - b00 * b12
+    c22 = b00 * b11 - b01 * b01
+    return c00 * inv_det, c01 * inv_det, c02 * inv_det, c11 * inv_det, c12 * inv_det, c22 * inv_det
+
+
+@numba.njit(cache=True, inline="always")
+def _damped_gram_inverse_3(J, threshold, max_damping):
+    """Inverse of ``J J^T + lambda^2 I`` for ``m = 3`` (6 symmetric entries) and ``sigma_min``."""
+    a00, a01, a02, a11, a12, a22 = _gram_3(J)
+    lmin = _smallest_eigenvalue_3(a00, a01, a02, a11, a12, a22)
     sigma_min = math.sqrt(lmin) if lmin > 0.0 else 0.0
     lam2 = damping_factor(sigma_min, threshold, max_damping)
-    b00 = a00 + lam2
-    b11 = a11 + lam2
-    b22 = a22 + lam2
-    c00 = b11 * b22 - a12 * a12
-    c01 = a02 * a12 - a01 * b22
-    c02 = a01 * a12 - a02 * b11
-    det = b00 * c00 + a01 * c01 + a02 * c02
-    if not det > 0.0:  # exactly singular and undamped
-        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, sigma_min
-    inv_det = 1.0 / det
-    c11 = b00 * b22 - a02 * a02
-    c12 = a01 * a02 - b00 * a12
-    c22 = b00 * b11 - a01 * a01
-    return (
-        c00 * inv_det,
-        c01 * inv_det,
-        c02 * inv_det,
-        c11 * inv_det,
-        c12 * inv_det,
-        c22 * inv_det,
-        sigma_min,
-    )
+    i00, i01, i02, i11, i12, i22 = _symmetric_inverse_3(a00 + lam2, a01, a02, a11 + lam2, a12, a22 + lam2)
+    return i00, i01, i02, i11, i12, i22, sigma_min
 
 
 @numba.njit(cache=True)

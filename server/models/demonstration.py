@@ -169,35 +169,11 @@ def demonstration_from_samples(
     where = f"{source}: " if source else ""
     t, q = _checked_arrays(time, positions, where)
     labels = _labels(joint_names, q.shape[1], where)
-    steps = np.diff(t)
-    bad = np.flatnonzero(steps <= 0)
-    if bad.size:
-        raise DemonstrationError(
-            f"{where}time not strictly increasing at sample {bad[0] + 1} "
-            f"({float(t[bad[0]]):.6g} s then {float(t[bad[0] + 1]):.6g} s)"
-        )
-    median = float(np.median(steps))
-    gap = int(np.argmax(steps))
-    if steps[gap] > MAX_GAP * median:
-        raise DemonstrationError(
-            f"{where}gap of {steps[gap]:.4g} s at t = {t[gap] - t[0]:.4g} s (sample {gap + 1}), "
-            f"the recording's step is {median:.4g} s: record without interruption"
-        )
+    median = _recorded_step(t, where)
     _require_motion(q, _active_indices(active, q.shape[1], where), labels, where)
     t, q = _uniform(t, q)
     if frequency_hz is not None:
-        if (
-            isinstance(frequency_hz, bool)
-            or not isinstance(frequency_hz, numbers.Real)
-            or not (math.isfinite(frequency_hz) and frequency_hz > 0)
-        ):
-            raise DemonstrationError(f"frequency must be a positive number of Hz, got {frequency_hz!r}")
-        periods = (t[-1] - t[0] + median) * frequency_hz
-        if periods < MIN_PERIODS:
-            raise DemonstrationError(
-                f"{where}{periods:.2f} periods of {frequency_hz:g} Hz; record at least {MIN_PERIODS:g} "
-                f"({MIN_PERIODS / frequency_hz:.3g} s; 3 or more is better)"
-            )
+        _require_periods(frequency_hz, t[-1] - t[0] + median, where)
     return Demonstration(t - t[0], q, None if frequency_hz is None else float(frequency_hz), False, name)
 
 
@@ -231,6 +207,26 @@ def _labels(joint_names, n: int, where: str) -> list[str]:
     if len(names) != n:
         raise DemonstrationError(f"{where}{n} joint columns but {len(names)} joint names")
     return [f"joint {j + 1} ({x})" for j, x in enumerate(names)]
+
+
+def _recorded_step(t: np.ndarray, where: str) -> float:
+    """The recording's step, the median of its time steps; refuse time that is not strictly
+    increasing, and a gap (a step longer than :data:`MAX_GAP` median steps)."""
+    steps = np.diff(t)
+    bad = np.flatnonzero(steps <= 0)
+    if bad.size:
+        raise DemonstrationError(
+            f"{where}time not strictly increasing at sample {bad[0] + 1} "
+            f"({float(t[bad[0]]):.6g} s then {float(t[bad[0] + 1]):.6g} s)"
+        )
+    median = float(np.median(steps))
+    gap = int(np.argmax(steps))
+    if steps[gap] > MAX_GAP * median:
+        raise DemonstrationError(
+            f"{where}gap of {steps[gap]:.4g} s at t = {t[gap] - t[0]:.4g} s (sample {gap + 1}), "
+            f"the recording's step is {median:.4g} s: record without interruption"
+        )
+    return median
 
 
 def _active_indices(active, n: int, where: str) -> np.ndarray:
@@ -271,3 +267,20 @@ def _uniform(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     grid = t[0] + dt * np.arange(n)
     resampled = np.column_stack([np.interp(grid, t, q[:, j]) for j in range(q.shape[1])])
     return grid, resampled
+
+
+def _require_periods(frequency_hz, duration: float, where: str) -> None:
+    """Refuse a frequency that is not a positive number of Hz, and a recording of ``duration``
+    seconds that spans fewer than :data:`MIN_PERIODS` of its periods."""
+    if (
+        isinstance(frequency_hz, bool)
+        or not isinstance(frequency_hz, numbers.Real)
+        or not (math.isfinite(frequency_hz) and frequency_hz > 0)
+    ):
+        raise DemonstrationError(f"frequency must be a positive number of Hz, got {frequency_hz!r}")
+    periods = duration * frequency_hz
+    if periods < MIN_PERIODS:
+        raise DemonstrationError(
+            f"{where}{periods:.2f} periods of {frequency_hz:g} Hz; record at least {MIN_PERIODS:g} "
+            f"({MIN_PERIODS / frequency_hz:.3g} s; 3 or more is better)"
+        )

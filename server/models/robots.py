@@ -411,6 +411,18 @@ def load_robot(name: str, *, urdf: str | None = None, ee_frame: str | None = Non
     RobotError
         Unknown robot name, missing or unparsable URDF file, unknown frame.
     """
+    _check_loadable_name(name)
+    if urdf is None and name.startswith(_URDF_PREFIX):
+        urdf, ee_frame = _urdf_in_name(name, ee_frame)
+    elif urdf is None:
+        return _built_in_robot(name, ee_frame)
+    elif name.partition("#")[0] in ROBOT_NAMES:
+        raise RobotError(f"robot {name!r} is built in; give another name with urdf=")
+    return _urdf_robot(urdf, ee_frame)
+
+
+def _check_loadable_name(name) -> None:
+    """Refuse a name that is not a string, and the name of a narrowed robot."""
     if not isinstance(name, str):
         raise RobotError(f"robot name must be a string, got {type(name).__name__}")
     if name.endswith("]") and "[" in name:
@@ -418,29 +430,37 @@ def load_robot(name: str, *, urdf: str | None = None, ee_frame: str | None = Non
             f"robot {name!r} is narrowed to some of its joints (Robot.with_active_joints): "
             "load the robot it was narrowed from and name its active joints again"
         )
-    if urdf is None and name.startswith(_URDF_PREFIX):
-        urdf = name[len(_URDF_PREFIX) :]
-        if "#" in urdf:
-            urdf, frame_in_name = urdf.rsplit("#", 1)
-            ee_frame = ee_frame or frame_in_name or None
-        if not urdf:
-            raise RobotError(f"robot name {name!r} has no URDF path (expected urdf:<path>#<frame>)")
-    elif urdf is None:
-        base, _, frame_in_name = name.partition("#")
-        if base not in ROBOT_NAMES:
-            raise RobotError(f"unknown robot {name!r}; known: {', '.join(ROBOT_NAMES)}, or urdf:<path>#<frame>")
-        ee_frame = ee_frame or frame_in_name or None
-        if base == "planar3":
-            return _make(base, planar3_model(), ee_frame, PLANAR_EE, 2)
-        model, geometry = talos_left_arm_model()
-        default = next((f for f in TALOS_EE_CANDIDATES if model.existFrame(f)), None)
-        if default is None:
-            frames = ", ".join(TALOS_EE_CANDIDATES)
-            raise RobotError(f"Talos model has none of the frames {frames}")
-        return _make(base, (model, geometry), ee_frame, default, 3)
-    elif name.partition("#")[0] in ROBOT_NAMES:
-        raise RobotError(f"robot {name!r} is built in; give another name with urdf=")
 
+
+def _urdf_in_name(name: str, ee_frame: str | None) -> tuple[str, str | None]:
+    """The URDF path and the end-effector frame of ``urdf:<path>#<frame>`` (``ee_frame`` first)."""
+    urdf = name[len(_URDF_PREFIX) :]
+    if "#" in urdf:
+        urdf, frame_in_name = urdf.rsplit("#", 1)
+        ee_frame = ee_frame or frame_in_name or None
+    if not urdf:
+        raise RobotError(f"robot name {name!r} has no URDF path (expected urdf:<path>#<frame>)")
+    return urdf, ee_frame
+
+
+def _built_in_robot(name: str, ee_frame: str | None) -> Robot:
+    """A built-in robot by ``name`` (``<base>`` or ``<base>#<frame>``; ``ee_frame`` first)."""
+    base, _, frame_in_name = name.partition("#")
+    if base not in ROBOT_NAMES:
+        raise RobotError(f"unknown robot {name!r}; known: {', '.join(ROBOT_NAMES)}, or urdf:<path>#<frame>")
+    ee_frame = ee_frame or frame_in_name or None
+    if base == "planar3":
+        return _make(base, planar3_model(), ee_frame, PLANAR_EE, 2)
+    model, geometry = talos_left_arm_model()
+    default = next((f for f in TALOS_EE_CANDIDATES if model.existFrame(f)), None)
+    if default is None:
+        frames = ", ".join(TALOS_EE_CANDIDATES)
+        raise RobotError(f"Talos model has none of the frames {frames}")
+    return _make(base, (model, geometry), ee_frame, default, 3)
+
+
+def _urdf_robot(urdf: str, ee_frame: str | None) -> Robot:
+    """The robot of a URDF file, all its joints; end-effector ``ee_frame`` or the last body frame."""
     path = os.path.abspath(os.path.expanduser(urdf))
     if not os.path.isfile(path):
         raise RobotError(f"URDF file not found: {path}")

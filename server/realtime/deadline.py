@@ -13,8 +13,8 @@ tick on time. Latenesses go into a fixed histogram (geometric bins, 40 per decad
 so the p99 costs one ``bisect`` per tick and its reading is the upper edge of its bin (at most
 6 % above the true value, and never above the largest lateness).
 
-An exception raised by ``step`` is counted (``tick_errors``) and logged at a limited rate; it
-never ends the loop.
+An exception raised by ``step`` is counted (``tick_errors``) and logged at a limited rate
+(:class:`TickErrors`); it never ends the loop.
 
 The clock and the wait are injected so that tests drive the loop with a fake clock::
 
@@ -78,6 +78,46 @@ def histogram_quantile(counts, edges, q: float) -> float:
     return math.inf  # pragma: no cover - unreachable: the counts sum to total
 
 
+class TickErrors:
+    """The exceptions a loop's step raised: counted, logged at most once per ``period_s``.
+
+    The first one is logged with its traceback; a later report says how many were not logged
+    since the one before.
+
+    Parameters
+    ----------
+    name : str
+        The loop's name, in every log line.
+    period_s : float, optional
+        At most one log line per this many seconds (default ``ERROR_LOG_PERIOD_S``).
+    """
+
+    def __init__(self, name: str, period_s: float = ERROR_LOG_PERIOD_S):
+        self.name = name
+        self.period_s = period_s
+        self.count = 0
+        self._logged_at = -math.inf
+        self._unlogged = 0
+
+    def failed(self, exc: Exception, now: float) -> None:
+        """Count ``exc``, raised by the step at ``now`` (the loop's clock); log it at the limited rate."""
+        self.count += 1
+        if now - self._logged_at >= self.period_s:
+            more = f" (+{self._unlogged} more since the last report)" if self._unlogged else ""
+            log.error(
+                "%s: tick failed: %s: %s%s",
+                self.name,
+                type(exc).__name__,
+                exc,
+                more,
+                exc_info=self._unlogged == 0 and self.count == 1,
+            )
+            self._logged_at = now
+            self._unlogged = 0
+        else:
+            self._unlogged += 1
+
+
 class DeadlineLoop:
     """Call ``step(k, deadline)`` every ``period`` seconds on absolute deadlines.
 
@@ -123,7 +163,7 @@ class DeadlineLoop:
         self.ticks = 0
         self.late = 0
         self.skipped = 0
-        self.tick_errors = 0
+        self.errors = TickErrors(name)
         self.late_started = 0  # ticks whose step began more than half a period after its deadline
         self.overran = 0  # ticks whose step took longer than a period
         self.max_lateness = 0.0
@@ -132,8 +172,6 @@ class DeadlineLoop:
         self._hist = [0] * (len(LATENESS_EDGES_S) + 2)
         self._started: float | None = None
         self._last: float | None = None
-        self._error_log_at = -math.inf
-        self._errors_unlogged = 0
         self.running = False
 
     # -- bookkeeping -------------------------------------------------------------------------
@@ -145,23 +183,6 @@ class DeadlineLoop:
         if lateness > self.max_lateness:
             self.max_lateness = lateness
         self._hist[1 + bisect.bisect_left(LATENESS_EDGES_S, lateness)] += n
-
-    def _step_failed(self, exc: Exception, now: float) -> None:
-        self.tick_errors += 1
-        if now - self._error_log_at >= ERROR_LOG_PERIOD_S:
-            more = f" (+{self._errors_unlogged} more since the last report)" if self._errors_unlogged else ""
-            log.error(
-                "%s: tick failed: %s: %s%s",
-                self.name,
-                type(exc).__name__,
-                exc,
-                more,
-                exc_info=self._errors_unlogged == 0 and self.tick_errors == 1,
-            )
-            self._error_log_at = now
-            self._errors_unlogged = 0
-        else:
-            self._errors_unlogged += 1
 
     # -- the loop ----------------------------------------------------------------------------
     def run(self, stop: threading.Event | None = None, duration: float | None = None) -> None:
@@ -195,7 +216,7 @@ class DeadlineLoop:
                 try:
                     step(k, deadline)
                 except Exception as exc:  # a bad tick must not end the loop
-                    self._step_failed(exc, now)
+                    self.errors.failed(exc, now)
                 done = clock()
                 busy = done - now
                 self.busy += busy
@@ -245,7 +266,7 @@ class DeadlineLoop:
             "ticks": ticks,
             "late": self.late,
             "skipped": skipped,
-            "tick_errors": self.tick_errors,
+            "tick_errors": self.errors.count,
             "late_share": self.late / max(ticks + skipped, 1),
             "late_started": self.late_started,
             "overran": self.overran,

@@ -31,7 +31,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from server.coaching.batch import LoopBatch
-from server.coaching.limiter import JointLimits, LimiterState, bound_weights_batch
+from server.coaching.limiter import JointLimits, LimiterState
+from server.coaching.weight_bound import bound_weights_batch
 from server.realtime import DeadlineLoop, set_realtime_priority
 from server.service.runtime import IDLE, RESET, TICK, SessionRuntime
 
@@ -60,7 +61,7 @@ class ModelGroup:
 
     The limiter's state (:class:`~server.coaching.limiter.LimiterState`) has one row per
     session, like the batch; ``weight_hits`` counts the weights clipped by the bound
-    (:func:`~server.coaching.limiter.bound_weights`), per session and joint.
+    (:func:`~server.coaching.weight_bound.bound_weights`), per session and joint.
     """
 
     key: tuple
@@ -86,7 +87,7 @@ class ModelGroup:
             return
         self.batch = LoopBatch([rt.loop for rt in self.runtimes])
         self.limits = self.runtimes[0].limits  # one robot model: the same limits for every session
-        S, k = len(self.runtimes), self.batch.n_joints
+        S, k = len(self.runtimes), self.batch.parameters.n_joints
         self.limiter = LimiterState.zeros(S, k)
         self.weight_hits = np.zeros((S, k), dtype=np.int64)
         self.weight_lo = np.array([rt.weight_bounds[0] for rt in self.runtimes])
@@ -104,9 +105,9 @@ class ModelGroup:
         """Bound every session's weights, then limit the DMP positions into the commands.
 
         Idle sessions hold their last command (their target is their limiter position)."""
-        batch, state = self.batch, self.limiter
-        bound_weights_batch(batch.weights, self.weight_lo, self.weight_hi, self.weight_hits)
-        target = batch.y
+        dmp, state = self.batch.dmp, self.limiter
+        bound_weights_batch(dmp.weights, self.weight_lo, self.weight_hi, self.weight_hits)
+        target = dmp.y
         if idle.any():
             target = target.copy()
             target[idle] = state.q[idle]
@@ -281,42 +282,66 @@ class Scheduler:
             self.stage_max_s[stage] = seconds
 
     def _tick_group(self, group: ModelGroup, now: float) -> list:
-        batch, limiter, modes = group.batch, group.limiter, group.modes
-        batch.ticking[:] = False
-        batch.gesture[:] = False
-        batch.learn[:] = False
-        runtimes = group.runtimes
-        resets = []
-        mode_list = []  # Python ints: a numpy scalar per session costs more than its compare
+        """Steps 2-4 of the module docstring for the sessions of one robot model: returns
+        ``(runtime, command, telemetry)`` of every session whose tick did not fail."""
+        group.batch.flags.clear()
         t0 = perf_counter()
-        for s, rt in enumerate(runtimes):
+        modes, resets = self._prepare_sessions(group, now)
+        t1 = perf_counter()
+        group.batch.step()
+        t2 = perf_counter()
+        group.limit(group.modes != TICK)  # idle and reset rows hold; reset rows are then set below
+        for s, q, qd in resets:  # the first command is the robot's measured state (clamped)
+            group.limiter.reset(s, group.limits, q, qd)
+        t3 = perf_counter()
+        out = self._finish_sessions(group, now, modes)
+        t4 = perf_counter()
+        account = self._account
+        account("prepare", t1 - t0)
+        account("engine", t2 - t1)
+        account("limit", t3 - t2)
+        account("finish", t4 - t3)
+        return out
+
+    def _prepare_sessions(self, group: ModelGroup, now: float) -> tuple[list, list]:
+        """:meth:`SessionRuntime.prepare` of every session of ``group`` (which arms its batch row).
+
+        Returns each session's mode (IDLE, RESET or TICK, also put in ``group.modes``) and the
+        resets ``(s, q, qd)``: the robot states the limiter restarts at."""
+        batch = group.batch
+        ticking = batch.flags.ticking
+        resets = []
+        modes = []  # Python ints: a numpy scalar per session costs more than its compare
+        for s, rt in enumerate(group.runtimes):
             try:
                 mode, q, qd = rt.prepare(now, batch, s)
             except Exception as exc:
                 mode = IDLE
-                batch.ticking[s] = False
+                ticking[s] = False
                 _count_error(rt, exc)
-            mode_list.append(mode)
+            modes.append(mode)
             if mode == RESET:
                 resets.append((s, q, qd))
-        modes[:] = mode_list
-        t1 = perf_counter()
-        batch.step()
-        t2 = perf_counter()
-        group.limit(modes != TICK)  # idle and reset rows hold; reset rows are then set below
-        for s, q, qd in resets:  # the first command is the robot's measured state (clamped)
-            limiter.reset(s, group.limits, q, qd)
-        t3 = perf_counter()
+        group.modes[:] = modes
+        return modes, resets
+
+    def _finish_sessions(self, group: ModelGroup, now: float, modes: list) -> list:
+        """:meth:`SessionRuntime.finish` of every session of ``group``: its limited command and
+        what its engine row did this tick. Returns ``(runtime, command, telemetry)`` of each
+        session whose finish did not fail."""
+        batch, limiter = group.batch, group.limiter
+        dmp, field, flags = batch.dmp, batch.field, batch.flags
         finite = (np.isfinite(limiter.q).all(axis=1) & np.isfinite(limiter.qd).all(axis=1)).tolist()
         # the per-session half reads plain lists, taken from the batch's arrays once per tick
         # (indexing numpy arrays one scalar at a time costs more than the engine)
         q_rows, qd_rows = limiter.q.tolist(), limiter.qd.tolist()
-        phases, omegas, gates = batch.tick_phase.tolist(), batch.omega.tolist(), batch.gate.tolist()
-        gestures, learned = batch.gesture.tolist(), batch.learned.tolist()
+        phases, omegas, gates = dmp.tick_phase.tolist(), dmp.omega.tolist(), field.gate.tolist()
+        gestures, learned = flags.gesture.tolist(), flags.learned.tolist()
+        x_rows = field.x
         batch.sync_phases()
         out = []
-        for s, rt in enumerate(runtimes):
-            mode = mode_list[s]
+        for s, rt in enumerate(group.runtimes):
+            mode = modes[s]
             try:
                 q = qd = None
                 ticked = mode == TICK
@@ -330,18 +355,12 @@ class Scheduler:
                         q, qd = q_rows[s], qd_rows[s]
                     else:  # cannot happen (the limiter holds on non-finite input): never published
                         rt.counters["nonfinite_commands"] += 1
-                x_task = batch.x[s] if ticked and gestures[s] else None
+                x_task = x_rows[s] if ticked and gestures[s] else None
                 command, telemetry = rt.finish(now, q, qd, ticked and learned[s], ticked, x_task)
             except Exception as exc:
                 _count_error(rt, exc)
                 continue
             out.append((rt, command, telemetry))
-        t4 = perf_counter()
-        account = self._account
-        account("prepare", t1 - t0)
-        account("engine", t2 - t1)
-        account("limit", t3 - t2)
-        account("finish", t4 - t3)
         return out
 
     # ------------------------------------------------------------------ reading

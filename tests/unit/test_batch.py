@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ import pytest
 from server.models.demos import default_demonstration
 from server.models.robots import load_robot
 from server.coaching.batch import LoopBatch, batchable
+from server.coaching.batch_state import DMP_ARRAYS
 from server.coaching.gestures import PointGesture
 from server.coaching.phase import AdaptiveFrequencyOscillator
 from server.coaching.parameters import EngineParameters, LearningParameters
@@ -29,7 +31,7 @@ def _clone(loop, robot_name):
 
 def _prepare(batch: LoopBatch) -> None:
     """What the service's scheduler does before ``batch.step()``: every row ticks."""
-    for s in range(batch.size):
+    for s in range(batch.parameters.size):
         batch.arm(s)
 
 
@@ -57,10 +59,10 @@ def test_batched_ticks_equal_loop_ticks_bit_for_bit(planar_loop):
         assert np.array_equal(ref.dmp.y_dot, got.dmp.y_dot), s
         assert np.array_equal(ref.weights, got.weights), s
         assert np.array_equal(ref.learner.covariance, got.learner.covariance), s
-        assert ref.phase_source.phase == pytest.approx(batch.phase[s], abs=0.0)
+        assert ref.phase_source.phase == pytest.approx(batch.dmp.phase[s], abs=0.0)
         if gestures[s] is not None:
-            assert np.array_equal(ref.state.coupling, batch.c_y[s]), s
-            assert ref.state.gate == batch.gate[s], s
+            assert np.array_equal(ref.state.coupling, batch.field.c_y[s]), s
+            assert ref.state.gate == batch.field.gate[s], s
     # coaching changed the learning loop only
     assert not np.array_equal(batched[0].weights, planar_loop.weights)
     assert np.array_equal(batched[2].weights, planar_loop.weights)
@@ -88,12 +90,33 @@ def test_loops_keep_their_api_inside_a_batch_and_after_release(planar_loop):
     batch = LoopBatch(loops)
     new = loops[1].weights * 0.5
     loops[1].weights = new  # in place: the batch row changes
-    assert np.array_equal(batch.weights[1], new)
+    assert np.array_equal(batch.dmp.weights[1], new)
     loops[0].reset_state(np.zeros(3))
-    assert np.array_equal(batch.y[0], np.zeros(3))
+    assert np.array_equal(batch.dmp.y[0], np.zeros(3))
     batch.release()
-    batch.weights[1][:] = 0.0
+    batch.dmp.weights[1][:] = 0.0
     assert np.array_equal(loops[1].weights, new)  # its own array again
+
+
+def _arrays(rows) -> dict:
+    return {f.name: getattr(rows, f.name) for f in dataclasses.fields(rows)}
+
+
+def test_the_kernels_get_contiguous_float64_rows_the_loops_view(planar_loop):
+    loops = [_clone(planar_loop, "planar3") for _ in range(2)]
+    batch = LoopBatch(loops)
+    for rows in (batch.dmp, batch.field):
+        for name, array in _arrays(rows).items():
+            assert array.dtype == np.float64 and array.flags.c_contiguous, name
+    for name, array in _arrays(batch.flags).items():
+        assert array.dtype == np.bool_ and array.shape == (2,), name
+    for s, loop in enumerate(loops):
+        for name in DMP_ARRAYS:
+            assert np.shares_memory(getattr(loop.dmp, name), getattr(batch.dmp, name)[s]), name
+        assert np.shares_memory(loop.learner.covariance, batch.covariance[s])
+        assert np.shares_memory(loop.state.coupling, batch.field.c_y[s])
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        batch.parameters.dt = 0.001
 
 
 def test_a_batch_refuses_what_it_cannot_step(planar_loop):

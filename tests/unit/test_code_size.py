@@ -1,9 +1,8 @@
 """docs/architecture.md's size rules for server/ and robot_sim/: no stateful class with more than
 20 instance attributes, no function over 60 lines, no file over 500 lines.
 
-What does not meet them yet is listed in ``KNOWN`` with its size today. An entry may shrink,
-never grow, and nothing joins the list: a new offender fails here by name. An entry that meets
-its rule must be removed (the test says so), so the list only gets shorter.
+Every module meets them (issue #17 brought 36 functions, 8 classes and 10 files down to them);
+an offender fails here by name, with its size and the rule's limit.
 """
 
 from __future__ import annotations
@@ -17,24 +16,6 @@ MAX_ATTRIBUTES, MAX_FUNCTION_LINES, MAX_FILE_LINES = 20, 60, 500
 #: Base classes whose instances are data, not state: their fields are a payload's or the
 #: settings', counted by the schema, not here.
 DATA_BASES = {"BaseModel", "BaseSettings"}
-
-#: ``path::name`` (or ``path`` for a file) -> its size today (issue #17 brought 36 functions,
-#: 8 classes and 10 files to these).
-KNOWN: dict[str, int] = {
-    "server/api/main.py::create_app": 107,
-    "server/api/metrics.py::collect": 65,
-    "server/api/routers/websocket.py::session_socket": 94,
-    "server/coaching/batch.py::LoopBatch": 39,
-    "server/coaching/batch.py::batch_coaching_step": 64,
-    "server/coaching/calibration.py::fit_rigid_transform": 67,
-    "server/coaching/gestures.py::interpret_skeleton": 64,
-    "server/coaching/mapping.py::_damped_gram_inverse_3": 66,
-    "server/models/demonstration.py::demonstration_from_samples": 82,
-    "server/models/robots.py::load_robot": 67,
-    "server/realtime/deadline.py::DeadlineLoop": 21,
-    "server/service/scheduler.py::_tick_group": 63,
-    "server/coaching/limiter.py": 670,
-}
 
 
 def instance_attributes(cls: ast.ClassDef) -> set[str]:
@@ -75,17 +56,9 @@ def sizes(root: Path = ROOT) -> dict[str, tuple[int, int]]:
     return over
 
 
-def test_nothing_new_breaks_a_size_rule_and_nothing_known_grows():
+def test_every_module_meets_the_size_rules():
     over = sizes()
-    new = {name: size for name, size in over.items() if name not in KNOWN}
-    assert not new, f"over the size rules of docs/architecture.md (size, limit): {new}"
-    grown = {name: (size, KNOWN[name]) for name, (size, _) in over.items() if size > KNOWN[name]}
-    assert not grown, f"grew (now, listed): {grown}"
-
-
-def test_entries_that_meet_their_rule_are_removed():
-    over = sizes()
-    assert sorted(set(KNOWN) - set(over)) == [], "these meet their rule now: remove them from KNOWN"
+    assert not over, f"over the size rules of docs/architecture.md (size, limit): {over}"
 
 
 def test_the_counts_count_what_they_name():

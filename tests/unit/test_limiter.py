@@ -19,17 +19,8 @@ from server.models.demos import default_demonstration
 from server.models.robots import load_robot
 from server.coaching.dmp import PeriodicDMP
 from server.coaching.gestures import PointGesture
-from server.coaching.limiter import (
-    LIMIT_KINDS,
-    CommandLimiter,
-    JointLimits,
-    LimiterState,
-    bound_weights,
-    bound_weights_batch,
-    residual_velocity,
-    stop_step,
-    weight_bounds,
-)
+from server.coaching.limiter import CommandLimiter, JointLimits, LimiterState
+from server.coaching.limiter_kernels import LIMIT_KINDS, residual_velocity, stop_step
 from server.coaching.parameters import (
     COUPLING_RANGES,
     GESTURE_RANGES,
@@ -43,6 +34,7 @@ from server.coaching.parameters import (
     clamp_to_range,
 )
 from server.coaching.session import CoachingLoop
+from server.coaching.weight_bound import bound_weights, bound_weights_batch, weight_bounds
 
 DT = 0.002
 PROPERTY = settings(max_examples=25, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])

@@ -144,6 +144,33 @@ def test_late_ticks_are_counted_per_session(world):
     assert [s.runtime.late_ticks for s in sessions] == [b + 1 for b in before]
 
 
+def test_a_session_whose_tick_fails_is_counted_and_the_others_still_command(world, monkeypatch):
+    clock, scheduler, sessions, subs, z = world
+    for s in sessions:
+        _publish_state(z, s, s.loop.dmp.y)
+    for s in sessions:
+        _wait_state_taken(s, clock, scheduler)
+    for _ in range(2):  # every session is commanding
+        clock.t += DT
+        scheduler.tick(0, clock.t)
+    broken, planar_twin = sessions[0], sessions[1]
+    group, row = broken.runtime.limiter_row
+    phase = group.batch.dmp.phase[row]
+
+    def fail(*args):
+        raise RuntimeError("prepare failed")
+
+    monkeypatch.setattr(broken.runtime, "prepare", fail)
+    seq = [s.runtime.commands.seq for s in sessions]
+    for _ in range(5):
+        clock.t += DT
+        scheduler.tick(0, clock.t)
+    assert broken.runtime.counters["tick_errors"] == 5
+    assert [s.runtime.commands.seq - n for s, n in zip(sessions, seq)] == [0, 5, 5]
+    assert group.batch.dmp.phase[row] == phase  # its row did not step, its twin's did
+    assert group.batch.dmp.phase[planar_twin.runtime.limiter_row[1]] != phase
+
+
 def test_no_weights_drive_a_command_out_of_the_limits(world):
     clock, scheduler, sessions, subs, z = world
     for s in sessions:

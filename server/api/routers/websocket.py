@@ -24,8 +24,8 @@ import logging
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
-from server.api.gateway import http_status
-from server.api.hub import GestureForwarder, Outbox, error_frame
+from server.api.gateway import Gateway, http_status
+from server.api.hub import ApiCounters, GestureForwarder, Outbox, error_frame
 from server.wire import keys
 from server.wire.protocol import ProtocolError, WsGestureMessage, WsHello, decode
 
@@ -83,23 +83,28 @@ async def _hello(ws: WebSocket) -> WsHello | None:
         return None
 
 
-@router.websocket("/api/sessions/{sid}/ws")
-async def session_socket(ws: WebSocket, sid: str):
-    app = ws.app
-    gw, hub, counters = app.state.gateway, app.state.hub, app.state.counters
+async def _admit(ws: WebSocket, sid: str, gw: Gateway) -> tuple[dict, str | None, str | None] | None:
+    """Accept the socket and authorise its client.
+
+    Returns
+    -------
+    tuple or None
+        ``(session, token, first_error)``: the session's state, the coach token (None for a
+        watcher) and the error frame of a wrong token (the socket is then kept as a watcher's),
+        or None when the socket was refused (and closed) or the client has gone.
+    """
     await ws.accept()
     if not keys.valid_id(sid):
         await _refuse(ws, 404, f"unknown session {sid!r}", 4404)
-        return
+        return None
     hello = await _hello(ws)
     if hello is None:
-        return
+        return None
     reply = await gw.call("session.get", {"session_id": sid})
     if not reply.ok:
         status = http_status(reply.status)
         await _refuse(ws, status, reply.error or "error", 4000 + status)
-        return
-    session = reply.result
+        return None
     token = hello.token
     first_error = None
     if token:
@@ -107,6 +112,78 @@ async def session_socket(ws: WebSocket, sid: str):
         if not auth.ok:  # a wrong token: say so, keep the socket as a watcher
             first_error = error_frame(http_status(auth.status), auth.error or "wrong coach token")
             token = None
+    return reply.result, token, first_error
+
+
+async def _send_frames(ws: WebSocket, box: Outbox) -> None:
+    """The send loop: every frame of ``box`` until it is closed."""
+    while True:
+        frame = await box.next()
+        if frame is None:
+            return
+        await ws.send_text(frame)
+
+
+async def _receive_gestures(
+    ws: WebSocket, box: Outbox, forwarder: GestureForwarder | None, counters: ApiCounters
+) -> None:
+    """The receive loop: every gesture message to ``forwarder`` (None: a watcher's, refused),
+    every refused message answered on ``box``, until the client has gone."""
+    while True:
+        try:
+            text = await _receive_text(ws)
+            if text is None:
+                return
+            msg = decode(WsGestureMessage, text)
+        except WebSocketDisconnect:
+            return
+        except ProtocolError as exc:
+            counters.gestures["ws", "refused"] += 1
+            await box.answer(error_frame(exc.status, str(exc), refused=1))
+            continue
+        if forwarder is None:
+            counters.gestures["ws", "refused"] += 1
+            await box.answer(
+                error_frame(
+                    401,
+                    "watchers cannot send gestures: open the socket with the coach token",
+                    refused=1,
+                    seq=msg.gesture.seq,
+                )
+            )
+            continue
+        forwarder.offer(msg.gesture.model_dump(mode="json"), msg.gesture.seq)
+
+
+def _cancel_loops(tasks: list[asyncio.Task]) -> None:
+    """Cancel the send and receive loops; the exception of one that ended is retrieved."""
+    for t in tasks:
+        if t.done() and not t.cancelled():
+            t.exception()  # retrieved: a send to a client that has gone is expected
+        t.cancel()
+
+
+async def _flush_gestures(forwarder: GestureForwarder | None, forwarding: asyncio.Task | None) -> None:
+    """Let the gestures received before the close still go to the service (within ``FLUSH_TIMEOUT_S``)."""
+    if forwarding is None:
+        return
+    forwarder.close()
+    try:
+        await asyncio.wait_for(forwarding, FLUSH_TIMEOUT_S)
+    except (asyncio.TimeoutError, asyncio.CancelledError, Exception):
+        forwarding.cancel()
+
+
+@router.websocket("/api/sessions/{sid}/ws")
+async def session_socket(ws: WebSocket, sid: str):
+    """One client's socket on session ``sid``: admitted, then telemetry out and gestures in
+    until either side ends; closed with the gestures it still holds forwarded."""
+    app = ws.app
+    gw, hub, counters = app.state.gateway, app.state.hub, app.state.counters
+    admitted = await _admit(ws, sid, gw)
+    if admitted is None:
+        return
+    session, token, first_error = admitted
     role = "coach" if token else "watcher"
 
     box = Outbox(role, counters)
@@ -123,58 +200,20 @@ async def session_socket(ws: WebSocket, sid: str):
     counters.sockets_open[role] += 1
     counters.sockets_opened[role] += 1
 
-    async def sender():
-        while True:
-            frame = await box.next()
-            if frame is None:
-                return
-            await ws.send_text(frame)
-
-    async def receiver():
-        while True:
-            try:
-                text = await _receive_text(ws)
-                if text is None:
-                    return
-                msg = decode(WsGestureMessage, text)
-            except WebSocketDisconnect:
-                return
-            except ProtocolError as exc:
-                counters.gestures["ws", "refused"] += 1
-                await box.answer(error_frame(exc.status, str(exc), refused=1))
-                continue
-            if forwarder is None:
-                counters.gestures["ws", "refused"] += 1
-                await box.answer(
-                    error_frame(
-                        401,
-                        "watchers cannot send gestures: open the socket with the coach token",
-                        refused=1,
-                        seq=msg.gesture.seq,
-                    )
-                )
-                continue
-            forwarder.offer(msg.gesture.model_dump(mode="json"), msg.gesture.seq)
-
-    tasks = [asyncio.create_task(sender()), asyncio.create_task(receiver())]
+    tasks = [
+        asyncio.create_task(_send_frames(ws, box)),
+        asyncio.create_task(_receive_gestures(ws, box, forwarder, counters)),
+    ]
     forwarding = asyncio.create_task(forwarder.run()) if forwarder else None
     try:
         await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
     except Exception:
         pass
     finally:
-        for t in tasks:
-            if t.done() and not t.cancelled():
-                t.exception()  # retrieved: a send to a client that has gone is expected
-            t.cancel()
+        _cancel_loops(tasks)
         hub.leave(sid, box)
         box.close()
         counters.sockets_open[role] -= 1
-        if forwarding is not None:  # gestures received before the close still go to the service
-            forwarder.close()
-            try:
-                await asyncio.wait_for(forwarding, FLUSH_TIMEOUT_S)
-            except (asyncio.TimeoutError, asyncio.CancelledError, Exception):
-                forwarding.cancel()
+        await _flush_gestures(forwarder, forwarding)
         with contextlib.suppress(Exception):
             await ws.close()
