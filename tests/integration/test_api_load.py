@@ -26,19 +26,11 @@ import pytest
 from websockets.sync.client import connect as ws_connect
 
 from server.wire import keys
-from tests.support.stack import Stack, commanding_session, in_own_thread, wait_until
+from tests.support.stack import Stack, in_own_thread, wait_until
 
 pytestmark = pytest.mark.integration
 
 N_BURST = 2000
-
-
-@pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    with Stack(tmp_path_factory.mktemp("load")) as st:
-        st.start_sim("planar3", "r1")
-        sid, token, c = commanding_session(st, "r1")
-        yield st, sid, token, c
 
 
 def _ws(st, sid, **kw):
@@ -85,8 +77,8 @@ def _released(st) -> float:
     return metrics(st)['dmp_coach_api_gestures_total{door="ws",outcome="released_at_close"}']
 
 
-def test_burst_of_gestures_is_answered_and_counted(setup):
-    st, sid, token, c = setup
+def test_burst_of_gestures_is_answered_and_counted(planar3_session):
+    st, sid, token, c = planar3_session
     before, released_before = _received(st, sid), _released(st)
     accepted = dropped = refused = 0
     with _ws(st, sid) as ws:
@@ -115,8 +107,8 @@ def test_burst_of_gestures_is_answered_and_counted(setup):
     )
 
 
-def test_burst_then_close_loses_nothing(setup):
-    st, sid, token, c = setup
+def test_burst_then_close_loses_nothing(planar3_session):
+    st, sid, token, c = planar3_session
     before, counted = _received(st, sid), _ws_gestures(st)
     released_before = _released(st)
     with _ws(st, sid) as ws:
@@ -142,8 +134,8 @@ def _subscriptions(st) -> float:
     return metrics(st)["dmp_coach_api_telemetry_subscriptions"]
 
 
-def test_watchers_share_one_subscription(setup):
-    st, sid, token, c = setup
+def test_watchers_share_one_subscription(planar3_session):
+    st, sid, token, c = planar3_session
     wait_until(lambda: _subscriptions(st) == 0, 20, message="no socket open")
     sockets = [_ws(st, sid) for _ in range(4)]
     try:
@@ -218,8 +210,8 @@ class RawWatcher:
         self.sock.close()
 
 
-def test_slow_watcher_drops_only_its_own_frames(setup):
-    st, sid, token, c = setup
+def test_slow_watcher_drops_only_its_own_frames(planar3_session):
+    st, sid, token, c = planar3_session
     dropped0 = metrics(st)["dmp_coach_api_telemetry_frames_dropped_total"]
     slow = RawWatcher(st.api_port, sid)
     fast, coach = _ws(st, sid), _ws(st, sid)

@@ -16,22 +16,14 @@ from urllib.parse import urljoin, urlparse
 import httpx
 import pytest
 
-from tests.support.stack import Stack, auth, commanding_session
+from tests.support.stack import auth
 
 pytestmark = pytest.mark.integration
 
 
-@pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    with Stack(tmp_path_factory.mktemp("routes")) as st:
-        st.start_sim("planar3", "r1")
-        sid, token, c = commanding_session(st, "r1")
-        yield st, sid, token, c
-
-
 @pytest.mark.parametrize("page", ["/docs", "/redoc"])
-def test_docs_are_served_from_local_files(setup, page):
-    st = setup[0]
+def test_docs_are_served_from_local_files(planar3_session, page):
+    st = planar3_session[0]
     r = httpx.get(st.api_url + page, timeout=10)
     assert r.status_code == 200 and "text/html" in r.headers["content-type"]
     refs = re.findall(r"""(?:src|href)\s*=\s*["']([^"']+)["']""", r.text)
@@ -45,8 +37,8 @@ def test_docs_are_served_from_local_files(setup, page):
         assert got.status_code == 200 and got.content, (ref, got.status_code)
 
 
-def test_role_of_a_token(setup):
-    st, sid, token, c = setup
+def test_role_of_a_token(planar3_session):
+    st, sid, token, c = planar3_session
     base = f"{st.api_url}/api/sessions/{sid}/role"
     r = httpx.get(base, timeout=10)
     assert r.status_code == 200 and r.json()["role"] == "watcher" and "no coach token" in r.json()["reason"]
@@ -66,8 +58,8 @@ def _document(c, sid) -> dict:
     return r.json()
 
 
-def test_import_an_exported_behaviour(setup):
-    st, sid, token, c = setup
+def test_import_an_exported_behaviour(planar3_session):
+    st, sid, token, c = planar3_session
     doc = _document(c, sid)
     before = len(httpx.get(f"{st.api_url}/api/behaviours", timeout=10).json())
     r = httpx.post(f"{st.api_url}/api/behaviours", json=doc, timeout=30)  # no token: behaviours are global
@@ -79,8 +71,8 @@ def test_import_an_exported_behaviour(setup):
     assert len(httpx.get(f"{st.api_url}/api/behaviours", timeout=10).json()) == before + 1
 
 
-def test_refused_imports_name_the_problem_and_add_nothing(setup):
-    st, sid, token, c = setup
+def test_refused_imports_name_the_problem_and_add_nothing(planar3_session):
+    st, sid, token, c = planar3_session
     doc = _document(c, sid)
     rows, kernels = len(doc["weights"]), len(doc["weights"][0])
     cases = [

@@ -19,7 +19,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect as ws_connect
 
 from server.wire import keys
-from tests.support.stack import Stack, StateRecorder, auth, commanding_session, wait_until
+from tests.support.stack import StateRecorder, auth, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -27,12 +27,11 @@ GOOD = {"kind": "point", "o": [1.8, -0.6], "d": [0.0, 1.0]}
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    with Stack(tmp_path_factory.mktemp("bad")) as st:
-        st.start_sim("planar3", "r1")
-        sid, token, c = commanding_session(st, "r1")
-        assert c.post(f"/api/sessions/{sid}/coaching/start").status_code == 200
-        yield st, sid, token, c
+def coaching(planar3_session):
+    """The module's session, coaching."""
+    _, sid, _, c = planar3_session
+    assert c.post(f"/api/sessions/{sid}/coaching/start").status_code == 200
+    return planar3_session
 
 
 def _weights(c, sid):
@@ -97,8 +96,8 @@ REST_CASES = [
 
 
 @pytest.mark.parametrize("name,body,status,fragment", REST_CASES, ids=[c[0] for c in REST_CASES])
-def test_rest_gestures_refused(setup, name, body, status, fragment):
-    st, sid, token, c = setup
+def test_rest_gestures_refused(coaching, name, body, status, fragment):
+    st, sid, token, c = coaching
     w0 = _weights(c, sid)  # this test's own start: tests run in any order
     r = c.post(f"/api/sessions/{sid}/gestures", content=body, headers={"content-type": "application/json"})
     assert r.status_code == status, (r.status_code, r.text)
@@ -107,8 +106,8 @@ def test_rest_gestures_refused(setup, name, body, status, fragment):
     _assert_untouched(st, c, sid, w0)
 
 
-def test_rest_other_refusals(setup):
-    st, sid, token, c = setup
+def test_rest_other_refusals(coaching):
+    st, sid, token, c = coaching
     w0 = _weights(c, sid)  # this test's own start: tests run in any order
     api = st.api_url
     body = {"gestures": [GOOD]}
@@ -189,8 +188,8 @@ def _next(ws, kind="error", timeout=5.0):
     raise AssertionError(f"no {kind} message")
 
 
-def test_websocket_refusals(setup):
-    st, sid, token, c = setup
+def test_websocket_refusals(coaching):
+    st, sid, token, c = coaching
     w0 = _weights(c, sid)  # this test's own start: tests run in any order
     # unknown session
     with _ws(st, "s-0000000000") as ws:
@@ -250,8 +249,8 @@ def test_websocket_refusals(setup):
     _assert_untouched(st, c, sid, w0)
 
 
-def test_zenoh_refusals_are_counted_drops(setup):
-    st, sid, token, c = setup
+def test_zenoh_refusals_are_counted_drops(coaching):
+    st, sid, token, c = coaching
     w0 = _weights(c, sid)  # this test's own start: tests run in any order
     z = st.zenoh()
     before = c.get(f"/api/sessions/{sid}").json()["drops"]

@@ -22,21 +22,13 @@ import zenoh
 from websockets.sync.client import connect as ws_connect
 
 from server.wire import keys
-from tests.support.stack import Stack, StateRecorder, commanding_session, wait_until
+from tests.support.stack import Stack, StateRecorder, wait_until
 
 pytestmark = pytest.mark.integration
 
 O = [1.8, -0.6]
 D = [0.0, 1.0]
 PERIOD_S = 2.0
-
-
-@pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    with Stack(tmp_path_factory.mktemp("doors")) as st:
-        st.start_sim("planar3", "r1")
-        sid, token, c = commanding_session(st, "r1")
-        yield st, sid, token, c
 
 
 class Doors:
@@ -85,8 +77,8 @@ class Doors:
 
 
 @pytest.fixture(scope="module")
-def doors(setup):
-    st, sid, token, c = setup
+def doors(planar3_session):
+    st, sid, token, c = planar3_session
     d = Doors(st, sid, token, c)
     yield d
     d.close()
@@ -115,8 +107,8 @@ def _applied(tel: StateRecorder, doors: Doors, door: str, gesture: dict, first_s
     pytest.fail(f"no {door} gesture was ever active in the telemetry")
 
 
-def test_skeleton_gesture_interpreted_identically_over_each_door(setup, doors):
-    st, sid, token, c = setup
+def test_skeleton_gesture_interpreted_identically_over_each_door(planar3_session, doors):
+    st, sid, token, c = planar3_session
     # a sensor frame rotated 90 degrees about z and shifted: p_robot = R p_sensor + t
     R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     t = np.array([1.0, 0.5, 0.2])
@@ -166,8 +158,8 @@ def _latest(tel: StateRecorder) -> dict:
     return wait_until(lambda: tel.samples and tel.samples[-1][3], 10, 0.002, message="telemetry")
 
 
-def test_same_gesture_sequence_same_weights_over_each_door(setup, doors):
-    st, sid, token, c = setup
+def test_same_gesture_sequence_same_weights_over_each_door(planar3_session, doors):
+    st, sid, token, c = planar3_session
     tel = StateRecorder(st, "r1", key=keys.robot_telemetry("r1"))
     ticks_per_period = round(PERIOD_S / 0.002)
     deltas, paths = {}, {}

@@ -10,7 +10,7 @@ import pytest
 from websockets.sync.client import connect as ws_connect
 
 from server.wire import keys
-from tests.support.stack import Stack, StateRecorder, commanding_session, wait_until
+from tests.support.stack import StateRecorder, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -20,21 +20,19 @@ HOLD_TICKS = 150
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    with Stack(tmp_path_factory.mktemp("lease")) as st:
-        st.start_sim("planar3", "r1")
-        sid, token, client = commanding_session(st, "r1")
-        telemetry = StateRecorder(st, "r1", key=keys.robot_telemetry("r1"))
-        yield st, sid, token, client, telemetry
-        telemetry.close()
+def telemetry(planar3_stack):
+    """``r1``'s telemetry, recorded from before the module's session starts."""
+    recorder = StateRecorder(planar3_stack, "r1", key=keys.robot_telemetry("r1"))
+    yield recorder
+    recorder.close()
 
 
 def _telemetry_with(telemetry, seq: int) -> list[dict]:
     return [m for *_, m in telemetry.samples if m.get("gesture_seq") == seq]
 
 
-def test_a_rest_gesture_holds_for_its_lease_without_renewal(setup):
-    st, sid, token, client, telemetry = setup
+def test_a_rest_gesture_holds_for_its_lease_without_renewal(telemetry, planar3_session):
+    st, sid, token, client = planar3_session
     seq = 7001
     r = client.post(f"/api/sessions/{sid}/gestures", json={"gestures": [{**POINT, "seq": seq, "lease_ms": 1000}]})
     assert r.status_code == 200, r.text
@@ -54,8 +52,8 @@ def test_a_rest_gesture_holds_for_its_lease_without_renewal(setup):
     assert r.status_code == 200, r.text
 
 
-def test_a_closing_coach_socket_releases_its_held_gesture(setup):
-    st, sid, token, client, telemetry = setup
+def test_a_closing_coach_socket_releases_its_held_gesture(telemetry, planar3_session):
+    st, sid, token, client = planar3_session
     before = client.get(f"/api/sessions/{sid}").json()
     seq = 7002
     with ws_connect(f"ws://127.0.0.1:{st.api_port}/api/sessions/{sid}/ws", max_size=None) as ws:

@@ -11,17 +11,9 @@ import httpx
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
-from tests.support.stack import Stack, commanding_session, wait_until
+from tests.support.stack import Stack, wait_until
 
 pytestmark = pytest.mark.integration
-
-
-@pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    with Stack(tmp_path_factory.mktemp("metrics")) as st:
-        st.start_sim("planar3", "r1")
-        sid, token, c = commanding_session(st, "r1")
-        yield st, sid, c
 
 
 def scrape(st) -> dict[str, list]:
@@ -39,8 +31,8 @@ def _session_value(families, name, sid, **labels) -> float | None:
     return None
 
 
-def test_tick_counter_grows_between_scrapes(setup):
-    st, sid, c = setup
+def test_tick_counter_grows_between_scrapes(planar3_session):
+    st, sid, _, c = planar3_session
     first = _session_value(scrape(st), "dmp_coach_session_ticks", sid)
     assert first is not None and first > 0
     wait_until(
@@ -51,8 +43,8 @@ def test_tick_counter_grows_between_scrapes(setup):
     )
 
 
-def test_families_and_labels(setup):
-    st, sid, c = setup
+def test_families_and_labels(planar3_session):
+    st, sid, _, c = planar3_session
     assert (
         c.post(
             f"/api/sessions/{sid}/gestures", json={"gestures": [{"kind": "point", "o": [1.8, -0.6], "d": [0, 1]}]}
@@ -105,8 +97,8 @@ def test_families_and_labels(setup):
         assert name in f, name
 
 
-def test_refusals_are_counted_by_route_and_status(setup):
-    st, sid, c = setup
+def test_refusals_are_counted_by_route_and_status(planar3_session):
+    st, sid, _, c = planar3_session
     r = c.post(f"/api/sessions/{sid}/gestures", content=b'{"gestures": [')
     assert r.status_code == 400
     assert any(

@@ -15,7 +15,7 @@ import pytest
 
 from server.api.gateway import Gateway, GestureCoalescer
 from server.api.hub import ApiCounters
-from tests.support.stack import Stack, commanding_session, in_own_thread, wait_until
+from tests.support.stack import in_own_thread, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -29,24 +29,21 @@ ZERO_DIRECTION = {"v": 1, "kind": "point", "o": [1.8, -0.6], "d": [0.0, 0.0]}
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    with Stack(tmp_path_factory.mktemp("rest-gestures")) as st:
-        st.start_sim("planar3", "r1")
-        sid, token, client = commanding_session(st, "r1")
-        z = st.open_zenoh("api")
-        gw = Gateway(z)
-        wait_until(lambda: gw.instances.refresh(), 10, message="the service instance token")
-        yield st, sid, token, gw
+def gateway(planar3_session):
+    """The API's gateway to the service, on a zenoh session of its own with the API's identity."""
+    gw = Gateway(planar3_session.stack.open_zenoh("api"))
+    wait_until(lambda: gw.instances.refresh(), 10, message="the service instance token")
+    return gw
 
 
 def received(st, sid: str) -> int:
     return st.rpc("session.get", {"session_id": sid})["result"]["gestures_received"]
 
 
-def run(gw: Gateway, batches: list[tuple[str, str | None, list[dict]]], max_gestures: int = 1000):
+def run(gateway: Gateway, batches: list[tuple[str, str | None, list[dict]]], max_gestures: int = 1000):
     """Submit every batch in one event-loop turn; (replies, RPCs sent)."""
     counters = ApiCounters()
-    coalescer = GestureCoalescer(gw, counters, max_gestures)
+    coalescer = GestureCoalescer(gateway, counters, max_gestures)
 
     async def main():
         return await asyncio.gather(*(coalescer.submit(sid, token, gestures) for sid, token, gestures in batches))
@@ -55,11 +52,12 @@ def run(gw: Gateway, batches: list[tuple[str, str | None, list[dict]]], max_gest
     return replies, counters.gesture_rpcs["rest"]
 
 
-def test_batches_of_one_turn_go_as_one_rpc_and_each_gets_its_own_count(setup):
-    st, sid, token, gw = setup
+def test_batches_of_one_turn_go_as_one_rpc_and_each_gets_its_own_count(planar3_session, gateway):
+    st, sid, token, _ = planar3_session
     before = received(st, sid)
     replies, rpcs = run(
-        gw, [(sid, token, [point(1)]), (sid, token, [point(2), point(3)]), (sid, token, [point(4), point(5), point(6)])]
+        gateway,
+        [(sid, token, [point(1)]), (sid, token, [point(2), point(3)]), (sid, token, [point(4), point(5), point(6)])],
     )
     assert [r.ok for r in replies] == [True, True, True], [r.error for r in replies]
     assert [r.result["accepted"] for r in replies] == [1, 2, 3]
@@ -67,11 +65,11 @@ def test_batches_of_one_turn_go_as_one_rpc_and_each_gets_its_own_count(setup):
     assert received(st, sid) == before + 6
 
 
-def test_a_refused_batch_gets_its_own_refusal_and_the_others_go_through(setup):
-    st, sid, token, gw = setup
+def test_a_refused_batch_gets_its_own_refusal_and_the_others_go_through(planar3_session, gateway):
+    st, sid, token, _ = planar3_session
     before = received(st, sid)
     replies, rpcs = run(
-        gw, [(sid, token, [point(11)]), (sid, token, [ZERO_DIRECTION]), (sid, token, [point(12), point(13)])]
+        gateway, [(sid, token, [point(11)]), (sid, token, [ZERO_DIRECTION]), (sid, token, [point(12), point(13)])]
     )
     assert [r.ok for r in replies] == [True, False, True], [r.error for r in replies]
     assert replies[1].status == 422 and "zero vector" in replies[1].error
@@ -80,11 +78,11 @@ def test_a_refused_batch_gets_its_own_refusal_and_the_others_go_through(setup):
     assert received(st, sid) == before + 3
 
 
-def test_batches_with_another_token_or_session_are_not_joined(setup):
-    st, sid, token, gw = setup
+def test_batches_with_another_token_or_session_are_not_joined(planar3_session, gateway):
+    st, sid, token, _ = planar3_session
     before = received(st, sid)
     replies, rpcs = run(
-        gw,
+        gateway,
         [
             (sid, token, [point(21)]),
             (sid, "not-the-token", [point(22)]),
@@ -101,11 +99,11 @@ def test_batches_with_another_token_or_session_are_not_joined(setup):
     assert received(st, sid) == before + 2
 
 
-def test_a_joined_batch_never_exceeds_the_gesture_limit(setup):
-    st, sid, token, gw = setup
+def test_a_joined_batch_never_exceeds_the_gesture_limit(planar3_session, gateway):
+    st, sid, token, _ = planar3_session
     before = received(st, sid)
     replies, rpcs = run(
-        gw,
+        gateway,
         [(sid, token, [point(31), point(32)]), (sid, token, [point(33), point(34)]), (sid, token, [point(35)])],
         max_gestures=3,
     )

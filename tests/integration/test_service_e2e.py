@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from server.wire import keys
-from tests.support.stack import Stack, StateRecorder, auth, commanding_session, create_session, wait_until
+from tests.support.stack import StateRecorder, auth, commanding_session, create_session, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -27,21 +27,14 @@ COACH_S = 12.0
 
 
 @pytest.fixture(scope="module")
-def stack(tmp_path_factory):
-    with Stack(tmp_path_factory.mktemp("e2e")) as st:
-        st.start_sim("planar3", "r1")
-        yield st
-
-
-@pytest.fixture(scope="module")
-def r1(stack):
+def r1(planar3_stack):
     """r1's session, created with its robot states, commands and telemetry recorded from before."""
-    rec = StateRecorder(stack, "r1")
-    cmd = StateRecorder(stack, "r1", key=keys.robot_command("r1"))
-    tel = StateRecorder(stack, "r1", key=keys.robot_telemetry("r1"))
+    rec = StateRecorder(planar3_stack, "r1")
+    cmd = StateRecorder(planar3_stack, "r1", key=keys.robot_command("r1"))
+    tel = StateRecorder(planar3_stack, "r1", key=keys.robot_telemetry("r1"))
     try:
-        sid, token = create_session(stack, "r1")
-        with httpx.Client(base_url=stack.api_url, headers=auth(token), timeout=30) as c:
+        sid, token = create_session(planar3_stack, "r1")
+        with httpx.Client(base_url=planar3_stack.api_url, headers=auth(token), timeout=30) as c:
             yield {"sid": sid, "token": token, "c": c, "rec": rec, "cmd": cmd, "tel": tel}
     finally:
         for r in (rec, cmd, tel):
@@ -80,7 +73,7 @@ def _displacement_near_o(before: np.ndarray, after: np.ndarray) -> tuple[float, 
     return shift, far_change
 
 
-def test_push_in_over_rest_moves_the_robot_then_undo_and_switch_back(stack, r1):
+def test_push_in_over_rest_moves_the_robot_then_undo_and_switch_back(planar3_stack, r1):
     sid, c, rec, cmd, tel = r1["sid"], r1["c"], r1["rec"], r1["cmd"], r1["tel"]
     period_ticks = round(PERIOD_S / 0.002)
 
@@ -127,7 +120,7 @@ def test_push_in_over_rest_moves_the_robot_then_undo_and_switch_back(stack, r1):
     after = _observed_period(rec)
     shift, far_change = _displacement_near_o(before, after)
     print(f"observed: moved {shift:.3f} m along d near o, far side {far_change:.3f} m")
-    assert shift > 0.15, f"the path near o moved only {shift:.3f} m along d\n{stack.logs()}"
+    assert shift > 0.15, f"the path near o moved only {shift:.3f} m along d\n{planar3_stack.logs()}"
     assert far_change < 0.5 * shift, f"far side moved {far_change:.3f} m vs {shift:.3f} m near o"
 
     # the service's own path answer agrees: current differs from the original near o
@@ -178,8 +171,8 @@ def test_push_in_over_rest_moves_the_robot_then_undo_and_switch_back(stack, r1):
     assert "late_ticks" in state and "late_tick_share" in state
 
 
-def test_watchers_read_but_cannot_change(stack, r1):
-    api = stack.api_url
+def test_watchers_read_but_cannot_change(planar3_stack, r1):
+    api = planar3_stack.api_url
     sid = r1["sid"]
     assert sid in [s["session_id"] for s in httpx.get(f"{api}/api/sessions").json()]
     assert httpx.get(f"{api}/api/sessions/{sid}").status_code == 200
@@ -201,16 +194,16 @@ def test_watchers_read_but_cannot_change(stack, r1):
 
     from server.wire import keys
 
-    replies = [r for r in stack.zenoh().get(keys.robot_session("r1"), timeout=5) if r.ok is not None]
+    replies = [r for r in planar3_stack.zenoh().get(keys.robot_session("r1"), timeout=5) if r.ok is not None]
     reply = json.loads(replies[0].ok.payload.to_bytes())
     assert reply["ok"] and reply["result"]["session_id"] == sid and reply["result"]["v"] == 1
 
 
-def test_pause_suspends_learning_within_one_step(stack):
+def test_pause_suspends_learning_within_one_step(planar3_stack):
     # a session of its own, on a second robot
-    stack.start_sim("planar3", "r2")
-    sid, token, c = commanding_session(stack, "r2")
-    tel = StateRecorder(stack, "r2", key=keys.robot_telemetry("r2"))
+    planar3_stack.start_sim("planar3", "r2")
+    sid, token, c = commanding_session(planar3_stack, "r2")
+    tel = StateRecorder(planar3_stack, "r2", key=keys.robot_telemetry("r2"))
     gesture = {"gestures": [{"kind": "point", "o": O.tolist(), "d": D.tolist()}]}
 
     def weights():
@@ -258,8 +251,8 @@ def test_pause_suspends_learning_within_one_step(stack):
         tel.close()
 
 
-def test_the_service_freezes_its_start_up_objects_and_reports_its_collections(stack):
-    gc = stack.rpc("health")["result"]["gc"]
+def test_the_service_freezes_its_start_up_objects_and_reports_its_collections(planar3_stack):
+    gc = planar3_stack.rpc("health")["result"]["gc"]
     # numba, Pinocchio and pydantic alone leave far more than this alive after start-up
     assert gc["frozen"] > 10_000
     assert len(gc["collections"]) == len(gc["pause_ms_total"]) == len(gc["pause_ms_max"]) == 3

@@ -1,8 +1,9 @@
-"""The layers of pyproject.toml's import-linter contract hold, and a wrong import breaks them.
+"""pyproject.toml's import-linter contracts hold (the layers; the wire reached through its public
+faces), and a wrong import breaks them.
 
-``make test`` runs ``lint-imports`` before the suite; these tests check the same contract from
-pytest, and that it is not vacuous: a copy of the tree with one import from a lower layer to a
-higher one fails it.
+``make test`` runs ``lint-imports`` before the suite; these tests check the same contracts from
+pytest, and that they are not vacuous: a copy of the tree with one import from a lower layer to
+a higher one, or one past ``server.wire.protocol`` to a module behind it, fails.
 """
 
 from __future__ import annotations
@@ -62,3 +63,15 @@ def test_an_import_from_a_lower_layer_to_a_higher_one_fails(tree_copy, module, h
         path.write_text(original)
     assert result.returncode != 0
     assert "BROKEN" in result.stdout and higher in result.stdout
+
+
+def test_an_import_past_the_wires_public_faces_fails(tree_copy):
+    path = tree_copy / "server/service/scheduler.py"
+    original = path.read_text()
+    try:
+        path.write_text(original + "\nfrom server.wire.envelope import ProtocolError  # past protocol.py\n")
+        result = _lint(tree_copy)
+    finally:
+        path.write_text(original)
+    assert result.returncode != 0
+    assert "The wire through its public faces BROKEN" in result.stdout, result.stdout[-3000:]
