@@ -31,6 +31,7 @@ CHROMIUM_ARGS = [
 ]
 WEB_DIR = ROOT / "client_web"
 SCREENSHOTS = ROOT / "artifacts" / "screenshots"
+SCREENSHOT_TIMEOUT_MS = 120_000
 VIEWPORT = {"width": 1440, "height": 1000}
 IN_CI = os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
 
@@ -110,7 +111,9 @@ def screenshot():
 
     def take(page, name: str, full_page: bool = False) -> Path:
         path = SCREENSHOTS / f"{name}.png"
-        page.screenshot(path=str(path), full_page=full_page)
+        # waited for, not a pass/fail: a loaded 2-core machine rendering a Meshcat scene in
+        # software (SwiftShader) has taken over 30 s, Playwright's default, for one screenshot
+        page.screenshot(path=str(path), full_page=full_page, timeout=SCREENSHOT_TIMEOUT_MS)
         return path
 
     return take

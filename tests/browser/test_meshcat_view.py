@@ -14,6 +14,13 @@ from tests.browser.conftest import VIEWPORT, ConsoleLog
 from tests.support.stack import START_TIMEOUT_S, Stack, free_port, get_json, wait_until
 
 RID = "t1"
+#: In Meshcat's page: the arm's link meshes and the service's paths (lines) are in the scene.
+SCENE_DRAWN = """() => {
+    if (!window.viewer) return false;
+    let lines = 0, meshes = 0;
+    window.viewer.scene.traverse((o) => { if (o.isLine) lines++; else if (o.isMesh) meshes++; });
+    return lines >= 2 && meshes >= 7;
+}"""
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +70,9 @@ def test_the_sessions_meshcat_viewer_is_embedded(browser, talos_stack, screensho
         )
         expect(page.get_by_test_id("plane-yz")).to_have_class("active", timeout=10_000)
         page.wait_for_function("window.dmpCoach.pathView.current.length > 10")
-        page.wait_for_timeout(2500)  # let Meshcat draw the robot and paths
+        # Meshcat has the robot and the paths in its scene (three.js objects in the viewer's page).
+        viewer = frame.element_handle().content_frame()
+        viewer.wait_for_function(SCENE_DRAWN, timeout=60_000)
         screenshot(page, "13-meshcat-talos")
         assert [e for e in log.errors() if "meshcat" not in e.lower()] == []
     finally:
