@@ -327,7 +327,7 @@ def _measure(dep: Deployment, n: int, duration_s: float, ros2: bool) -> dict:
     n_gestures = max(1, int(duration_s / GESTURE_PERIOD_S))
     tap = None
     if ros2:
-        from server.bench.ros2 import ros_command_key, RosCommandTap
+        from server.bench.ros2_tap import RosCommandTap, ros_command_key
 
         tap = RosCommandTap(dep.client, dep.ros, coached, ros_command_key(coached))
     service = gesture_latencies(dep.client, coached, o, d, n_gestures, GESTURE_PERIOD_S)

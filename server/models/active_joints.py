@@ -1,4 +1,4 @@
-"""Robots narrowed to the joints that take part in a movement (:meth:`Robot.with_active_joints`).
+"""Robots narrowed to the joints that take part in a movement (:func:`with_active_joints`).
 
 A gripper's fingers, a humanoid's other limbs: joints the coaching does not move are locked
 where they are held (``pinocchio.buildReducedModel``), so learning, the Jacobian mapping and
@@ -18,7 +18,7 @@ import pinocchio as pin
 from server.models.builders import LazyGeometry, RobotError
 from server.models.robots import Robot, trailing_axis
 
-__all__ = ["ActiveJointsRobot"]
+__all__ = ["ActiveJointsRobot", "with_active_joints"]
 
 
 def _active_names(names, joints: list[str], robot: str) -> list[str]:
@@ -40,7 +40,7 @@ def _active_names(names, joints: list[str], robot: str) -> list[str]:
 class ActiveJointsRobot(Robot):
     """A robot narrowed to the joints that take part; the others are locked at ``q_hold``.
 
-    Built by :meth:`Robot.with_active_joints`. Everything of :class:`Robot` concerns the active
+    Built by :func:`with_active_joints`. Everything of :class:`Robot` concerns the active
     joints; :meth:`expand` and :meth:`restrict` convert to and from the parent's configuration.
 
     Attributes
@@ -97,10 +97,44 @@ class ActiveJointsRobot(Robot):
         """The active joints of full configuration(s) ``(..., n_parent)``."""
         return trailing_axis(q_full, self.parent.n_joints, self.name)[..., self._active].copy()
 
-    def with_active_joints(self, names: Sequence[str], q_hold=None) -> "ActiveJointsRobot":
-        """Narrow the parent again (``names`` among the parent's joints, ``q_hold`` full-length;
-        default: this robot's ``q_hold``)."""
-        return ActiveJointsRobot(self.parent, names, self._hold if q_hold is None else q_hold)
+
+def with_active_joints(robot: Robot, names: Sequence[str], q_hold=None) -> ActiveJointsRobot:
+    """``robot`` over only the joints ``names``, the others locked at ``q_hold``.
+
+    The kinematic model is reduced with ``pinocchio.buildReducedModel`` (the locked
+    joints become fixed placements), so the Jacobian, the limits and every check of the
+    result concern the active joints only. The active joints keep the model's order,
+    whatever the order of ``names``.
+
+    Parameters
+    ----------
+    robot : Robot
+        The robot with every joint, or one already narrowed (narrowing again starts from
+        every joint of its parent).
+    names : sequence of str
+        Joints that take part (at least one, no duplicates, all of the robot's).
+    q_hold : array_like, shape (n_joints,), optional
+        Full configuration the other joints are held at (their values only are used;
+        clipped into the limits). Default: the robot's
+        :meth:`~server.models.robots.Robot.neutral`, or a narrowed robot's own ``q_hold``.
+
+    Returns
+    -------
+    ActiveJointsRobot
+        Named ``"<robot name>[<active joints, comma-separated>]"``, with ``; held
+        <values>`` before the ``]`` when joints are held, so robots held differently
+        never share a name. ``load_robot`` does not rebuild it (the held values are the
+        caller's): load the parent and narrow it again.
+
+    Raises
+    ------
+    RobotError
+        Not a list of names, empty, duplicates, unknown joints, a ``q_hold`` of the
+        wrong length or not finite.
+    """
+    if isinstance(robot, ActiveJointsRobot) and q_hold is None:
+        q_hold = robot.q_hold
+    return ActiveJointsRobot(robot, names, q_hold)
 
 
 def _reduced_geometry(parent: Robot, locked: list[int], hold: np.ndarray) -> Callable:

@@ -18,7 +18,8 @@ Three kinds of robot share the :class:`Robot` interface (``docs/architecture.md`
     ``continuous`` joints become revolute joints limited to one turn either way.
 
 Any of them can be narrowed to the joints that take part in a movement
-(:meth:`Robot.with_active_joints`, e.g. a Panda without its two finger joints): the others
+(:func:`server.models.active_joints.with_active_joints`, e.g. a Panda without its two finger
+joints): the others
 are locked where they are held.
 
 Parsed models are cached per process (``server/models/builders.py``); every :class:`Robot`
@@ -31,7 +32,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
 import numpy as np
 import pinocchio as pin
@@ -45,9 +46,6 @@ from server.models.builders import (
     talos_left_arm_model,
     urdf_model,
 )
-
-if TYPE_CHECKING:
-    from server.models.active_joints import ActiveJointsRobot
 
 __all__ = [
     "JOINT_UNITS",
@@ -152,9 +150,10 @@ class Robot:
         Metres: an upper bound of the end-effector's distance from the first joint, the sum
         of the link lengths along its chain (:func:`chain_reach`). planar3: 3.0.
     parent_joint_names, active_indices, q_hold
-        For a robot narrowed by :meth:`with_active_joints`; here every joint takes part:
-        ``parent_joint_names == joint_names``, ``active_indices == arange(n_joints)``,
-        ``q_hold == neutral()``, and :meth:`expand` / :meth:`restrict` only check the shape.
+        For a robot narrowed by :func:`~server.models.active_joints.with_active_joints`; here
+        every joint takes part: ``parent_joint_names == joint_names``, ``active_indices ==
+        arange(n_joints)``, ``q_hold == neutral()``, and :meth:`expand` / :meth:`restrict`
+        only check the shape.
     """
 
     def __init__(
@@ -332,40 +331,6 @@ class Robot:
         """This robot's joints of full configuration(s) ``(..., n_parent)`` (here: a copy)."""
         return trailing_axis(q_full, len(self.parent_joint_names), self.name).copy()
 
-    def with_active_joints(self, names: Sequence[str], q_hold=None) -> "ActiveJointsRobot":
-        """This robot over only the joints ``names``, the others locked at ``q_hold``.
-
-        The kinematic model is reduced with ``pinocchio.buildReducedModel`` (the locked
-        joints become fixed placements), so the Jacobian, the limits and every check of the
-        result concern the active joints only. The active joints keep the model's order,
-        whatever the order of ``names``.
-
-        Parameters
-        ----------
-        names : sequence of str
-            Joints that take part (at least one, no duplicates, all of this robot's).
-        q_hold : array_like, shape (n_joints,), optional
-            Full configuration the other joints are held at (their values only are used;
-            clipped into the limits). Default: :meth:`neutral`.
-
-        Returns
-        -------
-        ActiveJointsRobot
-            Named ``"<this name>[<active joints, comma-separated>]"``, with ``; held
-            <values>`` before the ``]`` when joints are held, so robots held differently
-            never share a name. ``load_robot`` does not rebuild it (the held values are the
-            caller's): load the parent and call this method again.
-
-        Raises
-        ------
-        RobotError
-            Not a list of names, empty, duplicates, unknown joints, a ``q_hold`` of the
-            wrong length or not finite.
-        """
-        from server.models.active_joints import ActiveJointsRobot  # it subclasses Robot
-
-        return ActiveJointsRobot(self, names, q_hold)
-
 
 def trailing_axis(q, n: int, name: str) -> np.ndarray:
     """``q`` as floats, checked to have ``n`` entries on its last axis."""
@@ -427,7 +392,7 @@ def _check_loadable_name(name) -> None:
         raise RobotError(f"robot name must be a string, got {type(name).__name__}")
     if name.endswith("]") and "[" in name:
         raise RobotError(
-            f"robot {name!r} is narrowed to some of its joints (Robot.with_active_joints): "
+            f"robot {name!r} is narrowed to some of its joints (with_active_joints): "
             "load the robot it was narrowed from and name its active joints again"
         )
 

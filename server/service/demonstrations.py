@@ -26,6 +26,7 @@ import orjson
 
 from server.coaching.imitation import fit_pattern
 from server.coaching.parameters import coupling_defaults
+from server.models.active_joints import with_active_joints
 from server.models.demos import (
     MAX_GAP,
     STILL_JOINT,
@@ -394,7 +395,7 @@ def narrowed(robot, params: dict):
     joints = params.get("joints")
     if not joints:
         return robot
-    return robot.with_active_joints(joints, np.asarray(params["q_hold"], dtype=float))
+    return with_active_joints(robot, joints, np.asarray(params["q_hold"], dtype=float))
 
 
 def session_demonstration(store, model: str, params: dict, robot) -> Demonstration:

@@ -47,7 +47,8 @@ from server.service.robot_link import RobotChannel
 from server.service.scheduler import Scheduler
 from server.service.session import Session, engine_parameters, hash_token
 from server.store import SessionRow
-from server.store.location import open_store, parse as parse_store
+from server.store.location import parse as parse_store
+from server.store.opening import open_store
 from server.wire import keys
 from server.wire.fabric import payload_bytes
 from server.wire.protocol import ProtocolError, RobotInfo, SessionCreate

@@ -158,7 +158,7 @@ class CommandStream:
     ``seq``: the last command's sequence number; ``last_q``: its q (a list of the engine's
     joints, replaced); ``last_x``: the end-effector position (3,), replaced (never changed in
     place: other threads read it). ``active``: where the engine's joints are among the robot's,
-    ``hold``: the robot's held joints' positions (``robot.with_active_joints``); both None when
+    ``hold``: the robot's held joints' positions (``with_active_joints``); both None when
     every joint moves.
     """
 

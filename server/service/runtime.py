@@ -109,7 +109,7 @@ class SessionRuntime:
         self.weight_bounds = weight_bounds
         self.feed = RobotFeed(len(robot.parent_joint_names))
         # the robot's own joints (its states and commands): the engine moves those at ``active``,
-        # the others are held (robot.with_active_joints); None: every joint moves
+        # the others are held (active_joints.with_active_joints); None: every joint moves
         narrowed = self.feed.n_joints != robot.n_joints
         last_q = [float(v) for v in loop.dmp.y]  # the DMP's start before the first command
         self.commands = CommandStream(

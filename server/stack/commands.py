@@ -366,7 +366,8 @@ def _check_store(store: str | None, data: Path):
     """The location of the service's store; one line and exit 2 when ``--store`` is not one,
     exit 1 when the service would refuse it (said before starting anything)."""
     from server.store.integrity import StoreDamaged
-    from server.store.location import StoreUnavailable, check_at_start, parse as parse_store
+    from server.store.location import StoreUnavailable, parse as parse_store
+    from server.store.opening import check_at_start
     from server.store.migrations import SchemaTooNew
 
     try:

@@ -28,7 +28,8 @@ class Backend:
         self._opened: list = []
 
     def open(self, **kwargs):
-        from server.store.location import open_store, parse
+        from server.store.location import parse
+        from server.store.opening import open_store
 
         s = open_store(parse(self.store, self.data_dir), **kwargs)
         self._opened.append(s)

@@ -1,4 +1,4 @@
-"""Robots narrowed to the joints that take part (Robot.with_active_joints): real Pinocchio
+"""Robots narrowed to the joints that take part (with_active_joints): real Pinocchio
 models of the Panda (two prismatic finger joints held) and Talos' arm."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from server.models.active_joints import ActiveJointsRobot
+from server.models.active_joints import ActiveJointsRobot, with_active_joints
 from server.models.robots import RobotError, example_robot_data_dir, load_robot
 
 PANDA_ARM = [f"panda_joint{i}" for i in range(1, 8)]
@@ -27,7 +27,7 @@ def panda_full():
 def panda(panda_full):
     hold = panda_full.neutral()
     hold[7:] = 0.03
-    return panda_full.with_active_joints(PANDA_ARM, hold)
+    return with_active_joints(panda_full, PANDA_ARM, hold)
 
 
 def test_the_panda_has_two_prismatic_finger_joints_in_metres(panda_full, panda):
@@ -64,8 +64,8 @@ def test_kinematics_match_the_full_model_with_the_held_joints(panda_full, panda)
 def test_held_joints_change_the_kinematics_of_a_chain(panda_full):
     """Holding joint 4 of the arm elsewhere moves the hand: q_hold is really used."""
     names = [n for n in PANDA_ARM if n != "panda_joint4"]
-    a = panda_full.with_active_joints(names, np.r_[np.zeros(3), -1.0, np.zeros(5)])
-    b = panda_full.with_active_joints(names, np.r_[np.zeros(3), -2.0, np.zeros(5)])
+    a = with_active_joints(panda_full, names, np.r_[np.zeros(3), -1.0, np.zeros(5)])
+    b = with_active_joints(panda_full, names, np.r_[np.zeros(3), -2.0, np.zeros(5)])
     assert a.name != b.name
     q = np.zeros(6)
     assert np.linalg.norm(a.ee_position(q) - b.ee_position(q)) > 0.1
@@ -73,16 +73,16 @@ def test_held_joints_change_the_kinematics_of_a_chain(panda_full):
 
 
 def test_order_of_names_does_not_matter_and_narrowing_again_starts_from_the_parent(panda_full, panda):
-    shuffled = panda_full.with_active_joints(PANDA_ARM[::-1], panda.q_hold)
+    shuffled = with_active_joints(panda_full, PANDA_ARM[::-1], panda.q_hold)
     assert shuffled.joint_names == PANDA_ARM and shuffled.name == panda.name
-    again = panda.with_active_joints(PANDA_ARM[:6])
+    again = with_active_joints(panda, PANDA_ARM[:6])
     assert again.parent is panda_full and again.n_joints == 6
     np.testing.assert_array_equal(again.q_hold, panda.q_hold)
 
 
 def test_talos_arm_without_its_wrist(panda_full):
     talos = load_robot("talos_left_arm")
-    arm = talos.with_active_joints([f"arm_left_{i}_joint" for i in range(1, 5)], talos.neutral())
+    arm = with_active_joints(talos, [f"arm_left_{i}_joint" for i in range(1, 5)], talos.neutral())
     assert arm.n_joints == 4
     np.testing.assert_array_equal(arm.active_indices, [0, 1, 2, 3])
     q = np.array([-0.3, 0.5, 0.3, -1.5])
@@ -111,20 +111,20 @@ def test_a_plain_robot_expands_and_restricts_as_the_identity(panda_full):
 )
 def test_bad_joint_names_are_refused(panda_full, names, message):
     with pytest.raises(RobotError, match=message) as info:
-        panda_full.with_active_joints(names, panda_full.neutral())
+        with_active_joints(panda_full, names, panda_full.neutral())
     assert "\n" not in str(info.value)
 
 
 @pytest.mark.parametrize("hold", [np.zeros(7), np.full(9, np.nan), np.zeros((2, 9)), ["x"] * 9])
 def test_a_bad_hold_is_refused(panda_full, hold):
     with pytest.raises(RobotError, match="joint positions|finite numbers"):
-        panda_full.with_active_joints(PANDA_ARM, hold)
+        with_active_joints(panda_full, PANDA_ARM, hold)
 
 
 def test_a_hold_outside_the_limits_is_clipped_into_them(panda_full):
     hold = panda_full.neutral()
     hold[7:] = 0.5  # fingers open 0.04 m at most
-    robot = panda_full.with_active_joints(PANDA_ARM, hold)
+    robot = with_active_joints(panda_full, PANDA_ARM, hold)
     np.testing.assert_array_equal(robot.q_hold[7:], [0.04, 0.04])
 
 
@@ -164,7 +164,7 @@ def test_expand_then_restrict_is_the_identity(panda, q, batch):
 @given(q=arrays(float, (9,), elements=finite), subset=st.sets(st.integers(0, 8), min_size=1))
 def test_restrict_then_expand_keeps_the_active_joints_and_holds_the_others(panda_full, q, subset):
     names = [panda_full.joint_names[i] for i in sorted(subset)]
-    robot = panda_full.with_active_joints(names, panda_full.neutral())
+    robot = with_active_joints(panda_full, names, panda_full.neutral())
     back = robot.expand(robot.restrict(q))
     active = robot.active_indices
     np.testing.assert_array_equal(active, sorted(subset))

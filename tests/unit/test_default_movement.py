@@ -19,6 +19,7 @@ from server.models.demos import (
     default_movement,
     demonstration_from_samples,
 )
+from server.models.active_joints import with_active_joints
 from server.models.robots import example_robot_data_dir, load_robot
 
 GLOBAL = EngineParameters(learning=LearningParameters(learner="global"))
@@ -39,7 +40,7 @@ def panda():
     full = panda_full()
     hold = full.neutral()
     hold[7:] = 0.02
-    return full.with_active_joints(PANDA_ARM, hold)
+    return with_active_joints(full, PANDA_ARM, hold)
 
 
 def kinova():

@@ -3,7 +3,9 @@ faces), and a wrong import breaks them.
 
 ``make test`` runs ``lint-imports`` before the suite; these tests check the same contracts from
 pytest, and that they are not vacuous: a copy of the tree with one import from a lower layer to
-a higher one, or one past ``server.wire.protocol`` to a module behind it, fails.
+a higher one, or one past ``server.wire.protocol`` to a module behind it, fails. Within a
+package the layers say nothing, so no module may be on an import cycle either (grimp, the
+graph import-linter builds).
 """
 
 from __future__ import annotations
@@ -75,3 +77,35 @@ def test_an_import_past_the_wires_public_faces_fails(tree_copy):
         path.write_text(original)
     assert result.returncode != 0
     assert "The wire through its public faces BROKEN" in result.stdout, result.stdout[-3000:]
+
+
+def import_cycles(*packages: str) -> list[tuple[str, str]]:
+    """Every direct import ``(importer, imported)`` whose imported module imports the importer
+    back, directly or not (function-local imports count: they are imports all the same)."""
+    import grimp
+
+    graph = grimp.build_graph(*packages, cache_dir=None)
+    return [
+        (importer, imported)
+        for importer in sorted(graph.modules)
+        for imported in sorted(graph.find_modules_directly_imported_by(importer))
+        if graph.chain_exists(importer=imported, imported=importer)
+    ]
+
+
+def test_no_module_is_on_an_import_cycle():
+    assert import_cycles("server", "robot_sim") == []
+
+
+def test_a_cycle_is_found(tmp_path, monkeypatch):
+    package = tmp_path / "cycle_example"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "one.py").write_text("from cycle_example import two\n")
+    (package / "two.py").write_text("def f():\n    from cycle_example import one  # a lazy import is one too\n")
+    (package / "three.py").write_text("from cycle_example import one\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert import_cycles("cycle_example") == [
+        ("cycle_example.one", "cycle_example.two"),
+        ("cycle_example.two", "cycle_example.one"),
+    ]

@@ -10,6 +10,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from server.models.active_joints import with_active_joints
 from server.models.robots import ROBOT_NAMES, Robot, RobotError, example_robot_data_dir, load_robot
 
 Q_TALOS = np.array([-0.3, 0.5, 0.3, -1.5, 0.3, 0.0, 0.0])
@@ -318,7 +319,7 @@ def test_kinova_arms_continuous_joints():
     path = os.path.join(example_robot_data_dir(), "kinova_description/robots/kinova.urdf")
     robot = load_robot(f"urdf:{path}#j2s6s200_end_effector")
     assert robot.joint_kinds == ("continuous", "revolute", "revolute", "continuous", "revolute", "continuous")
-    narrowed = robot.with_active_joints(robot.joint_names[:4], robot.neutral())
+    narrowed = with_active_joints(robot, robot.joint_names[:4], robot.neutral())
     assert narrowed.joint_kinds == ("continuous", "revolute", "revolute", "continuous")
     assert robot.visual_model.ngeoms > 0  # the URDF's geometry fits the converted model
 

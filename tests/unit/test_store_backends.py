@@ -479,7 +479,7 @@ def test_a_connection_cut_between_operations_costs_no_operation_and_doubles_none
 
 
 def test_store_check_of_a_postgresql_store(postgres_server, pg_url):
-    from server.store.location import check_at_start
+    from server.store.opening import check_at_start
     from server.store.postgres import PostgresStore
 
     down = _check("check", "--store", f"postgresql://coach:sekret@127.0.0.1:{_free_port()}/dmp")
