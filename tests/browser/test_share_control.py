@@ -54,10 +54,12 @@ def session(stack):
 
 @pytest.fixture
 def open_page(browser, stack):
-    """``open_page(sid=None, tokens=None, width=1440) -> page``: a fresh browser showing sid."""
+    """``open_page(sid=None, tokens=None, width=1440, held_clock=False) -> page``: a fresh browser
+    showing sid; ``held_clock``: the page's clock is Playwright's (``page.clock``), running until
+    the test holds it."""
     contexts = []
 
-    def open_(sid: str | None = None, tokens: dict | None = None, width: int = 1440):
+    def open_(sid: str | None = None, tokens: dict | None = None, width: int = 1440, held_clock: bool = False):
         ctx = browser.new_context(viewport={"width": width, "height": 1000})
         ctx.grant_permissions(["clipboard-read", "clipboard-write"], origin=stack.api_url)
         contexts.append(ctx)
@@ -74,6 +76,8 @@ def open_page(browser, stack):
         page = ctx.new_page()
         page.console_log = ConsoleLog(page)
         page.set_default_timeout(120_000)  # generous: a loaded machine is slow, not wrong
+        if held_clock:
+            page.clock.install()
         page.goto(f"{stack.api_url}/", wait_until="domcontentloaded", timeout=180_000)
         expect(page.get_by_test_id(f"robot-{LONG}")).to_be_visible()
         if sid:
@@ -139,7 +143,7 @@ def test_share_control_shows_and_copies_the_token_and_another_browser_takes_cont
 @pytest.mark.parametrize("width", WIDTHS)
 def test_dashboard_details_at_width(open_page, session, screenshot, width):
     sid, token = session
-    page = open_page(sid, tokens={sid: token}, width=width)
+    page = open_page(sid, tokens={sid: token}, width=width, held_clock=True)
     # A robot whose id is its model is named once: title, robot list, form choice.
     expect(page.locator("#session-title")).to_have_text(RID)
     expect(page.get_by_test_id(f"robot-{RID}")).not_to_contain_text(f"{RID} · {RID}")
@@ -163,7 +167,10 @@ def test_dashboard_details_at_width(open_page, session, screenshot, width):
     screenshot(page, f"details-{width}")
 
     # A toast does not cover the webcam panel's buttons.
-    # any action's toast: here a refused recording time, which says what is accepted
+    # any action's toast: here a refused recording time, which says what is accepted. The page's
+    # clock is held while the toast is measured: it hides after 6 s, and a loaded machine has
+    # taken longer between the click and the measurement.
+    page.clock.pause_at(page.evaluate("Date.now()") + 1)
     page.get_by_test_id("demo-duration").fill("1")
     page.get_by_test_id("demo-record").click()
     page.get_by_test_id("webcam-start").scroll_into_view_if_needed()
@@ -174,6 +181,7 @@ def test_dashboard_details_at_width(open_page, session, screenshot, width):
         b = box(page.get_by_test_id(testid))
         assert not overlap(toast_box, b), (testid, toast_box, b)
     screenshot(page, f"details-toast-{width}")
+    page.clock.resume()
 
 
 def test_end_session_keeps_one_line_at_1440(open_page, session):
