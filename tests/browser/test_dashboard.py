@@ -58,10 +58,6 @@ def max_difference(path):
     return max(math.dist(a, b) for a, b in zip(path["original"], path["current"]))
 
 
-def toast(page):
-    return page.get_by_test_id("toast")
-
-
 def feedback_count(page) -> int:
     """Activity lines the page has written so far (each line carries its number, data-seq)."""
     return page.evaluate("window.dmpCoach.stats.feedback")
