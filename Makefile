@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test bench paper lock clean web browser
+.PHONY: run test repeat bench paper lock clean web browser
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -46,6 +46,11 @@ test: $(STAMP) $(WEB_DIST) $(WEB_TEST_DIST) browser
 	$(BIN)/lint-imports
 	cd client_web && npm test
 	$(BIN)/python -m pytest
+
+# every test file alone (a pytest process each), ROUNDS times; goes on where it stopped
+ROUNDS ?= 20
+repeat: $(STAMP) $(WEB_DIST) $(WEB_TEST_DIST) browser
+	$(BIN)/python -m tests.support.repeat run --rounds $(ROUNDS) --results out/repeat
 
 bench: $(STAMP)
 	$(BIN)/dmp-coach bench tick --robot talos_left_arm --json -
