@@ -436,9 +436,12 @@ class SessionsHost:
         return row, token
 
     def delete_session(self, s: Session) -> None:
-        self.registry.pop(s.id)
-        self._detach(s)
+        # The store first: a session this service no longer runs but the store still names it the
+        # owner of is a former run's to the ownership check, which takes it over (the deleted
+        # session ran again). A store that refuses the delete leaves the session running.
         self.store.delete_session(s.id)
+        if self.registry.pop(s.id) is not None:  # else the check has seen it deleted and given it up
+            self._detach(s)
         log.info("session %s deleted", s.id)
 
     # ------------------------------------------------------------------ what the RPC handlers ask (rpc.Service)
