@@ -91,7 +91,15 @@ class FleetMember:
         """Confirm this service's sessions in the store, give up those another service claimed,
         take over the orphans (``ownership.review``). While the store cannot be read nothing
         changes: the sessions go on with their last behaviour (the robots' fences keep a stale
-        owner off them)."""
+        owner off them).
+
+        The whole review holds the host's ``lifecycle`` lock: a session being created or
+        deleted is in the store but not running yet, or running but no longer stored, and the
+        review would take the one over as a former run's or give the other up."""
+        with self.host.lifecycle:
+            self._review()
+
+    def _review(self) -> None:
         host = self.host
         now = host.clock()
         try:

@@ -133,7 +133,8 @@ class SessionsHost:
         )
         self.registry = SessionRegistry()
         self.drops = Drops()
-        self._create_lock = threading.Lock()
+        #: held by a create, a delete and the ownership check's review (docs/fleet.md, item 8)
+        self.lifecycle = threading.RLock()
         self._stop = threading.Event()
         self._declared: list = []  # the gesture subscriber and the service's tokens
         self._ownership: threading.Thread | None = None
@@ -356,15 +357,16 @@ class SessionsHost:
         self.queries.open_session(entry["session_id"])
 
     def delete_unrestored(self, sid: str) -> None:
-        self.store.delete_session(sid)
-        self.registry.unrestored.pop(sid, None)
+        with self.lifecycle:
+            self.store.delete_session(sid)
+            self.registry.unrestored.pop(sid, None)
         self.queries.close_session(sid)
         log.info("unrestorable session %s deleted", sid)
 
     def create_session(self, req: SessionCreate) -> dict:
         """A new session for the live robot ``req.robot_id``: its state and its coach token."""
         rid = req.robot_id
-        with self._create_lock:
+        with self.lifecycle:
             info, robot = self._robot_for_session(rid)
             row, token = self._new_row(req, info, robot)
             try:
@@ -436,12 +438,12 @@ class SessionsHost:
         return row, token
 
     def delete_session(self, s: Session) -> None:
-        # The store first: a session this service no longer runs but the store still names it the
-        # owner of is a former run's to the ownership check, which takes it over (the deleted
-        # session ran again). A store that refuses the delete leaves the session running.
-        self.store.delete_session(s.id)
-        if self.registry.pop(s.id) is not None:  # else the check has seen it deleted and given it up
-            self._detach(s)
+        # the store first (the ownership check takes over a stored session that does not run
+        # here), fenced: a session another service has claimed is not this one's to delete
+        with self.lifecycle:
+            self.store.delete_session(s.id, fence=s.runtime.fence)
+            if self.registry.pop(s.id) is not None:  # else given up meanwhile
+                self._detach(s)
         log.info("session %s deleted", s.id)
 
     # ------------------------------------------------------------------ what the RPC handlers ask (rpc.Service)

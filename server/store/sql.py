@@ -82,7 +82,7 @@ class StoreInterface(Protocol):
 
     def update_session(self, session_id: str, *, fence: int | None = None, **fields) -> None: ...
 
-    def delete_session(self, session_id: str) -> None: ...
+    def delete_session(self, session_id: str, *, fence: int | None = None) -> None: ...
 
     def sessions(self) -> list[SessionRow]: ...
 
@@ -256,13 +256,16 @@ class SqlStore:
         then ``StaleOwner``, as when its stored fence is another)."""
         self._fenced_tx(session_id, fence, [self._session_update(session_id, fields)])
 
-    def delete_session(self, session_id: str) -> None:
-        """Delete a session and its steps (one transaction)."""
-        self._tx(
+    def delete_session(self, session_id: str, *, fence: int | None = None) -> None:
+        """Delete a session and its steps (one transaction); with a ``fence``, only while the
+        session's stored fence is that one (``StaleOwner`` otherwise, nothing deleted)."""
+        self._fenced_tx(
+            session_id,
+            fence,
             [
                 ("DELETE FROM sessions WHERE id = ?", (session_id,)),
                 ("DELETE FROM steps WHERE session_id = ?", (session_id,)),
-            ]
+            ],
         )
 
     def sessions(self) -> list[SessionRow]:

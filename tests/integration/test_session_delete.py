@@ -8,10 +8,13 @@ service restarted. A repeat round of the browser tests hit this.
 
 Here a real service host (SessionsHost, in this process, on the stack's router, with a SQLite
 store) deletes a session of a simulated robot. One ownership check runs just before the store
-deletes the session, and one just after.
+deletes the session, and one just after. Creating and deleting a session, and the check's whole
+review, hold the host's lifecycle lock; a last test witnesses that on every store call of theirs.
 """
 
 from __future__ import annotations
+
+import threading
 
 import pytest
 
@@ -50,10 +53,10 @@ class CheckDuringDelete:
     def __init__(self, store, check, when: str):
         self._store, self._check, self._when = store, check, when
 
-    def delete_session(self, session_id: str) -> None:
+    def delete_session(self, session_id: str, **fenced) -> None:
         if self._when == "before":
             self._check()
-        self._store.delete_session(session_id)
+        self._store.delete_session(session_id, **fenced)
         if self._when == "after":
             self._check()
 
@@ -75,3 +78,53 @@ def test_a_deleted_session_stays_deleted_whenever_the_ownership_check_runs(host,
     assert host.held_fences() == {}, "the deleted session was taken over again"
     again = host.create_session(SessionCreate(robot_id="r1"))  # the robot has no session
     host.delete_session(host.sessions[again["session"]["session_id"]])
+
+
+def _held_elsewhere(lock) -> bool:
+    """Whether ``lock`` is held (by this thread or another): another thread cannot take it."""
+    taken = []
+
+    def try_take():
+        if lock.acquire(blocking=False):
+            lock.release()
+            taken.append(True)
+
+    thread = threading.Thread(target=try_take)
+    thread.start()
+    thread.join()
+    return not taken
+
+
+class LockWitness:
+    """The host's store, noting for each call that changes or reviews the sessions whether the
+    host's lifecycle lock was held."""
+
+    CALLS = ("save_session", "delete_session", "ownerships", "claim_session")
+
+    def __init__(self, store, lock):
+        self._store, self._lock, self.calls = store, lock, []
+
+    def __getattr__(self, name):
+        found = getattr(self._store, name)
+        if name not in self.CALLS:
+            return found
+
+        def witnessed(*args, **kwargs):
+            self.calls.append((name, _held_elsewhere(self._lock)))
+            return found(*args, **kwargs)
+
+        return witnessed
+
+
+def test_creating_deleting_and_the_ownership_check_hold_the_lifecycle_lock(host):
+    store = host.store
+    witness = host.store = LockWitness(store, host.lifecycle)
+    try:
+        sid = host.create_session(SessionCreate(robot_id="r1"))["session"]["session_id"]
+        host.fleet.check()
+        host.delete_session(host.sessions[sid])
+        host.fleet.check()
+    finally:
+        host.store = store
+    assert {name for name, _ in witness.calls} >= {"save_session", "delete_session", "ownerships"}
+    assert [name for name, held in witness.calls if not held] == []

@@ -164,6 +164,19 @@ def test_a_fenced_write_on_a_deleted_session_or_a_fence_the_store_never_gave(bac
     assert a.steps("s-1", include_undone=True) == [] and a.sessions() == []
 
 
+def test_a_fenced_delete_deletes_only_while_the_fence_holds(backend):
+    a, b = backend.open(), backend.open()
+    a.save_session(_row())
+    fa = a.claim_session("s-1", "svc-a", 0)
+    step = a.add_step("s-1", "coaching", [[0.0]], [[1.0]], 1.0, 2.0, {}, fence=fa, coached_weights=[[1.0]])
+    fb = b.claim_session("s-1", "svc-b", fa)  # svc-a, paused, lost it
+    with pytest.raises(StaleOwner, match="svc-b"):
+        a.delete_session("s-1", fence=fa)
+    assert b.ownership("s-1") == ("svc-b", fb) and [s.id for s in b.steps("s-1")] == [step]
+    b.delete_session("s-1", fence=fb)
+    assert b.sessions() == [] and b.steps("s-1", include_undone=True) == []
+
+
 def _hold_a_claim(backend):
     """A connection of another service in the middle of claiming s-1 from fence 1 (its UPDATE
     done, not committed): ``commit()`` ends it."""
