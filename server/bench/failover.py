@@ -34,6 +34,7 @@ import numpy as np
 from server.bench.common import BenchError, percentiles
 from server.bench.hosts import Host, NamespaceHosts
 from server.bench.postgres import PostgresServer, binaries
+from server.rmw_zenoh.node import undeclare
 from server.stack.commands import dmp_coach_argv
 from server.wire import keys
 
@@ -126,11 +127,7 @@ class Watch:
         return float(min(np.max(np.abs(np.asarray(q) - np.asarray(x))) for x in near))
 
     def close(self) -> None:
-        for s in self._subs:
-            try:
-                s.undeclare()
-            except Exception:
-                pass
+        undeclare(*self._subs)
         for thread in self._threads:
             thread.join(timeout=5)
 

@@ -12,6 +12,7 @@ import threading
 import time
 
 from server.bench.common import percentiles
+from server.rmw_zenoh.node import undeclare
 
 
 def ros_command_key(rid: str) -> str:
@@ -71,11 +72,7 @@ class RosCommandTap:
             self.ros.setdefault(q, now)
 
     def close(self) -> None:
-        for sub in self._subs:
-            try:
-                sub.undeclare()
-            except Exception:
-                pass
+        undeclare(*self._subs)
 
     def figures(self) -> dict:
         """Percentiles of gesture -> ROS 2 command and of the driver's hop (see the module docstring)."""
